@@ -1,0 +1,265 @@
+"""From a parameter set to a checked URDF and a numeric Pinocchio model.
+
+xacro expands the parameterised model with the parameter file's values; yourdfpy loads the
+result and checks its structure (supported joint types, the base joint, the tip frame);
+Pinocchio builds the numeric model, which is both the source of the model's structure for the
+symbolic derivation and the numeric reference that the tests compare the compiled code with.
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+import xml.parsers.expat
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+from typing import Mapping
+from xml.etree import ElementTree
+
+import numpy as np
+
+from oscarm.errors import OscarmError
+from oscarm.urdf.params import AXES, ParameterSet, load_parameters
+
+#: URDF joint types oscarm models; every other type is refused by name.
+SUPPORTED_URDF_JOINTS = ("revolute", "prismatic", "fixed")
+#: Pinocchio joint models the bridge supports (see symbolic/bridge.cpp).
+BRIDGE_JOINTS = {
+    "JointModelRX": "RX",
+    "JointModelRY": "RY",
+    "JointModelRZ": "RZ",
+    "JointModelPX": "PX",
+    "JointModelPY": "PY",
+    "JointModelPZ": "PZ",
+    "JointModelRevoluteUnaligned": "RevoluteUnaligned",
+    "JointModelPrismaticUnaligned": "PrismaticUnaligned",
+}
+XACRO_NS = "{http://www.ros.org/wiki/xacro}"
+
+
+@dataclass(frozen=True)
+class Structure:
+    """The joint tree of a model, as the bridge needs it (everything but the numbers)."""
+
+    joint_types: tuple[str, ...]
+    joint_axes: tuple[tuple[float, ...], ...]
+    parents: tuple[int, ...]
+    joint_names: tuple[str, ...]
+    tip_parent_joint: int
+    tip_frame: str
+
+
+def xacro_arguments(path: Path) -> list[str]:
+    """Names of the ``<xacro:arg>`` a xacro file declares, in order."""
+    try:
+        root = ElementTree.parse(path).getroot()
+    except ElementTree.ParseError as exc:
+        raise OscarmError(f"{path}: malformed XML: {exc}") from None
+    except OSError as exc:
+        raise OscarmError(f"cannot read xacro file {path}: {exc.strerror}") from None
+    return [el.get("name") for el in root.iter(f"{XACRO_NS}arg")]
+
+
+def expand_xacro(params: ParameterSet) -> str:
+    """Expand the parameter set's xacro with its values and return the URDF text.
+
+    Every ``<xacro:arg>`` the file declares must be a parameter of the set; values are passed
+    with full double precision (``repr``).
+    """
+    import xacro
+
+    path = params.xacro
+    declared = xacro_arguments(path)
+    missing = [a for a in declared if a not in params.parameters]
+    if missing:
+        raise OscarmError(
+            f"{path}: xacro argument(s) {', '.join(missing)} have no parameter in {params.path}"
+        )
+    mappings = {name: repr(params.parameters[name].value) for name in declared}
+    try:
+        doc = xacro.process_file(str(path), mappings=mappings)
+    except xml.parsers.expat.ExpatError as exc:
+        raise OscarmError(f"{path}: malformed XML: {exc}") from None
+    except Exception as exc:  # xacro raises bare exceptions of several types
+        raise OscarmError(f"{path}: xacro failed: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
+    return doc.toprettyxml(indent="  ")
+
+
+def check_urdf(urdf_xml: str, params: ParameterSet):
+    """Load the URDF with yourdfpy and check what oscarm relies on.
+
+    Returns
+    -------
+    yourdfpy.URDF
+        The loaded robot (with its scene graph, for forward kinematics).
+
+    Raises
+    ------
+    OscarmError
+        For unsupported joint types, a missing or non-prismatic base joint, a missing tip
+        frame, or springs/dampers naming joints that do not exist.
+    """
+    import yourdfpy
+
+    where = str(params.xacro)
+    # yourdfpy logs through the root logger while it parses; the checks below report instead.
+    logging.getLogger("yourdfpy").setLevel(logging.ERROR)
+    try:
+        robot = yourdfpy.URDF.load(
+            io.StringIO(urdf_xml), build_scene_graph=True, load_meshes=False,
+            build_collision_scene_graph=False,
+        )
+    except Exception as exc:
+        raise OscarmError(f"{where}: the URDF does not load: {exc}") from None
+    joints = {j.name: j for j in robot.robot.joints}
+    for joint in robot.robot.joints:
+        if joint.type not in SUPPORTED_URDF_JOINTS:
+            raise OscarmError(
+                f"{where}: joint {joint.name!r} has unsupported type {joint.type!r} "
+                f"(oscarm models revolute, prismatic and fixed joints)"
+            )
+        if joint.type in ("revolute", "prismatic") and joint.limit is None:
+            raise OscarmError(f"{where}: joint {joint.name!r} has no <limit>")
+    base = joints.get(params.base_joint)
+    if base is None:
+        raise OscarmError(f"{where}: no base joint {params.base_joint!r}")
+    if base.type != "prismatic":
+        raise OscarmError(f"{where}: base joint {params.base_joint!r} is {base.type}, not prismatic")
+    if params.tip_frame not in {link.name for link in robot.robot.links}:
+        raise OscarmError(f"{where}: no tip frame (link) {params.tip_frame!r}")
+    for table, mapping in (("springs", params.springs), ("dampers", params.dampers)):
+        for joint in mapping:
+            if joint not in joints or joints[joint].type == "fixed":
+                raise OscarmError(f"{params.path}: [{table}] names {joint!r}, which is not a moving joint")
+    return robot
+
+
+@dataclass(frozen=True)
+class ModelDescription:
+    """A parameter set together with its expanded URDF and numeric Pinocchio model.
+
+    Attributes
+    ----------
+    params : ParameterSet
+    urdf_xml : str
+        The expanded URDF text.
+    """
+
+    params: ParameterSet
+    urdf_xml: str
+
+    @cached_property
+    def robot(self):
+        """The yourdfpy robot (checked by :func:`check_urdf`)."""
+        return check_urdf(self.urdf_xml, self.params)
+
+    def pinocchio_model(self):
+        """A fresh numeric ``pinocchio.Model`` with this parameter set's gravity."""
+        import pinocchio as pin
+
+        try:
+            model = pin.buildModelFromXML(self.urdf_xml)
+        except Exception as exc:
+            raise OscarmError(f"{self.params.xacro}: Pinocchio cannot build the model: {exc}") from None
+        g = self.params.parameters[self.params.gravity_parameter].value
+        model.gravity.linear = g * np.asarray(self.params.gravity_direction)
+        return model
+
+    @cached_property
+    def _model(self):
+        return self.pinocchio_model()
+
+    @cached_property
+    def structure(self) -> Structure:
+        """The joint tree in Pinocchio's order, checked against what the bridge supports."""
+        model = self._model
+        types, axes = [], []
+        for j in range(1, model.njoints):
+            short = model.joints[j].shortname()
+            if short not in BRIDGE_JOINTS:
+                raise OscarmError(
+                    f"{self.params.xacro}: joint {model.names[j]!r} becomes Pinocchio's {short}, "
+                    "which oscarm does not support"
+                )
+            types.append(BRIDGE_JOINTS[short])
+            axis = getattr(model.joints[j], "axis", None)
+            axes.append(tuple(float(a) for a in axis) if "Unaligned" in short else ())
+        if not model.existFrame(self.params.tip_frame):
+            raise OscarmError(f"{self.params.xacro}: no tip frame {self.params.tip_frame!r}")
+        tip = model.frames[model.getFrameId(self.params.tip_frame)]
+        return Structure(
+            joint_types=tuple(types),
+            joint_axes=tuple(axes),
+            parents=tuple(int(model.parents[j]) for j in range(1, model.njoints)),
+            joint_names=tuple(model.names[j] for j in range(1, model.njoints)),
+            tip_parent_joint=int(tip.parentJoint),
+            tip_frame=self.params.tip_frame,
+        )
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        """Joint names in model (Pinocchio) order: the order of q, v and every output."""
+        return self.structure.joint_names
+
+    @property
+    def nq(self) -> int:
+        """Number of configuration coordinates (equal to nv for these joints)."""
+        return len(self.structure.joint_names)
+
+    @property
+    def task_rows(self) -> tuple[int, ...]:
+        """Rows of the 6-D frame velocity that form the task coordinates H."""
+        return tuple(AXES.index(a) for a in self.params.task_axes)
+
+    def fields(self) -> np.ndarray:
+        """Every numeric field of the model, in the layout ``fields(p)`` has for the bridge.
+
+        Per joint: the joint placement (rotation column-major, then translation; 12), the
+        body inertia (mass, lever 3, rotational inertia at the CoM xx, xy, yy, xz, yz, zz; 10);
+        then the tip frame placement (12) and gravity (3). Shape (22 * njoints + 15,).
+        """
+        model = self._model
+        out = []
+        for j in range(1, model.njoints):
+            placement = model.jointPlacements[j]
+            out += list(placement.rotation.flatten(order="F")) + list(placement.translation)
+            inertia = model.inertias[j]
+            I = inertia.inertia
+            out += [inertia.mass, *inertia.lever, I[0, 0], I[0, 1], I[1, 1], I[0, 2], I[1, 2], I[2, 2]]
+        tip = model.frames[model.getFrameId(self.params.tip_frame)].placement
+        out += list(tip.rotation.flatten(order="F")) + list(tip.translation)
+        out += list(model.gravity.linear)
+        return np.array(out, dtype=float)
+
+
+def describe(params: ParameterSet) -> ModelDescription:
+    """Expand, load and check the model of a parameter set."""
+    description = ModelDescription(params, expand_xacro(params))
+    description.robot  # noqa: B018 - runs the structural checks now, not at first use
+    description.structure  # noqa: B018
+    return description
+
+
+def load_description(
+    params: str | Path | ParameterSet | None = None, overrides: Mapping[str, object] | None = None
+) -> ModelDescription:
+    """Read a parameter file (or take a parameter set), apply overrides, expand and check.
+
+    Parameters
+    ----------
+    params : str, Path or ParameterSet, optional
+        Parameter file or an already loaded set; defaults to the built-in model.
+    overrides : mapping of str to float or str, optional
+        Parameter values replacing the file's.
+
+    Returns
+    -------
+    ModelDescription
+    """
+    if isinstance(params, ParameterSet):
+        pset = params.with_values(overrides) if overrides else params
+    else:
+        pset = load_parameters(params, overrides)
+    return describe(pset)
+
