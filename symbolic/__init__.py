@@ -8,3 +8,6 @@ into ``generated/<model>-<variant>-<hash>/`` and records a manifest.
 from oscarm.symbolic.derive import SIGNATURES, FieldMap, SymbolicModel, derive, derive_field_map
 
 __all__ = ["SIGNATURES", "FieldMap", "SymbolicModel", "derive", "derive_field_map"]
+from oscarm.symbolic.codegen import GeneratedModel, clean, generate, generated_root
+
+__all__ += ["GeneratedModel", "clean", "generate", "generated_root"]
