@@ -1,0 +1,5 @@
+import sys
+
+from oscarm.cli import main
+
+sys.exit(main())
