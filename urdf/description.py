@@ -183,7 +183,7 @@ class ModelDescription:
                     "which oscarm does not support"
                 )
             types.append(BRIDGE_JOINTS[short])
-            axis = getattr(model.joints[j], "axis", None)
+            axis = getattr(model.joints[j].extract(), "axis", None)
             axes.append(tuple(float(a) for a in axis) if "Unaligned" in short else ())
         if not model.existFrame(self.params.tip_frame):
             raise OscarmError(f"{self.params.xacro}: no tip frame {self.params.tip_frame!r}")

@@ -1,0 +1,177 @@
+"""Code generation: hashing, reuse, regeneration after a change, corruption, locking."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+import oscarm
+from oscarm import OscarmError
+from oscarm.cli import main
+from oscarm.runtime import load
+from oscarm.symbolic import generate
+from oscarm.urdf import DEFAULT_PARAMS, load_description
+
+
+def _pinocchio_M(description, q):
+    model = description.pinocchio_model()
+    M = pin.crba(model, model.createData(), q)
+    return np.triu(M) + np.triu(M, 1).T
+
+
+def _leftovers(root: Path) -> list[str]:
+    return [p.name for p in root.iterdir() if p.name.startswith((".tmp-", ".old-"))]
+
+
+def test_second_generate_is_a_cache_hit(tmp_path, capsys):
+    root = tmp_path / "gen"
+    first = generate(load_description(), root=root)
+    second = generate(load_description(), root=root)
+    assert not first.cache_hit and second.cache_hit
+    assert first.folder == second.folder and first.hash == second.hash
+    assert [p.name for p in root.iterdir() if not p.name.startswith(".")] == [first.folder.name]
+
+
+def test_cli_generate_reports_build_then_cache_hit(capsys):
+    assert main(["generate", "--set", "m2=0.41", "--json"]) == 0
+    first = json.loads(capsys.readouterr().out)
+    assert main(["generate", "--set", "m2=0.41", "--json"]) == 0
+    second = json.loads(capsys.readouterr().out)
+    assert set(first) == {"folder", "hash", "cache_hit"}
+    assert first["cache_hit"] is False and second["cache_hit"] is True
+    assert first["folder"] == second["folder"]
+    assert main(["generate", "--set", "m2=0.41"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out == [first["folder"], f"hash {first['hash']}", "cache hit"]
+
+
+def test_regenerate_after_set_matches_pinocchio(capsys):
+    q = np.array([0.02, 0.3, -1.1])
+    assert main(["generate", "--set", "m1=0.9", "--set", "a2=0.33", "--json"]) == 0
+    folder = json.loads(capsys.readouterr().out)["folder"]
+    compiled = load(folder)
+    reference = _pinocchio_M(load_description(None, {"m1": 0.9, "a2": 0.33}), q)
+    np.testing.assert_allclose(compiled.M(q), reference, rtol=0, atol=1e-12)
+    default = oscarm.compile_model()
+    assert not np.allclose(default.M(q), reference)
+
+
+def test_regenerate_after_editing_the_file(tmp_path):
+    text = DEFAULT_PARAMS.read_text().replace("value = 2.0\nunit = \"kg\"", "value = 3.5\nunit = \"kg\"")
+    text = text.replace('xacro = "../', f'xacro = "{DEFAULT_PARAMS.parent.parent}/')
+    edited = tmp_path / "edited.toml"
+    edited.write_text(text)
+    description = load_description(edited)
+    assert description.params.values()["Mb"] == 3.5
+    built = generate(description)
+    assert not built.cache_hit
+    q = np.array([0.0, 0.4, 0.9])
+    np.testing.assert_allclose(load(built).M(q), _pinocchio_M(description, q), rtol=0, atol=1e-12)
+    assert load(built).M(q)[0, 0] == pytest.approx(3.5 + 0.5 + 0.3)
+    assert generate(load_description(edited)).cache_hit
+
+
+def test_manifest_records_inputs_and_functions():
+    built = generate(load_description(), parametric=True)
+    m = built.manifest
+    assert m["variant"] == "parametric"
+    assert m["parameter_names"] == list(load_description().params.names)
+    assert m["joint_names"] == ["x_b", "theta1", "theta2"]
+    for key in ("xacro_sha256", "bridge_version", "casadi_version", "pinocchio_version",
+                "compiler", "compiler_version", "flags", "target_isa"):
+        assert key in m["inputs"], key
+    assert "theta2.placement.t.x = a1" in m["field_map"]
+    assert "tip.placement.t.x = a2" in m["field_map"]
+    assert m["functions"]["M"]["inputs"] == [{"name": "q", "shape": [3, 1]}, {"name": "p", "shape": [9, 1]}]
+
+
+def test_parametric_build_is_shared_by_all_parameter_values():
+    a = generate(load_description(None, {"m1": 0.7}), parametric=True)
+    b = generate(load_description(None, {"m1": 0.8}), parametric=True)
+    assert a.folder == b.folder
+
+
+def _corrupt(folder: Path, name: str):
+    path = folder / name
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("victim", ["liboscarm_model.so", "manifest.json", "oscarm_model.c"])
+def test_corrupt_folder_is_an_error_until_forced(tmp_path, victim, capsys):
+    root = tmp_path / "gen"
+    built = generate(load_description(), root=root)
+    _corrupt(built.folder, victim)
+    with pytest.raises(OscarmError, match="corrupt.*--force"):
+        generate(load_description(), root=root)
+    with pytest.raises(OscarmError, match="corrupt"):
+        load(built.folder)
+    mended = generate(load_description(), root=root, force=True)
+    assert not mended.cache_hit and mended.folder == built.folder
+    assert load(mended).M(np.zeros(3)).shape == (3, 3)
+    assert _leftovers(root) == []
+
+
+def test_missing_manifest_is_corrupt(tmp_path):
+    root = tmp_path / "gen"
+    built = generate(load_description(), root=root)
+    (built.folder / "manifest.json").unlink()
+    with pytest.raises(OscarmError, match="no manifest.json"):
+        generate(load_description(), root=root)
+
+
+def test_no_compiler_is_a_clear_error_and_writes_nothing(tmp_path, monkeypatch):
+    root = tmp_path / "gen"
+    monkeypatch.setenv("CC", "no-such-compiler-oscarm")
+    with pytest.raises(OscarmError, match="no C compiler found"):
+        generate(load_description(), root=root)
+    assert not root.exists() or _leftovers(root) == [] and not any(p.is_dir() and not p.name.startswith(".") for p in root.iterdir())
+
+
+def test_failing_compiler_leaves_nothing_half_written(tmp_path, monkeypatch):
+    root = tmp_path / "gen"
+    fake = tmp_path / "fakecc"
+    fake.write_text("#!/bin/sh\nfor a in \"$@\"; do case $a in --version) echo fakecc 1.0; exit 0;; esac; done\necho 'fakecc: internal error' >&2\nexit 1\n")
+    fake.chmod(0o755)
+    monkeypatch.setenv("CC", str(fake))
+    with pytest.raises(OscarmError, match="compiling the generated code failed: fakecc: internal error"):
+        generate(load_description(), root=root)
+    assert [p.name for p in root.iterdir() if not p.name.startswith(".")] == []
+    assert _leftovers(root) == []
+
+
+def _generate_in_subprocess(root: str) -> str:
+    built = generate(load_description(), root=root)
+    load(built).M(np.zeros(3))
+    return built.folder.name
+
+
+@pytest.mark.slow
+def test_four_processes_generating_at_once_leave_one_good_copy(tmp_path):
+    root = tmp_path / "gen"
+    ctx = multiprocessing.get_context("spawn")
+    with ctx.Pool(4) as pool:
+        names = pool.map(_generate_in_subprocess, [str(root)] * 4)
+    assert len(set(names)) == 1
+    assert [p.name for p in root.iterdir() if not p.name.startswith(".")] == [names[0]]
+    assert _leftovers(root) == []
+    assert generate(load_description(), root=root).cache_hit
+
+
+def test_clean_empties_the_folder(tmp_path, monkeypatch, capsys):
+    root = tmp_path / "gen"
+    monkeypatch.setenv("OSCARM_GENERATED_DIR", str(root))
+    generate(load_description())
+    assert main(["clean", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert len(out["removed"]) >= 1
+    assert [p for p in root.iterdir()] == []

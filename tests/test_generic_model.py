@@ -1,0 +1,66 @@
+"""The bridge is generic: a spatial arm with unaligned joints, rod inertias and task axes x, z."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import oscarm
+from oscarm import OscarmError
+from oscarm.symbolic import derive
+from oscarm.urdf import load_description
+
+from conftest import assert_close, random_states
+from test_consistency import TOL_PINOCCHIO, pinocchio_terms
+
+FIXTURE = Path(__file__).parent / "fixtures" / "skewed_arm.toml"
+
+
+class SkewedCase:
+    name = "skewed"
+
+    def __init__(self):
+        self.description = load_description(FIXTURE)
+        self.compiled = oscarm.compile_model(FIXTURE)
+        self.pin_model = self.description.pinocchio_model()
+        self.nq = self.description.nq
+        self.base = self.description.joint_names.index("slide")
+        self.q, self.v, self.a = random_states(self.nq, self.base)
+
+
+@pytest.fixture(scope="module")
+def skewed():
+    return SkewedCase()
+
+
+def test_joint_types_are_the_unaligned_ones(skewed):
+    s = skewed.description.structure
+    assert s.joint_names == ("slide", "shoulder", "elbow", "extend")
+    assert s.joint_types == ("PrismaticUnaligned", "RevoluteUnaligned", "RX", "PZ")
+
+
+def test_compiled_matches_pinocchio_on_a_spatial_arm(skewed):
+    c = skewed.compiled
+    refs = [pinocchio_terms(skewed, q, v, a) for q, v, a in zip(skewed.q, skewed.v, skewed.a)]
+    compiled = {
+        "M": c.M(skewed.q), "nle": c.nle(skewed.q, skewed.v), "g": c.g(skewed.q),
+        "C": c.C(skewed.q, skewed.v), "rnea": c.rnea(skewed.q, skewed.v, skewed.a),
+        "aba": c.aba(skewed.q, skewed.v, skewed.a), "J": c.J(skewed.q),
+        "Jdot": c.Jdot(skewed.q, skewed.v), "tip_placement": c.tip_placement(skewed.q),
+        "tip": c.tip(skewed.q),
+    }
+    for name, values in compiled.items():
+        assert_close(values, np.array([r[name] for r in refs]), TOL_PINOCCHIO, f"skewed {name}")
+    assert c.J(skewed.q).shape == (len(skewed.q), 2, 4)
+
+
+def test_springs_keyed_by_joint_name(skewed):
+    K = skewed.compiled.K()
+    assert K[0, 0] == 500.0 and K[1, 1] == 3.0 and np.count_nonzero(K) == 2
+
+
+def test_parametric_variant_refuses_non_affine_fields(skewed):
+    with pytest.raises(OscarmError, match="not affine in the parameters"):
+        derive(skewed.description, parametric=True)
