@@ -233,8 +233,11 @@ def write_sources(symbolic: SymbolicModel, folder: Path) -> dict:
     for index, (name, fn) in enumerate(symbolic.functions.items()):
         ins = fn.sx_in()
         outs = fn.call(ins)
+        # Pinocchio's algorithms, run separately, repeat subexpressions (sin q_i, placements);
+        # common-subexpression elimination merges them before CasADi writes the C.
+        flat = ca.cse([ca.vec(ca.densify(o).T) for o in outs])
         row_major = ca.Function(
-            SYMBOL_PREFIX + name, ins, [ca.vec(ca.densify(o).T) for o in outs],
+            SYMBOL_PREFIX + name, ins, flat,
             fn.name_in(), fn.name_out(),
         )
         cg.add(row_major)
