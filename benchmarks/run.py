@@ -1,0 +1,31 @@
+"""Run every benchmark in one process and print the results as Markdown (see BENCHMARKS.md).
+
+Usage: ``python benchmarks/run.py [--skip-build] [--json FILE]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import bench_dynamics  # noqa: E402
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--skip-build", action="store_true", help="skip timing the one-time C++ build")
+    parser.add_argument("--json", metavar="FILE", help="also write the raw results as JSON")
+    args = parser.parse_args()
+    results = bench_dynamics.run(skip_build=args.skip_build)
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=2))
+    print(bench_dynamics.markdown(results))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
