@@ -236,15 +236,14 @@ def write_sources(symbolic: SymbolicModel, folder: Path) -> dict:
         # Pinocchio's algorithms, run separately, repeat subexpressions (sin q_i, placements);
         # common-subexpression elimination merges them before CasADi writes the C.
         flat = ca.cse([ca.vec(ca.densify(o).T) for o in outs])
-        row_major = ca.Function(
-            SYMBOL_PREFIX + name, ins, flat,
-            fn.name_in(), fn.name_out(),
-        )
+        # The compiled code calls the parameter vector plain "p"; its order is in the manifest.
+        in_names = ["p" if n.startswith("p(") else n for n in fn.name_in()]
+        row_major = ca.Function(SYMBOL_PREFIX + name, ins, flat, in_names, fn.name_out())
         cg.add(row_major)
         table[name] = {
             "symbol": SYMBOL_PREFIX + name,
             "index": index,
-            "inputs": [{"name": n, "shape": _shape(x)} for n, x in zip(fn.name_in(), ins)],
+            "inputs": [{"name": n, "shape": _shape(x)} for n, x in zip(in_names, ins)],
             "outputs": [{"name": n, "shape": _shape(x)} for n, x in zip(fn.name_out(), outs)],
         }
     cg.generate(str(folder) + os.sep)

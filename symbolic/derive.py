@@ -89,13 +89,13 @@ class FieldMap:
         lines = []
         for i, label in enumerate(self.labels):
             terms = [
-                (f"{a:.17g}*" if a != 1.0 else "") + name
+                {1.0: "", -1.0: "-"}.get(a, f"{a:.17g}*") + name
                 for a, name in zip(self.A[i], self.parameter_names)
                 if a != 0.0
             ]
             if terms:
                 const = f"{self.c[i]:.17g} + " if self.c[i] != 0.0 else ""
-                lines.append(f"{label} = {const}{' + '.join(terms)}")
+                lines.append(f"{label} = {const}{' + '.join(terms)}".replace("+ -", "- "))
         return lines
 
 
@@ -149,7 +149,8 @@ class SymbolicModel:
     ----------
     description : ModelDescription
     parametric : bool
-        True if every Function takes the parameter vector ``p`` as its last input.
+        True if every Function takes the parameter vector ``p`` as its last input; that input
+        is named ``p(<names in order>)``, e.g. ``p(a1,a2,m1,m2,Mb,Kb,Cb,g,x_b_range)``.
     parameter_names : tuple of str
         Names of the entries of ``p`` in order (empty for the baked variant).
     functions : dict of str to casadi.Function
@@ -198,7 +199,8 @@ def derive(description: ModelDescription, *, parametric: bool = False) -> Symbol
         fields = ca.DM(fmap.c) + ca.mtimes(ca.DM(fmap.A), p)
         fields_fn = ca.Function("fields", [p], [fields], ["p"], ["fields"])
         value = {n: p[i] for i, n in enumerate(names)}
-        extra_in, extra_names = [p], ["p"]
+        # The input's name records the order of the parameter vector, e.g. "p(a1,a2,m1,...)".
+        extra_in, extra_names = [p], [f"p({','.join(names)})"]
     else:
         fmap = None
         fields_fn = ca.Function("fields", [], [ca.DM(description.fields())], [], ["fields"])

@@ -143,3 +143,21 @@ def test_parametric_equals_baked(case):
         assert_close(parametric.evaluate(name, *args, p=p), baked.evaluate(name, *args), 1e-13, f"{case.name} {name}")
     np.testing.assert_array_equal(parametric.K(p=p), baked.K())
     np.testing.assert_array_equal(parametric.D(p=p), baked.D())
+
+
+def test_parametric_compiled_matches_its_virtual_machine(case):
+    """The parametric build against its own serialized Functions, at this case's parameters."""
+    import oscarm
+
+    parametric = oscarm.compile_model(parametric=True)
+    p = case.description.params.vector()
+    serialized = json.loads((parametric.folder / "functions.json").read_text())
+    names = ",".join(parametric.parameter_names)
+    sources = {"q": case.q, "v": case.v, "a": case.a, "tau": case.a}
+    for name in ("M", "nle", "C", "J", "Jdot", "aba"):
+        fn = ca.Function.deserialize(serialized[name])
+        assert fn.name_in()[-1] == f"p({names})"
+        args = [sources[n] for n in fn.name_in()[:-1]]
+        vm = np.array([np.array(fn(*[x[i] for x in args], p)) for i in range(len(case.q))])
+        compiled = parametric.evaluate(name, *args, p=p)
+        assert_close(compiled, vm.reshape(compiled.shape), TOL_VM, f"{case.name} parametric {name}")

@@ -90,6 +90,7 @@ def test_manifest_records_inputs_and_functions():
         assert key in m["inputs"], key
     assert "theta2.placement.t.x = a1" in m["field_map"]
     assert "tip.placement.t.x = a2" in m["field_map"]
+    assert "gravity.y = -g" in m["field_map"]
     assert m["functions"]["M"]["inputs"] == [{"name": "q", "shape": [3, 1]}, {"name": "p", "shape": [9, 1]}]
 
 
