@@ -30,6 +30,20 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 
 
+def pinocchio_all_terms(pin, model, data, tip, q, v):
+    """The same terms as oscarm's `terms`, from numeric Pinocchio."""
+    lwa = pin.LOCAL_WORLD_ALIGNED
+    pin.crba(model, data, q)
+    pin.nonLinearEffects(model, data, q, v)
+    pin.computeGeneralizedGravity(model, data, q)
+    pin.computeCoriolisMatrix(model, data, q, v)
+    pin.computeJointJacobians(model, data, q)
+    pin.updateFramePlacements(model, data)
+    pin.getFrameJacobian(model, data, tip, lwa)
+    pin.computeJointJacobiansTimeVariation(model, data, q, v)
+    pin.getFrameJacobianTimeVariation(model, data, tip, lwa)
+
+
 def best_per_call(fn, number: int, repeat: int = 5) -> float:
     """Seconds per call, best of `repeat` runs of `number` calls."""
     return min(timeit.repeat(fn, number=number, repeat=repeat)) / number
@@ -51,15 +65,7 @@ def single_state(model) -> dict:
     lwa = pin.LOCAL_WORLD_ALIGNED
 
     def pinocchio_all():
-        pin.crba(pmodel, data, q)
-        pin.nonLinearEffects(pmodel, data, q, v)
-        pin.computeGeneralizedGravity(pmodel, data, q)
-        pin.computeCoriolisMatrix(pmodel, data, q, v)
-        pin.computeJointJacobians(pmodel, data, q)
-        pin.updateFramePlacements(pmodel, data)
-        pin.getFrameJacobian(pmodel, data, tip, lwa)
-        pin.computeJointJacobiansTimeVariation(pmodel, data, q, v)
-        pin.getFrameJacobianTimeVariation(pmodel, data, tip, lwa)
+        pinocchio_all_terms(pin, pmodel, data, tip, q, v)
 
     def pinocchio_subset():
         pin.crba(pmodel, data, q)
@@ -106,21 +112,11 @@ def batch(model, n: int = 100_000) -> dict:
     pmodel = description.pinocchio_model()
     data = pmodel.createData()
     tip = pmodel.getFrameId(description.params.tip_frame)
-    lwa = pin.LOCAL_WORLD_ALIGNED
     subset = 2000
 
     def loop():
         for i in range(subset):
-            qi, vi = q[i], v[i]
-            pin.crba(pmodel, data, qi)
-            pin.nonLinearEffects(pmodel, data, qi, vi)
-            pin.computeGeneralizedGravity(pmodel, data, qi)
-            pin.computeCoriolisMatrix(pmodel, data, qi, vi)
-            pin.computeJointJacobians(pmodel, data, qi)
-            pin.updateFramePlacements(pmodel, data)
-            pin.getFrameJacobian(pmodel, data, tip, lwa)
-            pin.computeJointJacobiansTimeVariation(pmodel, data, qi, vi)
-            pin.getFrameJacobianTimeVariation(pmodel, data, tip, lwa)
+            pinocchio_all_terms(pin, pmodel, data, tip, q[i], v[i])
 
     seconds = min(timeit.repeat(loop, number=1, repeat=3))
     result["pinocchio_ns_per_state"] = seconds / subset * 1e9
