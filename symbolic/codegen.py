@@ -16,6 +16,7 @@ unless ``force=True`` rebuilds it.
 from __future__ import annotations
 
 import fcntl
+import functools
 import hashlib
 import json
 import os
@@ -33,7 +34,7 @@ import casadi as ca
 from oscarm.errors import OscarmError
 from oscarm.runtime.library import FUNCTIONS, LIBRARY, MANIFEST, MANIFEST_SCHEMA, SOURCE, read_manifest, sha256_file
 from oscarm.symbolic import _bridge
-from oscarm.symbolic.derive import SymbolicModel, derive
+from oscarm.symbolic.derive import derive
 from oscarm.urdf.description import ModelDescription
 
 ENV_DIR = "OSCARM_GENERATED_DIR"
@@ -135,8 +136,9 @@ def _run(cmd: list[str], what: str, cwd: Path | None = None) -> str:
     return proc.stdout + proc.stderr
 
 
-def compiler_identity(cc: list[str]) -> dict:
-    """Compiler path, version line, flags, OpenMP support and resolved -march."""
+@functools.lru_cache(maxsize=8)
+def compiler_identity(cc: tuple[str, ...]) -> dict:
+    """Compiler path, version line, flags, OpenMP support and resolved -march (cached)."""
     version = _run([*cc, "--version"], "querying the C compiler").splitlines()[0]
     march = "unknown"
     try:
@@ -157,7 +159,7 @@ def compiler_identity(cc: list[str]) -> dict:
         except OscarmError:
             openmp = False
     flags = list(CFLAGS) + (["-fopenmp"] if openmp else [])
-    return {"compiler": cc, "compiler_version": version, "flags": flags, "openmp": openmp,
+    return {"compiler": list(cc), "compiler_version": version, "flags": flags, "openmp": openmp,
             "target_isa": f"{platform.machine()}/{march}"}
 
 
@@ -221,16 +223,16 @@ def _shape(sx: ca.SX) -> list[int]:
     return [int(sx.size1()), int(sx.size2())]
 
 
-def write_sources(symbolic: SymbolicModel, folder: Path) -> dict:
+def write_sources(functions: dict[str, ca.Function], folder: Path, extra_c: str = "") -> dict:
     """Write the C source and the serialized Functions into ``folder``; return the function table.
 
     Each function ``F`` becomes the C symbol ``oscarm_F`` whose outputs are the *row-major*
     flattening of the natural outputs (CasADi stores column-major; transposing first makes the
-    memory match numpy's C order).
+    memory match numpy's C order). The batch driver and ``extra_c`` follow in the same file.
     """
     cg = ca.CodeGenerator(SOURCE, {"with_header": False, "verbose": False})
     table = {}
-    for index, (name, fn) in enumerate(symbolic.functions.items()):
+    for index, (name, fn) in enumerate(functions.items()):
         ins = fn.sx_in()
         outs = fn.call(ins)
         # Pinocchio's algorithms, run separately, repeat subexpressions (sin q_i, placements);
@@ -256,9 +258,8 @@ def write_sources(symbolic: SymbolicModel, folder: Path) -> dict:
     )
     with open(folder / SOURCE, "a") as fh:
         fh.write(driver)
-    (folder / FUNCTIONS).write_text(
-        json.dumps({n: f.serialize() for n, f in symbolic.functions.items()})
-    )
+        fh.write(extra_c)
+    (folder / FUNCTIONS).write_text(json.dumps({n: f.serialize() for n, f in functions.items()}))
     return table
 
 
@@ -268,28 +269,42 @@ def compile_library(folder: Path, compiler: dict) -> None:
     _run(cmd, "compiling the generated code", cwd=folder)
 
 
-def _build(description: ModelDescription, parametric: bool, inputs: dict, digest: str, tmp: Path) -> dict:
-    started = time.perf_counter()
-    symbolic = derive(description, parametric=parametric)
-    table = write_sources(symbolic, tmp)
-    compile_library(tmp, inputs)
-    manifest = {
-        "schema": MANIFEST_SCHEMA,
-        "model": description.params.name,
-        "variant": inputs["variant"],
-        "hash": digest,
-        "joint_names": list(description.joint_names),
-        "task_axes": list(description.params.task_axes),
-        "parameter_names": list(symbolic.parameter_names),
-        "field_map": symbolic.field_map.describe() if symbolic.field_map else [],
-        "inputs": inputs,
-        "functions": table,
-        "files": {n: sha256_file(tmp / n) for n in (SOURCE, LIBRARY, FUNCTIONS)},
-        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "build_seconds": round(time.perf_counter() - started, 3),
-    }
+def finish_manifest(tmp: Path, manifest: dict, started: float) -> dict:
+    """Add schema, checksums and timing to a manifest and write it (the build's last step)."""
+    manifest = {"schema": MANIFEST_SCHEMA, **manifest}
+    manifest["files"] = {n: sha256_file(tmp / n) for n in (SOURCE, LIBRARY, FUNCTIONS)}
+    manifest["created"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    manifest["build_seconds"] = round(time.perf_counter() - started, 3)
     (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2))
     return manifest
+
+
+def build_cached(root: Path, name: str, digest: str, builder, force: bool) -> GeneratedModel:
+    """Reuse ``root/name`` if it exists (verified), else run ``builder(tmp) -> manifest``.
+
+    The build runs in a private temporary folder that is renamed into place under an exclusive
+    lock: concurrent callers wait and then find the finished folder; a failed build leaves
+    nothing behind.
+    """
+    folder = root / name
+    root.mkdir(parents=True, exist_ok=True)
+    with _locked(root, name):
+        if folder.exists() and not force:
+            return GeneratedModel(folder, digest, True, read_manifest(folder))
+        tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{name}-", dir=root))
+        try:
+            manifest = builder(tmp)
+            if folder.exists():
+                trash = Path(tempfile.mkdtemp(prefix=f".old-{name}-", dir=root))
+                os.rename(folder, trash / name)
+                os.rename(tmp, folder)
+                shutil.rmtree(trash, ignore_errors=True)
+            else:
+                os.rename(tmp, folder)
+        finally:
+            if tmp.exists():
+                shutil.rmtree(tmp, ignore_errors=True)
+    return GeneratedModel(folder, digest, False, manifest)
 
 
 def generate(
@@ -323,29 +338,29 @@ def generate(
         ``force`` is False.
     """
     root = Path(root) if root is not None else generated_root()
-    compiler = compiler_identity(find_compiler())
+    compiler = compiler_identity(tuple(find_compiler()))
     inputs = hash_inputs(description, parametric, compiler)
     digest = _digest(inputs)
+
+    def builder(tmp: Path) -> dict:
+        started = time.perf_counter()
+        symbolic = derive(description, parametric=parametric)
+        table = write_sources(symbolic.functions, tmp)
+        compile_library(tmp, inputs)
+        return finish_manifest(tmp, {
+            "model": description.params.name,
+            "variant": inputs["variant"],
+            "hash": digest,
+            "joint_names": list(description.joint_names),
+            "task_axes": list(description.params.task_axes),
+            "parameter_names": list(symbolic.parameter_names),
+            "field_map": symbolic.field_map.describe() if symbolic.field_map else [],
+            "inputs": inputs,
+            "functions": table,
+        }, started)
+
     name = f"{description.params.name}-{inputs['variant']}-{digest}"
-    folder = root / name
-    root.mkdir(parents=True, exist_ok=True)
-    with _locked(root, name):
-        if folder.exists() and not force:
-            return GeneratedModel(folder, digest, True, read_manifest(folder))
-        tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{name}-", dir=root))
-        try:
-            manifest = _build(description, parametric, inputs, digest, tmp)
-            if folder.exists():
-                trash = Path(tempfile.mkdtemp(prefix=f".old-{name}-", dir=root))
-                os.rename(folder, trash / name)
-                os.rename(tmp, folder)
-                shutil.rmtree(trash, ignore_errors=True)
-            else:
-                os.rename(tmp, folder)
-        finally:
-            if tmp.exists():
-                shutil.rmtree(tmp, ignore_errors=True)
-    return GeneratedModel(folder, digest, False, manifest)
+    return build_cached(root, name, digest, builder, force)
 
 
 def clean(root: str | Path | None = None) -> list[Path]:
