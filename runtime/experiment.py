@@ -1,0 +1,307 @@
+"""Experiments: what a closed-loop simulation runs, as data (a dataclass, or a TOML file).
+
+An :class:`Experiment` fixes the controller (CCTC, Eq. 19; ACCTC, Eq. 20, through a model
+error; or the Ziegler-Nichols PID of Eq. 31), the controller mode, the reference, the base
+excitation, the time grid and the optional measurement realism. Gains are *design* inputs: one
+experiment is run for a batch of gain designs at once.
+
+Units are SI throughout: metres, radians, seconds, newtons.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Mapping
+
+import numpy as np
+
+from oscarm.errors import OscarmError
+
+CONTROLLERS = ("cctc", "zn")
+MODES = ("sampled", "continuous")
+REFERENCES = ("step", "quintic", "circle")
+DISTURBANCES = ("none", "impulse", "sine")
+PSEUDO_INVERSES = ("pinv", "dls", "dynamic")
+#: The step of Tables 1-2 (metres, X and Y from the initial tip position): the least-squares
+#: fit of the exact-CCTC error RMS over 2 s at T = 1 ms to the x_j columns of Tables 1 and 2
+#: (see the tuning docs). With exact CCTC the error does not depend on the robot model.
+TABLE_STEP = (0.0145, 0.0329)
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """A closed-loop experiment (everything but the gain designs).
+
+    Attributes
+    ----------
+    controller : {"cctc", "zn"}
+        ``"cctc"``: Eq. 19 with the outer-loop PID of Eq. 18 (gains Kp, Kd, Ki per task axis);
+        with ``model_error`` or ``estimate`` it is the ACCTC of Eq. 20. ``"zn"``: the outer
+        loop is the Ziegler-Nichols PID of Eq. 31 (``zn_ku``, ``zn_tu``, ``zn_N``).
+    mode : {"sampled", "continuous"}
+        ``"sampled"``: the controller runs every ``T`` seconds and its output is held (zero-order
+        hold), as on the paper's rig. ``"continuous"``: the controller is evaluated in every
+        RK4 stage (the mode of the analytic checks and the peer benchmarks).
+    T : float
+        Sampling period in s (metrics are taken at the samples k T, k = 1..N; Eq. 24).
+    dt : float
+        RK4 step in s; T must be an integer multiple of dt.
+    horizon : float
+        Simulated time in s; N = round(horizon / T).
+    reference : {"step", "quintic", "circle"}
+        ``"step"``: Hd jumps by ``step`` at t = 0 (paper 5.2, both axes together).
+        ``"quintic"``: a rest-to-rest quintic from H0 to H0 + step over ``move_time``.
+        ``"circle"``: a circle of ``circle_radius`` through H0, centre H0 - (r, 0), one turn
+        per ``circle_period``, starting with the speed of the circle (so Hd is smooth).
+    step : tuple of float
+        Offset of the target from the initial tip position, m, one per task axis.
+    disturbance : {"none", "impulse", "sine"}
+        Base excitation f_d(t) (Eq. 1): ``"impulse"`` is a force ``disturbance_amplitude`` (N)
+        during [``disturbance_time``, ``disturbance_time`` + ``impulse_width``); ``"sine"`` is
+        ``disturbance_amplitude`` sin(2 pi ``disturbance_frequency`` t).
+    initial_base_offset, initial_base_velocity : float
+        Initial base displacement from static equilibrium (m) and base velocity (m/s).
+    initial_joints : mapping of str to float
+        Initial arm joint angles by joint name, rad (default theta1 = pi/4, theta2 = pi/2).
+    pseudo_inverse : {"pinv", "dls", "dynamic"}
+        ``"pinv"``: J+ = J^T (J J^T)^-1 (Eq. 13). ``"dls"``: damped least squares
+        J^T (J J^T + lambda^2 I)^-1, with lambda^2 = ``dls_damping``^2 (1 - (s/eps)^2) when the
+        smallest singular value s of J is below eps = ``dls_threshold``, else 0. ``"dynamic"``:
+        the dynamically consistent M^-1 J^T (J M^-1 J^T)^-1.
+    cancel_spring, cancel_damper : bool
+        Whether the controller cancels K x and D xdot (Eq. 19 cancels both).
+    null_space_gain : float
+        K_n of the optional term (I - J+ J)(-K_n xdot) that damps the self-motion (0: off, as in
+        the paper).
+    zn_ku, zn_tu, zn_N : float
+        Ultimate gain, ultimate period (s) and derivative filter constant of Eq. 31.
+    model_error : mapping of str to float
+        ACCTC: the controller's model uses each named parameter scaled by its factor
+        (e.g. ``{"m2": 1.2, "Kb": 0.9}``); the plant keeps the true values.
+    estimate : {"model", "paper-printed", "paper-corrected"}
+        The controller's model: oscarm's own (default), or the paper's printed closed-form
+        terms of Section 2.1 as printed or as corrected (default model only).
+    quantization : float
+        Encoder resolution for every joint measurement (m or rad per count; 0: exact).
+    noise_std : float
+        Standard deviation of white measurement noise on q and v (same units; 0: none).
+    noise_seed : int
+        Seed of the measurement noise.
+    torque_limit : float
+        Symmetric saturation of every actuator, N or N m (inf: none).
+    delay : bool
+        Controller acts on the previous sample's measurement (one-sample delay).
+    base_bound : float
+        |x_b - equilibrium| above this (m) flags a design as diverged.
+    """
+
+    controller: str = "cctc"
+    mode: str = "sampled"
+    T: float = 1e-3
+    dt: float = 1e-3
+    horizon: float = 2.0
+    reference: str = "step"
+    step: tuple[float, ...] = TABLE_STEP
+    move_time: float = 1.0
+    circle_radius: float = 0.02
+    circle_period: float = 2.0
+    disturbance: str = "none"
+    disturbance_amplitude: float = 5.0
+    disturbance_time: float = 0.5
+    disturbance_frequency: float = 2.7
+    impulse_width: float = 0.01
+    initial_base_offset: float = 0.0
+    initial_base_velocity: float = 0.0
+    initial_joints: Mapping[str, float] = field(default_factory=lambda: {"theta1": math.pi / 4, "theta2": math.pi / 2})
+    pseudo_inverse: str = "pinv"
+    dls_damping: float = 0.01
+    dls_threshold: float = 0.02
+    cancel_spring: bool = True
+    cancel_damper: bool = True
+    null_space_gain: float = 0.0
+    zn_ku: float = 3.43
+    zn_tu: float = 2.88
+    zn_N: float = 10.0
+    model_error: Mapping[str, float] = field(default_factory=dict)
+    estimate: str = "model"
+    quantization: float = 0.0
+    noise_std: float = 0.0
+    noise_seed: int = 0
+    torque_limit: float = math.inf
+    delay: bool = False
+    base_bound: float = 0.25
+
+    def __post_init__(self):
+        self.validate()
+
+    @property
+    def substeps(self) -> int:
+        """RK4 steps per sampling period."""
+        return int(round(self.T / self.dt))
+
+    @property
+    def n_samples(self) -> int:
+        """N, the number of samples after t = 0 (Eq. 24)."""
+        return int(round(self.horizon / self.T))
+
+    def validate(self) -> None:
+        """Raise OscarmError with a one-line message for any inconsistent field."""
+        choice = {"controller": CONTROLLERS, "mode": MODES, "reference": REFERENCES,
+                  "disturbance": DISTURBANCES, "pseudo_inverse": PSEUDO_INVERSES,
+                  "estimate": ("model", "paper-printed", "paper-corrected")}
+        for name, options in choice.items():
+            if getattr(self, name) not in options:
+                raise OscarmError(f"unknown {name.replace('_', ' ')} {getattr(self, name)!r} (one of {', '.join(options)})")
+        for f in fields(self):
+            value = getattr(self, f.name)
+            values = list(value.values()) if isinstance(value, Mapping) else list(value) if isinstance(value, tuple) else [value]
+            for x in values:
+                if isinstance(x, float) and math.isnan(x):
+                    raise OscarmError(f"experiment field {f.name} is NaN")
+        if not self.horizon > 0:
+            raise OscarmError(f"horizon must be > 0 s (got {self.horizon:g})")
+        if not self.T > 0 or not self.dt > 0:
+            raise OscarmError(f"T and dt must be > 0 s (got T={self.T:g}, dt={self.dt:g})")
+        if self.dt > self.T * (1 + 1e-12):
+            raise OscarmError(f"dt ({self.dt:g} s) must not exceed the sampling period T ({self.T:g} s)")
+        if abs(self.substeps * self.dt - self.T) > 1e-9 * self.T:
+            raise OscarmError(f"T ({self.T:g} s) must be an integer multiple of dt ({self.dt:g} s)")
+        if abs(self.n_samples * self.T - self.horizon) > 1e-9 * self.horizon:
+            raise OscarmError(f"horizon ({self.horizon:g} s) must be an integer multiple of T ({self.T:g} s)")
+        for name in ("move_time", "circle_period", "impulse_width", "zn_ku", "zn_tu", "zn_N", "base_bound"):
+            if not getattr(self, name) > 0:
+                raise OscarmError(f"{name} must be > 0 (got {getattr(self, name):g})")
+        for name in ("dls_damping", "dls_threshold", "null_space_gain", "quantization", "noise_std", "circle_radius"):
+            if not getattr(self, name) >= 0:
+                raise OscarmError(f"{name} must be >= 0 (got {getattr(self, name):g})")
+        if not self.torque_limit > 0:
+            raise OscarmError(f"torque_limit must be > 0 (got {self.torque_limit:g})")
+        for name, factor in self.model_error.items():
+            if not (isinstance(factor, (int, float)) and factor > 0 and math.isfinite(factor)):
+                raise OscarmError(f"model error factor for {name!r} must be a positive number (got {factor!r})")
+        if self.mode == "continuous" and (self.quantization or self.noise_std or self.delay):
+            raise OscarmError("quantization, noise and delay need mode = 'sampled'")
+        if self.estimate != "model" and self.model_error:
+            raise OscarmError("model_error and a paper estimate are alternatives; give one")
+
+    @property
+    def realism(self) -> bool:
+        """Whether any measurement realism (quantisation, noise, delay, limits) is on."""
+        return bool(self.quantization or self.noise_std or self.delay or math.isfinite(self.torque_limit))
+
+
+@dataclass(frozen=True)
+class Gains:
+    """Outer-loop gains for a batch of designs, one row per design, one column per task axis.
+
+    Attributes
+    ----------
+    Kp, Kd, Ki : ndarray, shape (n_designs, m)
+        Proportional (1/s^2), derivative (1/s) and integral (1/s^3) gains of Eq. 18.
+    """
+
+    Kp: np.ndarray
+    Kd: np.ndarray
+    Ki: np.ndarray
+
+    @classmethod
+    def of(cls, Kp, Kd, Ki, m: int = 2) -> "Gains":
+        """Broadcast scalars, per-axis vectors or (n, m) arrays to a batch of designs."""
+        arrays = [np.atleast_2d(np.asarray(x, dtype=float)) for x in (Kp, Kd, Ki)]
+        arrays = [np.broadcast_to(a if a.shape[-1] == m else a.reshape(-1, 1), (a.shape[0], m)) for a in arrays]
+        n = max(a.shape[0] for a in arrays)
+        arrays = [np.ascontiguousarray(np.broadcast_to(a, (n, m))) for a in arrays]
+        return cls(*arrays)
+
+    @property
+    def n(self) -> int:
+        """Number of designs."""
+        return self.Kp.shape[0]
+
+    def routh_stable(self) -> np.ndarray:
+        """Eq. 22 per design and axis: kp > 0, kd > 0 and 0 <= ki < kd kp. Shape (n, m)."""
+        return (self.Kp > 0) & (self.Kd > 0) & (self.Ki >= 0) & (self.Ki < self.Kd * self.Kp)
+
+    def check(self, allow_unstable: bool = False) -> None:
+        """Refuse non-positive gains, and gains that violate Eq. 22 unless allowed."""
+        for name, a in (("Kp", self.Kp), ("Kd", self.Kd)):
+            if not np.all(np.isfinite(a)) or np.any(a <= 0):
+                raise OscarmError(f"{name} must be > 0 on every axis (got {a[~(a > 0)][0]:g})")
+        if not np.all(np.isfinite(self.Ki)) or np.any(self.Ki < 0):
+            raise OscarmError("Ki must be >= 0 on every axis")
+        if not allow_unstable and not np.all(self.routh_stable()):
+            i, a = np.argwhere(~self.routh_stable())[0]
+            raise OscarmError(
+                f"design {i} axis {a}: Ki = {self.Ki[i, a]:g} >= Kd Kp = {self.Kd[i, a] * self.Kp[i, a]:g} "
+                "violates the Routh condition (Eq. 22); pass allow_unstable / --allow-unstable to run it"
+            )
+
+    def as_array(self) -> np.ndarray:
+        """Shape (n, 3 m): [Kp per axis, Kd per axis, Ki per axis] per design."""
+        return np.ascontiguousarray(np.hstack([self.Kp, self.Kd, self.Ki]))
+
+
+def ziegler_nichols(ku: float, tu: float) -> dict[str, float]:
+    """Eq. 31's settings and their parallel-form equivalents.
+
+    Returns kc = 0.6 ku, Ti = 0.5 tu, Td = 0.125 tu, and Kp = kc, Ki = kc / Ti, Kd = kc Td.
+    """
+    kc, Ti, Td = 0.6 * ku, 0.5 * tu, 0.125 * tu
+    return {"kc": kc, "Ti": Ti, "Td": Td, "Kp": kc, "Ki": kc / Ti, "Kd": kc * Td}
+
+
+_TUPLE_FIELDS = {"step"}
+_MAPPING_FIELDS = {"initial_joints", "model_error"}
+
+
+def experiment_from_mapping(data: Mapping, where: str = "experiment") -> Experiment:
+    """Build an Experiment from a mapping (a TOML table); unknown keys are errors."""
+    known = {f.name: f for f in fields(Experiment)}
+    kwargs = {}
+    for key, value in data.items():
+        if key not in known:
+            raise OscarmError(f"{where}: unknown experiment field {key!r}")
+        if key in _TUPLE_FIELDS:
+            value = tuple(float(x) for x in value)
+        elif key in _MAPPING_FIELDS:
+            if not isinstance(value, Mapping):
+                raise OscarmError(f"{where}: {key} must be a table")
+            value = {str(k): float(v) for k, v in value.items()}
+        kwargs[key] = value
+    try:
+        return Experiment(**kwargs)
+    except OscarmError as exc:
+        raise OscarmError(f"{where}: {exc}") from None
+    except (TypeError, ValueError) as exc:
+        raise OscarmError(f"{where}: {exc}") from None
+
+
+def load_experiment(path: str | Path) -> tuple[Experiment, dict]:
+    """Read a TOML experiment file: ``[experiment]`` fields and an optional ``[gains]`` table.
+
+    Returns
+    -------
+    (Experiment, dict)
+        The experiment and the raw ``[gains]`` table (``Kp``, ``Kd``, ``Ki``: per-axis lists).
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise OscarmError(f"cannot read experiment file {path}: {exc.strerror}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise OscarmError(f"{path}: invalid TOML: {exc}") from None
+    unknown = set(data) - {"experiment", "gains", "model"}
+    if unknown:
+        raise OscarmError(f"{path}: unknown table(s) {', '.join(sorted(unknown))}")
+    gains = data.get("gains", {})
+    for key, value in gains.items():
+        flat = np.atleast_1d(np.asarray(value, dtype=float))
+        if np.any(np.isnan(flat)):
+            raise OscarmError(f"{path}: gains.{key} is NaN")
+    return experiment_from_mapping(data.get("experiment", {}), str(path)), gains

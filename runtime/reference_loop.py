@@ -1,0 +1,149 @@
+"""The closed loop written plainly in Python: the readable reference for the compiled kernel.
+
+Each RK4 stage calls the compiled dynamics (:class:`~oscarm.runtime.CompiledModel`, parametric
+variant) and computes Eq. 19 with numpy. It is slow (tens of microseconds a step) and exists to
+be read and to check the generated loop against (tests/test_closed_loop.py). It covers the
+controllers, modes, references, disturbances and pseudo-inverses of
+:class:`~oscarm.runtime.experiment.Experiment`, not the measurement realism options.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from oscarm.errors import OscarmError
+from oscarm.runtime.experiment import Experiment
+
+
+def reference_signal(experiment: Experiment, t: float, H0: np.ndarray):
+    """Hd, dHd/dt and d2Hd/dt2 at time t."""
+    step = np.asarray(experiment.step, dtype=float)
+    if experiment.reference == "step":
+        return H0 + step, np.zeros_like(H0), np.zeros_like(H0)
+    if experiment.reference == "quintic":
+        Tm = experiment.move_time
+        tau = min(max(t / Tm, 0.0), 1.0)
+        moving = 1.0 if t < Tm else 0.0
+        s = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
+        ds = moving * (30 * tau**2 - 60 * tau**3 + 30 * tau**4) / Tm
+        dds = moving * (60 * tau - 180 * tau**2 + 120 * tau**3) / Tm**2
+        return H0 + s * step, ds * step, dds * step
+    r, w = experiment.circle_radius, 2 * math.pi / experiment.circle_period
+    c, s = math.cos(w * t), math.sin(w * t)
+    centre = H0 - np.array([r, 0.0])
+    return centre + r * np.array([c, s]), r * w * np.array([-s, c]), -r * w * w * np.array([c, s])
+
+
+def base_force(experiment: Experiment, t: float) -> float:
+    """f_d(t) of Eq. 1, N."""
+    if experiment.disturbance == "impulse":
+        t0 = experiment.disturbance_time
+        return experiment.disturbance_amplitude if t0 <= t < t0 + experiment.impulse_width else 0.0
+    if experiment.disturbance == "sine":
+        return experiment.disturbance_amplitude * math.sin(2 * math.pi * experiment.disturbance_frequency * t)
+    return 0.0
+
+
+def pseudo_inverse(experiment: Experiment, J: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """J+ (Eq. 13), damped least squares, or the dynamically consistent inverse."""
+    JJt = J @ J.T
+    if experiment.pseudo_inverse == "pinv":
+        return J.T @ np.linalg.inv(JJt)
+    if experiment.pseudo_inverse == "dls":
+        sigma = math.sqrt(max(np.linalg.eigvalsh(JJt)[0], 0.0))
+        eps = experiment.dls_threshold
+        lam2 = experiment.dls_damping**2 * (1 - (sigma / eps) ** 2) if sigma < eps else 0.0
+        return J.T @ np.linalg.inv(JJt + lam2 * np.eye(len(JJt)))
+    Minv_Jt = np.linalg.solve(M, J.T)
+    return Minv_Jt @ np.linalg.inv(J @ Minv_Jt)
+
+
+def controller(experiment, model, p_ctrl, gains, q, v, eps, yf, t, H0):
+    """Eq. 19 (or the ZN outer loop of Eq. 31): returns tau, the controller's e, dyf/dt."""
+    m = len(H0)
+    H, J, Jdot = model.tip(q, p=p_ctrl), model.J(q, p=p_ctrl), model.Jdot(q, v, p=p_ctrl)
+    Hd, dHd, ddHd = reference_signal(experiment, t, H0)
+    e = Hd - H
+    de = dHd - J @ v
+    if experiment.controller == "cctc":
+        Kp, Kd, Ki = gains[:m], gains[m:2 * m], gains[2 * m:]
+        u = Kd * de + Kp * e + Ki * eps
+        dyf = np.zeros(m)
+    else:
+        ku, tu, N = gains[:m], gains[m:2 * m], gains[2 * m:]
+        kc, Ti, Td = 0.6 * ku, 0.5 * tu, 0.125 * tu
+        dyf = (H - yf) * N / Td
+        u = kc * (e + eps / Ti - Td * dyf)
+    a = ddHd - Jdot @ v + u
+    M = model.M(q, p=p_ctrl)
+    Jp = pseudo_inverse(experiment, J, M)
+    qdd = Jp @ a + (np.eye(len(q)) - Jp @ J) @ (-experiment.null_space_gain * v)
+    tau = M @ qdd + model.nle(q, v, p=p_ctrl)
+    if experiment.cancel_spring:
+        tau = tau + model.K(p=p_ctrl) @ q
+    if experiment.cancel_damper:
+        tau = tau + model.D(p=p_ctrl) @ v
+    limit = experiment.torque_limit
+    return np.clip(tau, -limit, limit), e, dyf
+
+
+def simulate_reference(experiment: Experiment, gains: np.ndarray, model, p_plant, p_ctrl, s0, H0, x_eq, base):
+    """Run one design; returns (states (N+1, ns), obs dict of arrays over the N+1 samples).
+
+    ``model`` is the parametric CompiledModel; ``gains`` the kernel's gain vector; ``s0`` the
+    initial [q, v, eps, yf].
+    """
+    if experiment.quantization or experiment.noise_std or experiment.delay:
+        raise OscarmError("the reference loop does not model measurement realism")
+    nq, m = model.nq, len(H0)
+    B = np.zeros(nq)
+    B[base] = 1.0
+    K, D = model.K(p=p_plant), model.D(p=p_plant)
+
+    def accel(q, v, tau, t):
+        return model.aba(q, v, tau - K @ q - D @ v + B * base_force(experiment, t), p=p_plant)
+
+    dt, n_sub, T = experiment.dt, experiment.substeps, experiment.T
+    s = np.array(s0, dtype=float)
+    states, H, Hd, e, tau_log = [], [], [], [], []
+    for k in range(experiment.n_samples + 1):
+        t = k * T
+        q, v, eps, yf = s[:nq], s[nq:2 * nq], s[2 * nq:2 * nq + m], s[2 * nq + m:]
+        tau, e_ctrl, dyf = controller(experiment, model, p_ctrl, gains, q, v, eps, yf, t, H0)
+        states.append(s.copy())
+        H.append(model.tip(q, p=p_plant))
+        Hd.append(reference_signal(experiment, t, H0)[0])
+        e.append(Hd[-1] - H[-1])
+        tau_log.append(tau)
+        if experiment.mode == "sampled":
+            for j in range(n_sub):
+                t0 = t + j * dt
+                k1q, k1v = v, accel(q, v, tau, t0)
+                k2q, k2v = v + dt / 2 * k1v, accel(q + dt / 2 * k1q, v + dt / 2 * k1v, tau, t0 + dt / 2)
+                k3q, k3v = v + dt / 2 * k2v, accel(q + dt / 2 * k2q, v + dt / 2 * k2v, tau, t0 + dt / 2)
+                k4q, k4v = v + dt * k3v, accel(q + dt * k3q, v + dt * k3v, tau, t0 + dt)
+                q = q + dt / 6 * (k1q + 2 * k2q + 2 * k3q + k4q)
+                v = v + dt / 6 * (k1v + 2 * k2v + 2 * k3v + k4v)
+            H_meas = model.tip(s[:nq], p=p_ctrl)
+            if experiment.controller == "zn":
+                N, Td = gains[2 * m:], 0.125 * gains[m:2 * m]
+                yf = yf + (1 - np.exp(-T * N / Td)) * (H_meas - yf)
+            s = np.concatenate([q, v, eps + T * e_ctrl, yf])
+        else:
+            def rhs(z, time):
+                tz, ez, dz = controller(experiment, model, p_ctrl, gains, z[:nq], z[nq:2 * nq],
+                                        z[2 * nq:2 * nq + m], z[2 * nq + m:], time, H0)
+                return np.concatenate([z[nq:2 * nq], accel(z[:nq], z[nq:2 * nq], tz, time), ez, dz])
+
+            for j in range(n_sub):
+                t0 = t + j * dt
+                k1 = rhs(s, t0)
+                k2 = rhs(s + dt / 2 * k1, t0 + dt / 2)
+                k3 = rhs(s + dt / 2 * k2, t0 + dt / 2)
+                k4 = rhs(s + dt * k3, t0 + dt)
+                s = s + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    states = np.array(states)
+    return states, {"H": np.array(H), "Hd": np.array(Hd), "e": np.array(e), "tau": np.array(tau_log),
+                    "base": states[:, base] - x_eq}

@@ -1,0 +1,345 @@
+"""Closed-loop simulation of CCTC (Eq. 19), ACCTC (Eq. 20) and the ZN PID (Eq. 31), compiled.
+
+:func:`simulate` runs an :class:`~oscarm.runtime.experiment.Experiment` for a batch of gain
+designs (and, optionally, one plant parameter set per design) in generated C: controller, plant,
+RK4 and the loop over samples are one compiled function, run over the designs on all cores.
+It returns a :class:`SimulationResult` with the trajectories (or only the metrics) as numpy
+arrays in SI units.
+
+Metrics per task axis (Section 5): RMS error over the samples k = 1..N (Eq. 24, m); the 2 %
+settling time (s; None when the axis has no step or never settles); overshoot as a fraction of
+the step; the steady-state error, mean |e| over the last 10 % of the samples (m). Then the base
+vibration relative to static equilibrium (RMS and peak, m), the RMS of each actuator's effort
+(N or N m), and divergence (NaN/Inf, |x_b - x_eq| above ``base_bound``, a joint beyond its URDF
+limits): ``diverged`` and ``diverged_at`` (s). A diverged design never stops the batch.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Mapping
+
+import numpy as np
+
+from oscarm.errors import OscarmError
+from oscarm.runtime.experiment import Experiment, Gains
+from oscarm.runtime.library import LIBRARY, read_manifest
+
+METRIC_AXIS = ("rms", "settling_time", "overshoot", "steady_state_error")
+
+
+class ClosedLoopKernel:
+    """A compiled closed-loop kernel (a folder from ``generate_closed_loop``), via ctypes."""
+
+    def __init__(self, folder: str | Path):
+        self.folder = Path(folder)
+        self.manifest = read_manifest(self.folder)
+        info = self.manifest["closed_loop"]
+        self.ns, self.m, self.nq = info["ns"], info["m"], info["nq"]
+        self.obs = {k: slice(*v) for k, v in info["obs"].items()}
+        self.nobs = max(s.stop for s in self.obs.values())
+        self.cfg_names = tuple(info["cfg"])
+        self.parameter_names = tuple(self.manifest["parameter_names"])
+        self.joint_names = tuple(self.manifest["joint_names"])
+        self.n_metrics = 4 * self.m + 4 + self.nq
+        self._lib = ctypes.CDLL(str(self.folder / LIBRARY))
+        self._simulate = self._lib.oscarm_simulate
+        self._simulate.restype = ctypes.c_int
+        spec = self.manifest["functions"]["step"]["inputs"]
+        self.input_sizes = {i["name"]: i["shape"][0] for i in spec}
+
+    def run(self, s0: np.ndarray, inputs: dict[str, np.ndarray], n_samples: int, T: float,
+            store: bool, nthreads: int | None = None):
+        """Run the loop; returns (metrics, obs or None, states or None).
+
+        ``s0`` has shape (n, ns); each input is (size,), (n, size) per design, or, for ``w``,
+        (n_samples + 1, size) per sample.
+        """
+        n = s0.shape[0]
+        names = ("w", "gains", "p_plant", "p_ctrl", "ref", "cfg")
+        ptrs = (ctypes.c_void_p * 6)()
+        s_design = (ctypes.c_longlong * 6)()
+        s_sample = (ctypes.c_longlong * 6)()
+        keep = []
+        for j, name in enumerate(names):
+            a = np.ascontiguousarray(inputs[name], dtype=float)
+            size = self.input_sizes[name]
+            if a.shape[-1] != size:
+                raise OscarmError(f"closed loop input {name} must have {size} columns, got {a.shape}")
+            if a.ndim == 2 and name == "w":
+                if a.shape[0] not in (1, n_samples + 1):
+                    raise OscarmError("measurement noise must have one row per sample")
+                s_sample[j] = size if a.shape[0] > 1 else 0
+            elif a.ndim == 2:
+                if a.shape[0] != n:
+                    raise OscarmError(f"closed loop input {name} has {a.shape[0]} rows for {n} designs")
+                s_design[j] = size
+            keep.append(a)
+            ptrs[j] = a.ctypes.data
+        s0 = np.ascontiguousarray(s0, dtype=float)
+        metrics = np.empty((n, self.n_metrics))
+        obs = np.empty((n, n_samples + 1, self.nobs)) if store else None
+        states = np.empty((n, n_samples + 1, self.ns)) if store else None
+        window_start = n_samples - n_samples // 10 + 1
+        rc = self._simulate(
+            ctypes.c_longlong(n), ctypes.c_longlong(n_samples), ctypes.c_double(T),
+            s0.ctypes.data_as(ctypes.c_void_p), ctypes.c_longlong(self.ns), ptrs, s_design, s_sample,
+            None if obs is None else obs.ctypes.data_as(ctypes.c_void_p),
+            None if states is None else states.ctypes.data_as(ctypes.c_void_p),
+            metrics.ctypes.data_as(ctypes.c_void_p), ctypes.c_longlong(window_start),
+            ctypes.c_int(nthreads or os.cpu_count() or 1),
+        )
+        if rc:
+            raise OscarmError("the compiled closed loop failed")
+        return metrics, obs, states
+
+
+def _nan_to_none(x):
+    x = float(x)
+    return None if not math.isfinite(x) else x
+
+
+@dataclass
+class SimulationResult:
+    """A batch of closed-loop runs (cf. python-control's time-response data).
+
+    Trajectory arrays have a leading axis of designs and a time axis of N + 1 samples
+    (t = 0, T, ..., N T); they are None when only metrics were kept.
+
+    Attributes
+    ----------
+    experiment : Experiment
+    gains : ndarray, shape (n, 3 m)
+        The outer-loop gains per design ([Kp, Kd, Ki] per axis, or [ku, tu, N] for ZN).
+    joint_names, task_axes : tuple of str
+    t : ndarray, shape (N + 1,)
+        Sample times, s.
+    H, Hd, e : ndarray, shape (n, N + 1, m)
+        True tip position, reference and error Hd - H, m.
+    q, v : ndarray, shape (n, N + 1, nq)
+        Joint positions (m, rad) and velocities (m/s, rad/s), model order.
+    tau : ndarray, shape (n, N + 1, nq)
+        Actuator efforts (N, N m): held over [t, t + T) in sampled mode.
+    base : ndarray, shape (n, N + 1)
+        Base displacement from static equilibrium, m.
+    metrics : dict of str to ndarray
+        ``rms``, ``settling_time``, ``overshoot``, ``steady_state_error`` (n, m); ``base_rms``,
+        ``base_peak`` (n,); ``effort_rms`` (n, nq); ``diverged`` (n,) bool; ``diverged_at``
+        (n,), s, NaN where not diverged.
+    x_eq : ndarray, shape (n,)
+        Static equilibrium of the base, m.
+    H0 : ndarray, shape (n, m)
+        Initial tip position, m.
+    provenance : dict
+        Kernel folder and hash, model, parameter values.
+    """
+
+    experiment: Experiment
+    gains: np.ndarray
+    joint_names: tuple[str, ...]
+    task_axes: tuple[str, ...]
+    t: np.ndarray
+    metrics: dict[str, np.ndarray]
+    x_eq: np.ndarray
+    H0: np.ndarray
+    H: np.ndarray | None = None
+    Hd: np.ndarray | None = None
+    e: np.ndarray | None = None
+    q: np.ndarray | None = None
+    v: np.ndarray | None = None
+    tau: np.ndarray | None = None
+    base: np.ndarray | None = None
+    provenance: dict = field(default_factory=dict)
+
+    @property
+    def n(self) -> int:
+        """Number of designs."""
+        return self.gains.shape[0]
+
+    def summary(self, i: int = 0) -> dict:
+        """Metrics of design ``i`` as JSON-able data: SI units, None for undefined values."""
+        out = {}
+        for a, axis in enumerate(self.task_axes):
+            out[axis] = {name: _nan_to_none(self.metrics[name][i, a]) for name in METRIC_AXIS}
+        out["base_rms"] = _nan_to_none(self.metrics["base_rms"][i])
+        out["base_peak"] = _nan_to_none(self.metrics["base_peak"][i])
+        out["effort_rms"] = {j: _nan_to_none(x) for j, x in zip(self.joint_names, self.metrics["effort_rms"][i])}
+        out["diverged"] = bool(self.metrics["diverged"][i])
+        out["diverged_at"] = _nan_to_none(self.metrics["diverged_at"][i])
+        return out
+
+
+def _metrics(raw: np.ndarray, m: int, nq: int, experiment: Experiment) -> dict[str, np.ndarray]:
+    out = {name: raw[:, k * m:(k + 1) * m].copy() for k, name in enumerate(METRIC_AXIS)}
+    out["base_rms"] = raw[:, 4 * m].copy()
+    out["base_peak"] = raw[:, 4 * m + 1].copy()
+    out["effort_rms"] = raw[:, 4 * m + 2:4 * m + 2 + nq].copy()
+    out["diverged"] = raw[:, -2] == 1
+    out["diverged_at"] = raw[:, -1].copy()
+    no_step = np.abs(np.asarray(experiment.step)) == 0
+    if experiment.reference == "circle":
+        no_step[:] = True
+    for name in ("settling_time", "overshoot"):
+        out[name][:, no_step] = np.nan
+    return out
+
+
+def static_equilibrium(model, q: np.ndarray, p: np.ndarray | None, base: int) -> np.ndarray:
+    """Base coordinate where the spring holds the weight: K q + g(q) = 0 along the base joint.
+
+    Newton's method on the base coordinate alone, the arm joints fixed; ``q`` has shape (n, nq)
+    and ``p`` (n, np) or None. Returns x_eq of shape (n,).
+    """
+    q = np.array(q, dtype=float)
+    kw = {} if p is None else {"p": p}
+    K = model.K(**({} if p is None else {"p": p[0]}))
+    k = K[base, base]
+    if k <= 0:
+        raise OscarmError("the base joint has no spring (Kb = 0): it has no static equilibrium")
+    for _ in range(3):
+        residual = k * q[:, base] + model.g(q, **kw)[:, base]
+        q[:, base] -= residual / k
+    return q[:, base]
+
+
+def simulate(
+    experiment: Experiment | None = None,
+    gains: Gains | None = None,
+    *,
+    params=None,
+    overrides: Mapping[str, object] | None = None,
+    p_plant: np.ndarray | None = None,
+    store_trajectories: bool = True,
+    allow_unstable: bool = False,
+    nthreads: int | None = None,
+) -> SimulationResult:
+    """Simulate a closed-loop experiment for a batch of gain designs.
+
+    Parameters
+    ----------
+    experiment : Experiment, optional
+        What to run (default: ``Experiment()``, exact CCTC, sampled at 1 ms, the Table 1 step).
+    gains : Gains, optional
+        Outer-loop gains per design (default: Kp = 40, Kd = 10, Ki = 0 on both axes). Ignored
+        by the ZN controller, whose gains come from ``experiment.zn_*``.
+    params : str, Path or ParameterSet, optional
+        The plant's parameter file (default: the built-in model).
+    overrides : mapping, optional
+        Parameter values replacing the file's.
+    p_plant : ndarray, optional
+        One plant parameter vector per design, shape (n, n_parameters) in file order (the
+        controller's model follows it, scaled by ``experiment.model_error``).
+    store_trajectories : bool, default True
+        Keep the trajectories; False keeps only the metrics (for large sweeps).
+    allow_unstable : bool, default False
+        Run designs that violate the Routh condition (Eq. 22) instead of refusing them.
+    nthreads : int, optional
+        Threads (default: all cores).
+
+    Returns
+    -------
+    SimulationResult
+    """
+    import oscarm
+    from oscarm.symbolic.closed_loop import generate_closed_loop
+    from oscarm.urdf import load_description
+
+    experiment = experiment or Experiment()
+    description = load_description(params, overrides)
+    names = description.params.names
+    m, nq = len(description.task_rows), description.nq
+    if len(experiment.step) != m:
+        raise OscarmError(f"step needs {m} values (one per task axis {', '.join(description.params.task_axes)})")
+    for joint in experiment.initial_joints:
+        if joint not in description.joint_names:
+            raise OscarmError(f"initial_joints names {joint!r}, which is not a joint ({', '.join(description.joint_names)})")
+    for name in experiment.model_error:
+        if name not in names:
+            raise OscarmError(f"model error names {name!r}, which is not a parameter ({', '.join(names)})")
+
+    if experiment.controller == "zn":
+        g = np.array([experiment.zn_ku] * m + [experiment.zn_tu] * m + [experiment.zn_N] * m)[None, :]
+        gain_array = g if gains is None else np.repeat(g, gains.n, axis=0)
+    else:
+        gains = gains or Gains.of(40.0, 10.0, 0.0, m)
+        gains.check(allow_unstable)
+        gain_array = gains.as_array()
+    n = gain_array.shape[0]
+
+    kernel = ClosedLoopKernel(generate_closed_loop(description, experiment).folder)
+    model = oscarm.compile_model(description.params, parametric=True)
+    if p_plant is None:
+        p_plant = description.params.vector()[None, :]
+    p_plant = np.atleast_2d(np.asarray(p_plant, dtype=float))
+    if p_plant.shape[1] != len(names):
+        raise OscarmError(f"p_plant needs {len(names)} columns ({', '.join(names)})")
+    if p_plant.shape[0] not in (1, n):
+        if n == 1:
+            n = p_plant.shape[0]
+            gain_array = np.repeat(gain_array, n, axis=0)
+        else:
+            raise OscarmError(f"p_plant has {p_plant.shape[0]} rows for {n} designs")
+    factors = np.array([experiment.model_error.get(name, 1.0) for name in names])
+    p_ctrl = p_plant * factors
+
+    base = description.joint_names.index(description.params.base_joint)
+    q0 = np.zeros(nq)
+    for joint, value in experiment.initial_joints.items():
+        q0[description.joint_names.index(joint)] = value
+    rows = p_plant.shape[0]
+    q0 = np.repeat(q0[None, :], rows, axis=0)
+    x_eq = static_equilibrium(model, q0, p_plant, base)
+    q0[:, base] = x_eq + experiment.initial_base_offset
+    v0 = np.zeros((rows, nq))
+    v0[:, base] = experiment.initial_base_velocity
+    H0 = model.tip(q0, p=p_plant) if rows > 1 else model.tip(q0, p=p_plant[0])
+    H0_ctrl = model.tip(q0, p=p_ctrl) if rows > 1 else model.tip(q0, p=p_ctrl[0])
+    H0, H0_ctrl = np.atleast_2d(H0), np.atleast_2d(H0_ctrl)
+    parts = [q0, v0, np.zeros((rows, m)), H0_ctrl]
+    if experiment.delay:
+        parts += [q0, v0]
+    s0 = np.hstack(parts)
+    if rows == 1 and n > 1:
+        s0 = np.repeat(s0, n, axis=0)
+    ref = np.hstack([H0, np.broadcast_to(np.asarray(experiment.step, float), (rows, m)),
+                     np.full((rows, 1), experiment.move_time), np.full((rows, 1), experiment.circle_radius),
+                     np.full((rows, 1), experiment.circle_period)])
+    cfg_values = {name: getattr(experiment, name, None) for name in kernel.cfg_names}
+    cfg_values["x_eq"] = 0.0
+    cfg = np.tile(np.array([float(cfg_values[k]) for k in kernel.cfg_names]), (rows, 1))
+    cfg[:, kernel.cfg_names.index("x_eq")] = x_eq
+
+    N = experiment.n_samples
+    if experiment.noise_std > 0:
+        rng = np.random.default_rng(experiment.noise_seed)
+        w = experiment.noise_std * rng.standard_normal((N + 1, 2 * nq))
+    else:
+        w = np.zeros((1, 2 * nq))
+    inputs = {"w": w, "gains": gain_array, "p_plant": p_plant if rows > 1 else p_plant[0],
+              "p_ctrl": p_ctrl if rows > 1 else p_ctrl[0], "ref": ref if rows > 1 else ref[0],
+              "cfg": cfg if rows > 1 else cfg[0]}
+    raw, obs, states = kernel.run(s0, inputs, N, experiment.T, store_trajectories, nthreads)
+
+    result = SimulationResult(
+        experiment=experiment,
+        gains=gain_array,
+        joint_names=description.joint_names,
+        task_axes=tuple(description.params.task_axes),
+        t=np.arange(N + 1) * experiment.T,
+        metrics=_metrics(raw, m, nq, experiment),
+        x_eq=np.broadcast_to(x_eq, (n,)).copy(),
+        H0=np.broadcast_to(H0, (n, m)).copy(),
+        provenance={"kernel": str(kernel.folder), "kernel_hash": kernel.manifest["hash"],
+                    "model": description.params.name, "parameters": dict(zip(names, p_plant[0].tolist())),
+                    "parameter_sets": rows},
+    )
+    if store_trajectories:
+        L = kernel.obs
+        result.H, result.Hd, result.e = obs[:, :, L["H"]], obs[:, :, L["Hd"]], obs[:, :, L["e"]]
+        result.tau, result.base = obs[:, :, L["tau"]], obs[:, :, L["base"].start]
+        result.q, result.v = states[:, :, :nq], states[:, :, nq:2 * nq]
+    return result
