@@ -1,0 +1,278 @@
+"""The compiled closed loop against closed forms, an adaptive integrator and independent paths."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+from scipy.linalg import expm
+
+import oscarm
+from oscarm import OscarmError
+from oscarm.runtime.experiment import Experiment, Gains
+from oscarm.runtime.reference_loop import controller, simulate_reference
+from oscarm.runtime.simulation import simulate
+
+
+@pytest.fixture(scope="module")
+def parametric():
+    return oscarm.compile_model(parametric=True)
+
+
+def analytic_error(kp, kd, ki, step, t):
+    """e(t) of e'' + Kd e' + Kp e + Ki eps = 0, eps' = e, e(0) = step, e'(0) = 0 (exact)."""
+    A = np.array([[0, 1, 0], [0, 0, 1], [-ki, -kp, -kd]], dtype=float)
+    return np.array([(expm(A * tk) @ np.array([0.0, step, 0.0]))[1] for tk in t])
+
+
+GAINS = Gains.of([40.0, 30.0], [10.0, 12.0], [5.0, 20.0])
+
+
+def test_continuous_cctc_matches_the_closed_form():
+    """Exact CCTC makes every axis a linear PID loop; RK4 at dt = 1 ms tracks it to 1e-9 of the step."""
+    experiment = Experiment(mode="continuous")
+    result = simulate(experiment, GAINS)
+    for a in range(2):
+        exact = analytic_error(GAINS.Kp[0, a], GAINS.Kd[0, a], GAINS.Ki[0, a], experiment.step[a], result.t)
+        assert np.max(np.abs(result.e[0, :, a] - exact)) <= 1e-9 * abs(experiment.step[a])
+
+
+@pytest.mark.parametrize("T", [1e-3, 5e-4])
+def test_sampled_cctc_is_within_order_T_of_the_closed_form(T):
+    """A zero-order hold over T perturbs the loop by O(T).
+
+    Tolerance: max |e - e_exact| <= 3 (1/s) * T * |step|, i.e. 0.3 % of the step at T = 1 ms
+    (measured: 2.0 T |step| for these gains, halving with T).
+    """
+    experiment = Experiment(T=T, dt=T)
+    result = simulate(experiment, GAINS)
+    for a in range(2):
+        exact = analytic_error(GAINS.Kp[0, a], GAINS.Kd[0, a], GAINS.Ki[0, a], experiment.step[a], result.t)
+        deviation = np.max(np.abs(result.e[0, :, a] - exact)) / abs(experiment.step[a])
+        assert deviation <= 3.0 * T
+
+
+def test_routh_condition_is_enforced_and_its_violation_grows():
+    unstable = Gains.of(40.0, 10.0, 600.0)  # ki = 1.5 kd kp
+    assert not unstable.routh_stable().any()
+    with pytest.raises(OscarmError, match="Routh condition"):
+        simulate(Experiment(), unstable)
+    experiment = Experiment(mode="continuous", horizon=6.0, step=(0.001, 0.001))
+    result = simulate(experiment, unstable, allow_unstable=True)
+    e = np.abs(result.e[0, :, 0])
+    t = result.t
+    early = e[(t >= 1) & (t < 2)].max()
+    late = e[(t >= 5) & (t < 6)].max()
+    assert late > 5 * early
+    stable = simulate(experiment, Gains.of(40.0, 10.0, 200.0))
+    es = np.abs(stable.e[0, :, 0])
+    assert es[(t >= 5)].max() < es[(t >= 1) & (t < 2)].max()
+
+
+def test_rk4_converges_with_order_four(parametric):
+    """Continuous mode against DOP853 (rtol = atol = 1e-13) on the same closed loop."""
+    base_experiment = dict(mode="continuous", horizon=0.4, T=4e-3, initial_base_velocity=0.3, disturbance="sine",
+                           disturbance_amplitude=2.0, disturbance_frequency=3.0)
+    gains = Gains.of(40.0, 10.0, 5.0)
+    ref = simulate(Experiment(dt=4e-3, **base_experiment), gains)
+    p = parametric.default_parameters
+    H0 = ref.H0[0]
+    exp0 = Experiment(dt=4e-3, **base_experiment)
+    from oscarm.runtime.reference_loop import base_force
+
+    K, D = parametric.K(p=p), parametric.D(p=p)
+
+    def rhs(t, z):
+        q, v = z[:3], z[3:6]
+        tau, e, dyf = controller(exp0, parametric, p, ref.gains[0], q, v, z[6:8], z[8:10], t, H0)
+        force = tau - K @ q - D @ v + np.array([1.0, 0, 0]) * base_force(exp0, t)
+        return np.concatenate([v, parametric.aba(q, v, force, p=p), e, dyf])
+
+    z0 = np.concatenate([ref.q[0, 0], ref.v[0, 0], np.zeros(2), H0])
+    sol = solve_ivp(rhs, (0, 0.4), z0, method="DOP853", rtol=1e-13, atol=1e-13)
+    exact = sol.y[:6, -1]
+    errors = []
+    for dt in (4e-3, 2e-3, 1e-3, 5e-4):
+        r = simulate(Experiment(dt=dt, **base_experiment), gains)
+        errors.append(np.max(np.abs(np.concatenate([r.q[0, -1], r.v[0, -1]]) - exact)))
+    orders = np.log2(np.array(errors[:-1]) / np.array(errors[1:]))
+    assert np.all((orders > 3.6) & (orders < 4.4)), (errors, orders)
+
+
+def test_batch_equals_one_design_at_a_time_bit_for_bit():
+    experiment = Experiment(horizon=0.5, disturbance="impulse", disturbance_time=0.1)
+    gains = Gains.of([[10, 20], [40, 40], [25, 5]], [[10, 10], [5, 30], [12, 8]], [[0, 1], [3, 0], [10, 2]])
+    batch = simulate(experiment, gains)
+    for i in range(gains.n):
+        single = simulate(experiment, Gains(gains.Kp[i:i + 1], gains.Kd[i:i + 1], gains.Ki[i:i + 1]))
+        for name in ("H", "e", "q", "v", "tau", "base"):
+            np.testing.assert_array_equal(getattr(batch, name)[i], getattr(single, name)[0])
+        for name, values in batch.metrics.items():
+            np.testing.assert_array_equal(values[i], single.metrics[name][0])
+    metrics_only = simulate(experiment, gains, store_trajectories=False)
+    assert metrics_only.H is None
+    for name, values in batch.metrics.items():
+        np.testing.assert_array_equal(values, metrics_only.metrics[name])
+
+
+def test_compiled_loop_equals_casadi_generated_mapaccum(tmp_path):
+    """Our driver (loop in C over CasADi's step) against CasADi's own generated mapaccum loop."""
+    experiment = Experiment(horizon=0.1)
+    gains = Gains.of(40.0, 10.0, 3.0)
+    result = simulate(experiment, gains)
+    folder = Path(result.provenance["kernel"])
+    step = ca.Function.deserialize(json.loads((folder / "functions.json").read_text())["step"])
+    N = experiment.n_samples
+    sim = step.mapaccum("sim", N + 1)
+    cg = ca.CodeGenerator("sim.c")
+    cg.add(sim)
+    cg.generate(str(tmp_path) + "/")
+    subprocess.run(["cc", "-O2", "-fPIC", "-shared", "-o", "sim.so", "sim.c", "-lm"], cwd=tmp_path, check=True)
+    sim_c = ca.external("sim", str(tmp_path / "sim.so"))
+    kernel_inputs = _kernel_inputs(result, experiment)
+    s0 = np.concatenate([result.q[0, 0], result.v[0, 0], np.zeros(2), kernel_inputs["H0_ctrl"]])
+    t = result.t[None, :]
+    out = sim_c(s0, t, np.zeros(6), result.gains[0], kernel_inputs["p"], kernel_inputs["p"], kernel_inputs["ref"], kernel_inputs["cfg"])
+    obs = np.array(out[1]).T  # (N + 1, nobs)
+    ours = np.concatenate([result.H[0], result.Hd[0], result.e[0], result.tau[0]], axis=1)
+    ref = obs[:, :ours.shape[1]]
+    assert np.max(np.abs(ours - ref)) <= 1e-12 * max(1.0, np.abs(ref).max())
+
+
+def _kernel_inputs(result, experiment):
+    from oscarm.symbolic.closed_loop import CFG
+
+    p = np.array(list(result.provenance["parameters"].values()))
+    values = {name: getattr(experiment, name, 0.0) for name in CFG}
+    values["x_eq"] = result.x_eq[0]
+    ref = np.concatenate([result.H0[0], experiment.step, [experiment.move_time, experiment.circle_radius, experiment.circle_period]])
+    return {"p": p, "cfg": np.array([float(values[n]) for n in CFG]), "ref": ref, "H0_ctrl": result.H0[0]}
+
+
+CONFIGURATIONS = {
+    "cctc-sampled-step": dict(),
+    "cctc-continuous-quintic": dict(mode="continuous", reference="quintic", move_time=0.15),
+    "zn-sampled-step": dict(controller="zn"),
+    "zn-continuous": dict(controller="zn", mode="continuous"),
+    "dls-circle-nullspace-impulse": dict(reference="circle", pseudo_inverse="dls", null_space_gain=5.0,
+                                         disturbance="impulse", disturbance_time=0.05),
+    "acctc-sine": dict(model_error={"m2": 1.2, "a1": 0.95, "Kb": 0.9}, disturbance="sine"),
+    "dynamic-continuous-substeps": dict(pseudo_inverse="dynamic", mode="continuous", dt=5e-4, initial_base_velocity=0.1),
+    "no-cancellation-limits": dict(cancel_spring=False, cancel_damper=False, torque_limit=20.0),
+}
+
+
+@pytest.mark.parametrize("name", list(CONFIGURATIONS))
+def test_python_reference_loop_equals_the_compiled_loop(name, parametric):
+    experiment = Experiment(horizon=0.2, **CONFIGURATIONS[name])
+    result = simulate(experiment, Gains.of(40.0, 10.0, 3.0))
+    p = np.array(list(result.provenance["parameters"].values()))
+    p_ctrl = p * np.array([experiment.model_error.get(n, 1.0) for n in parametric.parameter_names])
+    s0 = np.concatenate([result.q[0, 0], result.v[0, 0], np.zeros(2), parametric.tip(result.q[0, 0], p=p_ctrl)])
+    states, obs = simulate_reference(experiment, result.gains[0], parametric, p, p_ctrl, s0, result.H0[0], result.x_eq[0], 0)
+    ours = np.concatenate([result.q[0], result.v[0]], axis=1)
+    assert np.max(np.abs(states[:, :6] - ours)) <= 1e-12 * max(1, np.abs(ours).max())
+    for key in ("H", "e", "tau", "base"):
+        reference = obs[key]
+        mine = getattr(result, key)[0]
+        assert np.max(np.abs(reference - mine)) <= 1e-12 * max(1, np.abs(reference).max()), key
+
+
+def test_acctc_without_error_is_cctc():
+    experiment = Experiment(horizon=0.5)
+    cctc = simulate(experiment)
+    unit = simulate(Experiment(horizon=0.5, model_error={"m1": 1.0, "a2": 1.0, "Kb": 1.0}))
+    np.testing.assert_array_equal(cctc.e, unit.e)
+    corrected = simulate(Experiment(horizon=0.5, estimate="paper-corrected"))
+    assert np.max(np.abs(corrected.e - cctc.e)) <= 1e-12
+    assert np.max(np.abs(corrected.q - cctc.q)) <= 1e-12
+    printed = simulate(Experiment(horizon=0.5, estimate="paper-printed"))
+    assert np.max(np.abs(printed.e - cctc.e)) > 1e-4
+
+
+def test_model_error_degrades_tracking_but_stays_stable():
+    exact = simulate(Experiment())
+    wrong = simulate(Experiment(model_error={"m2": 1.3, "m1": 0.8, "a1": 1.05}))
+    assert not wrong.metrics["diverged"][0]
+    assert wrong.metrics["rms"][0, 0] != exact.metrics["rms"][0, 0]
+
+
+def test_self_motion_persists_without_and_decays_with_null_space_damping():
+    """Eq. 19 cancels K x and leaves the null space of J undamped (see the README).
+
+    After an initial base velocity the tip returns and holds, while the velocity's null-space
+    component ||(I - J+ J) xdot|| keeps going with K_n = 0 and dies out with K_n > 0.
+    """
+    model = oscarm.compile_model()
+    hold = dict(step=(0.0, 0.0), initial_base_velocity=0.2, horizon=2.0)
+
+    def self_motion(r, k):
+        q, v = r.q[0, k], r.v[0, k]
+        J = model.J(q)
+        return np.linalg.norm((np.eye(3) - J.T @ np.linalg.solve(J @ J.T, J)) @ v)
+
+    free = simulate(Experiment(**hold))
+    damped = simulate(Experiment(null_space_gain=20.0, **hold))
+    for r in (free, damped):
+        assert np.max(np.abs(r.e[0, r.t >= 1.0])) < 1e-3  # the tip holds
+    assert self_motion(free, -1) > 0.5 * self_motion(free, 0)
+    assert self_motion(damped, -1) < 0.05 * self_motion(damped, 0)
+    # Undamped, the robot does not return to its initial configuration.
+    assert abs(free.q[0, -1, 1] - np.pi / 4) > 10 * abs(damped.q[0, -1, 1] - damped.q[0, 0, 1]) or \
+        abs(free.base[0, -1]) > 5 * abs(damped.base[0, -1])
+
+
+def test_divergence_is_flagged_and_does_not_stop_the_batch():
+    experiment = Experiment(mode="continuous", horizon=10.0, step=(0.01, 0.01))
+    gains = Gains.of([[40, 40], [40, 40]], [[10, 10], [10, 10]], [[0, 0], [900, 900]])
+    result = simulate(experiment, gains, allow_unstable=True, store_trajectories=False)
+    assert not result.metrics["diverged"][0]
+    assert result.metrics["diverged"][1]
+    assert 0 < result.metrics["diverged_at"][1] < 10.0
+    summary = result.summary(1)
+    assert summary["diverged"] is True and summary["x"]["rms"] is None
+    assert json.dumps(summary)  # no NaN reaches JSON
+
+
+def test_metrics_against_numpy_on_the_trajectory():
+    r = simulate(Experiment(horizon=2.0), Gains.of(30.0, 8.0, 1.0))
+    e = r.e[0, 1:]
+    np.testing.assert_allclose(r.metrics["rms"][0], np.sqrt(np.mean(e**2, axis=0)), rtol=1e-12)
+    step = np.array(r.experiment.step)
+    N = len(e)
+    tail = e[N - N // 10:]
+    np.testing.assert_allclose(r.metrics["steady_state_error"][0], np.mean(np.abs(tail), axis=0), rtol=1e-12)
+    progress = (r.H[0, 1:] - r.H0[0]) / step
+    np.testing.assert_allclose(r.metrics["overshoot"][0], np.maximum(progress.max(axis=0) - 1, 0), rtol=1e-12)
+    for a in range(2):
+        outside = np.flatnonzero(np.abs(e[:, a]) > 0.02 * abs(step[a]))
+        assert r.metrics["settling_time"][0, a] == pytest.approx((outside[-1] + 2) * r.experiment.T)
+    np.testing.assert_allclose(r.metrics["base_rms"][0], np.sqrt(np.mean(r.base[0, 1:] ** 2)), rtol=1e-12)
+    np.testing.assert_allclose(r.metrics["effort_rms"][0], np.sqrt(np.mean(r.tau[0, 1:] ** 2, axis=0)), rtol=1e-12)
+
+
+def test_static_equilibrium_and_initial_state():
+    r = simulate(Experiment(horizon=0.01))
+    p = r.provenance["parameters"]
+    assert r.x_eq[0] == pytest.approx(-(p["Mb"] + p["m1"] + p["m2"]) * p["g"] / p["Kb"], rel=1e-12)
+    np.testing.assert_allclose(r.q[0, 0], [r.x_eq[0], np.pi / 4, np.pi / 2], atol=1e-15)
+    assert r.base[0, 0] == 0.0
+
+
+def test_measurement_realism_runs_and_changes_the_result():
+    exact = simulate(Experiment(horizon=0.5))
+    noisy = simulate(Experiment(horizon=0.5, noise_std=1e-4, noise_seed=3))
+    again = simulate(Experiment(horizon=0.5, noise_std=1e-4, noise_seed=3))
+    np.testing.assert_array_equal(noisy.e, again.e)  # seeded
+    assert np.max(np.abs(noisy.e - exact.e)) > 0
+    quantized = simulate(Experiment(horizon=0.5, quantization=2 * np.pi / 4096))
+    assert np.max(np.abs(quantized.e - exact.e)) > 0
+    delayed = simulate(Experiment(horizon=0.5, delay=True))
+    assert np.max(np.abs(delayed.e - exact.e)) > 0
+    limited = simulate(Experiment(horizon=0.5, torque_limit=5.0))
+    assert np.max(np.abs(limited.tau)) <= 5.0
