@@ -188,6 +188,13 @@ class Experiment:
             raise OscarmError("model_error and a paper estimate are alternatives; give one")
 
     @property
+    def label(self) -> str:
+        """CCTC (Eq. 19), ACCTC (Eq. 20: the controller's model differs) or ZN (Eq. 31)."""
+        if self.controller == "zn":
+            return "ZN"
+        return "ACCTC" if (self.estimate != "model" or any(f != 1.0 for f in self.model_error.values())) else "CCTC"
+
+    @property
     def realism(self) -> bool:
         """Whether any measurement realism (quantisation, noise, delay, limits) is on."""
         return bool(self.quantization or self.noise_std or self.delay or math.isfinite(self.torque_limit))
@@ -305,3 +312,49 @@ def load_experiment(path: str | Path) -> tuple[Experiment, dict]:
         if np.any(np.isnan(flat)):
             raise OscarmError(f"{path}: gains.{key} is NaN")
     return experiment_from_mapping(data.get("experiment", {}), str(path)), gains
+
+
+def parse_model_error(spec: str, names, kinds: Mapping[str, str]) -> dict[str, float]:
+    """Parse a model-error SPEC into factors by parameter name (ACCTC, Eq. 20).
+
+    Two forms:
+
+    - ``NAME=FACTOR[,NAME=FACTOR...]``, e.g. ``m2=1.2,Kb=0.9``: the controller's model uses
+      each named parameter times its factor;
+    - ``uniform:SPREAD[:SEED]`` or ``normal:SIGMA[:SEED]``: every mass, length and stiffness
+      gets a factor drawn from U(1 - SPREAD, 1 + SPREAD) or N(1, SIGMA) (clipped to >= 0.05)
+      with the given seed (default 0).
+    """
+    spec = spec.strip()
+    if not spec:
+        return {}
+    head = spec.split(":")[0]
+    if head in ("uniform", "normal"):
+        parts = spec.split(":")
+        try:
+            width = float(parts[1])
+            seed = int(parts[2]) if len(parts) > 2 else 0
+        except (IndexError, ValueError):
+            raise OscarmError(f"model error {spec!r}: expected {head}:WIDTH[:SEED]") from None
+        if not (width >= 0 and math.isfinite(width)):
+            raise OscarmError(f"model error {spec!r}: the width must be a finite number >= 0")
+        rng = np.random.default_rng(seed)
+        chosen = [n for n in names if kinds[n] in ("mass", "length", "stiffness")]
+        draws = rng.uniform(1 - width, 1 + width, len(chosen)) if head == "uniform" else rng.normal(1, width, len(chosen))
+        return {n: float(max(f, 0.05)) for n, f in zip(chosen, draws)}
+    factors = {}
+    for item in spec.split(","):
+        name, sep, value = item.partition("=")
+        name = name.strip()
+        if not sep:
+            raise OscarmError(f"model error {item!r}: expected NAME=FACTOR, uniform:SPREAD[:SEED] or normal:SIGMA[:SEED]")
+        if name not in names:
+            raise OscarmError(f"model error names {name!r}, which is not a parameter ({', '.join(names)})")
+        try:
+            factor = float(value)
+        except ValueError:
+            raise OscarmError(f"model error factor for {name!r} is not a number ({value!r})") from None
+        if not (factor > 0 and math.isfinite(factor)):
+            raise OscarmError(f"model error factor for {name!r} must be a positive number (got {value})")
+        factors[name] = factor
+    return factors

@@ -15,7 +15,7 @@ import numpy as np
 from oscarm.errors import OscarmError
 
 #: Options that take a comma-separated vector, which may start with '-' (``--q -0.5,1,0``).
-VECTOR_OPTIONS = ("--q", "--v")
+VECTOR_OPTIONS = ("--q", "--v", "--kp", "--kd", "--ki", "--step")
 
 
 def _join_vector_options(argv: Sequence[str]) -> list[str]:
@@ -117,6 +117,121 @@ def cmd_eval(args) -> int:
     return 0
 
 
+def _vector_option(text, name, m):
+    values = _vector(text, name)
+    if values.size == 1:
+        values = np.repeat(values, m)
+    if values.size != m:
+        raise OscarmError(f"--{name} needs {m} values (one per task axis), got {values.size}")
+    return values
+
+
+#: Experiment fields settable by flag: flag name -> (field, type).
+SIMULATE_FLAGS = {
+    "horizon": ("horizon", float), "T": ("T", float), "dt": ("dt", float), "mode": ("mode", str),
+    "reference": ("reference", str), "disturbance": ("disturbance", str), "controller": ("controller", str),
+    "pseudo_inverse": ("pseudo_inverse", str), "null_space_gain": ("null_space_gain", float),
+    "estimate": ("estimate", str), "initial_base_offset": ("initial_base_offset", float),
+    "initial_base_velocity": ("initial_base_velocity", float),
+}
+
+
+def cmd_simulate(args) -> int:
+    from oscarm.runtime.experiment import Gains, experiment_from_mapping, load_experiment, parse_model_error
+    from oscarm.runtime.output import plot_response, trajectory_table, write_csv, write_json, write_outputs
+    from oscarm.runtime.simulation import simulate
+    from oscarm.urdf import load_description
+    from oscarm.urdf.params import parse_assignments
+
+    fields: dict = {}
+    gains_table: dict = {}
+    params, overrides = args.params, parse_assignments(args.set)
+    if args.config:
+        experiment, gains_table = load_experiment(args.config)
+        fields = {f: getattr(experiment, f) for f in experiment.__dataclass_fields__}
+    description = load_description(params, overrides)
+    m = len(description.task_rows)
+    for flag, (name, kind) in SIMULATE_FLAGS.items():
+        value = getattr(args, flag)
+        if value is not None:
+            if kind is float:
+                try:
+                    value = float(value)
+                except ValueError:
+                    raise OscarmError(f"--{flag.replace('_', '-')} expects a number (got {value!r})") from None
+            fields[name] = value
+    if args.T is not None and args.dt is None:
+        fields["dt"] = fields["T"]
+    if args.step is not None:
+        fields["step"] = tuple(_vector_option(args.step, "step", m))
+    if args.model_error is not None:
+        kinds = {n: p.kind for n, p in description.params.parameters.items()}
+        fields["model_error"] = parse_model_error(args.model_error, description.params.names, kinds)
+    experiment = experiment_from_mapping(fields, "simulate")
+
+    def gain(flag, key, default):
+        text = getattr(args, flag)
+        if text is not None:
+            return _vector_option(text, flag, m)
+        if key in gains_table:
+            return np.broadcast_to(np.asarray(gains_table[key], dtype=float), (m,))
+        return np.full(m, default)
+
+    gains = Gains.of(gain("kp", "Kp", 40.0), gain("kd", "Kd", 10.0), gain("ki", "Ki", 0.0), m)
+    result = simulate(experiment, gains, params=description.params, allow_unstable=args.allow_unstable)
+    summary = result.summary(0)
+    public = {axis: summary[axis] for axis in result.task_axes}
+    public.update({k: summary[k] for k in ("base_rms", "base_peak", "diverged", "diverged_at")})
+    if args.out:
+        columns, data = trajectory_table(result, description.structure.joint_types)
+        title = (f"{experiment.label} ({experiment.mode}), Kp={gains.Kp[0].tolist()}, "
+                 f"Kd={gains.Kd[0].tolist()}, Ki={gains.Ki[0].tolist()}")
+        record = {"metrics": summary, "experiment": _jsonable(fields_of(experiment)), "gains": {
+            "Kp": gains.Kp[0].tolist(), "Kd": gains.Kd[0].tolist(), "Ki": gains.Ki[0].tolist()},
+            "provenance": result.provenance}
+        write_outputs(args.out, {
+            "trajectory.csv": lambda path: write_csv(path, columns, data),
+            "metrics.json": lambda path: write_json(path, record),
+            "response.png": lambda path: plot_response(result, path, title=title),
+        })
+    if args.json:
+        print(json.dumps(public, allow_nan=False))
+    elif not args.quiet:
+        print(f"{experiment.label} ({experiment.mode}, {experiment.reference}), T = {experiment.T:g} s, "
+              f"horizon {experiment.horizon:g} s; Kp = {gains.Kp[0].tolist()}, Kd = {gains.Kd[0].tolist()}, Ki = {gains.Ki[0].tolist()}")
+        print(f"{'axis':<6}{'RMS e [m]':>14}{'settling [s]':>14}{'overshoot [1]':>15}{'steady-state [m]':>18}")
+        def fmt(x, f):
+            width = "".join(ch for ch in f.split(".")[0] if ch.isdigit())
+            return format("-", f">{width}") if x is None else format(x, f)
+
+        for axis in result.task_axes:
+            d = summary[axis]
+            print(f"{axis:<6}{fmt(d['rms'], '14.6g')}{fmt(d['settling_time'], '14.4g')}{fmt(d['overshoot'], '15.4g')}{fmt(d['steady_state_error'], '18.4g')}")
+        print(f"base from equilibrium: RMS {fmt(summary['base_rms'], '.4g')} m, peak {fmt(summary['base_peak'], '.4g')} m")
+        if summary["diverged"]:
+            print(f"DIVERGED at t = {summary['diverged_at']:.4g} s")
+        if args.out:
+            print(f"wrote trajectory.csv, metrics.json, response.png to {args.out}")
+    return 0
+
+
+def fields_of(experiment) -> dict:
+    return {f: getattr(experiment, f) for f in experiment.__dataclass_fields__}
+
+
+def _jsonable(data: dict) -> dict:
+    out = {}
+    for key, value in data.items():
+        if isinstance(value, float) and not np.isfinite(value):
+            value = None if np.isnan(value) else ("inf" if value > 0 else "-inf")
+        elif isinstance(value, tuple):
+            value = list(value)
+        elif hasattr(value, "items"):
+            value = dict(value)
+        out[key] = value
+    return out
+
+
 def cmd_clean(args) -> int:
     from oscarm.symbolic.codegen import clean, generated_root
 
@@ -128,15 +243,23 @@ def cmd_clean(args) -> int:
     return 0
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, but usage errors are one line like every other oscarm error."""
+
+    def error(self, message):
+        print(f"oscarm: error: {message} (see {self.prog} --help)", file=sys.stderr)
+        raise SystemExit(2)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="oscarm",
         description="Manipulators on oscillatory bases: symbolic dynamics, compiled code, control.",
     )
     from oscarm import __version__
 
     parser.add_argument("--version", action="version", version=f"oscarm {__version__}")
-    verbs = parser.add_subparsers(dest="verb", metavar="VERB", required=True)
+    verbs = parser.add_subparsers(dest="verb", metavar="VERB", required=True, parser_class=_Parser)
 
     def model_options(p):
         p.add_argument("--params", metavar="FILE", help="parameter file (TOML); default: the built-in model")
@@ -155,6 +278,31 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--v", metavar="V1,V2,...", help="velocity, model order [m/s, rad/s]; default 0")
     ev.set_defaults(run=cmd_eval)
 
+    sim = verbs.add_parser("simulate", help="simulate the closed loop (CCTC, ACCTC, ZN) for one gain design")
+    model_options(sim)
+    sim.add_argument("--config", metavar="FILE", help="experiment file (TOML: [experiment], [gains])")
+    sim.add_argument("--kp", metavar="KX,KY", help="proportional gains per task axis [1/s^2]; default 40")
+    sim.add_argument("--kd", metavar="KX,KY", help="derivative gains [1/s]; default 10")
+    sim.add_argument("--ki", metavar="KX,KY", help="integral gains [1/s^3]; default 0")
+    sim.add_argument("--step", metavar="DX,DY", help="step from the initial tip position [m]; default the Table 1 step")
+    sim.add_argument("--horizon", metavar="SECONDS", help="simulated time [s]; default 2")
+    sim.add_argument("--T", metavar="SECONDS", help="sampling period [s]; default 0.001")
+    sim.add_argument("--dt", metavar="SECONDS", help="RK4 step [s], dividing T; default T")
+    sim.add_argument("--mode", metavar="sampled|continuous", help="controller mode; default sampled")
+    sim.add_argument("--reference", metavar="step|quintic|circle", help="reference; default step")
+    sim.add_argument("--disturbance", metavar="none|impulse|sine", help="base excitation; default none")
+    sim.add_argument("--controller", metavar="cctc|zn", help="outer loop: PID of Eq. 18 or ZN of Eq. 31")
+    sim.add_argument("--pseudo-inverse", dest="pseudo_inverse", metavar="pinv|dls|dynamic", help="J+ of Eq. 13 or alternatives")
+    sim.add_argument("--null-space-gain", dest="null_space_gain", metavar="KN", help="null-space damping K_n [1/s]; default 0")
+    sim.add_argument("--estimate", metavar="model|paper-printed|paper-corrected", help="controller model (ACCTC)")
+    sim.add_argument("--model-error", dest="model_error", metavar="SPEC", help="ACCTC parameter errors: m2=1.2,Kb=0.9 or uniform:0.1[:SEED]")
+    sim.add_argument("--initial-base-offset", dest="initial_base_offset", metavar="M", help="initial base offset from equilibrium [m]")
+    sim.add_argument("--initial-base-velocity", dest="initial_base_velocity", metavar="M/S", help="initial base velocity [m/s]")
+    sim.add_argument("--allow-unstable", action="store_true", help="run gains that violate Eq. 22")
+    sim.add_argument("--out", metavar="DIR", help="write trajectory.csv, metrics.json and response.png here")
+    sim.add_argument("--quiet", action="store_true", help="print nothing but errors (and --json)")
+    sim.set_defaults(run=cmd_simulate)
+
     cl = verbs.add_parser("clean", help="empty the generated-code folder")
     cl.add_argument("--json", action="store_true", help="print one JSON object")
     cl.set_defaults(run=cmd_clean)
@@ -165,7 +313,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``oscarm`` console script; returns the exit status."""
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
-    args = parser.parse_args(_join_vector_options(argv))
+    try:
+        args = parser.parse_args(_join_vector_options(argv))
+    except SystemExit as exc:  # usage errors (already printed as one line) and --help
+        return int(exc.code or 0)
     try:
         return args.run(args)
     except OscarmError as exc:

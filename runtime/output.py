@@ -1,0 +1,108 @@
+"""Writing simulation results: CSV with units, a PNG figure, JSON metrics, all or nothing.
+
+Files are written into a temporary folder beside the destination and moved into place only
+when every one of them is complete, so a failure never leaves partial output.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from oscarm.runtime.simulation import SimulationResult
+
+
+def coordinate_units(joint_types) -> list[tuple[str, str, str]]:
+    """(position unit, velocity unit, effort unit) per joint from its bridge type."""
+    out = []
+    for kind in joint_types:
+        prismatic = kind.startswith("P")
+        out.append(("m", "m/s", "N") if prismatic else ("rad", "rad/s", "N m"))
+    return out
+
+
+def trajectory_table(result: SimulationResult, joint_types, design: int = 0) -> tuple[list[str], np.ndarray]:
+    """Column names (with units) and values of one design's trajectory."""
+    units = coordinate_units(joint_types)
+    axes = result.task_axes
+    columns = ["t [s]"]
+    columns += [f"H_{a} [m]" for a in axes] + [f"Hd_{a} [m]" for a in axes] + [f"e_{a} [m]" for a in axes]
+    columns += [f"q_{j} [{u[0]}]" for j, u in zip(result.joint_names, units)]
+    columns += [f"v_{j} [{u[1]}]" for j, u in zip(result.joint_names, units)]
+    columns += [f"tau_{j} [{u[2]}]" for j, u in zip(result.joint_names, units)]
+    columns += ["base_from_equilibrium [m]"]
+    data = np.column_stack([
+        result.t, result.H[design], result.Hd[design], result.e[design], result.q[design],
+        result.v[design], result.tau[design], result.base[design],
+    ])
+    return columns, data
+
+
+def plot_response(result: SimulationResult, path: Path, design: int = 0, title: str = "") -> None:
+    """H vs Hd per axis, the error, and the base displacement, as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(3, 1, figsize=(7, 8), sharex=True)
+    for a, axis in enumerate(result.task_axes):
+        line = axes[0].plot(result.t, result.H[design, :, a], label=f"H_{axis}")[0]
+        axes[0].plot(result.t, result.Hd[design, :, a], "--", color=line.get_color(), label=f"Hd_{axis}")
+        axes[1].plot(result.t, result.e[design, :, a] * 1e3, label=f"e_{axis}")
+    axes[0].set_ylabel("tip position [m]")
+    axes[1].set_ylabel("error [mm]")
+    axes[2].plot(result.t, result.base[design] * 1e3, color="k")
+    axes[2].set_ylabel("base from equilibrium [mm]")
+    axes[2].set_xlabel("time [s]")
+    for ax in axes:
+        ax.grid(True, alpha=0.3)
+    axes[0].legend(ncol=2, fontsize=8)
+    axes[1].legend(fontsize=8)
+    if title:
+        axes[0].set_title(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_outputs(out_dir: str | Path, files: dict[str, callable]) -> list[Path]:
+    """Write files atomically: ``files`` maps a name to a writer ``f(path)``.
+
+    All writers run into a temporary folder first; only if all succeed are the files moved
+    into ``out_dir`` (created if needed).
+    """
+    out_dir = Path(out_dir)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=".oscarm-out-", dir=out_dir.parent))
+    try:
+        for name, writer in files.items():
+            writer(tmp / name)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        written = []
+        for name in files:
+            os.replace(tmp / name, out_dir / name)
+            written.append(out_dir / name)
+        return written
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def write_csv(path: Path, columns: list[str], data: np.ndarray) -> None:
+    """A CSV with a header row of column names (units in brackets)."""
+    with open(path, "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(columns)
+        for row in data:
+            writer.writerow([repr(float(x)) for x in row])
+
+
+def write_json(path: Path, data) -> None:
+    """JSON, indented, never NaN (callers convert undefined values to None)."""
+    path.write_text(json.dumps(data, indent=2, allow_nan=False))

@@ -1,0 +1,118 @@
+"""`oscarm simulate`: JSON against the Python API, output files, and every bad input."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from oscarm.cli import main
+from oscarm.runtime.experiment import TABLE_STEP, Experiment, Gains
+from oscarm.runtime.simulation import simulate
+
+from test_bad_input import assert_one_line_error, run_cli
+
+KEYS = {"x", "y", "base_rms", "base_peak", "diverged", "diverged_at"}
+AXIS_KEYS = {"rms", "settling_time", "overshoot", "steady_state_error"}
+
+
+def test_simulate_json_equals_the_api(capsys):
+    code, out, _ = run_cli(["simulate", "--json", "--kp", "30,20", "--kd", "8,9", "--ki", "1,2"], capsys)
+    assert code == 0
+    data = json.loads(out)
+    assert set(data) == KEYS and set(data["x"]) == AXIS_KEYS
+    api = simulate(Experiment(), Gains.of([30, 20], [8, 9], [1, 2])).summary()
+    for axis in ("x", "y"):
+        assert data[axis] == api[axis]
+    assert data["base_rms"] == api["base_rms"] and data["diverged"] is False and data["diverged_at"] is None
+
+
+def test_simulate_defaults_are_documented_ones(capsys):
+    code, out, _ = run_cli(["simulate", "--json"], capsys)
+    default = json.loads(out)
+    code, out, _ = run_cli(["simulate", "--json", "--kp", "40", "--kd", "10", "--ki", "0",
+                            "--step", ",".join(map(str, TABLE_STEP)), "--horizon", "2"], capsys)
+    assert json.loads(out) == default
+
+
+def test_simulate_config_file_and_flags_override(tmp_path, capsys):
+    config = tmp_path / "exp.toml"
+    config.write_text("[experiment]\nhorizon = 1.0\nreference = 'quintic'\nmove_time = 0.5\n[gains]\nKp = [25.0, 35.0]\nKd = 9.0\n")
+    code, out, _ = run_cli(["simulate", "--config", str(config), "--json"], capsys)
+    from_file = json.loads(out)
+    api = simulate(Experiment(horizon=1.0, reference="quintic", move_time=0.5), Gains.of([25, 35], 9, 0)).summary()
+    assert from_file["x"] == api["x"]
+    code, out, _ = run_cli(["simulate", "--config", str(config), "--kp", "50", "--json"], capsys)
+    overridden = json.loads(out)
+    api = simulate(Experiment(horizon=1.0, reference="quintic", move_time=0.5), Gains.of(50, 9, 0)).summary()
+    assert overridden["y"] == api["y"]
+
+
+def test_simulate_writes_csv_png_and_json(tmp_path, capsys):
+    out_dir = tmp_path / "run"
+    code, out, _ = run_cli(["simulate", "--out", str(out_dir), "--horizon", "0.5", "--disturbance", "sine"], capsys)
+    assert code == 0
+    assert sorted(p.name for p in out_dir.iterdir()) == ["metrics.json", "response.png", "trajectory.csv"]
+    with open(out_dir / "trajectory.csv") as fh:
+        rows = list(csv.reader(fh))
+    header = rows[0]
+    assert header[:3] == ["t [s]", "H_x [m]", "H_y [m]"]
+    assert "q_x_b [m]" in header and "q_theta1 [rad]" in header and "tau_theta1 [N m]" in header and "tau_x_b [N]" in header
+    assert len(rows) == 1 + 501
+    data = np.array(rows[1:], dtype=float)
+    api = simulate(Experiment(horizon=0.5, disturbance="sine"))
+    np.testing.assert_array_equal(data[:, header.index("e_y [m]")], api.e[0, :, 1])
+    assert (out_dir / "response.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    record = json.loads((out_dir / "metrics.json").read_text())
+    assert record["metrics"]["x"] == api.summary()["x"]
+
+
+@pytest.mark.parametrize(
+    "args, fragments",
+    [
+        (["--kp", "0,40"], ("Kp must be > 0",)),
+        (["--kd", "-1"], ("Kd must be > 0",)),
+        (["--ki", "-1"], ("Ki must be >= 0",)),
+        (["--ki", "500"], ("violates the Routh condition (Eq. 22)", "--allow-unstable")),
+        (["--dt", "0.002"], ("dt (0.002 s) must not exceed the sampling period T (0.001 s)",)),
+        (["--reference", "square"], ("unknown reference 'square'",)),
+        (["--disturbance", "quake"], ("unknown disturbance 'quake'",)),
+        (["--mode", "fast"], ("unknown mode 'fast'",)),
+        (["--horizon", "0"], ("horizon must be > 0",)),
+        (["--horizon", "-1"], ("horizon must be > 0",)),
+        (["--horizon", "abc"], ("--horizon expects a number",)),
+        (["--kp", "40,40,40"], ("--kp needs 2 values",)),
+        (["--model-error", "m9=1.1"], ("model error names 'm9'",)),
+        (["--model-error", "m2=-1"], ("must be a positive number",)),
+        (["--model-error", "uniform:x"], ("uniform:WIDTH",)),
+        (["--frobnicate"], ("unrecognized arguments: --frobnicate",)),
+    ],
+)
+def test_simulate_bad_input(args, fragments, capsys, tmp_path):
+    out_dir = tmp_path / "out"
+    assert_one_line_error(*run_cli(["simulate", *args, "--out", str(out_dir)], capsys), *fragments)
+    assert not out_dir.exists()
+    assert [p for p in tmp_path.iterdir()] == []
+
+
+def test_unstable_runs_with_allow_unstable(capsys):
+    code, out, _ = run_cli(["simulate", "--ki", "500", "--allow-unstable", "--json", "--horizon", "0.5"], capsys)
+    assert code == 0 and set(json.loads(out)) == KEYS
+
+
+@pytest.mark.parametrize("text, fragment", [
+    ("[experiment]\nhorizon = nan\n", "horizon is NaN"),
+    ("[experiment]\nstep = [0.01, nan]\n", "step is NaN"),
+    ("[gains]\nKp = [nan, 40.0]\n", "gains.Kp is NaN"),
+    ("[experiment]\nhorizn = 2.0\n", "unknown experiment field 'horizn'"),
+    ("[experiment\n", "invalid TOML"),
+])
+def test_bad_experiment_file(tmp_path, capsys, text, fragment):
+    config = tmp_path / "bad.toml"
+    config.write_text(text)
+    out_dir = tmp_path / "out"
+    assert_one_line_error(*run_cli(["simulate", "--config", str(config), "--out", str(out_dir)], capsys), fragment)
+    assert not out_dir.exists()
