@@ -206,6 +206,141 @@ def static_equilibrium(model, q: np.ndarray, p: np.ndarray | None, base: int) ->
     return q[:, base]
 
 
+class Simulator:
+    """A closed-loop experiment ready to run: model, kernel and initial state prepared once.
+
+    ``Simulator(experiment).run(gains)`` is what :func:`simulate` does; keep the simulator to
+    run many batches (a gain sweep) without re-reading the model or re-hashing the kernel.
+
+    Parameters
+    ----------
+    experiment : Experiment, optional
+        What to run (default: ``Experiment()``).
+    params : str, Path or ParameterSet, optional
+        The plant's parameter file (default: the built-in model).
+    overrides : mapping, optional
+        Parameter values replacing the file's.
+    """
+
+    def __init__(self, experiment: Experiment | None = None, params=None, overrides: Mapping[str, object] | None = None):
+        import oscarm
+        from oscarm.symbolic.closed_loop import generate_closed_loop
+        from oscarm.urdf import load_description
+
+        self.experiment = experiment = experiment or Experiment()
+        self.description = description = load_description(params, overrides)
+        self.names = names = description.params.names
+        self.m, self.nq = len(description.task_rows), description.nq
+        if len(experiment.step) != self.m:
+            raise OscarmError(f"step needs {self.m} values (one per task axis {', '.join(description.params.task_axes)})")
+        for joint in experiment.initial_joints:
+            if joint not in description.joint_names:
+                raise OscarmError(f"initial_joints names {joint!r}, which is not a joint ({', '.join(description.joint_names)})")
+        for name in experiment.model_error:
+            if name not in names:
+                raise OscarmError(f"model error names {name!r}, which is not a parameter ({', '.join(names)})")
+        self.kernel = ClosedLoopKernel(generate_closed_loop(description, experiment).folder)
+        self.model = oscarm.compile_model(description.params, parametric=True)
+        self.base = description.joint_names.index(description.params.base_joint)
+        self.factors = np.array([experiment.model_error.get(name, 1.0) for name in names])
+        self._prepared = {}
+
+    def _prepare(self, p_plant: np.ndarray) -> dict:
+        """Initial state, reference and configuration for each plant parameter set."""
+        key = p_plant.tobytes()
+        if key in self._prepared:
+            return self._prepared[key]
+        experiment, model, nq, m, base = self.experiment, self.model, self.nq, self.m, self.base
+        p_ctrl = p_plant * self.factors
+        q0 = np.zeros(nq)
+        for joint, value in experiment.initial_joints.items():
+            q0[self.description.joint_names.index(joint)] = value
+        rows = p_plant.shape[0]
+        q0 = np.repeat(q0[None, :], rows, axis=0)
+        x_eq = static_equilibrium(model, q0, p_plant, base)
+        q0[:, base] = x_eq + experiment.initial_base_offset
+        v0 = np.zeros((rows, nq))
+        v0[:, base] = experiment.initial_base_velocity
+        H0 = np.atleast_2d(model.tip(q0, p=p_plant) if rows > 1 else model.tip(q0[0], p=p_plant[0]))
+        H0_ctrl = np.atleast_2d(model.tip(q0, p=p_ctrl) if rows > 1 else model.tip(q0[0], p=p_ctrl[0]))
+        parts = [q0, v0, np.zeros((rows, m)), H0_ctrl]
+        if experiment.delay:
+            parts += [q0, v0]
+        s0 = np.hstack(parts)
+        ref = np.hstack([H0, np.broadcast_to(np.asarray(experiment.step, float), (rows, m)),
+                         np.full((rows, 1), experiment.move_time), np.full((rows, 1), experiment.circle_radius),
+                         np.full((rows, 1), experiment.circle_period)])
+        names = self.kernel.cfg_names
+        cfg = np.tile(np.array([0.0 if k == "x_eq" else float(getattr(experiment, k)) for k in names]), (rows, 1))
+        cfg[:, names.index("x_eq")] = x_eq
+        N = experiment.n_samples
+        if experiment.noise_std > 0:
+            rng = np.random.default_rng(experiment.noise_seed)
+            w = experiment.noise_std * rng.standard_normal((N + 1, 2 * nq))
+        else:
+            w = np.zeros((1, 2 * nq))
+        one = rows == 1
+        prepared = {
+            "rows": rows, "s0": s0, "x_eq": x_eq, "H0": H0,
+            "inputs": {"w": w, "p_plant": p_plant[0] if one else p_plant, "p_ctrl": p_ctrl[0] if one else p_ctrl,
+                       "ref": ref[0] if one else ref, "cfg": cfg[0] if one else cfg},
+        }
+        self._prepared = {key: prepared}
+        return prepared
+
+    def gain_array(self, gains: Gains | None, allow_unstable: bool = False) -> np.ndarray:
+        """The kernel's gain input, shape (n, 3 m), after the checks of Eq. 22."""
+        experiment, m = self.experiment, self.m
+        if experiment.controller == "zn":
+            g = np.array([experiment.zn_ku] * m + [experiment.zn_tu] * m + [experiment.zn_N] * m)[None, :]
+            return g if gains is None else np.repeat(g, gains.n, axis=0)
+        gains = gains or Gains.of(40.0, 10.0, 0.0, m)
+        gains.check(allow_unstable)
+        return gains.as_array()
+
+    def run(self, gains: Gains | None = None, *, p_plant: np.ndarray | None = None, store_trajectories: bool = True,
+            allow_unstable: bool = False, nthreads: int | None = None) -> SimulationResult:
+        """Run the experiment for a batch of designs (see :func:`simulate` for the parameters)."""
+        experiment, names, m, nq = self.experiment, self.names, self.m, self.nq
+        gain_array = self.gain_array(gains, allow_unstable)
+        n = gain_array.shape[0]
+        if p_plant is None:
+            p_plant = self.description.params.vector()[None, :]
+        p_plant = np.atleast_2d(np.asarray(p_plant, dtype=float))
+        if p_plant.shape[1] != len(names):
+            raise OscarmError(f"p_plant needs {len(names)} columns ({', '.join(names)})")
+        if p_plant.shape[0] not in (1, n):
+            if n == 1:
+                n = p_plant.shape[0]
+                gain_array = np.repeat(gain_array, n, axis=0)
+            else:
+                raise OscarmError(f"p_plant has {p_plant.shape[0]} rows for {n} designs")
+        prep = self._prepare(p_plant)
+        s0 = prep["s0"] if prep["rows"] == n else np.repeat(prep["s0"], n, axis=0)
+        inputs = dict(prep["inputs"], gains=gain_array)
+        N = experiment.n_samples
+        raw, obs, states = self.kernel.run(s0, inputs, N, experiment.T, store_trajectories, nthreads)
+        result = SimulationResult(
+            experiment=experiment,
+            gains=gain_array,
+            joint_names=self.description.joint_names,
+            task_axes=tuple(self.description.params.task_axes),
+            t=np.arange(N + 1) * experiment.T,
+            metrics=_metrics(raw, m, nq, experiment),
+            x_eq=np.broadcast_to(prep["x_eq"], (n,)).copy(),
+            H0=np.broadcast_to(prep["H0"], (n, m)).copy(),
+            provenance={"kernel": str(self.kernel.folder), "kernel_hash": self.kernel.manifest["hash"],
+                        "model": self.description.params.name, "parameters": dict(zip(names, p_plant[0].tolist())),
+                        "parameter_sets": p_plant.shape[0]},
+        )
+        if store_trajectories:
+            L = self.kernel.obs
+            result.H, result.Hd, result.e = obs[:, :, L["H"]], obs[:, :, L["Hd"]], obs[:, :, L["e"]]
+            result.tau, result.base = obs[:, :, L["tau"]], obs[:, :, L["base"].start]
+            result.q, result.v = states[:, :, :nq], states[:, :, nq:2 * nq]
+        return result
+
+
 def simulate(
     experiment: Experiment | None = None,
     gains: Gains | None = None,
@@ -244,102 +379,7 @@ def simulate(
     -------
     SimulationResult
     """
-    import oscarm
-    from oscarm.symbolic.closed_loop import generate_closed_loop
-    from oscarm.urdf import load_description
-
-    experiment = experiment or Experiment()
-    description = load_description(params, overrides)
-    names = description.params.names
-    m, nq = len(description.task_rows), description.nq
-    if len(experiment.step) != m:
-        raise OscarmError(f"step needs {m} values (one per task axis {', '.join(description.params.task_axes)})")
-    for joint in experiment.initial_joints:
-        if joint not in description.joint_names:
-            raise OscarmError(f"initial_joints names {joint!r}, which is not a joint ({', '.join(description.joint_names)})")
-    for name in experiment.model_error:
-        if name not in names:
-            raise OscarmError(f"model error names {name!r}, which is not a parameter ({', '.join(names)})")
-
-    if experiment.controller == "zn":
-        g = np.array([experiment.zn_ku] * m + [experiment.zn_tu] * m + [experiment.zn_N] * m)[None, :]
-        gain_array = g if gains is None else np.repeat(g, gains.n, axis=0)
-    else:
-        gains = gains or Gains.of(40.0, 10.0, 0.0, m)
-        gains.check(allow_unstable)
-        gain_array = gains.as_array()
-    n = gain_array.shape[0]
-
-    kernel = ClosedLoopKernel(generate_closed_loop(description, experiment).folder)
-    model = oscarm.compile_model(description.params, parametric=True)
-    if p_plant is None:
-        p_plant = description.params.vector()[None, :]
-    p_plant = np.atleast_2d(np.asarray(p_plant, dtype=float))
-    if p_plant.shape[1] != len(names):
-        raise OscarmError(f"p_plant needs {len(names)} columns ({', '.join(names)})")
-    if p_plant.shape[0] not in (1, n):
-        if n == 1:
-            n = p_plant.shape[0]
-            gain_array = np.repeat(gain_array, n, axis=0)
-        else:
-            raise OscarmError(f"p_plant has {p_plant.shape[0]} rows for {n} designs")
-    factors = np.array([experiment.model_error.get(name, 1.0) for name in names])
-    p_ctrl = p_plant * factors
-
-    base = description.joint_names.index(description.params.base_joint)
-    q0 = np.zeros(nq)
-    for joint, value in experiment.initial_joints.items():
-        q0[description.joint_names.index(joint)] = value
-    rows = p_plant.shape[0]
-    q0 = np.repeat(q0[None, :], rows, axis=0)
-    x_eq = static_equilibrium(model, q0, p_plant, base)
-    q0[:, base] = x_eq + experiment.initial_base_offset
-    v0 = np.zeros((rows, nq))
-    v0[:, base] = experiment.initial_base_velocity
-    H0 = model.tip(q0, p=p_plant) if rows > 1 else model.tip(q0, p=p_plant[0])
-    H0_ctrl = model.tip(q0, p=p_ctrl) if rows > 1 else model.tip(q0, p=p_ctrl[0])
-    H0, H0_ctrl = np.atleast_2d(H0), np.atleast_2d(H0_ctrl)
-    parts = [q0, v0, np.zeros((rows, m)), H0_ctrl]
-    if experiment.delay:
-        parts += [q0, v0]
-    s0 = np.hstack(parts)
-    if rows == 1 and n > 1:
-        s0 = np.repeat(s0, n, axis=0)
-    ref = np.hstack([H0, np.broadcast_to(np.asarray(experiment.step, float), (rows, m)),
-                     np.full((rows, 1), experiment.move_time), np.full((rows, 1), experiment.circle_radius),
-                     np.full((rows, 1), experiment.circle_period)])
-    cfg_values = {name: getattr(experiment, name, None) for name in kernel.cfg_names}
-    cfg_values["x_eq"] = 0.0
-    cfg = np.tile(np.array([float(cfg_values[k]) for k in kernel.cfg_names]), (rows, 1))
-    cfg[:, kernel.cfg_names.index("x_eq")] = x_eq
-
-    N = experiment.n_samples
-    if experiment.noise_std > 0:
-        rng = np.random.default_rng(experiment.noise_seed)
-        w = experiment.noise_std * rng.standard_normal((N + 1, 2 * nq))
-    else:
-        w = np.zeros((1, 2 * nq))
-    inputs = {"w": w, "gains": gain_array, "p_plant": p_plant if rows > 1 else p_plant[0],
-              "p_ctrl": p_ctrl if rows > 1 else p_ctrl[0], "ref": ref if rows > 1 else ref[0],
-              "cfg": cfg if rows > 1 else cfg[0]}
-    raw, obs, states = kernel.run(s0, inputs, N, experiment.T, store_trajectories, nthreads)
-
-    result = SimulationResult(
-        experiment=experiment,
-        gains=gain_array,
-        joint_names=description.joint_names,
-        task_axes=tuple(description.params.task_axes),
-        t=np.arange(N + 1) * experiment.T,
-        metrics=_metrics(raw, m, nq, experiment),
-        x_eq=np.broadcast_to(x_eq, (n,)).copy(),
-        H0=np.broadcast_to(H0, (n, m)).copy(),
-        provenance={"kernel": str(kernel.folder), "kernel_hash": kernel.manifest["hash"],
-                    "model": description.params.name, "parameters": dict(zip(names, p_plant[0].tolist())),
-                    "parameter_sets": rows},
+    return Simulator(experiment, params, overrides).run(
+        gains, p_plant=p_plant, store_trajectories=store_trajectories, allow_unstable=allow_unstable,
+        nthreads=nthreads,
     )
-    if store_trajectories:
-        L = kernel.obs
-        result.H, result.Hd, result.e = obs[:, :, L["H"]], obs[:, :, L["Hd"]], obs[:, :, L["e"]]
-        result.tau, result.base = obs[:, :, L["tau"]], obs[:, :, L["base"].start]
-        result.q, result.v = states[:, :, :nq], states[:, :, nq:2 * nq]
-    return result
