@@ -47,18 +47,25 @@ class ClosedLoopKernel:
         self.joint_names = tuple(self.manifest["joint_names"])
         self.n_metrics = 4 * self.m + 4 + self.nq
         self._lib = ctypes.CDLL(str(self.folder / LIBRARY))
-        self._simulate = self._lib.oscarm_simulate
-        self._simulate.restype = ctypes.c_int
+        self._drivers = {}
+        for path, symbol in (("reference", "oscarm_simulate"), ("fast", "oscarm_simulate_fast"), ("scalar", "oscarm_simulate_scalar")):
+            fn = getattr(self._lib, symbol)
+            fn.restype = ctypes.c_int
+            self._drivers[path] = fn
         spec = self.manifest["functions"]["step"]["inputs"]
         self.input_sizes = {i["name"]: i["shape"][0] for i in spec}
 
     def run(self, s0: np.ndarray, inputs: dict[str, np.ndarray], n_samples: int, T: float,
-            store: bool, nthreads: int | None = None):
+            store: bool, nthreads: int | None = None, path: str = "fast"):
         """Run the loop; returns (metrics, obs or None, states or None).
 
         ``s0`` has shape (n, ns); each input is (size,), (n, size) per design, or, for ``w``,
-        (n_samples + 1, size) per sample.
+        (n_samples + 1, size) per sample. ``path`` picks the driver: ``"fast"`` (the emitted
+        step, 8 designs per vector lane set), ``"scalar"`` (the emitted step, one design at a
+        time) or ``"reference"`` (CasADi's generated step).
         """
+        if path not in self._drivers:
+            raise OscarmError(f"unknown simulation path {path!r} (one of {', '.join(self._drivers)})")
         n = s0.shape[0]
         names = ("w", "gains", "p_plant", "p_ctrl", "ref", "cfg")
         ptrs = (ctypes.c_void_p * 6)()
@@ -85,7 +92,7 @@ class ClosedLoopKernel:
         obs = np.empty((n, n_samples + 1, self.nobs)) if store else None
         states = np.empty((n, n_samples + 1, self.ns)) if store else None
         window_start = n_samples - n_samples // 10 + 1
-        rc = self._simulate(
+        rc = self._drivers[path](
             ctypes.c_longlong(n), ctypes.c_longlong(n_samples), ctypes.c_double(T),
             s0.ctypes.data_as(ctypes.c_void_p), ctypes.c_longlong(self.ns), ptrs, s_design, s_sample,
             None if obs is None else obs.ctypes.data_as(ctypes.c_void_p),
@@ -299,7 +306,7 @@ class Simulator:
         return gains.as_array()
 
     def run(self, gains: Gains | None = None, *, p_plant: np.ndarray | None = None, store_trajectories: bool = True,
-            allow_unstable: bool = False, nthreads: int | None = None) -> SimulationResult:
+            allow_unstable: bool = False, nthreads: int | None = None, path: str = "fast") -> SimulationResult:
         """Run the experiment for a batch of designs (see :func:`simulate` for the parameters)."""
         experiment, names, m, nq = self.experiment, self.names, self.m, self.nq
         gain_array = self.gain_array(gains, allow_unstable)
@@ -319,7 +326,7 @@ class Simulator:
         s0 = prep["s0"] if prep["rows"] == n else np.repeat(prep["s0"], n, axis=0)
         inputs = dict(prep["inputs"], gains=gain_array)
         N = experiment.n_samples
-        raw, obs, states = self.kernel.run(s0, inputs, N, experiment.T, store_trajectories, nthreads)
+        raw, obs, states = self.kernel.run(s0, inputs, N, experiment.T, store_trajectories, nthreads, path)
         result = SimulationResult(
             experiment=experiment,
             gains=gain_array,
@@ -331,7 +338,7 @@ class Simulator:
             H0=np.broadcast_to(prep["H0"], (n, m)).copy(),
             provenance={"kernel": str(self.kernel.folder), "kernel_hash": self.kernel.manifest["hash"],
                         "model": self.description.params.name, "parameters": dict(zip(names, p_plant[0].tolist())),
-                        "parameter_sets": p_plant.shape[0]},
+                        "parameter_sets": p_plant.shape[0], "path": path},
         )
         if store_trajectories:
             L = self.kernel.obs

@@ -272,17 +272,83 @@ def build_step(symbolic, experiment: Experiment, controller_functions: dict | No
     )
 
 
-_SIM_DRIVER = r"""
-/* ---- oscarm closed-loop driver: the loop over samples and designs, with online metrics ---- */
+_SIM_COMMON = r"""
+/* ---- oscarm closed-loop drivers: the loop over samples and designs, with online metrics ---- */
 #include <math.h>
+#include <string.h>
 #define OSC_NS @NS@
 #define OSC_NOBS @NOBS@
 #define OSC_M @M@
 #define OSC_NQ @NQ@
 #define OSC_NMET (4 * OSC_M + 4 + OSC_NQ)
 #define OSC_NIN 6 /* w, gains, p_plant, p_ctrl, ref, cfg */
+static const int osc_in_size[OSC_NIN] = {@INSIZES@};
 
-/* Run the closed loop for n_designs designs and samples k = 0..n_samples.
+/* Online metrics of one design; obs[i * stride] is observation entry i. */
+typedef struct {
+  double sum_e2[OSC_M], sum_abs_tail[OSC_M], max_progress[OSC_M], sum_tau2[OSC_NQ];
+  double sum_base2, max_base, diverged_at;
+  long long last_out[OSC_M], n_tail;
+  int diverged;
+} osc_acc;
+
+static void osc_acc_init(osc_acc* a) {
+  int i;
+  memset(a, 0, sizeof(*a));
+  for (i = 0; i < OSC_M; ++i) a->max_progress[i] = -INFINITY;
+  a->diverged_at = NAN;
+}
+
+/* Account for sample k at time t; returns 1 if the design diverged at this sample. */
+static int osc_acc_sample(osc_acc* a, const double* obs, long long stride, long long k, double t, long long window_start) {
+  int i;
+  for (i = 0; i < OSC_NOBS; ++i) if (!isfinite(obs[i * stride])) { a->diverged = 1; break; }
+  if (!a->diverged && obs[@BAD@ * stride] != 0) a->diverged = 1;
+  if (a->diverged) { a->diverged_at = t; return 1; }
+  if (k >= 1) {
+    for (i = 0; i < OSC_M; ++i) {
+      double e = obs[(@E@ + i) * stride], progress = obs[(@PROGRESS@ + i) * stride];
+      a->sum_e2[i] += e * e;
+      if (k >= window_start) a->sum_abs_tail[i] += fabs(e);
+      if (progress > a->max_progress[i]) a->max_progress[i] = progress;
+      if (obs[(@OUTSIDE@ + i) * stride] != 0) a->last_out[i] = k;
+    }
+    if (k >= window_start) ++a->n_tail;
+    for (i = 0; i < OSC_NQ; ++i) { double tau = obs[(@TAU@ + i) * stride]; a->sum_tau2[i] += tau * tau; }
+    { double b = obs[@BASE@ * stride]; a->sum_base2 += b * b; if (fabs(b) > a->max_base) a->max_base = fabs(b); }
+  }
+  return 0;
+}
+
+static void osc_acc_finish(const osc_acc* a, double* met, long long n_samples, double T) {
+  int i;
+  if (a->diverged) {
+    for (i = 0; i < OSC_NMET; ++i) met[i] = NAN;
+    met[OSC_NMET - 2] = 1;
+    met[OSC_NMET - 1] = a->diverged_at;
+    return;
+  }
+  for (i = 0; i < OSC_M; ++i) {
+    met[i] = sqrt(a->sum_e2[i] / (double)n_samples);
+    met[OSC_M + i] = a->last_out[i] == n_samples ? NAN : (a->last_out[i] == 0 ? 0.0 : (double)(a->last_out[i] + 1) * T);
+    met[2 * OSC_M + i] = a->max_progress[i] > 1 ? a->max_progress[i] - 1 : 0.0;
+    met[3 * OSC_M + i] = a->n_tail ? a->sum_abs_tail[i] / (double)a->n_tail : NAN;
+  }
+  met[4 * OSC_M] = sqrt(a->sum_base2 / (double)n_samples);
+  met[4 * OSC_M + 1] = a->max_base;
+  for (i = 0; i < OSC_NQ; ++i) met[4 * OSC_M + 2 + i] = sqrt(a->sum_tau2[i] / (double)n_samples);
+  met[OSC_NMET - 2] = 0;
+  met[OSC_NMET - 1] = NAN;
+}
+
+static void osc_fill_nan(double* traj, long long from, long long n_samples, int width) {
+  long long k;
+  int i;
+  if (!traj) return;
+  for (k = from < 0 ? 0 : from; k <= n_samples; ++k) for (i = 0; i < width; ++i) traj[k * width + i] = NAN;
+}
+
+/* The reference driver: CasADi's generated step, one design at a time.
    Input j of design d at sample k: in[j] + d * stride_design[j] + k * stride_sample[j].
    obs_out, state_out: NULL, or (n_designs, n_samples + 1, OSC_NOBS | OSC_NS) trajectories.
    metrics: (n_designs, OSC_NMET): per axis rms, settling time, overshoot, steady-state error;
@@ -293,8 +359,8 @@ CASADI_SYMBOL_EXPORT int oscarm_simulate(long long n_designs, long long n_sample
     casadi_real* obs_out, casadi_real* state_out, casadi_real* metrics, long long window_start,
     int nthreads) {
   casadi_int sz_arg, sz_res, sz_iw, sz_w;
-  oscarm_step_work(&sz_arg, &sz_res, &sz_iw, &sz_w);
   long long d;
+  oscarm_step_work(&sz_arg, &sz_res, &sz_iw, &sz_w);
 #pragma omp parallel num_threads(nthreads > 0 ? nthreads : 1) if(n_designs > 1)
   {
     const casadi_real** arg = (const casadi_real**)calloc(sz_arg + 1, sizeof(*arg));
@@ -304,64 +370,32 @@ CASADI_SYMBOL_EXPORT int oscarm_simulate(long long n_designs, long long n_sample
 #pragma omp for schedule(dynamic, 1)
     for (d = 0; d < n_designs; ++d) {
       casadi_real s[OSC_NS], s_next[OSC_NS], obs[OSC_NOBS], t;
-      double sum_e2[OSC_M], sum_abs_tail[OSC_M], max_progress[OSC_M], sum_tau2[OSC_NQ];
-      double sum_base2 = 0, max_base = 0, diverged_at = NAN;
-      long long last_out[OSC_M], k, n_tail = 0;
-      int i, j, a, diverged = 0;
-      casadi_real* met = metrics + d * OSC_NMET;
+      double* obs_d = obs_out ? obs_out + d * (n_samples + 1) * OSC_NOBS : 0;
+      double* state_d = state_out ? state_out + d * (n_samples + 1) * OSC_NS : 0;
+      osc_acc acc;
+      long long k;
+      int i, j;
+      osc_acc_init(&acc);
       for (i = 0; i < OSC_NS; ++i) s[i] = s0[d * s0_stride + i];
-      for (a = 0; a < OSC_M; ++a) { sum_e2[a] = 0; sum_abs_tail[a] = 0; max_progress[a] = -INFINITY; last_out[a] = 0; }
-      for (i = 0; i < OSC_NQ; ++i) sum_tau2[i] = 0;
       arg[0] = s; arg[1] = &t; res[0] = s_next; res[1] = obs;
       for (k = 0; k <= n_samples; ++k) {
         t = (double)k * T;
         for (j = 0; j < OSC_NIN; ++j) arg[2 + j] = in[j] + d * stride_design[j] + k * stride_sample[j];
-        if (oscarm_step(arg, res, iw, w, 0)) { diverged = 1; diverged_at = t; break; }
-        if (state_out) for (i = 0; i < OSC_NS; ++i) state_out[(d * (n_samples + 1) + k) * OSC_NS + i] = s[i];
-        if (obs_out) for (i = 0; i < OSC_NOBS; ++i) obs_out[(d * (n_samples + 1) + k) * OSC_NOBS + i] = obs[i];
-        for (i = 0; i < OSC_NOBS; ++i) if (!isfinite(obs[i])) { diverged = 1; break; }
-        if (!diverged && obs[@BAD@] != 0) diverged = 1;
-        if (diverged) { diverged_at = t; break; }
-        if (k >= 1) {
-          for (a = 0; a < OSC_M; ++a) {
-            double e = obs[@E@ + a];
-            sum_e2[a] += e * e;
-            if (k >= window_start) sum_abs_tail[a] += fabs(e);
-            if (obs[@PROGRESS@ + a] > max_progress[a]) max_progress[a] = obs[@PROGRESS@ + a];
-            if (obs[@OUTSIDE@ + a] != 0) last_out[a] = k;
-          }
-          if (k >= window_start) ++n_tail;
-          for (i = 0; i < OSC_NQ; ++i) sum_tau2[i] += obs[@TAU@ + i] * obs[@TAU@ + i];
-          sum_base2 += obs[@BASE@] * obs[@BASE@];
-          if (fabs(obs[@BASE@]) > max_base) max_base = fabs(obs[@BASE@]);
-        }
+        if (oscarm_step(arg, res, iw, w, 0)) { acc.diverged = 1; acc.diverged_at = t; break; }
+        if (state_d) memcpy(state_d + k * OSC_NS, s, sizeof(s));
+        if (obs_d) memcpy(obs_d + k * OSC_NOBS, obs, sizeof(obs));
+        if (osc_acc_sample(&acc, obs, 1, k, t, window_start)) break;
         if (k == n_samples) break;
-        for (i = 0; i < OSC_NS; ++i) if (!isfinite(s_next[i])) { diverged = 1; break; }
-        if (diverged) { diverged_at = t + T; break; }
-        for (i = 0; i < OSC_NS; ++i) s[i] = s_next[i];
+        for (i = 0; i < OSC_NS; ++i) if (!isfinite(s_next[i])) { acc.diverged = 1; acc.diverged_at = t + T; break; }
+        if (acc.diverged) break;
+        memcpy(s, s_next, sizeof(s));
       }
-      if (diverged) {
-        long long kk;
-        for (kk = (long long)llround(diverged_at / T); kk <= n_samples; ++kk) {
-          if (state_out && kk >= 0) for (i = 0; i < OSC_NS; ++i) state_out[(d * (n_samples + 1) + kk) * OSC_NS + i] = NAN;
-          if (obs_out && kk >= 0) for (i = 0; i < OSC_NOBS; ++i) obs_out[(d * (n_samples + 1) + kk) * OSC_NOBS + i] = NAN;
-        }
-        for (i = 0; i < OSC_NMET; ++i) met[i] = NAN;
-        met[OSC_NMET - 2] = 1;
-        met[OSC_NMET - 1] = diverged_at;
-        continue;
+      if (acc.diverged) {
+        long long from = (long long)llround(acc.diverged_at / T);
+        osc_fill_nan(state_d, from, n_samples, OSC_NS);
+        osc_fill_nan(obs_d, from, n_samples, OSC_NOBS);
       }
-      for (a = 0; a < OSC_M; ++a) {
-        met[a] = sqrt(sum_e2[a] / (double)n_samples);
-        met[OSC_M + a] = last_out[a] == n_samples ? NAN : (last_out[a] == 0 ? 0.0 : (double)(last_out[a] + 1) * T);
-        met[2 * OSC_M + a] = max_progress[a] > 1 ? max_progress[a] - 1 : 0.0;
-        met[3 * OSC_M + a] = n_tail ? sum_abs_tail[a] / (double)n_tail : NAN;
-      }
-      met[4 * OSC_M] = sqrt(sum_base2 / (double)n_samples);
-      met[4 * OSC_M + 1] = max_base;
-      for (i = 0; i < OSC_NQ; ++i) met[4 * OSC_M + 2 + i] = sqrt(sum_tau2[i] / (double)n_samples);
-      met[OSC_NMET - 2] = 0;
-      met[OSC_NMET - 1] = NAN;
+      osc_acc_finish(&acc, metrics + d * OSC_NMET, n_samples, T);
     }
     free(arg); free(res); free(iw); free(w);
   }
@@ -369,16 +403,118 @@ CASADI_SYMBOL_EXPORT int oscarm_simulate(long long n_designs, long long n_sample
 }
 """
 
+_SIM_BLOCK = r"""
+/* The fast driver: the emitted step, OSC_W@W@ designs per call in structure-of-arrays layout.
+   Same arguments and results as oscarm_simulate; designs are taken in blocks of @W@ lanes (a
+   short last block repeats its last design in the spare lanes and discards them). */
+static void osc_run_block@W@(long long d0, long long lanes, long long n_samples, double T,
+    const double* s0, long long s0_stride, const double* const* in, const long long* stride_design,
+    const long long* stride_sample, double* obs_out, double* state_out, double* metrics, long long window_start) {
+  double s[OSC_NS * @W@], s_next[OSC_NS * @W@], obs[OSC_NOBS * @W@], tt[@W@];
+  double inbuf[OSC_NIN][@MAXIN@ * @W@];
+  const double* args[2 + OSC_NIN];
+  double* outs[2];
+  osc_acc acc[@W@];
+  int done[@W@];
+  long long k;
+  int i, j, l, alive = (int)lanes;
+  for (l = 0; l < @W@; ++l) {
+    long long d = d0 + (l < lanes ? l : lanes - 1);
+    osc_acc_init(&acc[l]);
+    done[l] = l >= lanes;
+    for (i = 0; i < OSC_NS; ++i) s[i * @W@ + l] = s0[d * s0_stride + i];
+    for (j = 0; j < OSC_NIN; ++j)
+      for (i = 0; i < osc_in_size[j]; ++i) inbuf[j][i * @W@ + l] = in[j][d * stride_design[j] + i];
+  }
+  args[0] = s; args[1] = tt;
+  for (j = 0; j < OSC_NIN; ++j) args[2 + j] = inbuf[j];
+  outs[0] = s_next; outs[1] = obs;
+  for (k = 0; k <= n_samples && alive > 0; ++k) {
+    double t = (double)k * T;
+    for (l = 0; l < @W@; ++l) tt[l] = t;
+    for (j = 0; j < OSC_NIN; ++j)
+      if (stride_sample[j] && k > 0)
+        for (l = 0; l < @W@; ++l) {
+          long long d = d0 + (l < lanes ? l : lanes - 1);
+          for (i = 0; i < osc_in_size[j]; ++i) inbuf[j][i * @W@ + l] = in[j][d * stride_design[j] + k * stride_sample[j] + i];
+        }
+    oscarm_step_soa@W@(args, outs);
+    for (l = 0; l < lanes; ++l) {
+      long long d = d0 + l;
+      if (done[l]) continue;
+      if (state_out) for (i = 0; i < OSC_NS; ++i) state_out[(d * (n_samples + 1) + k) * OSC_NS + i] = s[i * @W@ + l];
+      if (obs_out) for (i = 0; i < OSC_NOBS; ++i) obs_out[(d * (n_samples + 1) + k) * OSC_NOBS + i] = obs[i * @W@ + l];
+      if (osc_acc_sample(&acc[l], obs + l, @W@, k, t, window_start)) { done[l] = 1; --alive; continue; }
+      if (k == n_samples) continue;
+      for (i = 0; i < OSC_NS; ++i)
+        if (!isfinite(s_next[i * @W@ + l])) { acc[l].diverged = 1; acc[l].diverged_at = t + T; done[l] = 1; --alive; break; }
+    }
+    memcpy(s, s_next, sizeof(s));
+  }
+  for (l = 0; l < lanes; ++l) {
+    long long d = d0 + l;
+    if (acc[l].diverged) {
+      long long from = (long long)llround(acc[l].diverged_at / T);
+      osc_fill_nan(state_out ? state_out + d * (n_samples + 1) * OSC_NS : 0, from, n_samples, OSC_NS);
+      osc_fill_nan(obs_out ? obs_out + d * (n_samples + 1) * OSC_NOBS : 0, from, n_samples, OSC_NOBS);
+    }
+    osc_acc_finish(&acc[l], metrics + d * OSC_NMET, n_samples, T);
+  }
+}
+"""
 
-def simulation_driver(ns: int, m: int, nq: int) -> str:
-    """The C driver for a step Function of these sizes."""
+_SIM_FAST = r"""
+CASADI_SYMBOL_EXPORT int oscarm_simulate_fast(long long n_designs, long long n_samples, double T,
+    const casadi_real* s0, long long s0_stride, const casadi_real* const* in,
+    const long long* stride_design, const long long* stride_sample,
+    casadi_real* obs_out, casadi_real* state_out, casadi_real* metrics, long long window_start,
+    int nthreads) {
+  /* Every design runs in a block of @W@ lanes, a short last block included, so that a design's
+     result does not depend on the batch it is in (bit for bit). */
+  long long n_blocks = (n_designs + @W@ - 1) / @W@, b;
+#pragma omp parallel for num_threads(nthreads > 0 ? nthreads : 1) schedule(dynamic, 1) if(n_blocks > 1)
+  for (b = 0; b < n_blocks; ++b) {
+    long long lanes = n_designs - b * @W@ < @W@ ? n_designs - b * @W@ : @W@;
+    osc_run_block@W@(b * @W@, lanes, n_samples, T, s0, s0_stride, in, stride_design, stride_sample, obs_out, state_out, metrics, window_start);
+  }
+  return 0;
+}
+
+/* One design with the scalar emitted step (no lanes to fill): the single-trajectory path. */
+CASADI_SYMBOL_EXPORT int oscarm_simulate_scalar(long long n_designs, long long n_samples, double T,
+    const casadi_real* s0, long long s0_stride, const casadi_real* const* in,
+    const long long* stride_design, const long long* stride_sample,
+    casadi_real* obs_out, casadi_real* state_out, casadi_real* metrics, long long window_start,
+    int nthreads) {
+  long long d;
+#pragma omp parallel for num_threads(nthreads > 0 ? nthreads : 1) schedule(dynamic, 1) if(n_designs > 1)
+  for (d = 0; d < n_designs; ++d)
+    osc_run_block1(d, 1, n_samples, T, s0, s0_stride, in, stride_design, stride_sample, obs_out, state_out, metrics, window_start);
+  return 0;
+}
+"""
+
+#: Lanes of the vectorised driver: 8 doubles fill an AVX-512 register.
+SIMD_WIDTH = 8
+
+
+def simulation_driver(step: ca.Function, m: int, nq: int) -> str:
+    """C of both drivers (reference and fast) and the SoA step, for this step Function."""
+    from oscarm.symbolic.soa import VECTOR_MATH, emit_soa
+
     layout = obs_layout(m, nq)
-    nobs = layout["outside"].stop
-    code = _SIM_DRIVER
-    for key, value in {"@NS@": ns, "@NOBS@": nobs, "@M@": m, "@NQ@": nq, "@BAD@": layout["bad"].start,
-                       "@E@": layout["e"].start, "@PROGRESS@": layout["progress"].start,
-                       "@OUTSIDE@": layout["outside"].start, "@TAU@": layout["tau"].start,
-                       "@BASE@": layout["base"].start}.items():
+    ns = step.size1_in(0)
+    sizes = [step.size1_in(k) for k in range(2, 8)]
+    values = {"@NS@": ns, "@NOBS@": layout["outside"].stop, "@M@": m, "@NQ@": nq, "@BAD@": layout["bad"].start,
+              "@E@": layout["e"].start, "@PROGRESS@": layout["progress"].start, "@OUTSIDE@": layout["outside"].start,
+              "@TAU@": layout["tau"].start, "@BASE@": layout["base"].start,
+              "@INSIZES@": ", ".join(map(str, sizes)), "@MAXIN@": max(sizes)}
+    code = _SIM_COMMON + VECTOR_MATH
+    for width in sorted({1, SIMD_WIDTH}):
+        code += emit_soa(step, f"oscarm_step_soa{width}", width)
+        code += _SIM_BLOCK.replace("@W@", str(width))
+    code += _SIM_FAST.replace("@W@", str(SIMD_WIDTH))
+    for key, value in values.items():
         code = code.replace(key, str(value))
     return code
 
@@ -411,7 +547,7 @@ def generate_closed_loop(description, experiment: Experiment, *, force: bool = F
     inputs["closed_loop"] = structural_key(experiment)
     here = Path(__file__).resolve().parent
     inputs["closed_loop_sha256"] = hashlib.sha256(
-        b"".join((here / f).read_bytes() for f in ("closed_loop.py", "paper_estimate.py"))
+        b"".join((here / f).read_bytes() for f in ("closed_loop.py", "paper_estimate.py", "soa.py"))
     ).hexdigest()
     digest = _digest(inputs)
 
@@ -426,7 +562,7 @@ def generate_closed_loop(description, experiment: Experiment, *, force: bool = F
         step = build_step(symbolic, experiment, controller_functions)
         nq, m = description.nq, len(description.task_rows)
         ns = step.size1_in(0)
-        table = write_sources({"step": step}, tmp, simulation_driver(ns, m, nq))
+        table = write_sources({"step": step}, tmp, simulation_driver(step, m, nq))
         compile_library(tmp, inputs)
         return finish_manifest(tmp, {
             "model": description.params.name,

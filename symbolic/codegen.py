@@ -136,6 +136,16 @@ def _run(cmd: list[str], what: str, cwd: Path | None = None) -> str:
     return proc.stdout + proc.stderr
 
 
+def _cpu_flags() -> set[str]:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
 @functools.lru_cache(maxsize=8)
 def compiler_identity(cc: tuple[str, ...]) -> dict:
     """Compiler path, version line, flags, OpenMP support and resolved -march (cached)."""
@@ -159,7 +169,20 @@ def compiler_identity(cc: tuple[str, ...]) -> dict:
         except OscarmError:
             openmp = False
     flags = list(CFLAGS) + (["-fopenmp"] if openmp else [])
-    return {"compiler": list(cc), "compiler_version": version, "flags": flags, "openmp": openmp,
+    # GCC prefers 256-bit vectors even where AVX-512 exists; the SoA kernels are written for
+    # 8 lanes of doubles.
+    if "avx512f" in _cpu_flags():
+        flags.append("-mprefer-vector-width=512")
+    libs = ["-lm"]
+    with tempfile.TemporaryDirectory() as tmp:
+        probe = Path(tmp) / "mvec.c"
+        probe.write_text("double f(double x);\n")
+        try:
+            _run([*cc, "-fPIC", "-shared", "-o", str(Path(tmp) / "mvec.so"), str(probe), "-lmvec"], "probing libmvec")
+            libs.insert(0, "-lmvec")
+        except OscarmError:
+            pass
+    return {"compiler": list(cc), "compiler_version": version, "flags": flags, "libs": libs, "openmp": openmp,
             "target_isa": f"{platform.machine()}/{march}"}
 
 
@@ -265,7 +288,7 @@ def write_sources(functions: dict[str, ca.Function], folder: Path, extra_c: str 
 
 def compile_library(folder: Path, compiler: dict) -> None:
     """Compile ``folder/oscarm_model.c`` into ``folder/liboscarm_model.so``."""
-    cmd = [*compiler["compiler"], *compiler["flags"], "-o", LIBRARY, SOURCE, "-lm"]
+    cmd = [*compiler["compiler"], *compiler["flags"], "-o", LIBRARY, SOURCE, *compiler["libs"]]
     _run(cmd, "compiling the generated code", cwd=folder)
 
 

@@ -104,20 +104,44 @@ def test_rk4_converges_with_order_four(parametric):
     assert np.all((orders > 3.6) & (orders < 4.4)), (errors, orders)
 
 
-def test_batch_equals_one_design_at_a_time_bit_for_bit():
+@pytest.mark.parametrize("path", ["fast", "reference", "scalar"])
+def test_batch_equals_one_design_at_a_time_bit_for_bit(path):
+    """11 designs: a full block of 8 lanes and a short one, against each design alone."""
+    from oscarm.runtime.simulation import Simulator
+
     experiment = Experiment(horizon=0.5, disturbance="impulse", disturbance_time=0.1)
-    gains = Gains.of([[10, 20], [40, 40], [25, 5]], [[10, 10], [5, 30], [12, 8]], [[0, 1], [3, 0], [10, 2]])
-    batch = simulate(experiment, gains)
+    rng = np.random.default_rng(5)
+    gains = Gains.of(rng.uniform(10, 50, (11, 2)), rng.uniform(5, 30, (11, 2)), rng.uniform(0, 5, (11, 2)))
+    sim = Simulator(experiment)
+    batch = sim.run(gains, path=path)
     for i in range(gains.n):
-        single = simulate(experiment, Gains(gains.Kp[i:i + 1], gains.Kd[i:i + 1], gains.Ki[i:i + 1]))
+        single = sim.run(Gains(gains.Kp[i:i + 1], gains.Kd[i:i + 1], gains.Ki[i:i + 1]), path=path)
         for name in ("H", "e", "q", "v", "tau", "base"):
             np.testing.assert_array_equal(getattr(batch, name)[i], getattr(single, name)[0])
         for name, values in batch.metrics.items():
             np.testing.assert_array_equal(values[i], single.metrics[name][0])
-    metrics_only = simulate(experiment, gains, store_trajectories=False)
+    metrics_only = sim.run(gains, store_trajectories=False, path=path)
     assert metrics_only.H is None
     for name, values in batch.metrics.items():
         np.testing.assert_array_equal(values, metrics_only.metrics[name])
+
+
+@pytest.mark.parametrize("name", ["cctc-sampled-step", "zn-continuous", "dls-circle-nullspace-impulse", "acctc-sine",
+                                  "no-cancellation-limits", "realism"])
+def test_fast_path_equals_casadi_generated_reference_path(name):
+    """The SoA emitter's code (vectorised, libmvec sin/cos) against CasADi's generated step."""
+    from oscarm.runtime.simulation import Simulator
+
+    options = dict(CONFIGURATIONS, realism=dict(noise_std=1e-5, quantization=1e-4, delay=True))[name]
+    sim = Simulator(Experiment(horizon=1.0, **options))
+    rng = np.random.default_rng(9)
+    gains = Gains.of(rng.uniform(10, 50, (10, 2)), rng.uniform(5, 30, (10, 2)), rng.uniform(0, 5, (10, 2)))
+    fast, reference = sim.run(gains, path="fast"), sim.run(gains, path="reference")
+    for key in ("H", "e", "q", "v", "tau", "base"):
+        a, b = getattr(fast, key), getattr(reference, key)
+        assert np.max(np.abs(a - b)) <= 1e-12 * max(1.0, np.abs(b).max()), key
+    for key, values in reference.metrics.items():
+        np.testing.assert_allclose(fast.metrics[key], values, rtol=1e-10, atol=1e-13, err_msg=key)
 
 
 def test_compiled_loop_equals_casadi_generated_mapaccum(tmp_path):
