@@ -12,6 +12,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import bench_closed_loop  # noqa: E402
 import bench_dynamics  # noqa: E402
 
 
@@ -20,10 +21,13 @@ def main() -> int:
     parser.add_argument("--skip-build", action="store_true", help="skip timing the one-time C++ build")
     parser.add_argument("--json", metavar="FILE", help="also write the raw results as JSON")
     args = parser.parse_args()
-    results = bench_dynamics.run(skip_build=args.skip_build)
+    results = {"dynamics": bench_dynamics.run(skip_build=args.skip_build), "closed_loop": bench_closed_loop.run()}
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2))
-    print(bench_dynamics.markdown(results))
+    print("## Compiled dynamics\n")
+    print(bench_dynamics.markdown(results["dynamics"]))
+    print("\n## Closed loop\n")
+    print(bench_closed_loop.markdown(results["closed_loop"]))
     return 0
 
 

@@ -98,6 +98,9 @@ def emit_soa(fn: ca.Function, name: str, width: int) -> str:
     for k in range(fn.n_out()):
         if not fn.sparsity_out(k).is_dense():
             raise OscarmError(f"{fn.name()}: output {k} is not dense")
+    # The same common-subexpression elimination CasADi's reference code gets (codegen.write_sources).
+    ins_sx = fn.sx_in()
+    fn = ca.Function(fn.name(), ins_sx, ca.cse(fn.call(ins_sx)))
     W = width
     body = []
     for k in range(fn.n_instructions()):
