@@ -231,18 +231,33 @@ def instruction_profile() -> dict:
             "sin_cos": counts.get("OP_SIN", 0) + counts.get("OP_COS", 0), "by_op": counts}
 
 
-def bounds(profile: dict, ghz: float) -> dict:
-    """Per-core throughput bounds from the instruction mix (assumptions in BENCHMARKS.md).
+def machine_instructions(library: Path, symbol: str) -> dict:
+    """Instructions of a function in the compiled kernel (objdump), and its math-library calls."""
+    try:
+        text = subprocess.run(["objdump", "-d", "--no-show-raw-insn", f"--disassemble={symbol}", str(library)],
+                              capture_output=True, text=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return {}
+    body = [line for line in text.splitlines() if line.startswith(" ") and ":" in line and "\t" in line]
+    return {"instructions": len(body), "calls": sum("call" in line for line in body)}
 
-    Scalar: 2 floating-point operations per cycle, a division costs 4 cycles of throughput, a
-    sin or cos 20 cycles. Vector (8 lanes of AVX-512): the same counts per vector instruction
-    (divisions 8 cycles, libmvec sin/cos 30 cycles per 8 lanes).
+
+def bounds(library: Path, ghz: float) -> dict:
+    """Per-core upper bounds on steps/s from the compiled step's machine code.
+
+    The front end issues at most 4 instructions per cycle, so one step of the scalar emitted code
+    takes at least instructions / 4 cycles, and one 8-lane block step of the vector code
+    likewise (per lane: / 8). Calls into libm/libmvec (sin, cos) are counted as one instruction,
+    so the true bound is lower.
     """
-    a, d, s = profile["arithmetic"], profile["divisions"], profile["sin_cos"]
-    scalar_cycles = a / 2 + 4 * d + 20 * s
-    vector_cycles = (a / 2 + 8 * d + 30 * s) / 8
-    return {"scalar_steps_per_s": ghz * 1e9 / scalar_cycles, "vector_steps_per_s": ghz * 1e9 / vector_cycles,
-            "clock_GHz": ghz}
+    scalar = machine_instructions(library, "oscarm_step_soa1")
+    vector = machine_instructions(library, "oscarm_step_soa8")
+    out = {"clock_GHz": ghz, "scalar": scalar, "vector": vector}
+    if scalar:
+        out["scalar_steps_per_s"] = ghz * 1e9 * 4 / scalar["instructions"]
+    if vector:
+        out["vector_steps_per_s"] = ghz * 1e9 * 4 / vector["instructions"] * 8
+    return out
 
 
 def clock_ghz() -> float:
@@ -262,7 +277,11 @@ def run() -> dict:
     results["casadi"] = casadi_peers()
     results["mujoco_rk4"] = mujoco_rk4()
     results["profile"] = instruction_profile()
-    results["bounds"] = bounds(results["profile"], clock_ghz())
+    from oscarm.runtime.experiment import Experiment
+    from oscarm.runtime.simulation import Simulator
+
+    library = Simulator(Experiment(mode="continuous")).kernel.folder / "liboscarm_model.so"
+    results["bounds"] = bounds(library, clock_ghz())
     return results
 
 
@@ -280,6 +299,12 @@ def markdown(r: dict) -> str:
     p, b = r["profile"], r["bounds"]
     lines += ["", f"One closed-loop RK4 step (continuous mode, controller in all four stages): {p['instructions']} CasADi "
               f"instructions after `casadi.cse`: {p['arithmetic']} arithmetic and selects, {p['divisions']} divisions, "
-              f"{p['sin_cos']} sin/cos. Per-core bounds at {b['clock_GHz']:.2f} GHz from that mix: scalar "
-              f"{b['scalar_steps_per_s'] / 1e6:.1f} M steps/s, 8-lane vector {b['vector_steps_per_s'] / 1e6:.1f} M steps/s."]
+              f"{p['sin_cos']} sin/cos."]
+    if "vector_steps_per_s" in b:
+        lines += ["", f"Compiled, the scalar step is {b['scalar']['instructions']} machine instructions "
+                  f"({b['scalar']['calls']} calls into libm) and the 8-lane step {b['vector']['instructions']} "
+                  f"({b['vector']['calls']} calls into libmvec). At {b['clock_GHz']:.2f} GHz and at most 4 "
+                  f"instructions a cycle, one core can do at most {b['scalar_steps_per_s'] / 1e6:.1f} M steps/s "
+                  f"with the scalar code and {b['vector_steps_per_s'] / 1e6:.1f} M steps/s with the vector code "
+                  "(math-library calls counted as one instruction, so the true bounds are lower)."]
     return "\n".join(lines)

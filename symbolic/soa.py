@@ -124,7 +124,8 @@ def emit_soa(fn: ca.Function, name: str, width: int) -> str:
     decls = ", ".join(f"w{i}" for i in range(n_work))
     # Hoisting the array pointers out of the lane loop lets GCC see unit-stride vector accesses.
     lines = [
-        f"static void {name}(const double* const* in, double* const* out) {{",
+        # noinline keeps the step a function of its own, so its machine code can be counted.
+        f"__attribute__((noinline)) static void {name}(const double* const* in, double* const* out) {{",
         *(f"  const double* restrict in{k} = in[{k}];" for k in range(fn.n_in())),
         *(f"  double* restrict out{k} = out[{k}];" for k in range(fn.n_out())),
         "  long long l;",
