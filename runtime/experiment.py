@@ -217,8 +217,18 @@ class Gains:
     @classmethod
     def of(cls, Kp, Kd, Ki, m: int = 2) -> "Gains":
         """Broadcast scalars, per-axis vectors or (n, m) arrays to a batch of designs."""
-        arrays = [np.atleast_2d(np.asarray(x, dtype=float)) for x in (Kp, Kd, Ki)]
-        arrays = [np.broadcast_to(a if a.shape[-1] == m else a.reshape(-1, 1), (a.shape[0], m)) for a in arrays]
+        arrays = []
+        for x in (Kp, Kd, Ki):
+            a = np.asarray(x, dtype=float)
+            if a.ndim == 0:
+                a = a.reshape(1, 1)
+            elif a.ndim == 1:
+                # A vector of length m is one design's per-axis gains; any other length is one
+                # gain per design, shared by the axes.
+                a = a.reshape(1, m) if a.size == m else a.reshape(-1, 1)
+            if a.ndim != 2 or a.shape[1] not in (1, m):
+                raise OscarmError(f"gains must be scalars, per-axis vectors of {m} or arrays of shape (n, {m})")
+            arrays.append(np.broadcast_to(a, (a.shape[0], m)))
         n = max(a.shape[0] for a in arrays)
         arrays = [np.ascontiguousarray(np.broadcast_to(a, (n, m))) for a in arrays]
         return cls(*arrays)

@@ -295,6 +295,25 @@ class Simulator:
         self._prepared = {key: prepared}
         return prepared
 
+    def _run_chunked(self, s0, inputs, n, store, nthreads, path):
+        """Run designs in chunks of whole 8-lane blocks, with a tqdm bar on stderr."""
+        from tqdm import tqdm
+
+        N, T = self.experiment.n_samples, self.experiment.T
+        chunk = max(8, (n // 20) // 8 * 8)
+        parts = []
+        with tqdm(total=n, unit="design", desc="simulating", leave=False) as bar:
+            for start in range(0, n, chunk):
+                rows = slice(start, min(n, start + chunk))
+                part = {k: v if k == "w" or np.ndim(v) < 2 or np.shape(v)[0] != n else np.asarray(v)[rows]
+                        for k, v in inputs.items()}
+                parts.append(self.kernel.run(s0[rows], part, N, T, store, nthreads, path))
+                bar.update(rows.stop - rows.start)
+        raw = np.concatenate([p[0] for p in parts])
+        if not store:
+            return raw, None, None
+        return raw, np.concatenate([p[1] for p in parts]), np.concatenate([p[2] for p in parts])
+
     def gain_array(self, gains: Gains | None, allow_unstable: bool = False) -> np.ndarray:
         """The kernel's gain input, shape (n, 3 m), after the checks of Eq. 22."""
         experiment, m = self.experiment, self.m
@@ -306,8 +325,14 @@ class Simulator:
         return gains.as_array()
 
     def run(self, gains: Gains | None = None, *, p_plant: np.ndarray | None = None, store_trajectories: bool = True,
-            allow_unstable: bool = False, nthreads: int | None = None, path: str = "fast") -> SimulationResult:
-        """Run the experiment for a batch of designs (see :func:`simulate` for the parameters)."""
+            allow_unstable: bool = False, nthreads: int | None = None, path: str = "fast",
+            progress: bool = False) -> SimulationResult:
+        """Run the experiment for a batch of designs (see :func:`simulate` for the parameters).
+
+        ``path`` picks the compiled driver (``"fast"``, ``"scalar"`` or ``"reference"``, see
+        :meth:`ClosedLoopKernel.run`); ``progress`` shows a progress bar on stderr for batches
+        of more than 64 designs, which then run in chunks (results are identical).
+        """
         experiment, names, m, nq = self.experiment, self.names, self.m, self.nq
         gain_array = self.gain_array(gains, allow_unstable)
         n = gain_array.shape[0]
@@ -326,7 +351,10 @@ class Simulator:
         s0 = prep["s0"] if prep["rows"] == n else np.repeat(prep["s0"], n, axis=0)
         inputs = dict(prep["inputs"], gains=gain_array)
         N = experiment.n_samples
-        raw, obs, states = self.kernel.run(s0, inputs, N, experiment.T, store_trajectories, nthreads, path)
+        if progress and n > 64:
+            raw, obs, states = self._run_chunked(s0, inputs, n, store_trajectories, nthreads, path)
+        else:
+            raw, obs, states = self.kernel.run(s0, inputs, N, experiment.T, store_trajectories, nthreads, path)
         result = SimulationResult(
             experiment=experiment,
             gains=gain_array,

@@ -300,3 +300,27 @@ def test_measurement_realism_runs_and_changes_the_result():
     assert np.max(np.abs(delayed.e - exact.e)) > 0
     limited = simulate(Experiment(horizon=0.5, torque_limit=5.0))
     assert np.max(np.abs(limited.tau)) <= 5.0
+
+
+def test_progress_chunks_give_identical_results():
+    from oscarm.runtime.simulation import Simulator
+
+    sim = Simulator(Experiment(horizon=0.2))
+    rng = np.random.default_rng(2)
+    gains = Gains.of(rng.uniform(10, 50, (100, 2)), rng.uniform(5, 30, (100, 2)), 0.0)
+    whole = sim.run(gains, store_trajectories=False)
+    chunked = sim.run(gains, store_trajectories=False, progress=True)
+    for key, values in whole.metrics.items():
+        np.testing.assert_array_equal(values, chunked.metrics[key])
+
+
+def test_gains_broadcasting():
+    assert Gains.of(40, 10, 0).Kp.tolist() == [[40.0, 40.0]]
+    assert Gains.of([40, 30], 10, 0).Kp.tolist() == [[40.0, 30.0]]
+    assert Gains.of(np.linspace(10, 40, 4), 10, 0).Kp[:, 1].tolist() == [10.0, 20.0, 30.0, 40.0]
+    g = Gains.of(np.ones((3, 2)), 2.0, [0.5, 1.5])
+    assert g.n == 3 and g.Ki.tolist() == [[0.5, 1.5]] * 3
+    assert g.routh_stable().all()
+    assert not Gains.of(1.0, 1.0, 1.0).routh_stable().any()  # ki = kd kp is marginal, not stable
+    with pytest.raises(OscarmError, match="gains must be"):
+        Gains.of(np.ones((2, 3)), 1.0, 0.0)
