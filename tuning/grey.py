@@ -92,9 +92,7 @@ class GreyTable:
             "rank": dict(self.rank),
             "delta_min": self.delta_min,
             "delta_max": self.delta_max,
-            "zeta": self.zeta,
-            "form": self.form,
-            "provenance": dict(self.provenance),
+            "provenance": {"zeta": self.zeta, "form": self.form, **self.provenance},
         }
 
 

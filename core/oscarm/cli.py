@@ -232,6 +232,70 @@ def _jsonable(data: dict) -> dict:
     return out
 
 
+def _zeta(text) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise OscarmError(f"--zeta expects a number in [0, 1] (got {text!r})") from None
+
+
+def _print_table(table, paper=None) -> None:
+    from oscarm.tuning.sweeps import table_markdown
+
+    print(table_markdown(table, paper))
+    order = sorted(table.rank, key=table.rank.get)
+    print("ranking: " + " > ".join(order))
+
+
+def cmd_sweep(args) -> int:
+    from oscarm.runtime.experiment import Experiment, load_experiment
+    from oscarm.tuning.sweeps import PAPER_X_J, sweep
+    from oscarm.urdf.params import parse_assignments
+
+    experiment = load_experiment(args.config)[0] if args.config else Experiment()
+    table = sweep(args.axis, experiment, params=args.params, overrides=parse_assignments(args.set),
+                  zeta=_zeta(args.zeta), form=args.form)
+    if args.json:
+        print(json.dumps(table.as_dict(), allow_nan=False))
+    elif not args.quiet:
+        paper = PAPER_X_J.get(args.axis) if experiment == Experiment() else None
+        print(f"grey relational analysis, {args.axis} axis (Eqs. 24-29); paper's Table {1 if args.axis == 'x' else 2} beside ours" if paper else f"grey relational analysis, {args.axis} axis")
+        _print_table(table, paper)
+    return 0
+
+
+def cmd_gra(args) -> int:
+    from oscarm.runtime.output import write_json, write_outputs
+    from oscarm.tuning.grey import grey_relational_grades
+    from oscarm.tuning.sweeps import read_measurements, table_markdown
+
+    values, gains = read_measurements(args.file)
+    table = grey_relational_grades(values, gains, zeta=_zeta(args.zeta), form=args.form)
+    table.provenance["source"] = str(args.file)
+    if args.out:
+        def write_csv(path):
+            import csv
+
+            with open(path, "w", newline="") as fh:
+                w = csv.writer(fh)
+                w.writerow(["family", "gain", "value", "x_j [m]", "x_i", "delta", "gamma", "Gamma", "rank"])
+                for family, designs in table.families.items():
+                    for d in designs:
+                        (gain, value), = d.gains.items()
+                        w.writerow([family, gain, value, d.x_j, d.x_i, d.delta, d.gamma, table.Gamma[family], table.rank[family]])
+
+        write_outputs(args.out, {
+            "grey.csv": write_csv,
+            "grey.json": lambda path: write_json(path, table.as_dict()),
+            "grey.md": lambda path: path.write_text(table_markdown(table) + "\n"),
+        })
+    if args.json:
+        print(json.dumps(table.as_dict(), allow_nan=False))
+    elif not args.quiet:
+        _print_table(table)
+    return 0
+
+
 def cmd_clean(args) -> int:
     from oscarm.symbolic.codegen import clean, generated_root
 
@@ -302,6 +366,24 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--out", metavar="DIR", help="write trajectory.csv, metrics.json and response.png here")
     sim.add_argument("--quiet", action="store_true", help="print nothing but errors (and --json)")
     sim.set_defaults(run=cmd_simulate)
+
+    sw = verbs.add_parser("sweep", help="run the Tables 1-2 gain families and grade them (Eqs. 24-29)")
+    model_options(sw)
+    sw.add_argument("--axis", default="x", metavar="x|y", help="task axis swept and graded; default x")
+    sw.add_argument("--config", metavar="FILE", help="experiment file (TOML [experiment]); default the Table 1 step")
+    sw.add_argument("--zeta", default="0.5", metavar="Z", help="distinguishing coefficient of Eq. 28, in [0, 1]")
+    sw.add_argument("--form", default="paper", metavar="paper|deng", help="Eq. 26 as printed, or the unit-free Deng form")
+    sw.add_argument("--quiet", action="store_true", help="print nothing but errors (and --json)")
+    sw.set_defaults(run=cmd_sweep)
+
+    gr = verbs.add_parser("gra", help="grade your own measurements (CSV: family,gain,value,x_j)")
+    gr.add_argument("file", metavar="FILE.csv", help="one row per design: family,gain,value,x_j (x_j in m)")
+    gr.add_argument("--zeta", default="0.5", metavar="Z", help="distinguishing coefficient of Eq. 28, in [0, 1]")
+    gr.add_argument("--form", default="paper", metavar="paper|deng", help="Eq. 26 as printed, or the unit-free Deng form")
+    gr.add_argument("--out", metavar="DIR", help="write grey.csv, grey.json and grey.md here")
+    gr.add_argument("--json", action="store_true", help="print one JSON object")
+    gr.add_argument("--quiet", action="store_true", help="print nothing but errors (and --json)")
+    gr.set_defaults(run=cmd_gra)
 
     cl = verbs.add_parser("clean", help="empty the generated-code folder")
     cl.add_argument("--json", action="store_true", help="print one JSON object")

@@ -1,0 +1,85 @@
+"""`oscarm sweep` and `oscarm gra`: the paper's tables from our simulations and from a CSV."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from oscarm.cli import main
+from oscarm.tuning.sweeps import PAPER_X_J, sweep
+
+from test_bad_input import assert_one_line_error, run_cli
+from test_grey import TABLE_1, TABLE_1_GAMMA
+
+SWEEP_KEYS = {"families", "Gamma", "rank", "delta_min", "delta_max", "provenance"}
+DESIGN_KEYS = {"gains", "x_j", "x_i", "delta", "gamma", "diverged"}
+
+
+@pytest.mark.parametrize("axis", ["x", "y"])
+def test_sweep_reproduces_the_papers_ranking_and_x_j(axis, capsys):
+    """With the Table 1 step, 2 s at T = 1 ms, our x_j are within 2 % of the printed ones."""
+    code, out, _ = run_cli(["sweep", "--axis", axis, "--json"], capsys)
+    assert code == 0
+    data = json.loads(out)
+    assert set(data) == SWEEP_KEYS
+    assert data["rank"] == {"Kd": 1, "Kp": 2, "Ki": 3}
+    for family, designs in data["families"].items():
+        assert all(set(d) == DESIGN_KEYS for d in designs)
+        ours = np.array([d["x_j"] for d in designs])
+        paper = np.array(PAPER_X_J[axis][family])
+        np.testing.assert_allclose(ours, paper, rtol=0.02)
+    assert data["provenance"]["axis"] == axis and "kernel_hash" in data["provenance"]
+
+
+def test_sweep_gamma_close_to_table_1():
+    table = sweep("x")
+    for family, gamma in TABLE_1_GAMMA.items():
+        assert abs(table.Gamma[family] - gamma) < 5e-3
+
+
+def test_sweep_flags_routh_violations_without_failing():
+    families = {"Ki": ("Ki", (10.0, 500.0), {"Kp": 40.0, "Kd": 10.0}), "Kp": ("Kp", (10.0, 40.0), {"Kd": 10.0, "Ki": 0.0})}
+    table = sweep("x", families=families)
+    assert table.families["Ki"][1].diverged and not table.families["Ki"][0].diverged
+
+
+def write_table_1(path):
+    rows = ["family,gain,value,x_j"]
+    for family, designs in TABLE_1.items():
+        for value, design in zip((10, 20, 30, 40), designs):
+            rows.append(f"{family},{family},{value},{design[0]}")
+    path.write_text("\n".join(rows) + "\n")
+
+
+def test_gra_grades_a_csv_like_the_papers_spreadsheet(tmp_path, capsys):
+    csv_path = tmp_path / "table1.csv"
+    write_table_1(csv_path)
+    code, out, _ = run_cli(["gra", str(csv_path), "--json", "--out", str(tmp_path / "out")], capsys)
+    assert code == 0
+    data = json.loads(out)
+    assert set(data) == SWEEP_KEYS
+    for family, gamma in TABLE_1_GAMMA.items():
+        assert round(data["Gamma"][family], 5) == gamma
+    assert data["families"]["Kp"][0]["gains"] == {"Kp": 10.0}
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["grey.csv", "grey.json", "grey.md"]
+    assert json.loads((tmp_path / "out" / "grey.json").read_text()) == data
+
+
+@pytest.mark.parametrize("content, args, fragment", [
+    ("family,gain,value\nKp,Kp,10\n", [], "missing column(s) x_j"),
+    ("family,gain,value,x_j\nKp,Kp,10,0.01\n", [], "needs at least 2"),
+    ("family,gain,value,x_j\nKp,Kp,10,0.01\nKp,Kp,20,0\n", [], "x_j must be > 0"),
+    ("family,gain,value,x_j\nKp,Kp,10,0.01\nKp,Kp,20,-0.01\n", [], "x_j must be > 0"),
+    ("family,gain,value,x_j\nKp,Kp,10,0.01\nKp,Kp,20,nan\n", [], "NaN"),
+    ("family,gain,value,x_j\nKp,Kp,10,0.01\nKp,Kp,20,abc\n", [], "must be numbers"),
+    ("family,gain,value,x_j\nKp,Kp,10,0.01\nKp,Kp,20,0.02\n", ["--zeta", "2"], "zeta must be in [0, 1]"),
+    ("family,gain,value,x_j\nKp,Kp,10,0.01\nKp,Kp,20,0.02\n", ["--form", "other"], "unknown form"),
+])
+def test_gra_bad_input(tmp_path, capsys, content, args, fragment):
+    csv_path = tmp_path / "m.csv"
+    csv_path.write_text(content)
+    out_dir = tmp_path / "out"
+    assert_one_line_error(*run_cli(["gra", str(csv_path), *args, "--out", str(out_dir)], capsys), fragment)
+    assert not out_dir.exists()

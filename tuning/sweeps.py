@@ -1,0 +1,168 @@
+"""Gain sweeps through the batched compiled closed loop, graded by grey relational analysis.
+
+The paper's Tables 1-2 vary one gain at a time on one task axis, the others held:
+
+- Kp family: Kp = 10, 20, 30, 40 with Kd = 10, Ki = 0;
+- Kd family: Kd = 10, 20, 30, 40 with Kp = 40, Ki = 0;
+- Ki family: Ki = 10, 20, 30, 40 with Kp = 40, Kd = 10.
+
+Every design of every family runs in one batched call of the compiled kernel, metrics only, and
+x_j (Eq. 24) is the RMS error of the swept axis. The other axis keeps Kp = 40, Kd = 10, Ki = 0.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from oscarm.errors import OscarmError
+from oscarm.runtime.experiment import Experiment, Gains
+from oscarm.tuning.grey import GreyTable, grey_relational_grades
+
+#: Tables 1-2: family -> (swept gain, values, held gains).
+TABLE_FAMILIES: dict[str, tuple[str, tuple[float, ...], dict[str, float]]] = {
+    "Kp": ("Kp", (10.0, 20.0, 30.0, 40.0), {"Kd": 10.0, "Ki": 0.0}),
+    "Kd": ("Kd", (10.0, 20.0, 30.0, 40.0), {"Kp": 40.0, "Ki": 0.0}),
+    "Ki": ("Ki", (10.0, 20.0, 30.0, 40.0), {"Kp": 40.0, "Kd": 10.0}),
+}
+#: The x_j columns of Tables 1 (X) and 2 (Y), m.
+PAPER_X_J = {
+    "x": {"Kp": (0.00756, 0.00560, 0.00477, 0.00430), "Kd": (0.00430, 0.00536, 0.00638, 0.00730),
+          "Ki": (0.00433, 0.00441, 0.00448, 0.00455)},
+    "y": {"Kp": (0.01707, 0.01265, 0.01079, 0.00973), "Kd": (0.00973, 0.01211, 0.01442, 0.01647),
+          "Ki": (0.00982, 0.00999, 0.01016, 0.01032)},
+}
+DEFAULT_OTHER = {"Kp": 40.0, "Kd": 10.0, "Ki": 0.0}
+
+
+def family_designs(families: Mapping[str, tuple[str, Sequence[float], Mapping[str, float]]] = TABLE_FAMILIES):
+    """The gains of each design, per family: {family: [{"Kp": .., "Kd": .., "Ki": ..}, ...]}."""
+    out = {}
+    for name, (gain, values, held) in families.items():
+        out[name] = [{**DEFAULT_OTHER, **held, gain: float(v)} for v in values]
+    return out
+
+
+def sweep(axis: str = "x", experiment: Experiment | None = None, *, params=None, overrides=None,
+          families=TABLE_FAMILIES, zeta: float = 0.5, form: str = "paper", simulator=None) -> GreyTable:
+    """Run the one-at-a-time families on one task axis and grade them (Eqs. 24-29).
+
+    Parameters
+    ----------
+    axis : str
+        Task axis whose gains are swept and whose RMS error is x_j (``"x"`` or ``"y"``).
+    experiment : Experiment, optional
+        The reference experiment (default: ``Experiment()``, the Table 1 step over 2 s at 1 ms).
+    families : mapping, optional
+        Family -> (swept gain, values, held gains); default the paper's (:data:`TABLE_FAMILIES`).
+    zeta, form :
+        See :func:`oscarm.tuning.grey.grey_relational_grades`.
+    simulator : Simulator, optional
+        Reuse a prepared simulator (its experiment wins).
+
+    Returns
+    -------
+    GreyTable
+        With each design's gains and ``diverged`` flag; designs that violate Eq. 22 are
+        flagged as diverged without being simulated.
+    """
+    from oscarm.runtime.simulation import Simulator
+
+    sim = simulator or Simulator(experiment, params, overrides)
+    axes = tuple(sim.description.params.task_axes)
+    if axis not in axes:
+        raise OscarmError(f"unknown axis {axis!r} (one of {', '.join(axes)})")
+    a = axes.index(axis)
+    m = len(axes)
+    designs = family_designs(families)
+    flat = [(f, g) for f, gs in designs.items() for g in gs]
+    Kp = np.full((len(flat), m), DEFAULT_OTHER["Kp"])
+    Kd = np.full((len(flat), m), DEFAULT_OTHER["Kd"])
+    Ki = np.full((len(flat), m), DEFAULT_OTHER["Ki"])
+    for i, (_, g) in enumerate(flat):
+        Kp[i, a], Kd[i, a], Ki[i, a] = g["Kp"], g["Kd"], g["Ki"]
+    gains = Gains(Kp, Kd, Ki)
+    stable = gains.routh_stable().all(axis=1)
+    x_j = np.full(len(flat), np.nan)
+    diverged = ~stable
+    if stable.any():
+        result = sim.run(Gains(Kp[stable], Kd[stable], Ki[stable]), store_trajectories=False)
+        x_j[stable] = result.metrics["rms"][:, a]
+        diverged[stable] = result.metrics["diverged"]
+    values, flags, k = {}, {}, 0
+    for name, gs in designs.items():
+        values[name] = list(x_j[k:k + len(gs)])
+        flags[name] = list(diverged[k:k + len(gs)])
+        k += len(gs)
+    table = grey_relational_grades(values, designs, zeta=zeta, form=form, diverged=flags)
+    table.provenance.update({
+        "axis": axis, "experiment": {"reference": sim.experiment.reference, "step": list(sim.experiment.step),
+                                     "horizon": sim.experiment.horizon, "T": sim.experiment.T,
+                                     "mode": sim.experiment.mode, "controller": sim.experiment.label},
+        "kernel": str(sim.kernel.folder), "kernel_hash": sim.kernel.manifest["hash"],
+        "model": sim.description.params.name, "parameters": sim.description.params.values(),
+    })
+    return table
+
+
+def read_measurements(path: str | Path) -> tuple[dict[str, list[float]], dict[str, list[dict]]]:
+    """Read a CSV of measurements: header ``family,gain,value,x_j``, one row per design.
+
+    Returns (x_j by family, gains by family) in file order.
+
+    Raises
+    ------
+    OscarmError
+        For a missing file or column, a non-numeric, zero, negative or NaN value.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise OscarmError(f"cannot read {path}: {exc.strerror}") from None
+    reader = csv.DictReader(text.splitlines())
+    required = ["family", "gain", "value", "x_j"]
+    if reader.fieldnames is None or any(c not in reader.fieldnames for c in required):
+        missing = [c for c in required if reader.fieldnames is None or c not in reader.fieldnames]
+        raise OscarmError(f"{path}: missing column(s) {', '.join(missing)} (header must be family,gain,value,x_j)")
+    x: dict[str, list[float]] = {}
+    gains: dict[str, list[dict]] = {}
+    for line, row in enumerate(reader, start=2):
+        family, gain = (row["family"] or "").strip(), (row["gain"] or "").strip()
+        if not family or not gain:
+            raise OscarmError(f"{path}:{line}: empty family or gain")
+        try:
+            value, x_j = float(row["value"]), float(row["x_j"])
+        except (TypeError, ValueError):
+            raise OscarmError(f"{path}:{line}: value and x_j must be numbers") from None
+        if math.isnan(x_j) or math.isnan(value):
+            raise OscarmError(f"{path}:{line}: NaN")
+        if x_j <= 0:
+            raise OscarmError(f"{path}:{line}: x_j must be > 0 (an RMS error in metres), got {x_j:g}")
+        x.setdefault(family, []).append(x_j)
+        gains.setdefault(family, []).append({gain: value})
+    if not x:
+        raise OscarmError(f"{path}: no rows")
+    return x, gains
+
+
+def table_markdown(table: GreyTable, paper: Mapping[str, Sequence[float]] | None = None) -> str:
+    """The table as Markdown, the paper's x_j beside ours when given."""
+    head = "| family | design | x_j [m] |" + (" paper x_j [m] |" if paper else "") + " x_i | Delta | gamma | Gamma | rank |"
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for family, designs in table.families.items():
+        for k, d in enumerate(designs):
+            gains = ", ".join(f"{g}={v:g}" for g, v in d.gains.items())
+            fmt = lambda v: "diverged" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.5f}"
+            row = f"| {family if k == 0 else ''} | {gains} | {fmt(d.x_j)} |"
+            if paper:
+                row += f" {paper[family][k]:.5f} |"
+            row += f" {fmt(d.x_i)} | {fmt(d.delta)} | {fmt(d.gamma)} |"
+            row += f" {table.Gamma[family]:.5f} | {table.rank[family]} |" if k == 0 else " | |"
+            lines.append(row)
+    lines.append(f"\nDelta_min = {table.delta_min:.5f}, Delta_max = {table.delta_max:.5f} (Eq. 27), zeta = {table.zeta:g}, form = {table.form}")
+    return "\n".join(lines)
