@@ -330,6 +330,11 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--set", action="append", metavar="NAME=VALUE", help="override a parameter (repeatable)")
         p.add_argument("--json", action="store_true", help="print one JSON object")
 
+    def grey_options(p):
+        p.add_argument("--zeta", default="0.5", metavar="Z", help="distinguishing coefficient of Eq. 28, in [0, 1]")
+        p.add_argument("--form", default="paper", metavar="paper|deng", help="Eq. 26 as printed, or the unit-free Deng form")
+        p.add_argument("--quiet", action="store_true", help="print nothing but errors (and --json)")
+
     gen = verbs.add_parser("generate", help="generate and compile the model's code (or reuse it)")
     model_options(gen)
     gen.add_argument("--force", action="store_true", help="rebuild even if up to date (mends a corrupt folder)")
@@ -371,18 +376,14 @@ def build_parser() -> argparse.ArgumentParser:
     model_options(sw)
     sw.add_argument("--axis", default="x", metavar="x|y", help="task axis swept and graded; default x")
     sw.add_argument("--config", metavar="FILE", help="experiment file (TOML [experiment]); default the Table 1 step")
-    sw.add_argument("--zeta", default="0.5", metavar="Z", help="distinguishing coefficient of Eq. 28, in [0, 1]")
-    sw.add_argument("--form", default="paper", metavar="paper|deng", help="Eq. 26 as printed, or the unit-free Deng form")
-    sw.add_argument("--quiet", action="store_true", help="print nothing but errors (and --json)")
+    grey_options(sw)
     sw.set_defaults(run=cmd_sweep)
 
     gr = verbs.add_parser("gra", help="grade your own measurements (CSV: family,gain,value,x_j)")
     gr.add_argument("file", metavar="FILE.csv", help="one row per design: family,gain,value,x_j (x_j in m)")
-    gr.add_argument("--zeta", default="0.5", metavar="Z", help="distinguishing coefficient of Eq. 28, in [0, 1]")
-    gr.add_argument("--form", default="paper", metavar="paper|deng", help="Eq. 26 as printed, or the unit-free Deng form")
     gr.add_argument("--out", metavar="DIR", help="write grey.csv, grey.json and grey.md here")
     gr.add_argument("--json", action="store_true", help="print one JSON object")
-    gr.add_argument("--quiet", action="store_true", help="print nothing but errors (and --json)")
+    grey_options(gr)
     gr.set_defaults(run=cmd_gra)
 
     cl = verbs.add_parser("clean", help="empty the generated-code folder")
