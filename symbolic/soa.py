@@ -102,11 +102,34 @@ def emit_soa(fn: ca.Function, name: str, width: int) -> str:
     ins_sx = fn.sx_in()
     fn = ca.Function(fn.name(), ins_sx, ca.cse(fn.call(ins_sx)))
     W = width
+    # Divisions cost ~16 cycles per 8 lanes: a denominator shared by several divisions is
+    # inverted once and multiplied (one more rounding, ~1 ulp; tested against the reference).
+    writer: dict[int, int] = {}
+    shared: dict[tuple[int, int], int] = {}
+    for k in range(fn.n_instructions()):
+        op, ins, outs = fn.instruction_id(k), fn.instruction_input(k), fn.instruction_output(k)
+        if op == ca.OP_DIV:
+            key = (ins[1], writer.get(ins[1], -1))
+            shared[key] = shared.get(key, 0) + 1
+        if op != ca.OP_OUTPUT:
+            writer[outs[0]] = k
+    writer.clear()
+    reciprocal: dict[tuple[int, int], str] = {}
     body = []
     for k in range(fn.n_instructions()):
         op = fn.instruction_id(k)
         ins = fn.instruction_input(k)
         outs = fn.instruction_output(k)
+        if op == ca.OP_DIV and shared.get((ins[1], writer.get(ins[1], -1)), 0) > 1:
+            key = (ins[1], writer.get(ins[1], -1))
+            if key not in reciprocal:
+                reciprocal[key] = f"r{len(reciprocal)}"
+                body.append(f"const double {reciprocal[key]} = 1.0 / w{ins[1]};")
+            body.append(f"w{outs[0]} = w{ins[0]} * {reciprocal[key]};")
+            writer[outs[0]] = k
+            continue
+        if op != ca.OP_OUTPUT:
+            writer[outs[0]] = k
         if op == ca.OP_INPUT:
             body.append(f"w{outs[0]} = in{ins[0]}[{ins[1] * W} + l];")
         elif op == ca.OP_OUTPUT:
