@@ -102,11 +102,13 @@ def batch(model, n: int = 100_000) -> dict:
     outs = [np.empty((n, r * c)) for _, (r, c) in sig.outputs]
     out_doubles = sum(r * c for _, (r, c) in sig.outputs)
     result = {"states": n, "bytes_per_state": 8 * (6 + out_doubles)}
-    for threads in (1, 2):
-        model.batch("terms", q, v, out=outs, nthreads=threads)
-        seconds = min(timeit.repeat(lambda: model.batch("terms", q, v, out=outs, nthreads=threads), number=1, repeat=7))
-        result[f"oscarm_ns_per_state_{threads}t"] = seconds / n * 1e9
-        result[f"bandwidth_GBps_{threads}t"] = result["bytes_per_state"] * n / seconds / 1e9
+    for path in ("fast", "reference"):
+        for threads in (1, 2):
+            model.batch("terms", q, v, out=outs, nthreads=threads, path=path)
+            seconds = min(timeit.repeat(lambda: model.batch("terms", q, v, out=outs, nthreads=threads, path=path),
+                                        number=1, repeat=7))
+            result[f"{path}_ns_per_state_{threads}t"] = seconds / n * 1e9
+            result[f"{path}_bandwidth_GBps_{threads}t"] = result["bytes_per_state"] * n / seconds / 1e9
 
     description = load_description()
     pmodel = description.pinocchio_model()
@@ -195,9 +197,12 @@ def markdown(r: dict) -> str:
     b = r["batch"]
     lines += ["", f"### Batch of {b['states']:,} states (all terms but K, D; {b['bytes_per_state']} B per state moved)", "",
               "| implementation | ns per state | Pinocchio / this | implied bandwidth |", "|---|---:|---:|---:|"]
-    for t in (1, 2):
-        ns = b[f"oscarm_ns_per_state_{t}t"]
-        lines.append(f"| oscarm batch, {t} thread{'s' if t > 1 else ''} | {ns:.1f} | {b['pinocchio_ns_per_state'] / ns:.0f}x | {b[f'bandwidth_GBps_{t}t']:.1f} GB/s |")
+    labels = {"fast": "fast path (8 states per vector)", "reference": "reference path (CasADi's C, one state a call)"}
+    for path in ("fast", "reference"):
+        for t in (1, 2):
+            ns = b[f"{path}_ns_per_state_{t}t"]
+            lines.append(f"| oscarm batch, {labels[path]}, {t} thread{'s' if t > 1 else ''} | {ns:.1f} | "
+                         f"{b['pinocchio_ns_per_state'] / ns:.0f}x | {b[f'{path}_bandwidth_GBps_{t}t']:.1f} GB/s |")
     lines.append(f"| Pinocchio from a Python loop ({b['pinocchio_subset']} states, extrapolated) | {b['pinocchio_ns_per_state']:.0f} | 1x | |")
     g = r["regeneration"]
     lines += ["", "### Regeneration after a parameter change", "",

@@ -190,8 +190,9 @@ class CompiledModel:
                 inputs=tuple((i["name"], tuple(i["shape"])) for i in spec["inputs"]),
                 outputs=tuple((o["name"], tuple(o["shape"])) for o in spec["outputs"]),
             )
-        self._batch = self._lib.oscarm_batch
-        self._batch.restype = ctypes.c_longlong
+        self._batch = {"reference": self._lib.oscarm_batch, "fast": self._lib.oscarm_batch_fast}
+        for fn in self._batch.values():
+            fn.restype = ctypes.c_longlong
         self._workspaces: dict[str, Workspace] = {}
         self.nthreads = os.cpu_count() or 1
 
@@ -259,8 +260,13 @@ class CompiledModel:
             return outs[0]
         return {oname: o for (oname, _), o in zip(sig.outputs, outs)}
 
-    def batch(self, name: str, *inputs: np.ndarray, out: Sequence[np.ndarray], nthreads: int | None = None) -> Sequence[np.ndarray]:
+    def batch(self, name: str, *inputs: np.ndarray, out: Sequence[np.ndarray], nthreads: int | None = None,
+              path: str = "fast") -> Sequence[np.ndarray]:
         """Evaluate ``name`` for N states in C, writing into ``out`` (the lean batch style).
+
+        ``path="fast"`` (default) evaluates 8 states per AVX-512 vector with code emitted by
+        :mod:`oscarm.symbolic.soa`; ``path="reference"`` runs CasADi's generated code one state
+        at a time. They agree to rounding (about 1e-15 relative; tested to 1e-13).
 
         Parameters
         ----------
@@ -302,7 +308,9 @@ class CompiledModel:
                 raise OscarmError(f"{name}: output {oname} must be C-contiguous float64 of {n}x{rows}x{cols}")
             out_ptr[k] = o.ctypes.data
             out_stride[k] = rows * cols
-        failed = self._batch(
+        if path not in self._batch:
+            raise OscarmError(f"unknown batch path {path!r} (fast or reference)")
+        failed = self._batch[path](
             sig.index, ctypes.c_longlong(n), in_ptr, in_stride, out_ptr, out_stride,
             ctypes.c_int(nthreads or self.nthreads),
         )

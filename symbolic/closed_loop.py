@@ -544,7 +544,7 @@ SIMD_WIDTH = 8
 
 def simulation_driver(step: ca.Function, m: int, nq: int) -> str:
     """C of both drivers (reference and fast) and the SoA step, for this step Function."""
-    from oscarm.symbolic.soa import VECTOR_MATH, emit_soa
+    from oscarm.symbolic.soa import emit_soa
 
     layout = obs_layout(m, nq)
     ns = step.size1_in(0)
@@ -553,9 +553,9 @@ def simulation_driver(step: ca.Function, m: int, nq: int) -> str:
               "@E@": layout["e"].start, "@PROGRESS@": layout["progress"].start, "@OUTSIDE@": layout["outside"].start,
               "@TAU@": layout["tau"].start, "@BASE@": layout["base"].start,
               "@INSIZES@": ", ".join(map(str, sizes)), "@MAXIN@": max(sizes)}
-    code = _SIM_COMMON + VECTOR_MATH
+    # codegen.write_sources has already emitted the vector math and oscarm_step_soa8.
+    code = _SIM_COMMON + emit_soa(step, "oscarm_step_soa1", 1)
     for width in sorted({1, SIMD_WIDTH}):
-        code += emit_soa(step, f"oscarm_step_soa{width}", width)
         code += _SIM_BLOCK.replace("@W@", str(width))
     code += _SIM_FAST.replace("@W@", str(SIMD_WIDTH))
     for key, value in values.items():

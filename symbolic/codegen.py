@@ -89,6 +89,61 @@ CASADI_SYMBOL_EXPORT long long oscarm_batch(int fid, long long n, const casadi_r
 """
 
 
+_FAST_DRIVER = r"""
+/* ---- oscarm fast batch: the same functions emitted in SoA layout, 8 states per vector ---- */
+typedef void (*oscarm_soa_t)(const double* const*, double* const*);
+static const oscarm_soa_t oscarm_soa_table[] = {@SOA@};
+@SIZES@
+static const int* const oscarm_in_sizes[] = {@INSZ@};
+static const int* const oscarm_out_sizes[] = {@OUTSZ@};
+
+/* As oscarm_batch, but states are gathered 8 at a time into structure-of-arrays buffers and
+   evaluated by the vectorised code (a short last block repeats its last state). */
+CASADI_SYMBOL_EXPORT long long oscarm_batch_fast(int fid, long long n, const casadi_real* const* in,
+    const long long* in_stride, casadi_real* const* out, const long long* out_stride, int nthreads) {
+  const int n_in = oscarm_n_in[fid], n_out = oscarm_n_out[fid];
+  const int* isz = oscarm_in_sizes[fid];
+  const int* osz = oscarm_out_sizes[fid];
+  long long n_blocks = (n + 7) / 8;
+  int total_in = 0, total_out = 0, k;
+  if (fid < 0 || fid >= (int)(sizeof(oscarm_n_in) / sizeof(int))) return 1;
+  for (k = 0; k < n_in; ++k) total_in += isz[k];
+  for (k = 0; k < n_out; ++k) total_out += osz[k];
+#pragma omp parallel num_threads(nthreads > 0 ? nthreads : 1) if(n_blocks > 32)
+  {
+    double* ibuf = (double*)malloc((total_in * 8 + 1) * sizeof(double));
+    double* obuf = (double*)malloc((total_out * 8 + 1) * sizeof(double));
+    const double* iptr[16];
+    double* optr[16];
+    long long b;
+    int at = 0, kk, e, l;
+    for (kk = 0; kk < n_in; ++kk) { iptr[kk] = ibuf + at * 8; at += isz[kk]; }
+    at = 0;
+    for (kk = 0; kk < n_out; ++kk) { optr[kk] = obuf + at * 8; at += osz[kk]; }
+#pragma omp for schedule(static)
+    for (b = 0; b < n_blocks; ++b) {
+      long long lanes = n - b * 8 < 8 ? n - b * 8 : 8;
+      for (kk = 0; kk < n_in; ++kk) {
+        double* dst = (double*)iptr[kk];
+        for (l = 0; l < 8; ++l) {
+          const double* src = in[kk] + (b * 8 + (l < lanes ? l : lanes - 1)) * in_stride[kk];
+          for (e = 0; e < isz[kk]; ++e) dst[e * 8 + l] = src[e];
+        }
+      }
+      oscarm_soa_table[fid](iptr, optr);
+      for (kk = 0; kk < n_out; ++kk)
+        for (l = 0; l < lanes; ++l) {
+          double* dst = out[kk] + (b * 8 + l) * out_stride[kk];
+          for (e = 0; e < osz[kk]; ++e) dst[e] = optr[kk][e * 8 + l];
+        }
+    }
+    free(ibuf); free(obuf);
+  }
+  return 0;
+}
+"""
+
+
 @dataclass(frozen=True)
 class GeneratedModel:
     """A generated folder: where it is, its hash, whether it was reused, its manifest."""
@@ -193,7 +248,7 @@ def hash_inputs(description: ModelDescription, parametric: bool, compiler: dict)
     pset = description.params
     here = Path(__file__).resolve().parent
     source = hashlib.sha256()
-    for module in ("codegen.py", "derive.py"):
+    for module in ("codegen.py", "derive.py", "soa.py"):
         source.update((here / module).read_bytes())
     inputs = {
         "variant": "parametric" if parametric else "baked",
@@ -255,6 +310,7 @@ def write_sources(functions: dict[str, ca.Function], folder: Path, extra_c: str 
     """
     cg = ca.CodeGenerator(SOURCE, {"with_header": False, "verbose": False})
     table = {}
+    row_majors = {}
     for index, (name, fn) in enumerate(functions.items()):
         ins = fn.sx_in()
         outs = fn.call(ins)
@@ -265,6 +321,7 @@ def write_sources(functions: dict[str, ca.Function], folder: Path, extra_c: str 
         in_names = ["p" if n.startswith("p(") else n for n in fn.name_in()]
         row_major = ca.Function(SYMBOL_PREFIX + name, ins, flat, in_names, fn.name_out())
         cg.add(row_major)
+        row_majors[name] = row_major
         table[name] = {
             "symbol": SYMBOL_PREFIX + name,
             "index": index,
@@ -279,8 +336,26 @@ def write_sources(functions: dict[str, ca.Function], folder: Path, extra_c: str 
         .replace("@NIN@", ", ".join(str(len(table[n]["inputs"])) for n in names))
         .replace("@NOUT@", ", ".join(str(len(table[n]["outputs"])) for n in names))
     )
+    from oscarm.symbolic.soa import VECTOR_MATH, emit_soa
+
+    soa = [VECTOR_MATH]
+    sizes = []
+    for n in names:
+        soa.append(emit_soa(row_majors[n], f"{SYMBOL_PREFIX}{n}_soa8", 8))
+        ins = [i["shape"][0] * i["shape"][1] for i in table[n]["inputs"]] or [0]
+        outs = [o["shape"][0] * o["shape"][1] for o in table[n]["outputs"]] or [0]
+        sizes.append(f"static const int oscarm_in_sizes_{n}[] = {{{', '.join(map(str, ins))}}};")
+        sizes.append(f"static const int oscarm_out_sizes_{n}[] = {{{', '.join(map(str, outs))}}};")
+    fast = (
+        _FAST_DRIVER.replace("@SOA@", ", ".join(f"{SYMBOL_PREFIX}{n}_soa8" for n in names))
+        .replace("@SIZES@", "\n".join(sizes))
+        .replace("@INSZ@", ", ".join(f"oscarm_in_sizes_{n}" for n in names))
+        .replace("@OUTSZ@", ", ".join(f"oscarm_out_sizes_{n}" for n in names))
+    )
     with open(folder / SOURCE, "a") as fh:
         fh.write(driver)
+        fh.write("".join(soa))
+        fh.write(fast)
         fh.write(extra_c)
     (folder / FUNCTIONS).write_text(json.dumps({n: f.serialize() for n, f in functions.items()}))
     return table

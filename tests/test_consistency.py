@@ -80,12 +80,21 @@ def test_terms_function_matches_single_terms(case):
 
 
 def test_batch_equals_one_state_at_a_time(case):
+    """The reference batch path runs the single-state C function: bit for bit. The fast path
+    (8 states per vector, libmvec sin/cos) agrees to 1e-13."""
     c = case.compiled
-    batch = c.terms(case.q, case.v)
+    sig = c.signatures["terms"]
+    n = len(case.q)
+    reference = [np.empty((n, r * k)) for _, (r, k) in sig.outputs]
+    c.batch("terms", case.q, case.v, out=reference, path="reference")
+    fast = c.terms(case.q, case.v)
     for i in (0, 17, 99):
         single = c.terms(case.q[i], case.v[i])
-        for name, value in single.items():
-            np.testing.assert_array_equal(batch[name][i], value)
+        for k, (name, value) in enumerate(single.items()):
+            np.testing.assert_array_equal(reference[k][i], np.ravel(value))
+            assert_close(fast[name][i][None], value[None], 1e-13, f"{case.name} fast {name}")
+    for k, (name, _) in enumerate(sig.outputs):
+        assert_close(fast[name].reshape(n, -1), reference[k], 1e-13, f"{case.name} fast vs reference {name}")
 
 
 def test_compiled_matches_casadi_virtual_machine(case):
