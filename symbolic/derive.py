@@ -41,7 +41,7 @@ SIGNATURES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "energy": (("q", "v"), ("kinetic", "potential_gravity", "potential_spring", "total")),
     "terms": (
         ("q", "v"),
-        ("M", "nle", "g", "C", "J", "Jdot", "tip", "tip_placement"),
+        ("M", "nle", "g", "C", "J", "Jdot", "tip"),
     ),
 }
 
@@ -265,7 +265,7 @@ def derive(description: ModelDescription, *, parametric: bool = False) -> Symbol
         "rnea": ([q, v, a], [call("rnea", q, v, a)]),
         "aba": ([q, v, tau], [call("aba", q, v, tau)]),
         "energy": ([q, v], [T, V_gravity, V_spring, T + V_gravity + V_spring]),
-        "terms": ([q, v], [M, nle, g, C, J, Jdot, tip, placement]),
+        "terms": ([q, v], [M, nle, g, C, J, Jdot, tip]),
     }
     functions = {}
     for name, (ins, outs) in exprs.items():

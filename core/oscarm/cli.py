@@ -92,7 +92,7 @@ def cmd_eval(args) -> int:
         "J": terms["J"].tolist(),
         "Jdot": terms["Jdot"].tolist(),
         "tip": terms["tip"].tolist(),
-        "tip_placement": terms["tip_placement"].tolist(),
+        "tip_placement": model.tip_placement(q).tolist(),
     }
     if args.json:
         print(json.dumps(result))
