@@ -19,6 +19,7 @@ demo: $(STAMP)
 	$(VENV)/bin/oscarm simulate --out out/step-response
 	$(VENV)/bin/oscarm sweep --axis x
 	$(VENV)/bin/oscarm sweep --axis y
+	$(VENV)/bin/oscarm tune --zn
 
 test: $(STAMP)
 	$(PY) -m pytest -q

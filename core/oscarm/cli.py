@@ -15,7 +15,7 @@ import numpy as np
 from oscarm.errors import OscarmError
 
 #: Options that take a comma-separated vector, which may start with '-' (``--q -0.5,1,0``).
-VECTOR_OPTIONS = ("--q", "--v", "--kp", "--kd", "--ki", "--step")
+VECTOR_OPTIONS = ("--q", "--v", "--kp", "--kd", "--ki", "--step", "--start")
 
 
 def _join_vector_options(argv: Sequence[str]) -> list[str]:
@@ -296,6 +296,50 @@ def cmd_gra(args) -> int:
     return 0
 
 
+def cmd_tune(args) -> int:
+    from oscarm.runtime.experiment import Experiment, load_experiment
+    from oscarm.runtime.simulation import Simulator
+    from oscarm.tuning.modification import PAPER_SEQUENCE_X, PAPER_SEQUENCE_Y, modification_process, zn_comparison
+    from oscarm.urdf.params import parse_assignments
+
+    start = _vector(args.start, "start")
+    if start.size != 3:
+        raise OscarmError(f"--start needs 3 values KP,KD,KI (got {start.size})")
+    experiment = load_experiment(args.config)[0] if args.config else Experiment()
+    sim = Simulator(experiment, args.params, parse_assignments(args.set))
+    axes = tuple(sim.description.params.task_axes) if args.axis == "both" else (args.axis,)
+    result = modification_process(tuple(start), axes, simulator=sim)
+    comparison = zn_comparison(result.final, experiment) if args.zn else None
+    if args.json:
+        data = result.as_dict()
+        if comparison:
+            data["ziegler_nichols_comparison"] = comparison
+        print(json.dumps(data, allow_nan=False))
+        return 0
+    if args.quiet:
+        return 0
+    paper = {"x": PAPER_SEQUENCE_X, "y": PAPER_SEQUENCE_Y}
+    print(f"Fig. 7 modification process from Kp, Kd, Ki = {tuple(start.tolist())}; order by grey rank: "
+          + "; ".join(f"{a}: {' > '.join(o)}" for a, o in result.order.items()))
+    print(f"{'axis':<5}{'tuned':<7}{'Kp':>9}{'Kd':>9}{'Ki':>9}{'RMS e [m]':>12}{'settling [s]':>14}{'steady [m]':>12}   paper (Kp, Kd, Ki)")
+    counters = {}
+    for s in result.steps:
+        i = counters.get(s.axis, 0)
+        counters[s.axis] = i + 1
+        ref = paper.get(s.axis, [])
+        settle = "-" if s.settling_time is None else f"{s.settling_time:.3f}"
+        print(f"{s.axis:<5}{s.tuned or 'start':<7}{s.gains['Kp']:9.3g}{s.gains['Kd']:9.3g}{s.gains['Ki']:9.3g}"
+              f"{s.rms:12.5f}{settle:>14}{s.steady_state_error:12.3g}   {ref[i] if i < len(ref) else ''}")
+    if comparison:
+        print(f"Ziegler-Nichols (k_u = 3.43, t_u = 2.88) vs grey-tuned over {comparison['horizon']:g} s:")
+        for name in ("ziegler_nichols", "grey"):
+            for axis in axes:
+                d = comparison[name]["metrics"][axis]
+                st = "-" if d["settling_time"] is None else f"{d['settling_time']:.3f}"
+                print(f"  {name:<16}{axis}: RMS {d['rms']:.5f} m, settling {st} s, overshoot {d['overshoot']:.3f}, steady-state {d['steady_state_error']:.3g} m")
+    return 0
+
+
 def cmd_clean(args) -> int:
     from oscarm.symbolic.codegen import clean, generated_root
 
@@ -385,6 +429,15 @@ def build_parser() -> argparse.ArgumentParser:
     gr.add_argument("--json", action="store_true", help="print one JSON object")
     grey_options(gr)
     gr.set_defaults(run=cmd_gra)
+
+    tu = verbs.add_parser("tune", help="the Fig. 7 modification process: tune gains in grey-rank order")
+    model_options(tu)
+    tu.add_argument("--start", default="50,60,70", metavar="KP,KD,KI", help="initial gains on every axis; default the paper's 50,60,70")
+    tu.add_argument("--axis", default="both", metavar="x|y|both", help="axes to tune (X first); default both")
+    tu.add_argument("--config", metavar="FILE", help="experiment file (TOML [experiment])")
+    tu.add_argument("--zn", action="store_true", help="also compare with Ziegler-Nichols (Eq. 31) over 20 s")
+    tu.add_argument("--quiet", action="store_true", help="print nothing but errors (and --json)")
+    tu.set_defaults(run=cmd_tune)
 
     cl = verbs.add_parser("clean", help="empty the generated-code folder")
     cl.add_argument("--json", action="store_true", help="print one JSON object")

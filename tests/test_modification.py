@@ -1,0 +1,92 @@
+"""The Fig. 7 modification process and the Ziegler-Nichols baseline (Eq. 31)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from oscarm.runtime.experiment import Experiment, Gains, ziegler_nichols
+from oscarm.runtime.simulation import Simulator, simulate
+from oscarm.tuning.modification import modification_process, zn_comparison
+
+from test_bad_input import assert_one_line_error, run_cli
+
+
+@pytest.fixture(scope="module")
+def process():
+    return modification_process((50.0, 60.0, 70.0), ("x",), points=21)
+
+
+def test_order_follows_the_grey_ranking(process):
+    assert process.order == {"x": ["Kd", "Kp", "Ki"]}
+    assert [s.tuned for s in process.steps] == [None, "Kd", "Kp", "Ki"]
+
+
+def test_each_step_never_worsens_the_objective(process):
+    rms = [s.rms for s in process.steps]
+    assert all(b <= a for a, b in zip(rms, rms[1:]))
+    assert rms[-1] < 0.5 * rms[0]
+
+
+def test_each_step_is_the_minimum_of_its_search(process):
+    """Re-simulate the chosen value's grid neighbours independently: none is better."""
+    sim = Simulator(Experiment())
+    values = np.geomspace(0.1, 200.0, 21)
+    for before, after in zip(process.steps, process.steps[1:]):
+        gain = after.tuned
+        chosen = after.gains[gain]
+        neighbours = [v for v in values if v != chosen and abs(np.log(v / chosen)) < 0.45]
+        for v in neighbours:
+            g = dict(after.gains, **{gain: v})
+            if g["Ki"] >= g["Kd"] * g["Kp"]:
+                continue
+            r = sim.run(Gains.of([g["Kp"], 40.0], [g["Kd"], 10.0], [g["Ki"], 0.0]), store_trajectories=False)
+            assert r.metrics["rms"][0, 0] >= after.rms - 1e-15
+
+
+def test_settling_improves_like_the_papers(process):
+    """Section 5.2: tuning Kd first leaves a long settling time (paper 2.2 s), Kp then Ki cut it
+    (paper 0.8 s). Ours: about 1.8 s after Kd, below 1 s at the end."""
+    after_kd, final = process.steps[1], process.steps[-1]
+    assert after_kd.settling_time is not None and final.settling_time is not None
+    assert final.settling_time < after_kd.settling_time
+    assert final.settling_time < 1.2
+
+
+def test_ziegler_nichols_settings_and_comparison(process):
+    zn = ziegler_nichols(3.43, 2.88)
+    assert zn["kc"] == pytest.approx(2.058) and zn["Ti"] == pytest.approx(1.44) and zn["Td"] == pytest.approx(0.36)
+    assert zn["Kp"] == pytest.approx(2.058) and zn["Ki"] == pytest.approx(2.058 / 1.44) and zn["Kd"] == pytest.approx(2.058 * 0.36)
+    assert zn["Ki"] < zn["Kd"] * zn["Kp"]  # inside Eq. 22, barely
+    comparison = zn_comparison({"x": process.final["x"], "y": {"Kp": 40.0, "Kd": 10.0, "Ki": 0.0}}, horizon=10.0)
+    z, g = comparison["ziegler_nichols"]["metrics"]["x"], comparison["grey"]["metrics"]["x"]
+    assert g["rms"] < z["rms"]
+    assert g["steady_state_error"] < z["steady_state_error"]
+
+
+def test_zn_loop_is_lightly_damped():
+    """The paper's k_u, t_u give Kp = 2.06, Ki = 1.43, Kd = 0.74 on a double integrator: a slow,
+    lightly damped step response that overshoots by more than half the step and has not settled
+    within 5 s."""
+    r = simulate(Experiment(controller="zn", horizon=5.0))
+    assert r.summary()["x"]["settling_time"] is None
+    assert r.summary()["x"]["overshoot"] > 0.5
+
+
+def test_tune_cli_json(capsys):
+    code, out, _ = run_cli(["tune", "--axis", "x", "--json"], capsys)
+    assert code == 0
+    data = json.loads(out)
+    assert set(data) == {"steps", "order", "final", "search"}
+    assert data["final"]["x"]["Ki"] == pytest.approx(0.1)
+
+
+@pytest.mark.parametrize("args, fragment", [
+    (["--start", "50,60"], "--start needs 3 values"),
+    (["--start", "50,60,5000"], "Routh condition"),
+    (["--axis", "z"], "unknown axis 'z'"),
+])
+def test_tune_bad_input(args, fragment, capsys):
+    assert_one_line_error(*run_cli(["tune", *args], capsys), fragment)
