@@ -14,6 +14,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import bench_closed_loop  # noqa: E402
 import bench_dynamics  # noqa: E402
+import bench_tuning  # noqa: E402
 
 
 def main() -> int:
@@ -22,12 +23,15 @@ def main() -> int:
     parser.add_argument("--json", metavar="FILE", help="also write the raw results as JSON")
     args = parser.parse_args()
     results = {"dynamics": bench_dynamics.run(skip_build=args.skip_build), "closed_loop": bench_closed_loop.run()}
+    results["tuning"] = bench_tuning.run(results["closed_loop"]["pinocchio_python_rk4"])
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2))
     print("## Compiled dynamics\n")
     print(bench_dynamics.markdown(results["dynamics"]))
     print("\n## Closed loop\n")
     print(bench_closed_loop.markdown(results["closed_loop"]))
+    print("\n## Tuning\n")
+    print(bench_tuning.markdown(results["tuning"]))
     return 0
 
 

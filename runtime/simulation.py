@@ -326,12 +326,14 @@ class Simulator:
 
     def run(self, gains: Gains | None = None, *, p_plant: np.ndarray | None = None, store_trajectories: bool = True,
             allow_unstable: bool = False, nthreads: int | None = None, path: str = "fast",
-            progress: bool = False) -> SimulationResult:
+            progress: bool = False, p_ctrl: np.ndarray | None = None) -> SimulationResult:
         """Run the experiment for a batch of designs (see :func:`simulate` for the parameters).
 
         ``path`` picks the compiled driver (``"fast"``, ``"scalar"`` or ``"reference"``, see
         :meth:`ClosedLoopKernel.run`); ``progress`` shows a progress bar on stderr for batches
-        of more than 64 designs, which then run in chunks (results are identical).
+        of more than 64 designs, which then run in chunks (results are identical). ``p_ctrl``,
+        shape (n, n_parameters), gives each design's controller model explicitly (ACCTC Monte
+        Carlo), in place of the plant's parameters scaled by ``experiment.model_error``.
         """
         experiment, names, m, nq = self.experiment, self.names, self.m, self.nq
         gain_array = self.gain_array(gains, allow_unstable)
@@ -350,6 +352,13 @@ class Simulator:
         prep = self._prepare(p_plant)
         s0 = prep["s0"] if prep["rows"] == n else np.repeat(prep["s0"], n, axis=0)
         inputs = dict(prep["inputs"], gains=gain_array)
+        if p_ctrl is not None:
+            if experiment.controller == "zn":
+                raise OscarmError("p_ctrl per design is for the CCTC/ACCTC controller")
+            p_ctrl = np.ascontiguousarray(np.atleast_2d(np.asarray(p_ctrl, dtype=float)))
+            if p_ctrl.shape[1] != len(names) or p_ctrl.shape[0] not in (1, n):
+                raise OscarmError(f"p_ctrl must have shape (1 or {n}, {len(names)})")
+            inputs["p_ctrl"] = p_ctrl if p_ctrl.shape[0] > 1 else p_ctrl[0]
         N = experiment.n_samples
         if progress and n > 64:
             raw, obs, states = self._run_chunked(s0, inputs, n, store_trajectories, nthreads, path)
