@@ -76,6 +76,8 @@ def test_gra_grades_a_csv_like_the_papers_spreadsheet(tmp_path, capsys):
     ("family,gain,value,x_j\nKp,Kp,10,0.01\nKp,Kp,20,abc\n", [], "must be numbers"),
     ("family,gain,value,x_j\nKp,Kp,10,0.01\nKp,Kp,20,0.02\n", ["--zeta", "2"], "zeta must be in [0, 1]"),
     ("family,gain,value,x_j\nKp,Kp,10,0.01\nKp,Kp,20,0.02\n", ["--form", "other"], "unknown form"),
+    ("family,gain,value,x_j\nKx,Kp,10,0.01\nKx,Kp,20,0.02\n", [], "unknown family 'Kx'"),
+    ("family,gain,value,x_j\nKp,Kz,10,0.01\nKp,Kp,20,0.02\n", [], "unknown gain 'Kz'"),
 ])
 def test_gra_bad_input(tmp_path, capsys, content, args, fragment):
     csv_path = tmp_path / "m.csv"

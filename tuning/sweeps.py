@@ -37,6 +37,8 @@ PAPER_X_J = {
           "Ki": (0.00982, 0.00999, 0.01016, 0.01032)},
 }
 DEFAULT_OTHER = {"Kp": 40.0, "Kd": 10.0, "Ki": 0.0}
+#: The gain families of the outer-loop PID (Eq. 18).
+GAIN_FAMILIES = ("Kp", "Kd", "Ki")
 
 
 def family_designs(families: Mapping[str, tuple[str, Sequence[float], Mapping[str, float]]] = TABLE_FAMILIES):
@@ -135,6 +137,9 @@ def read_measurements(path: str | Path) -> tuple[dict[str, list[float]], dict[st
         family, gain = (row["family"] or "").strip(), (row["gain"] or "").strip()
         if not family or not gain:
             raise OscarmError(f"{path}:{line}: empty family or gain")
+        for what, name in (("family", family), ("gain", gain)):
+            if name not in GAIN_FAMILIES:
+                raise OscarmError(f"{path}:{line}: unknown {what} {name!r} (one of {', '.join(GAIN_FAMILIES)})")
         try:
             value, x_j = float(row["value"]), float(row["x_j"])
         except (TypeError, ValueError):
