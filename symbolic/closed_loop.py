@@ -59,6 +59,10 @@ def structural_key(experiment: Experiment) -> dict:
         "cancel_damper": experiment.cancel_damper,
         "estimate": experiment.estimate,
         "delay": experiment.delay,
+        # Measurement noise and quantisation are structural: without them the controller sees
+        # q itself, and its sines and cosines are shared with the plant's first RK4 stage.
+        "noise": experiment.noise_std > 0,
+        "quantized": experiment.quantization > 0,
     }
 
 
@@ -207,10 +211,12 @@ def build_step(symbolic, experiment: Experiment, controller_functions: dict | No
     T = n_sub * dt
 
     if experiment.mode == "sampled":
-        quant = ca.if_else(c["quantization"] > 0, c["quantization"], 1.0)
-        qm_now = q + w[:nq]
-        qm_now = ca.if_else(c["quantization"] > 0, quant * ca.floor(qm_now / quant + 0.5), qm_now)
-        vm_now = v + w[nq:]
+        noisy = experiment.noise_std > 0
+        qm_now = q + w[:nq] if noisy else q
+        vm_now = v + w[nq:] if noisy else v
+        if experiment.quantization > 0:
+            quant = c["quantization"]
+            qm_now = quant * ca.floor(qm_now / quant + 0.5)
         if delayed:
             qm, vm = s[2 * nq + 2 * m:3 * nq + 2 * m], s[3 * nq + 2 * m:]
         else:

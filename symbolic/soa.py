@@ -143,6 +143,10 @@ def emit_soa(fn: ca.Function, name: str, width: int) -> str:
         else:
             raise OscarmError(f"{fn.name()}: the SoA emitter has no rule for CasADi operation {op}")
     body = [line.replace("inf;", "INFINITY;").replace("= nan;", "= NAN;") for line in body]
+    if W == 1:
+        # Scalar code: the builtin names let GCC fuse sin and cos of one angle into sincos.
+        body = [line.replace("oscarm_vsin(", "sin(").replace("oscarm_vcos(", "cos(").replace("oscarm_vexp(", "exp(")
+                .replace("oscarm_vlog(", "log(").replace("oscarm_vpow(", "pow(") for line in body]
     n_work = fn.sz_w()
     decls = ", ".join(f"w{i}" for i in range(n_work))
     # Hoisting the array pointers out of the lane loop lets GCC see unit-stride vector accesses.
