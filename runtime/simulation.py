@@ -54,9 +54,29 @@ class ClosedLoopKernel:
             self._drivers[path] = fn
         spec = self.manifest["functions"]["step"]["inputs"]
         self.input_sizes = {i["name"]: i["shape"][0] for i in spec}
+        self._progress = self._lib.oscarm_progress
+        self._progress.restype = ctypes.c_longlong
+        self._progress_reset = self._lib.oscarm_progress_reset
+
+    def _run_with_progress(self, call, total: int) -> int:
+        """Run the C call in a thread (ctypes releases the GIL) and show its sample counter."""
+        import threading
+
+        from tqdm import tqdm
+
+        self._progress_reset()
+        box = {}
+        thread = threading.Thread(target=lambda: box.setdefault("rc", call()))
+        thread.start()
+        with tqdm(total=total, unit="sample", unit_scale=True, desc="simulating", leave=False) as bar:
+            while thread.is_alive():
+                thread.join(0.1)
+                bar.n = min(total, self._progress())
+                bar.refresh()
+        return box["rc"]
 
     def run(self, s0: np.ndarray, inputs: dict[str, np.ndarray], n_samples: int, T: float,
-            store: bool, nthreads: int | None = None, path: str = "fast"):
+            store: bool, nthreads: int | None = None, path: str = "fast", progress: bool = False):
         """Run the loop; returns (metrics, obs or None, states or None).
 
         ``s0`` has shape (n, ns); each input is (size,), (n, size) per design, or, for ``w``,
@@ -92,7 +112,7 @@ class ClosedLoopKernel:
         obs = np.empty((n, n_samples + 1, self.nobs)) if store else None
         states = np.empty((n, n_samples + 1, self.ns)) if store else None
         window_start = n_samples - n_samples // 10 + 1
-        rc = self._drivers[path](
+        call = lambda: self._drivers[path](
             ctypes.c_longlong(n), ctypes.c_longlong(n_samples), ctypes.c_double(T),
             s0.ctypes.data_as(ctypes.c_void_p), ctypes.c_longlong(self.ns), ptrs, s_design, s_sample,
             None if obs is None else obs.ctypes.data_as(ctypes.c_void_p),
@@ -100,6 +120,7 @@ class ClosedLoopKernel:
             metrics.ctypes.data_as(ctypes.c_void_p), ctypes.c_longlong(window_start),
             ctypes.c_int(nthreads or os.cpu_count() or 1),
         )
+        rc = self._run_with_progress(call, n * (n_samples + 1)) if progress else call()
         if rc:
             raise OscarmError("the compiled closed loop failed")
         return metrics, obs, states
@@ -295,25 +316,6 @@ class Simulator:
         self._prepared = {key: prepared}
         return prepared
 
-    def _run_chunked(self, s0, inputs, n, store, nthreads, path):
-        """Run designs in chunks of whole 8-lane blocks, with a tqdm bar on stderr."""
-        from tqdm import tqdm
-
-        N, T = self.experiment.n_samples, self.experiment.T
-        chunk = max(8, (n // 20) // 8 * 8)
-        parts = []
-        with tqdm(total=n, unit="design", desc="simulating", leave=False) as bar:
-            for start in range(0, n, chunk):
-                rows = slice(start, min(n, start + chunk))
-                part = {k: v if k == "w" or np.ndim(v) < 2 or np.shape(v)[0] != n else np.asarray(v)[rows]
-                        for k, v in inputs.items()}
-                parts.append(self.kernel.run(s0[rows], part, N, T, store, nthreads, path))
-                bar.update(rows.stop - rows.start)
-        raw = np.concatenate([p[0] for p in parts])
-        if not store:
-            return raw, None, None
-        return raw, np.concatenate([p[1] for p in parts]), np.concatenate([p[2] for p in parts])
-
     def gain_array(self, gains: Gains | None, allow_unstable: bool = False) -> np.ndarray:
         """The kernel's gain input, shape (n, 3 m), after the checks of Eq. 22."""
         experiment, m = self.experiment, self.m
@@ -330,8 +332,8 @@ class Simulator:
         """Run the experiment for a batch of designs (see :func:`simulate` for the parameters).
 
         ``path`` picks the compiled driver (``"fast"``, ``"scalar"`` or ``"reference"``, see
-        :meth:`ClosedLoopKernel.run`); ``progress`` shows a progress bar on stderr for batches
-        of more than 64 designs, which then run in chunks (results are identical). ``p_ctrl``,
+        :meth:`ClosedLoopKernel.run`); ``progress`` shows a progress bar of simulated samples
+        on stderr while the compiled loop runs (in a thread; results are identical). ``p_ctrl``,
         shape (n, n_parameters), gives each design's controller model explicitly (ACCTC Monte
         Carlo), in place of the plant's parameters scaled by ``experiment.model_error``.
         """
@@ -360,10 +362,7 @@ class Simulator:
                 raise OscarmError(f"p_ctrl must have shape (1 or {n}, {len(names)})")
             inputs["p_ctrl"] = p_ctrl if p_ctrl.shape[0] > 1 else p_ctrl[0]
         N = experiment.n_samples
-        if progress and n > 64:
-            raw, obs, states = self._run_chunked(s0, inputs, n, store_trajectories, nthreads, path)
-        else:
-            raw, obs, states = self.kernel.run(s0, inputs, N, experiment.T, store_trajectories, nthreads, path)
+        raw, obs, states = self.kernel.run(s0, inputs, N, experiment.T, store_trajectories, nthreads, path, progress)
         result = SimulationResult(
             experiment=experiment,
             gains=gain_array,

@@ -290,6 +290,12 @@ _SIM_COMMON = r"""
 #define OSC_NIN 6 /* w, gains, p_plant, p_ctrl, ref, cfg */
 static const int osc_in_size[OSC_NIN] = {@INSIZES@};
 
+/* Samples simulated so far, over all designs (for progress displays; not per call). */
+static long long osc_progress = 0;
+CASADI_SYMBOL_EXPORT long long oscarm_progress(void) { return __atomic_load_n(&osc_progress, __ATOMIC_RELAXED); }
+CASADI_SYMBOL_EXPORT void oscarm_progress_reset(void) { __atomic_store_n(&osc_progress, 0, __ATOMIC_RELAXED); }
+#define OSC_PROGRESS(count) __atomic_fetch_add(&osc_progress, (long long)(count), __ATOMIC_RELAXED)
+
 /* Online metrics of one design; obs[i * stride] is observation entry i. */
 typedef struct {
   double sum_e2[OSC_M], sum_abs_tail[OSC_M], max_progress[OSC_M], sum_tau2[OSC_NQ];
@@ -384,7 +390,9 @@ CASADI_SYMBOL_EXPORT int oscarm_simulate(long long n_designs, long long n_sample
       osc_acc_init(&acc);
       for (i = 0; i < OSC_NS; ++i) s[i] = s0[d * s0_stride + i];
       arg[0] = s; arg[1] = &t; res[0] = s_next; res[1] = obs;
+      long long counted = 0;
       for (k = 0; k <= n_samples; ++k) {
+        if ((k & 1023) == 1023) { OSC_PROGRESS(1024); counted += 1024; }
         t = (double)k * T;
         for (j = 0; j < OSC_NIN; ++j) arg[2 + j] = in[j] + d * stride_design[j] + k * stride_sample[j];
         if (oscarm_step(arg, res, iw, w, 0)) { acc.diverged = 1; acc.diverged_at = t; break; }
@@ -402,6 +410,7 @@ CASADI_SYMBOL_EXPORT int oscarm_simulate(long long n_designs, long long n_sample
         osc_fill_nan(obs_d, from, n_samples, OSC_NOBS);
       }
       osc_acc_finish(&acc, metrics + d * OSC_NMET, n_samples, T);
+      OSC_PROGRESS((n_samples + 1) - counted);
     }
     free(arg); free(res); free(iw); free(w);
   }
@@ -441,8 +450,10 @@ static void osc_run_block@W@(long long d0, long long lanes, long long n_samples,
   args[0] = s; args[1] = tt;
   for (j = 0; j < OSC_NIN; ++j) args[2 + j] = inbuf[j];
   outs[0] = s_next; outs[1] = obs;
+  long long counted = 0;
   for (k = 0; k <= n_samples && alive > 0; ++k) {
     double t = (double)k * T;
+    if ((k & 1023) == 1023) { OSC_PROGRESS(1024 * lanes); counted += 1024; }
     for (l = 0; l < @W@; ++l) tt[l] = t;
     for (j = 0; j < OSC_NIN; ++j)
       if (stride_sample[j] && k > 0)
@@ -510,6 +521,8 @@ static void osc_run_block@W@(long long d0, long long lanes, long long n_samples,
     acc.sum_base2 = sum_base2[l]; acc.max_base = max_base[l]; acc.n_tail = n_tail;
     osc_acc_finish(&acc, metrics + d * OSC_NMET, n_samples, T);
   }
+  /* The samples not yet counted: all of them, less the multiples of 1024 counted in the loop. */
+  OSC_PROGRESS(lanes * ((n_samples + 1) - counted));
 }
 """
 

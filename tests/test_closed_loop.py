@@ -302,16 +302,18 @@ def test_measurement_realism_runs_and_changes_the_result():
     assert np.max(np.abs(limited.tau)) <= 5.0
 
 
-def test_progress_chunks_give_identical_results():
+@pytest.mark.parametrize("path", ["fast", "reference", "scalar"])
+def test_progress_counts_every_sample_and_changes_nothing(path):
     from oscarm.runtime.simulation import Simulator
 
-    sim = Simulator(Experiment(horizon=0.2))
+    sim = Simulator(Experiment(horizon=3.0))
     rng = np.random.default_rng(2)
-    gains = Gains.of(rng.uniform(10, 50, (100, 2)), rng.uniform(5, 30, (100, 2)), 0.0)
-    whole = sim.run(gains, store_trajectories=False)
-    chunked = sim.run(gains, store_trajectories=False, progress=True)
+    gains = Gains.of(rng.uniform(10, 50, (13, 2)), rng.uniform(5, 30, (13, 2)), 0.0)
+    whole = sim.run(gains, store_trajectories=False, path=path)
+    shown = sim.run(gains, store_trajectories=False, progress=True, path=path)
+    assert sim.kernel._progress() == 13 * (sim.experiment.n_samples + 1)
     for key, values in whole.metrics.items():
-        np.testing.assert_array_equal(values, chunked.metrics[key])
+        np.testing.assert_array_equal(values, shown.metrics[key])
 
 
 def test_gains_broadcasting():

@@ -139,7 +139,6 @@ SIMULATE_FLAGS = {
 def cmd_simulate(args) -> int:
     from oscarm.runtime.experiment import Gains, experiment_from_mapping, load_experiment, parse_model_error
     from oscarm.runtime.output import plot_response, trajectory_table, write_csv, write_json, write_outputs
-    from oscarm.runtime.simulation import simulate
     from oscarm.urdf import load_description
     from oscarm.urdf.params import parse_assignments
 
@@ -178,7 +177,13 @@ def cmd_simulate(args) -> int:
         return np.full(m, default)
 
     gains = Gains.of(gain("kp", "Kp", 40.0), gain("kd", "Kd", 10.0), gain("ki", "Ki", 0.0), m)
-    result = simulate(experiment, gains, params=description.params, allow_unstable=args.allow_unstable)
+    from oscarm.runtime.simulation import Simulator
+
+    # A progress bar on stderr for runs long enough to notice (about a second or more).
+    long_run = experiment.n_samples * experiment.substeps > 2_000_000
+    result = Simulator(experiment, description.params).run(
+        gains, allow_unstable=args.allow_unstable, store_trajectories=bool(args.out),
+        progress=long_run and not args.quiet and not args.json)
     summary = result.summary(0)
     public = {axis: summary[axis] for axis in result.task_axes}
     public.update({k: summary[k] for k in ("base_rms", "base_peak", "diverged", "diverged_at")})
