@@ -15,11 +15,8 @@ BUILD_REQS = $(shell $(PY) -c "import tomllib; print(' '.join(repr(r) for r in t
 
 demo: $(STAMP)
 	$(VENV)/bin/oscarm generate
-	$(VENV)/bin/oscarm eval --q 0,0.7853981633974483,1.5707963267948966 --v 0,0.5,-0.5
-	$(VENV)/bin/oscarm simulate --out out/step-response
+	$(VENV)/bin/oscarm reproduce --out out
 	$(VENV)/bin/oscarm sweep --axis x
-	$(VENV)/bin/oscarm sweep --axis y
-	$(VENV)/bin/oscarm tune --zn
 
 test: $(STAMP)
 	$(PY) -m pytest -q

@@ -345,6 +345,21 @@ def cmd_tune(args) -> int:
     return 0
 
 
+def cmd_reproduce(args) -> int:
+    from oscarm.tuning.report import reproduce
+
+    say = None if (args.quiet or args.json) else (lambda message: print(f"- {message}", file=sys.stderr, flush=True))
+    results = reproduce(args.out, quick=args.quick, progress=say)
+    if args.json:
+        print(json.dumps({"out": str(args.out), "provenance": results["provenance"],
+                          "Gamma": {a: t["Gamma"] for a, t in results["tables"].items()},
+                          "final_gains": results["modification"]["final"]}, allow_nan=False, default=str))
+    elif not args.quiet:
+        print(f"wrote {args.out}/report.md, report.html, results.json and the figures "
+              f"({results['provenance']['seconds']} s)")
+    return 0
+
+
 def cmd_clean(args) -> int:
     from oscarm.symbolic.codegen import clean, generated_root
 
@@ -443,6 +458,13 @@ def build_parser() -> argparse.ArgumentParser:
     tu.add_argument("--zn", action="store_true", help="also compare with Ziegler-Nichols (Eq. 31) over 20 s")
     tu.add_argument("--quiet", action="store_true", help="print nothing but errors (and --json)")
     tu.set_defaults(run=cmd_tune)
+
+    rp = verbs.add_parser("reproduce", help="run the paper's study and write a report with tables and figures")
+    rp.add_argument("--out", default="out", metavar="DIR", help="report folder; default out/")
+    rp.add_argument("--quick", action="store_true", help="a reduced study (short horizons) for tests")
+    rp.add_argument("--json", action="store_true", help="print a JSON summary")
+    rp.add_argument("--quiet", action="store_true", help="print nothing but errors (and --json)")
+    rp.set_defaults(run=cmd_reproduce)
 
     cl = verbs.add_parser("clean", help="empty the generated-code folder")
     cl.add_argument("--json", action="store_true", help="print one JSON object")

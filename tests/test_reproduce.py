@@ -1,0 +1,55 @@
+"""`oscarm reproduce --quick`: the report's numbers equal direct API calls; every figure exists."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import pytest
+
+from oscarm.cli import main
+from oscarm.runtime.experiment import Experiment
+from oscarm.runtime.simulation import Simulator
+from oscarm.tuning.sweeps import sweep
+
+FIGURES = ["fig5_tracking_error_x.png", "fig6_tracking_error_y.png", "fig8a_modification_x.png",
+           "fig8b_modification_y.png", "fig9a_zn_vs_grey_x.png", "fig9b_zn_vs_grey_y.png",
+           "fig12a_acctc_x.png", "fig12b_acctc_y.png", "fig10c_base_vibration.png"]
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    out = tmp_path_factory.mktemp("report")
+    assert main(["reproduce", "--quick", "--quiet", "--out", str(out)]) == 0
+    return out
+
+
+def test_report_tables_equal_direct_api_calls(report):
+    results = json.loads((report / "results.json").read_text())
+    sim = Simulator(Experiment(horizon=1.0))
+    for axis in ("x", "y"):
+        direct = sweep(axis, simulator=sim).as_dict()
+        assert results["tables"][axis]["Gamma"] == direct["Gamma"]
+        assert results["tables"][axis]["families"] == direct["families"]
+    md = (report / "report.md").read_text()
+    gamma = results["tables"]["x"]["Gamma"]["Kd"]
+    assert f"{gamma:.5f}" in md
+
+
+def test_every_figure_is_a_png(report):
+    for name in FIGURES:
+        assert (report / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+        assert f"({name})" in (report / "report.md").read_text()
+
+
+def test_html_has_the_tables_and_figures(report):
+    html = (report / "report.html").read_text()
+    assert html.count("<table>") >= 6
+    for name in FIGURES:
+        assert f'src="{name}"' in html
+
+
+def test_provenance_is_recorded(report):
+    p = json.loads((report / "results.json").read_text())["provenance"]
+    for key in ("oscarm", "casadi", "pinocchio", "kernel_hash", "parameters", "seconds"):
+        assert key in p

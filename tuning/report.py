@@ -1,0 +1,257 @@
+"""`oscarm reproduce`: the paper's study, run and written up as a report with tables and figures.
+
+Every number in the report comes from the runs of one invocation: the Tables 1-2 sweeps, the
+Fig. 7 modification process for X and Y, the Ziegler-Nichols comparison (Fig. 9), ACCTC under
+model uncertainty (Fig. 12: parameter errors and the paper's printed model), and the base
+vibration after a disturbance with and without tuned gains and null-space damping (a simulated
+analogue of Fig. 10(c)). ``quick=True`` shortens the horizons for tests.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from oscarm.runtime.experiment import Experiment, Gains
+
+
+def _plot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _family_figure(table, axis: str, path: Path) -> None:
+    """Figs. 5-6: tracking error (x_j) against each family's gain."""
+    plt = _plot()
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for family, designs in table.families.items():
+        values = [d.gains[family] for d in designs]
+        ax.plot(values, [d.x_j * 1e3 for d in designs], "o-", label=family)
+    ax.set_xlabel("gain value [Kp: 1/s^2, Kd: 1/s, Ki: 1/s^3]")
+    ax.set_ylabel(f"RMS tracking error x_j, {axis} [mm]")
+    ax.grid(True, alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _response_figure(results: list[tuple[str, object]], axis_index: int, path: Path, what: str = "H") -> None:
+    plt = _plot()
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for label, r in results:
+        if what == "base":
+            ax.plot(r.t, r.base[0] * 1e3, label=label)
+        else:
+            ax.plot(r.t, r.H[0, :, axis_index], label=label)
+    if what == "base":
+        ax.set_ylabel("base from equilibrium [mm]")
+    else:
+        ax.plot(results[0][1].t, results[0][1].Hd[0, :, axis_index], "k--", label="reference")
+        ax.set_ylabel(f"tip {results[0][1].task_axes[axis_index]} [m]")
+    ax.set_xlabel("time [s]")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _markdown_table(rows: list[list], header: list[str]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for row in rows:
+        lines.append("| " + " | ".join(str(x) for x in row) + " |")
+    return "\n".join(lines)
+
+
+def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None) -> dict:
+    """Run the study and write ``report.md``, ``report.html``, ``results.json`` and figures.
+
+    Returns the results as a dict (the same numbers the report prints).
+    """
+    import casadi
+    import pinocchio
+
+    from oscarm import __version__
+    from oscarm.runtime.output import write_outputs
+    from oscarm.runtime.simulation import Simulator, simulate
+    from oscarm.tuning.modification import PAPER_SEQUENCE_X, PAPER_SEQUENCE_Y, modification_process, zn_comparison
+    from oscarm.tuning.sweeps import PAPER_X_J, sweep, table_markdown
+
+    say = progress or (lambda message: None)
+    started = time.perf_counter()
+    base = Experiment(horizon=1.0) if quick else Experiment()
+    sim = Simulator(base)
+    results: dict = {"quick": quick}
+    figures = {}
+
+    say("Tables 1-2: grey relational analysis of the gain families")
+    tables = {axis: sweep(axis, simulator=sim) for axis in ("x", "y")}
+    results["tables"] = {axis: t.as_dict() for axis, t in tables.items()}
+
+    say("Fig. 7: the modification process, X then Y")
+    mod = modification_process((50.0, 60.0, 70.0), ("x", "y"), simulator=sim, points=21 if quick else 41)
+    results["modification"] = mod.as_dict()
+
+    say("Fig. 9: Ziegler-Nichols against the grey-tuned gains")
+    zn_horizon = 5.0 if quick else 20.0
+    results["ziegler_nichols"] = zn_comparison(mod.final, base, horizon=zn_horizon)
+
+    say("Fig. 12: ACCTC under model uncertainty")
+    tuned = Gains.of([mod.final["x"]["Kp"], mod.final["y"]["Kp"]], [mod.final["x"]["Kd"], mod.final["y"]["Kd"]],
+                     [mod.final["x"]["Ki"], mod.final["y"]["Ki"]])
+    cases = {
+        "CCTC (exact model)": replace(base),
+        "ACCTC, m2 x 1.2, a1 x 0.95, Kb x 0.9": replace(base, model_error={"m2": 1.2, "a1": 0.95, "Kb": 0.9}),
+        "ACCTC, the paper's printed model": replace(base, estimate="paper-printed"),
+        "ACCTC, the paper's model corrected": replace(base, estimate="paper-corrected"),
+    }
+    acctc = {name: simulate(exp, tuned, allow_unstable=True) for name, exp in cases.items()}
+    results["acctc"] = {name: r.summary() for name, r in acctc.items()}
+
+    say("Fig. 10(c): base vibration after a disturbance")
+    disturbed = replace(base, step=(0.0, 0.0), disturbance="impulse", disturbance_amplitude=20.0,
+                        disturbance_time=0.1, horizon=base.horizon)
+    vibration = {
+        "default gains (40, 10, 0)": simulate(disturbed),
+        "grey-tuned gains": simulate(disturbed, tuned, allow_unstable=True),
+        "grey-tuned gains + null-space damping (K_n = 20)": simulate(replace(disturbed, null_space_gain=20.0), tuned,
+                                                                    allow_unstable=True),
+    }
+    results["vibration"] = {name: r.summary() for name, r in vibration.items()}
+
+    say("figures")
+    step_runs = {}
+    for a, axis in enumerate(("x", "y")):
+        runs = []
+        for s in [st for st in mod.steps if st.axis == axis]:
+            # The other axis: default gains while X is tuned, X's final gains while Y is tuned.
+            other = {"Kp": 40.0, "Kd": 10.0, "Ki": 0.0} if axis == "x" else mod.final["x"]
+            K = {g: [s.gains[g], other[g]] if a == 0 else [other[g], s.gains[g]] for g in ("Kp", "Kd", "Ki")}
+            label = f"{s.tuned or 'start'}: Kp={s.gains['Kp']:.3g}, Kd={s.gains['Kd']:.3g}, Ki={s.gains['Ki']:.3g}"
+            runs.append((label, simulate(base, Gains.of(K["Kp"], K["Kd"], K["Ki"]), allow_unstable=True)))
+        step_runs[axis] = runs
+    zn_runs = [("Ziegler-Nichols", simulate(replace(base, controller="zn", horizon=zn_horizon))),
+               ("grey-tuned", simulate(replace(base, horizon=zn_horizon), tuned, allow_unstable=True))]
+
+    def fig(name, writer):
+        figures[name] = writer
+
+    fig("fig5_tracking_error_x.png", lambda p: _family_figure(tables["x"], "x", p))
+    fig("fig6_tracking_error_y.png", lambda p: _family_figure(tables["y"], "y", p))
+    fig("fig8a_modification_x.png", lambda p: _response_figure(step_runs["x"], 0, p))
+    fig("fig8b_modification_y.png", lambda p: _response_figure(step_runs["y"], 1, p))
+    fig("fig9a_zn_vs_grey_x.png", lambda p: _response_figure(zn_runs, 0, p))
+    fig("fig9b_zn_vs_grey_y.png", lambda p: _response_figure(zn_runs, 1, p))
+    fig("fig12a_acctc_x.png", lambda p: _response_figure(list(acctc.items()), 0, p))
+    fig("fig12b_acctc_y.png", lambda p: _response_figure(list(acctc.items()), 1, p))
+    fig("fig10c_base_vibration.png", lambda p: _response_figure(list(vibration.items()), 0, p, what="base"))
+
+    results["provenance"] = {
+        "oscarm": __version__, "casadi": casadi.__version__, "pinocchio": pinocchio.__version__,
+        "numpy": np.__version__, "python": platform.python_version(), "machine": platform.machine(),
+        "kernel_hash": sim.kernel.manifest["hash"], "model": sim.description.params.name,
+        "parameters": sim.description.params.values(), "seconds": None,
+    }
+
+    md = [f"# oscarm: the paper's study{' (quick)' if quick else ''}", "",
+          "Every number below comes from the runs of this invocation (see results.json).", ""]
+    for axis, number in (("x", 1), ("y", 2)):
+        md += [f"## Table {number}: grey relational grade, {axis} direction", "",
+               table_markdown(tables[axis], PAPER_X_J[axis] if not quick else None), "",
+               f"![Fig. {5 if axis == 'x' else 6}](fig{5 if axis == 'x' else 6}_tracking_error_{axis}.png)", ""]
+    rows = []
+    paper = {"x": PAPER_SEQUENCE_X, "y": PAPER_SEQUENCE_Y}
+    counters = {}
+    for s in mod.steps:
+        i = counters.get(s.axis, 0)
+        counters[s.axis] = i + 1
+        rows.append([s.axis, s.tuned or "start", f"{s.gains['Kp']:.3g}", f"{s.gains['Kd']:.3g}", f"{s.gains['Ki']:.3g}",
+                     f"{s.rms:.5f}", "-" if s.settling_time is None else f"{s.settling_time:.3f}",
+                     f"{s.steady_state_error:.3g}", str(paper[s.axis][i]) if i < len(paper[s.axis]) else ""])
+    md += ["## Fig. 7: the modification process", "",
+           _markdown_table(rows, ["axis", "tuned", "Kp", "Kd", "Ki", "RMS e [m]", "settling [s]", "steady-state [m]", "paper (Kp, Kd, Ki)"]),
+           "", "![Fig. 8(a)](fig8a_modification_x.png)", "![Fig. 8(b)](fig8b_modification_y.png)", ""]
+    z = results["ziegler_nichols"]
+    rows = []
+    for name in ("ziegler_nichols", "grey"):
+        for axis in ("x", "y"):
+            d = z[name]["metrics"][axis]
+            rows.append([name, axis, f"{d['rms']:.5f}", "-" if d["settling_time"] is None else f"{d['settling_time']:.3f}",
+                         f"{d['overshoot']:.3f}", f"{d['steady_state_error']:.3g}"])
+    md += [f"## Fig. 9: Ziegler-Nichols (k_u = 3.43, t_u = 2.88) against the grey-tuned gains, {zn_horizon:g} s", "",
+           _markdown_table(rows, ["controller", "axis", "RMS e [m]", "settling [s]", "overshoot [1]", "steady-state [m]"]),
+           "", "![Fig. 9(a)](fig9a_zn_vs_grey_x.png)", "![Fig. 9(b)](fig9b_zn_vs_grey_y.png)", ""]
+    rows = [[name, f"{s['x']['rms']:.5f}" if s["x"]["rms"] is not None else "diverged",
+             f"{s['y']['rms']:.5f}" if s["y"]["rms"] is not None else "diverged", str(s["diverged"])]
+            for name, s in results["acctc"].items()]
+    md += ["## Fig. 12: ACCTC under model uncertainty (grey-tuned gains)", "",
+           _markdown_table(rows, ["controller model", "RMS e x [m]", "RMS e y [m]", "diverged"]), "",
+           "![Fig. 12(a)](fig12a_acctc_x.png)", "![Fig. 12(b)](fig12b_acctc_y.png)", ""]
+    rows = [[name, f"{s['base_rms'] * 1e3:.3f}" if s["base_rms"] is not None else "diverged",
+             f"{s['base_peak'] * 1e3:.3f}" if s["base_peak"] is not None else "diverged"]
+            for name, s in results["vibration"].items()]
+    md += ["## Fig. 10(c), simulated: base vibration after a 20 N, 10 ms push on the base", "",
+           _markdown_table(rows, ["gains", "base RMS [mm]", "base peak [mm]"]), "",
+           "![Fig. 10(c)](fig10c_base_vibration.png)", ""]
+    results["provenance"]["seconds"] = round(time.perf_counter() - started, 2)
+    md += ["## Provenance", "", "```", json.dumps(results["provenance"], indent=2), "```", ""]
+    report = "\n".join(md)
+    html = _html(report)
+
+    files = dict(figures)
+    files["report.md"] = lambda p: p.write_text(report)
+    files["report.html"] = lambda p: p.write_text(html)
+    files["results.json"] = lambda p: p.write_text(json.dumps(results, indent=2, allow_nan=False, default=str))
+    write_outputs(out, files)
+    return results
+
+
+def _html(markdown_text: str) -> str:
+    """A self-contained HTML page of the report (tables, headings, images, code)."""
+    import html as html_lib
+
+    body, in_table, in_code = [], False, False
+    for line in markdown_text.splitlines():
+        if line.startswith("```"):
+            body.append("</pre>" if in_code else "<pre>")
+            in_code = not in_code
+            continue
+        if in_code:
+            body.append(html_lib.escape(line))
+            continue
+        if line.startswith("|"):
+            cells = [c.strip() for c in line.strip("|").split("|")]
+            if all(set(c) <= {"-"} for c in cells):
+                continue
+            if not in_table:
+                body.append("<table>")
+                in_table = True
+                body.append("<tr>" + "".join(f"<th>{html_lib.escape(c)}</th>" for c in cells) + "</tr>")
+            else:
+                body.append("<tr>" + "".join(f"<td>{html_lib.escape(c)}</td>" for c in cells) + "</tr>")
+            continue
+        if in_table:
+            body.append("</table>")
+            in_table = False
+        if line.startswith("#"):
+            level = len(line) - len(line.lstrip("#"))
+            body.append(f"<h{level}>{html_lib.escape(line.lstrip('#').strip())}</h{level}>")
+        elif line.startswith("!["):
+            alt, src = line[2:].split("](", 1)
+            body.append(f'<p><img src="{html_lib.escape(src.rstrip(")"))}" alt="{html_lib.escape(alt)}"></p>')
+        elif line.strip():
+            body.append(f"<p>{html_lib.escape(line)}</p>")
+    if in_table:
+        body.append("</table>")
+    style = "body{font-family:sans-serif;max-width:60em;margin:auto}table{border-collapse:collapse}td,th{border:1px solid #ccc;padding:2px 6px}"
+    return f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>oscarm report</title><style>{style}</style></head><body>\n" + "\n".join(body) + "\n</body></html>\n"
