@@ -106,3 +106,61 @@ def write_csv(path: Path, columns: list[str], data: np.ndarray) -> None:
 def write_json(path: Path, data) -> None:
     """JSON, indented, never NaN (callers convert undefined values to None)."""
     path.write_text(json.dumps(data, indent=2, allow_nan=False))
+
+
+def animate(result: SimulationResult, path: Path, design: int = 0, fps: int = 25, seconds: float | None = None) -> None:
+    """A GIF of the arm on its oscillating base (through Pillow), one frame every 1/fps s.
+
+    The joints are placed by Eq. 30's geometry, so this draws the default model (a planar 2R arm
+    with lengths a1, a2 on the base joint x_b); the base is a block on its spring, the reference
+    a cross, the tip's path a line.
+    """
+    from oscarm.errors import OscarmError
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.animation import FuncAnimation, PillowWriter
+
+    params = result.provenance["parameters"]
+    if not {"a1", "a2"} <= set(params) or not {"x_b", "theta1", "theta2"} <= set(result.joint_names):
+        raise OscarmError("the animation draws the 2R arm on a prismatic base (a1, a2; x_b, theta1, theta2)")
+    a1, a2 = params["a1"], params["a2"]
+    horizon = result.t[-1] if seconds is None else min(seconds, result.t[-1])
+    frames = np.searchsorted(result.t, np.arange(0.0, horizon + 1e-12, 1.0 / fps))
+    base = result.joint_names.index("x_b")
+    i1, i2 = result.joint_names.index("theta1"), result.joint_names.index("theta2")
+    fig, ax = plt.subplots(figsize=(4.5, 4.5))
+    reach = a1 + a2
+    ax.set_xlim(-reach * 1.2, reach * 1.2)
+    ax.set_ylim(-reach * 1.2, reach * 1.2)
+    ax.set_aspect("equal")
+    ax.grid(True, alpha=0.3)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    arm, = ax.plot([], [], "o-", lw=3, color="tab:blue")
+    block, = ax.plot([], [], "s", ms=18, color="tab:gray")
+    spring, = ax.plot([], [], "-", color="tab:gray")
+    target, = ax.plot([], [], "x", ms=10, color="tab:red")
+    trace, = ax.plot([], [], "-", lw=1, color="tab:orange")
+    label = ax.text(0.02, 0.95, "", transform=ax.transAxes)
+
+    def draw(k):
+        q = result.q[design, k]
+        xb, t1, t2 = q[base], q[i1], q[i2]
+        elbow = np.array([a1 * np.cos(t1), a1 * np.sin(t1) + xb])
+        tip = elbow + a2 * np.array([np.cos(t1 + t2), np.sin(t1 + t2)])
+        arm.set_data([0.0, elbow[0], tip[0]], [xb, elbow[1], tip[1]])
+        block.set_data([0.0], [xb])
+        spring.set_data([0.0, 0.0], [-reach * 1.2, xb])
+        target.set_data([result.Hd[design, k, 0]], [result.Hd[design, k, 1]])
+        upto = result.H[design, : k + 1]
+        trace.set_data(upto[:, 0], upto[:, 1])
+        label.set_text(f"t = {result.t[k]:.2f} s")
+        return arm, block, spring, target, trace, label
+
+    fig.tight_layout()
+    animation = FuncAnimation(fig, draw, frames=frames, blit=True)
+    animation.save(str(path), writer=PillowWriter(fps=fps))
+    plt.close(fig)

@@ -116,3 +116,24 @@ def test_bad_experiment_file(tmp_path, capsys, text, fragment):
     out_dir = tmp_path / "out"
     assert_one_line_error(*run_cli(["simulate", "--config", str(config), "--out", str(out_dir)], capsys), fragment)
     assert not out_dir.exists()
+
+
+def test_simulate_animate_writes_a_gif(tmp_path, capsys):
+    from PIL import Image
+
+    out_dir = tmp_path / "anim"
+    code, _, _ = run_cli(["simulate", "--horizon", "0.4", "--out", str(out_dir), "--animate", "--quiet"], capsys)
+    assert code == 0
+    gif = Image.open(out_dir / "animation.gif")
+    assert gif.format == "GIF" and gif.n_frames == 11  # 25 frames/s over 0.4 s, both ends
+
+
+def test_animate_needs_out(capsys):
+    assert_one_line_error(*run_cli(["simulate", "--animate"], capsys), "--animate needs --out")
+
+
+def test_bench_outside_a_checkout(capsys, monkeypatch, tmp_path):
+    from oscarm.symbolic import _bridge
+
+    monkeypatch.setattr(_bridge, "SOURCE_DIR", str(tmp_path))
+    assert_one_line_error(*run_cli(["bench"], capsys), "no benchmarks at")

@@ -159,6 +159,8 @@ def cmd_simulate(args) -> int:
                 except ValueError:
                     raise OscarmError(f"--{flag.replace('_', '-')} expects a number (got {value!r})") from None
             fields[name] = value
+    if args.animate and not args.out:
+        raise OscarmError("--animate needs --out DIR (the GIF is written there)")
     if args.T is not None and args.dt is None:
         fields["dt"] = fields["T"]
     if args.step is not None:
@@ -194,11 +196,16 @@ def cmd_simulate(args) -> int:
         record = {"metrics": summary, "experiment": _jsonable(fields_of(experiment)), "gains": {
             "Kp": gains.Kp[0].tolist(), "Kd": gains.Kd[0].tolist(), "Ki": gains.Ki[0].tolist()},
             "provenance": result.provenance}
-        write_outputs(args.out, {
+        files = {
             "trajectory.csv": lambda path: write_csv(path, columns, data),
             "metrics.json": lambda path: write_json(path, record),
             "response.png": lambda path: plot_response(result, path, title=title),
-        })
+        }
+        if args.animate:
+            from oscarm.runtime.output import animate
+
+            files["animation.gif"] = lambda path: animate(result, path)
+        write_outputs(args.out, files)
     if args.json:
         print(json.dumps(public, allow_nan=False))
     elif not args.quiet:
@@ -216,7 +223,7 @@ def cmd_simulate(args) -> int:
         if summary["diverged"]:
             print(f"DIVERGED at t = {summary['diverged_at']:.4g} s")
         if args.out:
-            print(f"wrote trajectory.csv, metrics.json, response.png to {args.out}")
+            print(f"wrote trajectory.csv, metrics.json, response.png{', animation.gif' if args.animate else ''} to {args.out}")
     return 0
 
 
@@ -360,6 +367,19 @@ def cmd_reproduce(args) -> int:
     return 0
 
 
+def cmd_bench(args) -> int:
+    import subprocess
+    from pathlib import Path
+
+    from oscarm.symbolic import _bridge
+
+    script = Path(_bridge.SOURCE_DIR) / "benchmarks" / "run.py"
+    if not script.is_file():
+        raise OscarmError(f"no benchmarks at {script.parent} (oscarm bench runs from the source checkout)")
+    cmd = [sys.executable, str(script)] + (["--skip-build"] if args.skip_build else []) + (["--json", args.json] if args.json else [])
+    return subprocess.call(cmd)
+
+
 def cmd_clean(args) -> int:
     from oscarm.symbolic.codegen import clean, generated_root
 
@@ -433,6 +453,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--initial-base-velocity", dest="initial_base_velocity", metavar="M/S", help="initial base velocity [m/s]")
     sim.add_argument("--allow-unstable", action="store_true", help="run gains that violate Eq. 22")
     sim.add_argument("--out", metavar="DIR", help="write trajectory.csv, metrics.json and response.png here")
+    sim.add_argument("--animate", action="store_true", help="also write animation.gif of the arm on its base (needs --out)")
     sim.add_argument("--quiet", action="store_true", help="print nothing but errors (and --json)")
     sim.set_defaults(run=cmd_simulate)
 
@@ -465,6 +486,11 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--json", action="store_true", help="print a JSON summary")
     rp.add_argument("--quiet", action="store_true", help="print nothing but errors (and --json)")
     rp.set_defaults(run=cmd_reproduce)
+
+    bn = verbs.add_parser("bench", help="run benchmarks/ against the peers and print the ratio tables")
+    bn.add_argument("--skip-build", action="store_true", help="do not time the one-time C++ build")
+    bn.add_argument("--json", metavar="FILE", help="also write the raw results as JSON")
+    bn.set_defaults(run=cmd_bench)
 
     cl = verbs.add_parser("clean", help="empty the generated-code folder")
     cl.add_argument("--json", action="store_true", help="print one JSON object")
