@@ -44,11 +44,33 @@ def _vector(text: str, name: str) -> np.ndarray:
     return array
 
 
-def _description(args):
-    from oscarm.urdf import load_description
+def _parameter_set(args):
+    """The parameter set of --params/--set, with the model swapped by --urdf/--base-joint/--tip-frame."""
+    from dataclasses import replace
+    from pathlib import Path
+
+    from oscarm.urdf import load_parameters
     from oscarm.urdf.params import parse_assignments
 
-    return load_description(args.params, parse_assignments(args.set))
+    pset = load_parameters(args.params, parse_assignments(args.set))
+    changes = {}
+    if getattr(args, "urdf", None):
+        path = Path(args.urdf).resolve()
+        if not path.is_file():
+            raise OscarmError(f"cannot read URDF/xacro file {args.urdf}")
+        changes["xacro"] = path
+        changes["name"] = path.name.split(".")[0]
+    if getattr(args, "base_joint", None):
+        changes["base_joint"] = args.base_joint
+    if getattr(args, "tip_frame", None):
+        changes["tip_frame"] = args.tip_frame
+    return replace(pset, **changes) if changes else pset
+
+
+def _description(args):
+    from oscarm.urdf import load_description
+
+    return load_description(_parameter_set(args))
 
 
 def cmd_generate(args) -> int:
@@ -139,16 +161,12 @@ SIMULATE_FLAGS = {
 def cmd_simulate(args) -> int:
     from oscarm.runtime.experiment import Gains, experiment_from_mapping, load_experiment, parse_model_error
     from oscarm.runtime.output import plot_response, trajectory_table, write_csv, write_json, write_outputs
-    from oscarm.urdf import load_description
-    from oscarm.urdf.params import parse_assignments
-
     fields: dict = {}
     gains_table: dict = {}
-    params, overrides = args.params, parse_assignments(args.set)
     if args.config:
         experiment, gains_table = load_experiment(args.config)
         fields = {f: getattr(experiment, f) for f in experiment.__dataclass_fields__}
-    description = load_description(params, overrides)
+    description = _description(args)
     m = len(description.task_rows)
     for flag, (name, kind) in SIMULATE_FLAGS.items():
         value = getattr(args, flag)
@@ -262,11 +280,9 @@ def _print_table(table, paper=None) -> None:
 def cmd_sweep(args) -> int:
     from oscarm.runtime.experiment import Experiment, load_experiment
     from oscarm.tuning.sweeps import PAPER_X_J, sweep
-    from oscarm.urdf.params import parse_assignments
 
     experiment = load_experiment(args.config)[0] if args.config else Experiment()
-    table = sweep(args.axis, experiment, params=args.params, overrides=parse_assignments(args.set),
-                  zeta=_zeta(args.zeta), form=args.form)
+    table = sweep(args.axis, experiment, params=_description(args).params, zeta=_zeta(args.zeta), form=args.form)
     if args.json:
         print(json.dumps(table.as_dict(), allow_nan=False))
     elif not args.quiet:
@@ -312,13 +328,12 @@ def cmd_tune(args) -> int:
     from oscarm.runtime.experiment import Experiment, load_experiment
     from oscarm.runtime.simulation import Simulator
     from oscarm.tuning.modification import PAPER_SEQUENCE_X, PAPER_SEQUENCE_Y, modification_process, zn_comparison
-    from oscarm.urdf.params import parse_assignments
 
     start = _vector(args.start, "start")
     if start.size != 3:
         raise OscarmError(f"--start needs 3 values KP,KD,KI (got {start.size})")
     experiment = load_experiment(args.config)[0] if args.config else Experiment()
-    sim = Simulator(experiment, args.params, parse_assignments(args.set))
+    sim = Simulator(experiment, _description(args).params)
     axes = tuple(sim.description.params.task_axes) if args.axis == "both" else (args.axis,)
     result = modification_process(tuple(start), axes, simulator=sim)
     comparison = zn_comparison(result.final, experiment) if args.zn else None
@@ -412,6 +427,9 @@ def build_parser() -> argparse.ArgumentParser:
     def model_options(p):
         p.add_argument("--params", metavar="FILE", help="parameter file (TOML); default: the built-in model")
         p.add_argument("--set", action="append", metavar="NAME=VALUE", help="override a parameter (repeatable)")
+        p.add_argument("--urdf", metavar="FILE", help="your own URDF/xacro in place of the parameter file's")
+        p.add_argument("--base-joint", dest="base_joint", metavar="NAME", help="name of the oscillatory base's (prismatic) joint")
+        p.add_argument("--tip-frame", dest="tip_frame", metavar="NAME", help="name of the end-effector frame (link)")
         p.add_argument("--json", action="store_true", help="print one JSON object")
 
     def grey_options(p):
@@ -514,6 +532,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("oscarm: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # the reader went away (e.g. `| head`): not an error of ours
+        sys.stderr.close()
+        return 0
 
 
 if __name__ == "__main__":
