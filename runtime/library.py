@@ -279,6 +279,8 @@ class CompiledModel:
             One C-contiguous float64 array per output, of shape (N, *output_shape).
         nthreads : int, optional
             Threads to use (default: all cores).
+        path : {"fast", "reference"}, default "fast"
+            The compiled code path (see above).
 
         Returns
         -------

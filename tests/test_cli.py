@@ -47,3 +47,24 @@ def test_eval_set_changes_the_model(capsys):
     a = _eval(["--q", "0,0.5,0.5"], capsys)
     b = _eval(["--q", "0,0.5,0.5", "--set", "Mb=4"], capsys)
     assert b["M"][0][0] - a["M"][0][0] == 2.0
+
+
+def test_every_verb_that_runs_something_has_json_and_quiet():
+    from oscarm.cli import build_parser
+
+    parser = build_parser()
+    verbs = parser._subparsers._group_actions[0].choices
+    assert set(verbs) == {"generate", "eval", "simulate", "sweep", "gra", "tune", "reproduce", "bench", "clean"}
+    for name, sub in verbs.items():
+        options = {o for a in sub._actions for o in a.option_strings}
+        if name != "bench":
+            assert {"--json", "--quiet"} <= options, name
+        if name in ("simulate", "sweep", "tune", "reproduce"):
+            assert "--config" in options, name
+
+
+def test_quiet_prints_nothing(capsys):
+    for args in (["generate", "--quiet"], ["eval", "--q", "0,0.5,0.5", "--quiet"], ["simulate", "--quiet"],
+                 ["sweep", "--quiet"]):
+        assert main(args) == 0
+        assert capsys.readouterr().out == "", args

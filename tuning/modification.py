@@ -89,6 +89,12 @@ def modification_process(start=(50.0, 60.0, 70.0), axes=("x", "y"), experiment: 
         Bounds of the log-spaced 1-D search, in the gain's units.
     points : int
         Values per search.
+    simulator : Simulator, optional
+        Reuse a prepared simulator (its experiment wins over ``experiment``).
+
+    Returns
+    -------
+    Modification
     """
     from oscarm.runtime.simulation import Simulator
     from oscarm.tuning.sweeps import sweep

@@ -66,6 +66,25 @@ def _response_figure(results: list[tuple[str, object]], axis_index: int, path: P
     plt.close(fig)
 
 
+def _path_figure(results: list[tuple[str, object]], path: Path) -> None:
+    """Figs. 8(c) and 12(c): the tip's path in the task plane against the target."""
+    plt = _plot()
+    fig, ax = plt.subplots(figsize=(5, 5))
+    for label, r in results:
+        ax.plot(r.H[0, :, 0], r.H[0, :, 1], label=label)
+    r0 = results[0][1]
+    ax.plot([r0.H0[0, 0]], [r0.H0[0, 1]], "ko", label="start")
+    ax.plot([r0.Hd[0, -1, 0]], [r0.Hd[0, -1, 1]], "rx", ms=10, label="target")
+    ax.set_xlabel(f"tip {r0.task_axes[0]} [m]")
+    ax.set_ylabel(f"tip {r0.task_axes[1]} [m]")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def _markdown_table(rows: list[list], header: list[str]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for row in rows:
@@ -73,10 +92,24 @@ def _markdown_table(rows: list[list], header: list[str]) -> str:
     return "\n".join(lines)
 
 
-def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None) -> dict:
+def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, experiment: Experiment | None = None) -> dict:
     """Run the study and write ``report.md``, ``report.html``, ``results.json`` and figures.
 
-    Returns the results as a dict (the same numbers the report prints).
+    Parameters
+    ----------
+    out : str or Path
+        Folder of the report (written all-or-nothing).
+    quick : bool
+        A reduced study (1 s horizons) for tests.
+    progress : callable, optional
+        Called with a short message as each stage starts.
+    experiment : Experiment, optional
+        The reference experiment (default: the Table 1 step over 2 s at 1 ms).
+
+    Returns
+    -------
+    dict
+        The results (the same numbers the report prints).
     """
     import casadi
     import pinocchio
@@ -89,7 +122,9 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None) ->
 
     say = progress or (lambda message: None)
     started = time.perf_counter()
-    base = Experiment(horizon=1.0) if quick else Experiment()
+    base = experiment or Experiment()
+    if quick:
+        base = replace(base, horizon=1.0)
     sim = Simulator(base)
     results: dict = {"quick": quick}
     figures = {}
@@ -123,6 +158,7 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None) ->
                         disturbance_time=0.1, horizon=base.horizon)
     vibration = {
         "default gains (40, 10, 0)": simulate(disturbed),
+        "default gains + null-space damping (K_n = 20)": simulate(replace(disturbed, null_space_gain=20.0)),
         "grey-tuned gains": simulate(disturbed, tuned, allow_unstable=True),
         "grey-tuned gains + null-space damping (K_n = 20)": simulate(replace(disturbed, null_space_gain=20.0), tuned,
                                                                     allow_unstable=True),
@@ -150,6 +186,10 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None) ->
     fig("fig6_tracking_error_y.png", lambda p: _family_figure(tables["y"], "y", p))
     fig("fig8a_modification_x.png", lambda p: _response_figure(step_runs["x"], 0, p))
     fig("fig8b_modification_y.png", lambda p: _response_figure(step_runs["y"], 1, p))
+    final_runs = [step_runs["x"][0], step_runs["y"][-1]]
+    fig("fig8c_tip_path.png", lambda p: _path_figure([("start (50, 60, 70)", final_runs[0][1]),
+                                                      ("after the modification process", final_runs[1][1])], p))
+    fig("fig12c_acctc_tip_path.png", lambda p: _path_figure(list(acctc.items()), p))
     fig("fig9a_zn_vs_grey_x.png", lambda p: _response_figure(zn_runs, 0, p))
     fig("fig9b_zn_vs_grey_y.png", lambda p: _response_figure(zn_runs, 1, p))
     fig("fig12a_acctc_x.png", lambda p: _response_figure(list(acctc.items()), 0, p))
@@ -159,6 +199,7 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None) ->
     results["provenance"] = {
         "oscarm": __version__, "casadi": casadi.__version__, "pinocchio": pinocchio.__version__,
         "numpy": np.__version__, "python": platform.python_version(), "machine": platform.machine(),
+        "cpu": _cpu_name(), "seeds": "none: the study draws no random numbers",
         "kernel_hash": sim.kernel.manifest["hash"], "model": sim.description.params.name,
         "parameters": sim.description.params.values(), "seconds": None,
     }
@@ -180,7 +221,8 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None) ->
                      f"{s.steady_state_error:.3g}", str(paper[s.axis][i]) if i < len(paper[s.axis]) else ""])
     md += ["## Fig. 7: the modification process", "",
            _markdown_table(rows, ["axis", "tuned", "Kp", "Kd", "Ki", "RMS e [m]", "settling [s]", "steady-state [m]", "paper (Kp, Kd, Ki)"]),
-           "", "![Fig. 8(a)](fig8a_modification_x.png)", "![Fig. 8(b)](fig8b_modification_y.png)", ""]
+           "", "![Fig. 8(a)](fig8a_modification_x.png)", "![Fig. 8(b)](fig8b_modification_y.png)",
+           "![Fig. 8(c)](fig8c_tip_path.png)", ""]
     z = results["ziegler_nichols"]
     rows = []
     for name in ("ziegler_nichols", "grey"):
@@ -196,7 +238,8 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None) ->
             for name, s in results["acctc"].items()]
     md += ["## Fig. 12: ACCTC under model uncertainty (grey-tuned gains)", "",
            _markdown_table(rows, ["controller model", "RMS e x [m]", "RMS e y [m]", "diverged"]), "",
-           "![Fig. 12(a)](fig12a_acctc_x.png)", "![Fig. 12(b)](fig12b_acctc_y.png)", ""]
+           "![Fig. 12(a)](fig12a_acctc_x.png)", "![Fig. 12(b)](fig12b_acctc_y.png)",
+           "![Fig. 12(c)](fig12c_acctc_tip_path.png)", ""]
     rows = [[name, f"{s['base_rms'] * 1e3:.3f}" if s["base_rms"] is not None else "diverged",
              f"{s['base_peak'] * 1e3:.3f}" if s["base_peak"] is not None else "diverged"]
             for name, s in results["vibration"].items()]
@@ -214,6 +257,16 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None) ->
     files["results.json"] = lambda p: p.write_text(json.dumps(results, indent=2, allow_nan=False, default=str))
     write_outputs(out, files)
     return results
+
+
+def _cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
 
 
 def _html(markdown_text: str) -> str:

@@ -59,6 +59,10 @@ def sweep(axis: str = "x", experiment: Experiment | None = None, *, params=None,
         Task axis whose gains are swept and whose RMS error is x_j (``"x"`` or ``"y"``).
     experiment : Experiment, optional
         The reference experiment (default: ``Experiment()``, the Table 1 step over 2 s at 1 ms).
+    params : str, Path or ParameterSet, optional
+        The plant's parameter file (default: the built-in model).
+    overrides : mapping, optional
+        Parameter values replacing the file's.
     families : mapping, optional
         Family -> (swept gain, values, held gains); default the paper's (:data:`TABLE_FAMILIES`).
     zeta, form :

@@ -79,7 +79,7 @@ def cmd_generate(args) -> int:
     result = generate(_description(args), parametric=args.parametric, force=args.force)
     if args.json:
         print(json.dumps({"folder": str(result.folder), "hash": result.hash, "cache_hit": result.cache_hit}))
-    else:
+    elif not args.quiet:
         print(result.folder)
         print(f"hash {result.hash}")
         print("cache hit" if result.cache_hit else "built")
@@ -118,6 +118,8 @@ def cmd_eval(args) -> int:
     }
     if args.json:
         print(json.dumps(result))
+        return 0
+    if args.quiet:
         return 0
     np.set_printoptions(precision=6, suppress=True, linewidth=100)
     axes = ", ".join(description.params.task_axes)
@@ -371,7 +373,10 @@ def cmd_reproduce(args) -> int:
     from oscarm.tuning.report import reproduce
 
     say = None if (args.quiet or args.json) else (lambda message: print(f"- {message}", file=sys.stderr, flush=True))
-    results = reproduce(args.out, quick=args.quick, progress=say)
+    from oscarm.runtime.experiment import load_experiment
+
+    experiment = load_experiment(args.config)[0] if args.config else None
+    results = reproduce(args.out, quick=args.quick, progress=say, experiment=experiment)
     if args.json:
         print(json.dumps({"out": str(args.out), "provenance": results["provenance"],
                           "Gamma": {a: t["Gamma"] for a, t in results["tables"].items()},
@@ -401,7 +406,7 @@ def cmd_clean(args) -> int:
     removed = clean()
     if args.json:
         print(json.dumps({"folder": str(generated_root()), "removed": [p.name for p in removed]}))
-    else:
+    elif not args.quiet:
         print(f"removed {len(removed)} entr{'y' if len(removed) == 1 else 'ies'} from {generated_root()}")
     return 0
 
@@ -431,11 +436,11 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--base-joint", dest="base_joint", metavar="NAME", help="name of the oscillatory base's (prismatic) joint")
         p.add_argument("--tip-frame", dest="tip_frame", metavar="NAME", help="name of the end-effector frame (link)")
         p.add_argument("--json", action="store_true", help="print one JSON object")
+        p.add_argument("--quiet", action="store_true", help="print nothing but errors (and --json)")
 
     def grey_options(p):
         p.add_argument("--zeta", default="0.5", metavar="Z", help="distinguishing coefficient of Eq. 28, in [0, 1]")
         p.add_argument("--form", default="paper", metavar="paper|deng", help="Eq. 26 as printed, or the unit-free Deng form")
-        p.add_argument("--quiet", action="store_true", help="print nothing but errors (and --json)")
 
     gen = verbs.add_parser("generate", help="generate and compile the model's code (or reuse it)")
     model_options(gen)
@@ -472,7 +477,6 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--allow-unstable", action="store_true", help="run gains that violate Eq. 22")
     sim.add_argument("--out", metavar="DIR", help="write trajectory.csv, metrics.json and response.png here")
     sim.add_argument("--animate", action="store_true", help="also write animation.gif of the arm on its base (needs --out)")
-    sim.add_argument("--quiet", action="store_true", help="print nothing but errors (and --json)")
     sim.set_defaults(run=cmd_simulate)
 
     sw = verbs.add_parser("sweep", help="run the Tables 1-2 gain families and grade them (Eqs. 24-29)")
@@ -486,6 +490,7 @@ def build_parser() -> argparse.ArgumentParser:
     gr.add_argument("file", metavar="FILE.csv", help="one row per design: family,gain,value,x_j (x_j in m)")
     gr.add_argument("--out", metavar="DIR", help="write grey.csv, grey.json and grey.md here")
     gr.add_argument("--json", action="store_true", help="print one JSON object")
+    gr.add_argument("--quiet", action="store_true", help="print nothing but errors (and --json)")
     grey_options(gr)
     gr.set_defaults(run=cmd_gra)
 
@@ -495,12 +500,12 @@ def build_parser() -> argparse.ArgumentParser:
     tu.add_argument("--axis", default="both", metavar="x|y|both", help="axes to tune (X first); default both")
     tu.add_argument("--config", metavar="FILE", help="experiment file (TOML [experiment])")
     tu.add_argument("--zn", action="store_true", help="also compare with Ziegler-Nichols (Eq. 31) over 20 s")
-    tu.add_argument("--quiet", action="store_true", help="print nothing but errors (and --json)")
     tu.set_defaults(run=cmd_tune)
 
     rp = verbs.add_parser("reproduce", help="run the paper's study and write a report with tables and figures")
     rp.add_argument("--out", default="out", metavar="DIR", help="report folder; default out/")
     rp.add_argument("--quick", action="store_true", help="a reduced study (short horizons) for tests")
+    rp.add_argument("--config", metavar="FILE", help="experiment file (TOML [experiment]) for the reference experiment")
     rp.add_argument("--json", action="store_true", help="print a JSON summary")
     rp.add_argument("--quiet", action="store_true", help="print nothing but errors (and --json)")
     rp.set_defaults(run=cmd_reproduce)
@@ -512,6 +517,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     cl = verbs.add_parser("clean", help="empty the generated-code folder")
     cl.add_argument("--json", action="store_true", help="print one JSON object")
+    cl.add_argument("--quiet", action="store_true", help="print nothing but errors (and --json)")
     cl.set_defaults(run=cmd_clean)
     return parser
 

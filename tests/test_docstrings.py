@@ -1,0 +1,49 @@
+"""The public API is documented: every public function and class has a docstring, and every
+parameter of the main entry points is described in it (numpydoc "Parameters")."""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+
+import pytest
+
+MODULES = ["oscarm", "oscarm.urdf", "oscarm.symbolic", "oscarm.runtime", "oscarm.runtime.experiment",
+           "oscarm.runtime.simulation", "oscarm.tuning", "oscarm.tuning.grey", "oscarm.tuning.sweeps",
+           "oscarm.tuning.modification", "oscarm.tuning.search", "oscarm.tuning.gm11", "oscarm.tuning.report"]
+ENTRY_POINTS = ["oscarm.compile_model", "oscarm.runtime.simulation.simulate", "oscarm.symbolic.generate",
+                "oscarm.symbolic.derive", "oscarm.urdf.load_description", "oscarm.tuning.grey.grey_relational_grades",
+                "oscarm.tuning.sweeps.sweep", "oscarm.tuning.modification.modification_process",
+                "oscarm.tuning.report.reproduce", "oscarm.runtime.library.CompiledModel.batch"]
+
+
+@pytest.mark.parametrize("module", MODULES)
+def test_public_names_have_docstrings(module):
+    mod = importlib.import_module(module)
+    names = getattr(mod, "__all__", [n for n in vars(mod) if not n.startswith("_")])
+    for name in names:
+        obj = getattr(mod, name)
+        if (inspect.isfunction(obj) or inspect.isclass(obj)) and obj.__module__.startswith("oscarm"):
+            assert inspect.getdoc(obj), f"{module}.{name} has no docstring"
+
+
+@pytest.mark.parametrize("path", ENTRY_POINTS)
+def test_every_parameter_is_documented(path):
+    module, _, name = path.rpartition(".")
+    try:
+        obj = getattr(importlib.import_module(module), name)
+    except ModuleNotFoundError:
+        module, _, cls = module.rpartition(".")
+        obj = getattr(getattr(importlib.import_module(module), cls), name)
+    doc = inspect.getdoc(obj)
+    for parameter in inspect.signature(obj).parameters:
+        if parameter in ("self", "args", "kwargs", "inputs"):
+            continue
+        assert f"{parameter} :" in doc or f"{parameter}," in doc or f", {parameter}" in doc, f"{path}: {parameter} undocumented"
+
+
+def test_unknown_keywords_raise():
+    from oscarm.runtime.experiment import Experiment
+
+    with pytest.raises(TypeError):
+        Experiment(horizn=2.0)
