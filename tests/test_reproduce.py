@@ -42,6 +42,20 @@ def test_every_figure_is_a_png(report):
         assert f"({name})" in (report / "report.md").read_text()
 
 
+def test_figures_have_the_expected_axes(report):
+    axes = json.loads((report / "results.json").read_text())["figures"]
+    assert set(axes) == set(FIGURES)
+    for name in ("fig5_tracking_error_x.png", "fig6_tracking_error_y.png"):
+        assert axes[name]["ylabel"].startswith("RMS tracking error x_j") and "gain value" in axes[name]["xlabel"]
+    for name in ("fig8a_modification_x.png", "fig9a_zn_vs_grey_x.png", "fig12a_acctc_x.png"):
+        assert axes[name] == {"xlabel": "time [s]", "ylabel": "tip x [m]"}
+    for name in ("fig8b_modification_y.png", "fig9b_zn_vs_grey_y.png", "fig12b_acctc_y.png"):
+        assert axes[name] == {"xlabel": "time [s]", "ylabel": "tip y [m]"}
+    for name in ("fig8c_tip_path.png", "fig12c_acctc_tip_path.png"):
+        assert axes[name] == {"xlabel": "tip x [m]", "ylabel": "tip y [m]"}
+    assert axes["fig10c_base_vibration.png"] == {"xlabel": "time [s]", "ylabel": "base from equilibrium [mm]"}
+
+
 def test_html_has_the_tables_and_figures(report):
     html = (report / "report.html").read_text()
     assert html.count("<table>") >= 6

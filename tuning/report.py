@@ -43,6 +43,7 @@ def _family_figure(table, axis: str, path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+    return ax.get_xlabel(), ax.get_ylabel()
 
 
 def _response_figure(results: list[tuple[str, object]], axis_index: int, path: Path, what: str = "H") -> None:
@@ -64,6 +65,7 @@ def _response_figure(results: list[tuple[str, object]], axis_index: int, path: P
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+    return ax.get_xlabel(), ax.get_ylabel()
 
 
 def _path_figure(results: list[tuple[str, object]], path: Path) -> None:
@@ -83,6 +85,7 @@ def _path_figure(results: list[tuple[str, object]], path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+    return ax.get_xlabel(), ax.get_ylabel()
 
 
 def _markdown_table(rows: list[list], header: list[str]) -> str:
@@ -179,8 +182,13 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
     zn_runs = [("Ziegler-Nichols", simulate(replace(base, controller="zn", horizon=zn_horizon))),
                ("grey-tuned", simulate(replace(base, horizon=zn_horizon), tuned, allow_unstable=True))]
 
+    axes_of: dict[str, dict] = {}
+
     def fig(name, writer):
-        figures[name] = writer
+        def write(path):
+            xlabel, ylabel = writer(path)
+            axes_of[name] = {"xlabel": xlabel, "ylabel": ylabel}
+        figures[name] = write
 
     fig("fig5_tracking_error_x.png", lambda p: _family_figure(tables["x"], "x", p))
     fig("fig6_tracking_error_y.png", lambda p: _family_figure(tables["y"], "y", p))
@@ -254,8 +262,9 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
     files = dict(figures)
     files["report.md"] = lambda p: p.write_text(report)
     files["report.html"] = lambda p: p.write_text(html)
-    files["results.json"] = lambda p: p.write_text(json.dumps(results, indent=2, allow_nan=False, default=str))
+    files["results.json"] = lambda p: p.write_text(json.dumps(dict(results, figures=axes_of), indent=2, allow_nan=False, default=str))
     write_outputs(out, files)
+    results["figures"] = axes_of
     return results
 
 
