@@ -235,6 +235,7 @@ def compiler_identity(cc: tuple[str, ...]) -> dict:
         try:
             _run([*cc, "-fPIC", "-shared", "-o", str(Path(tmp) / "mvec.so"), str(probe), "-lmvec"], "probing libmvec")
             libs.insert(0, "-lmvec")
+            flags.append("-DOSCARM_HAVE_LIBMVEC")
         except OscarmError:
             pass
     return {"compiler": list(cc), "compiler_version": version, "flags": flags, "libs": libs, "openmp": openmp,

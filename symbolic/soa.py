@@ -22,11 +22,18 @@ from oscarm.errors import OscarmError
 #: Declarations that let GCC call libmvec's vector variants (_ZGVeN8v_sin, ...) from the simd
 #: loop; for W = 1 they are the plain libm functions.
 VECTOR_MATH = r"""
-extern double oscarm_vsin(double) __asm__("sin") __attribute__((simd("notinbranch"), const, nothrow));
-extern double oscarm_vcos(double) __asm__("cos") __attribute__((simd("notinbranch"), const, nothrow));
-extern double oscarm_vexp(double) __asm__("exp") __attribute__((simd("notinbranch"), const, nothrow));
-extern double oscarm_vlog(double) __asm__("log") __attribute__((simd("notinbranch"), const, nothrow));
-extern double oscarm_vpow(double, double) __asm__("pow") __attribute__((simd("notinbranch"), const, nothrow));
+/* With libmvec (OSCARM_HAVE_LIBMVEC, set by the build when -lmvec links) GCC calls its vector
+   variants from simd loops; without it these are the plain libm functions. */
+#ifdef OSCARM_HAVE_LIBMVEC
+#define OSCARM_VECTOR_MATH __attribute__((simd("notinbranch"), const, nothrow))
+#else
+#define OSCARM_VECTOR_MATH __attribute__((const, nothrow))
+#endif
+extern double oscarm_vsin(double) __asm__("sin") OSCARM_VECTOR_MATH;
+extern double oscarm_vcos(double) __asm__("cos") OSCARM_VECTOR_MATH;
+extern double oscarm_vexp(double) __asm__("exp") OSCARM_VECTOR_MATH;
+extern double oscarm_vlog(double) __asm__("log") OSCARM_VECTOR_MATH;
+extern double oscarm_vpow(double, double) __asm__("pow") OSCARM_VECTOR_MATH;
 static inline double oscarm_round_nearest(double a) {
   double ax = fabs(a), r = (ax + 4503599627370496.0) - 4503599627370496.0;
   return copysign(ax < 4503599627370496.0 ? r : ax, a);
