@@ -29,6 +29,14 @@ def _plot():
     return plt
 
 
+def _save(plt, fig, ax, path: Path) -> tuple[str, str]:
+    """Write the figure and return its axis labels (the report records them)."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return ax.get_xlabel(), ax.get_ylabel()
+
+
 def _family_figure(table, axis: str, path: Path) -> None:
     """Figs. 5-6: tracking error (x_j) against each family's gain."""
     plt = _plot()
@@ -40,10 +48,7 @@ def _family_figure(table, axis: str, path: Path) -> None:
     ax.set_ylabel(f"RMS tracking error x_j, {axis} [mm]")
     ax.grid(True, alpha=0.3)
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return ax.get_xlabel(), ax.get_ylabel()
+    return _save(plt, fig, ax, path)
 
 
 def _response_figure(results: list[tuple[str, object]], axis_index: int, path: Path, what: str = "H") -> None:
@@ -62,10 +67,7 @@ def _response_figure(results: list[tuple[str, object]], axis_index: int, path: P
     ax.set_xlabel("time [s]")
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return ax.get_xlabel(), ax.get_ylabel()
+    return _save(plt, fig, ax, path)
 
 
 def _path_figure(results: list[tuple[str, object]], path: Path) -> None:
@@ -82,10 +84,7 @@ def _path_figure(results: list[tuple[str, object]], path: Path) -> None:
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return ax.get_xlabel(), ax.get_ylabel()
+    return _save(plt, fig, ax, path)
 
 
 def _markdown_table(rows: list[list], header: list[str]) -> str:
