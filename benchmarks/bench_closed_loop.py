@@ -13,7 +13,6 @@ from __future__ import annotations
 import math
 import subprocess
 import tempfile
-import time
 import timeit
 from pathlib import Path
 
@@ -134,13 +133,10 @@ def _step_with_cse(sim):
 
 def casadi_peers(batch: int = 1000) -> dict:
     """CasADi's VM and its generated C for the same step Function (continuous mode)."""
-    import json
-
     import casadi as ca
 
     from oscarm.runtime.experiment import Experiment, Gains
     from oscarm.runtime.simulation import Simulator
-    from oscarm.symbolic.closed_loop import CFG
 
     sim = Simulator(Experiment(mode="continuous"))
     step = _step_with_cse(sim)
@@ -210,8 +206,6 @@ def mujoco_rk4(steps: int = 20000) -> float | None:
 
 def instruction_profile() -> dict:
     """CasADi instructions per closed-loop RK4 step (continuous mode), by kind."""
-    import json
-
     import casadi as ca
 
     from oscarm.runtime.experiment import Experiment

@@ -126,9 +126,12 @@ class ClosedLoopKernel:
         return metrics, obs, states
 
 
-def _nan_to_none(x):
+def finite_or_none(x) -> float | None:
+    """``float(x)``, or None for None, NaN and infinities (JSON has no NaN)."""
+    if x is None:
+        return None
     x = float(x)
-    return None if not math.isfinite(x) else x
+    return x if math.isfinite(x) else None
 
 
 @dataclass
@@ -192,12 +195,12 @@ class SimulationResult:
         """Metrics of design ``i`` as JSON-able data: SI units, None for undefined values."""
         out = {}
         for a, axis in enumerate(self.task_axes):
-            out[axis] = {name: _nan_to_none(self.metrics[name][i, a]) for name in METRIC_AXIS}
-        out["base_rms"] = _nan_to_none(self.metrics["base_rms"][i])
-        out["base_peak"] = _nan_to_none(self.metrics["base_peak"][i])
-        out["effort_rms"] = {j: _nan_to_none(x) for j, x in zip(self.joint_names, self.metrics["effort_rms"][i])}
+            out[axis] = {name: finite_or_none(self.metrics[name][i, a]) for name in METRIC_AXIS}
+        out["base_rms"] = finite_or_none(self.metrics["base_rms"][i])
+        out["base_peak"] = finite_or_none(self.metrics["base_peak"][i])
+        out["effort_rms"] = {j: finite_or_none(x) for j, x in zip(self.joint_names, self.metrics["effort_rms"][i])}
         out["diverged"] = bool(self.metrics["diverged"][i])
-        out["diverged_at"] = _nan_to_none(self.metrics["diverged_at"][i])
+        out["diverged_at"] = finite_or_none(self.metrics["diverged_at"][i])
         return out
 
 

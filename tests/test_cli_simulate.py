@@ -4,12 +4,10 @@ from __future__ import annotations
 
 import csv
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from oscarm.cli import main
 from oscarm.runtime.experiment import TABLE_STEP, Experiment, Gains
 from oscarm.runtime.simulation import simulate
 

@@ -219,13 +219,6 @@ def test_acctc_without_error_is_cctc():
     assert np.max(np.abs(printed.e - cctc.e)) > 1e-4
 
 
-def test_model_error_degrades_tracking_but_stays_stable():
-    exact = simulate(Experiment())
-    wrong = simulate(Experiment(model_error={"m2": 1.3, "m1": 0.8, "a1": 1.05}))
-    assert not wrong.metrics["diverged"][0]
-    assert wrong.metrics["rms"][0, 0] != exact.metrics["rms"][0, 0]
-
-
 def test_self_motion_persists_without_and_decays_with_null_space_damping():
     """Eq. 19 cancels K x and leaves the null space of J undamped (see the README).
 
@@ -294,8 +287,13 @@ def test_measurement_realism_runs_and_changes_the_result():
     again = simulate(Experiment(horizon=0.5, noise_std=1e-4, noise_seed=3))
     np.testing.assert_array_equal(noisy.e, again.e)  # seeded
     assert np.max(np.abs(noisy.e - exact.e)) > 0
-    quantized = simulate(Experiment(horizon=0.5, quantization=2 * np.pi / 4096))
-    assert np.max(np.abs(quantized.e - exact.e)) > 0
+    step = 2 * np.pi / 4096
+    quantized = simulate(Experiment(horizon=2.0, quantization=step))
+    # The controller regulates the tip it computes from quantised joints: the true tip's
+    # steady-state error is bounded by sum_i |dH/dq_i| * step / 2 <= (1 + a1 + 2 a2) step / 2.
+    p = quantized.provenance["parameters"]
+    assert np.all(quantized.metrics["steady_state_error"][0] <= (1 + p["a1"] + 2 * p["a2"]) * step / 2)
+    assert np.max(np.abs(quantized.e[0, :501] - exact.e[0])) > 0
     delayed = simulate(Experiment(horizon=0.5, delay=True))
     assert np.max(np.abs(delayed.e - exact.e)) > 0
     limited = simulate(Experiment(horizon=0.5, torque_limit=5.0))

@@ -12,7 +12,6 @@ import json
 import casadi as ca
 import numpy as np
 import pinocchio as pin
-import pytest
 
 from conftest import assert_close
 

@@ -19,7 +19,6 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from conftest import assert_close
 from paper_model import paper_dynamics, paper_terms
 from oscarm.urdf.coordinates import paper_permutation
 

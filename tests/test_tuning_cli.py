@@ -7,7 +7,6 @@ import json
 import numpy as np
 import pytest
 
-from oscarm.cli import main
 from oscarm.tuning.sweeps import PAPER_X_J, sweep
 
 from test_bad_input import assert_one_line_error, run_cli

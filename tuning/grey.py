@@ -31,6 +31,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from oscarm.errors import OscarmError
+from oscarm.runtime.simulation import finite_or_none
 
 FORMS = ("paper", "deng")
 
@@ -49,9 +50,7 @@ class Design:
 
     def as_dict(self) -> dict:
         """JSON-able: SI units, None where undefined."""
-        def clean(x):
-            return None if x is None or (isinstance(x, float) and not math.isfinite(x)) else x
-
+        clean = finite_or_none
         return {"gains": dict(self.gains), "x_j": clean(self.x_j), "x_i": clean(self.x_i),
                 "delta": clean(self.delta), "gamma": clean(self.gamma), "diverged": self.diverged}
 

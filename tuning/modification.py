@@ -23,6 +23,7 @@ import numpy as np
 
 from oscarm.errors import OscarmError
 from oscarm.runtime.experiment import Experiment, Gains, ziegler_nichols
+from oscarm.runtime.simulation import finite_or_none
 
 #: The paper's X-axis sequence of Section 5.2 (Kp, Kd, Ki after each step).
 PAPER_SEQUENCE_X = [(50, 60, 70), (50, 15, 70), (65, 15, 70), (65, 15, 0.1)]
@@ -60,14 +61,10 @@ class Modification:
                 "search": self.search}
 
 
-def _none(x):
-    return None if x is None or not np.isfinite(x) else float(x)
-
-
 def _metrics(result, i, a):
     m = result.metrics
-    return (float(m["rms"][i, a]), _none(m["settling_time"][i, a]), float(m["steady_state_error"][i, a]),
-            _none(m["overshoot"][i, a]))
+    return (float(m["rms"][i, a]), finite_or_none(m["settling_time"][i, a]), float(m["steady_state_error"][i, a]),
+            finite_or_none(m["overshoot"][i, a]))
 
 
 def modification_process(start=(50.0, 60.0, 70.0), axes=("x", "y"), experiment: Experiment | None = None, *,

@@ -16,18 +16,8 @@ from dataclasses import replace
 
 import numpy as np
 
-from oscarm.errors import OscarmError
 from oscarm.runtime.experiment import Experiment, Gains
-
-
-def _axis_gains(sim, axis, Kp, Kd, Ki):
-    axes = tuple(sim.description.params.task_axes)
-    if axis not in axes:
-        raise OscarmError(f"unknown axis {axis!r} (one of {', '.join(axes)})")
-    a, m, n = axes.index(axis), len(axes), len(Kp)
-    G = [np.full((n, m), v) for v in (40.0, 10.0, 0.0)]
-    G[0][:, a], G[1][:, a], G[2][:, a] = Kp, Kd, Ki
-    return Gains(*G), a
+from oscarm.tuning.sweeps import axis_gains
 
 
 def grid_sweep(Kp_values, Kd_values, Ki_values, axis: str = "x", experiment: Experiment | None = None, *,
@@ -46,7 +36,7 @@ def grid_sweep(Kp_values, Kd_values, Ki_values, axis: str = "x", experiment: Exp
     sim = simulator or Simulator(experiment)
     P, D, I = np.meshgrid(np.asarray(Kp_values, float), np.asarray(Kd_values, float), np.asarray(Ki_values, float), indexing="ij")
     shape = P.shape
-    gains, a = _axis_gains(sim, axis, P.ravel(), D.ravel(), I.ravel())
+    gains, a = axis_gains(sim, axis, P.ravel(), D.ravel(), I.ravel())
     stable = gains.routh_stable().all(axis=1)
     rms = np.full(P.size, np.nan)
     settling = np.full(P.size, np.nan)
@@ -82,7 +72,7 @@ def differential_evolution_gains(axis: str = "x", experiment: Experiment | None 
         nonlocal evaluations
         x = np.atleast_2d(np.asarray(x).T) if np.ndim(x) == 2 else np.atleast_2d(x)
         g = np.exp(x)
-        gains, a = _axis_gains(sim, axis, g[:, 0], g[:, 1], g[:, 2])
+        gains, a = axis_gains(sim, axis, g[:, 0], g[:, 1], g[:, 2])
         ok = gains.routh_stable().all(axis=1)
         out = np.full(len(g), np.inf)
         if ok.any():

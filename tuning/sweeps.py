@@ -41,6 +41,20 @@ DEFAULT_OTHER = {"Kp": 40.0, "Kd": 10.0, "Ki": 0.0}
 GAIN_FAMILIES = ("Kp", "Kd", "Ki")
 
 
+def axis_gains(sim, axis: str, Kp, Kd, Ki) -> tuple[Gains, int]:
+    """Designs that vary one task axis's gains, the other axes held at :data:`DEFAULT_OTHER`.
+
+    Returns the Gains (one row per design) and the axis's index.
+    """
+    axes = tuple(sim.description.params.task_axes)
+    if axis not in axes:
+        raise OscarmError(f"unknown axis {axis!r} (one of {', '.join(axes)})")
+    a, m, n = axes.index(axis), len(axes), len(Kp)
+    G = {g: np.full((n, m), DEFAULT_OTHER[g]) for g in ("Kp", "Kd", "Ki")}
+    G["Kp"][:, a], G["Kd"][:, a], G["Ki"][:, a] = Kp, Kd, Ki
+    return Gains(G["Kp"], G["Kd"], G["Ki"]), a
+
+
 def family_designs(families: Mapping[str, tuple[str, Sequence[float], Mapping[str, float]]] = TABLE_FAMILIES):
     """The gains of each design, per family: {family: [{"Kp": .., "Kd": .., "Ki": ..}, ...]}."""
     out = {}
@@ -79,24 +93,14 @@ def sweep(axis: str = "x", experiment: Experiment | None = None, *, params=None,
     from oscarm.runtime.simulation import Simulator
 
     sim = simulator or Simulator(experiment, params, overrides)
-    axes = tuple(sim.description.params.task_axes)
-    if axis not in axes:
-        raise OscarmError(f"unknown axis {axis!r} (one of {', '.join(axes)})")
-    a = axes.index(axis)
-    m = len(axes)
     designs = family_designs(families)
-    flat = [(f, g) for f, gs in designs.items() for g in gs]
-    Kp = np.full((len(flat), m), DEFAULT_OTHER["Kp"])
-    Kd = np.full((len(flat), m), DEFAULT_OTHER["Kd"])
-    Ki = np.full((len(flat), m), DEFAULT_OTHER["Ki"])
-    for i, (_, g) in enumerate(flat):
-        Kp[i, a], Kd[i, a], Ki[i, a] = g["Kp"], g["Kd"], g["Ki"]
-    gains = Gains(Kp, Kd, Ki)
+    flat = [g for gs in designs.values() for g in gs]
+    gains, a = axis_gains(sim, axis, [g["Kp"] for g in flat], [g["Kd"] for g in flat], [g["Ki"] for g in flat])
     stable = gains.routh_stable().all(axis=1)
     x_j = np.full(len(flat), np.nan)
     diverged = ~stable
     if stable.any():
-        result = sim.run(Gains(Kp[stable], Kd[stable], Ki[stable]), store_trajectories=False)
+        result = sim.run(Gains(gains.Kp[stable], gains.Kd[stable], gains.Ki[stable]), store_trajectories=False)
         x_j[stable] = result.metrics["rms"][:, a]
         diverged[stable] = result.metrics["diverged"]
     values, flags, k = {}, {}, 0

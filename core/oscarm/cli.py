@@ -167,7 +167,7 @@ def cmd_simulate(args) -> int:
     gains_table: dict = {}
     if args.config:
         experiment, gains_table = load_experiment(args.config)
-        fields = {f: getattr(experiment, f) for f in experiment.__dataclass_fields__}
+        fields = fields_of(experiment)
     description = _description(args)
     m = len(description.task_rows)
     for flag, (name, kind) in SIMULATE_FLAGS.items():
