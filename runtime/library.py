@@ -136,6 +136,7 @@ class Workspace:
         return self.outputs
 
     def __call__(self, *inputs: np.ndarray) -> tuple[np.ndarray, ...]:
+        # The call is repeated from run() rather than delegated: one Python call less on a ~1 us path.
         for buf, x in zip(self.inputs, inputs):
             buf[:] = x
         if self._fn(*self._args):

@@ -136,7 +136,8 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
     results["tables"] = {axis: t.as_dict() for axis, t in tables.items()}
 
     say("Fig. 7: the modification process, X then Y")
-    mod = modification_process((50.0, 60.0, 70.0), ("x", "y"), simulator=sim, points=21 if quick else 41)
+    order = {axis: sorted(t.rank, key=t.rank.get) for axis, t in tables.items()}  # the sweeps just run
+    mod = modification_process((50.0, 60.0, 70.0), ("x", "y"), order=order, simulator=sim, points=21 if quick else 41)
     results["modification"] = mod.as_dict()
 
     say("Fig. 9: Ziegler-Nichols against the grey-tuned gains")
