@@ -244,8 +244,8 @@ def bounds(library: Path, ghz: float) -> dict:
     likewise (per lane: / 8). Calls into libm/libmvec (sin, cos) are counted as one instruction,
     so the true bound is lower.
     """
-    scalar = machine_instructions(library, "oscarm_step_soa1")
-    vector = machine_instructions(library, "oscarm_step_soa8")
+    scalar = machine_instructions(library, "oscarm_loop_soa1")
+    vector = machine_instructions(library, "oscarm_loop_soa8")
     out = {"clock_GHz": ghz, "scalar": scalar, "vector": vector}
     if scalar:
         out["scalar_steps_per_s"] = ghz * 1e9 * 4 / scalar["instructions"]

@@ -24,6 +24,8 @@ the error is outside the 2 % band.
 
 from __future__ import annotations
 
+import math
+
 import casadi as ca
 import numpy as np
 
@@ -63,6 +65,10 @@ def structural_key(experiment: Experiment) -> dict:
         # q itself, and its sines and cosines are shared with the plant's first RK4 stage.
         "noise": experiment.noise_std > 0,
         "quantized": experiment.quantization > 0,
+        # Null-space damping and torque limits cost ~15 % of a continuous-mode step; a kernel
+        # without them is built when they are off (their values stay run-time inputs).
+        "null_space": experiment.null_space_gain > 0,
+        "saturated": math.isfinite(experiment.torque_limit),
     }
 
 
@@ -118,6 +124,9 @@ class _Model:
 
     def __init__(self, functions: dict, p):
         self.f, self.p = functions, p
+
+    def has(self, name: str) -> bool:
+        return name in self.__dict__["f"]
 
     def __getattr__(self, name):
         fn = self.__dict__["f"][name]
@@ -178,7 +187,8 @@ def build_step(symbolic, experiment: Experiment, controller_functions: dict | No
         H, J, Jd = ctrl.tip(qm), ctrl.J(qm), ctrl.Jdot(qm, vm)
         Hd, dHd, ddHd = reference(experiment.reference, time, H0, step_size, move_time, radius, period)
         e = Hd - H
-        de = dHd - ca.mtimes(J, vm)
+        Jv = ca.mtimes(J, vm)
+        de = dHd - Jv
         if experiment.controller == "cctc":
             Kp, Kd, Ki = gains[:m], gains[m:2 * m], gains[2 * m:]
             u = Kd * de + Kp * e + Ki * eps
@@ -189,16 +199,23 @@ def build_step(symbolic, experiment: Experiment, controller_functions: dict | No
             dyf = (H - yf) * N / Td
             u = kc * (e + eps / Ti - Td * dyf)
         a = ddHd - ca.mtimes(Jd, vm) + u
-        M = ctrl.M(qm)
+        # M is needed for the dynamically consistent J+; otherwise M qdd + nle is one pass of
+        # the recursive Newton-Euler algorithm (same value, without the joint-space inertia).
+        M = ctrl.M(qm) if experiment.pseudo_inverse == "dynamic" or not ctrl.has("rnea") else None
         Jp = pseudo_inverse(experiment.pseudo_inverse, J, M, c["dls_damping"], c["dls_threshold"])
-        qdd = ca.mtimes(Jp, a) + ca.mtimes(ca.SX.eye(nq) - ca.mtimes(Jp, J), -c["null_space_gain"] * vm)
-        tau = ca.mtimes(M, qdd) + ctrl.nle(qm, vm)
+        qdd = ca.mtimes(Jp, a)
+        if experiment.null_space_gain > 0:
+            # (I - J+ J)(-K_n v), with J v shared with the error rate above.
+            qdd += -c["null_space_gain"] * (vm - ca.mtimes(Jp, Jv))
+        tau = ctrl.rnea(qm, vm, qdd) if M is None else ca.mtimes(M, qdd) + ctrl.nle(qm, vm)
         if experiment.cancel_spring:
             tau += ca.mtimes(ctrl.K(), qm)
         if experiment.cancel_damper:
             tau += ca.mtimes(ctrl.D(), vm)
-        limit = c["torque_limit"]
-        return ca.fmin(ca.fmax(tau, -limit), limit), e, dyf
+        if math.isfinite(experiment.torque_limit):
+            limit = c["torque_limit"]
+            tau = ca.fmin(ca.fmax(tau, -limit), limit)
+        return tau, e, dyf
 
     def accel(q, v, tau, time):
         force = tau - ca.mtimes(plant.K(), q) - ca.mtimes(plant.D(), v) + B * f_d(time)
@@ -428,7 +445,7 @@ static void osc_run_block@W@(long long d0, long long lanes, long long n_samples,
     const double* s0, long long s0_stride, const double* const* in, const long long* stride_design,
     const long long* stride_sample, double* obs_out, double* state_out, double* metrics, long long window_start) {
   double s[OSC_NS * @W@], s_next[OSC_NS * @W@], obs[OSC_NOBS * @W@], tt[@W@];
-  double inbuf[OSC_NIN][@MAXIN@ * @W@];
+  double inbuf[OSC_NIN][@MAXIN@ * @W@], invariant[@NINV@ * @W@ + 1];
   double sum_e2[OSC_M][@W@], sum_tail[OSC_M][@W@], max_progress[OSC_M][@W@], last_out[OSC_M][@W@];
   double sum_tau2[OSC_NQ][@W@], sum_base2[@W@], max_base[@W@], nonfinite[@W@], diverged_at[@W@];
   const double* args[2 + OSC_NIN];
@@ -450,18 +467,24 @@ static void osc_run_block@W@(long long d0, long long lanes, long long n_samples,
   args[0] = s; args[1] = tt;
   for (j = 0; j < OSC_NIN; ++j) args[2 + j] = inbuf[j];
   outs[0] = s_next; outs[1] = obs;
+  /* What depends on the design's gains, parameters, reference and options alone, once. */
+  oscarm_loop_soa@W@_invariant(args, invariant);
   long long counted = 0;
   for (k = 0; k <= n_samples && alive > 0; ++k) {
     double t = (double)k * T;
     if ((k & 1023) == 1023) { OSC_PROGRESS(1024 * lanes); counted += 1024; }
     for (l = 0; l < @W@; ++l) tt[l] = t;
+    int refresh = 0;
     for (j = 0; j < OSC_NIN; ++j)
-      if (stride_sample[j] && k > 0)
+      if (stride_sample[j] && k > 0) {
+        refresh |= j > 0; /* every input but w is hoisted */
         for (l = 0; l < @W@; ++l) {
           long long d = d0 + (l < lanes ? l : lanes - 1);
           for (i = 0; i < osc_in_size[j]; ++i) inbuf[j][i * @W@ + l] = in[j][d * stride_design[j] + k * stride_sample[j] + i];
         }
-    oscarm_step_soa@W@(args, outs);
+      }
+    if (refresh) oscarm_loop_soa@W@_invariant(args, invariant);
+    oscarm_loop_soa@W@(args, outs, invariant);
     if (state_out || obs_out)
       for (l = 0; l < lanes; ++l) {
         long long d = d0 + l;
@@ -561,22 +584,29 @@ CASADI_SYMBOL_EXPORT int oscarm_simulate_scalar(long long n_designs, long long n
 SIMD_WIDTH = 8
 
 
+#: Inputs of ``step`` that stay fixed over a design's samples (gains, p_plant, p_ctrl, ref, cfg):
+#: the fast and scalar paths compute what depends on them alone once per design.
+INVARIANT_INPUTS = (3, 4, 5, 6, 7)
+
+
 def simulation_driver(step: ca.Function, m: int, nq: int) -> str:
-    """C of both drivers (reference and fast) and the SoA step, for this step Function."""
-    from oscarm.symbolic.soa import emit_soa
+    """C of the drivers (reference, fast, scalar) and the emitted step, for this step Function."""
+    from oscarm.symbolic.soa import emit_soa, n_invariant
 
     layout = obs_layout(m, nq)
     ns = step.size1_in(0)
     sizes = [step.size1_in(k) for k in range(2, 8)]
+    # codegen.write_sources has already emitted the vector math.
+    code = _SIM_COMMON
+    for width in sorted({1, SIMD_WIDTH}):
+        emitted = emit_soa(step, f"oscarm_loop_soa{width}", width, INVARIANT_INPUTS)
+        code += emitted + _SIM_BLOCK.replace("@W@", str(width)).replace(
+            "@NINV@", str(n_invariant(emitted, f"oscarm_loop_soa{width}")))
+    code += _SIM_FAST.replace("@W@", str(SIMD_WIDTH))
     values = {"@NS@": ns, "@NOBS@": layout["outside"].stop, "@M@": m, "@NQ@": nq, "@BAD@": layout["bad"].start,
               "@E@": layout["e"].start, "@PROGRESS@": layout["progress"].start, "@OUTSIDE@": layout["outside"].start,
               "@TAU@": layout["tau"].start, "@BASE@": layout["base"].start,
               "@INSIZES@": ", ".join(map(str, sizes)), "@MAXIN@": max(sizes)}
-    # codegen.write_sources has already emitted the vector math and oscarm_step_soa8.
-    code = _SIM_COMMON + emit_soa(step, "oscarm_step_soa1", 1)
-    for width in sorted({1, SIMD_WIDTH}):
-        code += _SIM_BLOCK.replace("@W@", str(width))
-    code += _SIM_FAST.replace("@W@", str(SIMD_WIDTH))
     for key, value in values.items():
         code = code.replace(key, str(value))
     return code

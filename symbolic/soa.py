@@ -4,7 +4,9 @@ CasADi's own generated code evaluates one instance at a time through a work arra
 of gain designs the same straight-line program runs on many independent inputs, so this
 emitter writes the Function's instruction list as the body of a ``#pragma omp simd`` loop over
 W lanes, with element e of lane l of every input and output at ``[e * W + l]``. With W = 8 and
-AVX-512 each instruction becomes one vector instruction; sin, cos, exp, log and pow call
+AVX-512 each instruction becomes one vector instruction. sin and cos are evaluated inline
+(:data:`VECTOR_MATH`): a call into a math library would spill every live register of the
+step, and the pair costs one range reduction and two short polynomials. exp, log and pow call
 glibc's vector math library (libmvec) through declarations of our own, since glibc declares
 its vector variants only under -ffast-math, which this code must not use. The same emitter with
 W = 1 gives register-allocated scalar code for single trajectories.
@@ -15,12 +17,14 @@ against it to 1e-12.
 
 from __future__ import annotations
 
+import re
+
 import casadi as ca
 
 from oscarm.errors import OscarmError
 
-#: Declarations that let GCC call libmvec's vector variants (_ZGVeN8v_sin, ...) from the simd
-#: loop; for W = 1 they are the plain libm functions.
+#: The emitted code's math: sin and cos inline (below), exp, log and pow from glibc's vector
+#: math library (libmvec) where it links, else from libm.
 VECTOR_MATH = r"""
 /* With libmvec (OSCARM_HAVE_LIBMVEC, set by the build when -lmvec links) GCC calls its vector
    variants from simd loops; without it these are the plain libm functions. */
@@ -29,17 +33,67 @@ VECTOR_MATH = r"""
 #else
 #define OSCARM_VECTOR_MATH __attribute__((const, nothrow))
 #endif
-extern double oscarm_vsin(double) __asm__("sin") OSCARM_VECTOR_MATH;
-extern double oscarm_vcos(double) __asm__("cos") OSCARM_VECTOR_MATH;
 extern double oscarm_vexp(double) __asm__("exp") OSCARM_VECTOR_MATH;
 extern double oscarm_vlog(double) __asm__("log") OSCARM_VECTOR_MATH;
 extern double oscarm_vpow(double, double) __asm__("pow") OSCARM_VECTOR_MATH;
+/* Round to nearest (ties to even) for |a| < 2^51 by adding and subtracting 1.5 * 2^52. */
+static inline double oscarm_rint51(double a) { return (a + 6755399441055744.0) - 6755399441055744.0; }
 static inline double oscarm_round_nearest(double a) {
   double ax = fabs(a), r = (ax + 4503599627370496.0) - 4503599627370496.0;
   return copysign(ax < 4503599627370496.0 ? r : ax, a);
 }
 static inline double oscarm_floor(double a) { double r = oscarm_round_nearest(a); return r - (double)(r > a); }
 static inline double oscarm_ceil(double a) { double r = oscarm_round_nearest(a); return r + (double)(r < a); }
+/* sin and cos of one angle, inline and branch-free so that a lane loop stays vectorised and
+   keeps its registers (a call into the math library spills every live vector register).
+   x = n pi/2 + r with |r| <= pi/4: n rounded from x 2/pi, r by Cody-Waite reduction with pi/2
+   in three parts (fused multiply-adds make each product exact, so r is accurate to ~1e-16 for
+   |x| < 2^50); sin r and cos r by their Taylor series to r^17 and r^16 (truncation < 1e-18 at
+   pi/4, coefficients 1/k! rounded to double); the quadrant n mod 4 picks and signs them.
+   Absolute error <= 1 ulp of 1 against libm (tests/test_soa.py); NaN and +-inf give NaN. Both
+   functions evaluate the same expressions, so GCC computes them once for sin and cos of one x. */
+static inline double oscarm_sincos_pick(double x, int want_cos) {
+  const double n = oscarm_rint51(x * 0.6366197723675814);
+#ifdef __FMA__
+  double r = fma(-n, 1.5707963267948966, x);
+  r = fma(-n, 6.123233995736766e-17, r);
+  r = fma(-n, -1.4973849048591698e-33, r);
+#else
+  /* Without fused multiply-adds: pi/2 in 32-bit parts, so that n * part is exact for
+     |n| < 2^21 (|x| < 3e6). */
+  double r = x - n * 1.5707963267341256;
+  r = r - n * 6.077100506303966e-11;
+  r = r - n * 2.0222662487959506e-21;
+#endif
+  /* Estrin's scheme: the polynomials in z in three levels of fused multiply-adds instead of
+     eight in a chain (the single-trajectory step is latency-bound). */
+  const double z = r * r, z2 = z * z, z4 = z2 * z2;
+  const double ps = ((-0.16666666666666666 + 0.008333333333333333 * z)
+                     + (-0.0001984126984126984 + 2.7557319223985893e-06 * z) * z2)
+                    + ((-2.505210838544172e-08 + 1.6059043836821613e-10 * z)
+                       + (-7.647163731819816e-13 + 2.8114572543455206e-15 * z) * z2) * z4;
+  const double pc = ((0.041666666666666664 - 0.001388888888888889 * z)
+                     + (2.48015873015873e-05 - 2.755731922398589e-07 * z) * z2)
+                    + ((2.08767569878681e-09 - 1.1470745597729725e-11 * z) + 4.779477332387385e-14 * z2) * z4;
+  const double sin_r = r + r * z * ps, cos_r = (1.0 - 0.5 * z) + z * z * pc;
+  const double quadrant = n - 4.0 * oscarm_rint51(0.25 * n); /* n mod 4, as -2 .. 2 */
+  const double aq = fabs(quadrant);
+  const int odd = aq == 1.0;
+  if (want_cos) {
+    const double v = odd ? sin_r : cos_r;
+    return (aq == 2.0) | (quadrant == 1.0) ? -v : v;
+  }
+  const double v = odd ? cos_r : sin_r;
+  return (aq == 2.0) | (quadrant == -1.0) ? -v : v;
+}
+static inline double oscarm_sin(double x) { return oscarm_sincos_pick(x, 0); }
+static inline double oscarm_cos(double x) { return oscarm_sincos_pick(x, 1); }
+/* Exported for the tests, which check the inline sin and cos against libm. */
+CASADI_SYMBOL_EXPORT void oscarm_sincos_array(long long n, const double* x, double* s, double* c) {
+  long long i;
+#pragma omp simd
+  for (i = 0; i < n; ++i) { s[i] = oscarm_sin(x[i]); c[i] = oscarm_cos(x[i]); }
+}
 """
 
 _BINARY = {
@@ -80,8 +134,8 @@ _UNARY = {
     ca.OP_FLOOR: "oscarm_floor({a})",
     ca.OP_CEIL: "oscarm_ceil({a})",
     ca.OP_NOT: "(double)({a} == 0)",
-    ca.OP_SIN: "oscarm_vsin({a})",
-    ca.OP_COS: "oscarm_vcos({a})",
+    ca.OP_SIN: "oscarm_sin({a})",
+    ca.OP_COS: "oscarm_cos({a})",
     ca.OP_EXP: "oscarm_vexp({a})",
     ca.OP_LOG: "oscarm_vlog({a})",
     ca.OP_TAN: "tan({a})",
@@ -91,11 +145,19 @@ _UNARY = {
 }
 
 
-def emit_soa(fn: ca.Function, name: str, width: int) -> str:
+def emit_soa(fn: ca.Function, name: str, width: int, invariant_inputs: tuple[int, ...] = ()) -> str:
     """C source of ``void name(const double* const* in, double* const* out)`` over W lanes.
 
     Input k element e of lane l is ``in[k][e * W + l]``; likewise for the outputs. Every input
     and output must be dense.
+
+    ``invariant_inputs`` names inputs that stay fixed over many calls (a design's gains and
+    parameters across its time steps). Every instruction that depends on them alone is then
+    moved into ``void name_invariant(const double* const* in, double* c)``, which stores its
+    values in ``c`` (``n_invariant`` of them per lane, at ``[slot * W + l]``, the count in a
+    comment on the first line), and ``name`` takes ``c`` as a third argument and reads them
+    from there: the divisions and products of parameters are done once per design, not once per
+    step.
     """
     if not fn.is_a("SXFunction"):
         raise OscarmError("the SoA emitter takes SX Functions")
@@ -109,65 +171,143 @@ def emit_soa(fn: ca.Function, name: str, width: int) -> str:
     ins_sx = fn.sx_in()
     fn = ca.Function(fn.name(), ins_sx, ca.cse(fn.call(ins_sx)))
     W = width
-    # Divisions cost ~16 cycles per 8 lanes: a denominator shared by several divisions is
-    # inverted once and multiplied (one more rounding, ~1 ulp; tested against the reference).
+    invariant_inputs = set(invariant_inputs)
+
+    # Values are named by the instruction that computes them: operands[k] lists the producing
+    # instructions of instruction k's operands (CasADi reuses work variables, so a work index
+    # alone does not name a value).
+    n = fn.n_instructions()
+    op = [fn.instruction_id(k) for k in range(n)]
+    operands: list[list[int]] = []
+    varying: list[bool] = []
     writer: dict[int, int] = {}
-    shared: dict[tuple[int, int], int] = {}
-    for k in range(fn.n_instructions()):
-        op, ins, outs = fn.instruction_id(k), fn.instruction_input(k), fn.instruction_output(k)
-        if op == ca.OP_DIV:
-            key = (ins[1], writer.get(ins[1], -1))
-            shared[key] = shared.get(key, 0) + 1
-        if op != ca.OP_OUTPUT:
-            writer[outs[0]] = k
-    writer.clear()
-    reciprocal: dict[tuple[int, int], str] = {}
-    body = []
-    for k in range(fn.n_instructions()):
-        op = fn.instruction_id(k)
-        ins = fn.instruction_input(k)
-        outs = fn.instruction_output(k)
-        if op == ca.OP_DIV and shared.get((ins[1], writer.get(ins[1], -1)), 0) > 1:
-            key = (ins[1], writer.get(ins[1], -1))
-            if key not in reciprocal:
-                reciprocal[key] = f"r{len(reciprocal)}"
-                body.append(f"const double {reciprocal[key]} = 1.0 / w{ins[1]};")
-            body.append(f"w{outs[0]} = w{ins[0]} * {reciprocal[key]};")
-            writer[outs[0]] = k
-            continue
-        if op != ca.OP_OUTPUT:
-            writer[outs[0]] = k
-        if op == ca.OP_INPUT:
-            body.append(f"w{outs[0]} = in{ins[0]}[{ins[1] * W} + l];")
-        elif op == ca.OP_OUTPUT:
-            body.append(f"out{outs[0]}[{outs[1] * W} + l] = w{ins[0]};")
-        elif op == ca.OP_CONST:
-            body.append(f"w{outs[0]} = {float(fn.instruction_constant(k))!r};")
-        elif op in _BINARY:
-            body.append(f"w{outs[0]} = " + _BINARY[op].format(a=f"w{ins[0]}", b=f"w{ins[1]}") + ";")
-        elif op in _UNARY:
-            body.append(f"w{outs[0]} = " + _UNARY[op].format(a=f"w{ins[0]}") + ";")
+    divisions_by: dict[int, int] = {}
+    for k in range(n):
+        ins, outs = fn.instruction_input(k), fn.instruction_output(k)
+        if op[k] == ca.OP_INPUT:
+            operands.append([])
+            varying.append(ins[0] not in invariant_inputs)
+        elif op[k] == ca.OP_CONST:
+            operands.append([])
+            varying.append(False)
         else:
-            raise OscarmError(f"{fn.name()}: the SoA emitter has no rule for CasADi operation {op}")
-    body = [line.replace("inf;", "INFINITY;").replace("= nan;", "= NAN;") for line in body]
-    if W == 1:
-        # Scalar code: the builtin names let GCC fuse sin and cos of one angle into sincos.
-        body = [line.replace("oscarm_vsin(", "sin(").replace("oscarm_vcos(", "cos(").replace("oscarm_vexp(", "exp(")
-                .replace("oscarm_vlog(", "log(").replace("oscarm_vpow(", "pow(") for line in body]
-    n_work = fn.sz_w()
-    decls = ", ".join(f"w{i}" for i in range(n_work))
+            srcs = [writer[i] for i in ins if i >= 0]
+            operands.append(srcs)
+            varying.append(any(varying[j] for j in srcs))
+            if op[k] == ca.OP_DIV:
+                divisions_by[srcs[1]] = divisions_by.get(srcs[1], 0) + 1
+        if op[k] != ca.OP_OUTPUT:
+            writer[outs[0]] = k
+
+    def is_hoisted(k: int) -> bool:
+        return bool(invariant_inputs) and not varying[k] and op[k] not in (ca.OP_INPUT, ca.OP_CONST, ca.OP_OUTPUT)
+
+    def is_fixed(k: int) -> bool:
+        """Whether value k is computed once per design (hoisted, or an invariant input)."""
+        return bool(invariant_inputs) and not varying[k] and op[k] != ca.OP_CONST
+
+    # Divisions cost ~16 cycles per 8 lanes: a denominator shared by several divisions, or
+    # fixed over the steps, is inverted once and multiplied (one more rounding, ~1 ulp; tested
+    # against the reference).
+    slot: dict[int | tuple[str, int], int] = {}
+    reciprocal: dict[int, str] = {}
+    step_body, invariant_body = [], []
+
+    def value(j: int, in_step: bool) -> str:
+        if op[j] == ca.OP_CONST:
+            return _literal(fn.instruction_constant(j))
+        if op[j] == ca.OP_INPUT and not varying[j]:
+            k_in, e = fn.instruction_input(j)
+            return f"in{k_in}[{e * W} + l]"
+        if in_step and is_hoisted(j):
+            return f"c[{slot[j] * W} + l]"
+        return f"w{fn.instruction_output(j)[0]}"
+
+    for k in range(n):
+        ins, outs = fn.instruction_input(k), fn.instruction_output(k)
+        if op[k] == ca.OP_OUTPUT:
+            step_body.append(f"out{outs[0]}[{outs[1] * W} + l] = {value(operands[k][0], True)};")
+            continue
+        if op[k] == ca.OP_CONST or (op[k] == ca.OP_INPUT and not varying[k]):
+            continue  # read where used
+        hoisted = is_hoisted(k)
+        body = invariant_body if hoisted else step_body
+        args = [value(j, not hoisted) for j in operands[k]]
+        target = f"w{outs[0]}"
+        if op[k] == ca.OP_INPUT:
+            line = f"{target} = in{ins[0]}[{ins[1] * W} + l];"
+        elif op[k] == ca.OP_DIV and (divisions_by.get(operands[k][1], 0) > 1 or is_fixed(operands[k][1])):
+            den = operands[k][1]
+            if den not in reciprocal:
+                if op[den] == ca.OP_CONST:
+                    reciprocal[den] = f"(1.0 / {value(den, True)})"  # folded by the compiler
+                elif is_fixed(den):
+                    reciprocal[den] = f"c[{len(slot) * W} + l]"
+                    slot[("reciprocal", den)] = len(slot)
+                    invariant_body.append(f"c[{slot[('reciprocal', den)] * W} + l] = 1.0 / {value(den, False)};")
+                else:
+                    reciprocal[den] = f"r{len(reciprocal)}"
+                    body.append(f"const double {reciprocal[den]} = 1.0 / {args[1]};")
+            line = f"{target} = {args[0]} * {reciprocal[den]};"
+        elif op[k] in _BINARY:
+            line = f"{target} = " + _BINARY[op[k]].format(a=args[0], b=args[1]) + ";"
+        elif op[k] in _UNARY:
+            line = f"{target} = " + _UNARY[op[k]].format(a=args[0]) + ";"
+        else:
+            raise OscarmError(f"{fn.name()}: the SoA emitter has no rule for CasADi operation {op[k]}")
+        body.append(line)
+        if hoisted:
+            slot[k] = len(slot)
+            invariant_body.append(f"c[{slot[k] * W} + l] = {target};")
+
+    def function(fname: str, signature: str, body: list[str], pointers: list[str]) -> list[str]:
+        used = sorted({int(tok[1:]) for line in body for tok in _WORK.findall(line)})
+        if W == 1:
+            # Scalar code: the plain libm names (GCC knows them as builtins).
+            body = [line.replace("oscarm_vexp(", "exp(").replace("oscarm_vlog(", "log(").replace("oscarm_vpow(", "pow(")
+                    for line in body]
+        return [
+            # noinline keeps the step a function of its own, so its machine code can be counted.
+            f"__attribute__((noinline)) static void {fname}({signature}) {{",
+            *pointers,
+            "  long long l;",
+            "#pragma omp simd" if W > 1 else "",
+            f"  for (l = 0; l < {W}; ++l) {{",
+            f"    double {', '.join(f'w{i}' for i in used)};" if used else "",
+            *("    " + line for line in body),
+            "  }",
+            "}",
+        ]
+
     # Hoisting the array pointers out of the lane loop lets GCC see unit-stride vector accesses.
-    lines = [
-        # noinline keeps the step a function of its own, so its machine code can be counted.
-        f"__attribute__((noinline)) static void {name}(const double* const* in, double* const* out) {{",
-        *(f"  const double* restrict in{k} = in[{k}];" for k in range(fn.n_in())),
-        *(f"  double* restrict out{k} = out[{k}];" for k in range(fn.n_out())),
-        "  long long l;",
-        "#pragma omp simd" if W > 1 else "",
-        f"  for (l = 0; l < {W}; ++l) {{",
-        f"    double {decls};",
-        *("    " + line for line in body),
-        "  }",
-        "}",
-    ]
+    in_ptrs = [f"  const double* restrict in{k} = in[{k}];" for k in range(fn.n_in())]
+    out_ptrs = [f"  double* restrict out{k} = out[{k}];" for k in range(fn.n_out())]
+    lines = []
+    if invariant_inputs:
+        lines.append(f"/* {name}: n_invariant = {len(slot)} */")
+        lines += function(f"{name}_invariant", "const double* const* in, double* restrict c",
+                          invariant_body, [p for k, p in enumerate(in_ptrs) if k in invariant_inputs])
+        signature = "const double* const* in, double* const* out, const double* restrict c"
+    else:
+        signature = "const double* const* in, double* const* out"
+    lines += function(name, signature, step_body, in_ptrs + out_ptrs)
     return "\n".join(lines) + "\n"
+
+
+_WORK = re.compile(r"\bw\d+\b")
+
+
+def _literal(x: float) -> str:
+    if x != x:
+        return "NAN"
+    if x in (float("inf"), float("-inf")):
+        return "INFINITY" if x > 0 else "(-INFINITY)"
+    return f"({float(x)!r})"
+
+
+def n_invariant(source: str, name: str) -> int:
+    """The number of hoisted values per lane that :func:`emit_soa` wrote for ``name``."""
+    match = re.search(rf"/\* {re.escape(name)}: n_invariant = (\d+) \*/", source)
+    if not match:
+        raise OscarmError(f"no hoisted values recorded for {name}")
+    return int(match.group(1))

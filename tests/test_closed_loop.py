@@ -126,22 +126,27 @@ def test_batch_equals_one_design_at_a_time_bit_for_bit(path):
         np.testing.assert_array_equal(values, metrics_only.metrics[name])
 
 
-@pytest.mark.parametrize("name", ["cctc-sampled-step", "zn-continuous", "dls-circle-nullspace-impulse", "acctc-sine",
+@pytest.mark.parametrize("name", ["cctc-sampled-step", "cctc-continuous-step", "cctc-continuous-quintic", "zn-continuous",
+                                  "dls-circle-nullspace-impulse", "acctc-sine", "dynamic-continuous-substeps",
                                   "no-cancellation-limits", "realism"])
-def test_fast_path_equals_casadi_generated_reference_path(name):
-    """The SoA emitter's code (vectorised, libmvec sin/cos) against CasADi's generated step."""
+def test_emitted_paths_equal_casadi_generated_reference_path(name):
+    """Our emitter's step (inline sin/cos, hoisted invariants, shared reciprocals), vectorised
+    (fast) and scalar, against CasADi's generated step, over 1 s: to 1e-12 of each signal's scale."""
     from oscarm.runtime.simulation import Simulator
 
-    options = dict(CONFIGURATIONS, realism=dict(noise_std=1e-5, quantization=1e-4, delay=True))[name]
+    options = dict(CONFIGURATIONS, realism=dict(noise_std=1e-5, quantization=1e-4, delay=True),
+                   **{"cctc-continuous-step": dict(mode="continuous")})[name]
     sim = Simulator(Experiment(horizon=1.0, **options))
     rng = np.random.default_rng(9)
     gains = Gains.of(rng.uniform(10, 50, (10, 2)), rng.uniform(5, 30, (10, 2)), rng.uniform(0, 5, (10, 2)))
-    fast, reference = sim.run(gains, path="fast"), sim.run(gains, path="reference")
-    for key in ("H", "e", "q", "v", "tau", "base"):
-        a, b = getattr(fast, key), getattr(reference, key)
-        assert np.max(np.abs(a - b)) <= 1e-12 * max(1.0, np.abs(b).max()), key
-    for key, values in reference.metrics.items():
-        np.testing.assert_allclose(fast.metrics[key], values, rtol=1e-10, atol=1e-13, err_msg=key)
+    reference = sim.run(gains, path="reference")
+    for path in ("fast", "scalar"):
+        emitted = sim.run(gains, path=path)
+        for key in ("H", "e", "q", "v", "tau", "base"):
+            a, b = getattr(emitted, key), getattr(reference, key)
+            assert np.max(np.abs(a - b)) <= 1e-12 * max(1.0, np.abs(b).max()), (path, key)
+        for key, values in reference.metrics.items():
+            np.testing.assert_allclose(emitted.metrics[key], values, rtol=1e-10, atol=1e-13, err_msg=f"{path} {key}")
 
 
 def test_compiled_loop_equals_casadi_generated_mapaccum(tmp_path):

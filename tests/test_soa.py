@@ -1,0 +1,85 @@
+"""The structure-of-arrays emitter's own pieces: its inline sin/cos and its hoisting of invariants."""
+
+from __future__ import annotations
+
+import ctypes
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from oscarm.runtime.library import LIBRARY
+
+EPS = np.finfo(float).eps
+
+
+def _sincos(library_folder, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    lib = ctypes.CDLL(str(library_folder / LIBRARY))
+    x = np.ascontiguousarray(x, dtype=float)
+    s, c = np.empty_like(x), np.empty_like(x)
+    ptr = ctypes.POINTER(ctypes.c_double)
+    lib.oscarm_sincos_array(ctypes.c_longlong(x.size), x.ctypes.data_as(ptr), s.ctypes.data_as(ptr), c.ctypes.data_as(ptr))
+    return s, c
+
+
+@pytest.mark.parametrize("scale", [1e-6, 1.0, np.pi, 10.0, 1e3, 1e6, 1e12])
+def test_inline_sincos_is_within_one_ulp_of_one_against_libm(default_case, scale):
+    """Every emitted step evaluates sin and cos inline; numpy's (libm's, correctly rounded in
+    practice) are the reference. Bound: absolute error <= eps (one ulp of 1) on uniform draws
+    over [-scale, scale], the lane loop's vector code included (n is not a multiple of 8)."""
+    rng = np.random.default_rng(int(scale * 7) % 2**32)
+    x = rng.uniform(-scale, scale, 100_003)
+    s, c = _sincos(default_case.compiled.folder, x)
+    assert np.max(np.abs(s - np.sin(x))) <= EPS
+    assert np.max(np.abs(c - np.cos(x))) <= EPS
+
+
+def test_inline_sincos_quadrant_boundaries_and_non_finite(default_case):
+    k = np.arange(-40, 41)
+    edges = np.concatenate([k * np.pi / 2, k * np.pi / 4, np.nextafter(k * np.pi / 4, np.inf), np.nextafter(k * np.pi / 4, -np.inf)])
+    s, c = _sincos(default_case.compiled.folder, edges)
+    assert np.max(np.abs(s - np.sin(edges))) <= EPS
+    assert np.max(np.abs(c - np.cos(edges))) <= EPS
+    s, c = _sincos(default_case.compiled.folder, np.array([np.nan, np.inf, -np.inf]))
+    assert np.isnan(s).all() and np.isnan(c).all()
+
+
+def test_hoisting_moves_only_what_depends_on_invariant_inputs(tmp_path):
+    """A Function of a varying x and a fixed p: the hoisted part computes the p-only values, the
+    step reads them, and both compiled together equal the Function (divisions by p become
+    products with one reciprocal per design)."""
+    import subprocess
+
+    from oscarm.symbolic.soa import VECTOR_MATH, emit_soa, n_invariant
+
+    x, p = ca.SX.sym("x", 2), ca.SX.sym("p", 2)
+    fn = ca.Function("f", [x, p], [ca.vertcat(x[0] / p[0] + ca.sin(x[1]) * p[0] * p[1], x[1] / (p[0] + p[1]) + 1 / p[1], p[1] ** 2)])
+    width = 8
+    code = emit_soa(fn, "f_soa", width, invariant_inputs=(1,))
+    n_hoisted = n_invariant(code, "f_soa")
+    step_part = code[code.index("static void f_soa(const"):]
+    assert "/" not in step_part.replace("/*", "").replace("*/", ""), "a division by fixed inputs is left in the step"
+    driver = f"""
+#include <math.h>
+#define CASADI_SYMBOL_EXPORT
+{VECTOR_MATH}
+{code}
+void run(const double* x, const double* p, double* out) {{
+  double c[{n_hoisted} * {width} + 1];
+  const double* in[2] = {{x, p}};
+  double* o[1] = {{out}};
+  f_soa_invariant(in, c);
+  f_soa(in, o, c);
+}}
+"""
+    (tmp_path / "f.c").write_text(driver)
+    subprocess.run(["cc", "-O2", "-fPIC", "-shared", "-o", "f.so", "f.c", "-lm"], cwd=tmp_path, check=True)
+    lib = ctypes.CDLL(str(tmp_path / "f.so"))
+    rng = np.random.default_rng(3)
+    X, P = rng.normal(size=(width, 2)), rng.uniform(0.5, 2.0, (width, 2))
+    out = np.empty((3, width))
+    ptr = ctypes.POINTER(ctypes.c_double)
+    xs, ps = np.ascontiguousarray(X.T), np.ascontiguousarray(P.T)
+    lib.run(xs.ctypes.data_as(ptr), ps.ctypes.data_as(ptr), out.ctypes.data_as(ptr))
+    expected = np.hstack([np.array(fn(X[i], P[i])) for i in range(width)])
+    np.testing.assert_allclose(out, expected, rtol=4 * EPS, atol=0)
