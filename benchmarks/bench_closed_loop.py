@@ -145,24 +145,42 @@ def casadi_peers(batch: int = 1000) -> dict:
     gains = sim.gain_array(Gains.of(40.0, 10.0, 0.0))[0]
     t = np.arange(N_STEPS)[None, :] * DT
     args = [prep["s0"][0], t, ins["w"][0], gains, ins["p_plant"], ins["p_ctrl"], ins["ref"], ins["cfg"]]
+    # Inputs are converted to casadi.DM once, outside the timed calls, at full size (one column
+    # per step and design): converting numpy arrays on each call, or letting map/mapaccum
+    # broadcast single columns, costs more than the simulation itself (4x for one trajectory).
+    columns = [np.asarray(a, float).reshape(-1, 1) for a in args]
+    one_args = [ca.DM(columns[0]), ca.DM(t)] + [ca.DM(np.tile(a, (1, N_STEPS))) for a in columns[2:]]
     out = {}
     sim_vm = step.mapaccum("sim", N_STEPS)
-    out["CasADi virtual machine, one trajectory"] = N_STEPS / _best(lambda: sim_vm(*args), repeat=2)
+    out["CasADi virtual machine, one trajectory"] = N_STEPS / _best(lambda: sim_vm(*one_args), repeat=2)
     with tempfile.TemporaryDirectory() as tmp:
         batched = sim_vm.map(batch, "thread", 2)
+        step_map = step.map(batch, "thread", 2)
         cg = ca.CodeGenerator("peer.c")
-        cg.add(sim_vm)
-        cg.add(batched)
+        for fn in (sim_vm, batched, step_map):
+            cg.add(fn)
         cg.generate(tmp + "/")
         subprocess.run(["cc", "-O3", "-march=native", "-fPIC", "-shared", "-pthread", "-o", "peer.so", "peer.c", "-lm"],
                        cwd=tmp, check=True)
-        one = ca.external("sim", str(Path(tmp) / "peer.so"))
-        many = ca.external(batched.name(), str(Path(tmp) / "peer.so"))
-        out["CasADi generated C, one trajectory"] = N_STEPS / _best(lambda: one(*args), number=10)
-        # Full-size arrays for every input: broadcasting inside map/mapaccum costs 2.4x here.
-        full = [np.tile(np.asarray(a, float).reshape(-1, 1) if np.ndim(a) <= 1 else a, (1, batch)) for a in args]
-        full[1] = np.tile(t, (1, batch))
-        out[f"CasADi generated C, 'thread'-mapped batch of {batch}"] = batch * N_STEPS / _best(lambda: many(*full))
+        library = str(Path(tmp) / "peer.so")
+        one = ca.external("sim", library)
+        many = ca.external(batched.name(), library)
+        stepper = ca.external(step_map.name(), library)
+        out["CasADi generated C, one trajectory"] = N_STEPS / _best(lambda: one(*one_args), number=10)
+        many_args = [ca.DM(np.tile(np.asarray(a), (1, batch))) for a in one_args]
+        out[f"CasADi generated C, 'thread'-mapped batch of {batch}"] = batch * N_STEPS / _best(lambda: many(*many_args))
+        # The other arrangement: the step mapped over the designs, the loop over time in Python.
+        fixed = [ca.DM(np.tile(a, (1, batch))) for a in columns[2:]]
+        s_start = ca.DM(np.tile(columns[0], (1, batch)))
+        times = [ca.DM(np.full((1, batch), k * DT)) for k in range(N_STEPS)]
+
+        def loop(n=400):
+            s = s_start
+            for k in range(n):
+                s, _ = stepper(s, times[k], *fixed)
+
+        out[f"CasADi generated C, 'thread'-mapped step, Python loop over time, batch of {batch} (400 steps, extrapolated)"] = (
+            batch * 400 / _best(loop))
     return out
 
 
@@ -226,14 +244,15 @@ def instruction_profile() -> dict:
 
 
 def machine_instructions(library: Path, symbol: str) -> dict:
-    """Instructions of a function in the compiled kernel (objdump), and its math-library calls."""
+    """Instructions of a function in the compiled kernel (objdump), its calls and divisions."""
     try:
         text = subprocess.run(["objdump", "-d", "--no-show-raw-insn", f"--disassemble={symbol}", str(library)],
                               capture_output=True, text=True, check=True).stdout
     except (OSError, subprocess.CalledProcessError):
         return {}
     body = [line for line in text.splitlines() if line.startswith(" ") and ":" in line and "\t" in line]
-    return {"instructions": len(body), "calls": sum("call" in line for line in body)}
+    return {"instructions": len(body), "calls": sum("call" in line for line in body),
+            "divisions": sum(("vdivpd" in line or "divsd" in line) for line in body)}
 
 
 def bounds(library: Path, ghz: float) -> dict:
@@ -241,8 +260,9 @@ def bounds(library: Path, ghz: float) -> dict:
 
     The front end issues at most 4 instructions per cycle, so one step of the scalar emitted code
     takes at least instructions / 4 cycles, and one 8-lane block step of the vector code
-    likewise (per lane: / 8). Calls into libm/libmvec (sin, cos) are counted as one instruction,
-    so the true bound is lower.
+    likewise (per lane: / 8). sin and cos are inline, so the code makes no calls; the divisions,
+    which issue as one instruction but occupy the divider for many cycles, make the true bound
+    lower.
     """
     scalar = machine_instructions(library, "oscarm_loop_soa1")
     vector = machine_instructions(library, "oscarm_loop_soa8")
@@ -296,9 +316,10 @@ def markdown(r: dict) -> str:
               f"{p['sin_cos']} sin/cos."]
     if "vector_steps_per_s" in b:
         lines += ["", f"Compiled, the scalar step is {b['scalar']['instructions']} machine instructions "
-                  f"({b['scalar']['calls']} calls into libm) and the 8-lane step {b['vector']['instructions']} "
-                  f"({b['vector']['calls']} calls into libmvec). At {b['clock_GHz']:.2f} GHz and at most 4 "
-                  f"instructions a cycle, one core can do at most {b['scalar_steps_per_s'] / 1e6:.1f} M steps/s "
-                  f"with the scalar code and {b['vector_steps_per_s'] / 1e6:.1f} M steps/s with the vector code "
-                  "(math-library calls counted as one instruction, so the true bounds are lower)."]
+                  f"({b['scalar']['divisions']} divisions, {b['scalar']['calls']} calls) and the 8-lane step "
+                  f"{b['vector']['instructions']} ({b['vector']['divisions']} divisions, {b['vector']['calls']} calls). "
+                  f"At {b['clock_GHz']:.2f} GHz and at most 4 instructions a cycle, one core can do at most "
+                  f"{b['scalar_steps_per_s'] / 1e6:.1f} M steps/s with the scalar code and "
+                  f"{b['vector_steps_per_s'] / 1e6:.1f} M steps/s with the vector code (a division counted as one "
+                  "instruction, so the true bounds are lower)."]
     return "\n".join(lines)

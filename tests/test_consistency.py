@@ -80,7 +80,7 @@ def test_terms_function_matches_single_terms(case):
 
 def test_batch_equals_one_state_at_a_time(case):
     """The reference batch path runs the single-state C function: bit for bit. The fast path
-    (8 states per vector, libmvec sin/cos) agrees to 1e-13."""
+    (8 states per vector, inline sin/cos) agrees to 1e-13."""
     c = case.compiled
     sig = c.signatures["terms"]
     n = len(case.q)
