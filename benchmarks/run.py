@@ -7,8 +7,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
+
+# As the command line does (oscarm.cli): OpenBLAS threads left spinning by the peers' numpy
+# calls would take cores from the timed batches.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 

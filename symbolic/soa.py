@@ -47,7 +47,7 @@ static inline double oscarm_ceil(double a) { double r = oscarm_round_nearest(a);
 /* sin and cos of one angle, inline and branch-free so that a lane loop stays vectorised and
    keeps its registers (a call into the math library spills every live vector register).
    x = n pi/2 + r with |r| <= pi/4: n rounded from x 2/pi, r by Cody-Waite reduction with pi/2
-   in three parts (fused multiply-adds make each product exact, so r is accurate to ~1e-16 for
+   in two parts (fused multiply-adds make each product exact, so r is accurate to ~1e-16 for
    |x| < 2^50); sin r and cos r by their Taylor series to r^17 and r^16 (truncation < 1e-18 at
    pi/4, coefficients 1/k! rounded to double); the quadrant n mod 4 picks and signs them.
    Absolute error <= 1 ulp of 1 against libm (tests/test_soa.py); NaN and +-inf give NaN. Both
@@ -55,9 +55,8 @@ static inline double oscarm_ceil(double a) { double r = oscarm_round_nearest(a);
 static inline double oscarm_sincos_pick(double x, int want_cos) {
   const double n = oscarm_rint51(x * 0.6366197723675814);
 #ifdef __FMA__
-  double r = fma(-n, 1.5707963267948966, x);
-  r = fma(-n, 6.123233995736766e-17, r);
-  r = fma(-n, -1.4973849048591698e-33, r);
+  /* The third part of pi/2 (-1.5e-33) would change r by < 2e-18 for |n| < 2^50: left out. */
+  const double r = fma(-n, 6.123233995736766e-17, fma(-n, 1.5707963267948966, x));
 #else
   /* Without fused multiply-adds: pi/2 in 32-bit parts, so that n * part is exact for
      |n| < 2^21 (|x| < 3e6). */

@@ -7,10 +7,17 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from typing import Sequence
 
-import numpy as np
+# The compiled kernels bring their own threads (OpenMP). OpenBLAS's threads busy-wait after
+# every numpy call and took a third of the two cores from a batch here; numpy only ever
+# multiplies small matrices in oscarm, so the command line runs it single-threaded (set
+# before numpy is first imported; an explicit setting wins).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
 
 from oscarm.errors import OscarmError
 
