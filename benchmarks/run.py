@@ -11,9 +11,10 @@ import os
 import sys
 from pathlib import Path
 
-# As the command line does (oscarm.cli): OpenBLAS threads left spinning by the peers' numpy
-# calls would take cores from the timed batches.
+# As the command line does (oscarm.cli): threads left spinning by the peers' numpy calls
+# (OpenBLAS) or by a 1-thread run (OpenMP) would take cores from the timed batches.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_WAIT_POLICY", "passive")
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 

@@ -11,11 +11,14 @@ import os
 import sys
 from typing import Sequence
 
-# The compiled kernels bring their own threads (OpenMP). OpenBLAS's threads busy-wait after
-# every numpy call and took a third of the two cores from a batch here; numpy only ever
-# multiplies small matrices in oscarm, so the command line runs it single-threaded (set
-# before numpy is first imported; an explicit setting wins).
+# The compiled kernels bring their own threads (OpenMP). Threads that busy-wait between calls
+# take cores from the next batch: OpenBLAS's after every numpy call (a third of the two cores
+# here; numpy only multiplies small matrices in oscarm, so it runs single-threaded), and
+# OpenMP's own after a region (up to 15 % of a 2-thread batch that followed a 1-thread one;
+# the kernel's regions last milliseconds, so sleeping workers cost nothing). Set before numpy
+# and the kernels are first loaded; explicit settings win.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_WAIT_POLICY", "passive")
 
 import numpy as np  # noqa: E402
 
