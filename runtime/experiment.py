@@ -89,7 +89,10 @@ class Experiment:
     noise_std : float
         Standard deviation of white measurement noise on q and v (same units; 0: none).
     noise_seed : int
-        Seed of the measurement noise.
+        Seed of the measurement noise: the draws are ``noise_std *
+        numpy.random.default_rng(noise_seed).standard_normal((n_samples + 1, 2 nq))``, one row
+        [on q, on v] per sample, the same for every design of a batch. Noise is added first,
+        then q is quantised.
     torque_limit : float
         Symmetric saturation of every actuator, N or N m (inf: none).
     delay : bool

@@ -3,8 +3,9 @@
 Each RK4 stage calls the compiled dynamics (:class:`~oscarm.runtime.CompiledModel`, parametric
 variant) and computes Eq. 19 with numpy. It is slow (tens of microseconds a step) and exists to
 be read and to check the generated loop against (tests/test_closed_loop.py). It covers the
-controllers, modes, references, disturbances and pseudo-inverses of
-:class:`~oscarm.runtime.experiment.Experiment`, not the measurement realism options.
+controllers, modes, references, disturbances, pseudo-inverses and the measurement realism
+(noise, quantisation, one-sample delay, torque limits) of
+:class:`~oscarm.runtime.experiment.Experiment`.
 """
 
 from __future__ import annotations
@@ -89,14 +90,32 @@ def controller(experiment, model, p_ctrl, gains, q, v, eps, yf, t, H0):
     return np.clip(tau, -limit, limit), e, dyf
 
 
-def simulate_reference(experiment: Experiment, gains: np.ndarray, model, p_plant, p_ctrl, s0, H0, x_eq, base):
+def measure(experiment: Experiment, q: np.ndarray, v: np.ndarray, noise_k: np.ndarray | None):
+    """What the controller's sensors report at one sample: noise on q and v, then q quantised."""
+    nq = len(q)
+    qm, vm = q, v
+    if experiment.noise_std > 0:
+        qm, vm = q + noise_k[:nq], v + noise_k[nq:]
+    if experiment.quantization > 0:
+        step = experiment.quantization
+        qm = step * np.floor(qm / step + 0.5)
+    return qm, vm
+
+
+def simulate_reference(experiment: Experiment, gains: np.ndarray, model, p_plant, p_ctrl, s0, H0, x_eq, base,
+                       noise: np.ndarray | None = None):
     """Run one design; returns (states (N+1, ns), obs dict of arrays over the N+1 samples).
 
     ``model`` is the parametric CompiledModel; ``gains`` the kernel's gain vector; ``s0`` the
-    initial [q, v, eps, yf].
+    initial [q, v, eps, yf] (and, with ``experiment.delay``, the measurement held from before
+    the start, [q_prev, v_prev]); ``noise``, shape (N+1, 2 nq), the sensor noise on [q, v] at
+    each sample, needed when ``experiment.noise_std > 0``.
     """
-    if experiment.quantization or experiment.noise_std or experiment.delay:
-        raise OscarmError("the reference loop does not model measurement realism")
+    realism = experiment.quantization or experiment.noise_std or experiment.delay
+    if realism and experiment.mode != "sampled":
+        raise OscarmError("measurement realism needs mode = 'sampled'")
+    if experiment.noise_std > 0 and (noise is None or noise.shape != (experiment.n_samples + 1, 2 * model.nq)):
+        raise OscarmError("noise_std > 0 needs the noise draws, shape (n_samples + 1, 2 nq)")
     nq, m = model.nq, len(H0)
     B = np.zeros(nq)
     B[base] = 1.0
@@ -110,8 +129,13 @@ def simulate_reference(experiment: Experiment, gains: np.ndarray, model, p_plant
     states, H, Hd, e, tau_log = [], [], [], [], []
     for k in range(experiment.n_samples + 1):
         t = k * T
-        q, v, eps, yf = s[:nq], s[nq:2 * nq], s[2 * nq:2 * nq + m], s[2 * nq + m:]
-        tau, e_ctrl, dyf = controller(experiment, model, p_ctrl, gains, q, v, eps, yf, t, H0)
+        q, v, eps, yf = s[:nq], s[nq:2 * nq], s[2 * nq:2 * nq + m], s[2 * nq + m:2 * nq + 2 * m]
+        qm, vm = q, v
+        if experiment.mode == "sampled":
+            qm_now, vm_now = measure(experiment, q, v, None if noise is None else noise[k])
+            # With the delay, the controller acts on the previous sample's measurement.
+            qm, vm = (s[2 * nq + 2 * m:3 * nq + 2 * m], s[3 * nq + 2 * m:]) if experiment.delay else (qm_now, vm_now)
+        tau, e_ctrl, dyf = controller(experiment, model, p_ctrl, gains, qm, vm, eps, yf, t, H0)
         states.append(s.copy())
         H.append(model.tip(q, p=p_plant))
         Hd.append(reference_signal(experiment, t, H0)[0])
@@ -126,11 +150,10 @@ def simulate_reference(experiment: Experiment, gains: np.ndarray, model, p_plant
                 k4q, k4v = v + dt * k3v, accel(q + dt * k3q, v + dt * k3v, tau, t0 + dt)
                 q = q + dt / 6 * (k1q + 2 * k2q + 2 * k3q + k4q)
                 v = v + dt / 6 * (k1v + 2 * k2v + 2 * k3v + k4v)
-            H_meas = model.tip(s[:nq], p=p_ctrl)
             if experiment.controller == "zn":
                 N, Td = gains[2 * m:], 0.125 * gains[m:2 * m]
-                yf = yf + (1 - np.exp(-T * N / Td)) * (H_meas - yf)
-            s = np.concatenate([q, v, eps + T * e_ctrl, yf])
+                yf = yf + (1 - np.exp(-T * N / Td)) * (model.tip(qm, p=p_ctrl) - yf)
+            s = np.concatenate([q, v, eps + T * e_ctrl, yf] + ([qm_now, vm_now] if experiment.delay else []))
         else:
             def rhs(z, time):
                 tz, ez, dz = controller(experiment, model, p_ctrl, gains, z[:nq], z[nq:2 * nq],

@@ -196,14 +196,32 @@ CONFIGURATIONS = {
 }
 
 
-@pytest.mark.parametrize("name", list(CONFIGURATIONS))
+#: The measurement realism options (sampled mode), alone and together.
+REALISM = {
+    "noise": dict(noise_std=1e-4, noise_seed=5),
+    "quantized": dict(quantization=2 * np.pi / 4096),
+    "delayed-zn": dict(controller="zn", delay=True),
+    "noise-quantized-delayed-limited": dict(noise_std=1e-5, noise_seed=8, quantization=1e-4, delay=True, torque_limit=8.0),
+}
+
+
+@pytest.mark.parametrize("name", list(CONFIGURATIONS) + list(REALISM))
 def test_python_reference_loop_equals_the_compiled_loop(name, parametric):
-    experiment = Experiment(horizon=0.2, **CONFIGURATIONS[name])
+    """The plain Python loop (runtime/reference_loop.py) and the compiled loop, to 1e-12. The
+    noise is drawn by the recipe the Simulator documents: noise_std times standard normals from
+    numpy's default_rng(noise_seed), one row of 2 nq per sample."""
+    experiment = Experiment(horizon=0.2, **dict(CONFIGURATIONS, **REALISM)[name])
     result = simulate(experiment, Gains.of(40.0, 10.0, 3.0))
     p = np.array(list(result.provenance["parameters"].values()))
     p_ctrl = p * np.array([experiment.model_error.get(n, 1.0) for n in parametric.parameter_names])
-    s0 = np.concatenate([result.q[0, 0], result.v[0, 0], np.zeros(2), parametric.tip(result.q[0, 0], p=p_ctrl)])
-    states, obs = simulate_reference(experiment, result.gains[0], parametric, p, p_ctrl, s0, result.H0[0], result.x_eq[0], 0)
+    q0, v0 = result.q[0, 0], result.v[0, 0]
+    s0 = np.concatenate([q0, v0, np.zeros(2), parametric.tip(q0, p=p_ctrl)] + ([q0, v0] if experiment.delay else []))
+    noise = None
+    if experiment.noise_std > 0:
+        rng = np.random.default_rng(experiment.noise_seed)
+        noise = experiment.noise_std * rng.standard_normal((experiment.n_samples + 1, 2 * len(q0)))
+    states, obs = simulate_reference(experiment, result.gains[0], parametric, p, p_ctrl, s0, result.H0[0], result.x_eq[0], 0,
+                                     noise)
     ours = np.concatenate([result.q[0], result.v[0]], axis=1)
     assert np.max(np.abs(states[:, :6] - ours)) <= 1e-12 * max(1, np.abs(ours).max())
     for key in ("H", "e", "tau", "base"):
