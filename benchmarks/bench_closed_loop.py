@@ -274,17 +274,9 @@ def bounds(library: Path, ghz: float) -> dict:
     return out
 
 
-def clock_ghz() -> float:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("cpu MHz"):
-                return float(line.split(":")[1]) / 1000
-    except OSError:
-        pass
-    return float("nan")
-
-
 def run() -> dict:
+    from oscarm.machine import cpu_ghz
+
     results = {"ours": ours()}
     results["pinocchio_python_rk4"] = pinocchio_python_rk4()
     results["scipy_solve_ivp"], results["scipy_nfev"] = scipy_solve_ivp()
@@ -295,7 +287,7 @@ def run() -> dict:
     from oscarm.runtime.simulation import Simulator
 
     library = Simulator(Experiment(mode="continuous")).kernel.folder / "liboscarm_model.so"
-    results["bounds"] = bounds(library, clock_ghz())
+    results["bounds"] = bounds(library, cpu_ghz())
     return results
 
 

@@ -162,14 +162,9 @@ def machine() -> dict:
     import casadi
     import pinocchio
 
-    cpu = "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    from oscarm.machine import cpu_name
+
+    cpu = cpu_name()
     cc = subprocess.run([os.environ.get("CC", "cc"), "--version"], capture_output=True, text=True).stdout.splitlines()[0]
     return {"cpu": cpu, "cores": os.cpu_count(), "python": sys.version.split()[0], "numpy": np.__version__,
             "casadi": casadi.__version__, "pinocchio": pinocchio.__version__, "cc": cc}

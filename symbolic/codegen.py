@@ -32,6 +32,7 @@ from pathlib import Path
 import casadi as ca
 
 from oscarm.errors import OscarmError
+from oscarm.machine import cpu_flags
 from oscarm.runtime.library import FUNCTIONS, LIBRARY, MANIFEST, MANIFEST_SCHEMA, SOURCE, read_manifest, sha256_file
 from oscarm.symbolic import _bridge
 from oscarm.symbolic.derive import derive
@@ -191,16 +192,6 @@ def _run(cmd: list[str], what: str, cwd: Path | None = None) -> str:
     return proc.stdout + proc.stderr
 
 
-def _cpu_flags() -> set[str]:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags"):
-                return set(line.split(":", 1)[1].split())
-    except OSError:
-        pass
-    return set()
-
-
 @functools.lru_cache(maxsize=8)
 def compiler_identity(cc: tuple[str, ...]) -> dict:
     """Compiler path, version line, flags, OpenMP support and resolved -march (cached)."""
@@ -226,7 +217,7 @@ def compiler_identity(cc: tuple[str, ...]) -> dict:
     flags = list(CFLAGS) + (["-fopenmp"] if openmp else [])
     # GCC prefers 256-bit vectors even where AVX-512 exists; the SoA kernels are written for
     # 8 lanes of doubles.
-    if "avx512f" in _cpu_flags():
+    if "avx512f" in cpu_flags():
         flags.append("-mprefer-vector-width=512")
     libs = ["-lm"]
     with tempfile.TemporaryDirectory() as tmp:

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from oscarm.machine import cpu_name
 from oscarm.runtime.experiment import Experiment, Gains
 
 
@@ -207,7 +208,7 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
     results["provenance"] = {
         "oscarm": __version__, "casadi": casadi.__version__, "pinocchio": pinocchio.__version__,
         "numpy": np.__version__, "python": platform.python_version(), "machine": platform.machine(),
-        "cpu": _cpu_name(), "seeds": "none: the study draws no random numbers",
+        "cpu": cpu_name(), "seeds": "none: the study draws no random numbers",
         "kernel_hash": sim.kernel.manifest["hash"], "model": sim.description.params.name,
         "parameters": sim.description.params.values(), "seconds": None,
     }
@@ -266,16 +267,6 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
     write_outputs(out, files)
     results["figures"] = axes_of
     return results
-
-
-def _cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def _html(markdown_text: str) -> str:
