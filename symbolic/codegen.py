@@ -245,7 +245,9 @@ def hash_inputs(description: ModelDescription, parametric: bool, compiler: dict)
     inputs = {
         "variant": "parametric" if parametric else "baked",
         "xacro": str(pset.xacro),
-        "xacro_sha256": hashlib.sha256(pset.xacro.read_bytes()).hexdigest(),
+        # The included files too: the parametric variant is reused across parameter values, so
+        # the expanded URDF cannot stand for the xacro's structure.
+        "xacro_sha256": _sha256_files([pset.xacro, *description.xacro_includes]),
         "base_joint": pset.base_joint,
         "tip_frame": pset.tip_frame,
         "task_axes": list(pset.task_axes),
@@ -265,6 +267,16 @@ def hash_inputs(description: ModelDescription, parametric: bool, compiler: dict)
     if not parametric:
         inputs["urdf_sha256"] = hashlib.sha256(description.urdf_xml.encode()).hexdigest()
     return inputs
+
+
+def _sha256_files(paths) -> str:
+    digest = hashlib.sha256()
+    for path in paths:
+        try:
+            digest.update(Path(path).read_bytes())
+        except OSError as exc:
+            raise OscarmError(f"cannot read {path} for the model hash: {exc.strerror}") from None
+    return digest.hexdigest()
 
 
 def _digest(inputs: dict) -> str:

@@ -97,6 +97,40 @@ def test_parametric_build_is_shared_by_all_parameter_values():
     assert a.folder == b.folder
 
 
+def test_editing_a_xacro_include_regenerates_the_parametric_variant(tmp_path):
+    """The parametric build is shared across parameter values, so its hash covers the xacro's
+    files, included ones too: moving the tip in an included file must not reuse the old code."""
+    xacro_text = (DEFAULT_PARAMS.parent.parent / "arm2r_on_spring_base.urdf.xacro").read_text()
+    tip = """  <joint name="tip_joint" type="fixed">
+    <parent link="link2"/>
+    <child link="tip"/>
+    <origin xyz="${a2} 0 0" rpy="0 0 0"/>
+  </joint>
+"""
+    assert tip in xacro_text
+    (tmp_path / "robot.urdf.xacro").write_text(xacro_text.replace(tip, '  <xacro:include filename="tip.xacro"/>\n'))
+    include = tmp_path / "tip.xacro"
+    include.write_text('<?xml version="1.0"?>\n<robot xmlns:xacro="http://www.ros.org/wiki/xacro">\n'
+                       + tip.replace("${a2} 0 0", "${a2} 0.01 0") + "</robot>\n")
+    params = tmp_path / "robot.toml"
+    params.write_text(DEFAULT_PARAMS.read_text().replace('xacro = "../arm2r_on_spring_base.urdf.xacro"', 'xacro = "robot.urdf.xacro"'))
+    root = tmp_path / "gen"
+    q = np.array([0.0, 0.4, 0.9])
+    description = load_description(params)
+    assert description.xacro_includes == (str(include.resolve()),)
+    first = generate(description, parametric=True, root=root)
+    assert generate(load_description(params), parametric=True, root=root).cache_hit
+    include.write_text(include.read_text().replace("0.01 0", "0.03 0"))
+    edited = load_description(params)
+    second = generate(edited, parametric=True, root=root)
+    assert not second.cache_hit and second.hash != first.hash
+    model = pin.buildModelFromXML(edited.urdf_xml)
+    data = model.createData()
+    pin.framesForwardKinematics(model, data, q)
+    expected = data.oMf[model.getFrameId("tip")].translation[:2]
+    np.testing.assert_allclose(load(second).tip(q, p=edited.params.vector()), expected, rtol=0, atol=1e-12)
+
+
 def _corrupt(folder: Path, name: str):
     path = folder / name
     data = bytearray(path.read_bytes())

@@ -61,11 +61,12 @@ def xacro_arguments(path: Path) -> list[str]:
     return [el.get("name") for el in root.iter(f"{XACRO_NS}arg")]
 
 
-def expand_xacro(params: ParameterSet) -> str:
+def expand_xacro(params: ParameterSet, includes: list[str] | None = None) -> str:
     """Expand the parameter set's xacro with its values and return the URDF text.
 
     Every ``<xacro:arg>`` the file declares must be a parameter of the set; values are passed
-    with full double precision (``repr``).
+    with full double precision (``repr``). ``includes``, if given, receives the paths of the
+    files the expansion read through ``<xacro:include>`` (from xacro's own record of them).
     """
     import xacro
 
@@ -77,12 +78,15 @@ def expand_xacro(params: ParameterSet) -> str:
             f"{path}: xacro argument(s) {', '.join(missing)} have no parameter in {params.path}"
         )
     mappings = {name: repr(params.parameters[name].value) for name in declared}
+    first_include = len(xacro.all_includes)
     try:
         doc = xacro.process_file(str(path), mappings=mappings)
     except xml.parsers.expat.ExpatError as exc:
         raise OscarmError(f"{path}: malformed XML: {exc}") from None
     except Exception as exc:  # xacro raises bare exceptions of several types
         raise OscarmError(f"{path}: xacro failed: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
+    if includes is not None:
+        includes.extend(str(Path(f).resolve()) for f in xacro.all_includes[first_include:])
     return doc.toprettyxml(indent="  ")
 
 
@@ -144,10 +148,13 @@ class ModelDescription:
     params : ParameterSet
     urdf_xml : str
         The expanded URDF text.
+    xacro_includes : tuple of str
+        Absolute paths of the files the xacro included (hashed with it for code reuse).
     """
 
     params: ParameterSet
     urdf_xml: str
+    xacro_includes: tuple[str, ...] = ()
 
     @cached_property
     def robot(self):
@@ -235,7 +242,9 @@ class ModelDescription:
 
 def describe(params: ParameterSet) -> ModelDescription:
     """Expand, load and check the model of a parameter set."""
-    description = ModelDescription(params, expand_xacro(params))
+    includes: list[str] = []
+    urdf_xml = expand_xacro(params, includes)
+    description = ModelDescription(params, urdf_xml, tuple(dict.fromkeys(includes)))
     description.robot  # noqa: B018 - runs the structural checks now, not at first use
     description.structure  # noqa: B018
     return description
