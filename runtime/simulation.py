@@ -54,25 +54,29 @@ class ClosedLoopKernel:
             self._drivers[path] = fn
         spec = self.manifest["functions"]["step"]["inputs"]
         self.input_sizes = {i["name"]: i["shape"][0] for i in spec}
-        self._progress = self._lib.oscarm_progress
-        self._progress.restype = ctypes.c_longlong
-        self._progress_reset = self._lib.oscarm_progress_reset
 
-    def _run_with_progress(self, call, total: int) -> int:
-        """Run the C call in a thread (ctypes releases the GIL) and show its sample counter."""
+    @staticmethod
+    def _run_with_progress(call, total: int) -> int:
+        """Run the C call in a thread (ctypes releases the GIL) and show the samples it counts.
+
+        The counter belongs to this call, so simulations running in parallel threads each show
+        their own.
+        """
         import threading
 
         from tqdm import tqdm
 
-        self._progress_reset()
+        counter = ctypes.c_longlong(0)
         box = {}
-        thread = threading.Thread(target=lambda: box.setdefault("rc", call()))
+        thread = threading.Thread(target=lambda: box.setdefault("rc", call(ctypes.byref(counter))))
         thread.start()
         with tqdm(total=total, unit="sample", unit_scale=True, desc="simulating", leave=False) as bar:
             while thread.is_alive():
                 thread.join(0.1)
-                bar.n = min(total, self._progress())
+                bar.n = min(total, counter.value)
                 bar.refresh()
+            bar.n = counter.value
+            bar.refresh()
         return box["rc"]
 
     def run(self, s0: np.ndarray, inputs: dict[str, np.ndarray], n_samples: int, T: float,
@@ -112,13 +116,13 @@ class ClosedLoopKernel:
         obs = np.empty((n, n_samples + 1, self.nobs)) if store else None
         states = np.empty((n, n_samples + 1, self.ns)) if store else None
         window_start = n_samples - n_samples // 10 + 1
-        call = lambda: self._drivers[path](
+        call = lambda counter=None: self._drivers[path](
             ctypes.c_longlong(n), ctypes.c_longlong(n_samples), ctypes.c_double(T),
             s0.ctypes.data_as(ctypes.c_void_p), ctypes.c_longlong(self.ns), ptrs, s_design, s_sample,
             None if obs is None else obs.ctypes.data_as(ctypes.c_void_p),
             None if states is None else states.ctypes.data_as(ctypes.c_void_p),
             metrics.ctypes.data_as(ctypes.c_void_p), ctypes.c_longlong(window_start),
-            ctypes.c_int(nthreads or os.cpu_count() or 1),
+            ctypes.c_int(nthreads or os.cpu_count() or 1), counter,
         )
         rc = self._run_with_progress(call, n * (n_samples + 1)) if progress else call()
         if rc:
@@ -254,7 +258,8 @@ class Simulator:
     """
 
     def __init__(self, experiment: Experiment | None = None, params=None, overrides: Mapping[str, object] | None = None):
-        import oscarm
+        from oscarm.runtime.library import load
+        from oscarm.symbolic import generate
         from oscarm.symbolic.closed_loop import generate_closed_loop
         from oscarm.urdf import load_description
 
@@ -271,7 +276,7 @@ class Simulator:
             if name not in names:
                 raise OscarmError(f"model error names {name!r}, which is not a parameter ({', '.join(names)})")
         self.kernel = ClosedLoopKernel(generate_closed_loop(description, experiment).folder)
-        self.model = oscarm.compile_model(description.params, parametric=True)
+        self.model = load(generate(description, parametric=True))  # the description once, not re-expanded
         self.base = description.joint_names.index(description.params.base_joint)
         self.factors = np.array([experiment.model_error.get(name, 1.0) for name in names])
         self._prepared = {}

@@ -307,11 +307,9 @@ _SIM_COMMON = r"""
 #define OSC_NIN 6 /* w, gains, p_plant, p_ctrl, ref, cfg */
 static const int osc_in_size[OSC_NIN] = {@INSIZES@};
 
-/* Samples simulated so far, over all designs (for progress displays; not per call). */
-static long long osc_progress = 0;
-CASADI_SYMBOL_EXPORT long long oscarm_progress(void) { return __atomic_load_n(&osc_progress, __ATOMIC_RELAXED); }
-CASADI_SYMBOL_EXPORT void oscarm_progress_reset(void) { __atomic_store_n(&osc_progress, 0, __ATOMIC_RELAXED); }
-#define OSC_PROGRESS(count) __atomic_fetch_add(&osc_progress, (long long)(count), __ATOMIC_RELAXED)
+/* Samples simulated so far by this call, over all designs, into the caller's counter (NULL:
+   none), which another thread may read while the call runs (a progress display). */
+#define OSC_PROGRESS(count) do { if (progress) __atomic_fetch_add(progress, (long long)(count), __ATOMIC_RELAXED); } while (0)
 
 /* Online metrics of one design; obs[i * stride] is observation entry i. */
 typedef struct {
@@ -381,12 +379,13 @@ static void osc_fill_nan(double* traj, long long from, long long n_samples, int 
    Input j of design d at sample k: in[j] + d * stride_design[j] + k * stride_sample[j].
    obs_out, state_out: NULL, or (n_designs, n_samples + 1, OSC_NOBS | OSC_NS) trajectories.
    metrics: (n_designs, OSC_NMET): per axis rms, settling time, overshoot, steady-state error;
-   base rms, base peak, effort rms per actuator, diverged, diverged_at (see oscarm.runtime). */
+   base rms, base peak, effort rms per actuator, diverged, diverged_at (see oscarm.runtime).
+   progress: NULL, or a counter the driver adds the samples it has simulated to. */
 CASADI_SYMBOL_EXPORT int oscarm_simulate(long long n_designs, long long n_samples, double T,
     const casadi_real* s0, long long s0_stride, const casadi_real* const* in,
     const long long* stride_design, const long long* stride_sample,
     casadi_real* obs_out, casadi_real* state_out, casadi_real* metrics, long long window_start,
-    int nthreads) {
+    int nthreads, long long* progress) {
   casadi_int sz_arg, sz_res, sz_iw, sz_w;
   long long d;
   oscarm_step_work(&sz_arg, &sz_res, &sz_iw, &sz_w);
@@ -443,7 +442,8 @@ _SIM_BLOCK = r"""
    are discarded at the end, so no lane needs masking in the loop. */
 static void osc_run_block@W@(long long d0, long long lanes, long long n_samples, double T,
     const double* s0, long long s0_stride, const double* const* in, const long long* stride_design,
-    const long long* stride_sample, double* obs_out, double* state_out, double* metrics, long long window_start) {
+    const long long* stride_sample, double* obs_out, double* state_out, double* metrics, long long window_start,
+    long long* progress) {
   double s[OSC_NS * @W@], s_next[OSC_NS * @W@], obs[OSC_NOBS * @W@], tt[@W@];
   double inbuf[OSC_NIN][@MAXIN@ * @W@], invariant[@NINV@ * @W@ + 1];
   double sum_e2[OSC_M][@W@], sum_tail[OSC_M][@W@], max_progress[OSC_M][@W@], last_out[OSC_M][@W@];
@@ -554,14 +554,14 @@ CASADI_SYMBOL_EXPORT int oscarm_simulate_fast(long long n_designs, long long n_s
     const casadi_real* s0, long long s0_stride, const casadi_real* const* in,
     const long long* stride_design, const long long* stride_sample,
     casadi_real* obs_out, casadi_real* state_out, casadi_real* metrics, long long window_start,
-    int nthreads) {
+    int nthreads, long long* progress) {
   /* Every design runs in a block of @W@ lanes, a short last block included, so that a design's
      result does not depend on the batch it is in (bit for bit). */
   long long n_blocks = (n_designs + @W@ - 1) / @W@, b;
 #pragma omp parallel for num_threads(nthreads > 0 ? nthreads : 1) schedule(dynamic, 1) if(n_blocks > 1)
   for (b = 0; b < n_blocks; ++b) {
     long long lanes = n_designs - b * @W@ < @W@ ? n_designs - b * @W@ : @W@;
-    osc_run_block@W@(b * @W@, lanes, n_samples, T, s0, s0_stride, in, stride_design, stride_sample, obs_out, state_out, metrics, window_start);
+    osc_run_block@W@(b * @W@, lanes, n_samples, T, s0, s0_stride, in, stride_design, stride_sample, obs_out, state_out, metrics, window_start, progress);
   }
   return 0;
 }
@@ -571,11 +571,11 @@ CASADI_SYMBOL_EXPORT int oscarm_simulate_scalar(long long n_designs, long long n
     const casadi_real* s0, long long s0_stride, const casadi_real* const* in,
     const long long* stride_design, const long long* stride_sample,
     casadi_real* obs_out, casadi_real* state_out, casadi_real* metrics, long long window_start,
-    int nthreads) {
+    int nthreads, long long* progress) {
   long long d;
 #pragma omp parallel for num_threads(nthreads > 0 ? nthreads : 1) schedule(dynamic, 1) if(n_designs > 1)
   for (d = 0; d < n_designs; ++d)
-    osc_run_block1(d, 1, n_samples, T, s0, s0_stride, in, stride_design, stride_sample, obs_out, state_out, metrics, window_start);
+    osc_run_block1(d, 1, n_samples, T, s0, s0_stride, in, stride_design, stride_sample, obs_out, state_out, metrics, window_start, progress);
   return 0;
 }
 """

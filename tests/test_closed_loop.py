@@ -324,17 +324,43 @@ def test_measurement_realism_runs_and_changes_the_result():
 
 
 @pytest.mark.parametrize("path", ["fast", "reference", "scalar"])
-def test_progress_counts_every_sample_and_changes_nothing(path):
+def test_progress_counts_every_sample_and_changes_nothing(path, monkeypatch):
+    """The bar ends at designs x samples, counted by the C driver (13 designs: a short last
+    block of lanes; 3,001 samples: counts in 1,024s plus the rest), and two simulations in
+    parallel threads count separately."""
+    import threading
+
+    import tqdm
+
     from oscarm.runtime.simulation import Simulator
 
+    finals = []
+
+    class Recorder(tqdm.tqdm):
+        def close(self):
+            if not getattr(self, "recorded", False):  # tqdm closes on exit and again when collected
+                self.recorded = True
+                finals.append((self.total, self.n))
+            super().close()
+
+    monkeypatch.setattr(tqdm, "tqdm", Recorder)
     sim = Simulator(Experiment(horizon=3.0))
     rng = np.random.default_rng(2)
     gains = Gains.of(rng.uniform(10, 50, (13, 2)), rng.uniform(5, 30, (13, 2)), 0.0)
     whole = sim.run(gains, store_trajectories=False, path=path)
     shown = sim.run(gains, store_trajectories=False, progress=True, path=path)
-    assert sim.kernel._progress() == 13 * (sim.experiment.n_samples + 1)
+    samples = sim.experiment.n_samples + 1
+    assert finals == [(13 * samples, 13 * samples)]
     for key, values in whole.metrics.items():
         np.testing.assert_array_equal(values, shown.metrics[key])
+    finals.clear()
+    threads = [threading.Thread(target=lambda g=g: sim.run(g, store_trajectories=False, progress=True, path=path))
+               for g in (gains, Gains.of(40.0, 10.0, 0.0))]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert sorted(finals) == [(samples, samples), (13 * samples, 13 * samples)]
 
 
 def test_gains_broadcasting():
