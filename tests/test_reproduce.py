@@ -66,3 +66,21 @@ def test_provenance_is_recorded(report):
     p = json.loads((report / "results.json").read_text())["provenance"]
     for key in ("oscarm", "casadi", "pinocchio", "kernel_hash", "parameters", "seconds"):
         assert key in p
+
+
+def test_monte_carlo_rows_equal_direct_robustness_calls(report):
+    """The report's ACCTC Monte Carlo: the numbers of `robustness` with the same seed, and the
+    same draws in every row (the count of samples that stay in is what differs)."""
+    from dataclasses import replace
+
+    from oscarm.tuning.search import robustness
+
+    results = json.loads((report / "results.json").read_text())
+    rows = results["monte_carlo"]
+    assert len(rows) == 4
+    default = {axis: {"Kp": 40.0, "Kd": 10.0, "Ki": 0.0} for axis in ("x", "y")}
+    for kn in (0.0, 20.0):
+        direct = robustness(default, replace(Experiment(horizon=1.0), null_space_gain=kn), spread=0.1, samples=50, seed=0)
+        assert rows[f"default gains (40, 10, 0), K_n = {kn:g}"] == json.loads(json.dumps(direct))
+    md = (report / "report.md").read_text()
+    assert "## ACCTC Monte Carlo" in md and f"{rows['grey-tuned gains, K_n = 20']['diverged']} of 50" in md

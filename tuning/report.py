@@ -157,6 +157,17 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
     acctc = {name: simulate(exp, tuned, allow_unstable=True) for name, exp in cases.items()}
     results["acctc"] = {name: r.summary() for name, r in acctc.items()}
 
+    say("ACCTC Monte Carlo: seeded model errors, with and without null-space damping")
+    from oscarm.tuning.search import robustness
+
+    default_gains = {axis: {"Kp": 40.0, "Kd": 10.0, "Ki": 0.0} for axis in ("x", "y")}
+    samples = 50 if quick else 200
+    results["monte_carlo"] = {
+        f"{label}, K_n = {kn:g}": robustness(gains, replace(base, null_space_gain=kn), spread=0.1, samples=samples, seed=0)
+        for label, gains in (("default gains (40, 10, 0)", default_gains), ("grey-tuned gains", mod.final))
+        for kn in (0.0, 20.0)
+    }
+
     say("Fig. 10(c): base vibration after a disturbance")
     disturbed = replace(base, step=(0.0, 0.0), disturbance="impulse", disturbance_amplitude=20.0,
                         disturbance_time=0.1, horizon=base.horizon)
@@ -208,7 +219,7 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
     results["provenance"] = {
         "oscarm": __version__, "casadi": casadi.__version__, "pinocchio": pinocchio.__version__,
         "numpy": np.__version__, "python": platform.python_version(), "machine": platform.machine(),
-        "cpu": cpu_name(), "seeds": "none: the study draws no random numbers",
+        "cpu": cpu_name(), "seeds": "the Monte Carlo's model errors: numpy default_rng(0); nothing else is random",
         "kernel_hash": sim.kernel.manifest["hash"], "model": sim.description.params.name,
         "parameters": sim.description.params.values(), "seconds": None,
     }
@@ -249,6 +260,18 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
            _markdown_table(rows, ["controller model", "RMS e x [m]", "RMS e y [m]", "diverged"]), "",
            "![Fig. 12(a)](fig12a_acctc_x.png)", "![Fig. 12(b)](fig12b_acctc_y.png)",
            "![Fig. 12(c)](fig12c_acctc_tip_path.png)", ""]
+    def mm(value):
+        return "-" if value is None else f"{value * 1e3:.3f}"
+
+    rows = [[name, f"{r['diverged']} of {r['samples']}", mm(r["x"]["mean"]), mm(r["x"]["p95"]), mm(r["y"]["mean"]),
+             mm(r["y"]["p95"])] for name, r in results["monte_carlo"].items()]
+    md += ["## ACCTC Monte Carlo: every mass, length and the spring of the controller's model off by up to 10 %", "",
+           f"{samples} seeded draws from U(0.9, 1.1) per parameter (the same draws in every row); a sample diverges "
+           "when the base leaves its bound or a joint its limits. Exact CCTC leaves the self-motion undamped, so "
+           "model errors push the base along the null space until it leaves the bound; null-space damping "
+           "(K_n = 20) keeps most samples in.", "",
+           _markdown_table(rows, ["gains, null-space damping", "diverged", "RMS e x mean [mm]", "RMS e x p95 [mm]",
+                                  "RMS e y mean [mm]", "RMS e y p95 [mm]"]), ""]
     rows = [[name, f"{s['base_rms'] * 1e3:.3f}" if s["base_rms"] is not None else "diverged",
              f"{s['base_peak'] * 1e3:.3f}" if s["base_peak"] is not None else "diverged"]
             for name, s in results["vibration"].items()]

@@ -116,6 +116,11 @@ def robustness(gains: dict[str, dict], experiment: Experiment | None = None, *, 
     rms = run.metrics["rms"]
     diverged = run.metrics["diverged"]
     ok = ~diverged
-    return {axis: {"mean": float(np.mean(rms[ok, a])), "p95": float(np.percentile(rms[ok, a], 95)),
-                   "max": float(np.max(rms[ok, a]))} for a, axis in enumerate(axes)} | {
+
+    def stats(values):
+        if values.size == 0:  # every sample diverged
+            return {"mean": None, "p95": None, "max": None}
+        return {"mean": float(np.mean(values)), "p95": float(np.percentile(values, 95)), "max": float(np.max(values))}
+
+    return {axis: stats(rms[ok, a]) for a, axis in enumerate(axes)} | {
         "diverged": int(diverged.sum()), "samples": samples, "spread": spread, "seed": seed}
