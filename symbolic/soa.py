@@ -50,8 +50,12 @@ static inline double oscarm_ceil(double a) { double r = oscarm_round_nearest(a);
    in two parts (fused multiply-adds make each product exact, so r is accurate to ~1e-16 for
    |x| < 2^50); sin r and cos r by their Taylor series to r^17 and r^16 (truncation < 1e-18 at
    pi/4, coefficients 1/k! rounded to double); the quadrant n mod 4 picks and signs them.
-   Absolute error <= 1 ulp of 1 against libm (tests/test_soa.py); NaN and +-inf give NaN. Both
-   functions evaluate the same expressions, so GCC computes them once for sin and cos of one x. */
+   Absolute error <= 1 ulp of 1 against libm (tests/test_soa.py); NaN and +-inf give NaN.
+   Valid for |x| <= 2^50 (about 1e15 rad; without fused multiply-adds the error grows as
+   |x| 1e-16 beyond 3e6): a simulation whose angles go further has diverged long before, and its
+   bound checks flag it. A NaN guard here cost 9 % of the scalar step (it broke if-conversion).
+   Both functions evaluate the same expressions, so GCC computes them once for sin and cos of
+   one x. */
 static inline double oscarm_sincos_pick(double x, int want_cos) {
   const double n = oscarm_rint51(x * 0.6366197723675814);
 #ifdef __FMA__

@@ -22,7 +22,7 @@ def _sincos(library_folder, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return s, c
 
 
-@pytest.mark.parametrize("scale", [1e-6, 1.0, np.pi, 10.0, 1e3, 1e6, 1e12])
+@pytest.mark.parametrize("scale", [1e-6, 1.0, np.pi, 10.0, 1e3, 1e6, 1e12, 2.0**50])
 def test_inline_sincos_is_within_one_ulp_of_one_against_libm(default_case, scale):
     """Every emitted step evaluates sin and cos inline; numpy's (libm's, correctly rounded in
     practice) are the reference. Bound: absolute error <= eps (one ulp of 1) on uniform draws
