@@ -256,7 +256,9 @@ namespace oscarm
       out[name] = casadi::Function(name, in, res, in_names, res_names).serialize();
     };
 
-    // crba fills the upper triangle only.
+    // crba fills the upper triangle only. World frames: M alone would be shorter in local ones
+    // (54 instead of 68 instructions), but `terms` shares the world-frame placements with the
+    // Jacobians and grows (326 -> 335).
     pinocchio::crba(model, data, q_e, pinocchio::Convention::WORLD);
     MatrixSX M = data.M;
     M.template triangularView<Eigen::StrictlyLower>() =
@@ -275,9 +277,13 @@ namespace oscarm
     emit(
       "rnea", {q, v, a}, {"q", "v", "a"},
       {to_casadi(VectorSX(pinocchio::rnea(model, data, q_e, v_e, a_e)))}, {"tau"});
+    // ABA in local frames: a link's articulated inertia about its own joint stays a function of
+    // the parameters alone where it can (the last link's: m2 a2^2), which the closed loop's
+    // emitter then computes once per design; in world frames every one depends on q. 1678 ->
+    // 1550 instructions and 16 -> 12 divisions per closed-loop RK4 step.
     emit(
       "aba", {q, v, tau}, {"q", "v", "tau"},
-      {to_casadi(VectorSX(pinocchio::aba(model, data, q_e, v_e, tau_e, pinocchio::Convention::WORLD)))},
+      {to_casadi(VectorSX(pinocchio::aba(model, data, q_e, v_e, tau_e, pinocchio::Convention::LOCAL)))},
       {"a"});
 
     const SX T = pinocchio::computeKineticEnergy(model, data, q_e, v_e);
