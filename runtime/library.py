@@ -19,6 +19,7 @@ from __future__ import annotations
 import ctypes
 import hashlib
 import json
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -91,6 +92,10 @@ class Signature:
     index: int
     inputs: tuple[tuple[str, tuple[int, int]], ...]
     outputs: tuple[tuple[str, tuple[int, int]], ...]
+
+    @property
+    def output_names(self) -> tuple[str, ...]:
+        return tuple(n for n, _ in self.outputs)
 
 
 def _out_shape(shape: tuple[int, int]) -> tuple[int, ...]:
@@ -218,14 +223,13 @@ class CompiledModel:
             raise OscarmError(f"no compiled function {name!r} (have: {', '.join(self.signatures)})") from None
 
     def _inputs(self, sig: Signature, args: Sequence, p) -> list[np.ndarray]:
-        names = [n for n, _ in sig.inputs]
         given = list(args)
         if self.parametric:
             given.append(self.default_parameters if p is None else p)
         elif p is not None:
             raise OscarmError("p= is only accepted by the parametric variant")
-        if len(given) != len(names):
-            expected = ", ".join(n for n in names if n != "p")
+        if len(given) != len(sig.inputs):
+            expected = ", ".join(n for n, _ in sig.inputs if n != "p")
             raise OscarmError(f"{sig.name} takes ({expected}), got {len(args)} argument(s)")
         arrays = []
         for (iname, (rows, _)), x in zip(sig.inputs, given):
@@ -234,7 +238,9 @@ class CompiledModel:
                 raise OscarmError(
                     f"{sig.name}: {iname} must have shape ({rows},) or (N, {rows}), got {a.shape}"
                 )
-            if not np.all(np.isfinite(a)):
+            # For one state, Python's isfinite over a few floats is 3x faster than numpy's ufunc.
+            finite = all(map(math.isfinite, a.ravel().tolist())) if a.size <= 32 else np.isfinite(a).all()
+            if not finite:
                 raise OscarmError(f"{sig.name}: {iname} has non-finite entries")
             arrays.append(a)
         return arrays
@@ -255,11 +261,10 @@ class CompiledModel:
             ws = self._workspaces.get(name)
             if ws is None:
                 ws = self._workspaces[name] = self.workspace(name)
-            outs = [o.copy() for o in ws(*arrays)]
-            outs = [o[0] if scalar else o for o, scalar in zip(outs, ws._scalar)]
+            outs = [o[0] if scalar else o.copy() for o, scalar in zip(ws(*arrays), ws._scalar)]
         if len(outs) == 1:
             return outs[0]
-        return {oname: o for (oname, _), o in zip(sig.outputs, outs)}
+        return dict(zip(sig.output_names, outs))
 
     def batch(self, name: str, *inputs: np.ndarray, out: Sequence[np.ndarray], nthreads: int | None = None,
               path: str = "fast") -> Sequence[np.ndarray]:
