@@ -28,6 +28,18 @@ def test_simulate_json_equals_the_api(capsys):
     assert data["base_rms"] == api["base_rms"] and data["diverged"] is False and data["diverged_at"] is None
 
 
+def test_simulate_realism_flags_equal_the_api(capsys):
+    code, out, _ = run_cli(["simulate", "--json", "--noise-std", "1e-4", "--noise-seed", "3", "--quantization", "1e-4",
+                            "--delay", "--torque-limit", "8", "--horizon", "0.5"], capsys)
+    assert code == 0
+    api = simulate(Experiment(noise_std=1e-4, noise_seed=3, quantization=1e-4, delay=True, torque_limit=8.0,
+                              horizon=0.5)).summary()
+    exact = simulate(Experiment(horizon=0.5)).summary()
+    data = json.loads(out)
+    assert data["x"] == api["x"] and data["y"] == api["y"] and data["base_rms"] == api["base_rms"]
+    assert data["x"] != exact["x"]
+
+
 def test_simulate_defaults_are_documented_ones(capsys):
     code, out, _ = run_cli(["simulate", "--json"], capsys)
     default = json.loads(out)
@@ -82,6 +94,9 @@ def test_simulate_writes_csv_png_and_json(tmp_path, capsys):
         (["--horizon", "0"], ("horizon must be > 0",)),
         (["--horizon", "-1"], ("horizon must be > 0",)),
         (["--horizon", "abc"], ("--horizon expects a number",)),
+        (["--noise-seed", "1.5"], ("--noise-seed expects an integer",)),
+        (["--torque-limit", "0"], ("torque_limit must be > 0",)),
+        (["--delay", "--mode", "continuous"], ("need mode = 'sampled'",)),
         (["--kp", "40,40,40"], ("--kp needs 2 values",)),
         (["--model-error", "m9=1.1"], ("model error names 'm9'",)),
         (["--model-error", "m2=-1"], ("must be a positive number",)),

@@ -167,6 +167,8 @@ SIMULATE_FLAGS = {
     "pseudo_inverse": ("pseudo_inverse", str), "null_space_gain": ("null_space_gain", float),
     "estimate": ("estimate", str), "initial_base_offset": ("initial_base_offset", float),
     "initial_base_velocity": ("initial_base_velocity", float),
+    "torque_limit": ("torque_limit", float), "noise_std": ("noise_std", float), "noise_seed": ("noise_seed", int),
+    "quantization": ("quantization", float),
 }
 
 
@@ -183,12 +185,15 @@ def cmd_simulate(args) -> int:
     for flag, (name, kind) in SIMULATE_FLAGS.items():
         value = getattr(args, flag)
         if value is not None:
-            if kind is float:
+            if kind in (float, int):
                 try:
-                    value = float(value)
+                    value = kind(value)
                 except ValueError:
-                    raise OscarmError(f"--{flag.replace('_', '-')} expects a number (got {value!r})") from None
+                    what = "an integer" if kind is int else "a number"
+                    raise OscarmError(f"--{flag.replace('_', '-')} expects {what} (got {value!r})") from None
             fields[name] = value
+    if args.delay:
+        fields["delay"] = True
     if args.animate and not args.out:
         raise OscarmError("--animate needs --out DIR (the GIF is written there)")
     if args.T is not None and args.dt is None:
@@ -484,6 +489,11 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--model-error", dest="model_error", metavar="SPEC", help="ACCTC parameter errors: m2=1.2,Kb=0.9 or uniform:0.1[:SEED]")
     sim.add_argument("--initial-base-offset", dest="initial_base_offset", metavar="M", help="initial base offset from equilibrium [m]")
     sim.add_argument("--initial-base-velocity", dest="initial_base_velocity", metavar="M/S", help="initial base velocity [m/s]")
+    sim.add_argument("--torque-limit", dest="torque_limit", metavar="LIMIT", help="saturation of every actuator [N or N m]; default none")
+    sim.add_argument("--noise-std", dest="noise_std", metavar="STD", help="white noise on the measured q and v [m, rad, m/s, rad/s]; default 0")
+    sim.add_argument("--noise-seed", dest="noise_seed", metavar="SEED", help="seed of that noise; default 0")
+    sim.add_argument("--quantization", metavar="STEP", help="encoder resolution of every joint [m or rad]; default 0 (exact)")
+    sim.add_argument("--delay", action="store_true", help="the controller acts on the previous sample's measurement")
     sim.add_argument("--allow-unstable", action="store_true", help="run gains that violate Eq. 22")
     sim.add_argument("--out", metavar="DIR", help="write trajectory.csv, metrics.json and response.png here")
     sim.add_argument("--animate", action="store_true", help="also write animation.gif of the arm on its base (needs --out)")
