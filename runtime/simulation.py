@@ -85,8 +85,9 @@ class ClosedLoopKernel:
 
         ``s0`` has shape (n, ns); each input is (size,), (n, size) per design, or, for ``w``,
         (n_samples + 1, size) per sample. ``path`` picks the driver: ``"fast"`` (the emitted
-        step, 8 designs per vector lane set), ``"scalar"`` (the emitted step, one design at a
-        time) or ``"reference"`` (CasADi's generated step).
+        step, 8 designs per vector, the remainder one at a time; bit-identical to ``"scalar"``),
+        ``"scalar"`` (the emitted step, one design at a time) or ``"reference"`` (CasADi's
+        generated step).
         """
         if path not in self._drivers:
             raise OscarmError(f"unknown simulation path {path!r} (one of {', '.join(self._drivers)})")

@@ -435,9 +435,9 @@ CASADI_SYMBOL_EXPORT int oscarm_simulate(long long n_designs, long long n_sample
 """
 
 _SIM_BLOCK = r"""
-/* The fast driver: the emitted step, @W@ designs per call in structure-of-arrays layout.
-   Same arguments and results as oscarm_simulate; designs are taken in blocks of @W@ lanes (a
-   short last block repeats its last design in the spare lanes and discards them). The metrics
+/* One block of the fast driver: the emitted step, @W@ designs per call in structure-of-arrays
+   layout, designs d0 .. d0 + lanes - 1 (a short block would repeat its last design in the
+   spare lanes and discard them; oscarm_simulate_fast gives this code full blocks). The metrics
    are accumulated lane-parallel for every lane, diverged or not: a diverged design's metrics
    are discarded at the end, so no lane needs masking in the loop. */
 static void osc_run_block@W@(long long d0, long long lanes, long long n_samples, double T,
@@ -555,13 +555,17 @@ CASADI_SYMBOL_EXPORT int oscarm_simulate_fast(long long n_designs, long long n_s
     const long long* stride_design, const long long* stride_sample,
     casadi_real* obs_out, casadi_real* state_out, casadi_real* metrics, long long window_start,
     int nthreads, long long* progress) {
-  /* Every design runs in a block of @W@ lanes, a short last block included, so that a design's
-     result does not depend on the batch it is in (bit for bit). */
-  long long n_blocks = (n_designs + @W@ - 1) / @W@, b;
-#pragma omp parallel for num_threads(nthreads > 0 ? nthreads : 1) schedule(dynamic, 1) if(n_blocks > 1)
-  for (b = 0; b < n_blocks; ++b) {
-    long long lanes = n_designs - b * @W@ < @W@ ? n_designs - b * @W@ : @W@;
-    osc_run_block@W@(b * @W@, lanes, n_samples, T, s0, s0_stride, in, stride_design, stride_sample, obs_out, state_out, metrics, window_start, progress);
+  /* Full blocks of @W@ designs run in the vector code, the n_designs % @W@ left over one at a time
+     in the same step compiled for one lane: the two round identically (the emitter fuses the
+     multiply-adds itself), so a design's result does not depend on the batch it is in, bit for
+     bit, and no lane is wasted on a short block. */
+  long long n_full = n_designs / @W@, n_tasks = n_full + n_designs % @W@, b;
+#pragma omp parallel for num_threads(nthreads > 0 ? nthreads : 1) schedule(dynamic, 1) if(n_tasks > 1)
+  for (b = 0; b < n_tasks; ++b) {
+    if (b < n_full)
+      osc_run_block@W@(b * @W@, @W@, n_samples, T, s0, s0_stride, in, stride_design, stride_sample, obs_out, state_out, metrics, window_start, progress);
+    else
+      osc_run_block1(n_full * @W@ + (b - n_full), 1, n_samples, T, s0, s0_stride, in, stride_design, stride_sample, obs_out, state_out, metrics, window_start, progress);
   }
   return 0;
 }

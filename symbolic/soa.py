@@ -26,6 +26,16 @@ from oscarm.errors import OscarmError
 #: The emitted code's math: sin and cos inline (below), exp, log and pow from glibc's vector
 #: math library (libmvec) where it links, else from libm.
 VECTOR_MATH = r"""
+/* From here on the compiler fuses no multiply-add by itself (CasADi's code above keeps the
+   command line's contraction): the emitter writes each fused multiply-add explicitly
+   (OSCARM_FMA), so the scalar and the vector code of one step round identically and a design's
+   result is the same bit for bit whichever path runs it. */
+#pragma GCC optimize ("fp-contract=off")
+#ifdef __FMA__
+#define OSCARM_FMA(a, b, c) fma(a, b, c)
+#else
+#define OSCARM_FMA(a, b, c) ((a) * (b) + (c))
+#endif
 /* With libmvec (OSCARM_HAVE_LIBMVEC, set by the build when -lmvec links) GCC calls its vector
    variants from simd loops; without it these are the plain libm functions. */
 #ifdef OSCARM_HAVE_LIBMVEC
@@ -71,14 +81,14 @@ static inline double oscarm_sincos_pick(double x, int want_cos) {
   /* Estrin's scheme: the polynomials in z in three levels of fused multiply-adds instead of
      eight in a chain (the single-trajectory step is latency-bound). */
   const double z = r * r, z2 = z * z, z4 = z2 * z2;
-  const double ps = ((-0.16666666666666666 + 0.008333333333333333 * z)
-                     + (-0.0001984126984126984 + 2.7557319223985893e-06 * z) * z2)
-                    + ((-2.505210838544172e-08 + 1.6059043836821613e-10 * z)
-                       + (-7.647163731819816e-13 + 2.8114572543455206e-15 * z) * z2) * z4;
-  const double pc = ((0.041666666666666664 - 0.001388888888888889 * z)
-                     + (2.48015873015873e-05 - 2.755731922398589e-07 * z) * z2)
-                    + ((2.08767569878681e-09 - 1.1470745597729725e-11 * z) + 4.779477332387385e-14 * z2) * z4;
-  const double sin_r = r + r * z * ps, cos_r = (1.0 - 0.5 * z) + z * z * pc;
+  const double ps = OSCARM_FMA(OSCARM_FMA(OSCARM_FMA(2.8114572543455206e-15, z, -7.647163731819816e-13), z2,
+                                          OSCARM_FMA(1.6059043836821613e-10, z, -2.505210838544172e-08)), z4,
+                               OSCARM_FMA(OSCARM_FMA(2.7557319223985893e-06, z, -0.0001984126984126984), z2,
+                                          OSCARM_FMA(0.008333333333333333, z, -0.16666666666666666)));
+  const double pc = OSCARM_FMA(OSCARM_FMA(4.779477332387385e-14, z2, OSCARM_FMA(-1.1470745597729725e-11, z, 2.08767569878681e-09)), z4,
+                               OSCARM_FMA(OSCARM_FMA(-2.755731922398589e-07, z, 2.48015873015873e-05), z2,
+                                          OSCARM_FMA(-0.001388888888888889, z, 0.041666666666666664)));
+  const double sin_r = OSCARM_FMA(r * z, ps, r), cos_r = OSCARM_FMA(z2, pc, OSCARM_FMA(-0.5, z, 1.0));
   const double quadrant = n - 4.0 * oscarm_rint51(0.25 * n); /* n mod 4, as -2 .. 2 */
   const double aq = fabs(quadrant);
   const int odd = aq == 1.0;
@@ -209,6 +219,17 @@ def emit_soa(fn: ca.Function, name: str, width: int, invariant_inputs: tuple[int
         """Whether value k is computed once per design (hoisted, or an invariant input)."""
         return bool(invariant_inputs) and not varying[k] and op[k] != ca.OP_CONST
 
+    # Multiply-adds are fused here, not by the compiler (contraction is off for this code; see
+    # VECTOR_MATH): a product whose every use is an addition or subtraction is folded into each
+    # of them as one fused multiply-add, as GCC itself would, but the same way for every lane
+    # width, so the scalar and the vector code agree bit for bit.
+    users: dict[int, list[int]] = {}
+    for k in range(n):
+        for j in operands[k]:
+            users.setdefault(j, []).append(k)
+    fusable = {k for k in range(n) if op[k] in (ca.OP_MUL, ca.OP_SQ) and users.get(k)
+               and all(op[u] in (ca.OP_ADD, ca.OP_SUB) for u in users[k])}
+
     # Divisions cost ~16 cycles per 8 lanes: a denominator shared by several divisions, or
     # fixed over the steps, is inverted once and multiplied (one more rounding, ~1 ulp; tested
     # against the reference).
@@ -217,6 +238,7 @@ def emit_soa(fn: ca.Function, name: str, width: int, invariant_inputs: tuple[int
     step_body, invariant_body = [], []
 
     def value(j: int, in_step: bool) -> str:
+        """How code in the step (in_step) or in the hoisted function reads value j."""
         if op[j] == ca.OP_CONST:
             return _literal(fn.instruction_constant(j))
         if op[j] == ca.OP_INPUT and not varying[j]:
@@ -224,7 +246,11 @@ def emit_soa(fn: ca.Function, name: str, width: int, invariant_inputs: tuple[int
             return f"in{k_in}[{e * W} + l]"
         if in_step and is_hoisted(j):
             return f"c[{slot[j] * W} + l]"
-        return f"w{fn.instruction_output(j)[0]}"
+        return f"v{j}"
+
+    def factors(j: int, in_step: bool) -> tuple[str, str]:
+        a = value(operands[j][0], in_step)
+        return a, (a if op[j] == ca.OP_SQ else value(operands[j][1], in_step))
 
     for k in range(n):
         ins, outs = fn.instruction_input(k), fn.instruction_output(k)
@@ -236,9 +262,17 @@ def emit_soa(fn: ca.Function, name: str, width: int, invariant_inputs: tuple[int
         hoisted = is_hoisted(k)
         body = invariant_body if hoisted else step_body
         args = [value(j, not hoisted) for j in operands[k]]
-        target = f"w{outs[0]}"
+        target = f"const double v{k}"
         if op[k] == ca.OP_INPUT:
             line = f"{target} = in{ins[0]}[{ins[1] * W} + l];"
+        elif op[k] in (ca.OP_ADD, ca.OP_SUB) and (operands[k][1] in fusable or operands[k][0] in fusable):
+            x, y = operands[k]
+            if y in fusable:  # x + a b = fma(a, b, x); x - a b = fma(-a, b, x)
+                a, b = factors(y, not hoisted)
+                line = f"{target} = OSCARM_FMA({'-' if op[k] == ca.OP_SUB else ''}{a}, {b}, {args[0]});"
+            else:  # a b + y = fma(a, b, y); a b - y = fma(a, b, -y)
+                a, b = factors(x, not hoisted)
+                line = f"{target} = OSCARM_FMA({a}, {b}, {'-' if op[k] == ca.OP_SUB else ''}{args[1]});"
         elif op[k] == ca.OP_DIV and (divisions_by.get(operands[k][1], 0) > 1 or is_fixed(operands[k][1])):
             den = operands[k][1]
             if den not in reciprocal:
@@ -261,10 +295,9 @@ def emit_soa(fn: ca.Function, name: str, width: int, invariant_inputs: tuple[int
         body.append(line)
         if hoisted:
             slot[k] = len(slot)
-            invariant_body.append(f"c[{slot[k] * W} + l] = {target};")
+            invariant_body.append(f"c[{slot[k] * W} + l] = v{k};")
 
     def function(fname: str, signature: str, body: list[str], pointers: list[str]) -> list[str]:
-        used = sorted({int(tok[1:]) for line in body for tok in _WORK.findall(line)})
         if W == 1:
             # Scalar code: the plain libm names (GCC knows them as builtins).
             body = [line.replace("oscarm_vexp(", "exp(").replace("oscarm_vlog(", "log(").replace("oscarm_vpow(", "pow(")
@@ -276,7 +309,6 @@ def emit_soa(fn: ca.Function, name: str, width: int, invariant_inputs: tuple[int
             "  long long l;",
             "#pragma omp simd" if W > 1 else "",
             f"  for (l = 0; l < {W}; ++l) {{",
-            f"    double {', '.join(f'w{i}' for i in used)};" if used else "",
             *("    " + line for line in body),
             "  }",
             "}",
@@ -296,8 +328,6 @@ def emit_soa(fn: ca.Function, name: str, width: int, invariant_inputs: tuple[int
     lines += function(name, signature, step_body, in_ptrs + out_ptrs)
     return "\n".join(lines) + "\n"
 
-
-_WORK = re.compile(r"\bw\d+\b")
 
 
 def _literal(x: float) -> str:

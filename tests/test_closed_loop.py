@@ -106,7 +106,7 @@ def test_rk4_converges_with_order_four(parametric):
 
 @pytest.mark.parametrize("path", ["fast", "reference", "scalar"])
 def test_batch_equals_one_design_at_a_time_bit_for_bit(path):
-    """11 designs: a full block of 8 lanes and a short one, against each design alone."""
+    """11 designs: a full block of 8 lanes and three left over, against each design alone."""
     from oscarm.runtime.simulation import Simulator
 
     experiment = Experiment(horizon=0.5, disturbance="impulse", disturbance_time=0.1)
@@ -124,6 +124,24 @@ def test_batch_equals_one_design_at_a_time_bit_for_bit(path):
     assert metrics_only.H is None
     for name, values in batch.metrics.items():
         np.testing.assert_array_equal(values, metrics_only.metrics[name])
+
+
+@pytest.mark.parametrize("mode", ["sampled", "continuous"])
+def test_vector_and_scalar_emitted_code_agree_bit_for_bit(mode):
+    """The emitter fuses multiply-adds itself (the compiler may not), so the 8-lane code and
+    the one-lane code round identically: a design gives the same bits in a full block of the
+    fast path, in its one-at-a-time remainder and on the scalar path (19 designs: two blocks
+    and three left over)."""
+    from oscarm.runtime.simulation import Simulator
+
+    sim = Simulator(Experiment(mode=mode, horizon=0.5, reference="circle", disturbance="sine"))
+    rng = np.random.default_rng(6)
+    gains = Gains.of(rng.uniform(10, 50, (19, 2)), rng.uniform(5, 30, (19, 2)), rng.uniform(0, 5, (19, 2)))
+    fast, scalar = sim.run(gains, path="fast"), sim.run(gains, path="scalar")
+    for name in ("H", "e", "q", "v", "tau", "base"):
+        np.testing.assert_array_equal(getattr(fast, name), getattr(scalar, name), err_msg=name)
+    shifted = sim.run(Gains(gains.Kp[3:], gains.Kd[3:], gains.Ki[3:]), path="fast")  # other designs in the blocks
+    np.testing.assert_array_equal(shifted.q, fast.q[3:])
 
 
 @pytest.mark.parametrize("name", ["cctc-sampled-step", "cctc-continuous-step", "cctc-continuous-quintic", "zn-continuous",
