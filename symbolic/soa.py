@@ -30,7 +30,11 @@ VECTOR_MATH = r"""
    command line's contraction): the emitter writes each fused multiply-add explicitly
    (OSCARM_FMA), so the scalar and the vector code of one step round identically and a design's
    result is the same bit for bit whichever path runs it. */
+#ifdef __clang__
+#pragma STDC FP_CONTRACT OFF
+#else
 #pragma GCC optimize ("fp-contract=off")
+#endif
 #ifdef __FMA__
 #define OSCARM_FMA(a, b, c) fma(a, b, c)
 #else
