@@ -39,11 +39,12 @@ def ours(batch: int = 1000) -> dict:
         prep = sim._prepare(sim.description.params.vector()[None, :])
         inputs = dict(prep["inputs"], gains=sim.gain_array(one))
         for path in ("reference", "scalar", "fast"):
-            seconds = _best(lambda: sim.kernel.run(prep["s0"], inputs, N_STEPS, DT, False, 1, path), number=20)
+            # Best of 7: the minimum filters out the moments another VM takes the core.
+            seconds = _best(lambda: sim.kernel.run(prep["s0"], inputs, N_STEPS, DT, False, 1, path), number=20, repeat=7)
             out[f"{mode} one trajectory, {path} path"] = N_STEPS / seconds
         for threads in (1, 2):
             sim.run(designs, store_trajectories=False, nthreads=threads)
-            seconds = _best(lambda: sim.run(designs, store_trajectories=False, nthreads=threads))
+            seconds = _best(lambda: sim.run(designs, store_trajectories=False, nthreads=threads), repeat=7)
             out[f"{mode} batch of {batch}, fast path, {threads} thread{'s' if threads > 1 else ''}"] = batch * N_STEPS / seconds
         seconds = _best(lambda: sim.run(designs, store_trajectories=False, nthreads=2, path="reference"))
         out[f"{mode} batch of {batch}, CasADi-step reference path, 2 threads"] = batch * N_STEPS / seconds
