@@ -391,3 +391,33 @@ def test_gains_broadcasting():
     assert not Gains.of(1.0, 1.0, 1.0).routh_stable().any()  # ki = kd kp is marginal, not stable
     with pytest.raises(OscarmError, match="gains must be"):
         Gains.of(np.ones((2, 3)), 1.0, 0.0)
+
+
+def test_build_without_fused_multiply_add_hardware(tmp_path):
+    """The same generated source built for x86-64-v2 (no FMA, no AVX): the emitter's
+    multiply-adds and the sin/cos reduction take their portable branches, the vector and
+    one-lane code still agree bit for bit, and both stay within 1e-12 of CasADi's step."""
+    import ctypes
+    import platform
+    import subprocess
+
+    from oscarm.runtime.simulation import Simulator
+
+    if platform.machine() != "x86_64":
+        pytest.skip("x86-64-v2 is an x86-64 target")
+    sim = Simulator(Experiment(mode="continuous", horizon=1.0, reference="circle", disturbance="sine"))
+    library = tmp_path / "portable.so"
+    subprocess.run(["cc", "-O3", "-march=x86-64-v2", "-fPIC", "-shared", "-std=gnu11", "-fopenmp", "-o", str(library),
+                    str(sim.kernel.folder / "oscarm_model.c"), "-lm"], check=True)
+    lib = ctypes.CDLL(str(library))
+    for path, symbol in (("reference", "oscarm_simulate"), ("fast", "oscarm_simulate_fast"), ("scalar", "oscarm_simulate_scalar")):
+        driver = getattr(lib, symbol)
+        driver.restype = ctypes.c_int
+        sim.kernel._drivers[path] = driver
+    rng = np.random.default_rng(1)
+    gains = Gains.of(rng.uniform(10, 50, (11, 2)), rng.uniform(5, 40, (11, 2)), rng.uniform(0, 5, (11, 2)))
+    fast, scalar, reference = (sim.run(gains, path=p) for p in ("fast", "scalar", "reference"))
+    for key in ("H", "e", "q", "v", "tau", "base"):
+        np.testing.assert_array_equal(getattr(fast, key), getattr(scalar, key), err_msg=key)
+        a, b = getattr(fast, key), getattr(reference, key)
+        assert np.max(np.abs(a - b)) <= 1e-12 * max(1.0, np.abs(b).max()), key
