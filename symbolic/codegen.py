@@ -41,8 +41,10 @@ from oscarm.urdf.description import ModelDescription
 ENV_DIR = "OSCARM_GENERATED_DIR"
 #: Optimisation flags for the generated C. No -ffast-math: results must match Pinocchio to
 #: 1e-10 and CasADi's virtual machine to 1e-12. The code links no Eigen, so -march=native is
-#: safe here (it is not for code that links Pinocchio's libraries).
-CFLAGS = ("-O3", "-march=native", "-fPIC", "-shared", "-std=gnu11")
+#: safe here (it is not for code that links Pinocchio's libraries). -fno-math-errno changes no
+#: result (nothing reads errno); without it sqrt keeps a call for setting errno, which stops a
+#: lane loop with a square root (damped least squares) from vectorising.
+CFLAGS = ("-O3", "-march=native", "-fno-math-errno", "-fPIC", "-shared", "-std=gnu11")
 SYMBOL_PREFIX = "oscarm_"
 
 _DRIVER = r"""

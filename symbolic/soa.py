@@ -50,14 +50,17 @@ VECTOR_MATH = r"""
 extern double oscarm_vexp(double) __asm__("exp") OSCARM_VECTOR_MATH;
 extern double oscarm_vlog(double) __asm__("log") OSCARM_VECTOR_MATH;
 extern double oscarm_vpow(double, double) __asm__("pow") OSCARM_VECTOR_MATH;
+/* Always inlined: a call left in a lane loop (GCC's inliner gives up on a step with many
+   sines) stops the loop from vectorising. */
+#define OSCARM_INLINE static inline __attribute__((always_inline))
 /* Round to nearest (ties to even) for |a| < 2^51 by adding and subtracting 1.5 * 2^52. */
-static inline double oscarm_rint51(double a) { return (a + 6755399441055744.0) - 6755399441055744.0; }
-static inline double oscarm_round_nearest(double a) {
+OSCARM_INLINE double oscarm_rint51(double a) { return (a + 6755399441055744.0) - 6755399441055744.0; }
+OSCARM_INLINE double oscarm_round_nearest(double a) {
   double ax = fabs(a), r = (ax + 4503599627370496.0) - 4503599627370496.0;
   return copysign(ax < 4503599627370496.0 ? r : ax, a);
 }
-static inline double oscarm_floor(double a) { double r = oscarm_round_nearest(a); return r - (double)(r > a); }
-static inline double oscarm_ceil(double a) { double r = oscarm_round_nearest(a); return r + (double)(r < a); }
+OSCARM_INLINE double oscarm_floor(double a) { double r = oscarm_round_nearest(a); return r - (double)(r > a); }
+OSCARM_INLINE double oscarm_ceil(double a) { double r = oscarm_round_nearest(a); return r + (double)(r < a); }
 /* sin and cos of one angle, inline and branch-free so that a lane loop stays vectorised and
    keeps its registers (a call into the math library spills every live vector register).
    x = n pi/2 + r with |r| <= pi/4: n rounded from x 2/pi, r by Cody-Waite reduction with pi/2
@@ -70,7 +73,7 @@ static inline double oscarm_ceil(double a) { double r = oscarm_round_nearest(a);
    bound checks flag it. A NaN guard here cost 9 % of the scalar step (it broke if-conversion).
    Both functions evaluate the same expressions, so GCC computes them once for sin and cos of
    one x. */
-static inline double oscarm_sincos_pick(double x, int want_cos) {
+OSCARM_INLINE double oscarm_sincos_pick(double x, int want_cos) {
   const double n = oscarm_rint51(x * 0.6366197723675814);
 #ifdef __FMA__
   /* The third part of pi/2 (-1.5e-33) would change r by < 2e-18 for |n| < 2^50: left out. */
@@ -103,8 +106,8 @@ static inline double oscarm_sincos_pick(double x, int want_cos) {
   const double v = odd ? cos_r : sin_r;
   return (aq == 2.0) | (quadrant == -1.0) ? -v : v;
 }
-static inline double oscarm_sin(double x) { return oscarm_sincos_pick(x, 0); }
-static inline double oscarm_cos(double x) { return oscarm_sincos_pick(x, 1); }
+OSCARM_INLINE double oscarm_sin(double x) { return oscarm_sincos_pick(x, 0); }
+OSCARM_INLINE double oscarm_cos(double x) { return oscarm_sincos_pick(x, 1); }
 /* Exported for the tests, which check the inline sin and cos against libm. */
 CASADI_SYMBOL_EXPORT void oscarm_sincos_array(long long n, const double* x, double* s, double* c) {
   long long i;

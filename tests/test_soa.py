@@ -83,3 +83,35 @@ void run(const double* x, const double* p, double* out) {{
     lib.run(xs.ctypes.data_as(ptr), ps.ctypes.data_as(ptr), out.ctypes.data_as(ptr))
     expected = np.hstack([np.array(fn(X[i], P[i])) for i in range(width)])
     np.testing.assert_allclose(out, expected, rtol=4 * EPS, atol=0)
+
+
+def _disassembly(library, symbol: str) -> str:
+    import shutil
+    import subprocess
+
+    if shutil.which("objdump") is None:
+        pytest.skip("objdump is not installed")
+    return subprocess.run(["objdump", "-d", "--no-show-raw-insn", f"--disassemble={symbol}", str(library)],
+                          capture_output=True, text=True, check=True).stdout
+
+
+def _experiment_options():
+    from test_closed_loop import CONFIGURATIONS, REALISM
+
+    return dict(CONFIGURATIONS, **REALISM, **{"paper-corrected": dict(estimate="paper-corrected")})
+
+
+@pytest.mark.parametrize("name", list(_experiment_options()))
+def test_every_configuration_vectorises_without_calls(name):
+    """The 8-lane step must stay one vectorised loop: a call left inside it (a sine the inliner
+    gave up on, sqrt's errno path) makes GCC compile the lanes one by one, 3-8x slower, with
+    unchanged results, so only the machine code shows it. Packed-double multiplies (mulpd)
+    appear only in vectorised code; scalar code uses mulsd."""
+    from oscarm.runtime.experiment import Experiment
+    from oscarm.runtime.simulation import Simulator
+
+    sim = Simulator(Experiment(**_experiment_options()[name]))
+    code = _disassembly(sim.kernel.folder / LIBRARY, "oscarm_loop_soa8")
+    lines = [line for line in code.splitlines() if "\t" in line]
+    assert not [line for line in lines if "call" in line], "calls inside the lane loop"
+    assert sum("mulpd" in line for line in lines) > 100
