@@ -219,12 +219,13 @@ def emit_soa(fn: ca.Function, name: str, width: int, invariant_inputs: tuple[int
         if op[k] != ca.OP_OUTPUT:
             writer[outs[0]] = k
 
-    def is_hoisted(k: int) -> bool:
-        return bool(invariant_inputs) and not varying[k] and op[k] not in (ca.OP_INPUT, ca.OP_CONST, ca.OP_OUTPUT)
-
     def is_fixed(k: int) -> bool:
-        """Whether value k is computed once per design (hoisted, or an invariant input)."""
+        """Whether value k is fixed per design: an invariant input or computed from them."""
         return bool(invariant_inputs) and not varying[k] and op[k] != ca.OP_CONST
+
+    def is_hoisted(k: int) -> bool:
+        """Whether instruction k moves into the per-design function."""
+        return is_fixed(k) and op[k] not in (ca.OP_INPUT, ca.OP_OUTPUT)
 
     # Multiply-adds are fused here, not by the compiler (contraction is off for this code; see
     # VECTOR_MATH): a product whose every use is an addition or subtraction is folded into each

@@ -121,6 +121,7 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
     from oscarm.runtime.output import write_outputs
     from oscarm.runtime.simulation import Simulator, simulate
     from oscarm.tuning.modification import PAPER_SEQUENCE_X, PAPER_SEQUENCE_Y, modification_process, zn_comparison
+    from oscarm.tuning.search import robustness
     from oscarm.tuning.sweeps import PAPER_X_J, sweep, table_markdown
 
     say = progress or (lambda message: None)
@@ -158,8 +159,6 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
     results["acctc"] = {name: r.summary() for name, r in acctc.items()}
 
     say("ACCTC Monte Carlo: seeded model errors, with and without null-space damping")
-    from oscarm.tuning.search import robustness
-
     default_gains = {axis: {"Kp": 40.0, "Kd": 10.0, "Ki": 0.0} for axis in ("x", "y")}
     samples = 50 if quick else 200
     results["monte_carlo"] = {

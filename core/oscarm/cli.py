@@ -450,7 +450,10 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--urdf", metavar="FILE", help="your own URDF/xacro in place of the parameter file's")
         p.add_argument("--base-joint", dest="base_joint", metavar="NAME", help="name of the oscillatory base's (prismatic) joint")
         p.add_argument("--tip-frame", dest="tip_frame", metavar="NAME", help="name of the end-effector frame (link)")
-        p.add_argument("--json", action="store_true", help="print one JSON object")
+        output_options(p)
+
+    def output_options(p, json_help="print one JSON object"):
+        p.add_argument("--json", action="store_true", help=json_help)
         p.add_argument("--quiet", action="store_true", help="print nothing but errors (and --json)")
 
     def grey_options(p):
@@ -509,8 +512,7 @@ def build_parser() -> argparse.ArgumentParser:
     gr = verbs.add_parser("gra", help="grade your own measurements (CSV: family,gain,value,x_j)")
     gr.add_argument("file", metavar="FILE.csv", help="one row per design: family,gain,value,x_j (x_j in m)")
     gr.add_argument("--out", metavar="DIR", help="write grey.csv, grey.json and grey.md here")
-    gr.add_argument("--json", action="store_true", help="print one JSON object")
-    gr.add_argument("--quiet", action="store_true", help="print nothing but errors (and --json)")
+    output_options(gr)
     grey_options(gr)
     gr.set_defaults(run=cmd_gra)
 
@@ -526,8 +528,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", default="out", metavar="DIR", help="report folder; default out/")
     rp.add_argument("--quick", action="store_true", help="a reduced study (short horizons) for tests")
     rp.add_argument("--config", metavar="FILE", help="experiment file (TOML [experiment]) for the reference experiment")
-    rp.add_argument("--json", action="store_true", help="print a JSON summary")
-    rp.add_argument("--quiet", action="store_true", help="print nothing but errors (and --json)")
+    output_options(rp, "print a JSON summary")
     rp.set_defaults(run=cmd_reproduce)
 
     bn = verbs.add_parser("bench", help="run benchmarks/ against the peers and print the ratio tables")
@@ -536,8 +537,7 @@ def build_parser() -> argparse.ArgumentParser:
     bn.set_defaults(run=cmd_bench)
 
     cl = verbs.add_parser("clean", help="empty the generated-code folder")
-    cl.add_argument("--json", action="store_true", help="print one JSON object")
-    cl.add_argument("--quiet", action="store_true", help="print nothing but errors (and --json)")
+    output_options(cl)
     cl.set_defaults(run=cmd_clean)
     return parser
 
