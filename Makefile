@@ -1,17 +1,17 @@
 # Two entry points: `make demo` and `make test`. Both create the virtual environment and install
-# everything on first use; later runs reinstall only when a source file changed, reusing the
-# CMake build folder, so the C++ bridge is not recompiled unless bridge.cpp or CMakeLists.txt
-# changed.
+# everything on first use. The package is installed in editable mode, so an edit to any Python
+# file takes effect at once (a plain `pytest` tests it, tracebacks point at the checkout); only
+# a change to the C++ bridge or the build configuration reinstalls, reusing the CMake build
+# folder, so the bridge is not recompiled unless bridge.cpp or CMakeLists.txt changed.
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.oscarm-installed
-SOURCES := pyproject.toml $(shell find core urdf symbolic runtime tuning -type f \
-             -not -path '*/__pycache__/*' 2>/dev/null)
+BUILD_INPUTS := pyproject.toml symbolic/bridge.cpp symbolic/CMakeLists.txt
 # The build requirements, read from pyproject.toml so they are pinned in one place.
 BUILD_REQS = $(shell $(PY) -c "import tomllib; print(' '.join(repr(r) for r in tomllib.load(open('pyproject.toml','rb'))['build-system']['requires']))")
 
-.PHONY: demo test install bench clean distclean
+.PHONY: demo test lint install bench clean distclean
 
 demo: $(STAMP)
 	$(VENV)/bin/oscarm generate
@@ -20,6 +20,9 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
 
 install: $(STAMP)
 
@@ -31,9 +34,9 @@ $(PY):
 	$(PY) -m pip install --quiet --upgrade pip
 
 # --no-build-isolation with a persistent build folder: an unchanged bridge is not recompiled.
-$(STAMP): $(SOURCES) | $(PY)
+$(STAMP): $(BUILD_INPUTS) | $(PY)
 	$(PY) -m pip install --quiet $(BUILD_REQS) "cmake>=3.24" "ninja>=1.10"
-	$(PY) -m pip install --quiet --no-build-isolation -Cbuild-dir=build ".[test]"
+	$(PY) -m pip install --quiet --no-build-isolation -Cbuild-dir=build --editable ".[test,lint]"
 	touch $(STAMP)
 
 clean:

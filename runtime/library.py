@@ -17,8 +17,6 @@ you pass.
 from __future__ import annotations
 
 import ctypes
-import hashlib
-import json
 import math
 import os
 from dataclasses import dataclass
@@ -28,59 +26,33 @@ from typing import Sequence
 import numpy as np
 
 from oscarm.errors import OscarmError
+from oscarm.machine import cpu_name, missing_features
+from oscarm.manifest import LIBRARY, REBUILD_HINT, read_manifest
 
-MANIFEST = "manifest.json"
-MANIFEST_SCHEMA = 1
-LIBRARY = "liboscarm_model.so"
-SOURCE = "oscarm_model.c"
-FUNCTIONS = "functions.json"
-
-
-def sha256_file(path: Path) -> str:
-    """Hex SHA-256 of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+_LL, _VP = ctypes.c_longlong, ctypes.c_void_p
+#: ctypes signature of the batch drivers oscarm_batch and oscarm_batch_fast (templates/batch.c).
+BATCH_ARGTYPES = (ctypes.c_int, _LL, _VP, _VP, _VP, _VP, ctypes.c_int)
 
 
-def read_manifest(folder: str | Path) -> dict:
-    """Read and verify a generated folder's manifest.
+def open_library(folder: Path, manifest: dict) -> ctypes.CDLL:
+    """Load a generated folder's shared library, after checking this CPU can run it.
 
-    Checks that the manifest parses, has the expected schema, names the folder's own hash,
-    and that every file it lists exists with the recorded SHA-256.
-
-    Raises
-    ------
-    OscarmError
-        If the folder is missing or corrupt (the message says how to rebuild it).
+    The library was compiled for the build machine's resolved ``-march=native``; the manifest
+    records the instruction-set extensions that target needs, and a CPU without one of them
+    would crash on the first such instruction, so it is refused here in one line.
     """
-    folder = Path(folder)
-    fix = "run `oscarm generate --force` to rebuild it"
-    path = folder / MANIFEST
-    if not folder.is_dir():
-        raise OscarmError(f"no generated model at {folder}")
+    build = manifest.get("build", {})
+    missing = missing_features(build.get("target_features", ()))
+    if missing:
+        raise OscarmError(
+            f"{folder.name} was built for {build.get('target_isa', 'another CPU')} and needs the CPU features "
+            f"{', '.join(build.get('target_features', ()))}; this CPU ({cpu_name()}) lacks {', '.join(missing)}: "
+            "rebuild it here with oscarm.runtime.build.compile_folder (or `oscarm generate --force`)"
+        )
     try:
-        manifest = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise OscarmError(f"{folder} is corrupt: it has no {MANIFEST}; {fix}") from None
-    except (OSError, ValueError) as exc:
-        raise OscarmError(f"{folder} is corrupt: {MANIFEST} does not parse ({exc}); {fix}") from None
-    if not isinstance(manifest, dict) or manifest.get("schema") != MANIFEST_SCHEMA:
-        raise OscarmError(f"{folder} is corrupt: {MANIFEST} has an unknown schema; {fix}")
-    for key in ("hash", "files", "functions", "joint_names"):
-        if key not in manifest:
-            raise OscarmError(f"{folder} is corrupt: {MANIFEST} lacks {key!r}; {fix}")
-    if not folder.name.endswith(manifest["hash"]):
-        raise OscarmError(f"{folder} is corrupt: its manifest belongs to another build; {fix}")
-    for name, digest in manifest["files"].items():
-        file = folder / name
-        if not file.is_file():
-            raise OscarmError(f"{folder} is corrupt: {name} is missing; {fix}")
-        if sha256_file(file) != digest:
-            raise OscarmError(f"{folder} is corrupt: {name} does not match its checksum; {fix}")
-    return manifest
+        return ctypes.CDLL(str(folder / LIBRARY))
+    except OSError as exc:
+        raise OscarmError(f"{folder} is corrupt: {LIBRARY} does not load ({exc}); {REBUILD_HINT}") from None
 
 
 @dataclass(frozen=True)
@@ -118,7 +90,10 @@ class Workspace:
         self.signature = signature
         fn = getattr(lib, signature.symbol)
         fn.restype = ctypes.c_int
+        fn.argtypes = (_VP, _VP, _VP, _VP, ctypes.c_int)
         work = getattr(lib, signature.symbol + "_work")
+        work.restype = ctypes.c_int
+        work.argtypes = (_VP, _VP, _VP, _VP)
         sizes = [ctypes.c_longlong() for _ in range(4)]
         if work(*[ctypes.byref(s) for s in sizes]):
             raise OscarmError(f"{signature.symbol}_work failed")
@@ -167,22 +142,17 @@ class CompiledModel:
     Parameters
     ----------
     folder : str or Path
-        A folder written by :func:`oscarm.symbolic.generate`.
+        A folder written by :func:`oscarm.generate` (or the dynamics a closed-loop kernel
+        folder carries).
     """
 
-    def __init__(self, folder: str | Path):
+    def __init__(self, folder: str | Path, *, _manifest: dict | None = None, _lib: ctypes.CDLL | None = None):
         self.folder = Path(folder)
-        self.manifest = read_manifest(self.folder)
-        try:
-            self._lib = ctypes.CDLL(str(self.folder / LIBRARY))
-        except OSError as exc:
-            raise OscarmError(
-                f"{self.folder} is corrupt: {LIBRARY} does not load ({exc}); "
-                "run `oscarm generate --force` to rebuild it"
-            ) from None
+        self.manifest = _manifest if _manifest is not None else read_manifest(self.folder)
+        self._lib = _lib if _lib is not None else open_library(self.folder, self.manifest)
         self.joint_names: tuple[str, ...] = tuple(self.manifest["joint_names"])
         self.nq = len(self.joint_names)
-        self.parametric: bool = self.manifest["variant"] == "parametric"
+        self.parametric: bool = bool(self.manifest["parametric"])
         self.parameter_names: tuple[str, ...] = tuple(self.manifest.get("parameter_names", ()))
         self.default_parameters = np.array(
             [self.manifest["inputs"]["parameters"][n]["value"] for n in self.parameter_names]
@@ -199,6 +169,7 @@ class CompiledModel:
         self._batch = {"reference": self._lib.oscarm_batch, "fast": self._lib.oscarm_batch_fast}
         for fn in self._batch.values():
             fn.restype = ctypes.c_longlong
+            fn.argtypes = BATCH_ARGTYPES
         self._workspaces: dict[str, Workspace] = {}
         self.nthreads = os.cpu_count() or 1
 
@@ -318,10 +289,7 @@ class CompiledModel:
             out_stride[k] = rows * cols
         if path not in self._batch:
             raise OscarmError(f"unknown batch path {path!r} (fast or reference)")
-        failed = self._batch[path](
-            sig.index, ctypes.c_longlong(n), in_ptr, in_stride, out_ptr, out_stride,
-            ctypes.c_int(nthreads or self.nthreads),
-        )
+        failed = self._batch[path](sig.index, n, in_ptr, in_stride, out_ptr, out_stride, nthreads or self.nthreads)
         if failed:
             raise OscarmError(f"{name} failed in the compiled code at state {failed - 1}")
         return out
@@ -333,7 +301,7 @@ def load(generated) -> CompiledModel:
     Parameters
     ----------
     generated : GeneratedModel, str or Path
-        The result of :func:`oscarm.symbolic.generate`, or a folder it wrote.
+        The result of :func:`oscarm.generate`, or a folder it wrote.
 
     Returns
     -------

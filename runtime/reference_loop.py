@@ -5,7 +5,7 @@ variant) and computes Eq. 19 with numpy. It is slow (tens of microseconds a step
 be read and to check the generated loop against (tests/test_closed_loop.py). It covers the
 controllers, modes, references, disturbances, pseudo-inverses and the measurement realism
 (noise, quantisation, one-sample delay, torque limits) of
-:class:`~oscarm.runtime.experiment.Experiment`.
+:class:`~oscarm.experiment.Experiment`.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import math
 import numpy as np
 
 from oscarm.errors import OscarmError
-from oscarm.runtime.experiment import Experiment
+from oscarm.experiment import Experiment, zn_settings
 
 
 def reference_signal(experiment: Experiment, t: float, H0: np.ndarray):
@@ -74,7 +74,7 @@ def controller(experiment, model, p_ctrl, gains, q, v, eps, yf, t, H0):
         dyf = np.zeros(m)
     else:
         ku, tu, N = gains[:m], gains[m:2 * m], gains[2 * m:]
-        kc, Ti, Td = 0.6 * ku, 0.5 * tu, 0.125 * tu
+        kc, Ti, Td = zn_settings(ku, tu)
         dyf = (H - yf) * N / Td
         u = kc * (e + eps / Ti - Td * dyf)
     a = ddHd - Jdot @ v + u
@@ -151,7 +151,7 @@ def simulate_reference(experiment: Experiment, gains: np.ndarray, model, p_plant
                 q = q + dt / 6 * (k1q + 2 * k2q + 2 * k3q + k4q)
                 v = v + dt / 6 * (k1v + 2 * k2v + 2 * k3v + k4v)
             if experiment.controller == "zn":
-                N, Td = gains[2 * m:], 0.125 * gains[m:2 * m]
+                N, Td = gains[2 * m:], zn_settings(gains[:m], gains[m:2 * m])[2]
                 yf = yf + (1 - np.exp(-T * N / Td)) * (model.tip(qm, p=p_ctrl) - yf)
             s = np.concatenate([q, v, eps + T * e_ctrl, yf] + ([qm_now, vm_now] if experiment.delay else []))
         else:

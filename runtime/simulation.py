@@ -1,10 +1,17 @@
-"""Closed-loop simulation of CCTC (Eq. 19), ACCTC (Eq. 20) and the ZN PID (Eq. 31), compiled.
+"""The compiled closed loop from Python: CCTC (Eq. 19), ACCTC (Eq. 20) and the ZN PID (Eq. 31).
 
-:func:`simulate` runs an :class:`~oscarm.runtime.experiment.Experiment` for a batch of gain
-designs (and, optionally, one plant parameter set per design) in generated C: controller, plant,
-RK4 and the loop over samples are one compiled function, run over the designs on all cores.
-It returns a :class:`SimulationResult` with the trajectories (or only the metrics) as numpy
-arrays in SI units.
+:func:`load_closed_loop` opens a kernel folder (written by :func:`oscarm.generate_closed_loop`)
+and returns a :class:`ClosedLoop`; :meth:`ClosedLoop.run` runs an
+:class:`~oscarm.experiment.Experiment` for a batch of gain designs (and, optionally, one plant
+or controller parameter set per design) in generated C: controller, plant, RK4 and the loop
+over samples are one compiled function, run over the designs on all cores. It returns a
+:class:`SimulationResult` with the trajectories (or only the metrics) as read-only numpy arrays
+in SI units.
+
+Nothing here needs CasADi, Pinocchio, the model files or a C compiler: the folder carries its
+library, the parametric ``K``, ``g`` and ``tip`` its start state needs, and in its manifest
+every layout of the state, inputs, observations and metrics (:mod:`oscarm.manifest`). A folder
+built on one machine runs on any machine whose CPU has the build's target features.
 
 Metrics per task axis (Section 5): RMS error over the samples k = 1..N (Eq. 24, m); the 2 %
 settling time (s; None when the axis has no step or never settles); overshoot as a fraction of
@@ -17,134 +24,54 @@ limits): ``diverged`` and ``diverged_at`` (s). A diverged design never stops the
 from __future__ import annotations
 
 import ctypes
-import math
 import os
-from dataclasses import dataclass, field
+import threading
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Mapping
 
 import numpy as np
 
 from oscarm.errors import OscarmError
-from oscarm.runtime.experiment import Experiment, Gains
-from oscarm.runtime.library import LIBRARY, read_manifest
+from oscarm.experiment import Experiment, Gains
+from oscarm.manifest import LIBRARY, METRIC_AXIS, REBUILD_HINT, Layout, read_manifest
+from oscarm.records import FrozenDict, finite_or_none, freeze, freeze_array
+from oscarm.runtime.library import CompiledModel, open_library
 
-METRIC_AXIS = ("rms", "settling_time", "overshoot", "steady_state_error")
-
-
-class ClosedLoopKernel:
-    """A compiled closed-loop kernel (a folder from ``generate_closed_loop``), via ctypes."""
-
-    def __init__(self, folder: str | Path):
-        self.folder = Path(folder)
-        self.manifest = read_manifest(self.folder)
-        info = self.manifest["closed_loop"]
-        self.ns, self.m, self.nq = info["ns"], info["m"], info["nq"]
-        self.obs = {k: slice(*v) for k, v in info["obs"].items()}
-        self.nobs = max(s.stop for s in self.obs.values())
-        self.cfg_names = tuple(info["cfg"])
-        self.parameter_names = tuple(self.manifest["parameter_names"])
-        self.joint_names = tuple(self.manifest["joint_names"])
-        self.n_metrics = 4 * self.m + 4 + self.nq
-        self._lib = ctypes.CDLL(str(self.folder / LIBRARY))
-        self._drivers = {}
-        for path, symbol in (("reference", "oscarm_simulate"), ("fast", "oscarm_simulate_fast"), ("scalar", "oscarm_simulate_scalar")):
-            fn = getattr(self._lib, symbol)
-            fn.restype = ctypes.c_int
-            self._drivers[path] = fn
-        spec = self.manifest["functions"]["step"]["inputs"]
-        self.input_sizes = {i["name"]: i["shape"][0] for i in spec}
-
-    @staticmethod
-    def _run_with_progress(call, total: int) -> int:
-        """Run the C call in a thread (ctypes releases the GIL) and show the samples it counts.
-
-        The counter belongs to this call, so simulations running in parallel threads each show
-        their own.
-        """
-        import threading
-
-        from tqdm import tqdm
-
-        counter = ctypes.c_longlong(0)
-        box = {}
-        thread = threading.Thread(target=lambda: box.setdefault("rc", call(ctypes.byref(counter))))
-        thread.start()
-        with tqdm(total=total, unit="sample", unit_scale=True, desc="simulating", leave=False) as bar:
-            while thread.is_alive():
-                thread.join(0.1)
-                bar.n = min(total, counter.value)
-                bar.refresh()
-            bar.n = counter.value
-            bar.refresh()
-        return box["rc"]
-
-    def run(self, s0: np.ndarray, inputs: dict[str, np.ndarray], n_samples: int, T: float,
-            store: bool, nthreads: int | None = None, path: str = "fast", progress: bool = False):
-        """Run the loop; returns (metrics, obs or None, states or None).
-
-        ``s0`` has shape (n, ns); each input is (size,), (n, size) per design, or, for ``w``,
-        (n_samples + 1, size) per sample. ``path`` picks the driver: ``"fast"`` (the emitted
-        step, 8 designs per vector, the remainder one at a time; bit-identical to ``"scalar"``),
-        ``"scalar"`` (the emitted step, one design at a time) or ``"reference"`` (CasADi's
-        generated step).
-        """
-        if path not in self._drivers:
-            raise OscarmError(f"unknown simulation path {path!r} (one of {', '.join(self._drivers)})")
-        n = s0.shape[0]
-        names = ("w", "gains", "p_plant", "p_ctrl", "ref", "cfg")
-        ptrs = (ctypes.c_void_p * 6)()
-        s_design = (ctypes.c_longlong * 6)()
-        s_sample = (ctypes.c_longlong * 6)()
-        keep = []
-        for j, name in enumerate(names):
-            a = np.ascontiguousarray(inputs[name], dtype=float)
-            size = self.input_sizes[name]
-            if a.shape[-1] != size:
-                raise OscarmError(f"closed loop input {name} must have {size} columns, got {a.shape}")
-            if a.ndim == 2 and name == "w":
-                if a.shape[0] not in (1, n_samples + 1):
-                    raise OscarmError("measurement noise must have one row per sample")
-                s_sample[j] = size if a.shape[0] > 1 else 0
-            elif a.ndim == 2:
-                if a.shape[0] != n:
-                    raise OscarmError(f"closed loop input {name} has {a.shape[0]} rows for {n} designs")
-                s_design[j] = size
-            keep.append(a)
-            ptrs[j] = a.ctypes.data
-        s0 = np.ascontiguousarray(s0, dtype=float)
-        metrics = np.empty((n, self.n_metrics))
-        obs = np.empty((n, n_samples + 1, self.nobs)) if store else None
-        states = np.empty((n, n_samples + 1, self.ns)) if store else None
-        window_start = n_samples - n_samples // 10 + 1
-        call = lambda counter=None: self._drivers[path](
-            ctypes.c_longlong(n), ctypes.c_longlong(n_samples), ctypes.c_double(T),
-            s0.ctypes.data_as(ctypes.c_void_p), ctypes.c_longlong(self.ns), ptrs, s_design, s_sample,
-            None if obs is None else obs.ctypes.data_as(ctypes.c_void_p),
-            None if states is None else states.ctypes.data_as(ctypes.c_void_p),
-            metrics.ctypes.data_as(ctypes.c_void_p), ctypes.c_longlong(window_start),
-            ctypes.c_int(nthreads or os.cpu_count() or 1), counter,
-        )
-        rc = self._run_with_progress(call, n * (n_samples + 1)) if progress else call()
-        if rc:
-            raise OscarmError("the compiled closed loop failed")
-        return metrics, obs, states
+#: Stored trajectories larger than this (bytes) are refused unless ``allow_large=True``: a
+#: sweep that asks for them by mistake should fail at once, not exhaust the machine's memory.
+MAX_TRAJECTORY_BYTES = 2 * 1024**3
+#: Newton steps of the static equilibrium (quadratic convergence; 3 reach rounding).
+EQUILIBRIUM_ITERATIONS = 3
 
 
-def finite_or_none(x) -> float | None:
-    """``float(x)``, or None for None, NaN and infinities (JSON has no NaN)."""
-    if x is None:
-        return None
-    x = float(x)
-    return x if math.isfinite(x) else None
+class LoopArgs(ctypes.Structure):
+    """The C drivers' argument struct, ``oscarm_loop_args`` (symbolic/templates/loop.c)."""
+
+    _fields_ = [
+        ("n_designs", ctypes.c_longlong),
+        ("n_samples", ctypes.c_longlong),
+        ("T", ctypes.c_double),
+        ("s0", ctypes.c_void_p),
+        ("s0_stride", ctypes.c_longlong),
+        ("inputs", ctypes.c_void_p),
+        ("stride_design", ctypes.c_void_p),
+        ("stride_sample", ctypes.c_void_p),
+        ("obs_out", ctypes.c_void_p),
+        ("state_out", ctypes.c_void_p),
+        ("metrics", ctypes.c_void_p),
+        ("window_start", ctypes.c_longlong),
+        ("progress", ctypes.c_void_p),
+        ("nthreads", ctypes.c_int),
+    ]
 
 
-@dataclass
+@dataclass(frozen=True)
 class SimulationResult:
-    """A batch of closed-loop runs (cf. python-control's time-response data).
+    """A batch of closed-loop runs (cf. python-control's time-response data). Immutable.
 
     Trajectory arrays have a leading axis of designs and a time axis of N + 1 samples
-    (t = 0, T, ..., N T); they are None when only metrics were kept.
+    (t = 0, T, ..., N T); they are None when only metrics were kept. Every array is read-only.
 
     Attributes
     ----------
@@ -154,6 +81,14 @@ class SimulationResult:
     joint_names, task_axes : tuple of str
     t : ndarray, shape (N + 1,)
         Sample times, s.
+    metrics : mapping of str to ndarray
+        ``rms``, ``settling_time``, ``overshoot``, ``steady_state_error`` (n, m); ``base_rms``,
+        ``base_peak`` (n,); ``effort_rms`` (n, nq); ``diverged`` (n,) bool; ``diverged_at``
+        (n,), s, NaN where not diverged.
+    x_eq : ndarray, shape (n,)
+        Static equilibrium of the base, m.
+    H0 : ndarray, shape (n, m)
+        Initial tip position, m.
     H, Hd, e : ndarray, shape (n, N + 1, m)
         True tip position, reference and error Hd - H, m.
     q, v : ndarray, shape (n, N + 1, nq)
@@ -162,16 +97,8 @@ class SimulationResult:
         Actuator efforts (N, N m): held over [t, t + T) in sampled mode.
     base : ndarray, shape (n, N + 1)
         Base displacement from static equilibrium, m.
-    metrics : dict of str to ndarray
-        ``rms``, ``settling_time``, ``overshoot``, ``steady_state_error`` (n, m); ``base_rms``,
-        ``base_peak`` (n,); ``effort_rms`` (n, nq); ``diverged`` (n,) bool; ``diverged_at``
-        (n,), s, NaN where not diverged.
-    x_eq : ndarray, shape (n,)
-        Static equilibrium of the base, m.
-    H0 : ndarray, shape (n, m)
-        Initial tip position, m.
-    provenance : dict
-        Kernel folder and hash, model, parameter values.
+    provenance : mapping
+        Kernel folder and hash, model, parameter values, code path.
     """
 
     experiment: Experiment
@@ -179,7 +106,7 @@ class SimulationResult:
     joint_names: tuple[str, ...]
     task_axes: tuple[str, ...]
     t: np.ndarray
-    metrics: dict[str, np.ndarray]
+    metrics: Mapping[str, np.ndarray]
     x_eq: np.ndarray
     H0: np.ndarray
     H: np.ndarray | None = None
@@ -189,7 +116,15 @@ class SimulationResult:
     v: np.ndarray | None = None
     tau: np.ndarray | None = None
     base: np.ndarray | None = None
-    provenance: dict = field(default_factory=dict)
+    provenance: Mapping = FrozenDict()
+
+    def __post_init__(self):
+        for name in ("gains", "t", "x_eq", "H0", "H", "Hd", "e", "q", "v", "tau", "base"):
+            value = getattr(self, name)
+            if value is not None:
+                object.__setattr__(self, name, freeze_array(value))
+        object.__setattr__(self, "metrics", freeze(dict(self.metrics)))
+        object.__setattr__(self, "provenance", freeze(dict(self.provenance)))
 
     @property
     def n(self) -> int:
@@ -209,229 +144,457 @@ class SimulationResult:
         return out
 
 
-def _metrics(raw: np.ndarray, m: int, nq: int, experiment: Experiment) -> dict[str, np.ndarray]:
-    out = {name: raw[:, k * m:(k + 1) * m].copy() for k, name in enumerate(METRIC_AXIS)}
-    out["base_rms"] = raw[:, 4 * m].copy()
-    out["base_peak"] = raw[:, 4 * m + 1].copy()
-    out["effort_rms"] = raw[:, 4 * m + 2:4 * m + 2 + nq].copy()
-    out["diverged"] = raw[:, -2] == 1
-    out["diverged_at"] = raw[:, -1].copy()
-    no_step = np.abs(np.asarray(experiment.step)) == 0
-    if experiment.reference == "circle":
-        no_step[:] = True
-    for name in ("settling_time", "overshoot"):
-        out[name][:, no_step] = np.nan
-    return out
+def _reference_call(model: CompiledModel, name: str, *inputs: np.ndarray) -> np.ndarray:
+    """``model.name`` for a batch of states with CasADi's code, one state at a time.
+
+    Bit-identical to single calls, and thread-safe (no shared workspace); the first output.
+    """
+    sig = model.signatures[name]
+    arrays = [np.ascontiguousarray(np.atleast_2d(x), dtype=float) for x in inputs]
+    n = arrays[0].shape[0]
+    rows, cols = sig.outputs[0][1]
+    out = np.empty((n, rows * cols))
+    model.batch(name, *arrays, out=[out], path="reference")
+    return out.reshape((n, rows, cols) if cols > 1 else (n, rows))
 
 
-def static_equilibrium(model, q: np.ndarray, p: np.ndarray | None, base: int) -> np.ndarray:
+def static_equilibrium(model: CompiledModel, q: np.ndarray, p: np.ndarray, base: int) -> np.ndarray:
     """Base coordinate where the spring holds the weight: K q + g(q) = 0 along the base joint.
 
-    Newton's method on the base coordinate alone, the arm joints fixed; ``q`` has shape (n, nq)
-    and ``p`` (n, np) or None. Returns x_eq of shape (n,).
+    Newton's method on the base coordinate alone, the arm joints fixed.
+
+    Parameters
+    ----------
+    model : CompiledModel
+        The parametric dynamics (``K`` and ``g``).
+    q : ndarray, shape (n, nq)
+        Configurations (the base coordinate is the starting guess).
+    p : ndarray, shape (n, n_parameters)
+        Parameter set per configuration.
+    base : int
+        Index of the base coordinate.
+
+    Returns
+    -------
+    ndarray, shape (n,)
+        x_eq, m (or rad).
     """
     q = np.array(q, dtype=float)
-    kw = {} if p is None else {"p": p}
-    K = model.K(**({} if p is None else {"p": p[0]}))
-    k = K[base, base]
+    k = _reference_call(model, "K", p[:1])[0][base, base]
     if k <= 0:
         raise OscarmError("the base joint has no spring (Kb = 0): it has no static equilibrium")
-    for _ in range(3):
-        residual = k * q[:, base] + model.g(q, **kw)[:, base]
+    for _ in range(EQUILIBRIUM_ITERATIONS):
+        residual = k * q[:, base] + model.g(q, p=p)[:, base]
         q[:, base] -= residual / k
     return q[:, base]
 
 
-class Simulator:
-    """A closed-loop experiment ready to run: model, kernel and initial state prepared once.
+def _run_with_progress(call, total: int) -> int:
+    """Run the C call in a thread (ctypes releases the GIL) and show the samples it counts.
 
-    ``Simulator(experiment).run(gains)`` is what :func:`simulate` does; keep the simulator to
-    run many batches (a gain sweep) without re-reading the model or re-hashing the kernel.
+    The counter belongs to this call, so simulations running in parallel threads each show
+    their own.
+    """
+    from tqdm import tqdm
 
-    Parameters
+    counter = ctypes.c_longlong(0)
+    box = {}
+    thread = threading.Thread(target=lambda: box.setdefault("rc", call(ctypes.addressof(counter))))
+    thread.start()
+    with tqdm(total=total, unit="sample", unit_scale=True, desc="simulating", leave=False) as bar:
+        while thread.is_alive():
+            thread.join(0.1)
+            bar.n = min(total, counter.value)
+            bar.refresh()
+        bar.n = counter.value
+        bar.refresh()
+    return box["rc"]
+
+
+class ClosedLoop:
+    """A compiled closed-loop kernel, loaded: runs any experiment of its structure.
+
+    Use :func:`load_closed_loop`. The kernel was generated for one
+    :meth:`Experiment.structural_key` (controller, mode, reference kind, ...); every other
+    field of an experiment (horizon, T, the step, offsets, noise, limits, ...) is a run-time
+    input, as are the gains and the plant's and controller's parameters.
+
+    Attributes
     ----------
-    experiment : Experiment, optional
-        What to run (default: ``Experiment()``).
-    params : str, Path or ParameterSet, optional
-        The plant's parameter file (default: the built-in model).
-    overrides : mapping, optional
-        Parameter values replacing the file's.
+    folder : Path
+    manifest : dict
+    hash : str
+    structure : mapping
+        The structural key the kernel was generated for.
+    joint_names, joint_types, task_axes, parameter_names : tuple of str
+    parameter_kinds : mapping of str to str
+        ``mass``, ``length``, ``stiffness``, ... per parameter.
+    default_parameters : ndarray, shape (n_parameters,)
+        The plant's parameter values the kernel was generated with (its default ``p_plant``).
+    layouts : mapping of str to Layout
+        State, input, observation and metrics layouts, from the manifest.
+    model : CompiledModel
+        The kernel's own parametric ``K``, ``g`` and ``tip``.
     """
 
-    def __init__(self, experiment: Experiment | None = None, params=None, overrides: Mapping[str, object] | None = None):
-        from oscarm.runtime.library import load
-        from oscarm.symbolic import generate
-        from oscarm.symbolic.closed_loop import generate_closed_loop
-        from oscarm.urdf import load_description
+    def __init__(self, folder: str | Path):
+        self.folder = Path(folder)
+        manifest = read_manifest(self.folder, verify_files=[LIBRARY])
+        if manifest.get("kind") != "closed-loop" or "closed_loop" not in manifest:
+            raise OscarmError(f"{self.folder} is not a closed-loop kernel (it holds {manifest.get('kind', 'something else')})")
+        self.manifest = manifest
+        info = manifest["closed_loop"]
+        self.hash: str = manifest["hash"]
+        self.structure = FrozenDict(info["structure"])
+        self.joint_names: tuple[str, ...] = tuple(manifest["joint_names"])
+        self.joint_types: tuple[str, ...] = tuple(manifest["joint_types"])
+        self.task_axes: tuple[str, ...] = tuple(manifest["task_axes"])
+        self.parameter_names: tuple[str, ...] = tuple(manifest["parameter_names"])
+        self.parameter_kinds = FrozenDict(manifest["parameter_kinds"])
+        self.default_parameters = freeze_array(
+            [manifest["inputs"]["parameters"][n]["value"] for n in self.parameter_names], dtype=float)
+        self.layouts = FrozenDict((k, Layout.from_json(v)) for k, v in info["layouts"].items())
+        self.nq, self.m = len(self.joint_names), len(self.task_axes)
+        self.base = self.joint_names.index(info["base_joint"])
+        self._inputs = tuple(info["inputs"])
+        lib = open_library(self.folder, manifest)
+        self.model = CompiledModel(self.folder, _manifest=manifest, _lib=lib)
+        size = lib.oscarm_loop_args_size
+        size.restype, size.argtypes = ctypes.c_longlong, ()
+        if size() != ctypes.sizeof(LoopArgs):
+            raise OscarmError(f"{self.folder}: its drivers take a {size()}-byte argument struct, this oscarm a "
+                              f"{ctypes.sizeof(LoopArgs)}-byte one (built by another version); {REBUILD_HINT}")
+        self._drivers = {}
+        for path, symbol in info["drivers"].items():
+            fn = getattr(lib, symbol)
+            fn.restype, fn.argtypes = ctypes.c_int, (ctypes.POINTER(LoopArgs),)
+            self._drivers[path] = fn
+        self._lib = lib
+        self._prepared: tuple = ()
 
-        self.experiment = experiment = experiment or Experiment()
-        self.description = description = load_description(params, overrides)
-        self.names = names = description.params.names
-        self.m, self.nq = len(description.task_rows), description.nq
+    def __repr__(self) -> str:
+        key = ", ".join(f"{k}={v}" for k, v in self.structure.items())
+        return f"ClosedLoop({self.manifest['model']!r}, {key}, folder={str(self.folder)!r})"
+
+    def check(self, experiment: Experiment) -> None:
+        """Refuse, in one line, an experiment this kernel cannot run.
+
+        Raises
+        ------
+        OscarmError
+            If the experiment's structural key differs from the kernel's (naming the fields),
+            its step has the wrong length, or it names joints or parameters the model lacks.
+        """
+        key = experiment.structural_key()
+        if key != dict(self.structure):
+            diff = ", ".join(f"{k} = {key[k]!r} (kernel: {self.structure.get(k)!r})" for k in key if key[k] != self.structure.get(k))
+            raise OscarmError(f"this kernel was generated for another experiment structure: {diff}; "
+                              "generate one for it (oscarm generate --closed-loop, or oscarm.simulation.Simulator)")
         if len(experiment.step) != self.m:
-            raise OscarmError(f"step needs {self.m} values (one per task axis {', '.join(description.params.task_axes)})")
+            raise OscarmError(f"step needs {self.m} values (one per task axis {', '.join(self.task_axes)})")
         for joint in experiment.initial_joints:
-            if joint not in description.joint_names:
-                raise OscarmError(f"initial_joints names {joint!r}, which is not a joint ({', '.join(description.joint_names)})")
+            if joint not in self.joint_names:
+                raise OscarmError(f"initial_joints names {joint!r}, which is not a joint ({', '.join(self.joint_names)})")
         for name in experiment.model_error:
-            if name not in names:
-                raise OscarmError(f"model error names {name!r}, which is not a parameter ({', '.join(names)})")
-        self.kernel = ClosedLoopKernel(generate_closed_loop(description, experiment).folder)
-        self.model = load(generate(description, parametric=True))  # the description once, not re-expanded
-        self.base = description.joint_names.index(description.params.base_joint)
-        self.factors = np.array([experiment.model_error.get(name, 1.0) for name in names])
-        self._prepared = {}
+            if name not in self.parameter_names:
+                raise OscarmError(f"model error names {name!r}, which is not a parameter ({', '.join(self.parameter_names)})")
 
-    def _prepare(self, p_plant: np.ndarray) -> dict:
-        """Initial state, reference and configuration for each plant parameter set."""
-        key = p_plant.tobytes()
-        if key in self._prepared:
-            return self._prepared[key]
-        experiment, model, nq, m, base = self.experiment, self.model, self.nq, self.m, self.base
-        p_ctrl = p_plant * self.factors
+    def bind(self, experiment: Experiment | None = None, p_plant: np.ndarray | None = None) -> "BoundLoop":
+        """This kernel with a fixed experiment (and plant): what the tuning drivers take."""
+        return BoundLoop(self, experiment, p_plant)
+
+    def gain_array(self, gains: Gains | None, experiment: Experiment, allow_unstable: bool = False) -> np.ndarray:
+        """The kernel's gain input, shape (n, 3 m), after the checks of Eq. 22."""
+        m = self.m
+        if experiment.controller == "zn":
+            g = np.array([experiment.zn_ku] * m + [experiment.zn_tu] * m + [experiment.zn_N] * m)[None, :]
+            return g if gains is None else np.repeat(g, gains.n, axis=0)
+        gains = gains if gains is not None else Gains.default(m)
+        if gains.m != m:
+            raise OscarmError(f"gains have {gains.m} axes; the task has {m} ({', '.join(self.task_axes)})")
+        gains.check(allow_unstable)
+        return np.ascontiguousarray(gains.as_array())
+
+    def _prepare(self, experiment: Experiment, p_plant: np.ndarray) -> dict:
+        """Initial state, reference and configuration for each plant parameter set (cached)."""
+        key = (experiment, p_plant.tobytes())
+        if self._prepared and self._prepared[0] == key:
+            return self._prepared[1]
+        nq, m, base, model = self.nq, self.m, self.base, self.model
+        factors = np.array([experiment.model_error.get(name, 1.0) for name in self.parameter_names])
+        p_ctrl = p_plant * factors
         q0 = np.zeros(nq)
         for joint, value in experiment.initial_joints.items():
-            q0[self.description.joint_names.index(joint)] = value
+            q0[self.joint_names.index(joint)] = value
         rows = p_plant.shape[0]
         q0 = np.repeat(q0[None, :], rows, axis=0)
         x_eq = static_equilibrium(model, q0, p_plant, base)
         q0[:, base] = x_eq + experiment.initial_base_offset
         v0 = np.zeros((rows, nq))
         v0[:, base] = experiment.initial_base_velocity
-        H0 = np.atleast_2d(model.tip(q0, p=p_plant) if rows > 1 else model.tip(q0[0], p=p_plant[0]))
-        H0_ctrl = np.atleast_2d(model.tip(q0, p=p_ctrl) if rows > 1 else model.tip(q0[0], p=p_ctrl[0]))
-        parts = [q0, v0, np.zeros((rows, m)), H0_ctrl]
-        if experiment.delay:
-            parts += [q0, v0]
-        s0 = np.hstack(parts)
-        ref = np.hstack([H0, np.broadcast_to(np.asarray(experiment.step, float), (rows, m)),
-                         np.full((rows, 1), experiment.move_time), np.full((rows, 1), experiment.circle_radius),
-                         np.full((rows, 1), experiment.circle_period)])
-        names = self.kernel.cfg_names
+        if rows > 1:
+            H0, H0_ctrl = model.tip(q0, p=p_plant), model.tip(q0, p=p_ctrl)
+        else:
+            H0, H0_ctrl = _reference_call(model, "tip", q0, p_plant), _reference_call(model, "tip", q0, p_ctrl)
+        state = {"q": q0, "v": v0, "eps": np.zeros((rows, m)), "yf": H0_ctrl, "q_prev": q0, "v_prev": v0}
+        s0 = np.hstack([state[name] for name in self.layouts["state"].names])
+        reference = {"H0": H0, "step": np.broadcast_to(np.asarray(experiment.step, float), (rows, m)),
+                     "move_time": np.full((rows, 1), experiment.move_time),
+                     "circle_radius": np.full((rows, 1), experiment.circle_radius),
+                     "circle_period": np.full((rows, 1), experiment.circle_period)}
+        ref = np.hstack([reference[name] for name in self.layouts["ref"].names])
+        names = self.layouts["cfg"].names
         cfg = np.tile(np.array([0.0 if k == "x_eq" else float(getattr(experiment, k)) for k in names]), (rows, 1))
         cfg[:, names.index("x_eq")] = x_eq
         N = experiment.n_samples
         if experiment.noise_std > 0:
             rng = np.random.default_rng(experiment.noise_seed)
-            w = experiment.noise_std * rng.standard_normal((N + 1, 2 * nq))
+            w = experiment.noise_std * rng.standard_normal((N + 1, self.layouts["w"].size))
         else:
-            w = np.zeros((1, 2 * nq))
+            w = np.zeros((1, self.layouts["w"].size))
         one = rows == 1
         prepared = {
             "rows": rows, "s0": s0, "x_eq": x_eq, "H0": H0,
             "inputs": {"w": w, "p_plant": p_plant[0] if one else p_plant, "p_ctrl": p_ctrl[0] if one else p_ctrl,
                        "ref": ref[0] if one else ref, "cfg": cfg[0] if one else cfg},
         }
-        self._prepared = {key: prepared}
+        self._prepared = (key, prepared)
         return prepared
 
-    def gain_array(self, gains: Gains | None, allow_unstable: bool = False) -> np.ndarray:
-        """The kernel's gain input, shape (n, 3 m), after the checks of Eq. 22."""
-        experiment, m = self.experiment, self.m
-        if experiment.controller == "zn":
-            g = np.array([experiment.zn_ku] * m + [experiment.zn_tu] * m + [experiment.zn_N] * m)[None, :]
-            return g if gains is None else np.repeat(g, gains.n, axis=0)
-        gains = gains or Gains.of(40.0, 10.0, 0.0, m)
-        gains.check(allow_unstable)
-        return gains.as_array()
+    def run(self, gains: Gains | None = None, experiment: Experiment | None = None, *, p_plant: np.ndarray | None = None,
+            p_ctrl: np.ndarray | None = None, store_trajectories: bool = True, allow_unstable: bool = False,
+            allow_large: bool = False, nthreads: int | None = None, path: str = "fast",
+            progress: bool = False) -> SimulationResult:
+        """Run an experiment for a batch of gain designs.
 
-    def run(self, gains: Gains | None = None, *, p_plant: np.ndarray | None = None, store_trajectories: bool = True,
-            allow_unstable: bool = False, nthreads: int | None = None, path: str = "fast",
-            progress: bool = False, p_ctrl: np.ndarray | None = None) -> SimulationResult:
-        """Run the experiment for a batch of designs (see :func:`simulate` for the parameters).
+        Parameters
+        ----------
+        gains : Gains, optional
+            Outer-loop gains per design (default: Kp = 40, Kd = 10, Ki = 0 on every axis).
+            Ignored by the ZN controller, whose gains come from ``experiment.zn_*`` (one
+            design per row of ``gains`` if given).
+        experiment : Experiment, optional
+            What to run (default ``Experiment()``); its structural key must be the kernel's.
+        p_plant : ndarray, optional
+            Plant parameters, shape (n_parameters,) or (n, n_parameters) for one set per
+            design, in :attr:`parameter_names` order (default: :attr:`default_parameters`).
+            The controller's model follows it, scaled by ``experiment.model_error``.
+        p_ctrl : ndarray, optional
+            The controller's model per design, shape (1 or n, n_parameters) (ACCTC Monte
+            Carlo), in place of the plant's parameters scaled by ``experiment.model_error``.
+        store_trajectories : bool, default True
+            Keep the trajectories; False keeps only the metrics (for large sweeps).
+        allow_unstable : bool, default False
+            Run designs that violate the Routh condition (Eq. 22) instead of refusing them.
+        allow_large : bool, default False
+            Store trajectories beyond :data:`MAX_TRAJECTORY_BYTES`.
+        nthreads : int, optional
+            Threads (default: all cores).
+        path : {"fast", "scalar", "reference"}, default "fast"
+            The compiled driver: the emitted step 8 designs per vector, the remainder one at a
+            time (``"fast"``; bit-identical to ``"scalar"``, which runs every design one at a
+            time), or CasADi's generated step (``"reference"``).
+        progress : bool, default False
+            Show a progress bar of simulated samples on stderr while the compiled loop runs
+            (in a thread; results are identical).
 
-        ``path`` picks the compiled driver (``"fast"``, ``"scalar"`` or ``"reference"``, see
-        :meth:`ClosedLoopKernel.run`); ``progress`` shows a progress bar of simulated samples
-        on stderr while the compiled loop runs (in a thread; results are identical). ``p_ctrl``,
-        shape (n, n_parameters), gives each design's controller model explicitly (ACCTC Monte
-        Carlo), in place of the plant's parameters scaled by ``experiment.model_error``.
+        Returns
+        -------
+        SimulationResult
         """
-        experiment, names, m, nq = self.experiment, self.names, self.m, self.nq
-        gain_array = self.gain_array(gains, allow_unstable)
+        experiment = experiment if experiment is not None else Experiment()
+        self.check(experiment)
+        if path not in self._drivers:
+            raise OscarmError(f"unknown simulation path {path!r} (one of {', '.join(self._drivers)})")
+        names, m = self.parameter_names, self.m
+        gain_array = self.gain_array(gains, experiment, allow_unstable)
         n = gain_array.shape[0]
-        if p_plant is None:
-            p_plant = self.description.params.vector()[None, :]
-        p_plant = np.atleast_2d(np.asarray(p_plant, dtype=float))
-        if p_plant.shape[1] != len(names):
+        p_plant = self.default_parameters[None, :] if p_plant is None else np.atleast_2d(np.asarray(p_plant, dtype=float))
+        if p_plant.ndim != 2 or p_plant.shape[1] != len(names):
             raise OscarmError(f"p_plant needs {len(names)} columns ({', '.join(names)})")
+        if not np.all(np.isfinite(p_plant)):
+            raise OscarmError("p_plant has non-finite entries")
         if p_plant.shape[0] not in (1, n):
             if n == 1:
                 n = p_plant.shape[0]
                 gain_array = np.repeat(gain_array, n, axis=0)
             else:
                 raise OscarmError(f"p_plant has {p_plant.shape[0]} rows for {n} designs")
-        prep = self._prepare(p_plant)
+        prep = self._prepare(experiment, np.ascontiguousarray(p_plant))
         s0 = prep["s0"] if prep["rows"] == n else np.repeat(prep["s0"], n, axis=0)
         inputs = dict(prep["inputs"], gains=gain_array)
         if p_ctrl is not None:
             if experiment.controller == "zn":
                 raise OscarmError("p_ctrl per design is for the CCTC/ACCTC controller")
             p_ctrl = np.ascontiguousarray(np.atleast_2d(np.asarray(p_ctrl, dtype=float)))
-            if p_ctrl.shape[1] != len(names) or p_ctrl.shape[0] not in (1, n):
+            if p_ctrl.ndim != 2 or p_ctrl.shape[1] != len(names) or p_ctrl.shape[0] not in (1, n):
                 raise OscarmError(f"p_ctrl must have shape (1 or {n}, {len(names)})")
+            if not np.all(np.isfinite(p_ctrl)):
+                raise OscarmError("p_ctrl has non-finite entries")
             inputs["p_ctrl"] = p_ctrl if p_ctrl.shape[0] > 1 else p_ctrl[0]
         N = experiment.n_samples
-        raw, obs, states = self.kernel.run(s0, inputs, N, experiment.T, store_trajectories, nthreads, path, progress)
-        result = SimulationResult(
+        metrics_raw, obs, states = self._call(s0, inputs, N, experiment.T, store_trajectories, allow_large, nthreads,
+                                              path, progress)
+        trajectories = {}
+        if store_trajectories:
+            O, S = self.layouts["obs"], self.layouts["state"]
+            trajectories = {"H": obs[:, :, O["H"]], "Hd": obs[:, :, O["Hd"]], "e": obs[:, :, O["e"]],
+                            "tau": obs[:, :, O["tau"]], "base": obs[:, :, O["base"].start],
+                            "q": states[:, :, S["q"]], "v": states[:, :, S["v"]]}
+        return SimulationResult(
             experiment=experiment,
             gains=gain_array,
-            joint_names=self.description.joint_names,
-            task_axes=tuple(self.description.params.task_axes),
+            joint_names=self.joint_names,
+            task_axes=self.task_axes,
             t=np.arange(N + 1) * experiment.T,
-            metrics=_metrics(raw, m, nq, experiment),
+            metrics=self._metrics(metrics_raw, experiment),
             x_eq=np.broadcast_to(prep["x_eq"], (n,)).copy(),
             H0=np.broadcast_to(prep["H0"], (n, m)).copy(),
-            provenance={"kernel": str(self.kernel.folder), "kernel_hash": self.kernel.manifest["hash"],
-                        "model": self.description.params.name, "parameters": dict(zip(names, p_plant[0].tolist())),
-                        "parameter_sets": p_plant.shape[0], "path": path},
+            provenance={"kernel": str(self.folder), "kernel_hash": self.hash, "model": self.manifest["model"],
+                        "parameters": dict(zip(names, p_plant[0].tolist())), "parameter_sets": p_plant.shape[0],
+                        "path": path},
+            **trajectories,
         )
-        if store_trajectories:
-            L = self.kernel.obs
-            result.H, result.Hd, result.e = obs[:, :, L["H"]], obs[:, :, L["Hd"]], obs[:, :, L["e"]]
-            result.tau, result.base = obs[:, :, L["tau"]], obs[:, :, L["base"].start]
-            result.q, result.v = states[:, :, :nq], states[:, :, nq:2 * nq]
-        return result
+
+    def _call(self, s0: np.ndarray, inputs: dict[str, np.ndarray], n_samples: int, T: float, store: bool,
+              allow_large: bool, nthreads: int | None, path: str, progress: bool):
+        """Run a driver; returns (metrics, obs or None, states or None)."""
+        n = s0.shape[0]
+        nobs, ns = self.layouts["obs"].size, self.layouts["state"].size
+        if store:
+            size = n * (n_samples + 1) * (nobs + ns) * 8
+            if size > MAX_TRAJECTORY_BYTES and not allow_large:
+                raise OscarmError(
+                    f"storing the trajectories of {n} designs x {n_samples + 1} samples needs {size / 1e9:.1f} GB "
+                    f"(bound {MAX_TRAJECTORY_BYTES / 1e9:.1f} GB): keep only the metrics (store_trajectories=False) "
+                    "or pass allow_large=True")
+        count = len(self._inputs)
+        ptrs = (ctypes.c_void_p * count)()
+        s_design = (ctypes.c_longlong * count)()
+        s_sample = (ctypes.c_longlong * count)()
+        keep = []
+        for j, name in enumerate(self._inputs):
+            a = np.ascontiguousarray(inputs[name], dtype=float)
+            size = self.layouts[name].size
+            if a.shape[-1] != size:
+                raise OscarmError(f"closed loop input {name} must have {size} columns, got {a.shape}")
+            if a.ndim == 2 and name == "w":
+                if a.shape[0] not in (1, n_samples + 1):
+                    raise OscarmError("measurement noise must have one row per sample")
+                s_sample[j] = size if a.shape[0] > 1 else 0
+            elif a.ndim == 2:
+                if a.shape[0] != n:
+                    raise OscarmError(f"closed loop input {name} has {a.shape[0]} rows for {n} designs")
+                s_design[j] = size
+            keep.append(a)
+            ptrs[j] = a.ctypes.data
+        s0 = np.ascontiguousarray(s0, dtype=float)
+        metrics = np.empty((n, self.layouts["metrics"].size))
+        obs = np.empty((n, n_samples + 1, nobs)) if store else None
+        states = np.empty((n, n_samples + 1, ns)) if store else None
+        job = LoopArgs(
+            n_designs=n, n_samples=n_samples, T=T, s0=s0.ctypes.data, s0_stride=ns,
+            inputs=ctypes.addressof(ptrs), stride_design=ctypes.addressof(s_design),
+            stride_sample=ctypes.addressof(s_sample),
+            obs_out=None if obs is None else obs.ctypes.data, state_out=None if states is None else states.ctypes.data,
+            metrics=metrics.ctypes.data, window_start=n_samples - n_samples // 10 + 1, progress=None,
+            nthreads=nthreads or os.cpu_count() or 1,
+        )
+        driver = self._drivers[path]
+
+        def call(counter=None):
+            job.progress = counter
+            return driver(ctypes.byref(job))
+
+        rc = _run_with_progress(call, n * (n_samples + 1)) if progress else call()
+        if rc:
+            raise OscarmError("the compiled closed loop failed")
+        return metrics, obs, states
+
+    def _metrics(self, raw: np.ndarray, experiment: Experiment) -> dict[str, np.ndarray]:
+        """The metrics vector per design, split by the manifest's metrics layout."""
+        out = {name: raw[:, sl].copy() for name, sl in self.layouts["metrics"].slices().items()}
+        for name in ("base_rms", "base_peak", "diverged_at"):
+            out[name] = out[name][:, 0]
+        out["diverged"] = out["diverged"][:, 0] == 1
+        no_step = np.abs(np.asarray(experiment.step)) == 0
+        if experiment.reference == "circle":
+            no_step[:] = True
+        for name in ("settling_time", "overshoot"):
+            out[name][:, no_step] = np.nan
+        return out
 
 
-def simulate(
-    experiment: Experiment | None = None,
-    gains: Gains | None = None,
-    *,
-    params=None,
-    overrides: Mapping[str, object] | None = None,
-    p_plant: np.ndarray | None = None,
-    store_trajectories: bool = True,
-    allow_unstable: bool = False,
-    nthreads: int | None = None,
-) -> SimulationResult:
-    """Simulate a closed-loop experiment for a batch of gain designs.
+class BoundLoop:
+    """A :class:`ClosedLoop` with its experiment (and plant) fixed: ``run(gains)`` runs them.
+
+    What the tuning drivers take (:mod:`oscarm.tuning`); :class:`oscarm.simulation.Simulator`
+    is one that generates its kernel on demand.
 
     Parameters
     ----------
+    loop : ClosedLoop
+        The loaded kernel.
     experiment : Experiment, optional
-        What to run (default: ``Experiment()``, exact CCTC, sampled at 1 ms, the Table 1 step).
-    gains : Gains, optional
-        Outer-loop gains per design (default: Kp = 40, Kd = 10, Ki = 0 on both axes). Ignored
-        by the ZN controller, whose gains come from ``experiment.zn_*``.
-    params : str, Path or ParameterSet, optional
-        The plant's parameter file (default: the built-in model).
-    overrides : mapping, optional
-        Parameter values replacing the file's.
+        What to run (default ``Experiment()``).
     p_plant : ndarray, optional
-        One plant parameter vector per design, shape (n, n_parameters) in file order (the
-        controller's model follows it, scaled by ``experiment.model_error``).
-    store_trajectories : bool, default True
-        Keep the trajectories; False keeps only the metrics (for large sweeps).
-    allow_unstable : bool, default False
-        Run designs that violate the Routh condition (Eq. 22) instead of refusing them.
-    nthreads : int, optional
-        Threads (default: all cores).
+        The plant's parameters (default: the kernel's :attr:`ClosedLoop.default_parameters`).
+    """
+
+    def __init__(self, loop: ClosedLoop, experiment: Experiment | None = None, p_plant: np.ndarray | None = None):
+        self.loop = loop
+        self.experiment = experiment if experiment is not None else Experiment()
+        loop.check(self.experiment)
+        self.p_plant = loop.default_parameters if p_plant is None else freeze_array(p_plant, dtype=float)
+        if self.p_plant.shape != (len(loop.parameter_names),):
+            raise OscarmError(f"p_plant needs {len(loop.parameter_names)} values ({', '.join(loop.parameter_names)})")
+
+    @property
+    def task_axes(self) -> tuple[str, ...]:
+        """The task axes (the kernel's)."""
+        return self.loop.task_axes
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        """The coordinates, model order (the kernel's)."""
+        return self.loop.joint_names
+
+    @property
+    def parameter_names(self) -> tuple[str, ...]:
+        """The parameters, in input order (the kernel's)."""
+        return self.loop.parameter_names
+
+    @property
+    def parameter_kinds(self) -> Mapping[str, str]:
+        """``mass``, ``length``, ``stiffness``, ... per parameter (the kernel's)."""
+        return self.loop.parameter_kinds
+
+    def with_experiment(self, experiment: Experiment) -> "BoundLoop":
+        """The same kernel and plant with another experiment of the same structure."""
+        return BoundLoop(self.loop, experiment, self.p_plant)
+
+    def run(self, gains: Gains | None = None, *, p_plant: np.ndarray | None = None, **options) -> SimulationResult:
+        """:meth:`ClosedLoop.run` with this experiment and plant (``p_plant`` per design overrides it)."""
+        return self.loop.run(gains, self.experiment, p_plant=self.p_plant if p_plant is None else p_plant, **options)
+
+
+def load_closed_loop(folder) -> ClosedLoop:
+    """Load a closed-loop kernel folder (no CasADi, Pinocchio or C compiler needed).
+
+    Parameters
+    ----------
+    folder : GeneratedModel, str or Path
+        The result of :func:`oscarm.generate_closed_loop` (``oscarm generate --closed-loop``),
+        or the folder it wrote, here or copied from another machine.
 
     Returns
     -------
-    SimulationResult
+    ClosedLoop
+
+    Raises
+    ------
+    OscarmError
+        If the folder is not a kernel, is corrupt, was built by another version, or was built
+        for CPU features this machine lacks.
     """
-    return Simulator(experiment, params, overrides).run(
-        gains, p_plant=p_plant, store_trajectories=store_trajectories, allow_unstable=allow_unstable,
-        nthreads=nthreads,
-    )
+    return ClosedLoop(getattr(folder, "folder", folder))

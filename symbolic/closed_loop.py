@@ -13,13 +13,21 @@ Inputs (all column vectors; m task axes, nq joints, np parameters):
 - ``t``: time of the sample, s; ``w``: measurement noise [on q, on v] for this sample;
 - ``gains``: [Kp (m), Kd (m), Ki (m)], or for ZN [ku (m), tu (m), N (m)];
 - ``ref``: [H0 (m), step (m), move_time, circle_radius, circle_period];
-- ``cfg``: see :data:`CFG`.
+- ``cfg``: see :data:`oscarm.manifest.CFG`.
 
-``obs`` is [H, Hd, e, tau, x_b - x_eq, bad, progress, outside] (see :data:`OBS`): the true tip
-(plant kinematics) and error, the torque applied over [t, t + T) (sampled mode) or the
-controller's output at t (continuous mode), the base displacement from static equilibrium, a
-flag for a state out of bounds, the step-response progress (H - H0)/step per axis and whether
-the error is outside the 2 % band.
+``obs`` is [H, Hd, e, tau, x_b - x_eq, bad, progress, outside]: the true tip (plant
+kinematics) and error, the torque applied over [t, t + T) (sampled mode) or the controller's
+output at t (continuous mode), the base displacement from static equilibrium, a flag for a
+state out of bounds, the step-response progress (H - H0)/step per axis and whether the error is
+outside the 2 % band. Every one of these layouts is defined once, in :mod:`oscarm.manifest`:
+the step is sliced with them, the C drivers get their offsets from them, the manifest records
+them and the runtime reads them from there.
+
+:func:`write_loop_sources` writes the whole kernel's C into a folder: CasADi's step (the
+reference path), the step emitted in structure-of-arrays layout for 8 lanes and for one (the
+fast and scalar paths), the drivers over samples and designs (``templates/loop*.c``), and the
+parametric ``g``, ``tip`` and ``K`` the runtime needs for the start state, so that the folder
+runs with nothing else present.
 """
 
 from __future__ import annotations
@@ -30,46 +38,10 @@ import casadi as ca
 import numpy as np
 
 from oscarm.errors import OscarmError
-from oscarm.runtime.experiment import Experiment
-
-#: Numeric options of the loop, in the order of the ``cfg`` input.
-CFG = ("dt", "dls_damping", "dls_threshold", "null_space_gain", "quantization", "torque_limit",
-       "disturbance_amplitude", "disturbance_time", "disturbance_frequency", "impulse_width",
-       "x_eq", "base_bound")
-
-
-def obs_layout(m: int, nq: int) -> dict[str, slice]:
-    """Slices of the observation vector."""
-    names = [("H", m), ("Hd", m), ("e", m), ("tau", nq), ("base", 1), ("bad", 1), ("progress", m), ("outside", m)]
-    out, at = {}, 0
-    for name, size in names:
-        out[name] = slice(at, at + size)
-        at += size
-    return out
-
-
-def structural_key(experiment: Experiment) -> dict:
-    """The experiment's fields that change the generated code (the rest are run-time inputs)."""
-    return {
-        "controller": experiment.controller,
-        "mode": experiment.mode,
-        "substeps": experiment.substeps,
-        "reference": experiment.reference,
-        "disturbance": experiment.disturbance,
-        "pseudo_inverse": experiment.pseudo_inverse,
-        "cancel_spring": experiment.cancel_spring,
-        "cancel_damper": experiment.cancel_damper,
-        "estimate": experiment.estimate,
-        "delay": experiment.delay,
-        # Measurement noise and quantisation are structural: without them the controller sees
-        # q itself, and its sines and cosines are shared with the plant's first RK4 stage.
-        "noise": experiment.noise_std > 0,
-        "quantized": experiment.quantization > 0,
-        # Null-space damping and torque limits cost ~15 % of a continuous-mode step; a kernel
-        # without them is built when they are off (their values stay run-time inputs).
-        "null_space": experiment.null_space_gain > 0,
-        "saturated": math.isfinite(experiment.torque_limit),
-    }
+from oscarm.experiment import Experiment, zn_settings
+from oscarm.manifest import CFG, LOOP_INPUTS, Layout, loop_layouts
+from oscarm.symbolic.codegen import render, write_sources
+from oscarm.symbolic.soa import emit_soa
 
 
 def reference(kind: str, t, H0, step, move_time, radius, period):
@@ -155,19 +127,21 @@ def build_step(symbolic, experiment: Experiment, controller_functions: dict | No
     lower, upper = pmodel.lowerPositionLimit, pmodel.upperPositionLimit
     base = description.joint_names.index(description.params.base_joint)
     delayed = experiment.delay
-    ns = 2 * nq + 2 * m + (2 * nq if delayed else 0)
+    layouts = loop_layouts(nq, m, experiment.controller, delayed, npar)
+    S, G, R = layouts["state"].slices(), layouts["gains"], layouts["ref"].slices()
 
-    s = ca.SX.sym("s", ns)
+    s = ca.SX.sym("s", layouts["state"].size)
     t = ca.SX.sym("t")
-    w = ca.SX.sym("w", 2 * nq)
-    gains = ca.SX.sym("gains", 3 * m)
+    w = ca.SX.sym("w", layouts["w"].size)
+    gains = ca.SX.sym("gains", G.size)
     p_plant = ca.SX.sym("p_plant", npar)
     p_ctrl = ca.SX.sym("p_ctrl", npar)
-    ref = ca.SX.sym("ref", 2 * m + 3)
+    ref = ca.SX.sym("ref", layouts["ref"].size)
     cfg = ca.SX.sym("cfg", len(CFG))
     c = {name: cfg[i] for i, name in enumerate(CFG)}
-    H0, step_size = ref[:m], ref[m:2 * m]
-    move_time, radius, period = ref[2 * m], ref[2 * m + 1], ref[2 * m + 2]
+    H0, step_size = ref[R["H0"]], ref[R["step"]]
+    move_time, radius, period = ref[R["move_time"].start], ref[R["circle_radius"].start], ref[R["circle_period"].start]
+    gain_1, gain_2, gain_3 = (gains[sl] for sl in G.slices().values())
     plant = _Model(symbolic.functions, p_plant)
     ctrl = _Model(controller_functions or symbolic.functions, p_ctrl)
     B = ca.DM.zeros(nq)
@@ -190,12 +164,12 @@ def build_step(symbolic, experiment: Experiment, controller_functions: dict | No
         Jv = ca.mtimes(J, vm)
         de = dHd - Jv
         if experiment.controller == "cctc":
-            Kp, Kd, Ki = gains[:m], gains[m:2 * m], gains[2 * m:]
+            Kp, Kd, Ki = gain_1, gain_2, gain_3
             u = Kd * de + Kp * e + Ki * eps
             dyf = ca.SX.zeros(m)
         else:  # Ziegler-Nichols, Eq. 31: derivative on the measurement, filtered by 1/(1 + s Td/N)
-            ku, tu, N = gains[:m], gains[m:2 * m], gains[2 * m:]
-            kc, Ti, Td = 0.6 * ku, 0.5 * tu, 0.125 * tu
+            ku, tu, N = gain_1, gain_2, gain_3
+            kc, Ti, Td = zn_settings(ku, tu)
             dyf = (H - yf) * N / Td
             u = kc * (e + eps / Ti - Td * dyf)
         a = ddHd - ca.mtimes(Jd, vm) + u
@@ -221,21 +195,22 @@ def build_step(symbolic, experiment: Experiment, controller_functions: dict | No
         force = tau - ca.mtimes(plant.K(), q) - ca.mtimes(plant.D(), v) + B * f_d(time)
         return plant.aba(q, v, force)
 
-    q, v = s[:nq], s[nq:2 * nq]
-    eps, yf = s[2 * nq:2 * nq + m], s[2 * nq + m:2 * nq + 2 * m]
+    q, v = s[S["q"]], s[S["v"]]
+    eps, yf = s[S["eps"]], s[S["yf"]]
     dt = c["dt"]
     n_sub = experiment.substeps
     T = n_sub * dt
 
     if experiment.mode == "sampled":
         noisy = experiment.noise_std > 0
-        qm_now = q + w[:nq] if noisy else q
-        vm_now = v + w[nq:] if noisy else v
+        W = layouts["w"].slices()
+        qm_now = q + w[W["on_q"]] if noisy else q
+        vm_now = v + w[W["on_v"]] if noisy else v
         if experiment.quantization > 0:
             quant = c["quantization"]
             qm_now = quant * ca.floor(qm_now / quant + 0.5)
         if delayed:
-            qm, vm = s[2 * nq + 2 * m:3 * nq + 2 * m], s[3 * nq + 2 * m:]
+            qm, vm = s[S["q_prev"]], s[S["v_prev"]]
         else:
             qm, vm = qm_now, vm_now
         tau, e_ctrl, dyf = controller(qm, vm, eps, yf, t)
@@ -251,18 +226,18 @@ def build_step(symbolic, experiment: Experiment, controller_functions: dict | No
         eps_next = eps + T * e_ctrl
         if experiment.controller == "zn":
             # Exact discretisation of the first-order filter over one period.
-            ZN_N, Td = gains[2 * m:], 0.125 * gains[m:2 * m]
+            ZN_N, Td = gain_3, zn_settings(gain_1, gain_2)[2]
             H_meas = ctrl.tip(qm)
             yf_next = yf + (1 - ca.exp(-T * ZN_N / Td)) * (H_meas - yf)
         else:
             yf_next = yf
-        parts = [qk, vk, eps_next, yf_next] + ([qm_now, vm_now] if delayed else [])
-        s_next = ca.vertcat(*parts)
+        parts = {"q": qk, "v": vk, "eps": eps_next, "yf": yf_next, "q_prev": qm_now, "v_prev": vm_now}
+        s_next = ca.vertcat(*(parts[name] for name in layouts["state"].names))
         tau_obs = tau
     else:
         def rhs(z, time):
-            qz, vz = z[:nq], z[nq:2 * nq]
-            tau_z, e_z, dyf_z = controller(qz, vz, z[2 * nq:2 * nq + m], z[2 * nq + m:], time)
+            qz, vz = z[S["q"]], z[S["v"]]
+            tau_z, e_z, dyf_z = controller(qz, vz, z[S["eps"]], z[S["yf"]], time)
             return ca.vertcat(vz, accel(qz, vz, tau_z, time), e_z, dyf_z)
 
         z = s
@@ -288,391 +263,91 @@ def build_step(symbolic, experiment: Experiment, controller_functions: dict | No
     safe_step = ca.if_else(has_step, step_size, 1)
     progress = ca.if_else(has_step, (H_true - H0) / safe_step, 0)
     outside = ca.if_else(ca.logic_and(has_step, ca.fabs(e_true) > 0.02 * ca.fabs(step_size)), 1, 0)
-    obs = ca.vertcat(H_true, Hd, e_true, tau_obs, base_rel, ca.if_else(out_of_bounds, 1, 0), progress, outside)
+    parts = {"H": H_true, "Hd": Hd, "e": e_true, "tau": tau_obs, "base": base_rel,
+             "bad": ca.if_else(out_of_bounds, 1, 0), "progress": progress, "outside": outside}
+    obs = ca.vertcat(*(parts[name] for name in layouts["obs"].names))
     return ca.Function(
         "step", [s, t, w, gains, p_plant, p_ctrl, ref, cfg], [s_next, obs],
-        ["s", "t", "w", "gains", "p_plant", "p_ctrl", "ref", "cfg"], ["s_next", "obs"],
+        ["s", "t", *LOOP_INPUTS], ["s_next", "obs"],
     )
 
-
-_SIM_COMMON = r"""
-/* ---- oscarm closed-loop drivers: the loop over samples and designs, with online metrics ---- */
-#include <math.h>
-#include <string.h>
-#define OSC_NS @NS@
-#define OSC_NOBS @NOBS@
-#define OSC_M @M@
-#define OSC_NQ @NQ@
-#define OSC_NMET (4 * OSC_M + 4 + OSC_NQ)
-#define OSC_NIN 6 /* w, gains, p_plant, p_ctrl, ref, cfg */
-static const int osc_in_size[OSC_NIN] = {@INSIZES@};
-
-/* Samples simulated so far by this call, over all designs, into the caller's counter (NULL:
-   none), which another thread may read while the call runs (a progress display). */
-#define OSC_PROGRESS(count) do { if (progress) __atomic_fetch_add(progress, (long long)(count), __ATOMIC_RELAXED); } while (0)
-
-/* Online metrics of one design; obs[i * stride] is observation entry i. */
-typedef struct {
-  double sum_e2[OSC_M], sum_abs_tail[OSC_M], max_progress[OSC_M], sum_tau2[OSC_NQ];
-  double sum_base2, max_base, diverged_at;
-  long long last_out[OSC_M], n_tail;
-  int diverged;
-} osc_acc;
-
-static void osc_acc_init(osc_acc* a) {
-  int i;
-  memset(a, 0, sizeof(*a));
-  for (i = 0; i < OSC_M; ++i) a->max_progress[i] = -INFINITY;
-  a->diverged_at = NAN;
-}
-
-/* Account for sample k at time t; returns 1 if the design diverged at this sample. */
-static int osc_acc_sample(osc_acc* a, const double* obs, long long stride, long long k, double t, long long window_start) {
-  int i;
-  for (i = 0; i < OSC_NOBS; ++i) if (!isfinite(obs[i * stride])) { a->diverged = 1; break; }
-  if (!a->diverged && obs[@BAD@ * stride] != 0) a->diverged = 1;
-  if (a->diverged) { a->diverged_at = t; return 1; }
-  if (k >= 1) {
-    for (i = 0; i < OSC_M; ++i) {
-      double e = obs[(@E@ + i) * stride], progress = obs[(@PROGRESS@ + i) * stride];
-      a->sum_e2[i] += e * e;
-      if (k >= window_start) a->sum_abs_tail[i] += fabs(e);
-      if (progress > a->max_progress[i]) a->max_progress[i] = progress;
-      if (obs[(@OUTSIDE@ + i) * stride] != 0) a->last_out[i] = k;
-    }
-    if (k >= window_start) ++a->n_tail;
-    for (i = 0; i < OSC_NQ; ++i) { double tau = obs[(@TAU@ + i) * stride]; a->sum_tau2[i] += tau * tau; }
-    { double b = obs[@BASE@ * stride]; a->sum_base2 += b * b; if (fabs(b) > a->max_base) a->max_base = fabs(b); }
-  }
-  return 0;
-}
-
-static void osc_acc_finish(const osc_acc* a, double* met, long long n_samples, double T) {
-  int i;
-  if (a->diverged) {
-    for (i = 0; i < OSC_NMET; ++i) met[i] = NAN;
-    met[OSC_NMET - 2] = 1;
-    met[OSC_NMET - 1] = a->diverged_at;
-    return;
-  }
-  for (i = 0; i < OSC_M; ++i) {
-    met[i] = sqrt(a->sum_e2[i] / (double)n_samples);
-    met[OSC_M + i] = a->last_out[i] == n_samples ? NAN : (a->last_out[i] == 0 ? 0.0 : (double)(a->last_out[i] + 1) * T);
-    met[2 * OSC_M + i] = a->max_progress[i] > 1 ? a->max_progress[i] - 1 : 0.0;
-    met[3 * OSC_M + i] = a->n_tail ? a->sum_abs_tail[i] / (double)a->n_tail : NAN;
-  }
-  met[4 * OSC_M] = sqrt(a->sum_base2 / (double)n_samples);
-  met[4 * OSC_M + 1] = a->max_base;
-  for (i = 0; i < OSC_NQ; ++i) met[4 * OSC_M + 2 + i] = sqrt(a->sum_tau2[i] / (double)n_samples);
-  met[OSC_NMET - 2] = 0;
-  met[OSC_NMET - 1] = NAN;
-}
-
-static void osc_fill_nan(double* traj, long long from, long long n_samples, int width) {
-  long long k;
-  int i;
-  if (!traj) return;
-  for (k = from < 0 ? 0 : from; k <= n_samples; ++k) for (i = 0; i < width; ++i) traj[k * width + i] = NAN;
-}
-
-/* The reference driver: CasADi's generated step, one design at a time.
-   Input j of design d at sample k: in[j] + d * stride_design[j] + k * stride_sample[j].
-   obs_out, state_out: NULL, or (n_designs, n_samples + 1, OSC_NOBS | OSC_NS) trajectories.
-   metrics: (n_designs, OSC_NMET): per axis rms, settling time, overshoot, steady-state error;
-   base rms, base peak, effort rms per actuator, diverged, diverged_at (see oscarm.runtime).
-   progress: NULL, or a counter the driver adds the samples it has simulated to. */
-CASADI_SYMBOL_EXPORT int oscarm_simulate(long long n_designs, long long n_samples, double T,
-    const casadi_real* s0, long long s0_stride, const casadi_real* const* in,
-    const long long* stride_design, const long long* stride_sample,
-    casadi_real* obs_out, casadi_real* state_out, casadi_real* metrics, long long window_start,
-    int nthreads, long long* progress) {
-  casadi_int sz_arg, sz_res, sz_iw, sz_w;
-  long long d;
-  oscarm_step_work(&sz_arg, &sz_res, &sz_iw, &sz_w);
-#pragma omp parallel num_threads(nthreads > 0 ? nthreads : 1) if(n_designs > 1)
-  {
-    const casadi_real** arg = (const casadi_real**)calloc(sz_arg + 1, sizeof(*arg));
-    casadi_real** res = (casadi_real**)calloc(sz_res + 1, sizeof(*res));
-    casadi_int* iw = (casadi_int*)malloc((sz_iw + 1) * sizeof(*iw));
-    casadi_real* w = (casadi_real*)malloc((sz_w + 1) * sizeof(*w));
-#pragma omp for schedule(dynamic, 1)
-    for (d = 0; d < n_designs; ++d) {
-      casadi_real s[OSC_NS], s_next[OSC_NS], obs[OSC_NOBS], t;
-      double* obs_d = obs_out ? obs_out + d * (n_samples + 1) * OSC_NOBS : 0;
-      double* state_d = state_out ? state_out + d * (n_samples + 1) * OSC_NS : 0;
-      osc_acc acc;
-      long long k;
-      int i, j;
-      osc_acc_init(&acc);
-      for (i = 0; i < OSC_NS; ++i) s[i] = s0[d * s0_stride + i];
-      arg[0] = s; arg[1] = &t; res[0] = s_next; res[1] = obs;
-      long long counted = 0;
-      for (k = 0; k <= n_samples; ++k) {
-        if ((k & 1023) == 1023) { OSC_PROGRESS(1024); counted += 1024; }
-        t = (double)k * T;
-        for (j = 0; j < OSC_NIN; ++j) arg[2 + j] = in[j] + d * stride_design[j] + k * stride_sample[j];
-        if (oscarm_step(arg, res, iw, w, 0)) { acc.diverged = 1; acc.diverged_at = t; break; }
-        if (state_d) memcpy(state_d + k * OSC_NS, s, sizeof(s));
-        if (obs_d) memcpy(obs_d + k * OSC_NOBS, obs, sizeof(obs));
-        if (osc_acc_sample(&acc, obs, 1, k, t, window_start)) break;
-        if (k == n_samples) break;
-        for (i = 0; i < OSC_NS; ++i) if (!isfinite(s_next[i])) { acc.diverged = 1; acc.diverged_at = t + T; break; }
-        if (acc.diverged) break;
-        memcpy(s, s_next, sizeof(s));
-      }
-      if (acc.diverged) {
-        long long from = (long long)llround(acc.diverged_at / T);
-        osc_fill_nan(state_d, from, n_samples, OSC_NS);
-        osc_fill_nan(obs_d, from, n_samples, OSC_NOBS);
-      }
-      osc_acc_finish(&acc, metrics + d * OSC_NMET, n_samples, T);
-      OSC_PROGRESS((n_samples + 1) - counted);
-    }
-    free(arg); free(res); free(iw); free(w);
-  }
-  return 0;
-}
-"""
-
-_SIM_BLOCK = r"""
-/* One block of the fast driver: the emitted step, @W@ designs per call in structure-of-arrays
-   layout, designs d0 .. d0 + lanes - 1 (a short block would repeat its last design in the
-   spare lanes and discard them; oscarm_simulate_fast gives this code full blocks). The metrics
-   are accumulated lane-parallel for every lane, diverged or not: a diverged design's metrics
-   are discarded at the end, so no lane needs masking in the loop. */
-static void osc_run_block@W@(long long d0, long long lanes, long long n_samples, double T,
-    const double* s0, long long s0_stride, const double* const* in, const long long* stride_design,
-    const long long* stride_sample, double* obs_out, double* state_out, double* metrics, long long window_start,
-    long long* progress) {
-  double s[OSC_NS * @W@], s_next[OSC_NS * @W@], obs[OSC_NOBS * @W@], tt[@W@];
-  double inbuf[OSC_NIN][@MAXIN@ * @W@], invariant[@NINV@ * @W@ + 1];
-  double sum_e2[OSC_M][@W@], sum_tail[OSC_M][@W@], max_progress[OSC_M][@W@], last_out[OSC_M][@W@];
-  double sum_tau2[OSC_NQ][@W@], sum_base2[@W@], max_base[@W@], nonfinite[@W@], diverged_at[@W@];
-  const double* args[2 + OSC_NIN];
-  double* outs[2];
-  int done[@W@];
-  long long k, n_tail = 0;
-  int i, j, l, a, alive = (int)lanes;
-  for (l = 0; l < @W@; ++l) {
-    long long d = d0 + (l < lanes ? l : lanes - 1);
-    done[l] = l >= lanes;
-    diverged_at[l] = NAN;
-    sum_base2[l] = 0; max_base[l] = 0;
-    for (a = 0; a < OSC_M; ++a) { sum_e2[a][l] = 0; sum_tail[a][l] = 0; max_progress[a][l] = -INFINITY; last_out[a][l] = 0; }
-    for (i = 0; i < OSC_NQ; ++i) sum_tau2[i][l] = 0;
-    for (i = 0; i < OSC_NS; ++i) s[i * @W@ + l] = s0[d * s0_stride + i];
-    for (j = 0; j < OSC_NIN; ++j)
-      for (i = 0; i < osc_in_size[j]; ++i) inbuf[j][i * @W@ + l] = in[j][d * stride_design[j] + i];
-  }
-  args[0] = s; args[1] = tt;
-  for (j = 0; j < OSC_NIN; ++j) args[2 + j] = inbuf[j];
-  outs[0] = s_next; outs[1] = obs;
-  /* What depends on the design's gains, parameters, reference and options alone, once. */
-  oscarm_loop_soa@W@_invariant(args, invariant);
-  long long counted = 0;
-  for (k = 0; k <= n_samples && alive > 0; ++k) {
-    double t = (double)k * T;
-    if ((k & 1023) == 1023) { OSC_PROGRESS(1024 * lanes); counted += 1024; }
-    for (l = 0; l < @W@; ++l) tt[l] = t;
-    int refresh = 0;
-    for (j = 0; j < OSC_NIN; ++j)
-      if (stride_sample[j] && k > 0) {
-        refresh |= j > 0; /* every input but w is hoisted */
-        for (l = 0; l < @W@; ++l) {
-          long long d = d0 + (l < lanes ? l : lanes - 1);
-          for (i = 0; i < osc_in_size[j]; ++i) inbuf[j][i * @W@ + l] = in[j][d * stride_design[j] + k * stride_sample[j] + i];
-        }
-      }
-    if (refresh) oscarm_loop_soa@W@_invariant(args, invariant);
-    oscarm_loop_soa@W@(args, outs, invariant);
-    if (state_out || obs_out)
-      for (l = 0; l < lanes; ++l) {
-        long long d = d0 + l;
-        if (done[l]) continue;
-        if (state_out) for (i = 0; i < OSC_NS; ++i) state_out[(d * (n_samples + 1) + k) * OSC_NS + i] = s[i * @W@ + l];
-        if (obs_out) for (i = 0; i < OSC_NOBS; ++i) obs_out[(d * (n_samples + 1) + k) * OSC_NOBS + i] = obs[i * @W@ + l];
-      }
-    /* x * 0 is NaN exactly when x is NaN or infinite. */
-    for (l = 0; l < @W@; ++l) nonfinite[l] = obs[@BAD@ * @W@ + l];
-    for (i = 0; i < OSC_NOBS; ++i)
-      for (l = 0; l < @W@; ++l) nonfinite[l] += obs[i * @W@ + l] * 0.0;
-    for (l = 0; l < lanes; ++l)
-      if (!done[l] && nonfinite[l] != 0) { done[l] = 1; --alive; diverged_at[l] = t; }
-    if (k >= 1) {
-      const int tail = k >= window_start;
-      n_tail += tail;
-      for (a = 0; a < OSC_M; ++a)
-        for (l = 0; l < @W@; ++l) {
-          double e = obs[(@E@ + a) * @W@ + l], progress = obs[(@PROGRESS@ + a) * @W@ + l];
-          sum_e2[a][l] += e * e;
-          sum_tail[a][l] += tail ? fabs(e) : 0.0;
-          max_progress[a][l] = progress > max_progress[a][l] ? progress : max_progress[a][l];
-          last_out[a][l] = obs[(@OUTSIDE@ + a) * @W@ + l] != 0 ? (double)k : last_out[a][l];
-        }
-      for (i = 0; i < OSC_NQ; ++i)
-        for (l = 0; l < @W@; ++l) { double tau = obs[(@TAU@ + i) * @W@ + l]; sum_tau2[i][l] += tau * tau; }
-      for (l = 0; l < @W@; ++l) {
-        double b = obs[@BASE@ * @W@ + l];
-        sum_base2[l] += b * b;
-        max_base[l] = fabs(b) > max_base[l] ? fabs(b) : max_base[l];
-      }
-    }
-    if (k == n_samples) break;
-    for (l = 0; l < @W@; ++l) nonfinite[l] = 0;
-    for (i = 0; i < OSC_NS; ++i)
-      for (l = 0; l < @W@; ++l) nonfinite[l] += s_next[i * @W@ + l] * 0.0;
-    for (l = 0; l < lanes; ++l)
-      if (!done[l] && nonfinite[l] != 0) { done[l] = 1; --alive; diverged_at[l] = t + T; }
-    memcpy(s, s_next, sizeof(s));
-  }
-  for (l = 0; l < lanes; ++l) {
-    long long d = d0 + l;
-    osc_acc acc;
-    osc_acc_init(&acc);
-    if (!isnan(diverged_at[l])) {
-      long long from = (long long)llround(diverged_at[l] / T);
-      acc.diverged = 1;
-      acc.diverged_at = diverged_at[l];
-      osc_fill_nan(state_out ? state_out + d * (n_samples + 1) * OSC_NS : 0, from, n_samples, OSC_NS);
-      osc_fill_nan(obs_out ? obs_out + d * (n_samples + 1) * OSC_NOBS : 0, from, n_samples, OSC_NOBS);
-    }
-    for (a = 0; a < OSC_M; ++a) {
-      acc.sum_e2[a] = sum_e2[a][l]; acc.sum_abs_tail[a] = sum_tail[a][l];
-      acc.max_progress[a] = max_progress[a][l]; acc.last_out[a] = (long long)last_out[a][l];
-    }
-    for (i = 0; i < OSC_NQ; ++i) acc.sum_tau2[i] = sum_tau2[i][l];
-    acc.sum_base2 = sum_base2[l]; acc.max_base = max_base[l]; acc.n_tail = n_tail;
-    osc_acc_finish(&acc, metrics + d * OSC_NMET, n_samples, T);
-  }
-  /* The samples not yet counted: all of them, less the multiples of 1024 counted in the loop. */
-  OSC_PROGRESS(lanes * ((n_samples + 1) - counted));
-}
-"""
-
-_SIM_FAST = r"""
-CASADI_SYMBOL_EXPORT int oscarm_simulate_fast(long long n_designs, long long n_samples, double T,
-    const casadi_real* s0, long long s0_stride, const casadi_real* const* in,
-    const long long* stride_design, const long long* stride_sample,
-    casadi_real* obs_out, casadi_real* state_out, casadi_real* metrics, long long window_start,
-    int nthreads, long long* progress) {
-  /* Full blocks of @W@ designs run in the vector code, the n_designs % @W@ left over one at a time
-     in the same step compiled for one lane: the two round identically (the emitter fuses the
-     multiply-adds itself), so a design's result does not depend on the batch it is in, bit for
-     bit, and no lane is wasted on a short block. */
-  long long n_full = n_designs / @W@, n_tasks = n_full + n_designs % @W@, b;
-#pragma omp parallel for num_threads(nthreads > 0 ? nthreads : 1) schedule(dynamic, 1) if(n_tasks > 1)
-  for (b = 0; b < n_tasks; ++b) {
-    if (b < n_full)
-      osc_run_block@W@(b * @W@, @W@, n_samples, T, s0, s0_stride, in, stride_design, stride_sample, obs_out, state_out, metrics, window_start, progress);
-    else
-      osc_run_block1(n_full * @W@ + (b - n_full), 1, n_samples, T, s0, s0_stride, in, stride_design, stride_sample, obs_out, state_out, metrics, window_start, progress);
-  }
-  return 0;
-}
-
-/* One design with the scalar emitted step (no lanes to fill): the single-trajectory path. */
-CASADI_SYMBOL_EXPORT int oscarm_simulate_scalar(long long n_designs, long long n_samples, double T,
-    const casadi_real* s0, long long s0_stride, const casadi_real* const* in,
-    const long long* stride_design, const long long* stride_sample,
-    casadi_real* obs_out, casadi_real* state_out, casadi_real* metrics, long long window_start,
-    int nthreads, long long* progress) {
-  long long d;
-#pragma omp parallel for num_threads(nthreads > 0 ? nthreads : 1) schedule(dynamic, 1) if(n_designs > 1)
-  for (d = 0; d < n_designs; ++d)
-    osc_run_block1(d, 1, n_samples, T, s0, s0_stride, in, stride_design, stride_sample, obs_out, state_out, metrics, window_start, progress);
-  return 0;
-}
-"""
 
 #: Lanes of the vectorised driver: 8 doubles fill an AVX-512 register.
 SIMD_WIDTH = 8
-
-
 #: Inputs of ``step`` that stay fixed over a design's samples (gains, p_plant, p_ctrl, ref, cfg):
 #: the fast and scalar paths compute what depends on them alone once per design.
 INVARIANT_INPUTS = (3, 4, 5, 6, 7)
+#: The dynamics a kernel folder carries besides its step, parametric like it: what the runtime
+#: needs to put the plant at static equilibrium (K, g) and the reference at the tip (tip).
+START_FUNCTIONS = ("K", "g", "tip")
+#: The C entry points of the three paths, by path name.
+DRIVERS = {"reference": "oscarm_simulate", "fast": "oscarm_simulate_fast", "scalar": "oscarm_simulate_scalar"}
 
 
-def simulation_driver(step: ca.Function, m: int, nq: int) -> str:
-    """C of the drivers (reference, fast, scalar) and the emitted step, for this step Function."""
-    from oscarm.symbolic.soa import emit_soa, n_invariant
+def loop_drivers(step: ca.Function, layouts: dict[str, Layout]) -> tuple[str, dict[int, int]]:
+    """C of the drivers (reference, fast, scalar) and the emitted step, for this step Function.
 
-    layout = obs_layout(m, nq)
-    ns = step.size1_in(0)
-    sizes = [step.size1_in(k) for k in range(2, 8)]
-    # codegen.write_sources has already emitted the vector math.
-    code = _SIM_COMMON
-    for width in sorted({1, SIMD_WIDTH}):
+    Returns the C and, per lane width, the hoisted values per lane of the emitted step.
+    """
+    sizes = [layouts[name].size for name in LOOP_INPUTS]
+    if sizes != [step.size1_in(k) for k in range(2, 2 + len(LOOP_INPUTS))] or step.size1_in(0) != layouts["state"].size:
+        raise OscarmError("the closed-loop step's inputs do not match their layouts")
+    defines = [f"#define OSC_NS {layouts['state'].size}", f"#define OSC_NOBS {layouts['obs'].size}",
+               f"#define OSC_NMET {layouts['metrics'].size}"]
+    for layout, prefix in (("obs", "OSC_OBS"), ("metrics", "OSC_MET")):
+        defines += [f"#define {prefix}_{block.upper()} {sl.start}" for block, sl in layouts[layout].slices().items()]
+    m, nq = layouts["obs"]["H"].stop, layouts["state"]["q"].stop
+    code = render("loop.c", LAYOUTS="\n".join(defines), M=m, NQ=nq, NIN=len(LOOP_INPUTS),
+                  INNAMES=", ".join(LOOP_INPUTS), INSIZES=", ".join(map(str, sizes)))
+    hoisted = {}
+    for width in (1, SIMD_WIDTH):
         emitted = emit_soa(step, f"oscarm_loop_soa{width}", width, INVARIANT_INPUTS)
-        code += emitted + _SIM_BLOCK.replace("@W@", str(width)).replace(
-            "@NINV@", str(n_invariant(emitted, f"oscarm_loop_soa{width}")))
-    code += _SIM_FAST.replace("@W@", str(SIMD_WIDTH))
-    values = {"@NS@": ns, "@NOBS@": layout["outside"].stop, "@M@": m, "@NQ@": nq, "@BAD@": layout["bad"].start,
-              "@E@": layout["e"].start, "@PROGRESS@": layout["progress"].start, "@OUTSIDE@": layout["outside"].start,
-              "@TAU@": layout["tau"].start, "@BASE@": layout["base"].start,
-              "@INSIZES@": ", ".join(map(str, sizes)), "@MAXIN@": max(sizes)}
-    for key, value in values.items():
-        code = code.replace(key, str(value))
-    return code
+        hoisted[width] = emitted.n_invariant
+        code += emitted.source + render("loop_block.c", W=width, MAXIN=max(sizes), NINV=emitted.n_invariant)
+    return code + render("loop_drivers.c", W=SIMD_WIDTH), hoisted
 
 
-def generate_closed_loop(description, experiment: Experiment, *, force: bool = False, root=None):
-    """Generate and compile the closed-loop kernel for an experiment's structure (cached).
+def write_loop_sources(symbolic, experiment: Experiment, folder) -> dict:
+    """Write a closed-loop kernel's C and serialized Functions into ``folder``.
 
-    The kernel depends on the model's structure and on :func:`structural_key`; gains, parameter
-    sets, references, disturbances and every other numeric option are run-time inputs, so one
-    build serves a whole sweep.
+    Parameters
+    ----------
+    symbolic : oscarm.symbolic.SymbolicModel
+        The parametric model (the plant, and the controller's model unless the experiment uses
+        the paper's printed terms).
+    experiment : Experiment
+        Its structural fields (:meth:`Experiment.structural_key`) shape the code.
+    folder : Path
+        Where the sources go.
 
     Returns
     -------
-    oscarm.symbolic.GeneratedModel
+    dict
+        The manifest's ``functions`` (the start-state dynamics, callable from Python) and
+        ``closed_loop`` (structure, layouts, drivers, hoisted values) entries.
     """
-    import hashlib
-    import time
-    from pathlib import Path
+    controller_functions = None
+    if experiment.estimate != "model":
+        from oscarm.symbolic.paper_estimate import paper_functions
 
-    from oscarm.symbolic.codegen import (
-        _digest, build_cached, compile_library, compiler_identity, find_compiler, finish_manifest,
-        generated_root, hash_inputs, write_sources,
-    )
-    from oscarm.symbolic.derive import derive
-
-    root = Path(root) if root is not None else generated_root()
-    compiler = compiler_identity(tuple(find_compiler()))
-    inputs = hash_inputs(description, True, compiler)
-    inputs["variant"] = "closed-loop"
-    inputs["closed_loop"] = structural_key(experiment)
-    here = Path(__file__).resolve().parent
-    inputs["closed_loop_sha256"] = hashlib.sha256(
-        b"".join((here / f).read_bytes() for f in ("closed_loop.py", "paper_estimate.py", "soa.py"))
-    ).hexdigest()
-    digest = _digest(inputs)
-
-    def builder(tmp):
-        started = time.perf_counter()
-        symbolic = derive(description, parametric=True)
-        controller_functions = None
-        if experiment.estimate != "model":
-            from oscarm.symbolic.paper_estimate import paper_functions
-
-            controller_functions = paper_functions(symbolic, corrected=experiment.estimate == "paper-corrected")
-        step = build_step(symbolic, experiment, controller_functions)
-        nq, m = description.nq, len(description.task_rows)
-        ns = step.size1_in(0)
-        table = write_sources({"step": step}, tmp, simulation_driver(step, m, nq))
-        compile_library(tmp, inputs)
-        return finish_manifest(tmp, {
-            "model": description.params.name,
-            "variant": "closed-loop",
-            "hash": digest,
-            "joint_names": list(description.joint_names),
-            "task_axes": list(description.params.task_axes),
-            "parameter_names": list(symbolic.parameter_names),
-            "closed_loop": {"ns": ns, "m": m, "nq": nq, "obs": {k: [v.start, v.stop] for k, v in obs_layout(m, nq).items()},
-                            "cfg": list(CFG)},
-            "inputs": inputs,
-            "functions": table,
-        }, started)
-
-    name = f"{description.params.name}-loop-{digest}"
-    return build_cached(root, name, digest, builder, force)
+        controller_functions = paper_functions(symbolic, corrected=experiment.estimate == "paper-corrected")
+    step = build_step(symbolic, experiment, controller_functions)
+    description = symbolic.description
+    layouts = loop_layouts(description.nq, len(description.task_rows), experiment.controller, experiment.delay,
+                           len(symbolic.parameter_names))
+    drivers, hoisted = loop_drivers(step, layouts)
+    functions = {"step": step, **{name: symbolic.functions[name] for name in START_FUNCTIONS}}
+    table = write_sources(functions, folder, batch=START_FUNCTIONS, extra_c=drivers)
+    return {
+        "functions": table,
+        "closed_loop": {
+            "structure": experiment.structural_key(),
+            "base_joint": description.params.base_joint,
+            "layouts": {name: layout.to_json() for name, layout in layouts.items()},
+            "inputs": list(LOOP_INPUTS),
+            "drivers": dict(DRIVERS),
+            "simd_width": SIMD_WIDTH,
+            "hoisted_per_lane": {str(width): n for width, n in hoisted.items()},
+            "step_instructions": int(step.n_instructions()),
+        },
+    }

@@ -25,28 +25,31 @@ Gamma; in the Deng form Delta = 1 and it counts (as the worst possible design).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Mapping, Sequence
 
 import numpy as np
 
 from oscarm.errors import OscarmError
-from oscarm.runtime.simulation import finite_or_none
+from oscarm.records import FrozenDict, finite_or_none, freeze, jsonable
 
 FORMS = ("paper", "deng")
 
 
 @dataclass(frozen=True)
 class Design:
-    """One row of a grey relational table."""
+    """One row of a grey relational table (immutable)."""
 
     family: str
-    gains: dict
+    gains: Mapping[str, float]
     x_j: float
     x_i: float
     delta: float
     gamma: float
     diverged: bool = False
+
+    def __post_init__(self):
+        object.__setattr__(self, "gains", FrozenDict(self.gains))
 
     def as_dict(self) -> dict:
         """JSON-able: SI units, None where undefined."""
@@ -59,13 +62,15 @@ class Design:
 class GreyTable:
     """Grey relational grades of gain families (Eqs. 24-29).
 
+    Immutable: its mappings are read-only and each family's designs a tuple.
+
     Attributes
     ----------
-    families : dict of str to list of Design
+    families : mapping of str to tuple of Design
         Each family's designs in sweep order.
-    Gamma : dict of str to float
+    Gamma : mapping of str to float
         Grey relational grade per family (Eq. 29).
-    rank : dict of str to int
+    rank : mapping of str to int
         1 for the largest Gamma.
     delta_min, delta_max : float
         Eq. 27, over the whole table.
@@ -74,14 +79,19 @@ class GreyTable:
     form : {"paper", "deng"}
     """
 
-    families: dict[str, list[Design]]
-    Gamma: dict[str, float]
-    rank: dict[str, int]
+    families: Mapping[str, tuple[Design, ...]]
+    Gamma: Mapping[str, float]
+    rank: Mapping[str, int]
     delta_min: float
     delta_max: float
     zeta: float
     form: str
-    provenance: dict = field(default_factory=dict)
+    provenance: Mapping = FrozenDict()
+
+    def __post_init__(self):
+        object.__setattr__(self, "families", FrozenDict((f, tuple(ds)) for f, ds in self.families.items()))
+        for name in ("Gamma", "rank", "provenance"):
+            object.__setattr__(self, name, freeze(dict(getattr(self, name))))
 
     def as_dict(self) -> dict:
         """The JSON of ``oscarm sweep --json`` and ``oscarm gra --json``."""
@@ -91,7 +101,7 @@ class GreyTable:
             "rank": dict(self.rank),
             "delta_min": self.delta_min,
             "delta_max": self.delta_max,
-            "provenance": {"zeta": self.zeta, "form": self.form, **self.provenance},
+            "provenance": {"zeta": self.zeta, "form": self.form, **jsonable(self.provenance)},
         }
 
 

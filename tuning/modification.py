@@ -7,6 +7,9 @@ fixed, skips values that violate Eq. 22, and takes the value of least RMS error 
 the designs that did not diverge; settling time and steady-state error are reported beside it,
 as Section 5.2 does. The grey ranking comes from the Tables 1-2 sweep on the same axis.
 
+The process returns the final gains of every task axis (an axis not tuned keeps the gains it
+was held at), so they can always be run and compared as one design.
+
 Ziegler-Nichols (Eq. 31) with the paper's k_u = 3.43 and t_u = 2.88: k_c = 0.6 k_u,
 T_i = 0.5 t_u, T_d = 0.125 t_u, the derivative on the measurement filtered by
 1/(1 + s T_d/N), N = 10. On the CCTC outer loop the plant is a double integrator, e'' = -u, so
@@ -17,48 +20,84 @@ Kp = 2.06, Ki = 1.43, Kd = 0.74: inside Eq. 22 (1.43 < 1.52), but very lightly d
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from typing import Mapping
 
 import numpy as np
 
 from oscarm.errors import OscarmError
-from oscarm.runtime.experiment import Experiment, Gains, ziegler_nichols
-from oscarm.runtime.simulation import finite_or_none
+from oscarm.experiment import Gains, routh_stable, ziegler_nichols
+from oscarm.records import FrozenDict, finite_or_none, freeze, jsonable
+from oscarm.runtime.simulation import BoundLoop
 
 #: The paper's X-axis sequence of Section 5.2 (Kp, Kd, Ki after each step).
 PAPER_SEQUENCE_X = [(50, 60, 70), (50, 15, 70), (65, 15, 70), (65, 15, 0.1)]
 PAPER_SEQUENCE_Y = [(50, 60, 70), (50, 20, 70), (100, 20, 70), (100, 20, 0.2)]
 GAIN_NAMES = ("Kp", "Kd", "Ki")
+#: The horizon of the Ziegler-Nichols comparison, s: long enough to show that the lightly damped
+#: ZN loop does not settle where the grey-tuned one has long since.
+ZN_HORIZON = 20.0
 
 
-@dataclass
+@dataclass(frozen=True)
 class Step:
     """One step of the modification process: the gain tuned and the axis's metrics after it."""
 
     axis: str
     tuned: str | None
-    gains: dict
+    gains: Mapping[str, float]
     rms: float
     settling_time: float | None
     steady_state_error: float
     overshoot: float | None
 
+    def __post_init__(self):
+        object.__setattr__(self, "gains", FrozenDict(self.gains))
+
     def as_dict(self) -> dict:
-        return dict(self.__dict__)
+        """JSON-able, the keys of ``oscarm tune --json``'s steps."""
+        return {"axis": self.axis, "tuned": self.tuned, "gains": dict(self.gains), "rms": self.rms,
+                "settling_time": self.settling_time, "steady_state_error": self.steady_state_error,
+                "overshoot": self.overshoot}
 
 
-@dataclass
+@dataclass(frozen=True)
 class Modification:
-    """The whole process: steps per axis, the order used, the final gains per axis."""
+    """The whole process: the steps, the order used per axis, the final gains of every axis.
 
-    steps: list[Step]
-    order: dict[str, list[str]]
-    final: dict[str, dict]
-    search: dict = field(default_factory=dict)
+    Attributes
+    ----------
+    steps : tuple of Step
+    order : mapping of str to tuple of str
+        The gains in tuning order, per tuned axis.
+    final : mapping of str to mapping
+        Kp, Kd, Ki of every task axis after the process; an axis not tuned keeps the start
+        gains it was held at.
+    tuned_axes : tuple of str
+    search : mapping
+        The 1-D search's range, points and objective.
+    """
+
+    steps: tuple[Step, ...]
+    order: Mapping[str, tuple[str, ...]]
+    final: Mapping[str, Mapping[str, float]]
+    tuned_axes: tuple[str, ...] = ()
+    search: Mapping = FrozenDict()
+
+    def __post_init__(self):
+        object.__setattr__(self, "steps", tuple(self.steps))
+        for name in ("order", "final", "search"):
+            object.__setattr__(self, name, freeze(jsonable(getattr(self, name))))
+        object.__setattr__(self, "tuned_axes", tuple(self.tuned_axes))
+
+    def final_gains(self, task_axes) -> Gains:
+        """The final gains as one design over ``task_axes`` (in that order)."""
+        return Gains.of(*([self.final[a][g] for a in task_axes] for g in GAIN_NAMES), m=len(task_axes))
 
     def as_dict(self) -> dict:
-        return {"steps": [s.as_dict() for s in self.steps], "order": self.order, "final": self.final,
-                "search": self.search}
+        """JSON-able: ``steps``, ``order``, ``final``, ``tuned_axes``, ``search``."""
+        return {"steps": [s.as_dict() for s in self.steps], "order": jsonable(self.order),
+                "final": jsonable(self.final), "tuned_axes": list(self.tuned_axes), "search": jsonable(self.search)}
 
 
 def _metrics(result, i, a):
@@ -67,9 +106,9 @@ def _metrics(result, i, a):
             finite_or_none(m["overshoot"][i, a]))
 
 
-def modification_process(start=(50.0, 60.0, 70.0), axes=("x", "y"), experiment: Experiment | None = None, *,
-                         order: dict[str, list[str]] | None = None, gain_range=(0.1, 200.0), points: int = 41,
-                         simulator=None) -> Modification:
+def modification_process(start=(50.0, 60.0, 70.0), axes=("x", "y"), *, simulator: BoundLoop,
+                         order: Mapping[str, list[str]] | None = None, gain_range=(0.1, 200.0),
+                         points: int = 41) -> Modification:
     """Run Fig. 7's process from ``start`` = (Kp, Kd, Ki) on every axis.
 
     Parameters
@@ -78,26 +117,24 @@ def modification_process(start=(50.0, 60.0, 70.0), axes=("x", "y"), experiment: 
         Initial Kp, Kd, Ki, the same on every axis (the paper starts from (50, 60, 70)).
     axes : sequence of str
         Axes in tuning order (X first, then Y).
-    experiment : Experiment, optional
-        The reference experiment (default ``Experiment()``).
+    simulator : BoundLoop
+        The kernel, experiment and plant to tune on (an :class:`oscarm.simulation.Simulator`,
+        or :meth:`oscarm.runtime.ClosedLoop.bind` of a loaded kernel).
     order : dict of str to list of str, optional
         Gain order per axis; default from the grey ranking of :func:`oscarm.tuning.sweeps.sweep`.
     gain_range : (float, float)
         Bounds of the log-spaced 1-D search, in the gain's units.
     points : int
         Values per search.
-    simulator : Simulator, optional
-        Reuse a prepared simulator (its experiment wins over ``experiment``).
 
     Returns
     -------
     Modification
     """
-    from oscarm.runtime.simulation import Simulator
     from oscarm.tuning.sweeps import sweep
 
-    sim = simulator or Simulator(experiment)
-    task_axes = tuple(sim.description.params.task_axes)
+    sim = simulator
+    task_axes = tuple(sim.task_axes)
     for axis in axes:
         if axis not in task_axes:
             raise OscarmError(f"unknown axis {axis!r} (one of {', '.join(task_axes)})")
@@ -129,7 +166,7 @@ def modification_process(start=(50.0, 60.0, 70.0), axes=("x", "y"), experiment: 
             candidates = np.unique(np.append(values, gains[gain][a]))
             batch = {g: np.repeat(gains[g][None, :], len(candidates), axis=0) for g in GAIN_NAMES}
             batch[gain][:, a] = candidates
-            stable = (batch["Kp"][:, a] > 0) & (batch["Kd"][:, a] > 0) & (batch["Ki"][:, a] < batch["Kd"][:, a] * batch["Kp"][:, a])
+            stable = routh_stable(batch["Kp"][:, a], batch["Kd"][:, a], batch["Ki"][:, a])
             result = evaluate({g: v[stable] for g, v in batch.items()})
             rms = np.where(result.metrics["diverged"], np.inf, result.metrics["rms"][:, a])
             if not np.isfinite(rms).any():
@@ -137,25 +174,77 @@ def modification_process(start=(50.0, 60.0, 70.0), axes=("x", "y"), experiment: 
             best = int(np.argmin(rms))
             gains[gain][a] = candidates[stable][best]
             steps.append(Step(axis, gain, {g: float(gains[g][a]) for g in GAIN_NAMES}, *_metrics(result, best, a)))
-    final = {axis: {g: float(gains[g][task_axes.index(axis)]) for g in GAIN_NAMES} for axis in axes}
-    return Modification(steps, {k: list(v) for k, v in order.items()}, final,
+    final = {axis: {g: float(gains[g][task_axes.index(axis)]) for g in GAIN_NAMES} for axis in task_axes}
+    return Modification(steps, {k: list(v) for k, v in order.items() if k in axes}, final, tuple(axes),
                         {"range": [lo, hi], "points": points, "objective": "RMS error (Eq. 24)"})
 
 
-def zn_comparison(tuned: dict[str, dict], experiment: Experiment | None = None, *, ku: float = 3.43,
-                  tu: float = 2.88, N: float = 10.0, horizon: float = 20.0) -> dict:
-    """Simulate the ZN outer loop (Eq. 31) and the grey-tuned PID over ``horizon`` seconds.
+@dataclass(frozen=True)
+class ZNComparison:
+    """The ZN outer loop (Eq. 31) against grey-tuned gains, over one horizon.
 
-    Returns metrics per controller and axis (settling time None if it never settles).
+    Attributes
+    ----------
+    settings : mapping
+        Eq. 31's k_c, T_i, T_d and their parallel-form Kp, Ki, Kd (:func:`ziegler_nichols`).
+    N : float
+        The derivative filter's constant.
+    zn_metrics, grey_metrics : mapping
+        :meth:`SimulationResult.summary` of each run.
+    grey_gains : mapping
+        Kp, Kd, Ki per axis of the grey-tuned run.
+    horizon : float
+        Simulated time, s.
     """
-    from dataclasses import replace
 
-    from oscarm.runtime.simulation import simulate
+    settings: Mapping[str, float]
+    N: float
+    zn_metrics: Mapping
+    grey_gains: Mapping
+    grey_metrics: Mapping
+    horizon: float
 
-    base = replace(experiment or Experiment(), horizon=horizon)
-    zn = simulate(replace(base, controller="zn", zn_ku=ku, zn_tu=tu, zn_N=N))
-    axes = list(tuned)
-    gains = Gains.of([tuned[a]["Kp"] for a in axes], [tuned[a]["Kd"] for a in axes], [tuned[a]["Ki"] for a in axes], len(axes))
-    grey = simulate(base, gains, allow_unstable=True)
-    return {"ziegler_nichols": {"settings": ziegler_nichols(ku, tu), "N": N, "metrics": zn.summary()},
-            "grey": {"gains": tuned, "metrics": grey.summary()}, "horizon": horizon}
+    def __post_init__(self):
+        for name in ("settings", "zn_metrics", "grey_gains", "grey_metrics"):
+            object.__setattr__(self, name, freeze(jsonable(getattr(self, name))))
+
+    def as_dict(self) -> dict:
+        """JSON-able: ``{"ziegler_nichols": {settings, N, metrics}, "grey": {gains, metrics}, "horizon"}``."""
+        return {"ziegler_nichols": {"settings": jsonable(self.settings), "N": self.N, "metrics": jsonable(self.zn_metrics)},
+                "grey": {"gains": jsonable(self.grey_gains), "metrics": jsonable(self.grey_metrics)},
+                "horizon": self.horizon}
+
+
+def zn_comparison(tuned: Mapping[str, Mapping[str, float]], *, simulator: BoundLoop, zn_simulator: BoundLoop) -> ZNComparison:
+    """Simulate the ZN outer loop (Eq. 31) and the grey-tuned PID over the same horizon.
+
+    Parameters
+    ----------
+    tuned : mapping of str to mapping
+        Kp, Kd, Ki per task axis (every axis of the simulator, e.g. :attr:`Modification.final`).
+    simulator : BoundLoop
+        Runs the grey-tuned gains (a CCTC experiment).
+    zn_simulator : BoundLoop
+        Runs the ZN controller (``controller = "zn"``; its ``zn_ku``, ``zn_tu``, ``zn_N`` are the
+        settings compared) with the same horizon and sampling as ``simulator``.
+
+    Returns
+    -------
+    ZNComparison
+        Metrics per controller and axis (settling time None if it never settles).
+    """
+    zx, gx = zn_simulator.experiment, simulator.experiment
+    if zx.controller != "zn":
+        raise OscarmError("zn_simulator must run controller = 'zn'")
+    if (zx.horizon, zx.T) != (gx.horizon, gx.T):
+        raise OscarmError(f"compare over one horizon and period: ZN runs {zx.horizon:g} s at T = {zx.T:g} s, "
+                          f"the grey-tuned gains {gx.horizon:g} s at T = {gx.T:g} s")
+    axes = tuple(simulator.task_axes)
+    missing = [a for a in axes if a not in tuned]
+    if missing:
+        raise OscarmError(f"tuned gains are missing for axis {', '.join(missing)}")
+    zn = zn_simulator.run()
+    gains = Gains.of(*([tuned[a][g] for a in axes] for g in GAIN_NAMES), m=len(axes))
+    grey = simulator.run(gains, allow_unstable=True)
+    return ZNComparison(ziegler_nichols(zx.zn_ku, zx.zn_tu), zx.zn_N, zn.summary(), {a: dict(tuned[a]) for a in axes},
+                        grey.summary(), zx.horizon)

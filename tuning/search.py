@@ -1,40 +1,95 @@
 """Beyond the paper: full gain grids, a global optimiser baseline, and robustness to model error.
 
-All three run through the batched compiled closed loop in metrics-only mode:
+All three run through the batched compiled closed loop in metrics-only mode, on the simulator
+they are given (a :class:`~oscarm.runtime.simulation.BoundLoop`: an
+:class:`oscarm.simulation.Simulator`, or a loaded kernel bound to an experiment):
 
-- :func:`grid_sweep`: every (Kp, Kd, Ki) combination of three value lists on one axis (the other
-  axis held at Kp = 40, Kd = 10, Ki = 0); designs that violate Eq. 22 are flagged and skipped;
-- :func:`differential_evolution_gains`: scipy's differential evolution over log-gains minimising
-  the same RMS objective as the modification process, each generation one batch;
+- :func:`grid_sweep`: every (Kp, Kd, Ki) combination of three value lists on one axis (the
+  other axes held at the default gains); designs that violate Eq. 22 are flagged and skipped;
+- :func:`differential_evolution_gains`: scipy's differential evolution over log-gains
+  minimising the same RMS objective as the modification process, each generation one batch;
 - :func:`robustness`: seeded Monte Carlo of ACCTC (Eq. 20): the controller's model scaled by
-  random factors on every mass, length and stiffness, the plant exact.
+  random factors on every mass, length and stiffness (named and typed by the kernel's
+  manifest), the plant exact.
 """
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import dataclass
+from typing import Mapping
 
 import numpy as np
 
-from oscarm.runtime.experiment import Experiment, Gains
-from oscarm.tuning.sweeps import axis_gains
+from oscarm.errors import OscarmError
+from oscarm.experiment import Gains
+from oscarm.records import FrozenDict, freeze, freeze_array, jsonable
+from oscarm.runtime.simulation import BoundLoop
+from oscarm.tuning.sweeps import GAIN_FAMILIES, axis_gains
+
+#: The parameter kinds a Monte Carlo of model error scales.
+UNCERTAIN_KINDS = ("mass", "length", "stiffness")
 
 
-def grid_sweep(Kp_values, Kd_values, Ki_values, axis: str = "x", experiment: Experiment | None = None, *,
-               simulator=None, progress: bool = False) -> dict:
+@dataclass(frozen=True)
+class GridResult:
+    """RMS error of every gain combination on one axis (arrays of shape (len(Kp), len(Kd), len(Ki))).
+
+    Attributes
+    ----------
+    rms, settling_time : ndarray
+        m and s; NaN where Eq. 22 is violated or the design diverged.
+    stable, diverged : ndarray of bool
+        Eq. 22 holds; the design diverged.
+    Kp, Kd, Ki : ndarray
+        The value lists.
+    best : mapping
+        The gains of least RMS and that RMS.
+    axis : str
+    """
+
+    rms: np.ndarray
+    settling_time: np.ndarray
+    stable: np.ndarray
+    diverged: np.ndarray
+    Kp: np.ndarray
+    Kd: np.ndarray
+    Ki: np.ndarray
+    best: Mapping[str, float]
+    axis: str = "x"
+
+    def __post_init__(self):
+        for name in ("rms", "settling_time", "stable", "diverged", "Kp", "Kd", "Ki"):
+            object.__setattr__(self, name, freeze_array(getattr(self, name)))
+        object.__setattr__(self, "best", FrozenDict(self.best))
+
+    def as_dict(self) -> dict:
+        """JSON-able (NaN as None): the fields above by name."""
+        return {name: jsonable(getattr(self, name)) for name in
+                ("rms", "settling_time", "stable", "diverged", "Kp", "Kd", "Ki", "best", "axis")}
+
+
+def grid_sweep(Kp_values, Kd_values, Ki_values, axis: str = "x", *, simulator: BoundLoop,
+               progress: bool = False) -> GridResult:
     """RMS error of every gain combination on one axis.
+
+    Parameters
+    ----------
+    Kp_values, Kd_values, Ki_values : sequence of float
+        The values of each gain (1/s^2, 1/s, 1/s^3).
+    axis : str
+        The task axis whose gains vary (the others stay at the default gains).
+    simulator : BoundLoop
+        The kernel, experiment and plant to run.
+    progress : bool, default False
+        A progress bar while the batch runs.
 
     Returns
     -------
-    dict
-        ``rms`` and ``settling_time`` of shape (len(Kp), len(Kd), len(Ki)) (NaN where Eq. 22 is
-        violated or the design diverged), ``stable`` (Eq. 22) and ``diverged`` flags, the value
-        lists, and ``best`` (the gains of least RMS).
+    GridResult
     """
-    from oscarm.runtime.simulation import Simulator
-
-    sim = simulator or Simulator(experiment)
-    P, D, I = np.meshgrid(np.asarray(Kp_values, float), np.asarray(Kd_values, float), np.asarray(Ki_values, float), indexing="ij")
+    sim = simulator
+    P, D, I = np.meshgrid(np.asarray(Kp_values, float), np.asarray(Kd_values, float), np.asarray(Ki_values, float),
+                          indexing="ij")
     shape = P.shape
     gains, a = axis_gains(sim, axis, P.ravel(), D.ravel(), I.ravel())
     stable = gains.routh_stable().all(axis=1)
@@ -47,24 +102,57 @@ def grid_sweep(Kp_values, Kd_values, Ki_values, axis: str = "x", experiment: Exp
         rms[stable] = np.where(run.metrics["diverged"], np.nan, run.metrics["rms"][:, a])
         settling[stable] = run.metrics["settling_time"][:, a]
         diverged[stable] = run.metrics["diverged"]
+    if np.isnan(rms).all():
+        raise OscarmError("no design of the grid is stable and converges")
     best = int(np.nanargmin(rms))
-    return {"rms": rms.reshape(shape), "settling_time": settling.reshape(shape), "stable": stable.reshape(shape),
-            "diverged": diverged.reshape(shape), "Kp": P[:, 0, 0], "Kd": D[0, :, 0], "Ki": I[0, 0, :],
-            "best": {"Kp": float(P.ravel()[best]), "Kd": float(D.ravel()[best]), "Ki": float(I.ravel()[best]),
-                     "rms": float(rms[best])}}
+    return GridResult(rms.reshape(shape), settling.reshape(shape), stable.reshape(shape), diverged.reshape(shape),
+                      P[:, 0, 0], D[0, :, 0], I[0, 0, :],
+                      {"Kp": float(P.ravel()[best]), "Kd": float(D.ravel()[best]), "Ki": float(I.ravel()[best]),
+                       "rms": float(rms[best])}, axis)
 
 
-def differential_evolution_gains(axis: str = "x", experiment: Experiment | None = None, *, bounds=(0.1, 200.0),
-                                 seed: int = 0, maxiter: int = 30, popsize: int = 16, simulator=None) -> dict:
+@dataclass(frozen=True)
+class EvolutionResult:
+    """The best gains differential evolution found on one axis, and what it cost."""
+
+    Kp: float
+    Kd: float
+    Ki: float
+    rms: float
+    evaluations: int
+    generations: int
+
+    def as_dict(self) -> dict:
+        """JSON-able: ``Kp``, ``Kd``, ``Ki``, ``rms``, ``evaluations``, ``generations``."""
+        return {name: getattr(self, name) for name in ("Kp", "Kd", "Ki", "rms", "evaluations", "generations")}
+
+
+def differential_evolution_gains(axis: str = "x", *, simulator: BoundLoop, bounds=(0.1, 200.0), seed: int = 0,
+                                 maxiter: int = 30, popsize: int = 16) -> EvolutionResult:
     """Global baseline: scipy's differential evolution over (log Kp, log Kd, log Ki).
 
     Designs that violate Eq. 22 or diverge cost +inf. Each generation is one batched call.
+
+    Parameters
+    ----------
+    axis : str
+        The task axis tuned (the others stay at the default gains).
+    simulator : BoundLoop
+        The kernel, experiment and plant to run.
+    bounds : (float, float)
+        The search range of every gain.
+    seed : int
+        scipy's seed.
+    maxiter, popsize : int
+        scipy's generations and population factor.
+
+    Returns
+    -------
+    EvolutionResult
     """
     from scipy.optimize import differential_evolution
 
-    from oscarm.runtime.simulation import Simulator
-
-    sim = simulator or Simulator(experiment)
+    sim = simulator
     lo, hi = np.log(bounds[0]), np.log(bounds[1])
     evaluations = 0
 
@@ -84,35 +172,85 @@ def differential_evolution_gains(axis: str = "x", experiment: Experiment | None 
     result = differential_evolution(cost, [(lo, hi)] * 3, seed=seed, maxiter=maxiter, popsize=popsize,
                                     vectorized=True, polish=False, tol=1e-8, updating="deferred")
     g = np.exp(result.x)
-    return {"Kp": float(g[0]), "Kd": float(g[1]), "Ki": float(g[2]), "rms": float(result.fun),
-            "evaluations": evaluations, "generations": int(result.nit)}
+    return EvolutionResult(float(g[0]), float(g[1]), float(g[2]), float(result.fun), evaluations, int(result.nit))
 
 
-def robustness(gains: dict[str, dict], experiment: Experiment | None = None, *, spread: float = 0.1,
-               samples: int = 200, seed: int = 0, params=None) -> dict:
-    """Seeded Monte Carlo of ACCTC: each sample scales every mass, length and stiffness of the
-    controller's model by a factor drawn from U(1 - spread, 1 + spread).
+@dataclass(frozen=True)
+class RobustnessResult:
+    """A Monte Carlo of ACCTC: per-axis RMS statistics of the samples that did not diverge.
 
-    Returns per-axis RMS statistics (mean, 95th percentile, max) and the divergence count.
+    Attributes
+    ----------
+    stats : mapping of str to mapping
+        Per task axis, ``mean``, ``p95`` and ``max`` of the RMS error (m; None if every
+        sample diverged).
+    diverged, samples : int
+    spread : float
+        Factors were drawn from U(1 - spread, 1 + spread).
+    seed : int
+    scaled : tuple of str
+        The parameters scaled.
     """
-    from oscarm.runtime.simulation import Simulator
-    from oscarm.urdf import load_description
 
-    description = load_description(params)
-    names = description.params.names
-    kinds = [description.params.parameters[n].kind for n in names]
+    stats: Mapping[str, Mapping[str, float | None]]
+    diverged: int
+    samples: int
+    spread: float
+    seed: int
+    scaled: tuple[str, ...] = ()
+
+    def __post_init__(self):
+        object.__setattr__(self, "stats", freeze(jsonable(self.stats)))
+        object.__setattr__(self, "scaled", tuple(self.scaled))
+
+    def as_dict(self) -> dict:
+        """JSON-able: the per-axis statistics by axis, then ``diverged``, ``samples``, ``spread``, ``seed``."""
+        return {**jsonable(self.stats), "diverged": self.diverged, "samples": self.samples, "spread": self.spread,
+                "seed": self.seed}
+
+
+def robustness(gains: Mapping[str, Mapping[str, float]], *, simulator: BoundLoop, spread: float = 0.1,
+               samples: int = 200, seed: int = 0) -> RobustnessResult:
+    """Seeded Monte Carlo of ACCTC: each sample scales every mass, length and stiffness of the
+    controller's model by a factor drawn from U(1 - spread, 1 + spread), the plant exact.
+
+    Parameters
+    ----------
+    gains : mapping of str to mapping
+        Kp, Kd, Ki per task axis.
+    simulator : BoundLoop
+        The kernel, experiment (its ``model_error`` is replaced by the draws) and plant.
+    spread : float
+        Half-width of the factors' distribution, in [0, 1).
+    samples : int
+        Number of draws.
+    seed : int
+        Seed of ``numpy.random.default_rng``.
+
+    Returns
+    -------
+    RobustnessResult
+    """
+    from dataclasses import replace
+
+    sim = simulator
+    if not (0 <= spread < 1):
+        raise OscarmError(f"spread must be in [0, 1) (got {spread!r})")
+    if samples < 1:
+        raise OscarmError(f"samples must be >= 1 (got {samples!r})")
+    names = tuple(sim.parameter_names)
+    kinds = sim.parameter_kinds
     rng = np.random.default_rng(seed)
-    scaled = np.array([k in ("mass", "length", "stiffness") for k in kinds])
+    scaled = np.array([kinds[n] in UNCERTAIN_KINDS for n in names])
     factors = np.ones((samples, len(names)))
     factors[:, scaled] = rng.uniform(1 - spread, 1 + spread, (samples, int(scaled.sum())))
-    axes = list(description.params.task_axes)
-    G = Gains.of([gains[a]["Kp"] for a in axes], [gains[a]["Kd"] for a in axes], [gains[a]["Ki"] for a in axes], len(axes))
-    base = experiment or Experiment()
-    p = description.params.vector()
+    axes = tuple(sim.task_axes)
+    G = Gains.of(*([gains[a][g] for a in axes] for g in GAIN_FAMILIES), m=len(axes))
+    p = np.asarray(sim.p_plant)
     # The controller's model is a run-time input of the kernel: all samples run as one batch.
-    sim = Simulator(replace(base, model_error={}), description.params)
-    run = sim.run(Gains(np.repeat(G.Kp, samples, 0), np.repeat(G.Kd, samples, 0), np.repeat(G.Ki, samples, 0)),
-                  store_trajectories=False, p_ctrl=p[None, :] * factors)
+    base = sim.with_experiment(replace(sim.experiment, model_error={}))
+    run = base.run(Gains(np.repeat(G.Kp, samples, 0), np.repeat(G.Kd, samples, 0), np.repeat(G.Ki, samples, 0)),
+                   store_trajectories=False, p_ctrl=p[None, :] * factors)
     rms = run.metrics["rms"]
     diverged = run.metrics["diverged"]
     ok = ~diverged
@@ -122,5 +260,5 @@ def robustness(gains: dict[str, dict], experiment: Experiment | None = None, *, 
             return {"mean": None, "p95": None, "max": None}
         return {"mean": float(np.mean(values)), "p95": float(np.percentile(values, 95)), "max": float(np.max(values))}
 
-    return {axis: stats(rms[ok, a]) for a, axis in enumerate(axes)} | {
-        "diverged": int(diverged.sum()), "samples": samples, "spread": spread, "seed": seed}
+    return RobustnessResult({axis: stats(rms[ok, a]) for a, axis in enumerate(axes)}, int(diverged.sum()), samples,
+                            spread, seed, tuple(n for n, s in zip(names, scaled) if s))

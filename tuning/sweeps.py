@@ -7,20 +7,23 @@ The paper's Tables 1-2 vary one gain at a time on one task axis, the others held
 - Ki family: Ki = 10, 20, 30, 40 with Kp = 40, Kd = 10.
 
 Every design of every family runs in one batched call of the compiled kernel, metrics only, and
-x_j (Eq. 24) is the RMS error of the swept axis. The other axis keeps Kp = 40, Kd = 10, Ki = 0.
+x_j (Eq. 24) is the RMS error of the swept axis. The other axes keep the default gains
+(:data:`oscarm.experiment.DEFAULT_GAINS`: Kp = 40, Kd = 10, Ki = 0).
 """
 
 from __future__ import annotations
 
 import csv
 import math
+from dataclasses import replace
 from pathlib import Path
 from typing import Mapping, Sequence
 
 import numpy as np
 
 from oscarm.errors import OscarmError
-from oscarm.runtime.experiment import Experiment, Gains
+from oscarm.experiment import DEFAULT_GAINS, Gains
+from oscarm.runtime.simulation import BoundLoop
 from oscarm.tuning.grey import GreyTable, grey_relational_grades
 
 #: Tables 1-2: family -> (swept gain, values, held gains).
@@ -36,21 +39,20 @@ PAPER_X_J = {
     "y": {"Kp": (0.01707, 0.01265, 0.01079, 0.00973), "Kd": (0.00973, 0.01211, 0.01442, 0.01647),
           "Ki": (0.00982, 0.00999, 0.01016, 0.01032)},
 }
-DEFAULT_OTHER = {"Kp": 40.0, "Kd": 10.0, "Ki": 0.0}
 #: The gain families of the outer-loop PID (Eq. 18).
 GAIN_FAMILIES = ("Kp", "Kd", "Ki")
 
 
-def axis_gains(sim, axis: str, Kp, Kd, Ki) -> tuple[Gains, int]:
-    """Designs that vary one task axis's gains, the other axes held at :data:`DEFAULT_OTHER`.
+def axis_gains(simulator: BoundLoop, axis: str, Kp, Kd, Ki) -> tuple[Gains, int]:
+    """Designs that vary one task axis's gains, the other axes held at the default gains.
 
     Returns the Gains (one row per design) and the axis's index.
     """
-    axes = tuple(sim.description.params.task_axes)
+    axes = tuple(simulator.task_axes)
     if axis not in axes:
         raise OscarmError(f"unknown axis {axis!r} (one of {', '.join(axes)})")
     a, m, n = axes.index(axis), len(axes), len(Kp)
-    G = {g: np.full((n, m), DEFAULT_OTHER[g]) for g in ("Kp", "Kd", "Ki")}
+    G = {g: np.full((n, m), DEFAULT_GAINS[g]) for g in GAIN_FAMILIES}
     G["Kp"][:, a], G["Kd"][:, a], G["Ki"][:, a] = Kp, Kd, Ki
     return Gains(G["Kp"], G["Kd"], G["Ki"]), a
 
@@ -59,30 +61,25 @@ def family_designs(families: Mapping[str, tuple[str, Sequence[float], Mapping[st
     """The gains of each design, per family: {family: [{"Kp": .., "Kd": .., "Ki": ..}, ...]}."""
     out = {}
     for name, (gain, values, held) in families.items():
-        out[name] = [{**DEFAULT_OTHER, **held, gain: float(v)} for v in values]
+        out[name] = [{**DEFAULT_GAINS, **held, gain: float(v)} for v in values]
     return out
 
 
-def sweep(axis: str = "x", experiment: Experiment | None = None, *, params=None, overrides=None,
-          families=TABLE_FAMILIES, zeta: float = 0.5, form: str = "paper", simulator=None) -> GreyTable:
+def sweep(axis: str = "x", *, simulator: BoundLoop, families=TABLE_FAMILIES, zeta: float = 0.5,
+          form: str = "paper") -> GreyTable:
     """Run the one-at-a-time families on one task axis and grade them (Eqs. 24-29).
 
     Parameters
     ----------
     axis : str
         Task axis whose gains are swept and whose RMS error is x_j (``"x"`` or ``"y"``).
-    experiment : Experiment, optional
-        The reference experiment (default: ``Experiment()``, the Table 1 step over 2 s at 1 ms).
-    params : str, Path or ParameterSet, optional
-        The plant's parameter file (default: the built-in model).
-    overrides : mapping, optional
-        Parameter values replacing the file's.
+    simulator : BoundLoop
+        The kernel, experiment and plant to run (an :class:`oscarm.simulation.Simulator`, or
+        :meth:`oscarm.runtime.ClosedLoop.bind` of a loaded kernel).
     families : mapping, optional
         Family -> (swept gain, values, held gains); default the paper's (:data:`TABLE_FAMILIES`).
     zeta, form :
         See :func:`oscarm.tuning.grey.grey_relational_grades`.
-    simulator : Simulator, optional
-        Reuse a prepared simulator (its experiment wins).
 
     Returns
     -------
@@ -90,9 +87,7 @@ def sweep(axis: str = "x", experiment: Experiment | None = None, *, params=None,
         With each design's gains and ``diverged`` flag; designs that violate Eq. 22 are
         flagged as diverged without being simulated.
     """
-    from oscarm.runtime.simulation import Simulator
-
-    sim = simulator or Simulator(experiment, params, overrides)
+    sim = simulator
     designs = family_designs(families)
     flat = [g for gs in designs.values() for g in gs]
     gains, a = axis_gains(sim, axis, [g["Kp"] for g in flat], [g["Kd"] for g in flat], [g["Ki"] for g in flat])
@@ -109,14 +104,13 @@ def sweep(axis: str = "x", experiment: Experiment | None = None, *, params=None,
         flags[name] = list(diverged[k:k + len(gs)])
         k += len(gs)
     table = grey_relational_grades(values, designs, zeta=zeta, form=form, diverged=flags)
-    table.provenance.update({
+    return replace(table, provenance={
         "axis": axis, "experiment": {"reference": sim.experiment.reference, "step": list(sim.experiment.step),
                                      "horizon": sim.experiment.horizon, "T": sim.experiment.T,
                                      "mode": sim.experiment.mode, "controller": sim.experiment.label},
-        "kernel": str(sim.kernel.folder), "kernel_hash": sim.kernel.manifest["hash"],
-        "model": sim.description.params.name, "parameters": sim.description.params.values(),
+        "kernel": str(sim.loop.folder), "kernel_hash": sim.loop.hash,
+        "model": sim.loop.manifest["model"], "parameters": dict(zip(sim.parameter_names, sim.p_plant.tolist())),
     })
-    return table
 
 
 def read_measurements(path: str | Path) -> tuple[dict[str, list[float]], dict[str, list[dict]]]:

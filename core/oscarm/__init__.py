@@ -1,29 +1,51 @@
-"""oscarm: manipulators on oscillatory bases, from a parameterised URDF to compiled dynamics.
+"""oscarm: manipulators on oscillatory bases, from a parameterised URDF to compiled control.
 
-The data path, one subpackage a stage:
+The data path, one subpackage a stage, each importing only the stages before it and the
+neutral modules (:mod:`oscarm.errors`, :mod:`oscarm.manifest`, :mod:`oscarm.experiment`,
+:mod:`oscarm.records`, :mod:`oscarm.machine`):
 
 ``oscarm.urdf``
     parameter files (TOML) and the parameterised xacro -> URDF -> Pinocchio model.
 ``oscarm.symbolic``
-    Pinocchio's algorithms on CasADi symbols (M, nle, g, C, K, D, J, Jdot, ...) and their
-    code generation into ``generated/<model>-<hash>/``.
+    Pinocchio's algorithms on CasADi symbols (M, nle, g, C, K, D, J, Jdot, ...), the closed
+    loop as one CasADi Function, and the C sources generated from them.
 ``oscarm.runtime``
-    the compiled dynamics called from Python with numpy arrays.
+    the compiled code from Python with numpy: the dynamics, the closed-loop kernels, the
+    compiler (no CasADi, no Pinocchio).
 ``oscarm.tuning``
-    grey relational analysis of gain sweeps.
+    grey relational analysis of gain sweeps, the Fig. 7 modification process, searches.
 
-The shortest way from a parameter file to compiled dynamics is :func:`compile_model`.
+The building layer joins them: :func:`generate` and :func:`generate_closed_loop`
+(:mod:`oscarm.generation`), :class:`Simulator` and :func:`simulate` (:mod:`oscarm.simulation`),
+:func:`compile_model` below, and the report (:mod:`oscarm.report`). Those names are imported
+on first use, so ``import oscarm.runtime`` on a machine without CasADi or Pinocchio works.
 """
 
 from oscarm.errors import OscarmError
 
+#: The package version (the one place it is written; pyproject.toml reads it from here).
 __version__ = "0.1.0"
 
-__all__ = ["OscarmError", "compile_model", "__version__"]
+__all__ = ["OscarmError", "Simulator", "__version__", "compile_model", "generate", "generate_closed_loop", "simulate"]
+
+_LAZY = {
+    "generate": "oscarm.generation",
+    "generate_closed_loop": "oscarm.generation",
+    "Simulator": "oscarm.simulation",
+    "simulate": "oscarm.simulation",
+}
 
 
-def compile_model(params=None, overrides=None, *, parametric=False, force=False):
-    """Load a parameter file, generate (or reuse) its compiled code and load it.
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'oscarm' has no attribute {name!r}")
+
+
+def compile_model(params=None, overrides=None, *, parametric: bool = False, force: bool = False):
+    """Load a parameter file, generate (or reuse) its compiled dynamics and load them.
 
     Parameters
     ----------
@@ -41,8 +63,8 @@ def compile_model(params=None, overrides=None, *, parametric=False, force=False)
     -------
     oscarm.runtime.CompiledModel
     """
+    from oscarm.generation import generate
     from oscarm.runtime import load
-    from oscarm.symbolic import generate
     from oscarm.urdf import load_description
 
     description = load_description(params, overrides)

@@ -84,9 +84,20 @@ def _description(args):
 
 
 def cmd_generate(args) -> int:
-    from oscarm.symbolic import generate
+    from oscarm.generation import generate, generate_closed_loop
 
-    result = generate(_description(args), parametric=args.parametric, force=args.force)
+    description = _description(args)
+    if args.closed_loop:
+        if args.parametric:
+            raise OscarmError("--parametric is for the dynamics; a closed-loop kernel is always parametric")
+        experiment, _ = _experiment(args, description)
+        result = generate_closed_loop(description, experiment, force=args.force)
+    else:
+        given = [f"--{flag.replace('_', '-')}" for flag in (*EXPERIMENT_FLAGS, "config", "model_error", "step")
+                 if getattr(args, flag, None) is not None] + (["--delay"] if args.delay else [])
+        if given:
+            raise OscarmError(f"{given[0]} is an experiment option: add --closed-loop to generate that experiment's kernel")
+        result = generate(description, parametric=args.parametric, force=args.force)
     if args.json:
         print(json.dumps({"folder": str(result.folder), "hash": result.hash, "cache_hit": result.cache_hit}))
     elif not args.quiet:
@@ -97,8 +108,8 @@ def cmd_generate(args) -> int:
 
 
 def cmd_eval(args) -> int:
+    from oscarm.generation import generate
     from oscarm.runtime import load
-    from oscarm.symbolic import generate
 
     description = _description(args)
     nq = description.nq
@@ -161,7 +172,7 @@ def _vector_option(text, name, m):
 
 
 #: Experiment fields settable by flag: flag name -> (field, type).
-SIMULATE_FLAGS = {
+EXPERIMENT_FLAGS = {
     "horizon": ("horizon", float), "T": ("T", float), "dt": ("dt", float), "mode": ("mode", str),
     "reference": ("reference", str), "disturbance": ("disturbance", str), "controller": ("controller", str),
     "pseudo_inverse": ("pseudo_inverse", str), "null_space_gain": ("null_space_gain", float),
@@ -172,17 +183,17 @@ SIMULATE_FLAGS = {
 }
 
 
-def cmd_simulate(args) -> int:
-    from oscarm.runtime.experiment import Gains, experiment_from_mapping, load_experiment, parse_model_error
-    from oscarm.runtime.output import plot_response, trajectory_table, write_csv, write_json, write_outputs
+def _experiment(args, description):
+    """The Experiment of ``--config`` and the experiment flags (flags win), and the config's [gains]."""
+    from oscarm.experiment import experiment_from_mapping, load_experiment, parse_model_error
+
     fields: dict = {}
     gains_table: dict = {}
     if args.config:
         experiment, gains_table = load_experiment(args.config)
         fields = fields_of(experiment)
-    description = _description(args)
     m = len(description.task_rows)
-    for flag, (name, kind) in SIMULATE_FLAGS.items():
+    for flag, (name, kind) in EXPERIMENT_FLAGS.items():
         value = getattr(args, flag)
         if value is not None:
             if kind in (float, int):
@@ -194,8 +205,6 @@ def cmd_simulate(args) -> int:
             fields[name] = value
     if args.delay:
         fields["delay"] = True
-    if args.animate and not args.out:
-        raise OscarmError("--animate needs --out DIR (the GIF is written there)")
     if args.T is not None and args.dt is None:
         fields["dt"] = fields["T"]
     if args.step is not None:
@@ -203,7 +212,19 @@ def cmd_simulate(args) -> int:
     if args.model_error is not None:
         kinds = {n: p.kind for n, p in description.params.parameters.items()}
         fields["model_error"] = parse_model_error(args.model_error, description.params.names, kinds)
-    experiment = experiment_from_mapping(fields, "simulate")
+    return experiment_from_mapping(fields, args.verb), gains_table
+
+
+def cmd_simulate(args) -> int:
+    from oscarm.experiment import DEFAULT_GAINS, Gains
+    from oscarm.runtime.output import plot_response, trajectory_table, write_csv, write_json, write_outputs
+    from oscarm.simulation import Simulator
+
+    if args.animate and not args.out:
+        raise OscarmError("--animate needs --out DIR (the GIF is written there)")
+    description = _description(args)
+    m = len(description.task_rows)
+    experiment, gains_table = _experiment(args, description)
 
     def gain(flag, key, default):
         text = getattr(args, flag)
@@ -213,8 +234,7 @@ def cmd_simulate(args) -> int:
             return np.broadcast_to(np.asarray(gains_table[key], dtype=float), (m,))
         return np.full(m, default)
 
-    gains = Gains.of(gain("kp", "Kp", 40.0), gain("kd", "Kd", 10.0), gain("ki", "Ki", 0.0), m)
-    from oscarm.runtime.simulation import Simulator
+    gains = Gains.of(*(gain(g.lower(), g, DEFAULT_GAINS[g]) for g in ("Kp", "Kd", "Ki")), m=m)
 
     # A progress bar on stderr for runs long enough to notice (about a second or more).
     long_run = experiment.n_samples * experiment.substeps > 2_000_000
@@ -295,11 +315,13 @@ def _print_table(table, paper=None) -> None:
 
 
 def cmd_sweep(args) -> int:
-    from oscarm.runtime.experiment import Experiment, load_experiment
+    from oscarm.experiment import Experiment, load_experiment
+    from oscarm.simulation import Simulator
     from oscarm.tuning.sweeps import PAPER_X_J, sweep
 
     experiment = load_experiment(args.config)[0] if args.config else Experiment()
-    table = sweep(args.axis, experiment, params=_description(args).params, zeta=_zeta(args.zeta), form=args.form)
+    simulator = Simulator(experiment, _parameter_set(args))
+    table = sweep(args.axis, simulator=simulator, zeta=_zeta(args.zeta), form=args.form)
     if args.json:
         print(json.dumps(table.as_dict(), allow_nan=False))
     elif not args.quiet:
@@ -342,22 +364,32 @@ def cmd_gra(args) -> int:
 
 
 def cmd_tune(args) -> int:
-    from oscarm.runtime.experiment import Experiment, load_experiment
-    from oscarm.runtime.simulation import Simulator
-    from oscarm.tuning.modification import PAPER_SEQUENCE_X, PAPER_SEQUENCE_Y, modification_process, zn_comparison
+    from dataclasses import replace
+
+    from oscarm.experiment import Experiment, load_experiment
+    from oscarm.simulation import Simulator
+    from oscarm.tuning.modification import (
+        PAPER_SEQUENCE_X, PAPER_SEQUENCE_Y, ZN_HORIZON, modification_process, zn_comparison,
+    )
 
     start = _vector(args.start, "start")
     if start.size != 3:
         raise OscarmError(f"--start needs 3 values KP,KD,KI (got {start.size})")
     experiment = load_experiment(args.config)[0] if args.config else Experiment()
-    sim = Simulator(experiment, _description(args).params)
-    axes = tuple(sim.description.params.task_axes) if args.axis == "both" else (args.axis,)
+    pset = _parameter_set(args)
+    sim = Simulator(experiment, pset)
+    axes = tuple(sim.task_axes) if args.axis == "both" else (args.axis,)
     result = modification_process(tuple(start), axes, simulator=sim)
-    comparison = zn_comparison(result.final, experiment) if args.zn else None
+    comparison = None
+    if args.zn:
+        # The same model and experiment, over the comparison's horizon; ZN at the paper's k_u, t_u.
+        zn_experiment = replace(experiment, horizon=ZN_HORIZON)
+        comparison = zn_comparison(result.final, simulator=sim.with_experiment(zn_experiment),
+                                   zn_simulator=Simulator(replace(zn_experiment, controller="zn"), pset))
     if args.json:
         data = result.as_dict()
         if comparison:
-            data["ziegler_nichols_comparison"] = comparison
+            data["ziegler_nichols_comparison"] = comparison.as_dict()
         print(json.dumps(data, allow_nan=False))
         return 0
     if args.quiet:
@@ -375,20 +407,21 @@ def cmd_tune(args) -> int:
         print(f"{s.axis:<5}{s.tuned or 'start':<7}{s.gains['Kp']:9.3g}{s.gains['Kd']:9.3g}{s.gains['Ki']:9.3g}"
               f"{s.rms:12.5f}{settle:>14}{s.steady_state_error:12.3g}   {ref[i] if i < len(ref) else ''}")
     if comparison:
-        print(f"Ziegler-Nichols (k_u = 3.43, t_u = 2.88) vs grey-tuned over {comparison['horizon']:g} s:")
+        zx = comparison.as_dict()
+        print(f"Ziegler-Nichols (k_u = {experiment.zn_ku:g}, t_u = {experiment.zn_tu:g}) vs grey-tuned over {comparison.horizon:g} s:")
         for name in ("ziegler_nichols", "grey"):
             for axis in axes:
-                d = comparison[name]["metrics"][axis]
+                d = zx[name]["metrics"][axis]
                 st = "-" if d["settling_time"] is None else f"{d['settling_time']:.3f}"
                 print(f"  {name:<16}{axis}: RMS {d['rms']:.5f} m, settling {st} s, overshoot {d['overshoot']:.3f}, steady-state {d['steady_state_error']:.3g} m")
     return 0
 
 
 def cmd_reproduce(args) -> int:
-    from oscarm.tuning.report import reproduce
+    from oscarm.experiment import load_experiment
+    from oscarm.report import reproduce
 
     say = None if (args.quiet or args.json) else (lambda message: print(f"- {message}", file=sys.stderr, flush=True))
-    from oscarm.runtime.experiment import load_experiment
 
     experiment = load_experiment(args.config)[0] if args.config else None
     results = reproduce(args.out, quick=args.quick, progress=say, experiment=experiment)
@@ -416,7 +449,7 @@ def cmd_bench(args) -> int:
 
 
 def cmd_clean(args) -> int:
-    from oscarm.symbolic.codegen import clean, generated_root
+    from oscarm.runtime.build import clean, generated_root
 
     removed = clean()
     if args.json:
@@ -460,10 +493,35 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--zeta", default="0.5", metavar="Z", help="distinguishing coefficient of Eq. 28, in [0, 1]")
         p.add_argument("--form", default="paper", metavar="paper|deng", help="Eq. 26 as printed, or the unit-free Deng form")
 
-    gen = verbs.add_parser("generate", help="generate and compile the model's code (or reuse it)")
+    def experiment_options(p):
+        p.add_argument("--config", metavar="FILE", help="experiment file (TOML: [experiment], [gains])")
+        p.add_argument("--step", metavar="DX,DY", help="step from the initial tip position [m]; default the Table 1 step")
+        p.add_argument("--horizon", metavar="SECONDS", help="simulated time [s]; default 2")
+        p.add_argument("--T", metavar="SECONDS", help="sampling period [s]; default 0.001")
+        p.add_argument("--dt", metavar="SECONDS", help="RK4 step [s], dividing T; default T")
+        p.add_argument("--mode", metavar="sampled|continuous", help="controller mode; default sampled")
+        p.add_argument("--reference", metavar="step|quintic|circle", help="reference; default step")
+        p.add_argument("--disturbance", metavar="none|impulse|sine", help="base excitation; default none")
+        p.add_argument("--controller", metavar="cctc|zn", help="outer loop: PID of Eq. 18 or ZN of Eq. 31")
+        p.add_argument("--pseudo-inverse", dest="pseudo_inverse", metavar="pinv|dls|dynamic", help="J+ of Eq. 13 or alternatives")
+        p.add_argument("--null-space-gain", dest="null_space_gain", metavar="KN", help="null-space damping K_n [1/s]; default 0")
+        p.add_argument("--estimate", metavar="model|paper-printed|paper-corrected", help="controller model (ACCTC)")
+        p.add_argument("--model-error", dest="model_error", metavar="SPEC", help="ACCTC parameter errors: m2=1.2,Kb=0.9 or uniform:0.1[:SEED]")
+        p.add_argument("--initial-base-offset", dest="initial_base_offset", metavar="M", help="initial base offset from equilibrium [m]")
+        p.add_argument("--initial-base-velocity", dest="initial_base_velocity", metavar="M/S", help="initial base velocity [m/s]")
+        p.add_argument("--torque-limit", dest="torque_limit", metavar="LIMIT", help="saturation of every actuator [N or N m]; default none")
+        p.add_argument("--noise-std", dest="noise_std", metavar="STD", help="white noise on the measured q and v [m, rad, m/s, rad/s]; default 0")
+        p.add_argument("--noise-seed", dest="noise_seed", metavar="SEED", help="seed of that noise; default 0")
+        p.add_argument("--quantization", metavar="STEP", help="encoder resolution of every joint [m or rad]; default 0 (exact)")
+        p.add_argument("--delay", action="store_true", help="the controller acts on the previous sample's measurement")
+
+    gen = verbs.add_parser("generate", help="generate and compile the model's code, or a closed-loop kernel (or reuse it)")
     model_options(gen)
     gen.add_argument("--force", action="store_true", help="rebuild even if up to date (mends a corrupt folder)")
     gen.add_argument("--parametric", action="store_true", help="the parametric variant (parameters as input p)")
+    gen.add_argument("--closed-loop", dest="closed_loop", action="store_true",
+                     help="the closed-loop kernel of the experiment the other flags describe (as simulate takes them)")
+    experiment_options(gen)
     gen.set_defaults(run=cmd_generate)
 
     ev = verbs.add_parser("eval", help="evaluate the compiled dynamics at one state")
@@ -474,29 +532,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     sim = verbs.add_parser("simulate", help="simulate the closed loop (CCTC, ACCTC, ZN) for one gain design")
     model_options(sim)
-    sim.add_argument("--config", metavar="FILE", help="experiment file (TOML: [experiment], [gains])")
+    experiment_options(sim)
     sim.add_argument("--kp", metavar="KX,KY", help="proportional gains per task axis [1/s^2]; default 40")
     sim.add_argument("--kd", metavar="KX,KY", help="derivative gains [1/s]; default 10")
     sim.add_argument("--ki", metavar="KX,KY", help="integral gains [1/s^3]; default 0")
-    sim.add_argument("--step", metavar="DX,DY", help="step from the initial tip position [m]; default the Table 1 step")
-    sim.add_argument("--horizon", metavar="SECONDS", help="simulated time [s]; default 2")
-    sim.add_argument("--T", metavar="SECONDS", help="sampling period [s]; default 0.001")
-    sim.add_argument("--dt", metavar="SECONDS", help="RK4 step [s], dividing T; default T")
-    sim.add_argument("--mode", metavar="sampled|continuous", help="controller mode; default sampled")
-    sim.add_argument("--reference", metavar="step|quintic|circle", help="reference; default step")
-    sim.add_argument("--disturbance", metavar="none|impulse|sine", help="base excitation; default none")
-    sim.add_argument("--controller", metavar="cctc|zn", help="outer loop: PID of Eq. 18 or ZN of Eq. 31")
-    sim.add_argument("--pseudo-inverse", dest="pseudo_inverse", metavar="pinv|dls|dynamic", help="J+ of Eq. 13 or alternatives")
-    sim.add_argument("--null-space-gain", dest="null_space_gain", metavar="KN", help="null-space damping K_n [1/s]; default 0")
-    sim.add_argument("--estimate", metavar="model|paper-printed|paper-corrected", help="controller model (ACCTC)")
-    sim.add_argument("--model-error", dest="model_error", metavar="SPEC", help="ACCTC parameter errors: m2=1.2,Kb=0.9 or uniform:0.1[:SEED]")
-    sim.add_argument("--initial-base-offset", dest="initial_base_offset", metavar="M", help="initial base offset from equilibrium [m]")
-    sim.add_argument("--initial-base-velocity", dest="initial_base_velocity", metavar="M/S", help="initial base velocity [m/s]")
-    sim.add_argument("--torque-limit", dest="torque_limit", metavar="LIMIT", help="saturation of every actuator [N or N m]; default none")
-    sim.add_argument("--noise-std", dest="noise_std", metavar="STD", help="white noise on the measured q and v [m, rad, m/s, rad/s]; default 0")
-    sim.add_argument("--noise-seed", dest="noise_seed", metavar="SEED", help="seed of that noise; default 0")
-    sim.add_argument("--quantization", metavar="STEP", help="encoder resolution of every joint [m or rad]; default 0 (exact)")
-    sim.add_argument("--delay", action="store_true", help="the controller acts on the previous sample's measurement")
     sim.add_argument("--allow-unstable", action="store_true", help="run gains that violate Eq. 22")
     sim.add_argument("--out", metavar="DIR", help="write trajectory.csv, metrics.json and response.png here")
     sim.add_argument("--animate", action="store_true", help="also write animation.gif of the arm on its base (needs --out)")

@@ -3,7 +3,12 @@
 An :class:`Experiment` fixes the controller (CCTC, Eq. 19; ACCTC, Eq. 20, through a model
 error; or the Ziegler-Nichols PID of Eq. 31), the controller mode, the reference, the base
 excitation, the time grid and the optional measurement realism. Gains are *design* inputs: one
-experiment is run for a batch of gain designs at once.
+experiment is run for a batch of gain designs at once (:class:`Gains`).
+
+This module is neutral: every stage may import it. It is the one place of what the stages
+share about an experiment: the default gains (:data:`DEFAULT_GAINS`), Routh's condition
+(:func:`routh_stable`, Eq. 22), the Ziegler-Nichols rule (:func:`zn_settings`, Eq. 31) and
+which fields shape the generated code (:meth:`Experiment.structural_key`).
 
 Units are SI throughout: metres, radians, seconds, newtons.
 """
@@ -19,6 +24,7 @@ from typing import Mapping
 import numpy as np
 
 from oscarm.errors import OscarmError
+from oscarm.records import FrozenDict, freeze_array
 
 CONTROLLERS = ("cctc", "zn")
 MODES = ("sampled", "continuous")
@@ -29,6 +35,30 @@ PSEUDO_INVERSES = ("pinv", "dls", "dynamic")
 #: fit of the exact-CCTC error RMS over 2 s at T = 1 ms to the x_j columns of Tables 1 and 2
 #: (see the tuning docs). With exact CCTC the error does not depend on the robot model.
 TABLE_STEP = (0.0145, 0.0329)
+#: The outer-loop gains of every axis unless told otherwise (Kp in 1/s^2, Kd in 1/s, Ki in
+#: 1/s^3); Tables 1-2 hold the gains they do not sweep at these values.
+DEFAULT_GAINS = FrozenDict(Kp=40.0, Kd=10.0, Ki=0.0)
+#: Eq. 31's Ziegler-Nichols rule: k_c = 0.6 k_u, T_i = 0.5 t_u, T_d = 0.125 t_u.
+ZN_RULE = FrozenDict(kc=0.6, Ti=0.5, Td=0.125)
+
+
+def zn_settings(ku, tu):
+    """Eq. 31: (k_c, T_i, T_d) from the ultimate gain k_u and the ultimate period t_u (s).
+
+    Plain arithmetic, so the generated loop (CasADi symbols), the Python reference loop (numpy
+    arrays) and the reports (floats) share this one rule.
+    """
+    return ZN_RULE["kc"] * ku, ZN_RULE["Ti"] * tu, ZN_RULE["Td"] * tu
+
+
+def routh_stable(Kp, Kd, Ki) -> np.ndarray:
+    """Routh's condition, Eq. 22: kp > 0, kd > 0 and 0 <= ki < kd kp (strict; elementwise).
+
+    Under exact CCTC the task error has the characteristic polynomial
+    s^3 + Kd s^2 + Kp s + Ki (Eq. 21), stable exactly when this holds; equality is marginal.
+    """
+    Kp, Kd, Ki = (np.asarray(x, dtype=float) for x in (Kp, Kd, Ki))
+    return (Kp > 0) & (Kd > 0) & (Ki >= 0) & (Ki < Kd * Kp)
 
 
 @dataclass(frozen=True)
@@ -66,6 +96,7 @@ class Experiment:
         Initial base displacement from static equilibrium (m) and base velocity (m/s).
     initial_joints : mapping of str to float
         Initial arm joint angles by joint name, rad (default theta1 = pi/4, theta2 = pi/2).
+        Stored read-only (a :class:`~oscarm.records.FrozenDict`), as is ``model_error``.
     pseudo_inverse : {"pinv", "dls", "dynamic"}
         ``"pinv"``: J+ = J^T (J J^T)^-1 (Eq. 13). ``"dls"``: damped least squares
         J^T (J J^T + lambda^2 I)^-1, with lambda^2 = ``dls_damping``^2 (1 - (s/eps)^2) when the
@@ -138,7 +169,45 @@ class Experiment:
     base_bound: float = 0.25
 
     def __post_init__(self):
+        # Frozen in fact, not only by name: the mappings and the step cannot be edited later.
+        for name in ("initial_joints", "model_error"):
+            value = getattr(self, name)
+            if not isinstance(value, Mapping):
+                raise OscarmError(f"experiment field {name} must be a mapping of names to numbers (got {value!r})")
+            object.__setattr__(self, name, FrozenDict(value))
+        try:
+            object.__setattr__(self, "step", tuple(float(x) for x in np.atleast_1d(self.step)))
+        except (TypeError, ValueError):
+            raise OscarmError(f"experiment field step must be numbers, one per task axis (got {self.step!r})") from None
         self.validate()
+
+    def structural_key(self) -> dict:
+        """The fields that shape the generated closed-loop code; the rest are run-time inputs.
+
+        Two experiments with equal keys share one compiled kernel. The key is recorded in the
+        kernel's manifest and its hash, and a kernel refuses to run an experiment of another
+        key.
+        """
+        return {
+            "controller": self.controller,
+            "mode": self.mode,
+            "substeps": self.substeps,
+            "reference": self.reference,
+            "disturbance": self.disturbance,
+            "pseudo_inverse": self.pseudo_inverse,
+            "cancel_spring": self.cancel_spring,
+            "cancel_damper": self.cancel_damper,
+            "estimate": self.estimate,
+            "delay": self.delay,
+            # Without noise or quantisation the controller sees q itself, and its sines and
+            # cosines are shared with the plant's first RK4 stage.
+            "noise": self.noise_std > 0,
+            "quantized": self.quantization > 0,
+            # Null-space damping and torque limits cost ~15 % of a continuous-mode step: a kernel
+            # without them is built when they are off (their values stay run-time inputs).
+            "null_space": self.null_space_gain > 0,
+            "saturated": math.isfinite(self.torque_limit),
+        }
 
     @property
     def substeps(self) -> int:
@@ -210,12 +279,31 @@ class Gains:
     Attributes
     ----------
     Kp, Kd, Ki : ndarray, shape (n_designs, m)
-        Proportional (1/s^2), derivative (1/s) and integral (1/s^3) gains of Eq. 18.
+        Proportional (1/s^2), derivative (1/s) and integral (1/s^3) gains of Eq. 18
+        (read-only arrays).
     """
 
     Kp: np.ndarray
     Kd: np.ndarray
     Ki: np.ndarray
+
+    def __post_init__(self):
+        arrays = [np.array(getattr(self, name), dtype=float, copy=True) for name in ("Kp", "Kd", "Ki")]
+        for a in arrays:
+            if a.ndim != 2 or a.shape != arrays[0].shape:
+                raise OscarmError("Gains needs Kp, Kd and Ki of one shape (n_designs, m); use Gains.of to broadcast")
+        for name, a in zip(("Kp", "Kd", "Ki"), arrays):
+            object.__setattr__(self, name, freeze_array(a))
+
+    @classmethod
+    def default(cls, m: int, n: int = 1) -> "Gains":
+        """:data:`DEFAULT_GAINS` on every one of ``m`` axes, for ``n`` designs."""
+        return cls.of(*(np.full((n, m), DEFAULT_GAINS[g]) for g in ("Kp", "Kd", "Ki")), m=m)
+
+    @property
+    def m(self) -> int:
+        """Number of task axes."""
+        return self.Kp.shape[1]
 
     @classmethod
     def of(cls, Kp, Kd, Ki, m: int = 2) -> "Gains":
@@ -242,8 +330,8 @@ class Gains:
         return self.Kp.shape[0]
 
     def routh_stable(self) -> np.ndarray:
-        """Eq. 22 per design and axis: kp > 0, kd > 0 and 0 <= ki < kd kp. Shape (n, m)."""
-        return (self.Kp > 0) & (self.Kd > 0) & (self.Ki >= 0) & (self.Ki < self.Kd * self.Kp)
+        """:func:`routh_stable` (Eq. 22) per design and axis, shape (n, m)."""
+        return routh_stable(self.Kp, self.Kd, self.Ki)
 
     def check(self, allow_unstable: bool = False) -> None:
         """Refuse non-positive gains, and gains that violate Eq. 22 unless allowed."""
@@ -265,11 +353,11 @@ class Gains:
 
 
 def ziegler_nichols(ku: float, tu: float) -> dict[str, float]:
-    """Eq. 31's settings and their parallel-form equivalents.
+    """Eq. 31's settings (:func:`zn_settings`) and their parallel-form equivalents.
 
-    Returns kc = 0.6 ku, Ti = 0.5 tu, Td = 0.125 tu, and Kp = kc, Ki = kc / Ti, Kd = kc Td.
+    Returns kc, Ti, Td and Kp = kc, Ki = kc / Ti, Kd = kc Td.
     """
-    kc, Ti, Td = 0.6 * ku, 0.5 * tu, 0.125 * tu
+    kc, Ti, Td = zn_settings(ku, tu)
     return {"kc": kc, "Ti": Ti, "Td": Td, "Kp": kc, "Ki": kc / Ti, "Kd": kc * Td}
 
 

@@ -5,6 +5,9 @@ Fig. 7 modification process for X and Y, the Ziegler-Nichols comparison (Fig. 9)
 model uncertainty (Fig. 12: parameter errors and the paper's printed model), and the base
 vibration after a disturbance with and without tuned gains and null-space damping (a simulated
 analogue of Fig. 10(c)). ``quick=True`` shortens the horizons for tests.
+
+The report uses every stage (it builds its simulators from the model file), so it belongs to
+the building layer, beside :mod:`oscarm.simulation`.
 """
 
 from __future__ import annotations
@@ -17,8 +20,13 @@ from pathlib import Path
 
 import numpy as np
 
+from oscarm.experiment import DEFAULT_GAINS, Experiment, Gains
 from oscarm.machine import cpu_name
-from oscarm.runtime.experiment import Experiment, Gains
+from oscarm.runtime.output import write_outputs
+from oscarm.simulation import Simulator, simulate
+from oscarm.tuning.modification import PAPER_SEQUENCE_X, PAPER_SEQUENCE_Y, ZN_HORIZON, modification_process, zn_comparison
+from oscarm.tuning.search import robustness
+from oscarm.tuning.sweeps import PAPER_X_J, sweep, table_markdown
 
 
 def _plot():
@@ -118,11 +126,6 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
     import pinocchio
 
     from oscarm import __version__
-    from oscarm.runtime.output import write_outputs
-    from oscarm.runtime.simulation import Simulator, simulate
-    from oscarm.tuning.modification import PAPER_SEQUENCE_X, PAPER_SEQUENCE_Y, modification_process, zn_comparison
-    from oscarm.tuning.search import robustness
-    from oscarm.tuning.sweeps import PAPER_X_J, sweep, table_markdown
 
     say = progress or (lambda message: None)
     started = time.perf_counter()
@@ -143,12 +146,13 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
     results["modification"] = mod.as_dict()
 
     say("Fig. 9: Ziegler-Nichols against the grey-tuned gains")
-    zn_horizon = 5.0 if quick else 20.0
-    results["ziegler_nichols"] = zn_comparison(mod.final, base, horizon=zn_horizon)
+    zn_horizon = 5.0 if quick else ZN_HORIZON
+    zn_base = replace(base, horizon=zn_horizon)
+    results["ziegler_nichols"] = zn_comparison(mod.final, simulator=Simulator(zn_base),
+                                               zn_simulator=Simulator(replace(zn_base, controller="zn"))).as_dict()
 
     say("Fig. 12: ACCTC under model uncertainty")
-    tuned = Gains.of([mod.final["x"]["Kp"], mod.final["y"]["Kp"]], [mod.final["x"]["Kd"], mod.final["y"]["Kd"]],
-                     [mod.final["x"]["Ki"], mod.final["y"]["Ki"]])
+    tuned = mod.final_gains(("x", "y"))
     cases = {
         "CCTC (exact model)": replace(base),
         "ACCTC, m2 x 1.2, a1 x 0.95, Kb x 0.9": replace(base, model_error={"m2": 1.2, "a1": 0.95, "Kb": 0.9}),
@@ -159,10 +163,11 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
     results["acctc"] = {name: r.summary() for name, r in acctc.items()}
 
     say("ACCTC Monte Carlo: seeded model errors, with and without null-space damping")
-    default_gains = {axis: {"Kp": 40.0, "Kd": 10.0, "Ki": 0.0} for axis in ("x", "y")}
+    default_gains = {axis: dict(DEFAULT_GAINS) for axis in ("x", "y")}
     samples = 50 if quick else 200
+    damped = {kn: Simulator(replace(base, null_space_gain=kn)) for kn in (0.0, 20.0)}
     results["monte_carlo"] = {
-        f"{label}, K_n = {kn:g}": robustness(gains, replace(base, null_space_gain=kn), spread=0.1, samples=samples, seed=0)
+        f"{label}, K_n = {kn:g}": robustness(gains, simulator=damped[kn], spread=0.1, samples=samples, seed=0).as_dict()
         for label, gains in (("default gains (40, 10, 0)", default_gains), ("grey-tuned gains", mod.final))
         for kn in (0.0, 20.0)
     }
@@ -185,7 +190,7 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
         runs = []
         for s in [st for st in mod.steps if st.axis == axis]:
             # The other axis: default gains while X is tuned, X's final gains while Y is tuned.
-            other = {"Kp": 40.0, "Kd": 10.0, "Ki": 0.0} if axis == "x" else mod.final["x"]
+            other = DEFAULT_GAINS if axis == "x" else mod.final["x"]
             K = {g: [s.gains[g], other[g]] if a == 0 else [other[g], s.gains[g]] for g in ("Kp", "Kd", "Ki")}
             label = f"{s.tuned or 'start'}: Kp={s.gains['Kp']:.3g}, Kd={s.gains['Kd']:.3g}, Ki={s.gains['Ki']:.3g}"
             runs.append((label, simulate(base, Gains.of(K["Kp"], K["Kd"], K["Ki"]), allow_unstable=True)))
@@ -219,7 +224,7 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
         "oscarm": __version__, "casadi": casadi.__version__, "pinocchio": pinocchio.__version__,
         "numpy": np.__version__, "python": platform.python_version(), "machine": platform.machine(),
         "cpu": cpu_name(), "seeds": "the Monte Carlo's model errors: numpy default_rng(0); nothing else is random",
-        "kernel_hash": sim.kernel.manifest["hash"], "model": sim.description.params.name,
+        "kernel_hash": sim.loop.hash, "model": sim.description.params.name,
         "parameters": sim.description.params.values(), "seconds": None,
     }
 

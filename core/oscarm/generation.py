@@ -1,0 +1,147 @@
+"""Generate and build, cached: the symbolic stage's sources compiled by the runtime's builder.
+
+The building layer. Like acados' template, generating the code, building it and loading it
+are separate steps, each callable alone: :mod:`oscarm.symbolic` writes C sources,
+:mod:`oscarm.runtime.build` compiles them (no CasADi or Pinocchio), :func:`oscarm.runtime.load`
+and :func:`oscarm.runtime.load_closed_loop` load them. This module joins the first two under
+one content hash, so a folder is built once and reused until an input changes:
+
+- :func:`generate`: the dynamics of one model variant (``<model>-<baked|parametric>-<hash>``);
+- :func:`generate_closed_loop`: the closed-loop kernel of one experiment structure
+  (``<model>-loop-<hash>``), self-contained (it carries the dynamics its start state needs).
+
+The hash covers the model's inputs (:func:`oscarm.symbolic.codegen.hash_inputs`), the
+generator's sources and templates, and this machine's compiler, flags and resolved target
+(:func:`oscarm.runtime.build.compiler_identity`); the manifest records all of them.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from oscarm.experiment import Experiment
+from oscarm.manifest import FUNCTIONS, LIBRARY, SOURCE
+from oscarm.runtime.build import GeneratedModel, build_cached, compile_library, compiler_identity, finish_manifest, generated_root
+from oscarm.symbolic.closed_loop import write_loop_sources
+from oscarm.symbolic.codegen import code_digest, generator_sha256, hash_inputs, write_sources
+from oscarm.symbolic.derive import derive
+from oscarm.urdf.description import ModelDescription
+
+
+def _model_record(description: ModelDescription, symbolic) -> dict:
+    """What every manifest says about the model (names, types, parameters in input order)."""
+    pset = description.params
+    return {
+        "model": pset.name,
+        "joint_names": list(description.joint_names),
+        "joint_types": list(description.structure.joint_types),
+        "task_axes": list(pset.task_axes),
+        "parameter_names": list(symbolic.parameter_names),
+        "parameter_kinds": {n: pset.parameters[n].kind for n in symbolic.parameter_names},
+        "parameter_units": {n: pset.parameters[n].unit for n in symbolic.parameter_names},
+    }
+
+
+def generate(description: ModelDescription, *, parametric: bool = False, force: bool = False,
+             root: str | Path | None = None) -> GeneratedModel:
+    """Generate, compile and record one model variant's dynamics, or reuse an up-to-date build.
+
+    Parameters
+    ----------
+    description : ModelDescription
+        The checked model (:func:`oscarm.urdf.load_description`).
+    parametric : bool, default False
+        Build the parametric variant (parameters as input ``p``) instead of the baked one.
+    force : bool, default False
+        Rebuild even if a build with the same hash exists; mends a corrupt folder.
+    root : str or Path, optional
+        Parent folder of the generated folders (default:
+        :func:`oscarm.runtime.build.generated_root`).
+
+    Returns
+    -------
+    GeneratedModel
+
+    Raises
+    ------
+    OscarmError
+        If no C compiler is found, compilation fails, or an existing folder is corrupt and
+        ``force`` is False.
+    """
+    root = Path(root) if root is not None else generated_root()
+    compiler = compiler_identity()
+    inputs = {**hash_inputs(description, parametric), **compiler}
+    digest = code_digest(inputs)
+
+    def builder(tmp: Path) -> dict:
+        started = time.perf_counter()
+        symbolic = derive(description, parametric=parametric)
+        table = write_sources(symbolic.functions, tmp)
+        build = compile_library(tmp, compiler)
+        return finish_manifest(tmp, {
+            "kind": "dynamics",
+            "variant": inputs["variant"],
+            "parametric": parametric,
+            "hash": digest,
+            **_model_record(description, symbolic),
+            "field_map": symbolic.field_map.describe() if symbolic.field_map else [],
+            "inputs": inputs,
+            "functions": table,
+            "build": build,
+        }, (SOURCE, LIBRARY, FUNCTIONS), started)
+
+    name = f"{description.params.name}-{inputs['variant']}-{digest}"
+    return build_cached(root, name, digest, builder, force)
+
+
+def generate_closed_loop(description: ModelDescription, experiment: Experiment, *, force: bool = False,
+                         root: str | Path | None = None) -> GeneratedModel:
+    """Generate and compile the closed-loop kernel of an experiment's structure (cached).
+
+    The kernel depends on the model's structure and on :meth:`Experiment.structural_key`;
+    gains, parameter sets, references, disturbances and every other numeric option are
+    run-time inputs, so one build serves a whole sweep. The folder is self-contained: it
+    carries the parametric ``K``, ``g`` and ``tip`` the runtime needs for the start state, and
+    every layout in its manifest (:func:`oscarm.runtime.load_closed_loop`).
+
+    Parameters
+    ----------
+    description : ModelDescription
+        The plant's model.
+    experiment : Experiment
+        Only its structural fields matter here.
+    force : bool, default False
+        Rebuild even if a kernel with the same hash exists.
+    root : str or Path, optional
+        Parent folder of the generated folders.
+
+    Returns
+    -------
+    GeneratedModel
+    """
+    root = Path(root) if root is not None else generated_root()
+    compiler = compiler_identity()
+    inputs = {**hash_inputs(description, True), **compiler, "variant": "closed-loop",
+              "closed_loop": experiment.structural_key(),
+              "closed_loop_sha256": generator_sha256(("closed_loop.py", "paper_estimate.py", "soa.py", "codegen.py"))}
+    digest = code_digest(inputs)
+
+    def builder(tmp: Path) -> dict:
+        started = time.perf_counter()
+        symbolic = derive(description, parametric=True)
+        sources = write_loop_sources(symbolic, experiment, tmp)
+        build = compile_library(tmp, compiler)
+        return finish_manifest(tmp, {
+            "kind": "closed-loop",
+            "variant": "closed-loop",
+            "parametric": True,
+            "hash": digest,
+            **_model_record(description, symbolic),
+            "inputs": inputs,
+            **sources,
+            "build": build,
+        }, (SOURCE, LIBRARY, FUNCTIONS), started)
+
+    name = f"{description.params.name}-loop-{digest}"
+    return build_cached(root, name, digest, builder, force)

@@ -1,0 +1,164 @@
+/* ---- oscarm closed-loop drivers: the loop over samples and designs, with online metrics ----
+   A template of oscarm.symbolic.closed_loop (its fields, upper-case names between at signs, are filled by the generator), pasted
+   after CasADi's step and the emitted structure-of-arrays step, in the same unit. */
+#include <math.h>
+#include <stdlib.h>
+#include <string.h>
+/* Sizes and offsets of the state, observation and metrics vectors: oscarm.manifest's layouts,
+   as the manifest records them. */
+@LAYOUTS@
+#define OSC_M @M@
+#define OSC_NQ @NQ@
+#define OSC_NIN @NIN@ /* the inputs after s and t: @INNAMES@ */
+static const int osc_in_size[OSC_NIN] = {@INSIZES@};
+
+/* Everything a driver needs, in one struct (oscarm.runtime.simulation mirrors it in ctypes and
+   checks its size against oscarm_loop_args_size() when it loads the kernel).
+   Input j of design d at sample k is in[j] + d * stride_design[j] + k * stride_sample[j]. */
+typedef struct {
+  long long n_designs;            /* designs in the batch */
+  long long n_samples;            /* N: samples after t = 0 */
+  double T;                       /* sampling period, s */
+  const double* s0;               /* initial states: design d at s0 + d * s0_stride */
+  long long s0_stride;
+  const double* const* in;        /* the OSC_NIN inputs */
+  const long long* stride_design;
+  const long long* stride_sample;
+  double* obs_out;                /* NULL, or (n_designs, n_samples + 1, OSC_NOBS) observations */
+  double* state_out;              /* NULL, or (n_designs, n_samples + 1, OSC_NS) states */
+  double* metrics;                /* (n_designs, OSC_NMET) */
+  long long window_start;         /* first sample of the steady-state window */
+  long long* progress;            /* NULL, or a counter the driver adds the samples it simulated to */
+  int nthreads;
+} oscarm_loop_args;
+
+CASADI_SYMBOL_EXPORT long long oscarm_loop_args_size(void) { return (long long)sizeof(oscarm_loop_args); }
+
+/* Samples simulated so far by this call, over all designs, into the caller's counter (NULL:
+   none), which another thread may read while the call runs (a progress display). */
+#define OSC_PROGRESS(count) do { if (progress) __atomic_fetch_add(progress, (long long)(count), __ATOMIC_RELAXED); } while (0)
+
+/* Online metrics of one design; obs[i * stride] is observation entry i. */
+typedef struct {
+  double sum_e2[OSC_M], sum_abs_tail[OSC_M], max_progress[OSC_M], sum_tau2[OSC_NQ];
+  double sum_base2, max_base, diverged_at;
+  long long last_out[OSC_M], n_tail;
+  int diverged;
+} osc_acc;
+
+static void osc_acc_init(osc_acc* a) {
+  int i;
+  memset(a, 0, sizeof(*a));
+  for (i = 0; i < OSC_M; ++i) a->max_progress[i] = -INFINITY;
+  a->diverged_at = NAN;
+}
+
+/* Account for sample k at time t; returns 1 if the design diverged at this sample. */
+static int osc_acc_sample(osc_acc* a, const double* obs, long long stride, long long k, double t, long long window_start) {
+  int i;
+  for (i = 0; i < OSC_NOBS; ++i) if (!isfinite(obs[i * stride])) { a->diverged = 1; break; }
+  if (!a->diverged && obs[OSC_OBS_BAD * stride] != 0) a->diverged = 1;
+  if (a->diverged) { a->diverged_at = t; return 1; }
+  if (k >= 1) {
+    for (i = 0; i < OSC_M; ++i) {
+      double e = obs[(OSC_OBS_E + i) * stride], progress = obs[(OSC_OBS_PROGRESS + i) * stride];
+      a->sum_e2[i] += e * e;
+      if (k >= window_start) a->sum_abs_tail[i] += fabs(e);
+      if (progress > a->max_progress[i]) a->max_progress[i] = progress;
+      if (obs[(OSC_OBS_OUTSIDE + i) * stride] != 0) a->last_out[i] = k;
+    }
+    if (k >= window_start) ++a->n_tail;
+    for (i = 0; i < OSC_NQ; ++i) { double tau = obs[(OSC_OBS_TAU + i) * stride]; a->sum_tau2[i] += tau * tau; }
+    { double b = obs[OSC_OBS_BASE * stride]; a->sum_base2 += b * b; if (fabs(b) > a->max_base) a->max_base = fabs(b); }
+  }
+  return 0;
+}
+
+static void osc_acc_finish(const osc_acc* a, double* met, long long n_samples, double T) {
+  int i;
+  if (a->diverged) {
+    for (i = 0; i < OSC_NMET; ++i) met[i] = NAN;
+    met[OSC_MET_DIVERGED] = 1;
+    met[OSC_MET_DIVERGED_AT] = a->diverged_at;
+    return;
+  }
+  for (i = 0; i < OSC_M; ++i) {
+    met[OSC_MET_RMS + i] = sqrt(a->sum_e2[i] / (double)n_samples);
+    met[OSC_MET_SETTLING_TIME + i] = a->last_out[i] == n_samples ? NAN : (a->last_out[i] == 0 ? 0.0 : (double)(a->last_out[i] + 1) * T);
+    met[OSC_MET_OVERSHOOT + i] = a->max_progress[i] > 1 ? a->max_progress[i] - 1 : 0.0;
+    met[OSC_MET_STEADY_STATE_ERROR + i] = a->n_tail ? a->sum_abs_tail[i] / (double)a->n_tail : NAN;
+  }
+  met[OSC_MET_BASE_RMS] = sqrt(a->sum_base2 / (double)n_samples);
+  met[OSC_MET_BASE_PEAK] = a->max_base;
+  for (i = 0; i < OSC_NQ; ++i) met[OSC_MET_EFFORT_RMS + i] = sqrt(a->sum_tau2[i] / (double)n_samples);
+  met[OSC_MET_DIVERGED] = 0;
+  met[OSC_MET_DIVERGED_AT] = NAN;
+}
+
+static void osc_fill_nan(double* traj, long long from, long long n_samples, int width) {
+  long long k;
+  int i;
+  if (!traj) return;
+  for (k = from < 0 ? 0 : from; k <= n_samples; ++k) for (i = 0; i < width; ++i) traj[k * width + i] = NAN;
+}
+
+/* The reference driver: CasADi's generated step, one design at a time. */
+CASADI_SYMBOL_EXPORT int oscarm_simulate(const oscarm_loop_args* job) {
+  const long long n_designs = job->n_designs, n_samples = job->n_samples, s0_stride = job->s0_stride;
+  const long long window_start = job->window_start;
+  const double T = job->T;
+  const double* s0 = job->s0;
+  const double* const* in = job->in;
+  const long long* stride_design = job->stride_design;
+  const long long* stride_sample = job->stride_sample;
+  double* obs_out = job->obs_out;
+  double* state_out = job->state_out;
+  double* metrics = job->metrics;
+  long long* progress = job->progress;
+  const int nthreads = job->nthreads;
+  casadi_int sz_arg, sz_res, sz_iw, sz_w;
+  long long d;
+  oscarm_step_work(&sz_arg, &sz_res, &sz_iw, &sz_w);
+#pragma omp parallel num_threads(nthreads > 0 ? nthreads : 1) if(n_designs > 1)
+  {
+    const casadi_real** arg = (const casadi_real**)calloc(sz_arg + 1, sizeof(*arg));
+    casadi_real** res = (casadi_real**)calloc(sz_res + 1, sizeof(*res));
+    casadi_int* iw = (casadi_int*)malloc((sz_iw + 1) * sizeof(*iw));
+    casadi_real* w = (casadi_real*)malloc((sz_w + 1) * sizeof(*w));
+#pragma omp for schedule(dynamic, 1)
+    for (d = 0; d < n_designs; ++d) {
+      casadi_real s[OSC_NS], s_next[OSC_NS], obs[OSC_NOBS], t;
+      double* obs_d = obs_out ? obs_out + d * (n_samples + 1) * OSC_NOBS : 0;
+      double* state_d = state_out ? state_out + d * (n_samples + 1) * OSC_NS : 0;
+      osc_acc acc;
+      long long k;
+      int i, j;
+      osc_acc_init(&acc);
+      for (i = 0; i < OSC_NS; ++i) s[i] = s0[d * s0_stride + i];
+      arg[0] = s; arg[1] = &t; res[0] = s_next; res[1] = obs;
+      long long counted = 0;
+      for (k = 0; k <= n_samples; ++k) {
+        if ((k & 1023) == 1023) { OSC_PROGRESS(1024); counted += 1024; }
+        t = (double)k * T;
+        for (j = 0; j < OSC_NIN; ++j) arg[2 + j] = in[j] + d * stride_design[j] + k * stride_sample[j];
+        if (oscarm_step(arg, res, iw, w, 0)) { acc.diverged = 1; acc.diverged_at = t; break; }
+        if (state_d) memcpy(state_d + k * OSC_NS, s, sizeof(s));
+        if (obs_d) memcpy(obs_d + k * OSC_NOBS, obs, sizeof(obs));
+        if (osc_acc_sample(&acc, obs, 1, k, t, window_start)) break;
+        if (k == n_samples) break;
+        for (i = 0; i < OSC_NS; ++i) if (!isfinite(s_next[i])) { acc.diverged = 1; acc.diverged_at = t + T; break; }
+        if (acc.diverged) break;
+        memcpy(s, s_next, sizeof(s));
+      }
+      if (acc.diverged) {
+        long long from = (long long)llround(acc.diverged_at / T);
+        osc_fill_nan(state_d, from, n_samples, OSC_NS);
+        osc_fill_nan(obs_d, from, n_samples, OSC_NOBS);
+      }
+      osc_acc_finish(&acc, metrics + d * OSC_NMET, n_samples, T);
+      OSC_PROGRESS((n_samples + 1) - counted);
+    }
+    free(arg); free(res); free(iw); free(w);
+  }
+  return 0;
+}
