@@ -27,8 +27,8 @@ def _best(fn, number=1, repeat=3) -> float:
 
 
 def ours(batch: int = 1000) -> dict:
-    from oscarm.runtime.experiment import Experiment, Gains
-    from oscarm.runtime.simulation import Simulator
+    from oscarm.experiment import Experiment, Gains
+    from oscarm.simulation import Simulator
 
     out = {}
     rng = np.random.default_rng(0)
@@ -40,7 +40,7 @@ def ours(batch: int = 1000) -> dict:
         inputs = dict(prep["inputs"], gains=sim.gain_array(one))
         for path in ("reference", "scalar", "fast"):
             # Best of 7: the minimum filters out the moments another VM takes the core.
-            seconds = _best(lambda: sim.kernel.run(prep["s0"], inputs, N_STEPS, DT, False, 1, path), number=20, repeat=7)
+            seconds = _best(lambda: sim.loop.run(prep["s0"], inputs, N_STEPS, DT, False, 1, path), number=20, repeat=7)
             out[f"{mode} one trajectory, {path} path"] = N_STEPS / seconds
         for threads in (1, 2):
             sim.run(designs, store_trajectories=False, nthreads=threads)
@@ -127,7 +127,7 @@ def _step_with_cse(sim):
 
     import casadi as ca
 
-    step = ca.Function.deserialize(json.loads((sim.kernel.folder / "functions.json").read_text())["step"])
+    step = ca.Function.deserialize(json.loads((sim.loop.folder / "functions.json").read_text())["step"])
     ins = step.sx_in()
     return ca.Function("step", ins, ca.cse(step.call(ins)), step.name_in(), step.name_out())
 
@@ -136,8 +136,8 @@ def casadi_peers(batch: int = 1000) -> dict:
     """CasADi's VM and its generated C for the same step Function (continuous mode)."""
     import casadi as ca
 
-    from oscarm.runtime.experiment import Experiment, Gains
-    from oscarm.runtime.simulation import Simulator
+    from oscarm.experiment import Experiment, Gains
+    from oscarm.simulation import Simulator
 
     sim = Simulator(Experiment(mode="continuous"))
     step = _step_with_cse(sim)
@@ -227,8 +227,8 @@ def instruction_profile() -> dict:
     """CasADi instructions per closed-loop RK4 step (continuous mode), by kind."""
     import casadi as ca
 
-    from oscarm.runtime.experiment import Experiment
-    from oscarm.runtime.simulation import Simulator
+    from oscarm.experiment import Experiment
+    from oscarm.simulation import Simulator
 
     sim = Simulator(Experiment(mode="continuous"))
     step = _step_with_cse(sim)
@@ -284,10 +284,10 @@ def run() -> dict:
     results["casadi"] = casadi_peers()
     results["mujoco_rk4"] = mujoco_rk4()
     results["profile"] = instruction_profile()
-    from oscarm.runtime.experiment import Experiment
-    from oscarm.runtime.simulation import Simulator
+    from oscarm.experiment import Experiment
+    from oscarm.simulation import Simulator
 
-    library = Simulator(Experiment(mode="continuous")).kernel.folder / "liboscarm_model.so"
+    library = Simulator(Experiment(mode="continuous")).loop.folder / "liboscarm_model.so"
     results["bounds"] = bounds(library, cpu_ghz())
     return results
 

@@ -127,7 +127,7 @@ def batch(model, n: int = 100_000) -> dict:
 
 
 def regeneration() -> dict:
-    from oscarm.symbolic import generate
+    from oscarm.generation import generate
     from oscarm.urdf import load_description
 
     times = []

@@ -13,8 +13,8 @@ import numpy as np
 
 
 def run(pinocchio_steps_per_s: float) -> dict:
-    from oscarm.runtime.experiment import Experiment
-    from oscarm.runtime.simulation import Simulator
+    from oscarm.experiment import Experiment
+    from oscarm.simulation import Simulator
     from oscarm.tuning.search import grid_sweep
     from oscarm.tuning.sweeps import sweep
 

@@ -2,8 +2,8 @@
 
 from dataclasses import replace
 
-from oscarm.runtime.experiment import Experiment
-from oscarm.runtime.simulation import simulate
+from oscarm.experiment import Experiment
+from oscarm.simulation import simulate
 
 push = Experiment(step=(0.0, 0.0), disturbance="impulse", disturbance_amplitude=20.0, disturbance_time=0.1,
                   model_error={"m2": 1.1, "Kb": 0.95})

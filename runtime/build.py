@@ -116,7 +116,10 @@ def _compiler_identity(cc: tuple[str, ...]) -> dict:
                 break
     except OscarmError:
         pass
-    macros = _run([*cc, "-march=native", "-dM", "-E", "-x", "c", "-"], "querying the target's features", stdin="")
+    try:
+        macros = _run([*cc, "-march=native", "-dM", "-E", "-x", "c", "-"], "querying the target's features", stdin="")
+    except OscarmError:  # a compiler that cannot tell: nothing to check at load time
+        macros = ""
     with tempfile.TemporaryDirectory() as tmp:
         probe = Path(tmp) / "omp.c"
         probe.write_text("#include <omp.h>\nint f(void){return omp_get_max_threads();}\n")

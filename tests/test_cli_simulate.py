@@ -8,8 +8,8 @@ import json
 import numpy as np
 import pytest
 
-from oscarm.runtime.experiment import TABLE_STEP, Experiment, Gains
-from oscarm.runtime.simulation import simulate
+from oscarm.experiment import TABLE_STEP, Experiment, Gains
+from oscarm.simulation import simulate
 
 from test_bad_input import assert_one_line_error, run_cli
 

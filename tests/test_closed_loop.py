@@ -14,9 +14,9 @@ from scipy.linalg import expm
 
 import oscarm
 from oscarm import OscarmError
-from oscarm.runtime.experiment import Experiment, Gains
+from oscarm.experiment import Experiment, Gains
 from oscarm.runtime.reference_loop import controller, simulate_reference
-from oscarm.runtime.simulation import simulate
+from oscarm.simulation import simulate
 
 
 @pytest.fixture(scope="module")
@@ -107,7 +107,7 @@ def test_rk4_converges_with_order_four(parametric):
 @pytest.mark.parametrize("path", ["fast", "reference", "scalar"])
 def test_batch_equals_one_design_at_a_time_bit_for_bit(path):
     """11 designs: a full block of 8 lanes and three left over, against each design alone."""
-    from oscarm.runtime.simulation import Simulator
+    from oscarm.simulation import Simulator
 
     experiment = Experiment(horizon=0.5, disturbance="impulse", disturbance_time=0.1)
     rng = np.random.default_rng(5)
@@ -132,7 +132,7 @@ def test_vector_and_scalar_emitted_code_agree_bit_for_bit(mode):
     the one-lane code round identically: a design gives the same bits in a full block of the
     fast path, in its one-at-a-time remainder and on the scalar path (19 designs: two blocks
     and three left over)."""
-    from oscarm.runtime.simulation import Simulator
+    from oscarm.simulation import Simulator
 
     sim = Simulator(Experiment(mode=mode, horizon=0.5, reference="circle", disturbance="sine"))
     rng = np.random.default_rng(6)
@@ -150,7 +150,7 @@ def test_vector_and_scalar_emitted_code_agree_bit_for_bit(mode):
 def test_emitted_paths_equal_casadi_generated_reference_path(name):
     """Our emitter's step (inline sin/cos, hoisted invariants, shared reciprocals), vectorised
     (fast) and scalar, against CasADi's generated step, over 1 s: to 1e-12 of each signal's scale."""
-    from oscarm.runtime.simulation import Simulator
+    from oscarm.simulation import Simulator
 
     options = dict(CONFIGURATIONS, realism=dict(noise_std=1e-5, quantization=1e-4, delay=True),
                    **{"cctc-continuous-step": dict(mode="continuous")})[name]
@@ -192,7 +192,7 @@ def test_compiled_loop_equals_casadi_generated_mapaccum(tmp_path):
 
 
 def _kernel_inputs(result, experiment):
-    from oscarm.symbolic.closed_loop import CFG
+    from oscarm.manifest import CFG
 
     p = np.array(list(result.provenance["parameters"].values()))
     values = {name: getattr(experiment, name, 0.0) for name in CFG}
@@ -350,7 +350,7 @@ def test_progress_counts_every_sample_and_changes_nothing(path, monkeypatch):
 
     import tqdm
 
-    from oscarm.runtime.simulation import Simulator
+    from oscarm.simulation import Simulator
 
     finals = []
 
@@ -401,19 +401,19 @@ def test_build_without_fused_multiply_add_hardware(tmp_path):
     import platform
     import subprocess
 
-    from oscarm.runtime.simulation import Simulator
+    from oscarm.simulation import Simulator
 
     if platform.machine() != "x86_64":
         pytest.skip("x86-64-v2 is an x86-64 target")
     sim = Simulator(Experiment(mode="continuous", horizon=1.0, reference="circle", disturbance="sine"))
     library = tmp_path / "portable.so"
     subprocess.run(["cc", "-O3", "-march=x86-64-v2", "-fPIC", "-shared", "-std=gnu11", "-fopenmp", "-o", str(library),
-                    str(sim.kernel.folder / "oscarm_model.c"), "-lm"], check=True)
+                    str(sim.loop.folder / "oscarm_model.c"), "-lm"], check=True)
     lib = ctypes.CDLL(str(library))
     for path, symbol in (("reference", "oscarm_simulate"), ("fast", "oscarm_simulate_fast"), ("scalar", "oscarm_simulate_scalar")):
         driver = getattr(lib, symbol)
         driver.restype = ctypes.c_int
-        sim.kernel._drivers[path] = driver
+        sim.loop._drivers[path] = driver
     rng = np.random.default_rng(1)
     gains = Gains.of(rng.uniform(10, 50, (11, 2)), rng.uniform(5, 40, (11, 2)), rng.uniform(0, 5, (11, 2)))
     fast, scalar, reference = (sim.run(gains, path=p) for p in ("fast", "scalar", "reference"))

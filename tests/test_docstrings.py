@@ -8,13 +8,18 @@ import inspect
 
 import pytest
 
-MODULES = ["oscarm", "oscarm.urdf", "oscarm.symbolic", "oscarm.runtime", "oscarm.runtime.experiment",
-           "oscarm.runtime.simulation", "oscarm.tuning", "oscarm.tuning.grey", "oscarm.tuning.sweeps",
-           "oscarm.tuning.modification", "oscarm.tuning.search", "oscarm.tuning.gm11", "oscarm.tuning.report"]
-ENTRY_POINTS = ["oscarm.compile_model", "oscarm.runtime.simulation.simulate", "oscarm.symbolic.generate",
+MODULES = ["oscarm", "oscarm.errors", "oscarm.manifest", "oscarm.experiment", "oscarm.records", "oscarm.machine",
+           "oscarm.generation", "oscarm.simulation", "oscarm.report", "oscarm.urdf", "oscarm.symbolic",
+           "oscarm.runtime", "oscarm.runtime.build", "oscarm.runtime.simulation", "oscarm.tuning", "oscarm.tuning.grey",
+           "oscarm.tuning.sweeps", "oscarm.tuning.modification", "oscarm.tuning.search", "oscarm.tuning.gm11"]
+ENTRY_POINTS = ["oscarm.compile_model", "oscarm.simulation.simulate", "oscarm.generation.generate",
+                "oscarm.generation.generate_closed_loop", "oscarm.runtime.load_closed_loop",
+                "oscarm.runtime.simulation.ClosedLoop.run", "oscarm.runtime.build.compile_folder",
+                "oscarm.tuning.search.grid_sweep", "oscarm.tuning.search.robustness",
+                "oscarm.tuning.search.differential_evolution_gains", "oscarm.tuning.modification.zn_comparison",
                 "oscarm.symbolic.derive", "oscarm.urdf.load_description", "oscarm.tuning.grey.grey_relational_grades",
                 "oscarm.tuning.sweeps.sweep", "oscarm.tuning.modification.modification_process",
-                "oscarm.tuning.report.reproduce", "oscarm.runtime.library.CompiledModel.batch"]
+                "oscarm.report.reproduce", "oscarm.runtime.library.CompiledModel.batch"]
 
 
 @pytest.mark.parametrize("module", MODULES)
@@ -43,7 +48,7 @@ def test_every_parameter_is_documented(path):
 
 
 def test_unknown_keywords_raise():
-    from oscarm.runtime.experiment import Experiment
+    from oscarm.experiment import Experiment
 
     with pytest.raises(TypeError):
         Experiment(horizn=2.0)

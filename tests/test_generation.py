@@ -14,7 +14,7 @@ import oscarm
 from oscarm import OscarmError
 from oscarm.cli import main
 from oscarm.runtime import load
-from oscarm.symbolic import generate
+from oscarm.generation import generate
 from oscarm.urdf import DEFAULT_PARAMS, load_description
 
 

@@ -3,25 +3,38 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from oscarm.runtime.experiment import Experiment, Gains, ziegler_nichols
-from oscarm.runtime.simulation import Simulator, simulate
+from oscarm.experiment import Experiment, Gains, ziegler_nichols
+from oscarm.simulation import Simulator, simulate
 from oscarm.tuning.modification import modification_process, zn_comparison
 
 from test_bad_input import assert_one_line_error, run_cli
 
 
 @pytest.fixture(scope="module")
-def process():
-    return modification_process((50.0, 60.0, 70.0), ("x",), points=21)
+def sim():
+    return Simulator(Experiment())
+
+
+@pytest.fixture(scope="module")
+def process(sim):
+    return modification_process((50.0, 60.0, 70.0), ("x",), simulator=sim, points=21)
 
 
 def test_order_follows_the_grey_ranking(process):
-    assert process.order == {"x": ["Kd", "Kp", "Ki"]}
+    assert process.order == {"x": ("Kd", "Kp", "Ki")}
     assert [s.tuned for s in process.steps] == [None, "Kd", "Kp", "Ki"]
+
+
+def test_an_axis_not_tuned_keeps_its_start_gains(process):
+    assert process.tuned_axes == ("x",)
+    assert process.final["y"] == {"Kp": 50.0, "Kd": 60.0, "Ki": 70.0}
+    with pytest.raises(TypeError):
+        process.final["x"]["Kp"] = 1.0  # results are immutable
 
 
 def test_each_step_never_worsens_the_objective(process):
@@ -30,9 +43,8 @@ def test_each_step_never_worsens_the_objective(process):
     assert rms[-1] < 0.5 * rms[0]
 
 
-def test_each_step_is_the_minimum_of_its_search(process):
+def test_each_step_is_the_minimum_of_its_search(process, sim):
     """Re-simulate the chosen value's grid neighbours independently: none is better."""
-    sim = Simulator(Experiment())
     values = np.geomspace(0.1, 200.0, 21)
     for before, after in zip(process.steps, process.steps[1:]):
         gain = after.tuned
@@ -56,14 +68,22 @@ def test_settling_improves_like_the_papers(process):
 
 
 def test_ziegler_nichols_settings_and_comparison(process):
+    from dataclasses import replace
+
     zn = ziegler_nichols(3.43, 2.88)
     assert zn["kc"] == pytest.approx(2.058) and zn["Ti"] == pytest.approx(1.44) and zn["Td"] == pytest.approx(0.36)
     assert zn["Kp"] == pytest.approx(2.058) and zn["Ki"] == pytest.approx(2.058 / 1.44) and zn["Kd"] == pytest.approx(2.058 * 0.36)
     assert zn["Ki"] < zn["Kd"] * zn["Kp"]  # inside Eq. 22, barely
-    comparison = zn_comparison({"x": process.final["x"], "y": {"Kp": 40.0, "Kd": 10.0, "Ki": 0.0}}, horizon=10.0)
-    z, g = comparison["ziegler_nichols"]["metrics"]["x"], comparison["grey"]["metrics"]["x"]
+    ten = Experiment(horizon=10.0)
+    comparison = zn_comparison({"x": process.final["x"], "y": {"Kp": 40.0, "Kd": 10.0, "Ki": 0.0}},
+                               simulator=Simulator(ten), zn_simulator=Simulator(replace(ten, controller="zn")))
+    z, g = comparison.zn_metrics["x"], comparison.grey_metrics["x"]
     assert g["rms"] < z["rms"]
     assert g["steady_state_error"] < z["steady_state_error"]
+    # The ZN run is the plain ZN experiment; the grey run the gains given.
+    direct = simulate(replace(ten, controller="zn")).summary()
+    assert comparison.zn_metrics["x"]["rms"] == direct["x"]["rms"]
+    assert comparison.as_dict()["ziegler_nichols"]["settings"]["kc"] == pytest.approx(2.058)
 
 
 def test_zn_loop_is_lightly_damped():
@@ -79,8 +99,31 @@ def test_tune_cli_json(capsys):
     code, out, _ = run_cli(["tune", "--axis", "x", "--json"], capsys)
     assert code == 0
     data = json.loads(out)
-    assert set(data) == {"steps", "order", "final", "search"}
+    assert set(data) == {"steps", "order", "final", "tuned_axes", "search"}
     assert data["final"]["x"]["Ki"] == pytest.approx(0.1)
+
+
+def test_tune_one_axis_with_zn_compares_every_axis(capsys):
+    """Was a crash ("closed loop input gains must have 6 columns, got (1, 3)"): the axis not
+    tuned runs at its start gains beside the tuned one."""
+    code, out, err = run_cli(["tune", "--axis", "x", "--zn", "--json"], capsys)
+    assert code == 0, err
+    data = json.loads(out)["ziegler_nichols_comparison"]
+    assert set(data["grey"]["gains"]) == {"x", "y"}
+    assert data["grey"]["gains"]["y"] == {"Kp": 50.0, "Kd": 60.0, "Ki": 70.0}
+    assert data["horizon"] == 20.0
+
+
+def test_tune_zn_uses_the_model_given(capsys):
+    """Was: --zn ignored --params and ran the 2R. On the 3R fixture the grey-tuned run is the
+    3R's (its tip starts elsewhere, so its base and efforts differ from the 2R's)."""
+    args = ["tune", "--axis", "x", "--zn", "--json"]
+    code, out2r, _ = run_cli(args, capsys)
+    code3, out3r, err = run_cli([*args, "--params", str(Path(__file__).parent / "fixtures" / "planar3r.toml")], capsys)
+    assert code == code3 == 0, err
+    effort = lambda out: json.loads(out)["ziegler_nichols_comparison"]["grey"]["metrics"]["effort_rms"]
+    assert set(effort(out2r)) == {"x_b", "theta1", "theta2"}
+    assert set(effort(out3r)) == {"slider", "theta1", "theta2", "theta3"}
 
 
 @pytest.mark.parametrize("args, fragment", [

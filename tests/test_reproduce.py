@@ -7,8 +7,8 @@ import json
 import pytest
 
 from oscarm.cli import main
-from oscarm.runtime.experiment import Experiment
-from oscarm.runtime.simulation import Simulator
+from oscarm.experiment import Experiment
+from oscarm.simulation import Simulator
 from oscarm.tuning.sweeps import sweep
 
 FIGURES = ["fig5_tracking_error_x.png", "fig6_tracking_error_y.png", "fig8a_modification_x.png",
@@ -80,7 +80,8 @@ def test_monte_carlo_rows_equal_direct_robustness_calls(report):
     assert len(rows) == 4
     default = {axis: {"Kp": 40.0, "Kd": 10.0, "Ki": 0.0} for axis in ("x", "y")}
     for kn in (0.0, 20.0):
-        direct = robustness(default, replace(Experiment(horizon=1.0), null_space_gain=kn), spread=0.1, samples=50, seed=0)
-        assert rows[f"default gains (40, 10, 0), K_n = {kn:g}"] == json.loads(json.dumps(direct))
+        simulator = Simulator(replace(Experiment(horizon=1.0), null_space_gain=kn))
+        direct = robustness(default, simulator=simulator, spread=0.1, samples=50, seed=0)
+        assert rows[f"default gains (40, 10, 0), K_n = {kn:g}"] == json.loads(json.dumps(direct.as_dict()))
     md = (report / "report.md").read_text()
     assert "## ACCTC Monte Carlo" in md and f"{rows['grey-tuned gains, K_n = 20']['diverged']} of 50" in md

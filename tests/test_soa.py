@@ -8,7 +8,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from oscarm.runtime.library import LIBRARY
+from oscarm.manifest import LIBRARY
 
 EPS = np.finfo(float).eps
 
@@ -50,19 +50,20 @@ def test_hoisting_moves_only_what_depends_on_invariant_inputs(tmp_path):
     products with one reciprocal per design)."""
     import subprocess
 
-    from oscarm.symbolic.soa import VECTOR_MATH, emit_soa, n_invariant
+    from oscarm.symbolic.codegen import render
+    from oscarm.symbolic.soa import emit_soa
 
     x, p = ca.SX.sym("x", 2), ca.SX.sym("p", 2)
     fn = ca.Function("f", [x, p], [ca.vertcat(x[0] / p[0] + ca.sin(x[1]) * p[0] * p[1], x[1] / (p[0] + p[1]) + 1 / p[1], p[1] ** 2)])
     width = 8
-    code = emit_soa(fn, "f_soa", width, invariant_inputs=(1,))
-    n_hoisted = n_invariant(code, "f_soa")
+    emitted = emit_soa(fn, "f_soa", width, invariant_inputs=(1,))
+    code, n_hoisted = emitted.source, emitted.n_invariant
     step_part = code[code.index("static void f_soa(const"):]
     assert "/" not in step_part.replace("/*", "").replace("*/", ""), "a division by fixed inputs is left in the step"
     driver = f"""
 #include <math.h>
 #define CASADI_SYMBOL_EXPORT
-{VECTOR_MATH}
+{render("vector_math.h")}
 {code}
 void run(const double* x, const double* p, double* out) {{
   double c[{n_hoisted} * {width} + 1];
@@ -107,11 +108,11 @@ def test_every_configuration_vectorises_without_calls(name):
     gave up on, sqrt's errno path) makes GCC compile the lanes one by one, 3-8x slower, with
     unchanged results, so only the machine code shows it. Packed-double multiplies (mulpd)
     appear only in vectorised code; scalar code uses mulsd."""
-    from oscarm.runtime.experiment import Experiment
-    from oscarm.runtime.simulation import Simulator
+    from oscarm.experiment import Experiment
+    from oscarm.simulation import Simulator
 
     sim = Simulator(Experiment(**_experiment_options()[name]))
-    code = _disassembly(sim.kernel.folder / LIBRARY, "oscarm_loop_soa8")
+    code = _disassembly(sim.loop.folder / LIBRARY, "oscarm_loop_soa8")
     lines = [line for line in code.splitlines() if "\t" in line]
     assert not [line for line in lines if "call" in line], "calls inside the lane loop"
     assert sum("mulpd" in line for line in lines) > 100

@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from oscarm.simulation import Simulator
 from oscarm.tuning.sweeps import PAPER_X_J, sweep
 
 from test_bad_input import assert_one_line_error, run_cli
@@ -33,14 +34,14 @@ def test_sweep_reproduces_the_papers_ranking_and_x_j(axis, capsys):
 
 
 def test_sweep_gamma_close_to_table_1():
-    table = sweep("x")
+    table = sweep("x", simulator=Simulator())
     for family, gamma in TABLE_1_GAMMA.items():
         assert abs(table.Gamma[family] - gamma) < 5e-3
 
 
 def test_sweep_flags_routh_violations_without_failing():
     families = {"Ki": ("Ki", (10.0, 500.0), {"Kp": 40.0, "Kd": 10.0}), "Kp": ("Kp", (10.0, 40.0), {"Kd": 10.0, "Ki": 0.0})}
-    table = sweep("x", families=families)
+    table = sweep("x", simulator=Simulator(), families=families)
     assert table.families["Ki"][1].diverged and not table.families["Ki"][0].diverged
 
 

@@ -332,13 +332,15 @@ def cmd_sweep(args) -> int:
 
 
 def cmd_gra(args) -> int:
+    from dataclasses import replace
+
     from oscarm.runtime.output import write_json, write_outputs
     from oscarm.tuning.grey import grey_relational_grades
     from oscarm.tuning.sweeps import read_measurements, table_markdown
 
     values, gains = read_measurements(args.file)
     table = grey_relational_grades(values, gains, zeta=_zeta(args.zeta), form=args.form)
-    table.provenance["source"] = str(args.file)
+    table = replace(table, provenance={"source": str(args.file)})
     if args.out:
         def write_csv(path):
             import csv

@@ -11,49 +11,34 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 
 
-class FrozenDict(Mapping):
-    """A read-only mapping that keeps insertion order, compares like a dict, hashes, pickles.
+class FrozenDict(dict):
+    """A dict that cannot be edited: hashable, picklable, and JSON-serialisable as a dict.
 
     ``types.MappingProxyType`` is read-only too, but it neither pickles (results travel to
-    worker processes) nor hashes.
+    worker processes), hashes, nor serialises to JSON.
     """
 
-    __slots__ = ("_data", "_hash")
+    __slots__ = ()
 
-    def __init__(self, *args, **kwargs):
-        object.__setattr__(self, "_data", dict(*args, **kwargs))
-        object.__setattr__(self, "_hash", None)
+    def _read_only(self, *args, **kwargs):
+        raise TypeError("this mapping is read-only (results and experiments are immutable; "
+                        "make a new one, e.g. with dataclasses.replace)")
 
-    def __getitem__(self, key):
-        return self._data[key]
-
-    def __iter__(self) -> Iterator:
-        return iter(self._data)
-
-    def __len__(self) -> int:
-        return len(self._data)
-
-    def __setattr__(self, name, value):
-        raise AttributeError("FrozenDict is read-only")
+    __setitem__ = __delitem__ = __ior__ = clear = pop = popitem = setdefault = update = _read_only
 
     def __hash__(self) -> int:
-        if self._hash is None:
-            object.__setattr__(self, "_hash", hash(tuple(self._data.items())))
-        return self._hash
-
-    def __eq__(self, other) -> bool:
-        return dict(self._data) == dict(other) if isinstance(other, Mapping) else NotImplemented
+        return hash(tuple(self.items()))
 
     def __repr__(self) -> str:
-        return f"FrozenDict({self._data!r})"
+        return f"FrozenDict({dict.__repr__(self)})"
 
     def __reduce__(self):
-        return (FrozenDict, (self._data,))
+        return (FrozenDict, (dict(self),))
 
 
 def freeze_array(a, dtype=None) -> np.ndarray:
