@@ -7,7 +7,13 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.oscarm-installed
-BUILD_INPUTS := pyproject.toml symbolic/bridge.cpp symbolic/CMakeLists.txt
+# The editable install maps each module to its file: adding, removing or renaming a module
+# reinstalls too. The list is rewritten only when it changes, so its date says when it did.
+MODULE_LIST := $(VENV)/.oscarm-modules
+$(shell mkdir -p $(VENV) && find core urdf symbolic runtime tuning -name '*.py' -not -path '*/__pycache__/*' 2>/dev/null \
+    | sort > $(MODULE_LIST).new && (cmp -s $(MODULE_LIST).new $(MODULE_LIST) || mv $(MODULE_LIST).new $(MODULE_LIST)); \
+    rm -f $(MODULE_LIST).new)
+BUILD_INPUTS := pyproject.toml symbolic/bridge.cpp symbolic/CMakeLists.txt $(MODULE_LIST)
 # The build requirements, read from pyproject.toml so they are pinned in one place.
 BUILD_REQS = $(shell $(PY) -c "import tomllib; print(' '.join(repr(r) for r in tomllib.load(open('pyproject.toml','rb'))['build-system']['requires']))")
 
