@@ -296,7 +296,8 @@ def markdown(r: dict) -> str:
     base = r["pinocchio_python_rk4"]
     rows = [(k, v) for k, v in r["ours"].items()]
     rows += [("Pinocchio numeric, Python RK4 loop (400 steps, extrapolated)", base),
-             (f"scipy solve_ivp RK45 (rtol 1e-8), Pinocchio right-hand side ({r['scipy_nfev']} evaluations; 2 s of simulated time per run)", r["scipy_solve_ivp"])]
+             (f"scipy solve_ivp RK45 (rtol 1e-8), Pinocchio right-hand side ({r['scipy_nfev']} evaluations; "
+              "2 s of simulated time per run)", r["scipy_solve_ivp"])]
     rows += list(r["casadi"].items())
     if r["mujoco_rk4"]:
         rows.append(("MuJoCo mj_step, RK4, equivalent MJCF (raw physics, no controller)", r["mujoco_rk4"]))

@@ -186,7 +186,8 @@ def run(skip_build: bool = False) -> dict:
 def markdown(r: dict) -> str:
     s = r["single_state_us"]
     lean = s["oscarm lean (Workspace)"]
-    lines = ["### One call of all terms, one state", "", "| implementation | µs per call | ratio to oscarm lean |", "|---|---:|---:|"]
+    lines = ["### One call of all terms, one state", "",
+             "| implementation | µs per call | ratio to oscarm lean |", "|---|---:|---:|"]
     for k, t in s.items():
         lines.append(f"| {k} | {t:.2f} | {t / lean:.2f} |")
     b = r["batch"]
@@ -198,13 +199,17 @@ def markdown(r: dict) -> str:
             ns = b[f"{path}_ns_per_state_{t}t"]
             lines.append(f"| oscarm batch, {labels[path]}, {t} thread{'s' if t > 1 else ''} | {ns:.1f} | "
                          f"{b['pinocchio_ns_per_state'] / ns:.0f}x | {b[f'{path}_bandwidth_GBps_{t}t']:.1f} GB/s |")
-    lines.append(f"| Pinocchio from a Python loop ({b['pinocchio_subset']} states, extrapolated) | {b['pinocchio_ns_per_state']:.0f} | 1x | |")
+    lines.append(f"| Pinocchio from a Python loop ({b['pinocchio_subset']} states, extrapolated) | "
+                 f"{b['pinocchio_ns_per_state']:.0f} | 1x | |")
     g = r["regeneration"]
     lines += ["", "### Regeneration after a parameter change", "",
-              f"describe (xacro, yourdfpy, Pinocchio) {g['describe_s']:.2f} s + derive, generate C, compile {g['derive_codegen_compile_s']:.2f} s = **{g['total_s']:.2f} s**"]
+              f"describe (xacro, yourdfpy, Pinocchio) {g['describe_s']:.2f} s + derive, generate C, compile "
+              f"{g['derive_codegen_compile_s']:.2f} s = **{g['total_s']:.2f} s**"]
     if "cxx_build" in r:
         c = r["cxx_build"]
-        lines += ["", "### One-time C++ build of the bridge", "", f"{c['wall_s']:.0f} s wall, {c['peak_rss_GiB']:.2f} GiB peak resident memory (largest process)"]
+        lines += ["", "### One-time C++ build of the bridge", "",
+                  f"{c['wall_s']:.0f} s wall, {c['peak_rss_GiB']:.2f} GiB peak resident memory (largest process)"]
     m = r["machine"]
-    lines += ["", f"Machine: {m['cpu']}, {m['cores']} cores; Python {m['python']}, numpy {m['numpy']}, casadi {m['casadi']}, Pinocchio {m['pinocchio']}, {m['cc']}."]
+    lines += ["", f"Machine: {m['cpu']}, {m['cores']} cores; Python {m['python']}, numpy {m['numpy']}, "
+                  f"casadi {m['casadi']}, Pinocchio {m['pinocchio']}, {m['cc']}."]
     return "\n".join(lines)

@@ -35,6 +35,8 @@ def markdown(r: dict) -> str:
     return "\n".join([
         "| task | oscarm | Pinocchio Python RK4 (extrapolated) | ratio |",
         "|---|---:|---:|---:|",
-        f"| Table 1 sweep: 12 designs simulated and graded | {r['table1_s'] * 1e3:.1f} ms | {r['table1_pinocchio_s']:.1f} s | {r['table1_pinocchio_s'] / r['table1_s']:,.0f}x |",
-        f"| 20 x 20 x 20 grid: 8,000 designs (Eq. 22 violations skipped) | {r['grid_s']:.2f} s | {r['grid_pinocchio_s'] / 3600:.1f} h | {r['grid_pinocchio_s'] / r['grid_s']:,.0f}x |",
+        f"| Table 1 sweep: 12 designs simulated and graded | {r['table1_s'] * 1e3:.1f} ms | {r['table1_pinocchio_s']:.1f} s | "
+        f"{r['table1_pinocchio_s'] / r['table1_s']:,.0f}x |",
+        f"| 20 x 20 x 20 grid: 8,000 designs (Eq. 22 violations skipped) | {r['grid_s']:.2f} s | "
+        f"{r['grid_pinocchio_s'] / 3600:.1f} h | {r['grid_pinocchio_s'] / r['grid_s']:,.0f}x |",
     ])

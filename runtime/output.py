@@ -115,9 +115,9 @@ def animate(result: SimulationResult, path: Path, design: int = 0, fps: int = 25
     with lengths a1, a2 on the base joint x_b); the base is a block on its spring, the reference
     a cross, the tip's path a line.
     """
-    from oscarm.errors import OscarmError
-
     import matplotlib
+
+    from oscarm.errors import OscarmError
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

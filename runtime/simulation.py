@@ -287,7 +287,8 @@ class ClosedLoop:
         """
         key = experiment.structural_key()
         if key != dict(self.structure):
-            diff = ", ".join(f"{k} = {key[k]!r} (kernel: {self.structure.get(k)!r})" for k in key if key[k] != self.structure.get(k))
+            diff = ", ".join(f"{k} = {key[k]!r} (kernel: {self.structure.get(k)!r})"
+                             for k in key if key[k] != self.structure.get(k))
             raise OscarmError(f"this kernel was generated for another experiment structure: {diff}; "
                               "generate one for it (oscarm generate --closed-loop, or oscarm.simulation.Simulator)")
         if len(experiment.step) != self.m:

@@ -21,8 +21,8 @@ import casadi as ca
 import numpy as np
 
 from oscarm.errors import OscarmError
-from oscarm.urdf.description import ModelDescription, expand_xacro
 from oscarm.symbolic import _bridge
+from oscarm.urdf.description import ModelDescription, expand_xacro
 
 #: Functions every SymbolicModel has: name -> (input names, output names). K and D are constant.
 SIGNATURES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {

@@ -13,8 +13,10 @@ model's coordinate order, so they drop into the closed loop in place of the deri
 from __future__ import annotations
 
 import casadi as ca
+import numpy as np
 
 from oscarm.errors import OscarmError
+from oscarm.urdf.coordinates import paper_permutation
 
 REQUIRED_PARAMETERS = ("a1", "a2", "m1", "m2", "Mb", "Kb", "Cb", "g")
 REQUIRED_JOINTS = ("x_b", "theta1", "theta2")
@@ -58,8 +60,8 @@ def paper_functions(symbolic, corrected: bool) -> dict[str, ca.Function]:
         C_b_r = ca.vertcat(-(m1 + m2) * a1 * dxb * d1 * s1, 0)
     nle_paper = ca.vertcat(C_r + C_b_r, C_br)
 
-    paper_order = ("theta1", "theta2", "x_b")
-    order = [paper_order.index(j) for j in joints]  # model coordinate i is paper coordinate order[i]
+    # Model coordinate i is paper coordinate order[i] (the inverse of the one mapping).
+    order = [int(k) for k in np.argsort(paper_permutation(joints))]
     M = ca.SX.zeros(nq, nq)
     nle = ca.SX.zeros(nq)
     for i in range(nq):

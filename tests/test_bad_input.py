@@ -90,12 +90,14 @@ def test_missing_parameter_file(tmp_path, capsys):
 
 def test_malformed_xacro(tmp_path, capsys, generated_dir):
     params = write_model(tmp_path, "<robot name='x'><link name='a'></robot>")
-    assert_one_line_error(*run_cli(["generate", "--params", str(params)], capsys), "model.urdf.xacro", "malformed XML", "mismatched tag")
+    assert_one_line_error(*run_cli(["generate", "--params", str(params)], capsys),
+                          "model.urdf.xacro", "malformed XML", "mismatched tag")
     no_builds(generated_dir)
 
 
 def test_xacro_argument_without_parameter(tmp_path, capsys):
-    text = XACRO.read_text().replace('<xacro:arg name="a1" default=""/>', '<xacro:arg name="a1" default=""/>\n  <xacro:arg name="a3" default=""/>')
+    text = XACRO.read_text().replace('<xacro:arg name="a1" default=""/>',
+                                     '<xacro:arg name="a1" default=""/>\n  <xacro:arg name="a3" default=""/>')
     params = write_model(tmp_path, text)
     assert_one_line_error(*run_cli(["generate", "--params", str(params)], capsys), "xacro argument(s) a3 have no parameter")
 
@@ -114,11 +116,13 @@ def test_missing_base_joint(tmp_path, capsys):
 def test_unsupported_joint_type(tmp_path, capsys, joint_type):
     text = XACRO.read_text().replace('<joint name="theta2" type="revolute">', f'<joint name="theta2" type="{joint_type}">')
     params = write_model(tmp_path, text)
-    assert_one_line_error(*run_cli(["generate", "--params", str(params)], capsys), "joint 'theta2'", f"unsupported type '{joint_type}'")
+    assert_one_line_error(*run_cli(["generate", "--params", str(params)], capsys),
+                          "joint 'theta2'", f"unsupported type '{joint_type}'")
 
 
 def test_spring_on_unknown_joint(tmp_path, capsys):
-    params = write_model(tmp_path, params_edit=lambda s: s.replace('[springs]      # joint name = stiffness parameter (enters K, Eq. 4)\nx_b = "Kb"', '[springs]\nslider = "Kb"'))
+    params = write_model(tmp_path, params_edit=lambda s: s.replace(
+        '[springs]      # joint name = stiffness parameter (enters K, Eq. 4)\nx_b = "Kb"', '[springs]\nslider = "Kb"'))
     assert_one_line_error(*run_cli(["generate", "--params", str(params)], capsys), "[springs] names 'slider'")
 
 

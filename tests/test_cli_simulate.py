@@ -7,11 +7,10 @@ import json
 
 import numpy as np
 import pytest
+from test_bad_input import assert_one_line_error, run_cli
 
 from oscarm.experiment import TABLE_STEP, Experiment, Gains
 from oscarm.simulation import simulate
-
-from test_bad_input import assert_one_line_error, run_cli
 
 KEYS = {"x", "y", "base_rms", "base_peak", "diverged", "diverged_at"}
 AXIS_KEYS = {"rms", "settling_time", "overshoot", "steady_state_error"}
@@ -50,7 +49,8 @@ def test_simulate_defaults_are_documented_ones(capsys):
 
 def test_simulate_config_file_and_flags_override(tmp_path, capsys):
     config = tmp_path / "exp.toml"
-    config.write_text("[experiment]\nhorizon = 1.0\nreference = 'quintic'\nmove_time = 0.5\n[gains]\nKp = [25.0, 35.0]\nKd = 9.0\n")
+    config.write_text("[experiment]\nhorizon = 1.0\nreference = 'quintic'\nmove_time = 0.5\n"
+                      "[gains]\nKp = [25.0, 35.0]\nKd = 9.0\n")
     code, out, _ = run_cli(["simulate", "--config", str(config), "--json"], capsys)
     from_file = json.loads(out)
     api = simulate(Experiment(horizon=1.0, reference="quintic", move_time=0.5), Gains.of([25, 35], 9, 0)).summary()

@@ -184,7 +184,8 @@ def test_compiled_loop_equals_casadi_generated_mapaccum(tmp_path):
     kernel_inputs = _kernel_inputs(result, experiment)
     s0 = np.concatenate([result.q[0, 0], result.v[0, 0], np.zeros(2), kernel_inputs["H0_ctrl"]])
     t = result.t[None, :]
-    out = sim_c(s0, t, np.zeros(6), result.gains[0], kernel_inputs["p"], kernel_inputs["p"], kernel_inputs["ref"], kernel_inputs["cfg"])
+    out = sim_c(s0, t, np.zeros(6), result.gains[0], kernel_inputs["p"], kernel_inputs["p"], kernel_inputs["ref"],
+                kernel_inputs["cfg"])
     obs = np.array(out[1]).T  # (N + 1, nobs)
     ours = np.concatenate([result.H[0], result.Hd[0], result.e[0], result.tau[0]], axis=1)
     ref = obs[:, :ours.shape[1]]
@@ -197,7 +198,8 @@ def _kernel_inputs(result, experiment):
     p = np.array(list(result.provenance["parameters"].values()))
     values = {name: getattr(experiment, name, 0.0) for name in CFG}
     values["x_eq"] = result.x_eq[0]
-    ref = np.concatenate([result.H0[0], experiment.step, [experiment.move_time, experiment.circle_radius, experiment.circle_period]])
+    ref = np.concatenate([result.H0[0], experiment.step,
+                          [experiment.move_time, experiment.circle_radius, experiment.circle_period]])
     return {"p": p, "cfg": np.array([float(values[n]) for n in CFG]), "ref": ref, "H0_ctrl": result.H0[0]}
 
 
@@ -410,7 +412,8 @@ def test_build_without_fused_multiply_add_hardware(tmp_path):
     subprocess.run(["cc", "-O3", "-march=x86-64-v2", "-fPIC", "-shared", "-std=gnu11", "-fopenmp", "-o", str(library),
                     str(sim.loop.folder / "oscarm_model.c"), "-lm"], check=True)
     lib = ctypes.CDLL(str(library))
-    for path, symbol in (("reference", "oscarm_simulate"), ("fast", "oscarm_simulate_fast"), ("scalar", "oscarm_simulate_scalar")):
+    for path, symbol in (("reference", "oscarm_simulate"), ("fast", "oscarm_simulate_fast"),
+                         ("scalar", "oscarm_simulate_scalar")):
         driver = getattr(lib, symbol)
         driver.restype = ctypes.c_int
         sim.loop._drivers[path] = driver

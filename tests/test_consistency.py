@@ -12,7 +12,6 @@ import json
 import casadi as ca
 import numpy as np
 import pinocchio as pin
-
 from conftest import assert_close
 
 TOL_PINOCCHIO = 1e-10
@@ -113,7 +112,8 @@ def test_compiled_matches_casadi_virtual_machine(case):
                 assert_close(compiled[out][None], np.array(vm[out])[None], TOL_VM, f"{case.name} {name}.{out}")
             continue
         for out in fn.name_out():
-            vm = np.array([np.array(fn(*[x[i] for x in args])[fn.name_out().index(out)] if len(fn.name_out()) > 1 else fn(*[x[i] for x in args])).reshape(compiled[out].shape[1:] or ())
+            vm = np.array([np.array(fn(*[x[i] for x in args])[fn.name_out().index(out)] if len(fn.name_out()) > 1
+                                    else fn(*[x[i] for x in args])).reshape(compiled[out].shape[1:] or ())
                            for i in range(len(case.q))])
             assert_close(compiled[out], vm, TOL_VM, f"{case.name} {name}.{out}")
 

@@ -13,8 +13,8 @@ import pytest
 import oscarm
 from oscarm import OscarmError
 from oscarm.cli import main
-from oscarm.runtime import load
 from oscarm.generation import generate
+from oscarm.runtime import load
 from oscarm.urdf import DEFAULT_PARAMS, load_description
 
 
@@ -113,7 +113,8 @@ def test_editing_a_xacro_include_regenerates_the_parametric_variant(tmp_path):
     include.write_text('<?xml version="1.0"?>\n<robot xmlns:xacro="http://www.ros.org/wiki/xacro">\n'
                        + tip.replace("${a2} 0 0", "${a2} 0.01 0") + "</robot>\n")
     params = tmp_path / "robot.toml"
-    params.write_text(DEFAULT_PARAMS.read_text().replace('xacro = "../arm2r_on_spring_base.urdf.xacro"', 'xacro = "robot.urdf.xacro"'))
+    params.write_text(DEFAULT_PARAMS.read_text().replace('xacro = "../arm2r_on_spring_base.urdf.xacro"',
+                                                         'xacro = "robot.urdf.xacro"'))
     root = tmp_path / "gen"
     q = np.array([0.0, 0.4, 0.9])
     description = load_description(params)
@@ -166,13 +167,15 @@ def test_no_compiler_is_a_clear_error_and_writes_nothing(tmp_path, monkeypatch):
     monkeypatch.setenv("CC", "no-such-compiler-oscarm")
     with pytest.raises(OscarmError, match="no C compiler found"):
         generate(load_description(), root=root)
-    assert not root.exists() or _leftovers(root) == [] and not any(p.is_dir() and not p.name.startswith(".") for p in root.iterdir())
+    assert not root.exists() or _leftovers(root) == [] and not any(p.is_dir() and not p.name.startswith(".")
+                                                                   for p in root.iterdir())
 
 
 def test_failing_compiler_leaves_nothing_half_written(tmp_path, monkeypatch):
     root = tmp_path / "gen"
     fake = tmp_path / "fakecc"
-    fake.write_text("#!/bin/sh\nfor a in \"$@\"; do case $a in --version) echo fakecc 1.0; exit 0;; esac; done\necho 'fakecc: internal error' >&2\nexit 1\n")
+    fake.write_text("#!/bin/sh\nfor a in \"$@\"; do case $a in --version) echo fakecc 1.0; exit 0;; esac; done\n"
+                    "echo 'fakecc: internal error' >&2\nexit 1\n")
     fake.chmod(0o755)
     monkeypatch.setenv("CC", str(fake))
     with pytest.raises(OscarmError, match="compiling the generated code failed: fakecc: internal error"):

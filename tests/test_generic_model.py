@@ -6,14 +6,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import assert_close, random_states
+from test_consistency import TOL_PINOCCHIO, pinocchio_terms
 
 import oscarm
 from oscarm import OscarmError
 from oscarm.symbolic import derive
 from oscarm.urdf import load_description
-
-from conftest import assert_close, random_states
-from test_consistency import TOL_PINOCCHIO, pinocchio_terms
 
 FIXTURE = Path(__file__).parent / "fixtures" / "skewed_arm.toml"
 

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_bad_input import assert_one_line_error, run_cli
 
 from oscarm import OscarmError
 from oscarm.cli import main
@@ -27,8 +28,6 @@ from oscarm.manifest import LIBRARY, MANIFEST, loop_layouts
 from oscarm.records import FrozenDict
 from oscarm.runtime import load, load_closed_loop
 from oscarm.simulation import Simulator
-
-from test_bad_input import assert_one_line_error, run_cli
 
 #: Numeric fields all differ from the defaults: they must reach the kernel from the experiment.
 EXPERIMENT = Experiment(horizon=0.4, T=0.002, dt=0.001, step=(0.01, -0.02), delay=True, noise_std=2e-4, noise_seed=7,
@@ -81,7 +80,8 @@ r = loop.run(Gains.of(np.array([20.0, 35.0, 60.0]), np.array([8.0, 12.0, 15.0]),
 out = {{name: np.asarray(getattr(r, name)) for name in {fields}}}
 out.update({{"metric_" + name: np.asarray(r.metrics[name]) for name in {metrics}}})
 np.savez({out}, **out)
-print(sorted(m for m, mod in sys.modules.items() if mod is not None and m.split(".")[0] in ("casadi", "pinocchio", "xacro", "yourdfpy")))
+print(sorted(m for m, mod in sys.modules.items()
+             if mod is not None and m.split(".")[0] in ("casadi", "pinocchio", "xacro", "yourdfpy")))
 """
 
 

@@ -7,12 +7,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_bad_input import assert_one_line_error, run_cli
 
 from oscarm.experiment import Experiment, Gains, ziegler_nichols
 from oscarm.simulation import Simulator, simulate
 from oscarm.tuning.modification import modification_process, zn_comparison
-
-from test_bad_input import assert_one_line_error, run_cli
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +71,8 @@ def test_ziegler_nichols_settings_and_comparison(process):
 
     zn = ziegler_nichols(3.43, 2.88)
     assert zn["kc"] == pytest.approx(2.058) and zn["Ti"] == pytest.approx(1.44) and zn["Td"] == pytest.approx(0.36)
-    assert zn["Kp"] == pytest.approx(2.058) and zn["Ki"] == pytest.approx(2.058 / 1.44) and zn["Kd"] == pytest.approx(2.058 * 0.36)
+    assert (zn["Kp"] == pytest.approx(2.058) and zn["Ki"] == pytest.approx(2.058 / 1.44)
+            and zn["Kd"] == pytest.approx(2.058 * 0.36))
     assert zn["Ki"] < zn["Kd"] * zn["Kp"]  # inside Eq. 22, barely
     ten = Experiment(horizon=10.0)
     comparison = zn_comparison({"x": process.final["x"], "y": {"Kp": 40.0, "Kd": 10.0, "Ki": 0.0}},
@@ -121,7 +121,8 @@ def test_tune_zn_uses_the_model_given(capsys):
     code, out2r, _ = run_cli(args, capsys)
     code3, out3r, err = run_cli([*args, "--params", str(Path(__file__).parent / "fixtures" / "planar3r.toml")], capsys)
     assert code == code3 == 0, err
-    effort = lambda out: json.loads(out)["ziegler_nichols_comparison"]["grey"]["metrics"]["effort_rms"]
+    def effort(out):
+        return json.loads(out)["ziegler_nichols_comparison"]["grey"]["metrics"]["effort_rms"]
     assert set(effort(out2r)) == {"x_b", "theta1", "theta2"}
     assert set(effort(out3r)) == {"slider", "theta1", "theta2", "theta3"}
 

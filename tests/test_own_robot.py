@@ -8,10 +8,9 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 import pytest
+from test_bad_input import assert_one_line_error, run_cli
 
 from oscarm.urdf import load_description
-
-from test_bad_input import assert_one_line_error, run_cli
 
 FIXTURES = Path(__file__).parent / "fixtures"
 PARAMS = FIXTURES / "planar3r.toml"
@@ -58,5 +57,7 @@ def test_sweep_the_own_robot(capsys):
 
 def test_own_robot_errors_name_the_culprit(capsys):
     assert_one_line_error(*run_cli(["generate", *OWN[:4], "--tip-frame", "claw"], capsys), "no tip frame (link) 'claw'")
-    assert_one_line_error(*run_cli(["generate", *OWN[:4], "--base-joint", "theta1"], capsys), "base joint 'theta1' is revolute, not prismatic")
-    assert_one_line_error(*run_cli(["generate", "--params", str(PARAMS), "--urdf", "missing.urdf"], capsys), "cannot read URDF/xacro file")
+    assert_one_line_error(*run_cli(["generate", *OWN[:4], "--base-joint", "theta1"], capsys),
+                          "base joint 'theta1' is revolute, not prismatic")
+    assert_one_line_error(*run_cli(["generate", "--params", str(PARAMS), "--urdf", "missing.urdf"], capsys),
+                          "cannot read URDF/xacro file")

@@ -17,9 +17,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from paper_model import paper_dynamics, paper_terms
 from scipy.integrate import solve_ivp
 
-from paper_model import paper_dynamics, paper_terms
 from oscarm.urdf.coordinates import paper_permutation
 
 TOL = 1e-12
@@ -85,7 +85,8 @@ def test_inertia_is_the_polarised_kinetic_energy(case):
     for q in case.q[:30]:
         M, _, perm = ours_in_paper_order(case, q, np.zeros(3))
         x = q[perm]
-        T = lambda v: point_mass_energy(x, v, p)[0]
+        def T(v):
+            return point_mass_energy(x, v, p)[0]
         ref = np.array([[T(e[i] + e[j]) - T(e[i]) - T(e[j]) if i != j else 2 * T(e[i]) for j in range(3)] for i in range(3)])
         np.testing.assert_allclose(M, ref, rtol=0, atol=1e-12 * max(1, np.abs(ref).max()))
 

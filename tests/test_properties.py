@@ -7,9 +7,8 @@ import json
 import casadi as ca
 import numpy as np
 import pytest
-from scipy.integrate import solve_ivp
-
 from conftest import assert_close
+from scipy.integrate import solve_ivp
 
 
 def test_J_is_the_derivative_of_tip(case):
@@ -24,7 +23,8 @@ def test_Jdot_is_the_time_derivative_of_J_along_a_trajectory(case):
     """Jdot(q, v) = d/dt J(q(t)) with q(t) = q + t v + t^2 a / 2, central difference in t."""
     c, h = case.compiled, 1e-5
     for q, v, a in zip(case.q[:50], case.v[:50], case.a[:50]):
-        path = lambda t: q + t * v + 0.5 * t * t * a
+        def path(t):
+            return q + t * v + 0.5 * t * t * a
         dJ_fd = (c.J(path(h)) - c.J(path(-h))) / (2 * h)
         np.testing.assert_allclose(c.Jdot(q, v), dJ_fd, rtol=0, atol=1e-6 * max(1, np.abs(dJ_fd).max()))
 
@@ -77,8 +77,9 @@ def test_aba_inverts_rnea(case):
 @pytest.mark.parametrize("name", ["default", "heavy"])
 def test_unforced_undamped_plant_conserves_energy(name):
     """Cb = 0, tau = 0: M a + nle + K q = 0 conserves T + V (DOP853, rtol = atol = 1e-12)."""
-    import oscarm
     from conftest import PARAMETER_SETS
+
+    import oscarm
 
     c = oscarm.compile_model(None, dict(PARAMETER_SETS[name], Cb=0.0))
     K = c.K()

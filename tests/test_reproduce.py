@@ -12,7 +12,8 @@ from oscarm.simulation import Simulator
 from oscarm.tuning.sweeps import sweep
 
 FIGURES = ["fig5_tracking_error_x.png", "fig6_tracking_error_y.png", "fig8a_modification_x.png",
-           "fig8b_modification_y.png", "fig8c_tip_path.png", "fig12c_acctc_tip_path.png", "fig9a_zn_vs_grey_x.png", "fig9b_zn_vs_grey_y.png",
+           "fig8b_modification_y.png", "fig8c_tip_path.png", "fig12c_acctc_tip_path.png", "fig9a_zn_vs_grey_x.png",
+           "fig9b_zn_vs_grey_y.png",
            "fig12a_acctc_x.png", "fig12b_acctc_y.png", "fig10c_base_vibration.png"]
 
 

@@ -36,7 +36,8 @@ def test_inline_sincos_is_within_one_ulp_of_one_against_libm(default_case, scale
 
 def test_inline_sincos_quadrant_boundaries_and_non_finite(default_case):
     k = np.arange(-40, 41)
-    edges = np.concatenate([k * np.pi / 2, k * np.pi / 4, np.nextafter(k * np.pi / 4, np.inf), np.nextafter(k * np.pi / 4, -np.inf)])
+    edges = np.concatenate([k * np.pi / 2, k * np.pi / 4, np.nextafter(k * np.pi / 4, np.inf),
+                            np.nextafter(k * np.pi / 4, -np.inf)])
     s, c = _sincos(default_case.compiled.folder, edges)
     assert np.max(np.abs(s - np.sin(edges))) <= EPS
     assert np.max(np.abs(c - np.cos(edges))) <= EPS
@@ -54,7 +55,8 @@ def test_hoisting_moves_only_what_depends_on_invariant_inputs(tmp_path):
     from oscarm.symbolic.soa import emit_soa
 
     x, p = ca.SX.sym("x", 2), ca.SX.sym("p", 2)
-    fn = ca.Function("f", [x, p], [ca.vertcat(x[0] / p[0] + ca.sin(x[1]) * p[0] * p[1], x[1] / (p[0] + p[1]) + 1 / p[1], p[1] ** 2)])
+    fn = ca.Function("f", [x, p], [ca.vertcat(x[0] / p[0] + ca.sin(x[1]) * p[0] * p[1], x[1] / (p[0] + p[1]) + 1 / p[1],
+                                              p[1] ** 2)])
     width = 8
     emitted = emit_soa(fn, "f_soa", width, invariant_inputs=(1,))
     code, n_hoisted = emitted.source, emitted.n_invariant

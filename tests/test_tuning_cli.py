@@ -6,12 +6,11 @@ import json
 
 import numpy as np
 import pytest
+from test_bad_input import assert_one_line_error, run_cli
+from test_grey import TABLE_1, TABLE_1_GAMMA
 
 from oscarm.simulation import Simulator
 from oscarm.tuning.sweeps import PAPER_X_J, sweep
-
-from test_bad_input import assert_one_line_error, run_cli
-from test_grey import TABLE_1, TABLE_1_GAMMA
 
 SWEEP_KEYS = {"families", "Gamma", "rank", "delta_min", "delta_max", "provenance"}
 DESIGN_KEYS = {"gains", "x_j", "x_i", "delta", "gamma", "diverged"}

@@ -159,12 +159,14 @@ def read_measurements(path: str | Path) -> tuple[dict[str, list[float]], dict[st
 
 def table_markdown(table: GreyTable, paper: Mapping[str, Sequence[float]] | None = None) -> str:
     """The table as Markdown, the paper's x_j beside ours when given."""
-    head = "| family | design | x_j [m] |" + (" paper x_j [m] | ours - paper [%] |" if paper else "") + " x_i | Delta | gamma | Gamma | rank |"
+    head = ("| family | design | x_j [m] |" + (" paper x_j [m] | ours - paper [%] |" if paper else "")
+            + " x_i | Delta | gamma | Gamma | rank |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for family, designs in table.families.items():
         for k, d in enumerate(designs):
             gains = ", ".join(f"{g}={v:g}" for g, v in d.gains.items())
-            fmt = lambda v: "diverged" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.5f}"
+            def fmt(v):
+                return "diverged" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.5f}"
             row = f"| {family if k == 0 else ''} | {gains} | {fmt(d.x_j)} |"
             if paper:
                 diff = 100 * (d.x_j - paper[family][k]) / paper[family][k] if math.isfinite(d.x_j) else float("nan")
@@ -172,5 +174,6 @@ def table_markdown(table: GreyTable, paper: Mapping[str, Sequence[float]] | None
             row += f" {fmt(d.x_i)} | {fmt(d.delta)} | {fmt(d.gamma)} |"
             row += f" {table.Gamma[family]:.5f} | {table.rank[family]} |" if k == 0 else " | |"
             lines.append(row)
-    lines.append(f"\nDelta_min = {table.delta_min:.5f}, Delta_max = {table.delta_max:.5f} (Eq. 27), zeta = {table.zeta:g}, form = {table.form}")
+    lines.append(f"\nDelta_min = {table.delta_min:.5f}, Delta_max = {table.delta_max:.5f} (Eq. 27), "
+                 f"zeta = {table.zeta:g}, form = {table.form}")
     return "\n".join(lines)

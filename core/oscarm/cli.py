@@ -265,7 +265,8 @@ def cmd_simulate(args) -> int:
         print(json.dumps(public, allow_nan=False))
     elif not args.quiet:
         print(f"{experiment.label} ({experiment.mode}, {experiment.reference}), T = {experiment.T:g} s, "
-              f"horizon {experiment.horizon:g} s; Kp = {gains.Kp[0].tolist()}, Kd = {gains.Kd[0].tolist()}, Ki = {gains.Ki[0].tolist()}")
+              f"horizon {experiment.horizon:g} s; Kp = {gains.Kp[0].tolist()}, Kd = {gains.Kd[0].tolist()}, "
+              f"Ki = {gains.Ki[0].tolist()}")
         print(f"{'axis':<6}{'RMS e [m]':>14}{'settling [s]':>14}{'overshoot [1]':>15}{'steady-state [m]':>18}")
         def fmt(x, f):
             width = "".join(ch for ch in f.split(".")[0] if ch.isdigit())
@@ -273,7 +274,8 @@ def cmd_simulate(args) -> int:
 
         for axis in result.task_axes:
             d = summary[axis]
-            print(f"{axis:<6}{fmt(d['rms'], '14.6g')}{fmt(d['settling_time'], '14.4g')}{fmt(d['overshoot'], '15.4g')}{fmt(d['steady_state_error'], '18.4g')}")
+            print(f"{axis:<6}{fmt(d['rms'], '14.6g')}{fmt(d['settling_time'], '14.4g')}{fmt(d['overshoot'], '15.4g')}"
+                  f"{fmt(d['steady_state_error'], '18.4g')}")
         print(f"base from equilibrium: RMS {fmt(summary['base_rms'], '.4g')} m, peak {fmt(summary['base_peak'], '.4g')} m")
         if summary["diverged"]:
             print(f"DIVERGED at t = {summary['diverged_at']:.4g} s")
@@ -326,7 +328,8 @@ def cmd_sweep(args) -> int:
         print(json.dumps(table.as_dict(), allow_nan=False))
     elif not args.quiet:
         paper = PAPER_X_J.get(args.axis) if experiment == Experiment() else None
-        print(f"grey relational analysis, {args.axis} axis (Eqs. 24-29); paper's Table {1 if args.axis == 'x' else 2} beside ours" if paper else f"grey relational analysis, {args.axis} axis")
+        print(f"grey relational analysis, {args.axis} axis (Eqs. 24-29); paper's Table {1 if args.axis == 'x' else 2} beside ours"
+              if paper else f"grey relational analysis, {args.axis} axis")
         _print_table(table, paper)
     return 0
 
@@ -371,7 +374,11 @@ def cmd_tune(args) -> int:
     from oscarm.experiment import Experiment, load_experiment
     from oscarm.simulation import Simulator
     from oscarm.tuning.modification import (
-        PAPER_SEQUENCE_X, PAPER_SEQUENCE_Y, ZN_HORIZON, modification_process, zn_comparison,
+        PAPER_SEQUENCE_X,
+        PAPER_SEQUENCE_Y,
+        ZN_HORIZON,
+        modification_process,
+        zn_comparison,
     )
 
     start = _vector(args.start, "start")
@@ -399,7 +406,8 @@ def cmd_tune(args) -> int:
     paper = {"x": PAPER_SEQUENCE_X, "y": PAPER_SEQUENCE_Y}
     print(f"Fig. 7 modification process from Kp, Kd, Ki = {tuple(start.tolist())}; order by grey rank: "
           + "; ".join(f"{a}: {' > '.join(o)}" for a, o in result.order.items()))
-    print(f"{'axis':<5}{'tuned':<7}{'Kp':>9}{'Kd':>9}{'Ki':>9}{'RMS e [m]':>12}{'settling [s]':>14}{'steady [m]':>12}   paper (Kp, Kd, Ki)")
+    print(f"{'axis':<5}{'tuned':<7}{'Kp':>9}{'Kd':>9}{'Ki':>9}{'RMS e [m]':>12}{'settling [s]':>14}{'steady [m]':>12}"
+          "   paper (Kp, Kd, Ki)")
     counters = {}
     for s in result.steps:
         i = counters.get(s.axis, 0)
@@ -410,12 +418,14 @@ def cmd_tune(args) -> int:
               f"{s.rms:12.5f}{settle:>14}{s.steady_state_error:12.3g}   {ref[i] if i < len(ref) else ''}")
     if comparison:
         zx = comparison.as_dict()
-        print(f"Ziegler-Nichols (k_u = {experiment.zn_ku:g}, t_u = {experiment.zn_tu:g}) vs grey-tuned over {comparison.horizon:g} s:")
+        print(f"Ziegler-Nichols (k_u = {experiment.zn_ku:g}, t_u = {experiment.zn_tu:g}) "
+              f"vs grey-tuned over {comparison.horizon:g} s:")
         for name in ("ziegler_nichols", "grey"):
             for axis in axes:
                 d = zx[name]["metrics"][axis]
                 st = "-" if d["settling_time"] is None else f"{d['settling_time']:.3f}"
-                print(f"  {name:<16}{axis}: RMS {d['rms']:.5f} m, settling {st} s, overshoot {d['overshoot']:.3f}, steady-state {d['steady_state_error']:.3g} m")
+                print(f"  {name:<16}{axis}: RMS {d['rms']:.5f} m, settling {st} s, overshoot {d['overshoot']:.3f}, "
+                      f"steady-state {d['steady_state_error']:.3g} m")
     return 0
 
 
@@ -446,7 +456,8 @@ def cmd_bench(args) -> int:
     script = Path(_bridge.SOURCE_DIR) / "benchmarks" / "run.py"
     if not script.is_file():
         raise OscarmError(f"no benchmarks at {script.parent} (oscarm bench runs from the source checkout)")
-    cmd = [sys.executable, str(script)] + (["--skip-build"] if args.skip_build else []) + (["--json", args.json] if args.json else [])
+    cmd = ([sys.executable, str(script)] + (["--skip-build"] if args.skip_build else [])
+           + (["--json", args.json] if args.json else []))
     return subprocess.call(cmd)
 
 
@@ -508,11 +519,15 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--pseudo-inverse", dest="pseudo_inverse", metavar="pinv|dls|dynamic", help="J+ of Eq. 13 or alternatives")
         p.add_argument("--null-space-gain", dest="null_space_gain", metavar="KN", help="null-space damping K_n [1/s]; default 0")
         p.add_argument("--estimate", metavar="model|paper-printed|paper-corrected", help="controller model (ACCTC)")
-        p.add_argument("--model-error", dest="model_error", metavar="SPEC", help="ACCTC parameter errors: m2=1.2,Kb=0.9 or uniform:0.1[:SEED]")
-        p.add_argument("--initial-base-offset", dest="initial_base_offset", metavar="M", help="initial base offset from equilibrium [m]")
+        p.add_argument("--model-error", dest="model_error", metavar="SPEC",
+                       help="ACCTC parameter errors: m2=1.2,Kb=0.9 or uniform:0.1[:SEED]")
+        p.add_argument("--initial-base-offset", dest="initial_base_offset", metavar="M",
+                       help="initial base offset from equilibrium [m]")
         p.add_argument("--initial-base-velocity", dest="initial_base_velocity", metavar="M/S", help="initial base velocity [m/s]")
-        p.add_argument("--torque-limit", dest="torque_limit", metavar="LIMIT", help="saturation of every actuator [N or N m]; default none")
-        p.add_argument("--noise-std", dest="noise_std", metavar="STD", help="white noise on the measured q and v [m, rad, m/s, rad/s]; default 0")
+        p.add_argument("--torque-limit", dest="torque_limit", metavar="LIMIT",
+                       help="saturation of every actuator [N or N m]; default none")
+        p.add_argument("--noise-std", dest="noise_std", metavar="STD",
+                       help="white noise on the measured q and v [m, rad, m/s, rad/s]; default 0")
         p.add_argument("--noise-seed", dest="noise_seed", metavar="SEED", help="seed of that noise; default 0")
         p.add_argument("--quantization", metavar="STEP", help="encoder resolution of every joint [m or rad]; default 0 (exact)")
         p.add_argument("--delay", action="store_true", help="the controller acts on the previous sample's measurement")
@@ -559,7 +574,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     tu = verbs.add_parser("tune", help="the Fig. 7 modification process: tune gains in grey-rank order")
     model_options(tu)
-    tu.add_argument("--start", default="50,60,70", metavar="KP,KD,KI", help="initial gains on every axis; default the paper's 50,60,70")
+    tu.add_argument("--start", default="50,60,70", metavar="KP,KD,KI",
+                    help="initial gains on every axis; default the paper's 50,60,70")
     tu.add_argument("--axis", default="both", metavar="x|y|both", help="axes to tune (X first); default both")
     tu.add_argument("--config", metavar="FILE", help="experiment file (TOML [experiment])")
     tu.add_argument("--zn", action="store_true", help="also compare with Ziegler-Nichols (Eq. 31) over 20 s")

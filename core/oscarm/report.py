@@ -244,7 +244,8 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
                      f"{s.rms:.5f}", "-" if s.settling_time is None else f"{s.settling_time:.3f}",
                      f"{s.steady_state_error:.3g}", str(paper[s.axis][i]) if i < len(paper[s.axis]) else ""])
     md += ["## Fig. 7: the modification process", "",
-           _markdown_table(rows, ["axis", "tuned", "Kp", "Kd", "Ki", "RMS e [m]", "settling [s]", "steady-state [m]", "paper (Kp, Kd, Ki)"]),
+           _markdown_table(rows, ["axis", "tuned", "Kp", "Kd", "Ki", "RMS e [m]", "settling [s]", "steady-state [m]",
+                                  "paper (Kp, Kd, Ki)"]),
            "", "![Fig. 8(a)](fig8a_modification_x.png)", "![Fig. 8(b)](fig8b_modification_y.png)",
            "![Fig. 8(c)](fig8c_tip_path.png)", ""]
     z = results["ziegler_nichols"]
@@ -290,7 +291,8 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
     files = dict(figures)
     files["report.md"] = lambda p: p.write_text(report)
     files["report.html"] = lambda p: p.write_text(html)
-    files["results.json"] = lambda p: p.write_text(json.dumps(dict(results, figures=axes_of), indent=2, allow_nan=False, default=str))
+    files["results.json"] = lambda p: p.write_text(json.dumps(dict(results, figures=axes_of), indent=2, allow_nan=False,
+                                                              default=str))
     write_outputs(out, files)
     results["figures"] = axes_of
     return results
@@ -333,5 +335,7 @@ def _html(markdown_text: str) -> str:
             body.append(f"<p>{html_lib.escape(line)}</p>")
     if in_table:
         body.append("</table>")
-    style = "body{font-family:sans-serif;max-width:60em;margin:auto}table{border-collapse:collapse}td,th{border:1px solid #ccc;padding:2px 6px}"
-    return f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>oscarm report</title><style>{style}</style></head><body>\n" + "\n".join(body) + "\n</body></html>\n"
+    style = ("body{font-family:sans-serif;max-width:60em;margin:auto}table{border-collapse:collapse}"
+             "td,th{border:1px solid #ccc;padding:2px 6px}")
+    return ("<!DOCTYPE html><html><head><meta charset='utf-8'><title>oscarm report</title>"
+            f"<style>{style}</style></head><body>\n" + "\n".join(body) + "\n</body></html>\n")
