@@ -36,11 +36,12 @@ def ours(batch: int = 1000) -> dict:
     for mode in ("continuous", "sampled"):
         sim = Simulator(Experiment(mode=mode))
         one = Gains.of(40.0, 10.0, 0.0)
-        prep = sim._prepare(sim.description.params.vector()[None, :])
-        inputs = dict(prep["inputs"], gains=sim.gain_array(one))
+        prep = sim.loop._prepare(sim.experiment, sim.description.params.vector()[None, :])
+        inputs = dict(prep["inputs"], gains=sim.loop.gain_array(one, sim.experiment))
         for path in ("reference", "scalar", "fast"):
             # Best of 7: the minimum filters out the moments another VM takes the core.
-            seconds = _best(lambda: sim.loop.run(prep["s0"], inputs, N_STEPS, DT, False, 1, path), number=20, repeat=7)
+            seconds = _best(lambda: sim.loop._call(prep["s0"], inputs, N_STEPS, DT, False, False, 1, path, False),
+                            number=20, repeat=7)
             out[f"{mode} one trajectory, {path} path"] = N_STEPS / seconds
         for threads in (1, 2):
             sim.run(designs, store_trajectories=False, nthreads=threads)
@@ -141,9 +142,9 @@ def casadi_peers(batch: int = 1000) -> dict:
 
     sim = Simulator(Experiment(mode="continuous"))
     step = _step_with_cse(sim)
-    prep = sim._prepare(sim.description.params.vector()[None, :])
+    prep = sim.loop._prepare(sim.experiment, sim.description.params.vector()[None, :])
     ins = prep["inputs"]
-    gains = sim.gain_array(Gains.of(40.0, 10.0, 0.0))[0]
+    gains = sim.loop.gain_array(Gains.of(40.0, 10.0, 0.0), sim.experiment)[0]
     t = np.arange(N_STEPS)[None, :] * DT
     args = [prep["s0"][0], t, ins["w"][0], gains, ins["p_plant"], ins["p_ctrl"], ins["ref"], ins["cfg"]]
     # Inputs are converted to casadi.DM once, outside the timed calls, at full size (one column

@@ -26,11 +26,12 @@ from oscarm.experiment import DEFAULT_GAINS, Gains
 from oscarm.runtime.simulation import BoundLoop
 from oscarm.tuning.grey import GreyTable, grey_relational_grades
 
-#: Tables 1-2: family -> (swept gain, values, held gains).
+#: Tables 1-2: family -> (swept gain, values, held gains). The tables hold the gains they do
+#: not sweep at the default gains (Kp = 40, Kd = 10, Ki = 0), so nothing more is held here.
 TABLE_FAMILIES: dict[str, tuple[str, tuple[float, ...], dict[str, float]]] = {
-    "Kp": ("Kp", (10.0, 20.0, 30.0, 40.0), {"Kd": 10.0, "Ki": 0.0}),
-    "Kd": ("Kd", (10.0, 20.0, 30.0, 40.0), {"Kp": 40.0, "Ki": 0.0}),
-    "Ki": ("Ki", (10.0, 20.0, 30.0, 40.0), {"Kp": 40.0, "Kd": 10.0}),
+    "Kp": ("Kp", (10.0, 20.0, 30.0, 40.0), {}),
+    "Kd": ("Kd", (10.0, 20.0, 30.0, 40.0), {}),
+    "Ki": ("Ki", (10.0, 20.0, 30.0, 40.0), {}),
 }
 #: The x_j columns of Tables 1 (X) and 2 (Y), m.
 PAPER_X_J = {
