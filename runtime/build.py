@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Callable
 
 from oscarm.errors import OscarmError
-from oscarm.machine import cpu_flags, features_from_macros
+from oscarm.machine import cpu_flags, features_from_macros, missing_features
 from oscarm.manifest import LIBRARY, MANIFEST, MANIFEST_SCHEMA, REBUILD_HINT, SOURCE, read_manifest, sha256_file
 
 ENV_DIR = "OSCARM_GENERATED_DIR"
@@ -179,10 +179,10 @@ def write_manifest(folder: Path, manifest: dict) -> None:
 def compile_folder(folder: str | Path, *, force: bool = False) -> dict:
     """Build a generated folder's library from its C source with this machine's compiler.
 
-    For a folder that travelled without its library (or whose library was built for another
-    CPU): the source is verified against the manifest's checksum, compiled into a temporary
-    file, moved into place, and the manifest's ``build`` record and checksum updated, all
-    under the folder's lock. Needs a C compiler, not CasADi or Pinocchio.
+    For a folder that travelled without its library, or whose library was built for CPU
+    features this machine lacks: the source is verified against the manifest's checksum,
+    compiled into a temporary file, moved into place, and the manifest's ``build`` record and
+    checksum updated, all under the folder's lock. Needs a C compiler, not CasADi or Pinocchio.
 
     Parameters
     ----------
@@ -200,7 +200,8 @@ def compile_folder(folder: str | Path, *, force: bool = False) -> dict:
     with _locked(folder.parent, folder.name):
         manifest = read_manifest(folder, verify_files=[SOURCE])
         library = folder / LIBRARY
-        if not force and library.is_file() and manifest["files"].get(LIBRARY) == sha256_file(library):
+        runs_here = not missing_features(manifest["build"].get("target_features", ()))
+        if not force and runs_here and library.is_file() and manifest["files"].get(LIBRARY) == sha256_file(library):
             return manifest
         with tempfile.TemporaryDirectory(prefix=".build-", dir=folder) as tmp:
             shutil.copy2(folder / SOURCE, Path(tmp) / SOURCE)

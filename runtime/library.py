@@ -26,7 +26,7 @@ from typing import Sequence
 import numpy as np
 
 from oscarm.errors import OscarmError
-from oscarm.machine import cpu_name, missing_features
+from oscarm.machine import ISA_MACROS, cpu_flags, cpu_name, missing_features
 from oscarm.manifest import LIBRARY, REBUILD_HINT, read_manifest
 
 _LL, _VP = ctypes.c_longlong, ctypes.c_void_p
@@ -44,10 +44,11 @@ def open_library(folder: Path, manifest: dict) -> ctypes.CDLL:
     build = manifest.get("build", {})
     missing = missing_features(build.get("target_features", ()))
     if missing:
+        offered = sorted(cpu_flags() & set(ISA_MACROS.values()))
         raise OscarmError(
-            f"{folder.name} was built for {build.get('target_isa', 'another CPU')} and needs the CPU features "
-            f"{', '.join(build.get('target_features', ()))}; this CPU ({cpu_name()}) lacks {', '.join(missing)}: "
-            "rebuild it here with oscarm.runtime.build.compile_folder (or `oscarm generate --force`)"
+            f"{folder.name} was built for {build.get('target_isa', 'another CPU')}, which needs the CPU features "
+            f"{', '.join(build.get('target_features', ()))}; this CPU ({cpu_name()}) offers {', '.join(offered)} and "
+            f"lacks {', '.join(missing)}: rebuild it here with oscarm.runtime.build.compile_folder(folder)"
         )
     try:
         return ctypes.CDLL(str(folder / LIBRARY))

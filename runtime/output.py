@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from oscarm.coordinates import PAPER_ORDER
+from oscarm.errors import OscarmError
 from oscarm.runtime.simulation import SimulationResult
 
 
@@ -117,20 +119,17 @@ def animate(result: SimulationResult, path: Path, design: int = 0, fps: int = 25
     """
     import matplotlib
 
-    from oscarm.errors import OscarmError
-
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.animation import FuncAnimation, PillowWriter
 
     params = result.provenance["parameters"]
-    if not {"a1", "a2"} <= set(params) or not {"x_b", "theta1", "theta2"} <= set(result.joint_names):
-        raise OscarmError("the animation draws the 2R arm on a prismatic base (a1, a2; x_b, theta1, theta2)")
+    if not {"a1", "a2"} <= set(params) or sorted(result.joint_names) != sorted(PAPER_ORDER):
+        raise OscarmError(f"the animation draws the 2R arm on a prismatic base (a1, a2; {', '.join(PAPER_ORDER)})")
     a1, a2 = params["a1"], params["a2"]
     horizon = result.t[-1] if seconds is None else min(seconds, result.t[-1])
     frames = np.searchsorted(result.t, np.arange(0.0, horizon + 1e-12, 1.0 / fps))
-    base = result.joint_names.index("x_b")
-    i1, i2 = result.joint_names.index("theta1"), result.joint_names.index("theta2")
+    i1, i2, base = (result.joint_names.index(name) for name in PAPER_ORDER)
     fig, ax = plt.subplots(figsize=(4.5, 4.5))
     reach = a1 + a2
     ax.set_xlim(-reach * 1.2, reach * 1.2)

@@ -242,6 +242,28 @@ class ClosedLoop:
         manifest = read_manifest(self.folder, verify_files=[LIBRARY])
         if manifest.get("kind") != "closed-loop" or "closed_loop" not in manifest:
             raise OscarmError(f"{self.folder} is not a closed-loop kernel (it holds {manifest.get('kind', 'something else')})")
+        try:
+            self._read(manifest)
+        except (KeyError, ValueError, TypeError) as exc:
+            raise OscarmError(f"{self.folder} is corrupt: its manifest does not describe a kernel ({exc!r}); "
+                              f"{REBUILD_HINT}") from None
+        lib = open_library(self.folder, manifest)
+        self.model = CompiledModel(self.folder, _manifest=manifest, _lib=lib)
+        size = lib.oscarm_loop_args_size
+        size.restype, size.argtypes = ctypes.c_longlong, ()
+        if size() != ctypes.sizeof(LoopArgs):
+            raise OscarmError(f"{self.folder}: its drivers take a {size()}-byte argument struct, this oscarm a "
+                              f"{ctypes.sizeof(LoopArgs)}-byte one (built by another version); {REBUILD_HINT}")
+        self._drivers = {}
+        for path, symbol in manifest["closed_loop"]["drivers"].items():
+            fn = getattr(lib, symbol)
+            fn.restype, fn.argtypes = ctypes.c_int, (ctypes.POINTER(LoopArgs),)
+            self._drivers[path] = fn
+        self._lib = lib
+        self._prepared: tuple = ()
+
+    def _read(self, manifest: dict) -> None:
+        """The kernel's description from its manifest (KeyError/ValueError if it lacks one)."""
         self.manifest = manifest
         info = manifest["closed_loop"]
         self.hash: str = manifest["hash"]
@@ -257,20 +279,9 @@ class ClosedLoop:
         self.nq, self.m = len(self.joint_names), len(self.task_axes)
         self.base = self.joint_names.index(info["base_joint"])
         self._inputs = tuple(info["inputs"])
-        lib = open_library(self.folder, manifest)
-        self.model = CompiledModel(self.folder, _manifest=manifest, _lib=lib)
-        size = lib.oscarm_loop_args_size
-        size.restype, size.argtypes = ctypes.c_longlong, ()
-        if size() != ctypes.sizeof(LoopArgs):
-            raise OscarmError(f"{self.folder}: its drivers take a {size()}-byte argument struct, this oscarm a "
-                              f"{ctypes.sizeof(LoopArgs)}-byte one (built by another version); {REBUILD_HINT}")
-        self._drivers = {}
-        for path, symbol in info["drivers"].items():
-            fn = getattr(lib, symbol)
-            fn.restype, fn.argtypes = ctypes.c_int, (ctypes.POINTER(LoopArgs),)
-            self._drivers[path] = fn
-        self._lib = lib
-        self._prepared: tuple = ()
+        missing = [name for name in (*self._inputs, "state", "obs", "metrics") if name not in self.layouts]
+        if missing:
+            raise KeyError(f"layouts {missing}")
 
     def __repr__(self) -> str:
         key = ", ".join(f"{k}={v}" for k, v in self.structure.items())
@@ -319,8 +330,9 @@ class ClosedLoop:
     def _prepare(self, experiment: Experiment, p_plant: np.ndarray) -> dict:
         """Initial state, reference and configuration for each plant parameter set (cached)."""
         key = (experiment, p_plant.tobytes())
-        if self._prepared and self._prepared[0] == key:
-            return self._prepared[1]
+        cached = self._prepared  # read once: another thread may replace it
+        if cached and cached[0] == key:
+            return cached[1]
         nq, m, base, model = self.nq, self.m, self.base, self.model
         factors = np.array([experiment.model_error.get(name, 1.0) for name in self.parameter_names])
         p_ctrl = p_plant * factors
@@ -438,6 +450,9 @@ class ClosedLoop:
                                               path, progress)
         trajectories = {}
         if store_trajectories:
+            # Read-only at the source: the result's arrays are views that cannot be made writable.
+            obs.flags.writeable = False
+            states.flags.writeable = False
             O, S = self.layouts["obs"], self.layouts["state"]
             trajectories = {"H": obs[:, :, O["H"]], "Hd": obs[:, :, O["Hd"]], "e": obs[:, :, O["e"]],
                             "tau": obs[:, :, O["tau"]], "base": obs[:, :, O["base"].start],

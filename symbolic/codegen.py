@@ -25,6 +25,7 @@ from typing import Iterable, Mapping
 
 import casadi as ca
 
+import oscarm.manifest
 from oscarm.errors import OscarmError
 from oscarm.manifest import FUNCTIONS, SOURCE, sha256_json
 from oscarm.symbolic import _bridge
@@ -53,11 +54,12 @@ def render(template: str, **fields) -> str:
     return _FIELD.sub(lambda match: str(fields[match.group(1)]), text)
 
 
-def generator_sha256(modules: Iterable[str]) -> str:
-    """SHA-256 of the generator's modules (file names beside this one) and of every template."""
+def generator_sha256(modules: Iterable[str], shared: Iterable[Path] = ()) -> str:
+    """SHA-256 of the generator: its modules (file names beside this one), every template, and
+    the ``shared`` files of other layers whose content shapes the code (layouts, constants)."""
     here = Path(__file__).resolve().parent
     digest = hashlib.sha256()
-    for path in [*(here / m for m in modules), *sorted(TEMPLATES.iterdir())]:
+    for path in [*(here / m for m in modules), *sorted(TEMPLATES.iterdir()), *shared]:
         if path.is_file():
             digest.update(path.name.encode())
             digest.update(path.read_bytes())
@@ -91,7 +93,7 @@ def hash_inputs(description: ModelDescription, parametric: bool) -> dict:
         "bridge_version": _bridge.BRIDGE_VERSION,
         "casadi_version": ca.__version__,
         "pinocchio_version": pinocchio.__version__,
-        "oscarm_codegen_sha256": generator_sha256(("codegen.py", "derive.py", "soa.py")),
+        "oscarm_codegen_sha256": generator_sha256(("codegen.py", "derive.py", "soa.py"), (Path(oscarm.manifest.__file__),)),
     }
     if not parametric:
         inputs["urdf_sha256"] = hashlib.sha256(description.urdf_xml.encode()).hexdigest()

@@ -15,18 +15,17 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
+from oscarm.coordinates import PAPER_ORDER, paper_permutation
 from oscarm.errors import OscarmError
-from oscarm.urdf.coordinates import paper_permutation
 
 REQUIRED_PARAMETERS = ("a1", "a2", "m1", "m2", "Mb", "Kb", "Cb", "g")
-REQUIRED_JOINTS = ("x_b", "theta1", "theta2")
 
 
 def paper_functions(symbolic, corrected: bool) -> dict[str, ca.Function]:
     """M, nle, K, D, J, Jdot and tip of the printed (or corrected) model, taking (.., p)."""
     names = symbolic.parameter_names
     joints = symbolic.description.joint_names
-    if not set(REQUIRED_PARAMETERS) <= set(names) or sorted(joints) != sorted(REQUIRED_JOINTS):
+    if not set(REQUIRED_PARAMETERS) <= set(names) or sorted(joints) != sorted(PAPER_ORDER):
         raise OscarmError("the paper's printed model applies to the default 2R-on-spring-base model only")
     if tuple(symbolic.description.params.task_axes) != ("x", "y"):
         raise OscarmError("the paper's printed model has task axes x, y")
@@ -36,7 +35,7 @@ def paper_functions(symbolic, corrected: bool) -> dict[str, ca.Function]:
     p = ca.SX.sym("p", len(names))
     P = {n: p[i] for i, n in enumerate(names)}
     a1, a2, m1, m2, Mb, g = P["a1"], P["a2"], P["m1"], P["m2"], P["Mb"], P["g"]
-    ib, i1, i2 = (joints.index(n) for n in REQUIRED_JOINTS)
+    i1, i2, ib = (joints.index(n) for n in PAPER_ORDER)
     th1, th2, xb = q[i1], q[i2], q[ib]
     d1, d2, dxb = v[i1], v[i2], v[ib]
     c1, s1, c2, s2 = ca.cos(th1), ca.sin(th1), ca.cos(th2), ca.sin(th2)

@@ -132,6 +132,22 @@ def test_a_folder_without_its_library_is_built_from_its_sources_alone(simulator,
         assert np.array_equal(_arrays(rebuilt)[name], value, equal_nan=True), name
 
 
+def test_a_library_built_for_other_cpu_features_is_rebuilt(simulator, tmp_path):
+    """compile_folder is the cure the load error names: it rebuilds when this CPU lacks a
+    feature the recorded build needs, even though the library matches its checksum."""
+    from oscarm.runtime.build import compile_folder
+
+    folder = tmp_path / simulator.loop.folder.name
+    shutil.copytree(simulator.loop.folder, folder)
+    manifest = json.loads((folder / MANIFEST).read_text())
+    manifest["build"]["target_features"] += ["avx_10_9"]
+    (folder / MANIFEST).write_text(json.dumps(manifest))
+    with pytest.raises(OscarmError, match="compile_folder"):
+        load_closed_loop(folder)
+    assert "avx_10_9" not in compile_folder(folder)["build"]["target_features"]
+    assert load_closed_loop(folder).run(GAINS, EXPERIMENT).metrics["rms"].shape == (3, 2)
+
+
 def test_a_cpu_without_the_build_features_is_refused_in_one_line(simulator, tmp_path):
     folder = tmp_path / simulator.loop.folder.name
     shutil.copytree(simulator.loop.folder, folder)
@@ -229,10 +245,20 @@ def test_results_and_experiments_are_immutable(simulator):
     assert isinstance(EXPERIMENT.model_error, FrozenDict)
     with pytest.raises(ValueError):
         GAINS.Kp[0, 0] = 1.0
-    # Experiments are values: equal, hashable, picklable.
+    # Arrays cannot be made writable again, and a mapping cannot be refilled.
+    for array in (result.H, result.metrics["rms"], GAINS.Kp, result.x_eq):
+        with pytest.raises(ValueError):
+            array.flags.writeable = True
+    with pytest.raises(TypeError):
+        EXPERIMENT.model_error.update(m2=2.0)
+    EXPERIMENT.initial_joints.__init__(theta3=1.0)
+    assert "theta3" not in EXPERIMENT.initial_joints
+    # Experiments are values: equal (whatever the order of a mapping's keys), hashable, picklable.
     import pickle
 
-    assert pickle.loads(pickle.dumps(EXPERIMENT)) == EXPERIMENT and hash(EXPERIMENT) == hash(replace(EXPERIMENT))
+    swapped = replace(EXPERIMENT, initial_joints={"theta2": 1.4, "theta1": 0.7})
+    assert swapped == EXPERIMENT and hash(swapped) == hash(EXPERIMENT) and len({swapped, EXPERIMENT}) == 1
+    assert pickle.loads(pickle.dumps(EXPERIMENT)) == EXPERIMENT
 
 
 def test_gains_for_another_number_of_axes_are_refused(simulator):
@@ -248,6 +274,7 @@ def test_cli_generates_a_kernel_apart(capsys):
     second = json.loads(capsys.readouterr().out)
     assert set(first) == {"folder", "hash", "cache_hit"}
     assert second["cache_hit"] is True and first["folder"] == second["folder"]
+    assert Path(first["folder"]).name.endswith(first["hash"])
     loop = load_closed_loop(first["folder"])
     assert loop.structure["mode"] == "continuous" and loop.structure["disturbance"] == "impulse"
     assert Simulator(Experiment(mode="continuous", disturbance="impulse")).loop.folder == Path(first["folder"])
@@ -257,6 +284,25 @@ def test_cli_generates_a_kernel_apart(capsys):
     (["--mode", "continuous"], "--mode is an experiment option: add --closed-loop"),
     (["--closed-loop", "--parametric"], "a closed-loop kernel is always parametric"),
     (["--closed-loop", "--mode", "fast"], "unknown mode 'fast'"),
+    (["--closed-loop", "--horizon", "inf"], "horizon must be finite"),
+    (["--closed-loop", "--T", "1e-320"], "samples of"),
+    (["--closed-loop", "--noise-seed", "-1"], "noise_seed must be an integer >= 0"),
 ])
 def test_cli_generate_bad_experiment_options(args, fragment, capsys):
     assert_one_line_error(*run_cli(["generate", *args], capsys), fragment)
+
+
+@pytest.mark.parametrize("table, fragment", [
+    ("[experiment]\nstep = 0.01\n", "step needs 2 values"),
+    ("[experiment]\ninitial_joints = {theta1 = 'x'}\n", "initial_joints must be numbers"),
+    ("[experiment]\nnoise_seed = 1.5\n", "noise_seed must be an integer >= 0"),
+    ("[experiment]\nhorizon = 'long'\n", "horizon must be a number"),
+    ("[experiment]\ndelay = 1\n", "delay must be true or false"),
+    ("[gains]\nKp = 'abc'\n", "gains.Kp must be a number or a list of numbers"),
+    ("[gains]\nKp = [1.0, 2.0, 3.0]\n", "gains.Kp needs 1 or 2 values"),
+    ("[gains]\nKq = 1.0\n", "unknown gain 'Kq'"),
+])
+def test_bad_config_files_are_one_line_errors(table, fragment, tmp_path, capsys):
+    config = tmp_path / "exp.toml"
+    config.write_text(table)
+    assert_one_line_error(*run_cli(["simulate", "--config", str(config)], capsys), fragment)

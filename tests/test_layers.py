@@ -20,7 +20,8 @@ import oscarm
 
 PACKAGE = Path(oscarm.__file__).parent
 REPO = Path(__file__).resolve().parents[1]
-NEUTRAL = {"oscarm.errors", "oscarm.manifest", "oscarm.experiment", "oscarm.records", "oscarm.machine"}
+NEUTRAL = {"oscarm.errors", "oscarm.manifest", "oscarm.experiment", "oscarm.records", "oscarm.machine",
+           "oscarm.coordinates"}
 BUILDING = {"oscarm", "oscarm.__main__", "oscarm.cli", "oscarm.generation", "oscarm.simulation", "oscarm.report"}
 STAGES = ("urdf", "symbolic", "runtime", "tuning")
 #: Which layers a layer may import.
@@ -51,10 +52,13 @@ def layer(module: str) -> str:
     raise AssertionError(f"{module} belongs to no layer: add it to one in tests/test_layers.py")
 
 
-def imported_modules(source: str, module: str) -> set[str]:
-    """Every module an oscarm module imports, at the top or inside functions."""
+def imported_modules(source: str, module: str, is_package: bool = False) -> set[str]:
+    """Every module an oscarm module imports, at the top or inside functions.
+
+    ``is_package``: the module is a package's ``__init__``, so relative imports start from it.
+    """
     names = set()
-    package = module if module == "oscarm" else module.rsplit(".", 1)[0]
+    package = module if is_package else module.rsplit(".", 1)[0]
     for node in ast.walk(ast.parse(source)):
         if isinstance(node, ast.Import):
             names.update(alias.name for alias in node.names)
@@ -81,17 +85,25 @@ def oscarm_modules() -> dict[str, Path]:
     return out
 
 
-def violations(module: str, source: str, known: set[str]) -> list[str]:
+def layer_of_import(name: str, known: set[str]) -> str:
+    """The layer of an imported oscarm name: of the longest known module it starts with (a
+    compiled module such as oscarm.symbolic._bridge, or oscarm.x.name, belongs to oscarm.x)."""
+    parts = name.split(".")
+    for k in range(len(parts), 0, -1):
+        prefix = ".".join(parts[:k])
+        if prefix in known:
+            return layer(prefix)
+    raise AssertionError(f"{name} is in no module of the package")
+
+
+def violations(module: str, source: str, known: set[str], is_package: bool = False) -> list[str]:
     """The back-references and forbidden libraries of one module."""
     mine = layer(module)
     found = []
-    for name in sorted(imported_modules(source, module)):
+    for name in sorted(imported_modules(source, module, is_package)):
         top = name.split(".")[0]
         if top == "oscarm":
-            # `from oscarm.x import name` lists oscarm.x.name too; only real modules count.
-            if name not in known and name != "oscarm":
-                continue
-            theirs = layer(name)
+            theirs = layer_of_import(name, known)
             if mine != "building" and theirs not in ALLOWED[mine]:
                 found.append(f"{module} ({mine}) imports {name} ({theirs})")
         elif top in FORBIDDEN_LIBRARIES.get(mine, ()):
@@ -102,7 +114,8 @@ def violations(module: str, source: str, known: set[str]) -> list[str]:
 def test_every_module_imports_only_earlier_layers():
     modules = oscarm_modules()
     assert {"oscarm.runtime.simulation", "oscarm.tuning.grey", "oscarm.manifest", "oscarm.simulation"} <= set(modules)
-    found = [v for name, path in modules.items() for v in violations(name, path.read_text(), set(modules))]
+    found = [v for name, path in modules.items()
+             for v in violations(name, path.read_text(), set(modules), path.name == "__init__.py")]
     assert found == []
 
 
@@ -115,11 +128,15 @@ def test_every_module_imports_only_earlier_layers():
     ("oscarm.experiment", "from oscarm.runtime import load\n", "oscarm.experiment (neutral) imports oscarm.runtime (runtime)"),
     ("oscarm.runtime.build", "from . import library\nfrom ..symbolic import derive\n",
      "oscarm.runtime.build (runtime) imports oscarm.symbolic (symbolic)"),
+    ("oscarm.runtime", "from ..symbolic import derive\n", "oscarm.runtime (runtime) imports oscarm.symbolic (symbolic)"),
+    ("oscarm.runtime.library", "from oscarm.symbolic._bridge import BRIDGE_VERSION\n",
+     "oscarm.runtime.library (runtime) imports oscarm.symbolic._bridge (symbolic)"),
 ])
 def test_the_check_finds_a_back_reference(module, source, expected):
-    """The walk sees imports inside functions and relative ones; it would catch each of these."""
+    """The walk sees imports inside functions, relative ones (from a package's __init__ too)
+    and compiled modules; it would catch each of these."""
     known = set(oscarm_modules())
-    assert expected in violations(module, source, known)
+    assert expected in violations(module, source, known, is_package=module == "oscarm.runtime")
 
 
 def _python(code: str, cwd: Path) -> subprocess.CompletedProcess:

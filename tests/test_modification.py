@@ -99,7 +99,7 @@ def test_tune_cli_json(capsys):
     code, out, _ = run_cli(["tune", "--axis", "x", "--json"], capsys)
     assert code == 0
     data = json.loads(out)
-    assert set(data) == {"steps", "order", "final", "tuned_axes", "search"}
+    assert set(data) == {"steps", "order", "final", "search"}
     assert data["final"]["x"]["Ki"] == pytest.approx(0.1)
 
 
@@ -121,10 +121,11 @@ def test_tune_zn_uses_the_model_given(capsys):
     code, out2r, _ = run_cli(args, capsys)
     code3, out3r, err = run_cli([*args, "--params", str(Path(__file__).parent / "fixtures" / "planar3r.toml")], capsys)
     assert code == code3 == 0, err
-    def effort(out):
-        return json.loads(out)["ziegler_nichols_comparison"]["grey"]["metrics"]["effort_rms"]
-    assert set(effort(out2r)) == {"x_b", "theta1", "theta2"}
-    assert set(effort(out3r)) == {"slider", "theta1", "theta2", "theta3"}
+    def effort(out, run):
+        return json.loads(out)["ziegler_nichols_comparison"][run]["metrics"]["effort_rms"]
+    for run in ("grey", "ziegler_nichols"):  # both runs use the model given
+        assert set(effort(out2r, run)) == {"x_b", "theta1", "theta2"}
+        assert set(effort(out3r, run)) == {"slider", "theta1", "theta2", "theta3"}
 
 
 @pytest.mark.parametrize("args, fragment", [

@@ -20,7 +20,7 @@ import pytest
 from paper_model import paper_dynamics, paper_terms
 from scipy.integrate import solve_ivp
 
-from oscarm.urdf.coordinates import paper_permutation
+from oscarm.coordinates import paper_permutation
 
 TOL = 1e-12
 

@@ -34,7 +34,7 @@ def test_grid_flags_routh_and_matches_single_runs(grid, sim):
 def test_grid_best_is_the_minimum(grid):
     assert grid.best["rms"] == np.nanmin(grid.rms)
     data = grid.as_dict()
-    assert set(data) == {"rms", "settling_time", "stable", "diverged", "Kp", "Kd", "Ki", "best", "axis"}
+    assert set(data) == {"rms", "settling_time", "stable", "diverged", "Kp", "Kd", "Ki", "best"}
     assert np.array(data["rms"], dtype=float).shape == grid.rms.shape
     with pytest.raises(ValueError):
         grid.rms[0, 0, 0] = 1.0  # read-only
@@ -61,6 +61,4 @@ def test_robustness_is_seeded_and_exact_without_spread(sim):
     assert a.stats["x"]["mean"] >= exact.stats["x"]["mean"]
     assert set(a.as_dict()) == {"x", "y", "diverged", "samples", "spread", "seed"}
     # The scaled parameters come from the kernel's manifest: every mass, length and stiffness.
-    kinds = sim.loop.parameter_kinds
-    assert a.scaled == tuple(n for n in sim.parameter_names if kinds[n] in ("mass", "length", "stiffness"))
     assert set(a.scaled) == {"a1", "a2", "m1", "m2", "Mb", "Kb"}

@@ -118,3 +118,18 @@ def test_every_configuration_vectorises_without_calls(name):
     lines = [line for line in code.splitlines() if "\t" in line]
     assert not [line for line in lines if "call" in line], "calls inside the lane loop"
     assert sum("mulpd" in line for line in lines) > 100
+
+
+def test_products_folded_into_multiply_adds_are_not_computed_alone():
+    """The dead-value pass: x0 x1 + x2 and x0 x1 - x3 fold the product into two fused
+    multiply-adds, so the product itself is never written; the emitter says so."""
+    from oscarm.symbolic.soa import emit_soa
+
+    x = ca.SX.sym("x", 4)
+    product = x[0] * x[1]
+    fn = ca.Function("f", [x], [ca.vertcat(product + x[2], product - x[3], ca.sin(x[0]))])
+    emitted = emit_soa(fn, "f_soa", 8)
+    assert emitted.n_dead == 1
+    body = emitted.source
+    assert body.count("OSCARM_FMA(") == 2
+    assert " * " not in "".join(line for line in body.splitlines() if line.strip().startswith("const double v"))

@@ -95,9 +95,10 @@ class Modification:
         return Gains.of(*([self.final[a][g] for a in task_axes] for g in GAIN_NAMES), m=len(task_axes))
 
     def as_dict(self) -> dict:
-        """JSON-able: ``steps``, ``order``, ``final``, ``tuned_axes``, ``search``."""
+        """JSON-able, the keys ``oscarm tune --json`` and results.json have always had: ``steps``,
+        ``order``, ``final``, ``search``."""
         return {"steps": [s.as_dict() for s in self.steps], "order": jsonable(self.order),
-                "final": jsonable(self.final), "tuned_axes": list(self.tuned_axes), "search": jsonable(self.search)}
+                "final": jsonable(self.final), "search": jsonable(self.search)}
 
 
 def _metrics(result, i, a):

@@ -63,9 +63,9 @@ class GridResult:
         object.__setattr__(self, "best", FrozenDict(self.best))
 
     def as_dict(self) -> dict:
-        """JSON-able (NaN as None): the fields above by name."""
+        """JSON-able (NaN as None), the keys grid_sweep's dict had: the arrays and ``best``."""
         return {name: jsonable(getattr(self, name)) for name in
-                ("rms", "settling_time", "stable", "diverged", "Kp", "Kd", "Ki", "best", "axis")}
+                ("rms", "settling_time", "stable", "diverged", "Kp", "Kd", "Ki", "best")}
 
 
 def grid_sweep(Kp_values, Kd_values, Ki_values, axis: str = "x", *, simulator: BoundLoop,

@@ -231,7 +231,10 @@ def cmd_simulate(args) -> int:
         if text is not None:
             return _vector_option(text, flag, m)
         if key in gains_table:
-            return np.broadcast_to(np.asarray(gains_table[key], dtype=float), (m,))
+            values = np.atleast_1d(np.asarray(gains_table[key], dtype=float))
+            if values.shape not in ((1,), (m,)):
+                raise OscarmError(f"{args.config}: gains.{key} needs 1 or {m} values (one per task axis), got {values.size}")
+            return np.broadcast_to(values, (m,))
         return np.full(m, default)
 
     gains = Gains.of(*(gain(g.lower(), g, DEFAULT_GAINS[g]) for g in ("Kp", "Kd", "Ki")), m=m)

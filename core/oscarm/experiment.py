@@ -38,6 +38,9 @@ TABLE_STEP = (0.0145, 0.0329)
 #: The outer-loop gains of every axis unless told otherwise (Kp in 1/s^2, Kd in 1/s, Ki in
 #: 1/s^3); Tables 1-2 hold the gains they do not sweep at these values.
 DEFAULT_GAINS = FrozenDict(Kp=40.0, Kd=10.0, Ki=0.0)
+#: Bounds of one run: samples per design (N = horizon / T) and RK4 steps per sample (T / dt).
+MAX_SAMPLES = 10**10
+MAX_SUBSTEPS = 10**6
 #: Eq. 31's Ziegler-Nichols rule: k_c = 0.6 k_u, T_i = 0.5 t_u, T_d = 0.125 t_u.
 ZN_RULE = FrozenDict(kc=0.6, Ti=0.5, Td=0.125)
 
@@ -225,20 +228,36 @@ class Experiment:
                   "disturbance": DISTURBANCES, "pseudo_inverse": PSEUDO_INVERSES,
                   "estimate": ("model", "paper-printed", "paper-corrected")}
         for name, options in choice.items():
-            if getattr(self, name) not in options:
+            if not isinstance(getattr(self, name), str) or getattr(self, name) not in options:
                 raise OscarmError(f"unknown {name.replace('_', ' ')} {getattr(self, name)!r} (one of {', '.join(options)})")
         for f in fields(self):
             value = getattr(self, f.name)
+            if f.name in choice or f.name in ("cancel_spring", "cancel_damper", "delay"):
+                continue
             values = list(value.values()) if isinstance(value, Mapping) else list(value) if isinstance(value, tuple) else [value]
             for x in values:
-                if isinstance(x, float) and math.isnan(x):
+                if isinstance(x, bool) or not isinstance(x, (int, float)):
+                    raise OscarmError(f"experiment field {f.name} must be a number (got {x!r})")
+                # An infinite torque limit means none; every other field must be finite.
+                if math.isnan(x):
                     raise OscarmError(f"experiment field {f.name} is NaN")
+                if math.isinf(x) and f.name != "torque_limit":
+                    raise OscarmError(f"experiment field {f.name} must be finite (got {x!r})")
+        for name in ("cancel_spring", "cancel_damper", "delay"):
+            if not isinstance(getattr(self, name), bool):
+                raise OscarmError(f"experiment field {name} must be true or false (got {getattr(self, name)!r})")
+        if not isinstance(self.noise_seed, int) or isinstance(self.noise_seed, bool) or self.noise_seed < 0:
+            raise OscarmError(f"noise_seed must be an integer >= 0 (got {self.noise_seed!r})")
         if not self.horizon > 0:
             raise OscarmError(f"horizon must be > 0 s (got {self.horizon:g})")
         if not self.T > 0 or not self.dt > 0:
             raise OscarmError(f"T and dt must be > 0 s (got T={self.T:g}, dt={self.dt:g})")
         if self.dt > self.T * (1 + 1e-12):
             raise OscarmError(f"dt ({self.dt:g} s) must not exceed the sampling period T ({self.T:g} s)")
+        # Bounded up front: a run of more samples or sub-steps than this is a typo, not a plan.
+        if self.horizon / self.T > MAX_SAMPLES or self.T / self.dt > MAX_SUBSTEPS:
+            raise OscarmError(f"horizon / T and T / dt give {self.horizon / self.T:.3g} samples of {self.T / self.dt:.3g} "
+                              f"RK4 steps (at most {MAX_SAMPLES:.0e} and {MAX_SUBSTEPS:.0e})")
         if abs(self.substeps * self.dt - self.T) > 1e-9 * self.T:
             raise OscarmError(f"T ({self.T:g} s) must be an integer multiple of dt ({self.dt:g} s)")
         if abs(self.n_samples * self.T - self.horizon) > 1e-9 * self.horizon:
@@ -335,11 +354,14 @@ class Gains:
 
     def check(self, allow_unstable: bool = False) -> None:
         """Refuse non-positive gains, and gains that violate Eq. 22 unless allowed."""
+        for name, a in (("Kp", self.Kp), ("Kd", self.Kd), ("Ki", self.Ki)):
+            if not np.all(np.isfinite(a)):
+                raise OscarmError(f"{name} must be finite on every axis (got {a[~np.isfinite(a)][0]:g})")
         for name, a in (("Kp", self.Kp), ("Kd", self.Kd)):
-            if not np.all(np.isfinite(a)) or np.any(a <= 0):
+            if np.any(a <= 0):
                 raise OscarmError(f"{name} must be > 0 on every axis (got {a[~(a > 0)][0]:g})")
-        if not np.all(np.isfinite(self.Ki)) or np.any(self.Ki < 0):
-            raise OscarmError("Ki must be >= 0 on every axis")
+        if np.any(self.Ki < 0):
+            raise OscarmError(f"Ki must be >= 0 on every axis (got {self.Ki[self.Ki < 0][0]:g})")
         if not allow_unstable and not np.all(self.routh_stable()):
             i, a = np.argwhere(~self.routh_stable())[0]
             raise OscarmError(
@@ -372,18 +394,21 @@ def experiment_from_mapping(data: Mapping, where: str = "experiment") -> Experim
     for key, value in data.items():
         if key not in known:
             raise OscarmError(f"{where}: unknown experiment field {key!r}")
-        if key in _TUPLE_FIELDS:
-            value = tuple(float(x) for x in value)
-        elif key in _MAPPING_FIELDS:
-            if not isinstance(value, Mapping):
-                raise OscarmError(f"{where}: {key} must be a table")
-            value = {str(k): float(v) for k, v in value.items()}
+        try:
+            if key in _TUPLE_FIELDS:
+                value = tuple(float(x) for x in (value if isinstance(value, (list, tuple)) else [value]))
+            elif key in _MAPPING_FIELDS:
+                if not isinstance(value, Mapping):
+                    raise OscarmError(f"{where}: {key} must be a table of names and numbers")
+                value = {str(k): float(v) for k, v in value.items()}
+        except (TypeError, ValueError):
+            raise OscarmError(f"{where}: {key} must be numbers (got {value!r})") from None
         kwargs[key] = value
     try:
         return Experiment(**kwargs)
     except OscarmError as exc:
         raise OscarmError(f"{where}: {exc}") from None
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, OverflowError) as exc:
         raise OscarmError(f"{where}: {exc}") from None
 
 
@@ -408,10 +433,19 @@ def load_experiment(path: str | Path) -> tuple[Experiment, dict]:
     if unknown:
         raise OscarmError(f"{path}: unknown table(s) {', '.join(sorted(unknown))}")
     gains = data.get("gains", {})
+    if not isinstance(gains, Mapping):
+        raise OscarmError(f"{path}: [gains] must be a table")
     for key, value in gains.items():
-        flat = np.atleast_1d(np.asarray(value, dtype=float))
+        if key not in ("Kp", "Kd", "Ki"):
+            raise OscarmError(f"{path}: unknown gain {key!r} in [gains] (Kp, Kd, Ki)")
+        try:
+            flat = np.atleast_1d(np.asarray(value, dtype=float))
+        except (TypeError, ValueError):
+            raise OscarmError(f"{path}: gains.{key} must be a number or a list of numbers (got {value!r})") from None
         if np.any(np.isnan(flat)):
             raise OscarmError(f"{path}: gains.{key} is NaN")
+        if not np.all(np.isfinite(flat)):
+            raise OscarmError(f"{path}: gains.{key} must be finite (got {value!r})")
     return experiment_from_mapping(data.get("experiment", {}), str(path)), gains
 
 

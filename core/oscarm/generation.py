@@ -20,6 +20,9 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+import oscarm.coordinates
+import oscarm.experiment
+import oscarm.manifest
 from oscarm.experiment import Experiment
 from oscarm.manifest import FUNCTIONS, LIBRARY, SOURCE
 from oscarm.runtime.build import GeneratedModel, build_cached, compile_library, compiler_identity, finish_manifest, generated_root
@@ -27,6 +30,11 @@ from oscarm.symbolic.closed_loop import write_loop_sources
 from oscarm.symbolic.codegen import code_digest, generator_sha256, hash_inputs, write_sources
 from oscarm.symbolic.derive import derive
 from oscarm.urdf.description import ModelDescription
+
+#: Files of other layers whose content shapes a kernel's code: the layouts and file format
+#: (oscarm.manifest), the experiment's constants such as the ZN rule (oscarm.experiment), the
+#: paper's coordinate order (oscarm.coordinates, for the paper's printed model).
+LOOP_SHARED_SOURCES = tuple(Path(m.__file__) for m in (oscarm.manifest, oscarm.experiment, oscarm.coordinates))
 
 
 def _model_record(description: ModelDescription, symbolic) -> dict:
@@ -124,7 +132,8 @@ def generate_closed_loop(description: ModelDescription, experiment: Experiment, 
     compiler = compiler_identity()
     inputs = {**hash_inputs(description, True), **compiler, "variant": "closed-loop",
               "closed_loop": experiment.structural_key(),
-              "closed_loop_sha256": generator_sha256(("closed_loop.py", "paper_estimate.py", "soa.py", "codegen.py"))}
+              "closed_loop_sha256": generator_sha256(("closed_loop.py", "paper_estimate.py", "soa.py", "codegen.py"),
+                                                     LOOP_SHARED_SOURCES)}
     digest = code_digest(inputs)
 
     def builder(tmp: Path) -> dict:

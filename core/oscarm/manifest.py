@@ -143,13 +143,6 @@ class Layout:
         except KeyError:
             raise OscarmError(f"no block {name!r} in layout ({', '.join(self.names)})") from None
 
-    def __contains__(self, name: str) -> bool:
-        return name in self.names
-
-    def offset(self, name: str) -> int:
-        """Where block ``name`` starts."""
-        return self[name].start
-
     def to_json(self) -> list[list]:
         """``[[name, size], ...]``, as the manifest stores it."""
         return [[name, size] for name, size in self.blocks]

@@ -25,6 +25,14 @@ class FrozenDict(dict):
 
     __slots__ = ()
 
+    def __new__(cls, *args, **kwargs):
+        self = dict.__new__(cls)
+        dict.__init__(self, *args, **kwargs)
+        return self
+
+    def __init__(self, *args, **kwargs):
+        pass  # filled by __new__: calling __init__ again cannot add keys
+
     def _read_only(self, *args, **kwargs):
         raise TypeError("this mapping is read-only (results and experiments are immutable; "
                         "make a new one, e.g. with dataclasses.replace)")
@@ -32,7 +40,7 @@ class FrozenDict(dict):
     __setitem__ = __delitem__ = __ior__ = clear = pop = popitem = setdefault = update = _read_only
 
     def __hash__(self) -> int:
-        return hash(tuple(self.items()))
+        return hash(frozenset(self.items()))  # like equality, independent of the order
 
     def __repr__(self) -> str:
         return f"FrozenDict({dict.__repr__(self)})"
@@ -42,10 +50,18 @@ class FrozenDict(dict):
 
 
 def freeze_array(a, dtype=None) -> np.ndarray:
-    """A read-only copy-free view of ``a`` as an ndarray (a copy where ``a`` is not an array)."""
-    array = np.array(a, dtype=dtype) if dtype is not None or not isinstance(a, np.ndarray) else a.view()
-    array.flags.writeable = False
-    return array
+    """``a`` as an array that cannot be written, nor made writable again.
+
+    A read-only view of read-only data is returned as it is; anything else is copied first (so
+    the caller's array is left alone) and a read-only view of the copy returned: numpy refuses
+    to make a view writable when its base is not.
+    """
+    if (isinstance(a, np.ndarray) and (dtype is None or a.dtype == np.dtype(dtype)) and not a.flags.writeable
+            and a.base is not None and not getattr(a.base, "flags", a.flags).writeable):
+        return a
+    owner = np.array(a, dtype=dtype, copy=True)
+    owner.flags.writeable = False
+    return owner.view()
 
 
 def freeze(value: Any) -> Any:

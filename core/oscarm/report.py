@@ -255,7 +255,8 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
             d = z[name]["metrics"][axis]
             rows.append([name, axis, f"{d['rms']:.5f}", "-" if d["settling_time"] is None else f"{d['settling_time']:.3f}",
                          f"{d['overshoot']:.3f}", f"{d['steady_state_error']:.3g}"])
-    md += [f"## Fig. 9: Ziegler-Nichols (k_u = 3.43, t_u = 2.88) against the grey-tuned gains, {zn_horizon:g} s", "",
+    md += [f"## Fig. 9: Ziegler-Nichols (k_u = {base.zn_ku:g}, t_u = {base.zn_tu:g}) against the grey-tuned gains, "
+           f"{zn_horizon:g} s", "",
            _markdown_table(rows, ["controller", "axis", "RMS e [m]", "settling [s]", "overshoot [1]", "steady-state [m]"]),
            "", "![Fig. 9(a)](fig9a_zn_vs_grey_x.png)", "![Fig. 9(b)](fig9b_zn_vs_grey_y.png)", ""]
     rows = [[name, f"{s['x']['rms']:.5f}" if s["x"]["rms"] is not None else "diverged",

@@ -1,4 +1,4 @@
-"""Coordinate order: the model's (URDF/Pinocchio joint order) and the paper's.
+"""Coordinate order: the model's (URDF/Pinocchio joint order) and the paper's (a neutral module).
 
 The model orders coordinates as its joints appear in the URDF tree, [x_b, theta1, theta2] for
 the default model. The paper writes x = [q, x_b] = [theta1, theta2, x_b] (Eq. 3). Every output
@@ -13,6 +13,7 @@ import numpy as np
 
 from oscarm.errors import OscarmError
 
+#: The paper's coordinates x = [theta1, theta2, x_b] (Eq. 3), by the default model's joint names.
 PAPER_ORDER = ("theta1", "theta2", "x_b")
 
 
