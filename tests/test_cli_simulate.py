@@ -121,6 +121,15 @@ def test_unstable_runs_with_allow_unstable(capsys):
     ("[experiment]\nstep = [0.01, nan]\n", "step is NaN"),
     ("[gains]\nKp = [nan, 40.0]\n", "gains.Kp is NaN"),
     ("[experiment]\nhorizn = 2.0\n", "unknown experiment field 'horizn'"),
+    ("[experiment]\nstep = 0.01\n", "step needs 2 values"),
+    ("[experiment]\ninitial_joints = {theta1 = 'x'}\n", "initial_joints must be numbers"),
+    ("[experiment]\nnoise_seed = 1.5\n", "noise_seed must be an integer >= 0"),
+    ("[experiment]\nhorizon = 'long'\n", "horizon must be a number"),
+    ("[experiment]\nhorizon = inf\n", "horizon must be finite"),
+    ("[experiment]\ndelay = 1\n", "delay must be true or false"),
+    ("[gains]\nKp = 'abc'\n", "gains.Kp must be a number or a list of numbers"),
+    ("[gains]\nKp = [1.0, 2.0, 3.0]\n", "gains.Kp needs 1 or 2 values"),
+    ("[gains]\nKq = 1.0\n", "unknown gain 'Kq'"),
     ("[experiment\n", "invalid TOML"),
 ])
 def test_bad_experiment_file(tmp_path, capsys, text, fragment):

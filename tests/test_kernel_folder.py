@@ -290,19 +290,3 @@ def test_cli_generates_a_kernel_apart(capsys):
 ])
 def test_cli_generate_bad_experiment_options(args, fragment, capsys):
     assert_one_line_error(*run_cli(["generate", *args], capsys), fragment)
-
-
-@pytest.mark.parametrize("table, fragment", [
-    ("[experiment]\nstep = 0.01\n", "step needs 2 values"),
-    ("[experiment]\ninitial_joints = {theta1 = 'x'}\n", "initial_joints must be numbers"),
-    ("[experiment]\nnoise_seed = 1.5\n", "noise_seed must be an integer >= 0"),
-    ("[experiment]\nhorizon = 'long'\n", "horizon must be a number"),
-    ("[experiment]\ndelay = 1\n", "delay must be true or false"),
-    ("[gains]\nKp = 'abc'\n", "gains.Kp must be a number or a list of numbers"),
-    ("[gains]\nKp = [1.0, 2.0, 3.0]\n", "gains.Kp needs 1 or 2 values"),
-    ("[gains]\nKq = 1.0\n", "unknown gain 'Kq'"),
-])
-def test_bad_config_files_are_one_line_errors(table, fragment, tmp_path, capsys):
-    config = tmp_path / "exp.toml"
-    config.write_text(table)
-    assert_one_line_error(*run_cli(["simulate", "--config", str(config)], capsys), fragment)

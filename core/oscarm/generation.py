@@ -77,30 +77,12 @@ def generate(description: ModelDescription, *, parametric: bool = False, force: 
         If no C compiler is found, compilation fails, or an existing folder is corrupt and
         ``force`` is False.
     """
-    root = Path(root) if root is not None else generated_root()
-    compiler = compiler_identity()
-    inputs = {**hash_inputs(description, parametric), **compiler}
-    digest = code_digest(inputs)
+    def write(symbolic, tmp: Path) -> dict:
+        return {"field_map": symbolic.field_map.describe() if symbolic.field_map else [],
+                "functions": write_sources(symbolic.functions, tmp)}
 
-    def builder(tmp: Path) -> dict:
-        started = time.perf_counter()
-        symbolic = derive(description, parametric=parametric)
-        table = write_sources(symbolic.functions, tmp)
-        build = compile_library(tmp, compiler)
-        return finish_manifest(tmp, {
-            "kind": "dynamics",
-            "variant": inputs["variant"],
-            "parametric": parametric,
-            "hash": digest,
-            **_model_record(description, symbolic),
-            "field_map": symbolic.field_map.describe() if symbolic.field_map else [],
-            "inputs": inputs,
-            "functions": table,
-            "build": build,
-        }, (SOURCE, LIBRARY, FUNCTIONS), started)
-
-    name = f"{description.params.name}-{inputs['variant']}-{digest}"
-    return build_cached(root, name, digest, builder, force)
+    variant = "parametric" if parametric else "baked"
+    return _generate(description, "dynamics", variant, parametric, {}, write, force, root)
 
 
 def generate_closed_loop(description: ModelDescription, experiment: Experiment, *, force: bool = False,
@@ -128,29 +110,30 @@ def generate_closed_loop(description: ModelDescription, experiment: Experiment, 
     -------
     GeneratedModel
     """
+    extra = {"variant": "closed-loop", "closed_loop": experiment.structural_key(),
+             "closed_loop_sha256": generator_sha256(("closed_loop.py", "paper_estimate.py", "soa.py", "codegen.py"),
+                                                    LOOP_SHARED_SOURCES)}
+    return _generate(description, "closed-loop", "loop", True, extra,
+                     lambda symbolic, tmp: write_loop_sources(symbolic, experiment, tmp), force, root)
+
+
+def _generate(description: ModelDescription, kind: str, label: str, parametric: bool, extra_inputs: dict, write,
+              force: bool, root) -> GeneratedModel:
+    """Hash the inputs, and unless a folder of that hash exists: derive, write the sources
+    (``write(symbolic, tmp) -> manifest entries``), compile, record, publish atomically."""
     root = Path(root) if root is not None else generated_root()
     compiler = compiler_identity()
-    inputs = {**hash_inputs(description, True), **compiler, "variant": "closed-loop",
-              "closed_loop": experiment.structural_key(),
-              "closed_loop_sha256": generator_sha256(("closed_loop.py", "paper_estimate.py", "soa.py", "codegen.py"),
-                                                     LOOP_SHARED_SOURCES)}
+    inputs = {**hash_inputs(description, parametric), **compiler, **extra_inputs}
     digest = code_digest(inputs)
 
     def builder(tmp: Path) -> dict:
         started = time.perf_counter()
-        symbolic = derive(description, parametric=True)
-        sources = write_loop_sources(symbolic, experiment, tmp)
+        symbolic = derive(description, parametric=parametric)
+        entries = write(symbolic, tmp)
         build = compile_library(tmp, compiler)
         return finish_manifest(tmp, {
-            "kind": "closed-loop",
-            "variant": "closed-loop",
-            "parametric": True,
-            "hash": digest,
-            **_model_record(description, symbolic),
-            "inputs": inputs,
-            **sources,
-            "build": build,
+            "kind": kind, "variant": inputs["variant"], "parametric": parametric, "hash": digest,
+            **_model_record(description, symbolic), "inputs": inputs, **entries, "build": build,
         }, (SOURCE, LIBRARY, FUNCTIONS), started)
 
-    name = f"{description.params.name}-loop-{digest}"
-    return build_cached(root, name, digest, builder, force)
+    return build_cached(root, f"{description.params.name}-{label}-{digest}", digest, builder, force)

@@ -34,6 +34,19 @@ typedef struct {
 
 CASADI_SYMBOL_EXPORT long long oscarm_loop_args_size(void) { return (long long)sizeof(oscarm_loop_args); }
 
+/* The struct's fields as locals of a driver: its loops then read values no store can alias. */
+#define OSC_UNPACK(job) \
+  const long long n_samples = (job)->n_samples, s0_stride = (job)->s0_stride, window_start = (job)->window_start; \
+  const double T = (job)->T; \
+  const double* s0 = (job)->s0; \
+  const double* const* in = (job)->in; \
+  const long long* stride_design = (job)->stride_design; \
+  const long long* stride_sample = (job)->stride_sample; \
+  double* obs_out = (job)->obs_out; \
+  double* state_out = (job)->state_out; \
+  double* metrics = (job)->metrics; \
+  long long* progress = (job)->progress
+
 /* Samples simulated so far by this call, over all designs, into the caller's counter (NULL:
    none), which another thread may read while the call runs (a progress display). */
 #define OSC_PROGRESS(count) do { if (progress) __atomic_fetch_add(progress, (long long)(count), __ATOMIC_RELAXED); } while (0)
@@ -104,17 +117,8 @@ static void osc_fill_nan(double* traj, long long from, long long n_samples, int 
 
 /* The reference driver: CasADi's generated step, one design at a time. */
 CASADI_SYMBOL_EXPORT int oscarm_simulate(const oscarm_loop_args* job) {
-  const long long n_designs = job->n_designs, n_samples = job->n_samples, s0_stride = job->s0_stride;
-  const long long window_start = job->window_start;
-  const double T = job->T;
-  const double* s0 = job->s0;
-  const double* const* in = job->in;
-  const long long* stride_design = job->stride_design;
-  const long long* stride_sample = job->stride_sample;
-  double* obs_out = job->obs_out;
-  double* state_out = job->state_out;
-  double* metrics = job->metrics;
-  long long* progress = job->progress;
+  OSC_UNPACK(job);
+  const long long n_designs = job->n_designs;
   const int nthreads = job->nthreads;
   casadi_int sz_arg, sz_res, sz_iw, sz_w;
   long long d;

@@ -5,16 +5,7 @@
    are accumulated lane-parallel for every lane, diverged or not: a diverged design's metrics
    are discarded at the end, so no lane needs masking in the loop. */
 static void osc_run_block@W@(const oscarm_loop_args* job, long long d0, long long lanes) {
-  const long long n_samples = job->n_samples, s0_stride = job->s0_stride, window_start = job->window_start;
-  const double T = job->T;
-  const double* s0 = job->s0;
-  const double* const* in = job->in;
-  const long long* stride_design = job->stride_design;
-  const long long* stride_sample = job->stride_sample;
-  double* obs_out = job->obs_out;
-  double* state_out = job->state_out;
-  double* metrics = job->metrics;
-  long long* progress = job->progress;
+  OSC_UNPACK(job);
   double s[OSC_NS * @W@], s_next[OSC_NS * @W@], obs[OSC_NOBS * @W@], tt[@W@];
   double inbuf[OSC_NIN][@MAXIN@ * @W@], invariant[@NINV@ * @W@ + 1];
   double sum_e2[OSC_M][@W@], sum_tail[OSC_M][@W@], max_progress[OSC_M][@W@], last_out[OSC_M][@W@];
