@@ -43,6 +43,40 @@ from oscarm.runtime.library import CompiledModel, open_library
 MAX_TRAJECTORY_BYTES = 2 * 1024**3
 #: Newton steps of the static equilibrium (quadratic convergence; 3 reach rounding).
 EQUILIBRIUM_ITERATIONS = 3
+#: The automatic start pose: each joint's range shrunk by this fraction at either end (a range
+#: of [-pi, pi] where a revolute joint has no limits, [-0.5, 0.5] m for a prismatic one) ...
+POSE_MARGIN = 0.1
+#: ... its midpoint, unless sigma_min(J) < POSE_REGULARITY sigma_max(J) there; then the best of
+#: POSE_SAMPLES uniform draws of numpy.random.default_rng(POSE_SEED) in the shrunk box.
+POSE_REGULARITY = 0.05
+POSE_SAMPLES = 256
+POSE_SEED = 0
+#: A start pose whose smallest singular value of J is below this is refused as singular.
+POSE_SINGULAR = 1e-3
+
+
+@dataclass(frozen=True)
+class StartPose:
+    """Where a run starts: the arm joints' values, where they came from, how regular J is.
+
+    Attributes
+    ----------
+    q0 : mapping of str to float
+        Every coordinate but the base's (which starts at static equilibrium), rad or m.
+    source : {"experiment", "params", "auto"}
+        The source of highest precedence that named a joint: the experiment's
+        ``initial_joints``, the parameter file's ``[initial]``, or none (automatic).
+    sigma_min, sigma_max : float
+        Extreme singular values of the task Jacobian J at the pose (base at 0).
+    """
+
+    q0: Mapping[str, float]
+    source: str
+    sigma_min: float
+    sigma_max: float
+
+    def __post_init__(self):
+        object.__setattr__(self, "q0", FrozenDict(self.q0))
 
 
 class LoopArgs(ctypes.Structure):
@@ -279,6 +313,9 @@ class ClosedLoop:
         self.nq, self.m = len(self.joint_names), len(self.task_axes)
         self.base = self.joint_names.index(info["base_joint"])
         self._inputs = tuple(info["inputs"])
+        self.lower = np.array([np.nan if x is None else float(x) for x in info["limits"]["lower"]])
+        self.upper = np.array([np.nan if x is None else float(x) for x in info["limits"]["upper"]])
+        self.initial = FrozenDict(info["initial"])
         missing = [name for name in (*self._inputs, "state", "obs", "metrics") if name not in self.layouts]
         if missing:
             raise KeyError(f"layouts {missing}")
@@ -311,6 +348,80 @@ class ClosedLoop:
             if name not in self.parameter_names:
                 raise OscarmError(f"model error names {name!r}, which is not a parameter ({', '.join(self.parameter_names)})")
 
+    def start_pose(self, experiment: Experiment | None = None, p: np.ndarray | None = None) -> StartPose:
+        """The start pose of an experiment: named joints, then an automatic regular pose.
+
+        Each arm joint takes, in order of precedence, the experiment's ``initial_joints``
+        (``--q0`` or a config file), the parameter file's ``[initial]`` table, or the automatic
+        value: the midpoint of its limits (0 without limits), or, if J is near-singular there
+        (sigma_min < 0.05 sigma_max), the most regular of 256 seeded draws in the limits shrunk
+        by 10 % at either end (:data:`POSE_MARGIN` and the constants beside it). Named joints keep
+        their values during the search.
+
+        Parameters
+        ----------
+        experiment : Experiment, optional
+            Default ``Experiment()``.
+        p : ndarray, shape (n_parameters,), optional
+            The plant's parameters J is evaluated with (default: :attr:`default_parameters`).
+
+        Returns
+        -------
+        StartPose
+
+        Raises
+        ------
+        OscarmError
+            If the pose names the base joint, leaves a joint's limits, or is singular
+            (sigma_min(J) < 1e-3).
+        """
+        experiment = experiment if experiment is not None else Experiment()
+        p = self.default_parameters if p is None else np.asarray(p, dtype=float)
+        base_name = self.joint_names[self.base]
+        named, source = {}, "auto"
+        for where, table in (("params", self.initial), ("experiment", experiment.initial_joints)):
+            if table:
+                named.update(table)
+                source = where
+        if base_name in named:
+            raise OscarmError(f"the start pose names the base joint {base_name!r}, which starts at static equilibrium "
+                              "(use initial_base_offset)")
+        for joint in named:
+            if joint not in self.joint_names:
+                raise OscarmError(f"the start pose names {joint!r}, which is not a joint ({', '.join(self.joint_names)})")
+        bounded = np.isfinite(self.lower) & np.isfinite(self.upper)
+        span = np.array([np.pi if kind.startswith("R") else 0.5 for kind in self.joint_types])
+        lo = np.where(bounded, self.lower, -span)
+        hi = np.where(bounded, self.upper, span)
+        shrunk_lo, shrunk_hi = lo + POSE_MARGIN * (hi - lo), hi - POSE_MARGIN * (hi - lo)
+        q = np.where(bounded, 0.5 * (self.lower + self.upper), 0.0)
+        q[self.base] = 0.0
+        for joint, value in named.items():
+            q[self.joint_names.index(joint)] = value
+        free = [i for i, name in enumerate(self.joint_names) if i != self.base and name not in named]
+        sigma = self._singular_values(q[None, :], p)[0]
+        if free and sigma[-1] < POSE_REGULARITY * sigma[0]:
+            draws = np.repeat(q[None, :], POSE_SAMPLES, axis=0)
+            rng = np.random.default_rng(POSE_SEED)
+            draws[:, free] = rng.uniform(shrunk_lo[free], shrunk_hi[free], (POSE_SAMPLES, len(free)))
+            sigmas = self._singular_values(draws, p)
+            best = int(np.argmax(sigmas[:, -1]))
+            q, sigma = draws[best], sigmas[best]
+        for i, name in enumerate(self.joint_names):
+            if i != self.base and bounded[i] and not (self.lower[i] <= q[i] <= self.upper[i]):
+                raise OscarmError(f"the start pose puts {name} at {q[i]:g}, outside its limits "
+                                  f"[{self.lower[i]:g}, {self.upper[i]:g}]")
+        if sigma[-1] < POSE_SINGULAR:
+            raise OscarmError(f"the start pose is singular: sigma_min(J) = {sigma[-1]:.3g} < {POSE_SINGULAR:g} "
+                              f"(at {', '.join(f'{n} = {q[i]:.4g}' for i, n in enumerate(self.joint_names) if i != self.base)})")
+        return StartPose({n: float(q[i]) for i, n in enumerate(self.joint_names) if i != self.base}, source,
+                         float(sigma[-1]), float(sigma[0]))
+
+    def _singular_values(self, q: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """Singular values of J (descending) at each row of q, shape (n, min(m, nq))."""
+        J = _reference_call(self.model, "J", q, np.repeat(np.atleast_2d(p), q.shape[0], axis=0))
+        return np.linalg.svd(J.reshape(q.shape[0], self.m, self.nq), compute_uv=False)
+
     def bind(self, experiment: Experiment | None = None, p_plant: np.ndarray | None = None) -> "BoundLoop":
         """This kernel with a fixed experiment (and plant): what the tuning drivers take."""
         return BoundLoop(self, experiment, p_plant)
@@ -336,8 +447,9 @@ class ClosedLoop:
         nq, m, base, model = self.nq, self.m, self.base, self.model
         factors = np.array([experiment.model_error.get(name, 1.0) for name in self.parameter_names])
         p_ctrl = p_plant * factors
+        pose = self.start_pose(experiment, p_plant[0])
         q0 = np.zeros(nq)
-        for joint, value in experiment.initial_joints.items():
+        for joint, value in pose.q0.items():
             q0[self.joint_names.index(joint)] = value
         rows = p_plant.shape[0]
         q0 = np.repeat(q0[None, :], rows, axis=0)
@@ -367,7 +479,7 @@ class ClosedLoop:
             w = np.zeros((1, self.layouts["w"].size))
         one = rows == 1
         prepared = {
-            "rows": rows, "s0": s0, "x_eq": x_eq, "H0": H0,
+            "rows": rows, "s0": s0, "x_eq": x_eq, "H0": H0, "pose": pose,
             "inputs": {"w": w, "p_plant": p_plant[0] if one else p_plant, "p_ctrl": p_ctrl[0] if one else p_ctrl,
                        "ref": ref[0] if one else ref, "cfg": cfg[0] if one else cfg},
         }
@@ -468,7 +580,7 @@ class ClosedLoop:
             H0=np.broadcast_to(prep["H0"], (n, m)).copy(),
             provenance={"kernel": str(self.folder), "kernel_hash": self.hash, "model": self.manifest["model"],
                         "parameters": dict(zip(names, p_plant[0].tolist())), "parameter_sets": p_plant.shape[0],
-                        "path": path},
+                        "path": path, "q0": dict(prep["pose"].q0), "q0_source": prep["pose"].source},
             **trajectories,
         )
 

@@ -278,8 +278,9 @@ SIMD_WIDTH = 8
 #: the fast and scalar paths compute what depends on them alone once per design.
 INVARIANT_INPUTS = (3, 4, 5, 6, 7)
 #: The dynamics a kernel folder carries besides its step, parametric like it: what the runtime
-#: needs to put the plant at static equilibrium (K, g) and the reference at the tip (tip).
-START_FUNCTIONS = ("K", "g", "tip")
+#: needs to put the plant at static equilibrium (K, g), the reference at the tip (tip) and to
+#: choose a regular start pose (J).
+START_FUNCTIONS = ("K", "g", "tip", "J")
 #: The C entry points of the three paths, by path name.
 DRIVERS = {"reference": "oscarm_simulate", "fast": "oscarm_simulate_fast", "scalar": "oscarm_simulate_scalar"}
 
@@ -338,11 +339,20 @@ def write_loop_sources(symbolic, experiment: Experiment, folder) -> dict:
     drivers, hoisted = loop_drivers(step, layouts)
     functions = {"step": step, **{name: symbolic.functions[name] for name in START_FUNCTIONS}}
     table = write_sources(functions, folder, batch=START_FUNCTIONS, extra_c=drivers)
+    pmodel = description.pinocchio_model()
+
+    def finite(x):  # JSON has no infinity: a missing limit is None
+        return float(x) if np.isfinite(x) else None
+
     return {
         "functions": table,
         "closed_loop": {
             "structure": experiment.structural_key(),
             "base_joint": description.params.base_joint,
+            # Position limits per coordinate (None: none) and the parameter file's start pose.
+            "limits": {"lower": [finite(x) for x in pmodel.lowerPositionLimit],
+                       "upper": [finite(x) for x in pmodel.upperPositionLimit]},
+            "initial": dict(description.params.initial),
             "layouts": {name: layout.to_json() for name, layout in layouts.items()},
             "inputs": list(LOOP_INPUTS),
             "drivers": dict(DRIVERS),

@@ -247,6 +247,13 @@ def describe(params: ParameterSet) -> ModelDescription:
     description = ModelDescription(params, urdf_xml, tuple(dict.fromkeys(includes)))
     description.robot  # noqa: B018 - runs the structural checks now, not at first use
     description.structure  # noqa: B018
+    for joint in params.initial:
+        if joint not in description.joint_names:
+            raise OscarmError(f"{params.path}: [initial] names {joint!r}, which is not a joint "
+                              f"({', '.join(description.joint_names)})")
+        if joint == params.base_joint:
+            raise OscarmError(f"{params.path}: [initial] names the base joint {joint!r}, which always starts at "
+                              "static equilibrium (use initial_base_offset)")
     return description
 
 

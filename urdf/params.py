@@ -85,6 +85,9 @@ class ParameterSet:
         Joint name to the name of its stiffness (K) or damping (D) parameter.
     parameters : dict of str to Parameter
         Every parameter, in file order.
+    initial : dict of str to float
+        The ``[initial]`` table: start angles (rad) or positions (m) of arm joints by name, used
+        where an experiment names none (see :meth:`oscarm.runtime.ClosedLoop.start_pose`).
     """
 
     path: Path
@@ -98,6 +101,7 @@ class ParameterSet:
     springs: dict[str, str] = field(default_factory=dict)
     dampers: dict[str, str] = field(default_factory=dict)
     parameters: dict[str, Parameter] = field(default_factory=dict)
+    initial: dict[str, float] = field(default_factory=dict)
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -182,7 +186,7 @@ def parse_parameters(text: str, path: Path) -> ParameterSet:
     for key in ("name", "xacro", "base_joint", "tip_frame"):
         if not isinstance(model.get(key), str) or not model[key]:
             raise OscarmError(f"{where}: [model] needs a string {key!r}")
-    unknown = set(data) - {"model", "springs", "dampers", "parameters"}
+    unknown = set(data) - {"model", "springs", "dampers", "parameters", "initial"}
     if unknown:
         raise OscarmError(f"{where}: unknown table(s) {', '.join(sorted(unknown))}")
 
@@ -234,6 +238,8 @@ def parse_parameters(text: str, path: Path) -> ParameterSet:
     if not axes or len(set(axes)) != len(axes) or any(a not in AXES for a in axes):
         raise OscarmError(f"{where}: task_axes must be distinct axes among x, y, z (got {axes})")
 
+    initial = {str(joint): _number(value, f"{where}: [initial] {joint}")
+               for joint, value in _table(data, "initial", where).items()}
     xacro = (path.parent / model["xacro"]).resolve()
     return ParameterSet(
         path=path,
@@ -247,6 +253,7 @@ def parse_parameters(text: str, path: Path) -> ParameterSet:
         springs=joint_map("springs", "stiffness"),
         dampers=joint_map("dampers", "damping"),
         parameters=parameters,
+        initial=initial,
     )
 
 

@@ -212,7 +212,47 @@ def _experiment(args, description):
     if args.model_error is not None:
         kinds = {n: p.kind for n, p in description.params.parameters.items()}
         fields["model_error"] = parse_model_error(args.model_error, description.params.names, kinds)
+    q0 = _start_pose_option(args)
+    if q0:
+        fields["initial_joints"] = {**fields.get("initial_joints", {}), **q0}
     return experiment_from_mapping(fields, args.verb), gains_table
+
+
+def _start_pose_option(args) -> dict[str, float]:
+    """``--q0 NAME=VALUE,...`` as a dict (empty without the flag)."""
+    text = getattr(args, "q0", None)
+    if text is None:
+        return {}
+    out = {}
+    for item in text.split(","):
+        name, sep, value = item.partition("=")
+        try:
+            if not sep or not name.strip():
+                raise ValueError
+            out[name.strip()] = float(value)
+        except ValueError:
+            raise OscarmError(f"--q0 expects NAME=VALUE[,NAME=VALUE...] in rad or m (got {item!r})") from None
+        if not np.isfinite(out[name.strip()]):
+            raise OscarmError(f"--q0 {name.strip()} must be finite (got {value!r})")
+    return out
+
+
+def _experiment_of_config(args):
+    """The Experiment of ``--config`` (or the default) with ``--q0`` applied (sweep, tune)."""
+    from dataclasses import replace
+
+    from oscarm.experiment import Experiment, load_experiment
+
+    experiment = load_experiment(args.config)[0] if args.config else Experiment()
+    q0 = _start_pose_option(args)
+    return replace(experiment, initial_joints={**experiment.initial_joints, **q0}) if q0 else experiment
+
+
+def _q0_source(args, experiment, source: str) -> str:
+    """Where the start pose came from, as the CLI reports it: flag, config, params or auto."""
+    if source != "experiment":
+        return source
+    return "flag" if getattr(args, "q0", None) is not None else "config"
 
 
 def cmd_simulate(args) -> int:
@@ -247,6 +287,8 @@ def cmd_simulate(args) -> int:
     summary = result.summary(0)
     public = {axis: summary[axis] for axis in result.task_axes}
     public.update({k: summary[k] for k in ("base_rms", "base_peak", "diverged", "diverged_at")})
+    public["q0"] = dict(result.provenance["q0"])
+    public["q0_source"] = _q0_source(args, experiment, result.provenance["q0_source"])
     if args.out:
         columns, data = trajectory_table(result, description.structure.joint_types)
         title = (f"{experiment.label} ({experiment.mode}), Kp={gains.Kp[0].tolist()}, "
@@ -320,11 +362,11 @@ def _print_table(table, paper=None) -> None:
 
 
 def cmd_sweep(args) -> int:
-    from oscarm.experiment import Experiment, load_experiment
+    from oscarm.experiment import Experiment
     from oscarm.simulation import Simulator
     from oscarm.tuning.sweeps import PAPER_X_J, sweep
 
-    experiment = load_experiment(args.config)[0] if args.config else Experiment()
+    experiment = _experiment_of_config(args)
     simulator = Simulator(experiment, _parameter_set(args))
     table = sweep(args.axis, simulator=simulator, zeta=_zeta(args.zeta), form=args.form)
     if args.json:
@@ -374,7 +416,6 @@ def cmd_gra(args) -> int:
 def cmd_tune(args) -> int:
     from dataclasses import replace
 
-    from oscarm.experiment import Experiment, load_experiment
     from oscarm.simulation import Simulator
     from oscarm.tuning.modification import (
         PAPER_SEQUENCE_X,
@@ -387,7 +428,7 @@ def cmd_tune(args) -> int:
     start = _vector(args.start, "start")
     if start.size != 3:
         raise OscarmError(f"--start needs 3 values KP,KD,KI (got {start.size})")
-    experiment = load_experiment(args.config)[0] if args.config else Experiment()
+    experiment = _experiment_of_config(args)
     pset = _parameter_set(args)
     sim = Simulator(experiment, pset)
     axes = tuple(sim.task_axes) if args.axis == "both" else (args.axis,)
@@ -509,6 +550,10 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--zeta", default="0.5", metavar="Z", help="distinguishing coefficient of Eq. 28, in [0, 1]")
         p.add_argument("--form", default="paper", metavar="paper|deng", help="Eq. 26 as printed, or the unit-free Deng form")
 
+    def start_pose_option(p):
+        p.add_argument("--q0", metavar="NAME=VALUE,...",
+                       help="start pose of arm joints [rad, m]; the rest: the parameter file's [initial], then automatic")
+
     def experiment_options(p):
         p.add_argument("--config", metavar="FILE", help="experiment file (TOML: [experiment], [gains])")
         p.add_argument("--step", metavar="DX,DY", help="step from the initial tip position [m]; default the Table 1 step")
@@ -553,6 +598,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim = verbs.add_parser("simulate", help="simulate the closed loop (CCTC, ACCTC, ZN) for one gain design")
     model_options(sim)
     experiment_options(sim)
+    start_pose_option(sim)
     sim.add_argument("--kp", metavar="KX,KY", help="proportional gains per task axis [1/s^2]; default 40")
     sim.add_argument("--kd", metavar="KX,KY", help="derivative gains [1/s]; default 10")
     sim.add_argument("--ki", metavar="KX,KY", help="integral gains [1/s^3]; default 0")
@@ -565,6 +611,7 @@ def build_parser() -> argparse.ArgumentParser:
     model_options(sw)
     sw.add_argument("--axis", default="x", metavar="x|y", help="task axis swept and graded; default x")
     sw.add_argument("--config", metavar="FILE", help="experiment file (TOML [experiment]); default the Table 1 step")
+    start_pose_option(sw)
     grey_options(sw)
     sw.set_defaults(run=cmd_sweep)
 
@@ -581,6 +628,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="initial gains on every axis; default the paper's 50,60,70")
     tu.add_argument("--axis", default="both", metavar="x|y|both", help="axes to tune (X first); default both")
     tu.add_argument("--config", metavar="FILE", help="experiment file (TOML [experiment])")
+    start_pose_option(tu)
     tu.add_argument("--zn", action="store_true", help="also compare with Ziegler-Nichols (Eq. 31) over 20 s")
     tu.set_defaults(run=cmd_tune)
 

@@ -98,8 +98,11 @@ class Experiment:
     initial_base_offset, initial_base_velocity : float
         Initial base displacement from static equilibrium (m) and base velocity (m/s).
     initial_joints : mapping of str to float
-        Initial arm joint angles by joint name, rad (default theta1 = pi/4, theta2 = pi/2).
-        Stored read-only (a :class:`~oscarm.records.FrozenDict`), as is ``model_error``.
+        Start angles (rad) or positions (m) of arm joints by name. Empty (the default): the
+        parameter file's ``[initial]`` table, then an automatic regular pose for the joints
+        neither names (:meth:`oscarm.runtime.ClosedLoop.start_pose`). The base always starts at
+        static equilibrium. Stored read-only (a :class:`~oscarm.records.FrozenDict`), as is
+        ``model_error``.
     pseudo_inverse : {"pinv", "dls", "dynamic"}
         ``"pinv"``: J+ = J^T (J J^T)^-1 (Eq. 13). ``"dls"``: damped least squares
         J^T (J J^T + lambda^2 I)^-1, with lambda^2 = ``dls_damping``^2 (1 - (s/eps)^2) when the
@@ -152,7 +155,7 @@ class Experiment:
     impulse_width: float = 0.01
     initial_base_offset: float = 0.0
     initial_base_velocity: float = 0.0
-    initial_joints: Mapping[str, float] = field(default_factory=lambda: {"theta1": math.pi / 4, "theta2": math.pi / 2})
+    initial_joints: Mapping[str, float] = field(default_factory=dict)
     pseudo_inverse: str = "pinv"
     dls_damping: float = 0.01
     dls_threshold: float = 0.02

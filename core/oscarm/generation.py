@@ -111,6 +111,7 @@ def generate_closed_loop(description: ModelDescription, experiment: Experiment, 
     GeneratedModel
     """
     extra = {"variant": "closed-loop", "closed_loop": experiment.structural_key(),
+             "initial": dict(description.params.initial),
              "closed_loop_sha256": generator_sha256(("closed_loop.py", "paper_estimate.py", "soa.py", "codegen.py"),
                                                     LOOP_SHARED_SOURCES)}
     return _generate(description, "closed-loop", "loop", True, extra,
