@@ -34,7 +34,17 @@ import numpy as np
 
 from oscarm.errors import OscarmError
 from oscarm.experiment import Experiment, Gains
-from oscarm.manifest import LIBRARY, METRIC_AXIS, REBUILD_HINT, Layout, read_manifest
+from oscarm.manifest import (
+    DIVERGED_BASE,
+    DIVERGED_JOINT,
+    DIVERGED_NAN,
+    DIVERGED_NONE,
+    LIBRARY,
+    METRIC_AXIS,
+    REBUILD_HINT,
+    Layout,
+    read_manifest,
+)
 from oscarm.records import FrozenDict, finite_or_none, freeze, freeze_array
 from oscarm.runtime.library import CompiledModel, open_library
 
@@ -118,7 +128,9 @@ class SimulationResult:
     metrics : mapping of str to ndarray
         ``rms``, ``settling_time``, ``overshoot``, ``steady_state_error`` (n, m); ``base_rms``,
         ``base_peak`` (n,); ``effort_rms`` (n, nq); ``diverged`` (n,) bool; ``diverged_at``
-        (n,), s, NaN where not diverged.
+        (n,), s, NaN where not diverged; ``diverged_reason`` (n,) str: ``""`` where not
+        diverged, else ``"nan"`` (a non-finite state), ``"base_bound"`` or
+        ``"joint_limit:<joint>"``.
     x_eq : ndarray, shape (n,)
         Static equilibrium of the base, m.
     H0 : ndarray, shape (n, m)
@@ -175,6 +187,7 @@ class SimulationResult:
         out["effort_rms"] = {j: finite_or_none(x) for j, x in zip(self.joint_names, self.metrics["effort_rms"][i])}
         out["diverged"] = bool(self.metrics["diverged"][i])
         out["diverged_at"] = finite_or_none(self.metrics["diverged_at"][i])
+        out["diverged_reason"] = str(self.metrics["diverged_reason"][i]) or None
         return out
 
 
@@ -639,12 +652,24 @@ class ClosedLoop:
             raise OscarmError("the compiled closed loop failed")
         return metrics, obs, states
 
+    def diverged_reason(self, code: float) -> str:
+        """The name of a divergence code: "" (none), "nan", "base_bound" or "joint_limit:<joint>"."""
+        code = int(code)
+        if code == DIVERGED_NONE:
+            return ""
+        if code == DIVERGED_NAN:
+            return "nan"
+        if code == DIVERGED_BASE:
+            return "base_bound"
+        return f"joint_limit:{self.joint_names[code - DIVERGED_JOINT]}"
+
     def _metrics(self, raw: np.ndarray, experiment: Experiment) -> dict[str, np.ndarray]:
         """The metrics vector per design, split by the manifest's metrics layout."""
         out = {name: raw[:, sl].copy() for name, sl in self.layouts["metrics"].slices().items()}
         for name in ("base_rms", "base_peak", "diverged_at"):
             out[name] = out[name][:, 0]
         out["diverged"] = out["diverged"][:, 0] == 1
+        out["diverged_reason"] = np.array([self.diverged_reason(code) for code in out["diverged_reason"][:, 0]])
         no_step = np.abs(np.asarray(experiment.step)) == 0
         if experiment.reference == "circle":
             no_step[:] = True

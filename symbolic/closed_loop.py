@@ -39,7 +39,7 @@ import numpy as np
 
 from oscarm.errors import OscarmError
 from oscarm.experiment import Experiment, zn_settings
-from oscarm.manifest import CFG, LOOP_INPUTS, Layout, loop_layouts
+from oscarm.manifest import CFG, DIVERGED_BASE, DIVERGED_JOINT, DIVERGED_NAN, DIVERGED_NONE, LOOP_INPUTS, Layout, loop_layouts
 from oscarm.symbolic.codegen import render, write_sources
 from oscarm.symbolic.soa import emit_soa
 
@@ -255,16 +255,18 @@ def build_step(symbolic, experiment: Experiment, controller_functions: dict | No
     Hd, _, _ = reference(experiment.reference, t, H0, step_size, move_time, radius, period)
     e_true = Hd - H_true
     base_rel = q[base] - c["x_eq"]
-    out_of_bounds = ca.fabs(base_rel) > c["base_bound"]
-    for i in range(nq):
+    # Why the state is out of bounds (0: it is not): the base first, then the first joint.
+    bad = ca.SX(DIVERGED_NONE)
+    for i in reversed(range(nq)):
         if i != base and np.isfinite(lower[i]) and np.isfinite(upper[i]):
-            out_of_bounds = ca.logic_or(out_of_bounds, ca.logic_or(q[i] < lower[i], q[i] > upper[i]))
+            bad = ca.if_else(ca.logic_or(q[i] < lower[i], q[i] > upper[i]), DIVERGED_JOINT + i, bad)
+    bad = ca.if_else(ca.fabs(base_rel) > c["base_bound"], DIVERGED_BASE, bad)
     has_step = ca.fabs(step_size) > 0
     safe_step = ca.if_else(has_step, step_size, 1)
     progress = ca.if_else(has_step, (H_true - H0) / safe_step, 0)
     outside = ca.if_else(ca.logic_and(has_step, ca.fabs(e_true) > 0.02 * ca.fabs(step_size)), 1, 0)
     parts = {"H": H_true, "Hd": Hd, "e": e_true, "tau": tau_obs, "base": base_rel,
-             "bad": ca.if_else(out_of_bounds, 1, 0), "progress": progress, "outside": outside}
+             "bad": bad, "progress": progress, "outside": outside}
     obs = ca.vertcat(*(parts[name] for name in layouts["obs"].names))
     return ca.Function(
         "step", [s, t, w, gains, p_plant, p_ctrl, ref, cfg], [s_next, obs],
@@ -294,7 +296,7 @@ def loop_drivers(step: ca.Function, layouts: dict[str, Layout]) -> tuple[str, di
     if sizes != [step.size1_in(k) for k in range(2, 2 + len(LOOP_INPUTS))] or step.size1_in(0) != layouts["state"].size:
         raise OscarmError("the closed-loop step's inputs do not match their layouts")
     defines = [f"#define OSC_NS {layouts['state'].size}", f"#define OSC_NOBS {layouts['obs'].size}",
-               f"#define OSC_NMET {layouts['metrics'].size}"]
+               f"#define OSC_NMET {layouts['metrics'].size}", f"#define OSC_DIVERGED_NAN {DIVERGED_NAN}"]
     for layout, prefix in (("obs", "OSC_OBS"), ("metrics", "OSC_MET")):
         defines += [f"#define {prefix}_{block.upper()} {sl.start}" for block, sl in layouts[layout].slices().items()]
     m, nq = layouts["obs"]["H"].stop, layouts["state"]["q"].stop

@@ -164,6 +164,9 @@ def test_emitted_paths_equal_casadi_generated_reference_path(name):
             a, b = getattr(emitted, key), getattr(reference, key)
             assert np.max(np.abs(a - b)) <= 1e-12 * max(1.0, np.abs(b).max()), (path, key)
         for key, values in reference.metrics.items():
+            if values.dtype.kind == "U":  # the divergence reasons: names, equal or not
+                np.testing.assert_array_equal(emitted.metrics[key], values, err_msg=f"{path} {key}")
+                continue
             np.testing.assert_allclose(emitted.metrics[key], values, rtol=1e-10, atol=1e-13, err_msg=f"{path} {key}")
 
 
@@ -297,6 +300,29 @@ def test_divergence_is_flagged_and_does_not_stop_the_batch():
     summary = result.summary(1)
     assert summary["diverged"] is True and summary["x"]["rms"] is None
     assert json.dumps(summary)  # no NaN reaches JSON
+    assert result.summary(0)["diverged_reason"] is None and result.metrics["diverged_reason"][0] == ""
+    assert summary["diverged_reason"] in ("nan", "base_bound", "joint_limit:theta1", "joint_limit:theta2")
+
+
+@pytest.mark.parametrize("path", ["fast", "scalar", "reference"])
+def test_why_a_design_diverged(path, tmp_path):
+    """The base beyond its bound, and a joint beyond its URDF limits, each named, on every path."""
+    from test_bad_input import XACRO, write_model
+
+    pushed = simulate(Experiment(disturbance="impulse", disturbance_amplitude=50.0, base_bound=0.001))
+    assert pushed.summary()["diverged_reason"] == "base_bound"
+    assert np.all(np.abs(pushed.base[0][pushed.t < pushed.summary()["diverged_at"]]) <= 0.001)
+    text = XACRO.read_text()
+    start = text.index('<limit lower="${-pi}" upper="${pi}"', text.index('<joint name="theta2"'))
+    text = text[:start] + '<limit lower="1.55" upper="1.60"' + text[start + len('<limit lower="${-pi}" upper="${pi}"'):]
+    from oscarm.simulation import Simulator
+
+    result = Simulator(Experiment(), write_model(tmp_path, text)).run(path=path)
+    assert result.summary()["diverged_reason"] == "joint_limit:theta2"
+    before = result.t < result.summary()["diverged_at"]
+    theta2 = result.q[0, before, 2]
+    assert np.all((1.55 <= theta2) & (theta2 <= 1.60))
+    assert min(theta2.min() - 1.55, 1.60 - theta2.max()) < 1e-3  # it was on its way out
 
 
 def test_metrics_against_numpy_on_the_trajectory():

@@ -286,7 +286,7 @@ def cmd_simulate(args) -> int:
         progress=long_run and not args.quiet and not args.json)
     summary = result.summary(0)
     public = {axis: summary[axis] for axis in result.task_axes}
-    public.update({k: summary[k] for k in ("base_rms", "base_peak", "diverged", "diverged_at")})
+    public.update({k: summary[k] for k in ("base_rms", "base_peak", "diverged", "diverged_at", "diverged_reason")})
     public["q0"] = dict(result.provenance["q0"])
     public["q0_source"] = _q0_source(args, experiment, result.provenance["q0_source"])
     if args.out:
@@ -323,7 +323,7 @@ def cmd_simulate(args) -> int:
                   f"{fmt(d['steady_state_error'], '18.4g')}")
         print(f"base from equilibrium: RMS {fmt(summary['base_rms'], '.4g')} m, peak {fmt(summary['base_peak'], '.4g')} m")
         if summary["diverged"]:
-            print(f"DIVERGED at t = {summary['diverged_at']:.4g} s")
+            print(f"DIVERGED at t = {summary['diverged_at']:.4g} s ({summary['diverged_reason']})")
         if args.out:
             print(f"wrote trajectory.csv, metrics.json, response.png{', animation.gif' if args.animate else ''} to {args.out}")
     return 0

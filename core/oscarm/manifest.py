@@ -168,6 +168,11 @@ CFG = ("dt", "dls_damping", "dls_threshold", "null_space_gain", "quantization", 
 #: The metrics per task axis (a block of m values each in the metrics vector).
 METRIC_AXIS = ("rms", "settling_time", "overshoot", "steady_state_error")
 
+#: Why a design diverged, as the observation's ``bad`` entry and the metric
+#: ``diverged_reason`` encode it: not at all, a non-finite state, the base beyond its bound,
+#: or coordinate i beyond its limits (DIVERGED_JOINT + i).
+DIVERGED_NONE, DIVERGED_NAN, DIVERGED_BASE, DIVERGED_JOINT = 0, 1, 2, 3
+
 
 def state_layout(nq: int, m: int, delayed: bool) -> Layout:
     """The loop state: q, v, the integral of the error eps (Eq. 18), the ZN filter state yf,
@@ -199,16 +204,17 @@ def cfg_layout() -> Layout:
 
 def observation_layout(m: int, nq: int) -> Layout:
     """One sample's observation: true tip H, reference Hd, error e, effort tau, base from
-    equilibrium, the out-of-bounds flag, the step-response progress and the 2 %-band flag."""
+    equilibrium, ``bad`` (why the state is out of bounds, :data:`DIVERGED_BASE` and after, or
+    0), the step-response progress and the 2 %-band flag."""
     return Layout.of(("H", m), ("Hd", m), ("e", m), ("tau", nq), ("base", 1), ("bad", 1), ("progress", m),
                      ("outside", m))
 
 
 def metrics_layout(m: int, nq: int) -> Layout:
     """One design's metrics: :data:`METRIC_AXIS` per axis, base RMS and peak, effort RMS per
-    actuator, the divergence flag and time."""
+    actuator, the divergence flag, time and reason (:data:`DIVERGED_NONE` ...)."""
     return Layout.of(*((name, m) for name in METRIC_AXIS), ("base_rms", 1), ("base_peak", 1), ("effort_rms", nq),
-                     ("diverged", 1), ("diverged_at", 1))
+                     ("diverged", 1), ("diverged_at", 1), ("diverged_reason", 1))
 
 
 def loop_layouts(nq: int, m: int, controller: str, delayed: bool, n_parameters: int) -> dict[str, Layout]:

@@ -54,7 +54,7 @@ CASADI_SYMBOL_EXPORT long long oscarm_loop_args_size(void) { return (long long)s
 /* Online metrics of one design; obs[i * stride] is observation entry i. */
 typedef struct {
   double sum_e2[OSC_M], sum_abs_tail[OSC_M], max_progress[OSC_M], sum_tau2[OSC_NQ];
-  double sum_base2, max_base, diverged_at;
+  double sum_base2, max_base, diverged_at, reason;
   long long last_out[OSC_M], n_tail;
   int diverged;
 } osc_acc;
@@ -69,8 +69,8 @@ static void osc_acc_init(osc_acc* a) {
 /* Account for sample k at time t; returns 1 if the design diverged at this sample. */
 static int osc_acc_sample(osc_acc* a, const double* obs, long long stride, long long k, double t, long long window_start) {
   int i;
-  for (i = 0; i < OSC_NOBS; ++i) if (!isfinite(obs[i * stride])) { a->diverged = 1; break; }
-  if (!a->diverged && obs[OSC_OBS_BAD * stride] != 0) a->diverged = 1;
+  for (i = 0; i < OSC_NOBS; ++i) if (!isfinite(obs[i * stride])) { a->diverged = 1; a->reason = OSC_DIVERGED_NAN; break; }
+  if (!a->diverged && obs[OSC_OBS_BAD * stride] != 0) { a->diverged = 1; a->reason = obs[OSC_OBS_BAD * stride]; }
   if (a->diverged) { a->diverged_at = t; return 1; }
   if (k >= 1) {
     for (i = 0; i < OSC_M; ++i) {
@@ -93,6 +93,7 @@ static void osc_acc_finish(const osc_acc* a, double* met, long long n_samples, d
     for (i = 0; i < OSC_NMET; ++i) met[i] = NAN;
     met[OSC_MET_DIVERGED] = 1;
     met[OSC_MET_DIVERGED_AT] = a->diverged_at;
+    met[OSC_MET_DIVERGED_REASON] = a->reason;
     return;
   }
   for (i = 0; i < OSC_M; ++i) {
@@ -106,6 +107,7 @@ static void osc_acc_finish(const osc_acc* a, double* met, long long n_samples, d
   for (i = 0; i < OSC_NQ; ++i) met[OSC_MET_EFFORT_RMS + i] = sqrt(a->sum_tau2[i] / (double)n_samples);
   met[OSC_MET_DIVERGED] = 0;
   met[OSC_MET_DIVERGED_AT] = NAN;
+  met[OSC_MET_DIVERGED_REASON] = 0;
 }
 
 static void osc_fill_nan(double* traj, long long from, long long n_samples, int width) {
@@ -145,12 +147,13 @@ CASADI_SYMBOL_EXPORT int oscarm_simulate(const oscarm_loop_args* job) {
         if ((k & 1023) == 1023) { OSC_PROGRESS(1024); counted += 1024; }
         t = (double)k * T;
         for (j = 0; j < OSC_NIN; ++j) arg[2 + j] = in[j] + d * stride_design[j] + k * stride_sample[j];
-        if (oscarm_step(arg, res, iw, w, 0)) { acc.diverged = 1; acc.diverged_at = t; break; }
+        if (oscarm_step(arg, res, iw, w, 0)) { acc.diverged = 1; acc.diverged_at = t; acc.reason = OSC_DIVERGED_NAN; break; }
         if (state_d) memcpy(state_d + k * OSC_NS, s, sizeof(s));
         if (obs_d) memcpy(obs_d + k * OSC_NOBS, obs, sizeof(obs));
         if (osc_acc_sample(&acc, obs, 1, k, t, window_start)) break;
         if (k == n_samples) break;
-        for (i = 0; i < OSC_NS; ++i) if (!isfinite(s_next[i])) { acc.diverged = 1; acc.diverged_at = t + T; break; }
+        for (i = 0; i < OSC_NS; ++i)
+          if (!isfinite(s_next[i])) { acc.diverged = 1; acc.diverged_at = t + T; acc.reason = OSC_DIVERGED_NAN; break; }
         if (acc.diverged) break;
         memcpy(s, s_next, sizeof(s));
       }

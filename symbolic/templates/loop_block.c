@@ -9,7 +9,7 @@ static void osc_run_block@W@(const oscarm_loop_args* job, long long d0, long lon
   double s[OSC_NS * @W@], s_next[OSC_NS * @W@], obs[OSC_NOBS * @W@], tt[@W@];
   double inbuf[OSC_NIN][@MAXIN@ * @W@], invariant[@NINV@ * @W@ + 1];
   double sum_e2[OSC_M][@W@], sum_tail[OSC_M][@W@], max_progress[OSC_M][@W@], last_out[OSC_M][@W@];
-  double sum_tau2[OSC_NQ][@W@], sum_base2[@W@], max_base[@W@], nonfinite[@W@], diverged_at[@W@];
+  double sum_tau2[OSC_NQ][@W@], sum_base2[@W@], max_base[@W@], nonfinite[@W@], diverged_at[@W@], reason[@W@];
   const double* args[2 + OSC_NIN];
   double* outs[2];
   int done[@W@];
@@ -19,6 +19,7 @@ static void osc_run_block@W@(const oscarm_loop_args* job, long long d0, long lon
     long long d = d0 + (l < lanes ? l : lanes - 1);
     done[l] = l >= lanes;
     diverged_at[l] = NAN;
+    reason[l] = 0;
     sum_base2[l] = 0; max_base[l] = 0;
     for (a = 0; a < OSC_M; ++a) { sum_e2[a][l] = 0; sum_tail[a][l] = 0; max_progress[a][l] = -INFINITY; last_out[a][l] = 0; }
     for (i = 0; i < OSC_NQ; ++i) sum_tau2[i][l] = 0;
@@ -59,7 +60,10 @@ static void osc_run_block@W@(const oscarm_loop_args* job, long long d0, long lon
     for (i = 0; i < OSC_NOBS; ++i)
       for (l = 0; l < @W@; ++l) nonfinite[l] += obs[i * @W@ + l] * 0.0;
     for (l = 0; l < lanes; ++l)
-      if (!done[l] && nonfinite[l] != 0) { done[l] = 1; --alive; diverged_at[l] = t; }
+      if (!done[l] && nonfinite[l] != 0) {
+        /* NaN: a non-finite observation; else the step's own reason for the state being out of bounds. */
+        done[l] = 1; --alive; diverged_at[l] = t; reason[l] = nonfinite[l] != nonfinite[l] ? OSC_DIVERGED_NAN : nonfinite[l];
+      }
     if (k >= 1) {
       const int tail = k >= window_start;
       n_tail += tail;
@@ -84,7 +88,7 @@ static void osc_run_block@W@(const oscarm_loop_args* job, long long d0, long lon
     for (i = 0; i < OSC_NS; ++i)
       for (l = 0; l < @W@; ++l) nonfinite[l] += s_next[i * @W@ + l] * 0.0;
     for (l = 0; l < lanes; ++l)
-      if (!done[l] && nonfinite[l] != 0) { done[l] = 1; --alive; diverged_at[l] = t + T; }
+      if (!done[l] && nonfinite[l] != 0) { done[l] = 1; --alive; diverged_at[l] = t + T; reason[l] = OSC_DIVERGED_NAN; }
     memcpy(s, s_next, sizeof(s));
   }
   for (l = 0; l < lanes; ++l) {
@@ -95,6 +99,7 @@ static void osc_run_block@W@(const oscarm_loop_args* job, long long d0, long lon
       long long from = (long long)llround(diverged_at[l] / T);
       acc.diverged = 1;
       acc.diverged_at = diverged_at[l];
+      acc.reason = reason[l];
       osc_fill_nan(state_out ? state_out + d * (n_samples + 1) * OSC_NS : 0, from, n_samples, OSC_NS);
       osc_fill_nan(obs_out ? obs_out + d * (n_samples + 1) * OSC_NOBS : 0, from, n_samples, OSC_NOBS);
     }
