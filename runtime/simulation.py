@@ -277,7 +277,9 @@ class ClosedLoop:
     parameter_kinds : mapping of str to str
         ``mass``, ``length``, ``stiffness``, ... per parameter.
     default_parameters : ndarray, shape (n_parameters,)
-        The plant's parameter values the kernel was generated with (its default ``p_plant``).
+        The default ``p_plant``: the values of whoever generated the folder first (one kernel
+        serves every parameter set of a model), so pass your own; a
+        :class:`oscarm.simulation.Simulator` passes its parameter file's.
     layouts : mapping of str to Layout
         State, input, observation and metrics layouts, from the manifest.
     model : CompiledModel

@@ -96,8 +96,14 @@ def hash_inputs(description: ModelDescription, parametric: bool) -> dict:
         "oscarm_codegen_sha256": generator_sha256(("codegen.py", "derive.py", "soa.py"), (Path(oscarm.manifest.__file__),)),
     }
     if not parametric:
-        inputs["urdf_sha256"] = hashlib.sha256(description.urdf_xml.encode()).hexdigest()
+        inputs["urdf_sha256"] = hashlib.sha256(_without_comments(description.urdf_xml).encode()).hexdigest()
     return inputs
+
+
+def _without_comments(xml: str) -> str:
+    """The URDF without its XML comments: xacro writes the xacro's absolute path into one, and
+    the code must not depend on where the checkout lies."""
+    return re.sub(r"<!--.*?-->", "", xml, flags=re.S)
 
 
 def _sha256_files(paths) -> str:
@@ -113,10 +119,11 @@ def _sha256_files(paths) -> str:
 def code_digest(inputs: Mapping) -> str:
     """The 16-hex-digit content hash of :func:`hash_inputs` (plus whatever the caller added)."""
     hashed = dict(inputs)
-    if hashed["variant"] == "parametric":
+    if hashed["variant"] in ("parametric", "closed-loop"):
         # The code of a parametric build does not depend on the values, only the defaults
-        # recorded in the manifest do: one build serves every parameter set. (A closed-loop
-        # kernel keeps them: its defaults are the plant it runs when given no other.)
+        # recorded in the manifest do: one build serves every parameter set. Whoever built the
+        # folder first left their values as its defaults; callers pass their own (compile_model
+        # and Simulator do).
         hashed["parameters"] = {n: {k: v for k, v in p.items() if k != "value"} for n, p in hashed["parameters"].items()}
     hashed.pop("xacro")  # the path is provenance; its content is hashed
     return sha256_json(hashed)[:16]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import multiprocessing
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -210,3 +211,50 @@ def test_clean_empties_the_folder(tmp_path, monkeypatch, capsys):
     out = json.loads(capsys.readouterr().out)
     assert len(out["removed"]) >= 1
     assert [p for p in root.iterdir()] == []
+
+
+def test_a_new_parameter_value_reuses_the_closed_loop_kernel():
+    """The kernel is parametric: --set builds nothing new, and each run uses its own values."""
+    from oscarm.simulation import Simulator
+
+    first = Simulator(overrides={"m2": 0.41})
+    second = Simulator(overrides={"m2": 0.47})
+    assert second.loop.folder == first.loop.folder and second.generated.cache_hit
+    a, b = first.run(store_trajectories=False), second.run(store_trajectories=False)
+    assert a.provenance["parameters"]["m2"] == 0.41 and b.provenance["parameters"]["m2"] == 0.47
+    # A heavier tip needs more torque; the tracking error hardly depends on the model (Eq. 19:
+    # exactly not in continuous mode; through the 1 ms zero-order hold here, by ~1e-6).
+    assert b.metrics["effort_rms"][0, 1] > a.metrics["effort_rms"][0, 1]
+    np.testing.assert_allclose(b.metrics["rms"], a.metrics["rms"], rtol=1e-5)
+
+
+def test_no_hash_depends_on_where_the_model_lies(tmp_path):
+    """An identical copy of the xacro and its parameter file elsewhere hits the same cache."""
+    from oscarm.experiment import Experiment
+    from oscarm.generation import generate_closed_loop
+
+    root = tmp_path / "gen"
+    copy = tmp_path / "elsewhere"
+    copy.mkdir()
+    shutil.copy(DEFAULT_PARAMS.parent.parent / "arm2r_on_spring_base.urdf.xacro", copy / "model.urdf.xacro")
+    params = copy / "model.toml"
+    params.write_text(DEFAULT_PARAMS.read_text().replace('xacro = "../arm2r_on_spring_base.urdf.xacro"',
+                                                         'xacro = "model.urdf.xacro"'))
+    for parametric in (False, True):
+        original = generate(load_description(), parametric=parametric, root=root)
+        moved = generate(load_description(params), parametric=parametric, root=root)
+        assert moved.cache_hit and moved.folder == original.folder
+    kernel = generate_closed_loop(load_description(), Experiment(), root=root)
+    assert generate_closed_loop(load_description(params), Experiment(), root=root).folder == kernel.folder
+
+
+def test_default_parameters_reflect_the_request():
+    """The parametric folder is shared; each compile_model call sees its own values."""
+    first = oscarm.compile_model(overrides={"m2": 0.33}, parametric=True)
+    again = oscarm.compile_model(overrides={"m2": 0.44}, parametric=True)
+    assert first.folder == again.folder
+    names = list(again.parameter_names)
+    assert again.default_parameters[names.index("m2")] == 0.44
+    assert first.default_parameters[names.index("m2")] == 0.33
+    q = np.array([0.0, 0.4, 0.9])
+    np.testing.assert_allclose(again.M(q), _pinocchio_M(load_description(None, {"m2": 0.44}), q), rtol=0, atol=1e-12)

@@ -68,4 +68,8 @@ def compile_model(params=None, overrides=None, *, parametric: bool = False, forc
     from oscarm.urdf import load_description
 
     description = load_description(params, overrides)
-    return load(generate(description, parametric=parametric, force=force))
+    model = load(generate(description, parametric=parametric, force=force))
+    if parametric:
+        # The folder is shared by every parameter set; its defaults are this request's values.
+        model.default_parameters = description.params.vector()
+    return model
