@@ -18,8 +18,8 @@ from oscarm.errors import OscarmError
 from oscarm.experiment import Experiment, zn_settings
 
 
-def reference_signal(experiment: Experiment, t: float, H0: np.ndarray):
-    """Hd, dHd/dt and d2Hd/dt2 at time t."""
+def reference_signal(experiment: Experiment, t: float, H0: np.ndarray, plane: tuple[int, int] = (0, 1)):
+    """Hd, dHd/dt and d2Hd/dt2 at time t (``experiment`` resolved; ``plane``: the circle's rows)."""
     step = np.asarray(experiment.step, dtype=float)
     if experiment.reference == "step":
         return H0 + step, np.zeros_like(H0), np.zeros_like(H0)
@@ -33,8 +33,9 @@ def reference_signal(experiment: Experiment, t: float, H0: np.ndarray):
         return H0 + s * step, ds * step, dds * step
     r, w = experiment.circle_radius, 2 * math.pi / experiment.circle_period
     c, s = math.cos(w * t), math.sin(w * t)
-    centre = H0 - np.array([r, 0.0])
-    return centre + r * np.array([c, s]), r * w * np.array([-s, c]), -r * w * w * np.array([c, s])
+    ea, eb = np.zeros_like(H0), np.zeros_like(H0)
+    ea[plane[0]], eb[plane[1]] = 1.0, 1.0
+    return H0 - r * ea + r * (c * ea + s * eb), r * w * (-s * ea + c * eb), -r * w * w * (c * ea + s * eb)
 
 
 def base_force(experiment: Experiment, t: float) -> float:
@@ -53,7 +54,10 @@ def pseudo_inverse(experiment: Experiment, J: np.ndarray, M: np.ndarray) -> np.n
     if experiment.pseudo_inverse == "pinv":
         return J.T @ np.linalg.inv(JJt)
     if experiment.pseudo_inverse == "dls":
-        sigma = math.sqrt(max(np.linalg.eigvalsh(JJt)[0], 0.0))
+        # sigma as Experiment.pseudo_inverse defines it: sigma_min(J) for up to two task rows,
+        # the geometric mean of J's singular values for more.
+        lam = np.linalg.eigvalsh(JJt)[0] if len(JJt) <= 2 else np.linalg.det(JJt) ** (1.0 / len(JJt))
+        sigma = math.sqrt(max(lam, 0.0))
         eps = experiment.dls_threshold
         lam2 = experiment.dls_damping**2 * (1 - (sigma / eps) ** 2) if sigma < eps else 0.0
         return J.T @ np.linalg.inv(JJt + lam2 * np.eye(len(JJt)))
@@ -61,11 +65,11 @@ def pseudo_inverse(experiment: Experiment, J: np.ndarray, M: np.ndarray) -> np.n
     return Minv_Jt @ np.linalg.inv(J @ Minv_Jt)
 
 
-def controller(experiment, model, p_ctrl, gains, q, v, eps, yf, t, H0):
+def controller(experiment, model, p_ctrl, gains, q, v, eps, yf, t, H0, plane=(0, 1)):
     """Eq. 19 (or the ZN outer loop of Eq. 31): returns tau, the controller's e, dyf/dt."""
     m = len(H0)
     H, J, Jdot = model.tip(q, p=p_ctrl), model.J(q, p=p_ctrl), model.Jdot(q, v, p=p_ctrl)
-    Hd, dHd, ddHd = reference_signal(experiment, t, H0)
+    Hd, dHd, ddHd = reference_signal(experiment, t, H0, plane)
     e = Hd - H
     de = dHd - J @ v
     if experiment.controller == "cctc":
@@ -117,6 +121,9 @@ def simulate_reference(experiment: Experiment, gains: np.ndarray, model, p_plant
     if experiment.noise_std > 0 and (noise is None or noise.shape != (experiment.n_samples + 1, 2 * model.nq)):
         raise OscarmError("noise_std > 0 needs the noise draws, shape (n_samples + 1, 2 nq)")
     nq, m = model.nq, len(H0)
+    task_axes = tuple(model.manifest["task_axes"])
+    experiment = experiment.resolve(task_axes)
+    plane = tuple(task_axes.index(a) for a in experiment.circle_axes) if experiment.circle_axes else (0, 1)
     B = np.zeros(nq)
     B[base] = 1.0
     K, D = model.K(p=p_plant), model.D(p=p_plant)
@@ -135,10 +142,10 @@ def simulate_reference(experiment: Experiment, gains: np.ndarray, model, p_plant
             qm_now, vm_now = measure(experiment, q, v, None if noise is None else noise[k])
             # With the delay, the controller acts on the previous sample's measurement.
             qm, vm = (s[2 * nq + 2 * m:3 * nq + 2 * m], s[3 * nq + 2 * m:]) if experiment.delay else (qm_now, vm_now)
-        tau, e_ctrl, dyf = controller(experiment, model, p_ctrl, gains, qm, vm, eps, yf, t, H0)
+        tau, e_ctrl, dyf = controller(experiment, model, p_ctrl, gains, qm, vm, eps, yf, t, H0, plane)
         states.append(s.copy())
         H.append(model.tip(q, p=p_plant))
-        Hd.append(reference_signal(experiment, t, H0)[0])
+        Hd.append(reference_signal(experiment, t, H0, plane)[0])
         e.append(Hd[-1] - H[-1])
         tau_log.append(tau)
         if experiment.mode == "sampled":
@@ -157,7 +164,7 @@ def simulate_reference(experiment: Experiment, gains: np.ndarray, model, p_plant
         else:
             def rhs(z, time):
                 tz, ez, dz = controller(experiment, model, p_ctrl, gains, z[:nq], z[nq:2 * nq],
-                                        z[2 * nq:2 * nq + m], z[2 * nq + m:], time, H0)
+                                        z[2 * nq:2 * nq + m], z[2 * nq + m:], time, H0, plane)
                 return np.concatenate([z[nq:2 * nq], accel(z[:nq], z[nq:2 * nq], tz, time), ez, dz])
 
             for j in range(n_sub):

@@ -348,14 +348,13 @@ class ClosedLoop:
             If the experiment's structural key differs from the kernel's (naming the fields),
             its step has the wrong length, or it names joints or parameters the model lacks.
         """
+        experiment = self.resolve(experiment)
         key = experiment.structural_key()
         if key != dict(self.structure):
             diff = ", ".join(f"{k} = {key[k]!r} (kernel: {self.structure.get(k)!r})"
                              for k in key if key[k] != self.structure.get(k))
             raise OscarmError(f"this kernel was generated for another experiment structure: {diff}; "
                               "generate one for it (oscarm generate --closed-loop, or oscarm.simulation.Simulator)")
-        if len(experiment.step) != self.m:
-            raise OscarmError(f"step needs {self.m} values (one per task axis {', '.join(self.task_axes)})")
         for joint in experiment.initial_joints:
             if joint not in self.joint_names:
                 raise OscarmError(f"initial_joints names {joint!r}, which is not a joint ({', '.join(self.joint_names)})")
@@ -436,6 +435,10 @@ class ClosedLoop:
         """Singular values of J (descending) at each row of q, shape (n, min(m, nq))."""
         J = _reference_call(self.model, "J", q, np.repeat(np.atleast_2d(p), q.shape[0], axis=0))
         return np.linalg.svd(J.reshape(q.shape[0], self.m, self.nq), compute_uv=False)
+
+    def resolve(self, experiment: Experiment | None = None) -> Experiment:
+        """The experiment with this model's defaults filled in (:meth:`Experiment.resolve`)."""
+        return (experiment if experiment is not None else Experiment()).resolve(self.task_axes)
 
     def bind(self, experiment: Experiment | None = None, p_plant: np.ndarray | None = None) -> "BoundLoop":
         """This kernel with a fixed experiment (and plant): what the tuning drivers take."""
@@ -542,7 +545,7 @@ class ClosedLoop:
         -------
         SimulationResult
         """
-        experiment = experiment if experiment is not None else Experiment()
+        experiment = self.resolve(experiment)
         self.check(experiment)
         if path not in self._drivers:
             raise OscarmError(f"unknown simulation path {path!r} (one of {', '.join(self._drivers)})")
@@ -698,7 +701,7 @@ class BoundLoop:
 
     def __init__(self, loop: ClosedLoop, experiment: Experiment | None = None, p_plant: np.ndarray | None = None):
         self.loop = loop
-        self.experiment = experiment if experiment is not None else Experiment()
+        self.experiment = loop.resolve(experiment)
         loop.check(self.experiment)
         self.p_plant = loop.default_parameters if p_plant is None else freeze_array(p_plant, dtype=float)
         if self.p_plant.shape != (len(loop.parameter_names),):

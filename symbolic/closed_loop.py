@@ -44,8 +44,8 @@ from oscarm.symbolic.codegen import render, write_sources
 from oscarm.symbolic.soa import emit_soa
 
 
-def reference(kind: str, t, H0, step, move_time, radius, period):
-    """Hd, dHd/dt, d2Hd/dt2 at time t (casadi expressions)."""
+def reference(kind: str, t, H0, step, move_time, radius, period, plane: tuple[int, int] = (0, 1)):
+    """Hd, dHd/dt, d2Hd/dt2 at time t (casadi expressions); ``plane``: the circle's two rows."""
     m = H0.size1()
     if kind == "step":
         return H0 + step, ca.SX.zeros(m), ca.SX.zeros(m)
@@ -57,13 +57,17 @@ def reference(kind: str, t, H0, step, move_time, radius, period):
         dds = moving * (60 * tau - 180 * tau**2 + 120 * tau**3) / move_time**2
         return H0 + s * step, ds * step, dds * step
     if kind == "circle":
-        if m != 2:
+        a, b = plane
+        if m < 2 or a == b:
             raise OscarmError("the circle reference needs two task axes")
         w = 2 * np.pi / period
         c, sn = ca.cos(w * t), ca.sin(w * t)
-        centre = H0 - ca.vertcat(radius, 0)
-        return (centre + radius * ca.vertcat(c, sn), radius * w * ca.vertcat(-sn, c),
-                -radius * w**2 * ca.vertcat(c, sn))
+
+        def rows(along_a, along_b):  # a vector in the circle's plane, 0 on the other axes
+            return ca.vertcat(*(along_a if i == a else along_b if i == b else 0 for i in range(m)))
+
+        centre = H0 - rows(radius, 0)
+        return (centre + radius * rows(c, sn), radius * w * rows(-sn, c), -radius * w**2 * rows(c, sn))
     raise OscarmError(f"unknown reference {kind!r}")
 
 
@@ -74,8 +78,9 @@ def pseudo_inverse(kind: str, J, M, damping, threshold):
     if kind == "pinv":
         return ca.mtimes(J.T, ca.inv(JJt))
     if kind == "dls":
-        # Smallest singular value of J from the smallest eigenvalue of J J^T (2x2 closed form
-        # for two task axes; for more, the determinant bound is used as its proxy).
+        # sigma as Experiment.pseudo_inverse defines it: the smallest singular value of J from
+        # the smallest eigenvalue of J J^T for one or two task rows (closed form); for more, the
+        # geometric mean of the singular values, det(J J^T)^(1/2m) (>= sigma_min, no eigensolver).
         if m == 2:
             tr, det = JJt[0, 0] + JJt[1, 1], JJt[0, 0] * JJt[1, 1] - JJt[0, 1] * JJt[1, 0]
             lam_min = tr / 2 - ca.sqrt(ca.fmax(tr * tr / 4 - det, 0))
@@ -127,6 +132,9 @@ def build_step(symbolic, experiment: Experiment, controller_functions: dict | No
     lower, upper = pmodel.lowerPositionLimit, pmodel.upperPositionLimit
     base = description.joint_names.index(description.params.base_joint)
     delayed = experiment.delay
+    task_axes = tuple(description.params.task_axes)
+    experiment = experiment.resolve(task_axes)
+    plane = tuple(task_axes.index(a) for a in experiment.circle_axes) if experiment.circle_axes else (0, 1)
     layouts = loop_layouts(nq, m, experiment.controller, delayed, npar)
     S, G, R = layouts["state"].slices(), layouts["gains"], layouts["ref"].slices()
 
@@ -159,7 +167,7 @@ def build_step(symbolic, experiment: Experiment, controller_functions: dict | No
     def controller(qm, vm, eps, yf, time):
         """tau (nq), the controller's error e (m) and the filter derivative dyf (m)."""
         H, J, Jd = ctrl.tip(qm), ctrl.J(qm), ctrl.Jdot(qm, vm)
-        Hd, dHd, ddHd = reference(experiment.reference, time, H0, step_size, move_time, radius, period)
+        Hd, dHd, ddHd = reference(experiment.reference, time, H0, step_size, move_time, radius, period, plane)
         e = Hd - H
         Jv = ca.mtimes(J, vm)
         de = dHd - Jv
@@ -252,7 +260,7 @@ def build_step(symbolic, experiment: Experiment, controller_functions: dict | No
         tau_obs = controller(q, v, eps, yf, t)[0]
 
     H_true = plant.tip(q)
-    Hd, _, _ = reference(experiment.reference, t, H0, step_size, move_time, radius, period)
+    Hd, _, _ = reference(experiment.reference, t, H0, step_size, move_time, radius, period, plane)
     e_true = Hd - H_true
     base_rel = q[base] - c["x_eq"]
     # Why the state is out of bounds (0: it is not): the base first, then the first joint.
@@ -336,6 +344,7 @@ def write_loop_sources(symbolic, experiment: Experiment, folder) -> dict:
         controller_functions = paper_functions(symbolic, corrected=experiment.estimate == "paper-corrected")
     step = build_step(symbolic, experiment, controller_functions)
     description = symbolic.description
+    experiment = experiment.resolve(description.params.task_axes)
     layouts = loop_layouts(description.nq, len(description.task_rows), experiment.controller, experiment.delay,
                            len(symbolic.parameter_names))
     drivers, hoisted = loop_drivers(step, layouts)

@@ -38,8 +38,8 @@ def test_continuous_cctc_matches_the_closed_form():
     experiment = Experiment(mode="continuous")
     result = simulate(experiment, GAINS)
     for a in range(2):
-        exact = analytic_error(GAINS.Kp[0, a], GAINS.Kd[0, a], GAINS.Ki[0, a], experiment.step[a], result.t)
-        assert np.max(np.abs(result.e[0, :, a] - exact)) <= 1e-9 * abs(experiment.step[a])
+        exact = analytic_error(GAINS.Kp[0, a], GAINS.Kd[0, a], GAINS.Ki[0, a], result.experiment.step[a], result.t)
+        assert np.max(np.abs(result.e[0, :, a] - exact)) <= 1e-9 * abs(result.experiment.step[a])
 
 
 @pytest.mark.parametrize("T", [1e-3, 5e-4])
@@ -52,8 +52,8 @@ def test_sampled_cctc_is_within_order_T_of_the_closed_form(T):
     experiment = Experiment(T=T, dt=T)
     result = simulate(experiment, GAINS)
     for a in range(2):
-        exact = analytic_error(GAINS.Kp[0, a], GAINS.Kd[0, a], GAINS.Ki[0, a], experiment.step[a], result.t)
-        deviation = np.max(np.abs(result.e[0, :, a] - exact)) / abs(experiment.step[a])
+        exact = analytic_error(GAINS.Kp[0, a], GAINS.Kd[0, a], GAINS.Ki[0, a], result.experiment.step[a], result.t)
+        deviation = np.max(np.abs(result.e[0, :, a] - exact)) / abs(result.experiment.step[a])
         assert deviation <= 3.0 * T
 
 
@@ -82,7 +82,7 @@ def test_rk4_converges_with_order_four(parametric):
     ref = simulate(Experiment(dt=4e-3, **base_experiment), gains)
     p = parametric.default_parameters
     H0 = ref.H0[0]
-    exp0 = Experiment(dt=4e-3, **base_experiment)
+    exp0 = ref.experiment  # resolved: the step of each task axis filled in
     from oscarm.runtime.reference_loop import base_force
 
     K, D = parametric.K(p=p), parametric.D(p=p)
@@ -201,7 +201,7 @@ def _kernel_inputs(result, experiment):
     p = np.array(list(result.provenance["parameters"].values()))
     values = {name: getattr(experiment, name, 0.0) for name in CFG}
     values["x_eq"] = result.x_eq[0]
-    ref = np.concatenate([result.H0[0], experiment.step,
+    ref = np.concatenate([result.H0[0], result.experiment.step,
                           [experiment.move_time, experiment.circle_radius, experiment.circle_period]])
     return {"p": p, "cfg": np.array([float(values[n]) for n in CFG]), "ref": ref, "H0_ctrl": result.H0[0]}
 

@@ -93,7 +93,7 @@ def cmd_generate(args) -> int:
         experiment, _ = _experiment(args, description)
         result = generate_closed_loop(description, experiment, force=args.force)
     else:
-        given = [f"--{flag.replace('_', '-')}" for flag in (*EXPERIMENT_FLAGS, "config", "model_error", "step")
+        given = [f"--{flag.replace('_', '-')}" for flag in (*EXPERIMENT_FLAGS, "config", "model_error", "step", "circle_axes")
                  if getattr(args, flag, None) is not None] + (["--delay"] if args.delay else [])
         if given:
             raise OscarmError(f"{given[0]} is an experiment option: add --closed-loop to generate that experiment's kernel")
@@ -209,6 +209,8 @@ def _experiment(args, description):
         fields["dt"] = fields["T"]
     if args.step is not None:
         fields["step"] = tuple(_vector_option(args.step, "step", m))
+    if args.circle_axes is not None:
+        fields["circle_axes"] = tuple(a.strip() for a in args.circle_axes.split(","))
     if args.model_error is not None:
         kinds = {n: p.kind for n, p in description.params.parameters.items()}
         fields["model_error"] = parse_model_error(args.model_error, description.params.names, kinds)
@@ -361,22 +363,44 @@ def _print_table(table, paper=None) -> None:
     print("ranking: " + " > ".join(order))
 
 
+def _axes(text: str, task_axes: tuple[str, ...]) -> tuple[str, ...]:
+    """``--axis NAME[,NAME...]|all`` (``both``: ``all`` on a two-axis model) as task axes."""
+    if text in ("all", "both"):
+        if text == "both" and len(task_axes) != 2:
+            raise OscarmError(f"--axis both is for two task axes; this model has {len(task_axes)} "
+                              f"({', '.join(task_axes)}): use all")
+        return task_axes
+    axes = tuple(a.strip() for a in text.split(","))
+    for axis in axes:
+        if axis not in task_axes:
+            raise OscarmError(f"unknown axis {axis!r} (one of {', '.join(task_axes)}, or all)")
+    if len(set(axes)) != len(axes):
+        raise OscarmError(f"--axis names an axis twice ({text!r})")
+    return axes
+
+
 def cmd_sweep(args) -> int:
     from oscarm.experiment import Experiment
     from oscarm.simulation import Simulator
     from oscarm.tuning.sweeps import PAPER_X_J, sweep
+    from oscarm.urdf import DEFAULT_PARAMS
 
     experiment = _experiment_of_config(args)
     simulator = Simulator(experiment, _parameter_set(args))
-    table = sweep(args.axis, simulator=simulator, zeta=_zeta(args.zeta), form=args.form)
+    axes = _axes(args.axis, simulator.task_axes)
+    tables = {axis: sweep(axis, simulator=simulator, zeta=_zeta(args.zeta), form=args.form) for axis in axes}
     if args.json:
-        print(json.dumps(table.as_dict(), allow_nan=False))
+        data = tables[axes[0]].as_dict() if len(axes) == 1 else {axis: t.as_dict() for axis, t in tables.items()}
+        print(json.dumps(data, allow_nan=False))
     elif not args.quiet:
-        paper = PAPER_X_J.get(args.axis) if experiment == Experiment() else None
-        print(f"grey relational analysis, {args.axis} axis (Eqs. 24-29); paper's Table {1 if args.axis == 'x' else 2} beside ours"
-              if paper else f"grey relational analysis, {args.axis} axis")
-        _print_table(table, paper)
+        paper_run = experiment == Experiment() and simulator.description.params.path == DEFAULT_PARAMS.resolve()
+        for axis, table in tables.items():
+            paper = PAPER_X_J.get(axis) if paper_run else None
+            print(f"grey relational analysis, {axis} axis (Eqs. 24-29); paper's Table {1 if axis == 'x' else 2} beside ours"
+                  if paper else f"grey relational analysis, {axis} axis")
+            _print_table(table, paper)
     return 0
+
 
 
 def cmd_gra(args) -> int:
@@ -431,7 +455,7 @@ def cmd_tune(args) -> int:
     experiment = _experiment_of_config(args)
     pset = _parameter_set(args)
     sim = Simulator(experiment, pset)
-    axes = tuple(sim.task_axes) if args.axis == "both" else (args.axis,)
+    axes = _axes(args.axis, tuple(sim.task_axes))
     result = modification_process(tuple(start), axes, simulator=sim)
     comparison = None
     if args.zn:
@@ -578,6 +602,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="white noise on the measured q and v [m, rad, m/s, rad/s]; default 0")
         p.add_argument("--noise-seed", dest="noise_seed", metavar="SEED", help="seed of that noise; default 0")
         p.add_argument("--quantization", metavar="STEP", help="encoder resolution of every joint [m or rad]; default 0 (exact)")
+        p.add_argument("--circle-axes", dest="circle_axes", metavar="A,B",
+                       help="the task axes of a circle reference's plane; default the first two")
         p.add_argument("--delay", action="store_true", help="the controller acts on the previous sample's measurement")
 
     gen = verbs.add_parser("generate", help="generate and compile the model's code, or a closed-loop kernel (or reuse it)")
@@ -609,7 +635,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     sw = verbs.add_parser("sweep", help="run the Tables 1-2 gain families and grade them (Eqs. 24-29)")
     model_options(sw)
-    sw.add_argument("--axis", default="x", metavar="x|y", help="task axis swept and graded; default x")
+    sw.add_argument("--axis", default="x", metavar="NAME[,NAME...]|all",
+                    help="task axes swept and graded, one table each; default x")
     sw.add_argument("--config", metavar="FILE", help="experiment file (TOML [experiment]); default the Table 1 step")
     start_pose_option(sw)
     grey_options(sw)
@@ -626,7 +653,8 @@ def build_parser() -> argparse.ArgumentParser:
     model_options(tu)
     tu.add_argument("--start", default="50,60,70", metavar="KP,KD,KI",
                     help="initial gains on every axis; default the paper's 50,60,70")
-    tu.add_argument("--axis", default="both", metavar="x|y|both", help="axes to tune (X first); default both")
+    tu.add_argument("--axis", default="all", metavar="NAME[,NAME...]|all",
+                    help="axes to tune, in order (both: all of two); default all")
     tu.add_argument("--config", metavar="FILE", help="experiment file (TOML [experiment])")
     start_pose_option(tu)
     tu.add_argument("--zn", action="store_true", help="also compare with Ziegler-Nichols (Eq. 31) over 20 s")

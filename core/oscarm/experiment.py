@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Mapping
 
@@ -35,6 +35,8 @@ PSEUDO_INVERSES = ("pinv", "dls", "dynamic")
 #: fit of the exact-CCTC error RMS over 2 s at T = 1 ms to the x_j columns of Tables 1 and 2
 #: (see the tuning docs). With exact CCTC the error does not depend on the robot model.
 TABLE_STEP = (0.0145, 0.0329)
+#: The default step per task axis, m: the Tables 1-2 step on x and y, y's on z.
+DEFAULT_STEP = FrozenDict(x=TABLE_STEP[0], y=TABLE_STEP[1], z=TABLE_STEP[1])
 #: The outer-loop gains of every axis unless told otherwise (Kp in 1/s^2, Kd in 1/s, Ki in
 #: 1/s^3); Tables 1-2 hold the gains they do not sweep at these values.
 DEFAULT_GAINS = FrozenDict(Kp=40.0, Kd=10.0, Ki=0.0)
@@ -87,10 +89,14 @@ class Experiment:
     reference : {"step", "quintic", "circle"}
         ``"step"``: Hd jumps by ``step`` at t = 0 (paper 5.2, both axes together).
         ``"quintic"``: a rest-to-rest quintic from H0 to H0 + step over ``move_time``.
-        ``"circle"``: a circle of ``circle_radius`` through H0, centre H0 - (r, 0), one turn
-        per ``circle_period``, starting with the speed of the circle (so Hd is smooth).
-    step : tuple of float
-        Offset of the target from the initial tip position, m, one per task axis.
+        ``"circle"``: a circle of ``circle_radius`` through H0 in the plane of
+        ``circle_axes`` (a, b), centre H0 - r e_a, one turn per ``circle_period``, starting
+        with the speed of the circle (so Hd is smooth); the other task axes hold H0.
+    step : tuple of float, optional
+        Offset of the target from the initial tip position, m, one per task axis. None (the
+        default): :data:`DEFAULT_STEP` of each task axis (the Tables 1-2 step on x and y).
+    circle_axes : (str, str), optional
+        The task axes of the circle's plane; None (the default): the first two.
     disturbance : {"none", "impulse", "sine"}
         Base excitation f_d(t) (Eq. 1): ``"impulse"`` is a force ``disturbance_amplitude`` (N)
         during [``disturbance_time``, ``disturbance_time`` + ``impulse_width``); ``"sine"`` is
@@ -105,8 +111,11 @@ class Experiment:
         ``model_error``.
     pseudo_inverse : {"pinv", "dls", "dynamic"}
         ``"pinv"``: J+ = J^T (J J^T)^-1 (Eq. 13). ``"dls"``: damped least squares
-        J^T (J J^T + lambda^2 I)^-1, with lambda^2 = ``dls_damping``^2 (1 - (s/eps)^2) when the
-        smallest singular value s of J is below eps = ``dls_threshold``, else 0. ``"dynamic"``:
+        J^T (J J^T + lambda^2 I)^-1, with lambda^2 = ``dls_damping``^2 (1 - (s/eps)^2) when s is
+        below eps = ``dls_threshold``, else 0; s is the smallest singular value of J for one or
+        two task axes, and for three or more the geometric mean of J's singular values,
+        det(J J^T)^(1/2m) (never below the smallest, so the damping begins nearer the
+        singularity than it would with sigma_min). ``"dynamic"``:
         the dynamically consistent M^-1 J^T (J M^-1 J^T)^-1.
     cancel_spring, cancel_damper : bool
         Whether the controller cancels K x and D xdot (Eq. 19 cancels both).
@@ -144,10 +153,11 @@ class Experiment:
     dt: float = 1e-3
     horizon: float = 2.0
     reference: str = "step"
-    step: tuple[float, ...] = TABLE_STEP
+    step: tuple[float, ...] | None = None
     move_time: float = 1.0
     circle_radius: float = 0.02
     circle_period: float = 2.0
+    circle_axes: tuple[str, str] | None = None
     disturbance: str = "none"
     disturbance_amplitude: float = 5.0
     disturbance_time: float = 0.5
@@ -182,10 +192,39 @@ class Experiment:
                 raise OscarmError(f"experiment field {name} must be a mapping of names to numbers (got {value!r})")
             object.__setattr__(self, name, FrozenDict(value))
         try:
-            object.__setattr__(self, "step", tuple(float(x) for x in np.atleast_1d(self.step)))
+            if self.step is not None:
+                object.__setattr__(self, "step", tuple(float(x) for x in np.atleast_1d(self.step)))
         except (TypeError, ValueError):
             raise OscarmError(f"experiment field step must be numbers, one per task axis (got {self.step!r})") from None
+        if self.circle_axes is not None:
+            axes = tuple(self.circle_axes) if isinstance(self.circle_axes, (list, tuple)) else (self.circle_axes,)
+            if len(axes) != 2 or len(set(axes)) != 2 or not all(isinstance(a, str) for a in axes):
+                raise OscarmError(f"circle_axes must name two different task axes (got {self.circle_axes!r})")
+            object.__setattr__(self, "circle_axes", axes)
         self.validate()
+
+    def resolve(self, task_axes) -> "Experiment":
+        """This experiment with its model-dependent defaults filled in for ``task_axes``.
+
+        The step defaults to :data:`DEFAULT_STEP` of each axis and the circle's plane to the
+        first two axes; given values are checked against the axes.
+        """
+        task_axes = tuple(task_axes)
+        step = self.step if self.step is not None else tuple(DEFAULT_STEP[a] for a in task_axes)
+        if len(step) != len(task_axes):
+            raise OscarmError(f"step needs {len(task_axes)} values (one per task axis {', '.join(task_axes)})")
+        circle = self.circle_axes
+        if self.reference == "circle":
+            if circle is None:
+                if len(task_axes) < 2:
+                    raise OscarmError("the circle reference needs two task axes")
+                circle = task_axes[:2]
+            for axis in circle:
+                if axis not in task_axes:
+                    raise OscarmError(f"circle_axes names {axis!r}, which is not a task axis ({', '.join(task_axes)})")
+        if step == self.step and circle == self.circle_axes:
+            return self
+        return replace(self, step=step, circle_axes=circle)
 
     def structural_key(self) -> dict:
         """The fields that shape the generated closed-loop code; the rest are run-time inputs.
@@ -199,6 +238,8 @@ class Experiment:
             "mode": self.mode,
             "substeps": self.substeps,
             "reference": self.reference,
+            # The plane of a circle picks the code's rows (None where there is no circle).
+            "circle_axes": list(self.circle_axes) if self.reference == "circle" and self.circle_axes else None,
             "disturbance": self.disturbance,
             "pseudo_inverse": self.pseudo_inverse,
             "cancel_spring": self.cancel_spring,
@@ -235,7 +276,7 @@ class Experiment:
                 raise OscarmError(f"unknown {name.replace('_', ' ')} {getattr(self, name)!r} (one of {', '.join(options)})")
         for f in fields(self):
             value = getattr(self, f.name)
-            if f.name in choice or f.name in ("cancel_spring", "cancel_damper", "delay"):
+            if f.name in choice or f.name in ("cancel_spring", "cancel_damper", "delay", "circle_axes") or value is None:
                 continue
             values = list(value.values()) if isinstance(value, Mapping) else list(value) if isinstance(value, tuple) else [value]
             for x in values:
@@ -398,7 +439,9 @@ def experiment_from_mapping(data: Mapping, where: str = "experiment") -> Experim
         if key not in known:
             raise OscarmError(f"{where}: unknown experiment field {key!r}")
         try:
-            if key in _TUPLE_FIELDS:
+            if value is None:
+                pass  # a default that depends on the model (step, circle_axes)
+            elif key in _TUPLE_FIELDS:
                 value = tuple(float(x) for x in (value if isinstance(value, (list, tuple)) else [value]))
             elif key in _MAPPING_FIELDS:
                 if not isinstance(value, Mapping):

@@ -110,6 +110,7 @@ def generate_closed_loop(description: ModelDescription, experiment: Experiment, 
     -------
     GeneratedModel
     """
+    experiment = experiment.resolve(description.params.task_axes)
     extra = {"variant": "closed-loop", "closed_loop": experiment.structural_key(),
              "initial": dict(description.params.initial),
              "closed_loop_sha256": generator_sha256(("closed_loop.py", "paper_estimate.py", "soa.py", "codegen.py"),
