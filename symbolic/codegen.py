@@ -101,9 +101,11 @@ def hash_inputs(description: ModelDescription, parametric: bool) -> dict:
 
 
 def _without_comments(xml: str) -> str:
-    """The URDF without its XML comments: xacro writes the xacro's absolute path into one, and
-    the code must not depend on where the checkout lies."""
-    return re.sub(r"<!--.*?-->", "", xml, flags=re.S)
+    """The URDF without what cannot change the dynamics but can name a place on this disk: XML
+    comments (xacro writes the xacro's absolute path into one) and the visual and collision
+    geometry (mesh files, often found through $(find ...))."""
+    xml = re.sub(r"<!--.*?-->", "", xml, flags=re.S)
+    return re.sub(r"<(visual|collision)\b.*?</\1>", "", xml, flags=re.S)
 
 
 def _sha256_files(paths) -> str:

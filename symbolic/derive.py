@@ -237,6 +237,10 @@ def derive(description: ModelDescription, *, parametric: bool = False) -> Symbol
     for joint, pname in pset.dampers.items():
         i = structure.joint_names.index(joint)
         D[i, i] = value[pname]
+    # The URDF's own viscous damping (<dynamics damping>), a constant of the model.
+    for joint, damping in description.joint_damping.items():
+        if joint in structure.joint_names:
+            D[structure.joint_names.index(joint), structure.joint_names.index(joint)] = damping
 
     rows = list(description.task_rows)
     M = call("M", q)

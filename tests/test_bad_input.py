@@ -112,7 +112,7 @@ def test_missing_base_joint(tmp_path, capsys):
     assert_one_line_error(*run_cli(["generate", "--params", str(params)], capsys), "no base joint 'slider'")
 
 
-@pytest.mark.parametrize("joint_type", ["continuous", "floating", "planar"])
+@pytest.mark.parametrize("joint_type", ["floating", "planar"])
 def test_unsupported_joint_type(tmp_path, capsys, joint_type):
     text = XACRO.read_text().replace('<joint name="theta2" type="revolute">', f'<joint name="theta2" type="{joint_type}">')
     params = write_model(tmp_path, text)

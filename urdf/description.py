@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import io
 import logging
+import warnings
 import xml.parsers.expat
 from dataclasses import dataclass
 from functools import cached_property
@@ -19,11 +20,17 @@ from xml.etree import ElementTree
 
 import numpy as np
 
-from oscarm.errors import OscarmError
+from oscarm.errors import OscarmError, OscarmWarning
+from oscarm.urdf.packages import resolving_packages
 from oscarm.urdf.params import AXES, ParameterSet, load_parameters
 
-#: URDF joint types oscarm models; every other type is refused by name.
-SUPPORTED_URDF_JOINTS = ("revolute", "prismatic", "fixed")
+#: URDF joint types oscarm models; every other type is refused by name. A continuous joint is a
+#: revolute joint without position limits, with one angle coordinate (nq = nv), not Pinocchio's
+#: two-coordinate unbounded joint (cos, sin): the controller integrates the angle like any other.
+SUPPORTED_URDF_JOINTS = ("revolute", "continuous", "prismatic", "fixed")
+#: The finite stand-in for a continuous joint's missing limits while Pinocchio parses the URDF
+#: (urdfdom reads no infinity); the model's limits are set to infinity afterwards.
+_UNBOUNDED = 1e300
 #: Pinocchio joint models the bridge supports (see symbolic/bridge.cpp).
 BRIDGE_JOINTS = {
     "JointModelRX": "RX",
@@ -77,17 +84,32 @@ def expand_xacro(params: ParameterSet, includes: list[str] | None = None) -> str
         raise OscarmError(
             f"{path}: xacro argument(s) {', '.join(missing)} have no parameter in {params.path}"
         )
-    mappings = {name: repr(params.parameters[name].value) for name in declared}
-    first_include = len(xacro.all_includes)
-    try:
-        doc = xacro.process_file(str(path), mappings=mappings)
-    except xml.parsers.expat.ExpatError as exc:
-        raise OscarmError(f"{path}: malformed XML: {exc}") from None
-    except Exception as exc:  # xacro raises bare exceptions of several types
-        raise OscarmError(f"{path}: xacro failed: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
-    if includes is not None:
-        includes.extend(str(Path(f).resolve()) for f in xacro.all_includes[first_include:])
+    # Every parameter, not just the top file's arguments: files it includes declare their own.
+    mappings = {name: repr(p.value) for name, p in params.parameters.items()}
+    with resolving_packages():
+        first_include = len(xacro.all_includes)
+        try:
+            doc = xacro.process_file(str(path), mappings=mappings)
+        except OscarmError:
+            raise
+        except xml.parsers.expat.ExpatError as exc:
+            raise OscarmError(f"{path}: malformed XML: {exc}") from None
+        except Exception as exc:  # xacro raises bare exceptions of several types
+            cause = getattr(exc, "exc", None)
+            if isinstance(cause, OscarmError):  # a package not found, wrapped by xacro
+                raise OscarmError(f"{path}: {cause}") from None
+            raise OscarmError(f"{path}: xacro failed: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
+        if includes is not None:
+            includes.extend(str(Path(f).resolve()) for f in xacro.all_includes[first_include:])
     return doc.toprettyxml(indent="  ")
+
+
+def _number_of(value) -> float:
+    """A URDF attribute as a float (yourdfpy leaves some as strings); 0 where absent."""
+    try:
+        return float(value) if value is not None else 0.0
+    except (TypeError, ValueError):
+        raise OscarmError(f"a URDF <dynamics> value is not a number ({value!r})") from None
 
 
 def check_urdf(urdf_xml: str, params: ParameterSet):
@@ -125,6 +147,14 @@ def check_urdf(urdf_xml: str, params: ParameterSet):
             )
         if joint.type in ("revolute", "prismatic") and joint.limit is None:
             raise OscarmError(f"{where}: joint {joint.name!r} has no <limit>")
+        friction = _number_of(getattr(joint.dynamics, "friction", None))
+        if friction:
+            raise OscarmError(f"{where}: joint {joint.name!r} has URDF friction {friction:g}: oscarm models viscous "
+                              "damping only (remove it, or model it as damping)")
+        damping = _number_of(getattr(joint.dynamics, "damping", None))
+        if damping and joint.name in params.dampers:
+            raise OscarmError(f"{where}: joint {joint.name!r} has URDF damping {damping:g} and a [dampers] entry in "
+                              f"{params.path}: give one")
     base = joints.get(params.base_joint)
     if base is None:
         raise OscarmError(f"{where}: no base joint {params.base_joint!r}")
@@ -161,16 +191,60 @@ class ModelDescription:
         """The yourdfpy robot (checked by :func:`check_urdf`)."""
         return check_urdf(self.urdf_xml, self.params)
 
+    @cached_property
+    def continuous_joints(self) -> tuple[str, ...]:
+        """The URDF's continuous joints (revolute without limits, one coordinate each)."""
+        return tuple(j.name for j in self.robot.robot.joints if j.type == "continuous")
+
+    @cached_property
+    def placeholder_limits(self) -> tuple[str, ...]:
+        """Joints whose URDF limits are lower = upper, a placeholder read as no limit."""
+        return tuple(j.name for j in self.robot.robot.joints
+                     if j.type in ("revolute", "prismatic") and j.limit is not None
+                     and j.limit.lower is not None and j.limit.lower == j.limit.upper)
+
+    @cached_property
+    def joint_damping(self) -> dict[str, float]:
+        """URDF ``<dynamics damping>`` by joint, N s/m or N m s/rad (the nonzero ones): added to D."""
+        return {j.name: _number_of(j.dynamics.damping) for j in self.robot.robot.joints
+                if j.dynamics is not None and _number_of(j.dynamics.damping)}
+
+    @cached_property
+    def pinocchio_xml(self) -> str:
+        """The URDF as Pinocchio reads it: continuous joints as revolute with huge limits."""
+        if not self.continuous_joints:
+            return self.urdf_xml
+        root = ElementTree.fromstring(self.urdf_xml)
+        for joint in root.iter("joint"):
+            if joint.get("type") == "continuous":
+                joint.set("type", "revolute")
+                limit = joint.find("limit")
+                if limit is None:
+                    limit = ElementTree.SubElement(joint, "limit", effort="0", velocity="0")
+                limit.set("lower", repr(-_UNBOUNDED))
+                limit.set("upper", repr(_UNBOUNDED))
+        return ElementTree.tostring(root, encoding="unicode")
+
     def pinocchio_model(self):
-        """A fresh numeric ``pinocchio.Model`` with this parameter set's gravity."""
+        """A fresh numeric ``pinocchio.Model`` with this parameter set's gravity.
+
+        Continuous joints and joints with placeholder limits (lower = upper) have no position
+        limits (plus and minus infinity).
+        """
         import pinocchio as pin
 
         try:
-            model = pin.buildModelFromXML(self.urdf_xml)
+            model = pin.buildModelFromXML(self.pinocchio_xml)
         except Exception as exc:
             raise OscarmError(f"{self.params.xacro}: Pinocchio cannot build the model: {exc}") from None
         g = self.params.parameters[self.params.gravity_parameter].value
         model.gravity.linear = g * np.asarray(self.params.gravity_direction)
+        lower, upper = model.lowerPositionLimit.copy(), model.upperPositionLimit.copy()
+        for name in (*self.continuous_joints, *self.placeholder_limits):
+            if model.existJointName(name):
+                i = model.joints[model.getJointId(name)].idx_q
+                lower[i], upper[i] = -np.inf, np.inf
+        model.lowerPositionLimit, model.upperPositionLimit = lower, upper
         return model
 
     @cached_property
@@ -247,6 +321,9 @@ def describe(params: ParameterSet) -> ModelDescription:
     description = ModelDescription(params, urdf_xml, tuple(dict.fromkeys(includes)))
     description.robot  # noqa: B018 - runs the structural checks now, not at first use
     description.structure  # noqa: B018
+    for joint in description.placeholder_limits:
+        warnings.warn(OscarmWarning(f"{params.xacro}: joint {joint!r} has limits lower = upper, read as no limit"),
+                      stacklevel=2)
     for joint in params.initial:
         if joint not in description.joint_names:
             raise OscarmError(f"{params.path}: [initial] names {joint!r}, which is not a joint "

@@ -686,8 +686,24 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = parser.parse_args(_join_vector_options(argv))
     except SystemExit as exc:  # usage errors (already printed as one line) and --help
         return int(exc.code or 0)
+    import warnings
+
+    from oscarm.errors import OscarmWarning
+
+    previous = warnings.showwarning
+
+    def showwarning(message, category, *where, **kwargs):
+        """oscarm's warnings as one line (none with --quiet); other libraries' as they were."""
+        if not issubclass(category, OscarmWarning):
+            previous(message, category, *where, **kwargs)
+        elif not getattr(args, "quiet", False):
+            print(f"oscarm: warning: {message}", file=sys.stderr)
+
     try:
-        return args.run(args)
+        with warnings.catch_warnings():
+            warnings.simplefilter("default", OscarmWarning)
+            warnings.showwarning = showwarning
+            return args.run(args)
     except OscarmError as exc:
         print(f"oscarm: error: {exc}", file=sys.stderr)
         return 2

@@ -1,0 +1,139 @@
+"""What real URDFs contain: continuous joints, URDF damping and friction, placeholder limits,
+and files found through $(find NAME) or package://NAME/ without ROS."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pinocchio as pin
+import pytest
+from test_bad_input import XACRO, assert_one_line_error, run_cli, write_model
+
+import oscarm
+from oscarm import OscarmError
+from oscarm.errors import OscarmWarning
+from oscarm.experiment import Experiment
+from oscarm.generation import generate
+from oscarm.simulation import Simulator
+from oscarm.urdf import load_description
+
+THETA2 = '<joint name="theta2" type="revolute">'
+THETA2_LIMIT = '<limit lower="${-pi}" upper="${pi}" effort="100" velocity="20"/>'
+
+
+def _theta2(text: str, joint: str = THETA2, limit: str | None = None) -> str:
+    """The default xacro with theta2's opening tag (and, optionally, its limit) replaced."""
+    start = text.index(THETA2)
+    tail = text[start:]
+    if limit is not None:
+        tail = tail.replace(THETA2_LIMIT, limit, 1)
+    return text[:start] + tail.replace(THETA2, joint, 1)
+
+
+def test_a_continuous_joint_is_one_angle_without_limits(tmp_path):
+    """The reference is Pinocchio's own reading of the URDF: an unbounded revolute joint with
+    two coordinates (cos, sin) and one velocity; oscarm's one angle maps to it."""
+    text = _theta2(XACRO.read_text(), '<joint name="theta2" type="continuous">', "")
+    params = write_model(tmp_path, text)
+    description = load_description(params)
+    assert description.nq == 3 and description.continuous_joints == ("theta2",)
+    model = description.pinocchio_model()
+    assert np.isinf(model.lowerPositionLimit[2]) and np.isinf(model.upperPositionLimit[2])
+    reference = pin.buildModelFromXML(description.urdf_xml)
+    reference.gravity.linear = 9.81 * np.array([0.0, -1.0, 0.0])
+    assert reference.nq == 4 and reference.nv == 3
+    compiled = oscarm.compile_model(params)
+    data = reference.createData()
+    for q in (np.array([0.01, 0.4, 2.9]), np.array([-0.02, -1.2, 7.5])):
+        v = np.array([0.1, -0.3, 0.8])
+        q_pin = np.array([q[0], q[1], np.cos(q[2]), np.sin(q[2])])
+        M = pin.crba(reference, data, q_pin)
+        np.testing.assert_allclose(compiled.M(q), np.triu(M) + np.triu(M, 1).T, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(compiled.nle(q, v), pin.nonLinearEffects(reference, data, q_pin, v), rtol=0, atol=1e-12)
+    # No limit to leave: a start beyond pi runs.
+    result = Simulator(Experiment(initial_joints={"theta2": 3.5}, horizon=0.5), params).run()
+    assert not result.summary()["diverged"]
+
+
+def test_urdf_damping_enters_D(tmp_path):
+    text = XACRO.read_text().replace(THETA2_LIMIT, THETA2_LIMIT + '\n    <dynamics damping="0.3"/>', 1)
+    params = write_model(tmp_path, text)
+    assert load_description(params).joint_damping == {"theta1": 0.3}
+    for parametric in (False, True):
+        D = oscarm.compile_model(params, parametric=parametric).D()
+        np.testing.assert_array_equal(D, np.diag([2.0, 0.3, 0.0]))  # Cb = 2 on the base, the URDF's 0.3 on theta1
+
+
+@pytest.mark.parametrize("dynamics, dampers, fragment", [
+    ('<dynamics damping="0.0" friction="0.2"/>', "", "joint 'theta1' has URDF friction 0.2: oscarm models viscous damping only"),
+    ('<dynamics damping="0.3"/>', '\ntheta1 = "Cb"', "joint 'theta1' has URDF damping 0.3 and a [dampers] entry"),
+])
+def test_friction_and_double_damping_are_refused(dynamics, dampers, fragment, tmp_path, capsys):
+    text = XACRO.read_text().replace(THETA2_LIMIT, THETA2_LIMIT + f"\n    {dynamics}", 1)
+    params = write_model(tmp_path, text, lambda s: s.replace('x_b = "Cb"', 'x_b = "Cb"' + dampers))
+    assert_one_line_error(*run_cli(["generate", "--params", str(params)], capsys), fragment)
+
+
+def test_placeholder_limits_are_no_limit_with_a_warning(tmp_path, capsys):
+    text = _theta2(XACRO.read_text(), limit='<limit lower="0" upper="0" effort="100" velocity="20"/>')
+    params = write_model(tmp_path, text)
+    with pytest.warns(OscarmWarning, match="joint 'theta2' has limits lower = upper, read as no limit"):
+        description = load_description(params)
+    assert np.isinf(description.pinocchio_model().upperPositionLimit[2])
+    code, out, err = run_cli(["simulate", "--params", str(params), "--horizon", "0.5", "--json"], capsys)
+    assert code == 0 and err.strip().startswith("oscarm: warning: ") and "read as no limit" in err
+    assert len(err.strip().splitlines()) == 1
+    assert '"diverged": false' in out  # was "diverged at t = 0", with no reason
+    code, out, err = run_cli(["simulate", "--params", str(params), "--horizon", "0.5", "--quiet"], capsys)
+    assert code == 0 and err == ""
+
+
+def _package(prefix, name: str = "my_arm_description"):
+    """A package with the default xacro in an install prefix laid out as ament's."""
+    share = prefix / "share" / name
+    (share / "urdf").mkdir(parents=True)
+    (share / "urdf" / "arm.urdf.xacro").write_text(XACRO.read_text())
+    return share
+
+
+WRAPPER = """<?xml version="1.0"?>
+<robot name="wrapped" xmlns:xacro="http://www.ros.org/wiki/xacro">
+  <xacro:include filename="{include}"/>
+</robot>
+"""
+
+
+@pytest.mark.parametrize("include", ["$(find my_arm_description)/urdf/arm.urdf.xacro",
+                                     "package://my_arm_description/urdf/arm.urdf.xacro"])
+def test_files_found_through_installed_packages(include, tmp_path, monkeypatch):
+    """$(find NAME) and package://NAME/ resolve through $AMENT_PREFIX_PATH (and cmeel's prefix),
+    and enter the hash by content: the same package in another prefix is the same build."""
+    root = tmp_path / "gen"
+    _package(tmp_path / "prefix_a")
+    _package(tmp_path / "prefix_b")
+    wrapper_text = WRAPPER.format(include=include)
+    (tmp_path / "model").mkdir()
+    params = write_model(tmp_path / "model", wrapper_text)
+    monkeypatch.setenv("AMENT_PREFIX_PATH", str(tmp_path / "prefix_a"))
+    first = generate(load_description(params), root=root)
+    direct = load_description()
+    np.testing.assert_array_equal(oscarm.runtime.load(first).M(np.array([0.0, 0.3, 0.9])),
+                                  oscarm.runtime.load(generate(direct, root=root)).M(np.array([0.0, 0.3, 0.9])))
+    monkeypatch.setenv("AMENT_PREFIX_PATH", str(tmp_path / "prefix_b"))
+    assert generate(load_description(params), root=root).folder == first.folder
+
+
+def test_a_missing_package_is_one_line(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("AMENT_PREFIX_PATH", str(tmp_path))
+    params = write_model(tmp_path, WRAPPER.format(include="$(find no_such_package)/urdf/arm.urdf.xacro"))
+    assert_one_line_error(*run_cli(["generate", "--params", str(params)], capsys),
+                          "cannot find package 'no_such_package'", "AMENT_PREFIX_PATH")
+
+
+def test_the_warning_machinery_is_quiet_for_good_models():
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", OscarmWarning)
+        load_description()
+    with pytest.raises(OscarmError):
+        load_description(None, {"m1": -1})
