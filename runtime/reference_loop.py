@@ -90,7 +90,7 @@ def controller(experiment, model, p_ctrl, gains, q, v, eps, yf, t, H0, plane=(0,
         tau = tau + model.K(p=p_ctrl) @ q
     if experiment.cancel_damper:
         tau = tau + model.D(p=p_ctrl) @ v
-    limit = experiment.torque_limit
+    limit = np.asarray(experiment.torque_limit, dtype=float)
     return np.clip(tau, -limit, limit), e, dyf
 
 

@@ -331,6 +331,7 @@ class ClosedLoop:
         self.lower = np.array([np.nan if x is None else float(x) for x in info["limits"]["lower"]])
         self.upper = np.array([np.nan if x is None else float(x) for x in info["limits"]["upper"]])
         self.initial = FrozenDict(info["initial"])
+        self.effort = freeze_array([np.inf if x is None else float(x) for x in info["effort"]], dtype=float)
         missing = [name for name in (*self._inputs, "state", "obs", "metrics") if name not in self.layouts]
         if missing:
             raise KeyError(f"layouts {missing}")
@@ -438,7 +439,7 @@ class ClosedLoop:
 
     def resolve(self, experiment: Experiment | None = None) -> Experiment:
         """The experiment with this model's defaults filled in (:meth:`Experiment.resolve`)."""
-        return (experiment if experiment is not None else Experiment()).resolve(self.task_axes)
+        return (experiment if experiment is not None else Experiment()).resolve(self.task_axes, self.effort)
 
     def bind(self, experiment: Experiment | None = None, p_plant: np.ndarray | None = None) -> "BoundLoop":
         """This kernel with a fixed experiment (and plant): what the tuning drivers take."""
@@ -486,9 +487,11 @@ class ClosedLoop:
                      "circle_radius": np.full((rows, 1), experiment.circle_radius),
                      "circle_period": np.full((rows, 1), experiment.circle_period)}
         ref = np.hstack([reference[name] for name in self.layouts["ref"].names])
-        names = self.layouts["cfg"].names
-        cfg = np.tile(np.array([0.0 if k == "x_eq" else float(getattr(experiment, k)) for k in names]), (rows, 1))
-        cfg[:, names.index("x_eq")] = x_eq
+        C = self.layouts["cfg"]
+        options = np.concatenate([np.broadcast_to(np.asarray(0.0 if name == "x_eq" else getattr(experiment, name), float),
+                                                  (size,)) for name, size in C.blocks])
+        cfg = np.tile(options, (rows, 1))
+        cfg[:, C["x_eq"].start] = x_eq
         N = experiment.n_samples
         if experiment.noise_std > 0:
             rng = np.random.default_rng(experiment.noise_seed)

@@ -32,8 +32,6 @@ runs with nothing else present.
 
 from __future__ import annotations
 
-import math
-
 import casadi as ca
 import numpy as np
 
@@ -133,10 +131,10 @@ def build_step(symbolic, experiment: Experiment, controller_functions: dict | No
     base = description.joint_names.index(description.params.base_joint)
     delayed = experiment.delay
     task_axes = tuple(description.params.task_axes)
-    experiment = experiment.resolve(task_axes)
+    experiment = experiment.resolve(task_axes, pmodel.effortLimit)
     plane = tuple(task_axes.index(a) for a in experiment.circle_axes) if experiment.circle_axes else (0, 1)
     layouts = loop_layouts(nq, m, experiment.controller, delayed, npar)
-    S, G, R = layouts["state"].slices(), layouts["gains"], layouts["ref"].slices()
+    S, G, R, F = layouts["state"].slices(), layouts["gains"], layouts["ref"].slices(), layouts["cfg"].slices()
 
     s = ca.SX.sym("s", layouts["state"].size)
     t = ca.SX.sym("t")
@@ -145,8 +143,8 @@ def build_step(symbolic, experiment: Experiment, controller_functions: dict | No
     p_plant = ca.SX.sym("p_plant", npar)
     p_ctrl = ca.SX.sym("p_ctrl", npar)
     ref = ca.SX.sym("ref", layouts["ref"].size)
-    cfg = ca.SX.sym("cfg", len(CFG))
-    c = {name: cfg[i] for i, name in enumerate(CFG)}
+    cfg = ca.SX.sym("cfg", layouts["cfg"].size)
+    c = {name: cfg[F[name]] if F[name].stop - F[name].start > 1 else cfg[F[name].start] for name in CFG}
     H0, step_size = ref[R["H0"]], ref[R["step"]]
     move_time, radius, period = ref[R["move_time"].start], ref[R["circle_radius"].start], ref[R["circle_period"].start]
     gain_1, gain_2, gain_3 = (gains[sl] for sl in G.slices().values())
@@ -194,8 +192,8 @@ def build_step(symbolic, experiment: Experiment, controller_functions: dict | No
             tau += ca.mtimes(ctrl.K(), qm)
         if experiment.cancel_damper:
             tau += ca.mtimes(ctrl.D(), vm)
-        if math.isfinite(experiment.torque_limit):
-            limit = c["torque_limit"]
+        if experiment.structural_key()["saturated"]:
+            limit = c["torque_limit"]  # one per actuator (inf where none)
             tau = ca.fmin(ca.fmax(tau, -limit), limit)
         return tau, e, dyf
 
@@ -344,7 +342,7 @@ def write_loop_sources(symbolic, experiment: Experiment, folder) -> dict:
         controller_functions = paper_functions(symbolic, corrected=experiment.estimate == "paper-corrected")
     step = build_step(symbolic, experiment, controller_functions)
     description = symbolic.description
-    experiment = experiment.resolve(description.params.task_axes)
+    experiment = experiment.resolve(description.params.task_axes, description.pinocchio_model().effortLimit)
     layouts = loop_layouts(description.nq, len(description.task_rows), experiment.controller, experiment.delay,
                            len(symbolic.parameter_names))
     drivers, hoisted = loop_drivers(step, layouts)
@@ -364,6 +362,8 @@ def write_loop_sources(symbolic, experiment: Experiment, folder) -> dict:
             "limits": {"lower": [finite(x) for x in pmodel.lowerPositionLimit],
                        "upper": [finite(x) for x in pmodel.upperPositionLimit]},
             "initial": dict(description.params.initial),
+            # The URDF effort limit per coordinate (None: none), for torque_limit = "urdf".
+            "effort": [finite(x) if x > 0 else None for x in pmodel.effortLimit],
             "layouts": {name: layout.to_json() for name, layout in layouts.items()},
             "inputs": list(LOOP_INPUTS),
             "drivers": dict(DRIVERS),

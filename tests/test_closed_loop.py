@@ -203,7 +203,9 @@ def _kernel_inputs(result, experiment):
     values["x_eq"] = result.x_eq[0]
     ref = np.concatenate([result.H0[0], result.experiment.step,
                           [experiment.move_time, experiment.circle_radius, experiment.circle_period]])
-    return {"p": p, "cfg": np.array([float(values[n]) for n in CFG]), "ref": ref, "H0_ctrl": result.H0[0]}
+    nq = result.q.shape[-1]
+    cfg = np.concatenate([np.broadcast_to(np.asarray(values[n], float), (nq if n == "torque_limit" else 1,)) for n in CFG])
+    return {"p": p, "cfg": cfg, "ref": ref, "H0_ctrl": result.H0[0]}
 
 
 CONFIGURATIONS = {

@@ -137,3 +137,36 @@ def test_the_warning_machinery_is_quiet_for_good_models():
         load_description()
     with pytest.raises(OscarmError):
         load_description(None, {"m1": -1})
+
+
+def test_torque_limits_per_actuator_and_from_the_urdf(capsys):
+    """One limit for all, one per actuator (the base's force unlimited here), or the URDF's
+    effort limits: the applied efforts stay inside, and "urdf" is the explicit tuple."""
+    from oscarm.simulation import simulate
+
+    experiment = Experiment(horizon=0.5, step=(0.05, -0.08))
+    free = simulate(experiment)
+    per = simulate(Experiment(horizon=0.5, step=(0.05, -0.08), torque_limit=(np.inf, 1.2, 0.35)))
+    # (Saturated, CCTC no longer linearises the loop and this design later leaves its bounds;
+    # until then the efforts sit at their limits.)
+    tau, free_peak = per.tau[0], np.abs(free.tau[0]).max(axis=0)
+    assert free_peak[1] > 1.2 and free_peak[2] > 0.35  # unlimited, the joints need more
+    assert np.nanmax(np.abs(tau[:, 1])) == 1.2 and np.nanmax(np.abs(tau[:, 2])) == 0.35
+    assert np.nanmax(np.abs(tau[:, 0])) > 20.0  # the base's force is not limited
+    urdf = simulate(Experiment(horizon=0.5, step=(0.05, -0.08), torque_limit="urdf"))
+    explicit = simulate(Experiment(horizon=0.5, step=(0.05, -0.08), torque_limit=(1000.0, 100.0, 100.0)))
+    np.testing.assert_array_equal(urdf.tau, explicit.tau)
+    assert urdf.experiment.torque_limit == (1000.0, 100.0, 100.0)
+    code, out, err = run_cli(["simulate", "--json", "--horizon", "0.2", "--torque-limit", "inf,3,1"], capsys)
+    assert code == 0, err
+    code, out, err = run_cli(["simulate", "--json", "--horizon", "0.2", "--torque-limit", "urdf"], capsys)
+    assert code == 0, err
+
+
+@pytest.mark.parametrize("limit, fragment", [
+    ("1,2", "torque_limit needs one value for all actuators or 3 (one per actuator in model order), got 2"),
+    ("abc", "--torque-limit expects N, N1,...,Nk"),
+    ("0,1,1", "torque_limit must be > 0"),
+])
+def test_bad_torque_limits(limit, fragment, capsys):
+    assert_one_line_error(*run_cli(["simulate", "--torque-limit", limit], capsys), fragment)

@@ -178,7 +178,7 @@ EXPERIMENT_FLAGS = {
     "pseudo_inverse": ("pseudo_inverse", str), "null_space_gain": ("null_space_gain", float),
     "estimate": ("estimate", str), "initial_base_offset": ("initial_base_offset", float),
     "initial_base_velocity": ("initial_base_velocity", float),
-    "torque_limit": ("torque_limit", float), "noise_std": ("noise_std", float), "noise_seed": ("noise_seed", int),
+    "torque_limit": ("torque_limit", "limits"), "noise_std": ("noise_std", float), "noise_seed": ("noise_seed", int),
     "quantization": ("quantization", float),
 }
 
@@ -196,7 +196,16 @@ def _experiment(args, description):
     for flag, (name, kind) in EXPERIMENT_FLAGS.items():
         value = getattr(args, flag)
         if value is not None:
-            if kind in (float, int):
+            if kind == "limits":  # N | N1,...,Nk | urdf
+                value = value.strip()
+                if value != "urdf":
+                    try:  # inf is allowed: an actuator without a limit
+                        values = [float(x) for x in value.split(",")]
+                    except ValueError:
+                        raise OscarmError(f"--torque-limit expects N, N1,...,Nk (one per actuator) or urdf "
+                                          f"(got {value!r})") from None
+                    value = tuple(values) if len(values) > 1 else values[0]
+            elif kind in (float, int):
                 try:
                     value = kind(value)
                 except ValueError:
@@ -596,8 +605,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--initial-base-offset", dest="initial_base_offset", metavar="M",
                        help="initial base offset from equilibrium [m]")
         p.add_argument("--initial-base-velocity", dest="initial_base_velocity", metavar="M/S", help="initial base velocity [m/s]")
-        p.add_argument("--torque-limit", dest="torque_limit", metavar="LIMIT",
-                       help="saturation of every actuator [N or N m]; default none")
+        p.add_argument("--torque-limit", dest="torque_limit", metavar="N|N1,...,Nk|urdf",
+                       help="actuator saturation [N or N m]: one for all, one per actuator, or the URDF effort limits")
         p.add_argument("--noise-std", dest="noise_std", metavar="STD",
                        help="white noise on the measured q and v [m, rad, m/s, rad/s]; default 0")
         p.add_argument("--noise-seed", dest="noise_seed", metavar="SEED", help="seed of that noise; default 0")

@@ -139,8 +139,10 @@ class Experiment:
         numpy.random.default_rng(noise_seed).standard_normal((n_samples + 1, 2 nq))``, one row
         [on q, on v] per sample, the same for every design of a batch. Noise is added first,
         then q is quantised.
-    torque_limit : float
-        Symmetric saturation of every actuator, N or N m (inf: none).
+    torque_limit : float, sequence of float or "urdf"
+        Symmetric saturation of the actuators, N or N m (inf: none): one value for all, one per
+        actuator in model order (the base's force included), or ``"urdf"``: each joint's URDF
+        effort limit (a limit <= 0 meaning none).
     delay : bool
         Controller acts on the previous sample's measurement (one-sample delay).
     base_bound : float
@@ -180,7 +182,7 @@ class Experiment:
     quantization: float = 0.0
     noise_std: float = 0.0
     noise_seed: int = 0
-    torque_limit: float = math.inf
+    torque_limit: float | tuple[float, ...] | str = math.inf
     delay: bool = False
     base_bound: float = 0.25
 
@@ -201,15 +203,32 @@ class Experiment:
             if len(axes) != 2 or len(set(axes)) != 2 or not all(isinstance(a, str) for a in axes):
                 raise OscarmError(f"circle_axes must name two different task axes (got {self.circle_axes!r})")
             object.__setattr__(self, "circle_axes", axes)
+        limit = self.torque_limit
+        if isinstance(limit, str):
+            if limit != "urdf":
+                raise OscarmError(f"torque_limit must be a number, one per actuator, or 'urdf' (got {limit!r})")
+        elif isinstance(limit, (list, tuple, np.ndarray)):
+            object.__setattr__(self, "torque_limit", tuple(float(x) for x in limit) if all(
+                isinstance(x, (int, float)) and not isinstance(x, bool) for x in limit) else tuple(limit))
         self.validate()
 
-    def resolve(self, task_axes) -> "Experiment":
-        """This experiment with its model-dependent defaults filled in for ``task_axes``.
+    def resolve(self, task_axes, effort=None) -> "Experiment":
+        """This experiment with its model-dependent defaults filled in.
 
-        The step defaults to :data:`DEFAULT_STEP` of each axis and the circle's plane to the
-        first two axes; given values are checked against the axes.
+        The step defaults to :data:`DEFAULT_STEP` of each of ``task_axes`` and the circle's
+        plane to the first two; ``torque_limit = "urdf"`` becomes ``effort`` (the URDF effort
+        limit per actuator, model order; <= 0 or missing: none). Given values are checked
+        against the model (a per-actuator limit needs one value per coordinate of ``effort``).
         """
         task_axes = tuple(task_axes)
+        limit = self.torque_limit
+        if isinstance(limit, str):
+            if effort is None:
+                raise OscarmError("torque_limit = 'urdf' needs the model's effort limits")
+            limit = tuple(float(e) if e is not None and e > 0 and math.isfinite(e) else math.inf for e in effort)
+        elif isinstance(limit, tuple) and effort is not None and len(limit) != len(effort):
+            raise OscarmError(f"torque_limit needs one value for all actuators or {len(effort)} (one per actuator in "
+                              f"model order), got {len(limit)}")
         step = self.step if self.step is not None else tuple(DEFAULT_STEP[a] for a in task_axes)
         if len(step) != len(task_axes):
             raise OscarmError(f"step needs {len(task_axes)} values (one per task axis {', '.join(task_axes)})")
@@ -222,9 +241,9 @@ class Experiment:
             for axis in circle:
                 if axis not in task_axes:
                     raise OscarmError(f"circle_axes names {axis!r}, which is not a task axis ({', '.join(task_axes)})")
-        if step == self.step and circle == self.circle_axes:
+        if step == self.step and circle == self.circle_axes and limit == self.torque_limit:
             return self
-        return replace(self, step=step, circle_axes=circle)
+        return replace(self, step=step, circle_axes=circle, torque_limit=limit)
 
     def structural_key(self) -> dict:
         """The fields that shape the generated closed-loop code; the rest are run-time inputs.
@@ -253,7 +272,8 @@ class Experiment:
             # Null-space damping and torque limits cost ~15 % of a continuous-mode step: a kernel
             # without them is built when they are off (their values stay run-time inputs).
             "null_space": self.null_space_gain > 0,
-            "saturated": math.isfinite(self.torque_limit),
+            # (An unresolved "urdf" is taken as limited; resolved, it is the effort limits.)
+            "saturated": self.torque_limit == "urdf" or bool(np.isfinite(np.asarray(self.torque_limit, dtype=float)).any()),
         }
 
     @property
@@ -277,6 +297,8 @@ class Experiment:
         for f in fields(self):
             value = getattr(self, f.name)
             if f.name in choice or f.name in ("cancel_spring", "cancel_damper", "delay", "circle_axes") or value is None:
+                continue
+            if f.name == "torque_limit" and value == "urdf":
                 continue
             values = list(value.values()) if isinstance(value, Mapping) else list(value) if isinstance(value, tuple) else [value]
             for x in values:
@@ -312,8 +334,8 @@ class Experiment:
         for name in ("dls_damping", "dls_threshold", "null_space_gain", "quantization", "noise_std", "circle_radius"):
             if not getattr(self, name) >= 0:
                 raise OscarmError(f"{name} must be >= 0 (got {getattr(self, name):g})")
-        if not self.torque_limit > 0:
-            raise OscarmError(f"torque_limit must be > 0 (got {self.torque_limit:g})")
+        if self.torque_limit != "urdf" and not all(x > 0 for x in np.atleast_1d(self.torque_limit)):
+            raise OscarmError(f"torque_limit must be > 0 (got {self.torque_limit!r})")
         for name, factor in self.model_error.items():
             if not (isinstance(factor, (int, float)) and factor > 0 and math.isfinite(factor)):
                 raise OscarmError(f"model error factor for {name!r} must be a positive number (got {factor!r})")
@@ -332,7 +354,8 @@ class Experiment:
     @property
     def realism(self) -> bool:
         """Whether any measurement realism (quantisation, noise, delay, limits) is on."""
-        return bool(self.quantization or self.noise_std or self.delay or math.isfinite(self.torque_limit))
+        limited = self.torque_limit == "urdf" or bool(np.isfinite(np.asarray(self.torque_limit, dtype=float)).any())
+        return bool(self.quantization or self.noise_std or self.delay or limited)
 
 
 @dataclass(frozen=True)

@@ -110,7 +110,7 @@ def generate_closed_loop(description: ModelDescription, experiment: Experiment, 
     -------
     GeneratedModel
     """
-    experiment = experiment.resolve(description.params.task_axes)
+    experiment = experiment.resolve(description.params.task_axes, description.pinocchio_model().effortLimit)
     extra = {"variant": "closed-loop", "closed_loop": experiment.structural_key(),
              "initial": dict(description.params.initial),
              "closed_loop_sha256": generator_sha256(("closed_loop.py", "paper_estimate.py", "soa.py", "codegen.py"),

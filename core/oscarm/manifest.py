@@ -160,7 +160,8 @@ class Layout:
 #: drivers' input array (``in[j]``). Every layout below is one of them or an output.
 LOOP_INPUTS = ("w", "gains", "p_plant", "p_ctrl", "ref", "cfg")
 
-#: Numeric options of the loop, in the order of the ``cfg`` input (one value each).
+#: Numeric options of the loop, in the order of the ``cfg`` input (one value each, but
+#: ``torque_limit``: one per actuator).
 CFG = ("dt", "dls_damping", "dls_threshold", "null_space_gain", "quantization", "torque_limit",
        "disturbance_amplitude", "disturbance_time", "disturbance_frequency", "impulse_width",
        "x_eq", "base_bound")
@@ -197,9 +198,9 @@ def reference_layout(m: int) -> Layout:
     return Layout.of(("H0", m), ("step", m), ("move_time", 1), ("circle_radius", 1), ("circle_period", 1))
 
 
-def cfg_layout() -> Layout:
-    """The numeric options of the loop, :data:`CFG`."""
-    return Layout.of(*((name, 1) for name in CFG))
+def cfg_layout(nq: int) -> Layout:
+    """The numeric options of the loop, :data:`CFG`; ``torque_limit`` has one per actuator."""
+    return Layout.of(*((name, nq if name == "torque_limit" else 1) for name in CFG))
 
 
 def observation_layout(m: int, nq: int) -> Layout:
@@ -226,7 +227,7 @@ def loop_layouts(nq: int, m: int, controller: str, delayed: bool, n_parameters: 
         "p_plant": Layout.of(("p", n_parameters)),
         "p_ctrl": Layout.of(("p", n_parameters)),
         "ref": reference_layout(m),
-        "cfg": cfg_layout(),
+        "cfg": cfg_layout(nq),
         "obs": observation_layout(m, nq),
         "metrics": metrics_layout(m, nq),
     }
