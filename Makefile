@@ -17,6 +17,10 @@ BUILD_INPUTS := pyproject.toml symbolic/bridge.cpp symbolic/CMakeLists.txt $(MOD
 # The build requirements, read from pyproject.toml so they are pinned in one place.
 BUILD_REQS = $(shell $(PY) -c "import tomllib; print(' '.join(repr(r) for r in tomllib.load(open('pyproject.toml','rb'))['build-system']['requires']))")
 
+# The tests' real robots (a 131 MB wheel of URDFs and meshes), pinned in pyproject.toml's extras.
+ROBOTS := $(VENV)/.oscarm-robots
+ROBOTS_REQS = $(shell $(PY) -c "import tomllib; print(' '.join(repr(r) for r in tomllib.load(open('pyproject.toml','rb'))['project']['optional-dependencies']['robots']))")
+
 .PHONY: demo test lint install bench clean distclean
 
 demo: $(STAMP)
@@ -24,7 +28,7 @@ demo: $(STAMP)
 	$(VENV)/bin/oscarm reproduce --out out
 	$(VENV)/bin/oscarm sweep --axis x
 
-test: $(STAMP)
+test: $(STAMP) $(ROBOTS)
 	$(PY) -m pytest -q
 
 lint: $(STAMP)
@@ -38,6 +42,10 @@ bench: $(STAMP)
 $(PY):
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
+
+$(ROBOTS): pyproject.toml | $(STAMP)
+	$(PY) -m pip install --quiet $(ROBOTS_REQS)
+	touch $(ROBOTS)
 
 # --no-build-isolation with a persistent build folder: an unchanged bridge is not recompiled.
 $(STAMP): $(BUILD_INPUTS) | $(PY)

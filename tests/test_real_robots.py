@@ -1,0 +1,73 @@
+"""A real arm through every verb: the UR5 of example-robot-data, its URDF unmodified, on a
+spring-mounted slider (tests/fixtures/ur5.toml). `make test` installs example-robot-data.
+
+Its kernels are built once per test session (the session's generated folder) and shared."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+import pytest
+from test_bad_input import run_cli
+
+from oscarm import OscarmError
+from oscarm.urdf.packages import package_share
+
+try:
+    package_share("example-robot-data")
+except OscarmError:  # pragma: no cover - `make test` installs it
+    pytest.skip("example-robot-data is not installed (`make test` installs it)", allow_module_level=True)
+
+UR5 = str(Path(__file__).parent / "fixtures" / "ur5.toml")
+pytestmark = pytest.mark.slow
+
+
+def _json(args, capsys):
+    code, out, err = run_cli([*args, "--params", UR5, "--json"], capsys)
+    assert code == 0, err
+    return json.loads(out)
+
+
+def test_ur5_generate_and_eval_match_pinocchio(capsys):
+    from oscarm.urdf import load_description
+
+    generated = _json(["generate"], capsys)
+    assert Path(generated["folder"]).name.endswith(generated["hash"])
+    q = [0.01, 0.3, -1.1, 1.4, -1.7, -1.2, 0.5]
+    v = [0.05, -0.2, 0.3, 0.1, -0.4, 0.2, 0.6]
+    terms = _json(["eval", "--q", ",".join(map(str, q)), "--v", ",".join(map(str, v))], capsys)
+    model = load_description(UR5).pinocchio_model()
+    data = model.createData()
+    assert terms["joint_names"] == list(model.names)[1:] and len(q) == model.nq == 7
+    M = pin.crba(model, data, np.array(q))
+    np.testing.assert_allclose(terms["M"], np.triu(M) + np.triu(M, 1).T, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(terms["nle"], pin.nonLinearEffects(model, data, np.array(q), np.array(v)), rtol=0, atol=1e-11)
+
+
+def test_ur5_tracks_like_the_2r_in_continuous_mode(capsys):
+    """With exact CCTC the task error obeys Eq. 21 whatever the robot: the UR5's RMS equals the
+    planar 2R's to 1e-6."""
+    ur5 = _json(["simulate", "--mode", "continuous"], capsys)
+    code, out, _ = run_cli(["simulate", "--mode", "continuous", "--json"], capsys)
+    planar = json.loads(out)
+    for axis in ("x", "y"):
+        assert ur5[axis]["rms"] == pytest.approx(planar[axis]["rms"], rel=1e-6)
+    assert ur5["q0_source"] == "params" and not ur5["diverged"]
+
+
+def test_ur5_simulate_sweep_tune_and_zn(capsys):
+    sampled = _json(["simulate"], capsys)  # no config file: the start pose comes from ur5.toml
+    assert not sampled["diverged"] and len(sampled["q0"]) == 6
+    table = _json(["sweep", "--axis", "x"], capsys)
+    assert table["rank"] == {"Kd": 1, "Kp": 2, "Ki": 3}
+    tuned = _json(["tune", "--axis", "x", "--zn"], capsys)
+    assert [s["tuned"] for s in tuned["steps"]] == [None, "Kd", "Kp", "Ki"]
+    rms = [s["rms"] for s in tuned["steps"]]
+    assert all(b <= a for a, b in zip(rms, rms[1:]))
+    zn = tuned["ziegler_nichols_comparison"]
+    assert set(zn["grey"]["metrics"]["effort_rms"]) == {"slider", "shoulder_pan_joint", "shoulder_lift_joint",
+                                                       "elbow_joint", "wrist_1_joint", "wrist_2_joint", "wrist_3_joint"}
+    assert zn["grey"]["metrics"]["x"]["rms"] < zn["ziegler_nichols"]["metrics"]["x"]["rms"]
