@@ -22,7 +22,8 @@ PACKAGE = Path(oscarm.__file__).parent
 REPO = Path(__file__).resolve().parents[1]
 NEUTRAL = {"oscarm.errors", "oscarm.manifest", "oscarm.experiment", "oscarm.records", "oscarm.machine",
            "oscarm.coordinates"}
-BUILDING = {"oscarm", "oscarm.__main__", "oscarm.cli", "oscarm.generation", "oscarm.simulation", "oscarm.report"}
+BUILDING = {"oscarm", "oscarm.__main__", "oscarm.cli", "oscarm.generation", "oscarm.simulation", "oscarm.report",
+            "oscarm.verify"}
 STAGES = ("urdf", "symbolic", "runtime", "tuning")
 #: Which layers a layer may import.
 ALLOWED = {

@@ -71,3 +71,8 @@ def test_ur5_simulate_sweep_tune_and_zn(capsys):
     assert set(zn["grey"]["metrics"]["effort_rms"]) == {"slider", "shoulder_pan_joint", "shoulder_lift_joint",
                                                        "elbow_joint", "wrist_1_joint", "wrist_2_joint", "wrist_3_joint"}
     assert zn["grey"]["metrics"]["x"]["rms"] < zn["ziegler_nichols"]["metrics"]["x"]["rms"]
+
+
+def test_ur5_verify(capsys):
+    data = _json(["verify", "--samples", "20"], capsys)
+    assert data["passed"] and {c["variant"] for c in data["checks"]} == {"baked", "parametric"}

@@ -524,6 +524,27 @@ def cmd_reproduce(args) -> int:
     return 0
 
 
+def cmd_verify(args) -> int:
+    from oscarm.verify import table, verify
+
+    say = None if (args.quiet or args.json) else (lambda message: print(f"- {message}", file=sys.stderr, flush=True))
+    result = verify(_description(args), samples=_count(args.samples, "samples"), seed=_count(args.seed, "seed"),
+                    progress=say)
+    if args.json:
+        print(json.dumps(result.as_dict(), allow_nan=False))
+    elif not args.quiet:
+        print(f"model {result.model}: generated code against numeric Pinocchio and the properties of dynamics")
+        print(table(result))
+    return 0 if result.passed else 1
+
+
+def _count(text: str, name: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise OscarmError(f"--{name} expects an integer (got {text!r})") from None
+
+
 def cmd_bench(args) -> int:
     import subprocess
     from pathlib import Path
@@ -675,6 +696,12 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--config", metavar="FILE", help="experiment file (TOML [experiment]) for the reference experiment")
     output_options(rp, "print a JSON summary")
     rp.set_defaults(run=cmd_reproduce)
+
+    vf = verbs.add_parser("verify", help="check the generated code against numeric Pinocchio (exit 1 if a check fails)")
+    model_options(vf)
+    vf.add_argument("--samples", default="100", metavar="N", help="random states within the joint limits; default 100")
+    vf.add_argument("--seed", default="0", metavar="S", help="seed of those states; default 0")
+    vf.set_defaults(run=cmd_verify)
 
     bn = verbs.add_parser("bench", help="run benchmarks/ against the peers and print the ratio tables")
     bn.add_argument("--skip-build", action="store_true", help="do not time the one-time C++ build")
