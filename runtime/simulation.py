@@ -195,10 +195,11 @@ def _reference_call(model: CompiledModel, name: str, *inputs: np.ndarray) -> np.
     """``model.name`` for a batch of states with CasADi's code, one state at a time.
 
     Bit-identical to single calls, and thread-safe (no shared workspace); the first output.
+    The last input is the parameter set, dropped for a baked model.
     """
     sig = model.signatures[name]
-    arrays = [np.ascontiguousarray(np.atleast_2d(x), dtype=float) for x in inputs]
-    n = arrays[0].shape[0]
+    arrays = [np.ascontiguousarray(np.atleast_2d(x), dtype=float) for x in (inputs if model.parametric else inputs[:-1])]
+    n = arrays[0].shape[0] if arrays else 1
     rows, cols = sig.outputs[0][1]
     out = np.empty((n, rows * cols))
     model.batch(name, *arrays, out=[out], path="reference")
@@ -231,7 +232,7 @@ def static_equilibrium(model: CompiledModel, q: np.ndarray, p: np.ndarray, base:
     if k <= 0:
         raise OscarmError("the base joint has no spring (Kb = 0): it has no static equilibrium")
     for _ in range(EQUILIBRIUM_ITERATIONS):
-        residual = k * q[:, base] + model.g(q, p=p)[:, base]
+        residual = k * q[:, base] + (model.g(q, p=p) if model.parametric else model.g(q))[:, base]
         q[:, base] -= residual / k
     return q[:, base]
 
@@ -324,6 +325,10 @@ class ClosedLoop:
         self.parameter_kinds = FrozenDict(manifest["parameter_kinds"])
         self.default_parameters = freeze_array(
             [manifest["inputs"]["parameters"][n]["value"] for n in self.parameter_names], dtype=float)
+        #: Whether the parameters are run-time inputs (else compiled in: ``p_plant``, ``p_ctrl``
+        #: are refused and the model error is the kernel's).
+        self.parametric: bool = bool(manifest["parametric"])
+        self.baked_parameters = FrozenDict((n, p["value"]) for n, p in manifest["inputs"]["parameters"].items())
         self.layouts = FrozenDict((k, Layout.from_json(v)) for k, v in info["layouts"].items())
         self.nq, self.m = len(self.joint_names), len(self.task_axes)
         self.base = self.joint_names.index(info["base_joint"])
@@ -359,6 +364,13 @@ class ClosedLoop:
         for joint in experiment.initial_joints:
             if joint not in self.joint_names:
                 raise OscarmError(f"initial_joints names {joint!r}, which is not a joint ({', '.join(self.joint_names)})")
+        if not self.parametric:
+            baked = {k: v for k, v in (self.manifest["closed_loop"]["model_error"] or {}).items() if v != 1.0}
+            given = {k: v for k, v in experiment.model_error.items() if v != 1.0}
+            if given != baked:
+                raise OscarmError(f"this baked kernel compiles in the model error {baked or 'none'}; the experiment asks "
+                                  f"for {given or 'none'}: generate a kernel for it")
+            return
         for name in experiment.model_error:
             if name not in self.parameter_names:
                 raise OscarmError(f"model error names {name!r}, which is not a parameter ({', '.join(self.parameter_names)})")
@@ -477,7 +489,8 @@ class ClosedLoop:
         v0 = np.zeros((rows, nq))
         v0[:, base] = experiment.initial_base_velocity
         if rows > 1:
-            H0, H0_ctrl = model.tip(q0, p=p_plant), model.tip(q0, p=p_ctrl)
+            H0 = model.tip(q0, p=p_plant) if model.parametric else model.tip(q0)
+            H0_ctrl = model.tip(q0, p=p_ctrl) if model.parametric else H0
         else:
             H0, H0_ctrl = _reference_call(model, "tip", q0, p_plant), _reference_call(model, "tip", q0, p_ctrl)
         state = {"q": q0, "v": v0, "eps": np.zeros((rows, m)), "yf": H0_ctrl, "q_prev": q0, "v_prev": v0}
@@ -550,6 +563,9 @@ class ClosedLoop:
         """
         experiment = self.resolve(experiment)
         self.check(experiment)
+        if not self.parametric and (p_plant is not None or p_ctrl is not None):
+            raise OscarmError("this kernel is baked (its model's parameters enter non-affinely, or it was asked so): "
+                              "its parameters are compiled in, so p_plant and p_ctrl are refused")
         if path not in self._drivers:
             raise OscarmError(f"unknown simulation path {path!r} (one of {', '.join(self._drivers)})")
         names, m = self.parameter_names, self.m
@@ -600,7 +616,9 @@ class ClosedLoop:
             x_eq=np.broadcast_to(prep["x_eq"], (n,)).copy(),
             H0=np.broadcast_to(prep["H0"], (n, m)).copy(),
             provenance={"kernel": str(self.folder), "kernel_hash": self.hash, "model": self.manifest["model"],
-                        "parameters": dict(zip(names, p_plant[0].tolist())), "parameter_sets": p_plant.shape[0],
+                        "variant": "parametric" if self.parametric else "baked",
+                        "parameters": dict(zip(names, p_plant[0].tolist())) if self.parametric else dict(self.baked_parameters),
+                        "parameter_sets": p_plant.shape[0],
                         "path": path, "q0": dict(prep["pose"].q0), "q0_source": prep["pose"].source},
             **trajectories,
         )
@@ -706,6 +724,8 @@ class BoundLoop:
         self.loop = loop
         self.experiment = loop.resolve(experiment)
         loop.check(self.experiment)
+        if not loop.parametric:
+            p_plant = None  # compiled in
         self.p_plant = loop.default_parameters if p_plant is None else freeze_array(p_plant, dtype=float)
         if self.p_plant.shape != (len(loop.parameter_names),):
             raise OscarmError(f"p_plant needs {len(loop.parameter_names)} values ({', '.join(loop.parameter_names)})")
@@ -736,7 +756,9 @@ class BoundLoop:
 
     def run(self, gains: Gains | None = None, *, p_plant: np.ndarray | None = None, **options) -> SimulationResult:
         """:meth:`ClosedLoop.run` with this experiment and plant (``p_plant`` per design overrides it)."""
-        return self.loop.run(gains, self.experiment, p_plant=self.p_plant if p_plant is None else p_plant, **options)
+        if p_plant is None and self.loop.parametric:
+            p_plant = self.p_plant
+        return self.loop.run(gains, self.experiment, p_plant=p_plant, **options)
 
 
 def load_closed_loop(folder) -> ClosedLoop:

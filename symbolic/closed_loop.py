@@ -106,7 +106,11 @@ class _Model:
     def __getattr__(self, name):
         fn = self.__dict__["f"][name]
         p = self.__dict__["p"]
-        return lambda *args: fn(*args, p) if p is not None else fn(*args)
+        if p is not None:
+            return lambda *args: fn(*args, p)
+        # A baked model: K() and D() take no input (calling a casadi Function with none would
+        # return a dict of its outputs).
+        return lambda *args: fn(*args) if args else fn.call([])[0]
 
 
 def build_step(symbolic, experiment: Experiment, controller_functions: dict | None = None) -> ca.Function:
@@ -115,15 +119,14 @@ def build_step(symbolic, experiment: Experiment, controller_functions: dict | No
     Parameters
     ----------
     symbolic : oscarm.symbolic.SymbolicModel
-        The *parametric* model: the plant, and the controller's model unless overridden.
+        The plant, and the controller's model unless overridden. Parametric (the parameters a
+        run-time input) or baked (compiled in; ``p_plant`` and ``p_ctrl`` are then empty).
     experiment : Experiment
         Its structural fields shape the code; numeric fields are run-time inputs.
     controller_functions : dict of str to casadi.Function, optional
         The controller's model (M, nle, K, D, J, Jdot, tip taking ``p``), e.g. the paper's
         printed terms; defaults to ``symbolic.functions``.
     """
-    if not symbolic.parametric:
-        raise OscarmError("the closed loop is built from the parametric model")
     description = symbolic.description
     nq, m, npar = description.nq, len(description.task_rows), len(symbolic.parameter_names)
     pmodel = description.pinocchio_model()
@@ -148,8 +151,8 @@ def build_step(symbolic, experiment: Experiment, controller_functions: dict | No
     H0, step_size = ref[R["H0"]], ref[R["step"]]
     move_time, radius, period = ref[R["move_time"].start], ref[R["circle_radius"].start], ref[R["circle_period"].start]
     gain_1, gain_2, gain_3 = (gains[sl] for sl in G.slices().values())
-    plant = _Model(symbolic.functions, p_plant)
-    ctrl = _Model(controller_functions or symbolic.functions, p_ctrl)
+    plant = _Model(symbolic.functions, p_plant if symbolic.parametric else None)
+    ctrl = _Model(controller_functions or symbolic.functions, p_ctrl if symbolic.parametric else None)
     B = ca.DM.zeros(nq)
     B[base] = 1.0
 
@@ -337,9 +340,20 @@ def write_loop_sources(symbolic, experiment: Experiment, folder) -> dict:
     """
     controller_functions = None
     if experiment.estimate != "model":
+        if not symbolic.parametric:
+            raise OscarmError("the paper's printed model is an estimate for the parametric kernel of the default model")
         from oscarm.symbolic.paper_estimate import paper_functions
 
         controller_functions = paper_functions(symbolic, corrected=experiment.estimate == "paper-corrected")
+    elif not symbolic.parametric and any(f != 1.0 for f in experiment.model_error.values()):
+        # ACCTC on a baked kernel: the controller's model is a second baked derivation with the
+        # parameters scaled by the model error (the plant keeps the true ones).
+        from oscarm.symbolic.derive import derive
+        from oscarm.urdf.description import describe
+
+        values = symbolic.description.params.values()
+        scaled = {name: values[name] * factor for name, factor in experiment.model_error.items()}
+        controller_functions = derive(describe(symbolic.description.params.with_values(scaled))).functions
     step = build_step(symbolic, experiment, controller_functions)
     description = symbolic.description
     experiment = experiment.resolve(description.params.task_axes, description.pinocchio_model().effortLimit)
@@ -357,6 +371,8 @@ def write_loop_sources(symbolic, experiment: Experiment, folder) -> dict:
         "functions": table,
         "closed_loop": {
             "structure": experiment.structural_key(),
+            # A baked kernel compiles its controller's model error in; a parametric one takes it.
+            "model_error": dict(experiment.model_error) if not symbolic.parametric else None,
             "base_joint": description.params.base_joint,
             # Position limits per coordinate (None: none) and the parameter file's start pose.
             "limits": {"lower": [finite(x) for x in pmodel.lowerPositionLimit],

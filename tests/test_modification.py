@@ -99,7 +99,7 @@ def test_tune_cli_json(capsys):
     code, out, _ = run_cli(["tune", "--axis", "x", "--json"], capsys)
     assert code == 0
     data = json.loads(out)
-    assert set(data) == {"steps", "order", "final", "search"}
+    assert set(data) == {"steps", "order", "final", "search", "variant"}
     assert data["final"]["x"]["Ki"] == pytest.approx(0.1)
 
 

@@ -234,6 +234,9 @@ def robustness(gains: Mapping[str, Mapping[str, float]], *, simulator: BoundLoop
     from dataclasses import replace
 
     sim = simulator
+    if not sim.loop.parametric:
+        raise OscarmError("robustness draws the controller's model per sample, which needs a parametric kernel; this "
+                          "one is baked (the model's parameters enter non-affinely)")
     if not (0 <= spread < 1):
         raise OscarmError(f"spread must be in [0, 1) (got {spread!r})")
     if samples < 1:

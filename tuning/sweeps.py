@@ -110,6 +110,7 @@ def sweep(axis: str = "x", *, simulator: BoundLoop, families=TABLE_FAMILIES, zet
                                      "horizon": sim.experiment.horizon, "T": sim.experiment.T,
                                      "mode": sim.experiment.mode, "controller": sim.experiment.label},
         "kernel": str(sim.loop.folder), "kernel_hash": sim.loop.hash,
+        "variant": "parametric" if sim.loop.parametric else "baked",
         "model": sim.loop.manifest["model"], "parameters": dict(zip(sim.parameter_names, sim.p_plant.tolist())),
     })
 

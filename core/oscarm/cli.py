@@ -298,6 +298,7 @@ def cmd_simulate(args) -> int:
     summary = result.summary(0)
     public = {axis: summary[axis] for axis in result.task_axes}
     public.update({k: summary[k] for k in ("base_rms", "base_peak", "diverged", "diverged_at", "diverged_reason")})
+    public["variant"] = result.provenance["variant"]
     public["q0"] = dict(result.provenance["q0"])
     public["q0_source"] = _q0_source(args, experiment, result.provenance["q0_source"])
     if args.out:
@@ -473,7 +474,7 @@ def cmd_tune(args) -> int:
         comparison = zn_comparison(result.final, simulator=sim.with_experiment(zn_experiment),
                                    zn_simulator=Simulator(replace(zn_experiment, controller="zn"), pset))
     if args.json:
-        data = result.as_dict()
+        data = {**result.as_dict(), "variant": "parametric" if sim.loop.parametric else "baked"}
         if comparison:
             data["ziegler_nichols_comparison"] = comparison.as_dict()
         print(json.dumps(data, allow_nan=False))

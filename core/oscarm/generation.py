@@ -23,12 +23,13 @@ from pathlib import Path
 import oscarm.coordinates
 import oscarm.experiment
 import oscarm.manifest
+from oscarm.errors import OscarmError
 from oscarm.experiment import Experiment
 from oscarm.manifest import FUNCTIONS, LIBRARY, SOURCE
 from oscarm.runtime.build import GeneratedModel, build_cached, compile_library, compiler_identity, finish_manifest, generated_root
 from oscarm.symbolic.closed_loop import write_loop_sources
 from oscarm.symbolic.codegen import code_digest, generator_sha256, hash_inputs, write_sources
-from oscarm.symbolic.derive import derive
+from oscarm.symbolic.derive import derive, derive_field_map
 from oscarm.urdf.description import ModelDescription
 
 #: Files of other layers whose content shapes a kernel's code: the layouts and file format
@@ -85,14 +86,30 @@ def generate(description: ModelDescription, *, parametric: bool = False, force: 
     return _generate(description, "dynamics", variant, parametric, {}, write, force, root)
 
 
-def generate_closed_loop(description: ModelDescription, experiment: Experiment, *, force: bool = False,
-                         root: str | Path | None = None) -> GeneratedModel:
+def loop_variant(description: ModelDescription) -> str:
+    """``"parametric"`` when every parameter enters the model affinely, else ``"baked"``.
+
+    The parametric kernel takes the parameters at run time (one build for every value, ACCTC
+    and Monte Carlo of model error); the baked one compiles them in, and serves any model,
+    a rod's inertia m l^2/12 included.
+    """
+    try:
+        derive_field_map(description)
+    except OscarmError as exc:
+        if "not affine" in str(exc):
+            return "baked"
+        raise
+    return "parametric"
+
+
+def generate_closed_loop(description: ModelDescription, experiment: Experiment, *, variant: str = "parametric",
+                         force: bool = False, root: str | Path | None = None) -> GeneratedModel:
     """Generate and compile the closed-loop kernel of an experiment's structure (cached).
 
     The kernel depends on the model's structure and on :meth:`Experiment.structural_key`;
     gains, parameter sets, references, disturbances and every other numeric option are
     run-time inputs, so one build serves a whole sweep. The folder is self-contained: it
-    carries the parametric ``K``, ``g`` and ``tip`` the runtime needs for the start state, and
+    carries the ``K``, ``g``, ``tip`` and ``J`` the runtime needs for the start state, and
     every layout in its manifest (:func:`oscarm.runtime.load_closed_loop`).
 
     Parameters
@@ -100,7 +117,10 @@ def generate_closed_loop(description: ModelDescription, experiment: Experiment, 
     description : ModelDescription
         The plant's model.
     experiment : Experiment
-        Only its structural fields matter here.
+        Only its structural fields matter here (and, for a baked kernel, its model error).
+    variant : {"parametric", "baked", "auto"}
+        Parameters as run-time inputs, or compiled in (any model, the values and the
+        controller's model error hashed); ``"auto"``: :func:`loop_variant`.
     force : bool, default False
         Rebuild even if a kernel with the same hash exists.
     root : str or Path, optional
@@ -110,12 +130,19 @@ def generate_closed_loop(description: ModelDescription, experiment: Experiment, 
     -------
     GeneratedModel
     """
+    if variant == "auto":
+        variant = loop_variant(description)
+    if variant not in ("parametric", "baked"):
+        raise OscarmError(f"unknown kernel variant {variant!r} (parametric, baked or auto)")
+    parametric = variant == "parametric"
     experiment = experiment.resolve(description.params.task_axes, description.pinocchio_model().effortLimit)
-    extra = {"variant": "closed-loop", "closed_loop": experiment.structural_key(),
+    baked = {} if parametric else {"model_error": dict(experiment.model_error)}
+    extra = {"variant": "closed-loop" if parametric else "closed-loop-baked", **baked,
+             "closed_loop": experiment.structural_key(),
              "initial": dict(description.params.initial),
              "closed_loop_sha256": generator_sha256(("closed_loop.py", "paper_estimate.py", "soa.py", "codegen.py"),
                                                     LOOP_SHARED_SOURCES)}
-    return _generate(description, "closed-loop", "loop", True, extra,
+    return _generate(description, "closed-loop", "loop" if parametric else "loop-baked", parametric, extra,
                      lambda symbolic, tmp: write_loop_sources(symbolic, experiment, tmp), force, root)
 
 

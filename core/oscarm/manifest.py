@@ -224,8 +224,9 @@ def loop_layouts(nq: int, m: int, controller: str, delayed: bool, n_parameters: 
         "state": state_layout(nq, m, delayed),
         "w": noise_layout(nq),
         "gains": gains_layout(m, controller),
-        "p_plant": Layout.of(("p", n_parameters)),
-        "p_ctrl": Layout.of(("p", n_parameters)),
+        # Empty for a baked kernel, whose parameters are compiled in.
+        "p_plant": Layout((("p", n_parameters),)),
+        "p_ctrl": Layout((("p", n_parameters),)),
         "ref": reference_layout(m),
         "cfg": cfg_layout(nq),
         "obs": observation_layout(m, nq),

@@ -36,6 +36,9 @@ class Simulator(BoundLoop):
         The plant's parameter file (default: the built-in model).
     overrides : mapping, optional
         Parameter values replacing the file's.
+    variant : {"auto", "parametric", "baked"}
+        The kernel: parametric (parameters at run time) when every parameter enters affinely,
+        else baked (``"auto"``, :func:`oscarm.generation.loop_variant`), or as named.
     force : bool, default False
         Regenerate the kernel even if an up-to-date one exists.
 
@@ -49,11 +52,16 @@ class Simulator(BoundLoop):
     """
 
     def __init__(self, experiment: Experiment | None = None, params=None, overrides: Mapping[str, object] | None = None,
-                 *, force: bool = False):
+                 *, variant: str = "auto", force: bool = False):
         experiment = experiment if experiment is not None else Experiment()
         self.description = description = load_description(params, overrides)
-        self.generated = generate_closed_loop(description, experiment, force=force)
+        self.generated = generate_closed_loop(description, experiment, variant=variant, force=force)
         super().__init__(load_closed_loop(self.generated), experiment, description.params.vector())
+
+    @property
+    def variant(self) -> str:
+        """``"parametric"`` or ``"baked"``: the kernel's."""
+        return "parametric" if self.loop.parametric else "baked"
 
 
 def simulate(

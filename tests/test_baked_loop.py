@@ -1,0 +1,60 @@
+"""The baked closed loop: parameters compiled in, for models whose parameters enter
+non-affinely (a rod's inertia m l^2/12), picked automatically by simulate, sweep and tune."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_bad_input import run_cli
+
+from oscarm import OscarmError
+from oscarm.experiment import Experiment, Gains
+from oscarm.simulation import Simulator
+from oscarm.tuning.search import robustness
+
+SKEWED = str(Path(__file__).parent / "fixtures" / "skewed_arm.toml")
+GAINS = Gains.of(np.array([20.0, 40.0]), np.array([8.0, 12.0]), 0.5)
+
+
+@pytest.mark.parametrize("experiment", [Experiment(horizon=0.5), Experiment(horizon=0.5, model_error={"m2": 1.2, "Kb": 0.9}),
+                                        Experiment(horizon=0.5, mode="continuous", disturbance="impulse")])
+def test_baked_equals_parametric_on_an_affine_model(experiment):
+    """The same closed loop with the parameters compiled in or passed at run time (ACCTC: the
+    controller's model compiled from the scaled parameters)."""
+    baked = Simulator(experiment, variant="baked")
+    parametric = Simulator(experiment, variant="parametric")
+    assert (baked.variant, parametric.variant) == ("baked", "parametric")
+    a, b = baked.run(GAINS), parametric.run(GAINS)
+    for name in ("H", "q", "tau"):
+        np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=0, atol=1e-10)
+    assert a.provenance["variant"] == "baked" and a.provenance["parameters"] == b.provenance["parameters"]
+
+
+def test_auto_picks_baked_where_parameters_enter_non_affinely(capsys):
+    assert Simulator(Experiment(horizon=0.2), SKEWED).variant == "baked"
+    assert Simulator(Experiment(horizon=0.2)).variant == "parametric"
+    code, out, err = run_cli(["simulate", "--params", SKEWED, "--json", "--mode", "continuous"], capsys)
+    assert code == 0, err
+    data = json.loads(out)
+    assert data["variant"] == "baked" and not data["diverged"]
+    # Exact CCTC: the skewed arm tracks like the 2R (Eq. 21), baked or not.
+    code, out, _ = run_cli(["simulate", "--json", "--mode", "continuous"], capsys)
+    assert data["x"]["rms"] == pytest.approx(json.loads(out)["x"]["rms"], rel=1e-6)
+    for verb in (["sweep", "--axis", "z"], ["tune", "--axis", "x"]):
+        code, out, err = run_cli([*verb, "--params", SKEWED, "--json"], capsys)
+        assert code == 0, err
+        data = json.loads(out)
+        assert data.get("variant", data.get("provenance", {}).get("variant")) == "baked"
+
+
+def test_what_a_baked_kernel_refuses():
+    baked = Simulator(Experiment(horizon=0.2), variant="baked")
+    with pytest.raises(OscarmError, match="p_plant and p_ctrl are refused"):
+        baked.loop.run(GAINS, baked.experiment, p_plant=np.ones(9))
+    with pytest.raises(OscarmError, match=r"compiles in the model error none; the experiment asks for \{'m2': 1.2\}"):
+        baked.loop.run(GAINS, Experiment(horizon=0.2, model_error={"m2": 1.2}))
+    with pytest.raises(OscarmError, match="robustness .* needs a parametric kernel"):
+        robustness({"x": {"Kp": 40, "Kd": 10, "Ki": 0}, "y": {"Kp": 40, "Kd": 10, "Ki": 0}}, simulator=baked)
