@@ -174,6 +174,22 @@ class SymbolicModel:
         return self.description.joint_names
 
 
+def mimic_map(structure) -> tuple[ca.DM, ca.DM]:
+    """(S, c) with q_all = S q + c: every joint's value from the model's coordinates."""
+    names = structure.joint_names
+    coordinates = structure.coordinates
+    followers = {m[0]: m for m in structure.mimic}
+    S, c = ca.DM.zeros(len(names), len(coordinates)), ca.DM.zeros(len(names))
+    for j, name in enumerate(names):
+        if j in followers:
+            _, leader, scaling, offset = followers[j]
+            S[j, coordinates.index(names[leader])] = scaling
+            c[j] = offset
+        else:
+            S[j, coordinates.index(name)] = 1.0
+    return S, c
+
+
 def derive(description: ModelDescription, *, parametric: bool = False) -> SymbolicModel:
     """Derive every term of the dynamics of a model symbolically.
 
@@ -229,18 +245,48 @@ def derive(description: ModelDescription, *, parametric: bool = False) -> Symbol
     def call(name, *args):
         return raw[name](*args, *extra_in)
 
+    # Mimic joints: the bridge derives every joint as a coordinate; the model's coordinates are
+    # q_all = S q + c (a mimic joint's row is its scaling times the joint it follows, plus its
+    # offset), so M = S' M_all S, the generalised forces S' f_all, J = J_all S: the mimic
+    # joint's effort acts on the joint it follows, as Pinocchio's mimic joints do.
+    if structure.mimic:
+        S, c = mimic_map(structure)
+        q_all, v_all, a_all = ca.mtimes(S, q) + c, ca.mtimes(S, v), ca.mtimes(S, a)
+        call_all = call
+
+        def call_reduced(name, *args):
+            mapped = [q_all if x is q else v_all if x is v else a_all if x is a else x for x in args]
+            out = call_all(name, *mapped)
+            if name in ("M", "C"):
+                return ca.mtimes([S.T, out, S])
+            if name in ("nle", "g", "rnea"):
+                return ca.mtimes(S.T, out)
+            if name in ("J6", "Jdot6"):
+                return ca.mtimes(out, S)
+            return out
+
+        call = call_reduced
+
+    coordinates = description.joint_names
     K = ca.SX.zeros(nq, nq)
     for joint, pname in pset.springs.items():
-        i = structure.joint_names.index(joint)
+        i = coordinates.index(joint)
         K[i, i] = value[pname]
     D = ca.SX.zeros(nq, nq)
     for joint, pname in pset.dampers.items():
-        i = structure.joint_names.index(joint)
+        i = coordinates.index(joint)
         D[i, i] = value[pname]
-    # The URDF's own viscous damping (<dynamics damping>), a constant of the model.
-    for joint, damping in description.joint_damping.items():
-        if joint in structure.joint_names:
-            D[structure.joint_names.index(joint), structure.joint_names.index(joint)] = damping
+    # The URDF's own viscous damping (<dynamics damping>), a constant of the model; a mimic
+    # joint's acts on the joint it follows (S' D_all S).
+    if structure.mimic:
+        S_map, _ = mimic_map(structure)
+        D_all = ca.DM.zeros(len(structure.joint_names), len(structure.joint_names))
+        for joint, damping in description.joint_damping.items():
+            D_all[structure.joint_names.index(joint), structure.joint_names.index(joint)] = damping
+        D = D + ca.mtimes([S_map.T, D_all, S_map])
+    else:
+        for joint, damping in description.joint_damping.items():
+            D[coordinates.index(joint), coordinates.index(joint)] = damping
 
     rows = list(description.task_rows)
     M = call("M", q)
@@ -253,6 +299,8 @@ def derive(description: ModelDescription, *, parametric: bool = False) -> Symbol
     tip = placement[rows, 3]
     T = call("kinetic_energy", q, v)
     V_gravity = call("potential_energy", q)
+    # With mimic joints the articulated-body recursion does not apply: M qdd = tau - nle, solved.
+    aba = ca.solve(M, tau - nle) if structure.mimic else call("aba", q, v, tau)
     V_spring = 0.5 * ca.mtimes([q.T, K, q])
 
     exprs = {
@@ -267,7 +315,7 @@ def derive(description: ModelDescription, *, parametric: bool = False) -> Symbol
         "tip": ([q], [tip]),
         "tip_placement": ([q], [placement]),
         "rnea": ([q, v, a], [call("rnea", q, v, a)]),
-        "aba": ([q, v, tau], [call("aba", q, v, tau)]),
+        "aba": ([q, v, tau], [aba]),
         "energy": ([q, v], [T, V_gravity, V_spring, T + V_gravity + V_spring]),
         "terms": ([q, v], [M, nle, g, C, J, Jdot, tip]),
     }

@@ -76,3 +76,33 @@ def test_ur5_simulate_sweep_tune_and_zn(capsys):
 def test_ur5_verify(capsys):
     data = _json(["verify", "--samples", "20"], capsys)
     assert data["passed"] and {c["variant"] for c in data["checks"]} == {"baked", "parametric"}
+
+
+PANDA = str(Path(__file__).parent / "fixtures" / "panda.toml")
+
+
+def test_panda_with_its_hand_honours_the_mimic_finger(capsys):
+    """Pinocchio builds the second finger as a mimic joint: 9 coordinates (slider, 7 joints, one
+    finger); M and nle equal Pinocchio's mimic model's; the kernel (baked: the carriage merges
+    non-affinely with the first link) tracks like the 2R in continuous mode."""
+    from oscarm.urdf import load_description
+
+    code, out, err = run_cli(["eval", "--params", PANDA, "--json", "--q", "0.01,0.1,-0.7,0.05,-2.3,0.1,1.5,0.8,0.03"],
+                             capsys)
+    assert code == 0, err
+    terms = json.loads(out)
+    assert terms["joint_names"][-1] == "panda_finger_joint1" and len(terms["joint_names"]) == 9
+    description = load_description(PANDA)
+    model = pin.buildModelFromXML(description.urdf_xml, mimic=True)
+    model.gravity.linear = np.array([0.0, 0.0, -9.81])
+    data = model.createData()
+    q = np.array(terms["q"])
+    M = pin.crba(model, data, q)
+    np.testing.assert_allclose(terms["M"], np.triu(M) + np.triu(M, 1).T, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(terms["nle"], pin.nonLinearEffects(model, data, q, np.zeros(9)), rtol=0, atol=1e-11)
+    verified = json.loads(run_cli(["verify", "--params", PANDA, "--samples", "8", "--json"], capsys)[1])
+    assert verified["passed"] and "not affine" in verified["skipped"][0]
+    simulated = json.loads(run_cli(["simulate", "--params", PANDA, "--mode", "continuous", "--json"], capsys)[1])
+    planar = json.loads(run_cli(["simulate", "--mode", "continuous", "--json"], capsys)[1])
+    assert simulated["variant"] == "baked" and not simulated["diverged"]
+    assert simulated["x"]["rms"] == pytest.approx(planar["x"]["rms"], rel=1e-6)

@@ -170,3 +170,58 @@ def test_torque_limits_per_actuator_and_from_the_urdf(capsys):
 ])
 def test_bad_torque_limits(limit, fragment, capsys):
     assert_one_line_error(*run_cli(["simulate", "--torque-limit", limit], capsys), fragment)
+
+
+MIMIC = """<?xml version="1.0"?>
+<robot name="mimic_arm" xmlns:xacro="http://www.ros.org/wiki/xacro">
+  <xacro:arg name="a1" default=""/><xacro:arg name="a2" default=""/>
+  <xacro:arg name="m1" default=""/><xacro:arg name="m2" default=""/><xacro:arg name="Mb" default=""/>
+  <xacro:arg name="x_b_range" default=""/>
+  <link name="world"/>
+  <joint name="x_b" type="prismatic"><parent link="world"/><child link="base"/><axis xyz="0 1 0"/>
+    <limit lower="-0.5" upper="0.5" effort="1000" velocity="10"/></joint>
+  <link name="base"><inertial><mass value="$(arg Mb)"/>
+    <inertia ixx="0" ixy="0" ixz="0" iyy="0" iyz="0" izz="0"/></inertial></link>
+  <joint name="theta1" type="revolute"><parent link="base"/><child link="link1"/><axis xyz="0 0 1"/>
+    <limit lower="-3.1" upper="3.1" effort="100" velocity="20"/></joint>
+  <link name="link1"><inertial><origin xyz="$(arg a1) 0 0"/><mass value="$(arg m1)"/>
+    <inertia ixx="0" ixy="0" ixz="0" iyy="0" iyz="0" izz="0"/></inertial></link>
+  <joint name="theta2" type="revolute"><parent link="link1"/><child link="link2"/><origin xyz="$(arg a1) 0 0"/>
+    <axis xyz="0 0 1"/><limit lower="-3.1" upper="3.1" effort="100" velocity="20"/>{dynamics}</joint>
+  <link name="link2"><inertial><origin xyz="$(arg a2) 0 0"/><mass value="$(arg m2)"/>
+    <inertia ixx="0" ixy="0" ixz="0" iyy="0" iyz="0" izz="0"/></inertial></link>
+  <joint name="theta3" type="revolute"><parent link="link2"/><child link="link3"/><origin xyz="$(arg a2) 0 0"/>
+    <axis xyz="0 0 1"/><limit lower="-3.1" upper="3.1" effort="100" velocity="20"/>
+    <mimic joint="{leader}" multiplier="0.5" offset="0.1"/>{dynamics}</joint>
+  <link name="link3"><inertial><origin xyz="0.1 0 0"/><mass value="0.2"/>
+    <inertia ixx="0.001" ixy="0" ixz="0" iyy="0.001" iyz="0" izz="0.001"/></inertial></link>
+  <joint name="tip_joint" type="fixed"><parent link="link3"/><child link="tip"/><origin xyz="0.15 0 0"/></joint>
+  <link name="tip"/>
+</robot>
+"""
+
+
+def test_a_mimic_joint_has_no_coordinate(tmp_path, capsys):
+    """theta3 = 0.5 theta2 + 0.1: three coordinates; the generated code equals Pinocchio's numeric
+    mimic model (verify: M, nle, rnea, J, ...; the Coriolis matrix from the all-joints model, as
+    Pinocchio 4.1's mimic C and J-dot are wrong), URDF damping on the mimic joint included."""
+    params = write_model(tmp_path, MIMIC.format(leader="theta2", dynamics='<dynamics damping="0.05"/>'))
+    description = load_description(params)
+    assert description.joint_names == ("x_b", "theta1", "theta2") and description.structure.mimic == ((3, 2, 0.5, 0.1),)
+    # theta2's damping, plus theta3's reaching theta2 through the scaling, squared.
+    np.testing.assert_allclose(oscarm.compile_model(params).D(), np.diag([2.0, 0.0, 0.05 + 0.25 * 0.05]), atol=1e-15)
+    code, out, err = run_cli(["verify", "--params", str(params), "--samples", "10", "--json"], capsys)
+    assert code == 0, [c for c in __import__("json").loads(out)["checks"] if not c["passed"]]
+    result = Simulator(Experiment(mode="continuous", horizon=0.5), params).run()
+    assert not result.summary()["diverged"] and result.q.shape[-1] == 3
+
+
+def test_a_chain_of_mimic_joints_is_refused(tmp_path, capsys):
+    text = MIMIC.format(leader="theta2", dynamics="").replace(
+        '<joint name="theta2" type="revolute"><parent link="link1"/><child link="link2"/><origin xyz="$(arg a1) 0 0"/>\n'
+        '    <axis xyz="0 0 1"/><limit lower="-3.1" upper="3.1" effort="100" velocity="20"/>',
+        '<joint name="theta2" type="revolute"><parent link="link1"/><child link="link2"/><origin xyz="$(arg a1) 0 0"/>\n'
+        '    <axis xyz="0 0 1"/><limit lower="-3.1" upper="3.1" effort="100" velocity="20"/><mimic joint="theta1"/>')
+    params = write_model(tmp_path, text)
+    assert_one_line_error(*run_cli(["generate", "--params", str(params)], capsys),
+                          "joint 'theta3' mimics 'theta2', itself a mimic joint")

@@ -25,7 +25,7 @@ def test_verify_passes_on_every_fixture(params, capsys):
     assert code == 0, [c for c in data["checks"] if not c["passed"]]
     assert set(data) == {"model", "checks", "skipped", "passed"} and data["passed"] is True
     assert all(set(c) == CHECK_KEYS for c in data["checks"])
-    functions = {c["function"] for c in data["checks"] if c["check"] == "against Pinocchio"}
+    functions = {c["function"] for c in data["checks"] if c["check"].startswith("against Pinocchio")}
     assert functions == {"M", "nle", "g", "C", "K", "D", "J", "Jdot", "tip", "tip_placement", "rnea", "aba", "energy",
                          "terms"}
     variants = {c["variant"] for c in data["checks"]}
@@ -53,7 +53,7 @@ def test_a_failing_check_is_reported_and_exits_1(monkeypatch, capsys):
     states = verify_module.random_states(description, 5, 0)
     compiled = oscarm_compiled(description)
     checks = {c.function: c for c in verify_module._check_variant(compiled, "baked", reference, states)
-              if c.check == "against Pinocchio"}
+              if c.check.startswith("against Pinocchio")}
     assert not checks["M"].passed and not checks["nle"].passed and checks["M"].max_rel_error > 1e-4
     assert checks["J"].passed and checks["tip"].passed
     monkeypatch.setattr(verify_module, "PINOCCHIO_RTOL", 0.0)  # rounding alone now fails a check

@@ -47,7 +47,18 @@ XACRO_NS = "{http://www.ros.org/wiki/xacro}"
 
 @dataclass(frozen=True)
 class Structure:
-    """The joint tree of a model, as the bridge needs it (everything but the numbers)."""
+    """The joint tree of a model, as the bridge needs it (everything but the numbers).
+
+    Attributes
+    ----------
+    joint_types, joint_axes, parents, joint_names : tuple
+        Every moving joint, in Pinocchio's order (mimic joints included, with their own type).
+    tip_parent_joint : int
+    tip_frame : str
+    mimic : tuple of (int, int, float, float)
+        Per mimic joint: its index and the index of the joint it follows (0-based in
+        ``joint_names``), the scaling and the offset: q_mimic = scaling q_followed + offset.
+    """
 
     joint_types: tuple[str, ...]
     joint_axes: tuple[tuple[float, ...], ...]
@@ -55,6 +66,19 @@ class Structure:
     joint_names: tuple[str, ...]
     tip_parent_joint: int
     tip_frame: str
+    mimic: tuple[tuple[int, int, float, float], ...] = ()
+
+    @property
+    def coordinates(self) -> tuple[str, ...]:
+        """The joints that have a coordinate of their own (all but the mimic joints), in order."""
+        mimicking = {m[0] for m in self.mimic}
+        return tuple(n for i, n in enumerate(self.joint_names) if i not in mimicking)
+
+    @property
+    def coordinate_types(self) -> tuple[str, ...]:
+        """The bridge types of :attr:`coordinates`' joints."""
+        mimicking = {m[0] for m in self.mimic}
+        return tuple(t for i, t in enumerate(self.joint_types) if i not in mimicking)
 
 
 def xacro_arguments(path: Path) -> list[str]:
@@ -225,23 +249,24 @@ class ModelDescription:
                 limit.set("upper", repr(_UNBOUNDED))
         return ElementTree.tostring(root, encoding="unicode")
 
-    def pinocchio_model(self):
+    def pinocchio_model(self, mimic: bool = True):
         """A fresh numeric ``pinocchio.Model`` with this parameter set's gravity.
 
-        Continuous joints and joints with placeholder limits (lower = upper) have no position
-        limits (plus and minus infinity).
+        Mimic joints are Pinocchio's mimic joints (no coordinate of their own) unless
+        ``mimic=False``. Continuous joints and joints with placeholder limits (lower = upper)
+        have no position limits (plus and minus infinity).
         """
         import pinocchio as pin
 
         try:
-            model = pin.buildModelFromXML(self.pinocchio_xml)
+            model = pin.buildModelFromXML(self.pinocchio_xml, mimic=mimic)
         except Exception as exc:
             raise OscarmError(f"{self.params.xacro}: Pinocchio cannot build the model: {exc}") from None
         g = self.params.parameters[self.params.gravity_parameter].value
         model.gravity.linear = g * np.asarray(self.params.gravity_direction)
         lower, upper = model.lowerPositionLimit.copy(), model.upperPositionLimit.copy()
         for name in (*self.continuous_joints, *self.placeholder_limits):
-            if model.existJointName(name):
+            if model.existJointName(name) and model.joints[model.getJointId(name)].nq == 1:
                 i = model.joints[model.getJointId(name)].idx_q
                 lower[i], upper[i] = -np.inf, np.inf
         model.lowerPositionLimit, model.upperPositionLimit = lower, upper
@@ -249,7 +274,8 @@ class ModelDescription:
 
     @cached_property
     def _model(self):
-        return self.pinocchio_model()
+        """Every joint with its own type (mimic joints too): the bridge's view."""
+        return self.pinocchio_model(mimic=False)
 
     @cached_property
     def structure(self) -> Structure:
@@ -269,24 +295,49 @@ class ModelDescription:
         if not model.existFrame(self.params.tip_frame):
             raise OscarmError(f"{self.params.xacro}: no tip frame {self.params.tip_frame!r}")
         tip = model.frames[model.getFrameId(self.params.tip_frame)]
+        names = tuple(model.names[j] for j in range(1, model.njoints))
+        mimic = []
+        for joint in self.robot.robot.joints:
+            if joint.mimic is None or joint.type == "fixed":
+                continue
+            if joint.mimic.joint not in names:
+                raise OscarmError(f"{self.params.xacro}: joint {joint.name!r} mimics {joint.mimic.joint!r}, "
+                                  "which is not a moving joint")
+            follower, leader = names.index(joint.name), names.index(joint.mimic.joint)
+            if leader >= follower:
+                raise OscarmError(f"{self.params.xacro}: joint {joint.name!r} mimics {joint.mimic.joint!r}, which comes "
+                                  "after it in the tree (Pinocchio builds a mimic joint after the joint it follows)")
+            mimic.append((follower, leader, float(joint.mimic.multiplier if joint.mimic.multiplier is not None else 1.0),
+                          float(joint.mimic.offset or 0.0)))
+        followers = {m[0] for m in mimic}
+        for index, leader, _, _ in mimic:
+            if leader in followers:
+                raise OscarmError(f"{self.params.xacro}: joint {names[index]!r} mimics {names[leader]!r}, itself a mimic "
+                                  "joint: chains of mimic joints are not supported")
+            for table, mapping in (("springs", self.params.springs), ("dampers", self.params.dampers)):
+                if names[index] in mapping:
+                    raise OscarmError(f"{self.params.path}: [{table}] names the mimic joint {names[index]!r}, which has "
+                                      "no coordinate of its own")
         return Structure(
             joint_types=tuple(types),
             joint_axes=tuple(axes),
             parents=tuple(int(model.parents[j]) for j in range(1, model.njoints)),
-            joint_names=tuple(model.names[j] for j in range(1, model.njoints)),
+            joint_names=names,
             tip_parent_joint=int(tip.parentJoint),
             tip_frame=self.params.tip_frame,
+            mimic=tuple(mimic),
         )
 
     @property
     def joint_names(self) -> tuple[str, ...]:
-        """Joint names in model (Pinocchio) order: the order of q, v and every output."""
-        return self.structure.joint_names
+        """The coordinates' joint names in model (Pinocchio) order: the order of q, v and every
+        output (a mimic joint has no coordinate: it follows the joint it mimics)."""
+        return self.structure.coordinates
 
     @property
     def nq(self) -> int:
         """Number of configuration coordinates (equal to nv for these joints)."""
-        return len(self.structure.joint_names)
+        return len(self.structure.coordinates)
 
     @property
     def task_rows(self) -> tuple[int, ...]:

@@ -302,7 +302,7 @@ def cmd_simulate(args) -> int:
     public["q0"] = dict(result.provenance["q0"])
     public["q0_source"] = _q0_source(args, experiment, result.provenance["q0_source"])
     if args.out:
-        columns, data = trajectory_table(result, description.structure.joint_types)
+        columns, data = trajectory_table(result, description.structure.coordinate_types)
         title = (f"{experiment.label} ({experiment.mode}), Kp={gains.Kp[0].tolist()}, "
                  f"Kd={gains.Kd[0].tolist()}, Ki={gains.Ki[0].tolist()}")
         record = {"metrics": summary, "experiment": _jsonable(fields_of(experiment)), "gains": {

@@ -44,7 +44,7 @@ def _model_record(description: ModelDescription, symbolic) -> dict:
     return {
         "model": pset.name,
         "joint_names": list(description.joint_names),
-        "joint_types": list(description.structure.joint_types),
+        "joint_types": list(description.structure.coordinate_types),
         "task_axes": list(pset.task_axes),
         "parameter_names": list(symbolic.parameter_names),
         "parameter_kinds": {n: pset.parameters[n].kind for n in symbolic.parameter_names},

@@ -71,11 +71,27 @@ class _Reference:
         import pinocchio as pin
 
         self.pin = pin
-        model = pin.buildModelFromXML(description.urdf_xml)
+        model = pin.buildModelFromXML(description.urdf_xml, mimic=True)
+        self.mimic = bool(description.structure.mimic)
+        if self.mimic:
+            self.all_joints = pin.buildModelFromXML(description.urdf_xml, mimic=False)
+            self.all_joints.gravity.linear = (description.params.parameters[description.params.gravity_parameter].value
+                                              * np.asarray(description.params.gravity_direction))
+            self.all_data = self.all_joints.createData()
+            names_all, coordinates = description.structure.joint_names, description.structure.coordinates
+            self.S, self.c = np.zeros((len(names_all), len(coordinates))), np.zeros(len(names_all))
+            followers = {i: (j, k, o) for i, j, k, o in description.structure.mimic}
+            for i, name in enumerate(names_all):
+                if i in followers:
+                    j, k, o = followers[i]
+                    self.S[i, coordinates.index(names_all[j])], self.c[i] = k, o
+                else:
+                    self.S[i, coordinates.index(name)] = 1.0
         g = description.params.parameters[description.params.gravity_parameter].value
         model.gravity.linear = g * np.asarray(description.params.gravity_direction)
         self.model, self.data = model, model.createData()
         self.frame = model.getFrameId(description.params.tip_frame)
+        self.frame_name = description.params.tip_frame
         self.rows = list(description.task_rows)
         names = description.joint_names
         self.joint_q = [model.joints[model.getJointId(n)].idx_q for n in names]
@@ -87,8 +103,12 @@ class _Reference:
             self.K[names.index(joint), names.index(joint)] = values[name]
         for joint, name in description.params.dampers.items():
             self.D[names.index(joint), names.index(joint)] = values[name]
+        # URDF damping per joint; a mimic joint's acts on the joint it follows, scaled twice.
+        follows = {description.structure.joint_names[i]: (description.structure.joint_names[j], k)
+                   for i, j, k, _ in description.structure.mimic}
         for joint, damping in description.joint_damping.items():
-            self.D[names.index(joint), names.index(joint)] = damping
+            leader, scaling = follows.get(joint, (joint, 1.0))
+            self.D[names.index(leader), names.index(leader)] += scaling**2 * damping
 
     def q(self, q: np.ndarray) -> np.ndarray:
         out = np.zeros(self.model.nq)
@@ -113,13 +133,29 @@ class _Reference:
         Jdot = pin.getFrameJacobianTimeVariation(model, data, self.frame, lwa)[self.rows]
         pin.framesForwardKinematics(model, data, x)
         placement = data.oMf[self.frame].homogeneous.copy()
-        T = pin.computeKineticEnergy(model, data, x, v)
-        V = pin.computePotentialEnergy(model, data, x)
+        if self.mimic:
+            # Pinocchio's ABA and energies do not take mimic joints, and 4.1's Coriolis matrix and
+            # frame Jacobian time variation of a mimic model are wrong (C v + g != nle; J-dot off
+            # finite differences of J): those two come from the model with every joint a
+            # coordinate, S' C_all(S q + c, S v) S and J-dot_all S, the others from M and the
+            # centre of mass.
+            T = 0.5 * v @ M @ v
+            com = pin.centerOfMass(model, data, x)
+            V = -float(data.mass[0]) * model.gravity.linear @ com
+            accel = np.linalg.solve(M, tau - nle)
+            x_all, v_all = self.S @ q + self.c, self.S @ v
+            C = self.S.T @ pin.computeCoriolisMatrix(self.all_joints, self.all_data, x_all, v_all) @ self.S
+            pin.computeJointJacobiansTimeVariation(self.all_joints, self.all_data, x_all, v_all)
+            frame = self.all_joints.getFrameId(self.frame_name)
+            Jdot = pin.getFrameJacobianTimeVariation(self.all_joints, self.all_data, frame, lwa)[self.rows] @ self.S
+        else:
+            T = pin.computeKineticEnergy(model, data, x, v)
+            V = pin.computePotentialEnergy(model, data, x)
+            accel = pin.aba(model, data, x, v, tau)
         S = 0.5 * q @ self.K @ q
         return {"M": M, "nle": nle, "g": g, "C": C, "K": self.K, "D": self.D, "J": J, "Jdot": Jdot,
                 "tip": placement[self.rows, 3], "tip_placement": placement,
-                "rnea": pin.rnea(model, data, x, v, a), "aba": pin.aba(model, data, x, v, tau),
-                "energy": np.array([T, V, S, T + V + S])}
+                "rnea": pin.rnea(model, data, x, v, a), "aba": accel, "energy": np.array([T, V, S, T + V + S])}
 
 
 def random_states(description, n: int, seed: int):
@@ -127,7 +163,7 @@ def random_states(description, n: int, seed: int):
     [-0.5, 0.5] m for a position without limits), v, a and tau uniform in [-1, 1]."""
     model = description.pinocchio_model()
     lower, upper = model.lowerPositionLimit, model.upperPositionLimit
-    kinds = description.structure.joint_types
+    kinds = description.structure.coordinate_types
     span = np.array([np.pi if k.startswith("R") else 0.5 for k in kinds])
     lo = np.where(np.isfinite(lower), lower, -span)
     hi = np.where(np.isfinite(upper), upper, span)
@@ -146,6 +182,9 @@ def _check_variant(compiled: CompiledModel, variant: str, reference: _Reference,
     Q, V, A, TAU = states
     out: list[Check] = []
     refs = [reference.terms(*s) for s in zip(Q, V, A, TAU)]
+    # A solve's forward error grows with the condition of M (a gripper's fingers make it large):
+    # ABA's tolerances are scaled by it.
+    condition = max(1.0, max(np.linalg.cond(r["M"]) for r in refs))
     singles: dict[str, list] = {}
     for name, signature in compiled.signatures.items():
         values = [compiled.evaluate(name, *_arguments(name, q, v, a, tau)) for q, v, a, tau in zip(Q, V, A, TAU)]
@@ -159,7 +198,9 @@ def _check_variant(compiled: CompiledModel, variant: str, reference: _Reference,
             expected = [r["energy"] for r in refs]
         else:
             actual, expected = values, [r[name] for r in refs]
-        out.append(_compare(name, variant, "against Pinocchio", np.array(actual), np.array(expected), PINOCCHIO_RTOL))
+        scale = condition if name in ("aba",) else 1.0
+        label = "against Pinocchio" + (f" (tolerance x cond(M) = {condition:.2g})" if scale > 1 else "")
+        out.append(_compare(name, variant, label, np.array(actual), np.array(expected), PINOCCHIO_RTOL * scale))
         # The fast batch path (8 states per vector) against one state at a time.
         inputs = [np.ascontiguousarray(x) for x in _arguments(name, Q, V, A, TAU)]
         if inputs:
@@ -168,7 +209,8 @@ def _check_variant(compiled: CompiledModel, variant: str, reference: _Reference,
                           if isinstance(batch, dict) else np.reshape(batch, (len(Q), -1)))
             single_flat = np.array([np.concatenate([np.ravel(x[k]) for k in signature.output_names]) if isinstance(x, dict)
                                     else np.ravel(x) for x in values])
-            out.append(_compare(name, variant, "fast batch against single calls", batch_flat, single_flat, BATCH_RTOL))
+            out.append(_compare(name, variant, "fast batch against single calls" + (" (x cond(M))" if scale > 1 else ""),
+                                batch_flat, single_flat, BATCH_RTOL * scale))
     h = FD_STEP
     J = np.array(singles["J"])
     fd = []
@@ -190,6 +232,10 @@ def _check_variant(compiled: CompiledModel, variant: str, reference: _Reference,
                      float(max(0.0, -smallest.min())), 0.0, bool(np.all(smallest > 0))))
     Cv_g = np.array([c @ v + g for c, v, g in zip(singles["C"], V, singles["g"])])
     out.append(_compare("C", variant, "C v + g = nle", Cv_g, np.array(singles["nle"]), PINOCCHIO_RTOL))
+    # Mdot - 2 C is skew-symmetric (Mdot by central differences along v).
+    Mdot = np.array([(compiled.M(q + h * v) - compiled.M(q - h * v)) / (2 * h) for q, v in zip(Q, V)])
+    N = Mdot - 2 * np.array(singles["C"])
+    out.append(_compare("C", variant, "Mdot - 2 C skew-symmetric", N, -np.transpose(N, (0, 2, 1)), FD_RTOL))
     return out
 
 
