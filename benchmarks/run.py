@@ -1,6 +1,6 @@
 """Run every benchmark in one process and print the results as Markdown (see BENCHMARKS.md).
 
-Usage: ``python benchmarks/run.py [--skip-build] [--json FILE]``
+Usage: ``python benchmarks/run.py [--skip-build] [--only SECTION ...] [--json FILE]``
 """
 
 from __future__ import annotations
@@ -20,24 +20,44 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import bench_closed_loop  # noqa: E402
 import bench_dynamics  # noqa: E402
+import bench_real_arms  # noqa: E402
 import bench_tuning  # noqa: E402
+
+SECTIONS = ("dynamics", "closed_loop", "tuning", "real_arms")
+TITLES = {"dynamics": "Compiled dynamics", "closed_loop": "Closed loop", "tuning": "Tuning", "real_arms": "Real-arm scale"}
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--skip-build", action="store_true", help="skip timing the one-time C++ build")
+    parser.add_argument("--only", nargs="+", choices=SECTIONS, default=SECTIONS, metavar="SECTION",
+                        help=f"run only these sections ({', '.join(SECTIONS)}; tuning needs closed_loop)")
     parser.add_argument("--json", metavar="FILE", help="also write the raw results as JSON")
     args = parser.parse_args()
-    results = {"dynamics": bench_dynamics.run(skip_build=args.skip_build), "closed_loop": bench_closed_loop.run()}
-    results["tuning"] = bench_tuning.run(results["closed_loop"]["pinocchio_python_rk4"])
+    results = {}
+    if "dynamics" in args.only:
+        results["dynamics"] = bench_dynamics.run(skip_build=args.skip_build)
+    if "closed_loop" in args.only:
+        results["closed_loop"] = bench_closed_loop.run()
+    if "tuning" in args.only:
+        if "closed_loop" not in results:
+            parser.error("tuning compares with the closed loop's Pinocchio figure: add closed_loop")
+        results["tuning"] = bench_tuning.run(results["closed_loop"]["pinocchio_python_rk4"])
+    if "real_arms" in args.only:
+        results["real_arms"] = bench_real_arms.run()
     if args.json:
-        Path(args.json).write_text(json.dumps(results, indent=2))
-    print("## Compiled dynamics\n")
-    print(bench_dynamics.markdown(results["dynamics"]))
-    print("\n## Closed loop\n")
-    print(bench_closed_loop.markdown(results["closed_loop"]))
-    print("\n## Tuning\n")
-    print(bench_tuning.markdown(results["tuning"]))
+        Path(args.json).write_text(json.dumps(results, indent=2, default=float))
+    modules = {"dynamics": bench_dynamics, "closed_loop": bench_closed_loop, "tuning": bench_tuning,
+               "real_arms": bench_real_arms}
+    for name in SECTIONS:
+        if name in results:
+            print(f"## {TITLES[name]}\n")
+            print(modules[name].markdown(results[name]))
+            print()
+    if "dynamics" not in results:  # whose section names the machine
+        m = bench_dynamics.machine()
+        print(f"Machine: {m['cpu']}, {m['cores']} cores; Python {m['python']}, numpy {m['numpy']}, "
+              f"casadi {m['casadi']}, Pinocchio {m['pinocchio']}, {m['cc']}.")
     return 0
 
 
