@@ -556,7 +556,7 @@ def cmd_bench(args) -> int:
     if not script.is_file():
         raise OscarmError(f"no benchmarks at {script.parent} (oscarm bench runs from the source checkout)")
     cmd = ([sys.executable, str(script)] + (["--skip-build"] if args.skip_build else [])
-           + (["--json", args.json] if args.json else []))
+           + (["--only", *args.only] if args.only else []) + (["--json", args.json] if args.json else []))
     return subprocess.call(cmd)
 
 
@@ -706,6 +706,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     bn = verbs.add_parser("bench", help="run benchmarks/ against the peers and print the ratio tables")
     bn.add_argument("--skip-build", action="store_true", help="do not time the one-time C++ build")
+    bn.add_argument("--only", nargs="+", metavar="SECTION", choices=("dynamics", "closed_loop", "tuning", "real_arms"),
+                    help="run only these sections (tuning needs closed_loop; real_arms needs example-robot-data)")
     bn.add_argument("--json", metavar="FILE", help="also write the raw results as JSON")
     bn.set_defaults(run=cmd_bench)
 
