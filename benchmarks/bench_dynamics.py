@@ -53,12 +53,12 @@ def single_state(model) -> dict:
     import casadi as ca
     import pinocchio as pin
 
-    from oscarm.urdf import load_description
+    from oscarm.urdf import frame_index, load_description
 
     description = load_description()
     pmodel = description.pinocchio_model()
     data = pmodel.createData()
-    tip = pmodel.getFrameId(description.params.tip_frame)
+    tip = frame_index(pmodel, description.params.tip_frame)
     q = np.array([0.01, np.pi / 4, np.pi / 2])
     v = np.array([0.1, 0.5, -0.5])
     a = np.zeros(3)
@@ -92,7 +92,7 @@ def single_state(model) -> dict:
 def batch(model, n: int = 100_000) -> dict:
     import pinocchio as pin
 
-    from oscarm.urdf import load_description
+    from oscarm.urdf import frame_index, load_description
 
     rng = np.random.default_rng(1)
     q = rng.uniform(-np.pi, np.pi, (n, 3))
@@ -113,7 +113,7 @@ def batch(model, n: int = 100_000) -> dict:
     description = load_description()
     pmodel = description.pinocchio_model()
     data = pmodel.createData()
-    tip = pmodel.getFrameId(description.params.tip_frame)
+    tip = frame_index(pmodel, description.params.tip_frame)
     subset = 2000
 
     def loop():

@@ -168,7 +168,7 @@ def lean_call(params: Path | None, q: np.ndarray) -> dict:
     from bench_dynamics import pinocchio_all_terms
 
     import oscarm
-    from oscarm.urdf import load_description
+    from oscarm.urdf import frame_index, load_description
 
     description = load_description(params)
     model = oscarm.compile_model(params)
@@ -177,7 +177,7 @@ def lean_call(params: Path | None, q: np.ndarray) -> dict:
     reduction = _Reduction(description)
     pmodel = description.pinocchio_model(mimic=False)
     data = pmodel.createData()
-    tip = pmodel.getFrameId(description.params.tip_frame)
+    tip = frame_index(pmodel, description.params.tip_frame)
 
     def pinocchio_terms():
         pinocchio_all_terms(pin, pmodel, data, tip, reduction.S @ q + reduction.c, reduction.S @ v)
@@ -189,11 +189,13 @@ def python_pinocchio(description, s0: np.ndarray, Hd: np.ndarray, K: np.ndarray,
     """Steps/s of the same closed loop on numeric Pinocchio in a Python RK4 loop."""
     import pinocchio as pin
 
+    from oscarm.urdf import frame_index
+
     reduction = _Reduction(description)
     S, c = reduction.S, reduction.c
     model = description.pinocchio_model(mimic=False)
     data = model.createData()
-    tip = model.getFrameId(description.params.tip_frame)
+    tip = frame_index(model, description.params.tip_frame)
     rows = list(description.task_rows)
     nq, m = description.nq, len(rows)
     Kp, Kd = np.full(m, 40.0), np.full(m, 10.0)

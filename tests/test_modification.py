@@ -114,6 +114,21 @@ def test_tune_one_axis_with_zn_compares_every_axis(capsys):
     assert data["horizon"] == 20.0
 
 
+def test_tune_zn_reports_a_diverged_ziegler_nichols_run(tmp_path, capsys):
+    """Was a crash in the text output (None formatted as a number): a ZN loop too weak to hold
+    the spring base (k_u = 0.3) diverges, and the table says when and why."""
+    config = tmp_path / "zn.toml"
+    config.write_text("[experiment]\nzn_ku = 0.3\n")
+    code, out, err = run_cli(["tune", "--axis", "x", "--zn", "--config", str(config), "--json"], capsys)
+    assert code == 0, err
+    zn = json.loads(out)["ziegler_nichols_comparison"]["ziegler_nichols"]["metrics"]
+    assert zn["diverged"] and zn["diverged_reason"] == "base_bound" and zn["x"]["rms"] is None
+    code, out, err = run_cli(["tune", "--axis", "x", "--zn", "--config", str(config)], capsys)
+    assert code == 0, err
+    assert f"  ziegler_nichols diverged at t = {zn['diverged_at']:.3f} s (base_bound)" in out.splitlines()
+    assert "  grey            x: RMS " in out
+
+
 def test_tune_zn_uses_the_model_given(capsys):
     """Was: --zn ignored --params and ran the 2R. On the 3R fixture the grey-tuned run is the
     3R's (its tip starts elsewhere, so its base and efforts differ from the 2R's)."""

@@ -75,6 +75,51 @@ def test_friction_and_double_damping_are_refused(dynamics, dampers, fragment, tm
     assert_one_line_error(*run_cli(["generate", "--params", str(params)], capsys), fragment)
 
 
+@pytest.mark.filterwarnings("ignore::oscarm.errors.OscarmWarning")
+def test_urdf_friction_can_be_left_out_by_name(tmp_path, capsys):
+    """For a URDF one cannot edit (the xArm's): urdf_friction = "ignore" builds the model
+    without the Coulomb friction, says so on stderr, and changes nothing else."""
+    text = XACRO.read_text().replace(THETA2_LIMIT, THETA2_LIMIT + '\n    <dynamics damping="0.3" friction="0.2"/>', 1)
+    params = write_model(tmp_path, text, lambda s: s.replace('task_axes =', 'urdf_friction = "ignore"\ntask_axes =', 1))
+    with pytest.warns(OscarmWarning, match="URDF friction left out of the model .* on theta1"):
+        description = load_description(params)
+    assert description.ignored_friction == {"theta1": 0.2}
+    compiled = oscarm.compile_model(params)
+    model = description.pinocchio_model()
+    data = model.createData()
+    q, v = np.array([0.01, 0.4, -1.1]), np.array([0.1, -0.3, 0.8])
+    np.testing.assert_allclose(compiled.nle(q, v), pin.nonLinearEffects(model, data, q, v), rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(compiled.D(), np.diag([2.0, 0.3, 0.0]))  # the URDF damping stays
+    code, _, err = run_cli(["generate", "--params", str(params)], capsys)
+    assert code == 0 and err.strip() == (f'oscarm: warning: {tmp_path / "model.urdf.xacro"}: URDF friction left out of the '
+                                         'model (urdf_friction = "ignore") on theta1')
+
+
+@pytest.mark.parametrize("edit, fragment", [
+    (lambda s: s.replace('task_axes =', 'urdf_friction = "keep"\ntask_axes =', 1),
+     "[model] urdf_friction must be 'refuse' or 'ignore' (got 'keep')"),
+    (lambda s: s.replace('task_axes =', 'tip_link = "tip"\ntask_axes =', 1), "[model] has unknown key(s) tip_link"),
+])
+def test_model_table_keys_are_checked(edit, fragment, tmp_path, capsys):
+    params = write_model(tmp_path, None, edit)
+    assert_one_line_error(*run_cli(["generate", "--params", str(params)], capsys), fragment)
+
+
+def test_a_tip_link_named_like_a_joint(tmp_path, capsys):
+    """The SO-100 has a link and a joint both called ``gripper``: the tip frame is the link's."""
+    params = write_model(tmp_path, XACRO.read_text().replace('<joint name="tip_joint"', '<joint name="tip"', 1))
+    description = load_description(params)
+    model = description.pinocchio_model()
+    assert sum(f.name == "tip" for f in model.frames) == 2
+    data = model.createData()
+    q = np.array([0.01, 0.4, -1.1])
+    pin.framesForwardKinematics(model, data, q)
+    link = next(i for i, f in enumerate(model.frames) if f.name == "tip" and f.type == pin.FrameType.BODY)
+    np.testing.assert_allclose(oscarm.compile_model(params).tip(q), data.oMf[link].translation[:2], rtol=0, atol=1e-14)
+    code, out, err = run_cli(["verify", "--params", str(params), "--samples", "5", "--json"], capsys)
+    assert code == 0, err
+
+
 def test_placeholder_limits_are_no_limit_with_a_warning(tmp_path, capsys):
     text = _theta2(XACRO.read_text(), limit='<limit lower="0" upper="0" effort="100" velocity="20"/>')
     params = write_model(tmp_path, text)

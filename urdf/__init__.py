@@ -10,6 +10,7 @@ from oscarm.urdf.description import (
     check_urdf,
     describe,
     expand_xacro,
+    frame_index,
     load_description,
 )
 from oscarm.urdf.params import DEFAULT_PARAMS, Parameter, ParameterSet, load_parameters
@@ -23,6 +24,7 @@ __all__ = [
     "check_urdf",
     "describe",
     "expand_xacro",
+    "frame_index",
     "load_description",
     "load_parameters",
 ]

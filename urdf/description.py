@@ -81,6 +81,28 @@ class Structure:
         return tuple(t for i, t in enumerate(self.joint_types) if i not in mimicking)
 
 
+def frame_index(model, name: str) -> int:
+    """Index of the frame ``name`` in a ``pinocchio.Model``: the link's (BODY) frame when a link
+    and a joint share the name (the SO-100 has both a link and a joint called ``gripper``).
+
+    Raises
+    ------
+    OscarmError
+        If no frame has that name, or several do and none of them is a link's.
+    """
+    import pinocchio as pin
+
+    matches = [i for i, frame in enumerate(model.frames) if frame.name == name]
+    bodies = [i for i in matches if model.frames[i].type == pin.FrameType.BODY]
+    if len(bodies) == 1:
+        return bodies[0]
+    if len(matches) == 1:
+        return matches[0]
+    if not matches:
+        raise OscarmError(f"no frame {name!r} in the model")
+    raise OscarmError(f"{len(matches)} frames are called {name!r} and none is a link's: name a link as the tip frame")
+
+
 def xacro_arguments(path: Path) -> list[str]:
     """Names of the ``<xacro:arg>`` a xacro file declares, in order."""
     try:
@@ -172,9 +194,10 @@ def check_urdf(urdf_xml: str, params: ParameterSet):
         if joint.type in ("revolute", "prismatic") and joint.limit is None:
             raise OscarmError(f"{where}: joint {joint.name!r} has no <limit>")
         friction = _number_of(getattr(joint.dynamics, "friction", None))
-        if friction:
+        if friction and params.urdf_friction == "refuse":
             raise OscarmError(f"{where}: joint {joint.name!r} has URDF friction {friction:g}: oscarm models viscous "
-                              "damping only (remove it, or model it as damping)")
+                              'damping only (set urdf_friction = "ignore" in [model] to leave it out, or model it '
+                              "as damping)")
         damping = _number_of(getattr(joint.dynamics, "damping", None))
         if damping and joint.name in params.dampers:
             raise OscarmError(f"{where}: joint {joint.name!r} has URDF damping {damping:g} and a [dampers] entry in "
@@ -232,6 +255,13 @@ class ModelDescription:
         """URDF ``<dynamics damping>`` by joint, N s/m or N m s/rad (the nonzero ones): added to D."""
         return {j.name: _number_of(j.dynamics.damping) for j in self.robot.robot.joints
                 if j.dynamics is not None and _number_of(j.dynamics.damping)}
+
+    @cached_property
+    def ignored_friction(self) -> dict[str, float]:
+        """URDF ``<dynamics friction>`` by joint (the nonzero ones), left out of the model: only
+        with ``urdf_friction = "ignore"`` (else such a joint is an error)."""
+        return {j.name: _number_of(j.dynamics.friction) for j in self.robot.robot.joints
+                if j.dynamics is not None and _number_of(j.dynamics.friction)}
 
     @cached_property
     def pinocchio_xml(self) -> str:
@@ -292,9 +322,10 @@ class ModelDescription:
             types.append(BRIDGE_JOINTS[short])
             axis = getattr(model.joints[j].extract(), "axis", None)
             axes.append(tuple(float(a) for a in axis) if "Unaligned" in short else ())
-        if not model.existFrame(self.params.tip_frame):
-            raise OscarmError(f"{self.params.xacro}: no tip frame {self.params.tip_frame!r}")
-        tip = model.frames[model.getFrameId(self.params.tip_frame)]
+        try:
+            tip = model.frames[frame_index(model, self.params.tip_frame)]
+        except OscarmError as exc:
+            raise OscarmError(f"{self.params.xacro}: tip frame: {exc}") from None
         names = tuple(model.names[j] for j in range(1, model.njoints))
         mimic = []
         for joint in self.robot.robot.joints:
@@ -359,7 +390,7 @@ class ModelDescription:
             inertia = model.inertias[j]
             I = inertia.inertia
             out += [inertia.mass, *inertia.lever, I[0, 0], I[0, 1], I[1, 1], I[0, 2], I[1, 2], I[2, 2]]
-        tip = model.frames[model.getFrameId(self.params.tip_frame)].placement
+        tip = model.frames[frame_index(model, self.params.tip_frame)].placement
         out += list(tip.rotation.flatten(order="F")) + list(tip.translation)
         out += list(model.gravity.linear)
         return np.array(out, dtype=float)
@@ -375,6 +406,10 @@ def describe(params: ParameterSet) -> ModelDescription:
     for joint in description.placeholder_limits:
         warnings.warn(OscarmWarning(f"{params.xacro}: joint {joint!r} has limits lower = upper, read as no limit"),
                       stacklevel=2)
+    if description.ignored_friction:
+        joints = ", ".join(description.ignored_friction)
+        warnings.warn(OscarmWarning(f"{params.xacro}: URDF friction left out of the model (urdf_friction = "
+                                    f'"ignore") on {joints}'), stacklevel=2)
     for joint in params.initial:
         if joint not in description.joint_names:
             raise OscarmError(f"{params.path}: [initial] names {joint!r}, which is not a joint "

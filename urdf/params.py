@@ -61,6 +61,10 @@ class Parameter:
     note: str = ""
 
 
+#: The keys of a parameter file's ``[model]`` table.
+MODEL_KEYS = ("name", "xacro", "base_joint", "tip_frame", "task_axes", "gravity", "urdf_friction")
+
+
 @dataclass(frozen=True)
 class ParameterSet:
     """A parsed, validated parameter file (see the module docstring).
@@ -88,6 +92,10 @@ class ParameterSet:
     initial : dict of str to float
         The ``[initial]`` table: start angles (rad) or positions (m) of arm joints by name, used
         where an experiment names none (see :meth:`oscarm.runtime.ClosedLoop.start_pose`).
+    urdf_friction : str
+        ``[model] urdf_friction``: ``"refuse"`` (the default: a joint with URDF ``friction`` > 0
+        is an error, since oscarm models viscous damping only) or ``"ignore"`` (leave the URDF's
+        Coulomb friction out of the model, for URDFs one cannot edit).
     """
 
     path: Path
@@ -102,6 +110,7 @@ class ParameterSet:
     dampers: dict[str, str] = field(default_factory=dict)
     parameters: dict[str, Parameter] = field(default_factory=dict)
     initial: dict[str, float] = field(default_factory=dict)
+    urdf_friction: str = "refuse"
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -189,6 +198,13 @@ def parse_parameters(text: str, path: Path) -> ParameterSet:
     unknown = set(data) - {"model", "springs", "dampers", "parameters", "initial"}
     if unknown:
         raise OscarmError(f"{where}: unknown table(s) {', '.join(sorted(unknown))}")
+    unknown = set(model) - set(MODEL_KEYS)
+    if unknown:
+        raise OscarmError(f"{where}: [model] has unknown key(s) {', '.join(sorted(unknown))} "
+                          f"(known: {', '.join(MODEL_KEYS)})")
+    friction = model.get("urdf_friction", "refuse")
+    if friction not in ("refuse", "ignore"):
+        raise OscarmError(f"{where}: [model] urdf_friction must be 'refuse' or 'ignore' (got {friction!r})")
 
     parameters: dict[str, Parameter] = {}
     for name, entry in _table(data, "parameters", where).items():
@@ -254,6 +270,7 @@ def parse_parameters(text: str, path: Path) -> ParameterSet:
         dampers=joint_map("dampers", "damping"),
         parameters=parameters,
         initial=initial,
+        urdf_friction=friction,
     )
 
 

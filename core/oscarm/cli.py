@@ -499,12 +499,20 @@ def cmd_tune(args) -> int:
         print(f"Ziegler-Nichols (k_u = {experiment.zn_ku:g}, t_u = {experiment.zn_tu:g}) "
               f"vs grey-tuned over {comparison.horizon:g} s:")
         for name in ("ziegler_nichols", "grey"):
+            metrics = zx[name]["metrics"]
+            if metrics["diverged"]:
+                print(f"  {name:<16}diverged at t = {metrics['diverged_at']:.3f} s ({metrics['diverged_reason']})")
+                continue
             for axis in axes:
-                d = zx[name]["metrics"][axis]
-                st = "-" if d["settling_time"] is None else f"{d['settling_time']:.3f}"
-                print(f"  {name:<16}{axis}: RMS {d['rms']:.5f} m, settling {st} s, overshoot {d['overshoot']:.3f}, "
-                      f"steady-state {d['steady_state_error']:.3g} m")
+                d = metrics[axis]
+                print(f"  {name:<16}{axis}: RMS {_shown(d['rms'], '.5f')} m, settling {_shown(d['settling_time'], '.3f')} s, "
+                      f"overshoot {_shown(d['overshoot'], '.3f')}, steady-state {_shown(d['steady_state_error'], '.3g')} m")
     return 0
+
+
+def _shown(value, spec: str) -> str:
+    """A metric for the text output: ``-`` where there is none (JSON's null)."""
+    return "-" if value is None else format(value, spec)
 
 
 def cmd_reproduce(args) -> int:

@@ -23,6 +23,7 @@ from oscarm.errors import OscarmError
 from oscarm.generation import generate
 from oscarm.records import jsonable
 from oscarm.runtime import CompiledModel, load
+from oscarm.urdf import frame_index
 
 #: Relative tolerance against Pinocchio, of the finite-difference checks, of fast against single.
 PINOCCHIO_RTOL = 1e-12
@@ -90,7 +91,7 @@ class _Reference:
         g = description.params.parameters[description.params.gravity_parameter].value
         model.gravity.linear = g * np.asarray(description.params.gravity_direction)
         self.model, self.data = model, model.createData()
-        self.frame = model.getFrameId(description.params.tip_frame)
+        self.frame = frame_index(model, description.params.tip_frame)
         self.frame_name = description.params.tip_frame
         self.rows = list(description.task_rows)
         names = description.joint_names
@@ -146,7 +147,7 @@ class _Reference:
             x_all, v_all = self.S @ q + self.c, self.S @ v
             C = self.S.T @ pin.computeCoriolisMatrix(self.all_joints, self.all_data, x_all, v_all) @ self.S
             pin.computeJointJacobiansTimeVariation(self.all_joints, self.all_data, x_all, v_all)
-            frame = self.all_joints.getFrameId(self.frame_name)
+            frame = frame_index(self.all_joints, self.frame_name)
             Jdot = pin.getFrameJacobianTimeVariation(self.all_joints, self.all_data, frame, lwa)[self.rows] @ self.S
         else:
             T = pin.computeKineticEnergy(model, data, x, v)
