@@ -145,14 +145,8 @@ class _Reduction:
     """q_all = S q + c for the model with every joint its own coordinate (S = I without mimic)."""
 
     def __init__(self, description):
-        structure = description.structure
-        names, coordinates = structure.joint_names, structure.coordinates
-        follows = {i: (j, k, o) for i, j, k, o in structure.mimic}
-        self.S, self.c = np.zeros((len(names), len(coordinates))), np.zeros(len(names))
-        for i, name in enumerate(names):
-            j, k, o = follows.get(i, (i, 1.0, 0.0))
-            self.S[i, coordinates.index(names[j])], self.c[i] = k, o
-        self.identity = not structure.mimic
+        self.S, self.c = description.structure.mimic_map()
+        self.identity = not description.structure.mimic
 
 
 def _stiffness_damping(description) -> tuple[np.ndarray, np.ndarray]:

@@ -174,22 +174,6 @@ class SymbolicModel:
         return self.description.joint_names
 
 
-def mimic_map(structure) -> tuple[ca.DM, ca.DM]:
-    """(S, c) with q_all = S q + c: every joint's value from the model's coordinates."""
-    names = structure.joint_names
-    coordinates = structure.coordinates
-    followers = {m[0]: m for m in structure.mimic}
-    S, c = ca.DM.zeros(len(names), len(coordinates)), ca.DM.zeros(len(names))
-    for j, name in enumerate(names):
-        if j in followers:
-            _, leader, scaling, offset = followers[j]
-            S[j, coordinates.index(names[leader])] = scaling
-            c[j] = offset
-        else:
-            S[j, coordinates.index(name)] = 1.0
-    return S, c
-
-
 def derive(description: ModelDescription, *, parametric: bool = False) -> SymbolicModel:
     """Derive every term of the dynamics of a model symbolically.
 
@@ -250,7 +234,7 @@ def derive(description: ModelDescription, *, parametric: bool = False) -> Symbol
     # offset), so M = S' M_all S, the generalised forces S' f_all, J = J_all S: the mimic
     # joint's effort acts on the joint it follows, as Pinocchio's mimic joints do.
     if structure.mimic:
-        S, c = mimic_map(structure)
+        S, c = (ca.DM(x) for x in structure.mimic_map())
         q_all, v_all, a_all = ca.mtimes(S, q) + c, ca.mtimes(S, v), ca.mtimes(S, a)
         call_all = call
 
@@ -279,7 +263,7 @@ def derive(description: ModelDescription, *, parametric: bool = False) -> Symbol
     # The URDF's own viscous damping (<dynamics damping>), a constant of the model; a mimic
     # joint's acts on the joint it follows (S' D_all S).
     if structure.mimic:
-        S_map, _ = mimic_map(structure)
+        S_map = ca.DM(structure.mimic_map()[0])
         D_all = ca.DM.zeros(len(structure.joint_names), len(structure.joint_names))
         for joint, damping in description.joint_damping.items():
             D_all[structure.joint_names.index(joint), structure.joint_names.index(joint)] = damping

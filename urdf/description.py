@@ -80,6 +80,27 @@ class Structure:
         mimicking = {m[0] for m in self.mimic}
         return tuple(t for i, t in enumerate(self.joint_types) if i not in mimicking)
 
+    def mimic_map(self) -> tuple[np.ndarray, np.ndarray]:
+        """(S, c) with q_all = S q + c: every joint's value from the model's coordinates.
+
+        Returns
+        -------
+        S : ndarray, shape (n_joints, nq)
+            Identity columns for the coordinates, the scaling in a mimic joint's row.
+        c : ndarray, shape (n_joints,)
+            The mimic joints' offsets (0 elsewhere).
+        """
+        coordinates = self.coordinates
+        followers = {m[0]: m for m in self.mimic}
+        S, c = np.zeros((len(self.joint_names), len(coordinates))), np.zeros(len(self.joint_names))
+        for j, name in enumerate(self.joint_names):
+            if j in followers:
+                _, leader, scaling, offset = followers[j]
+                S[j, coordinates.index(self.joint_names[leader])], c[j] = scaling, offset
+            else:
+                S[j, coordinates.index(name)] = 1.0
+        return S, c
+
 
 def frame_index(model, name: str) -> int:
     """Index of the frame ``name`` in a ``pinocchio.Model``: the link's (BODY) frame when a link

@@ -79,15 +79,7 @@ class _Reference:
             self.all_joints.gravity.linear = (description.params.parameters[description.params.gravity_parameter].value
                                               * np.asarray(description.params.gravity_direction))
             self.all_data = self.all_joints.createData()
-            names_all, coordinates = description.structure.joint_names, description.structure.coordinates
-            self.S, self.c = np.zeros((len(names_all), len(coordinates))), np.zeros(len(names_all))
-            followers = {i: (j, k, o) for i, j, k, o in description.structure.mimic}
-            for i, name in enumerate(names_all):
-                if i in followers:
-                    j, k, o = followers[i]
-                    self.S[i, coordinates.index(names_all[j])], self.c[i] = k, o
-                else:
-                    self.S[i, coordinates.index(name)] = 1.0
+            self.S, self.c = description.structure.mimic_map()
         g = description.params.parameters[description.params.gravity_parameter].value
         model.gravity.linear = g * np.asarray(description.params.gravity_direction)
         self.model, self.data = model, model.createData()
