@@ -36,7 +36,7 @@ lint: $(STAMP)
 
 install: $(STAMP)
 
-bench: $(STAMP)
+bench: $(STAMP) $(ROBOTS)
 	$(PY) benchmarks/run.py
 
 $(PY):

@@ -19,9 +19,10 @@ Per model:
 2. **One lean call of all terms** (M, nle, g, C, J, J-dot, tip; ``Workspace``) at the start
    pose, beside numeric Pinocchio computing the same terms from Python and from C++.
 3. **Closed-loop steps/s**: continuous-mode exact CCTC (the controller in all four RK4 stages),
-   2 s at dt = 1 ms (2,000 steps), step reference (the default step per axis), for one
-   trajectory (Kp = 40, Kd = 10, Ki = 0 on x and y) and for 1,000 random designs on 2 threads
-   (Kp ~ U(10, 50), Kd ~ U(5, 40), seed 0). Beside it the same closed loop written against
+   2 s at dt = 1 ms (2,000 steps), step reference (the default step per axis), for 1,000
+   random designs on 2 threads (Kp ~ U(10, 50), Kd ~ U(5, 40), Ki = 0, seed 0; none may
+   diverge, or a design stopped early would count steps not taken) and for the first of them
+   alone; the best of 3 runs each, ours and the peers' alike. Beside it the same closed loop written against
    numeric Pinocchio in C++ (``benchmarks/peer/pinocchio_cctc.cpp``, built by this benchmark
    with CMake against the libpinocchio of the pin wheel this environment imports, linking its
    parser library, -O3 without -march=native; 1,000 designs on 2 std::threads) and from Python
@@ -54,6 +55,8 @@ DT = 1e-3
 BATCH = 1000
 THREADS = 2
 PYTHON_STEPS = 200
+#: Timings are the best of this many runs, ours and the C++ peer's alike.
+REPEATS = 3
 #: The C++ peer and ours must agree on the first design's trajectory to this (rad or m).
 AGREEMENT = 1e-9
 
@@ -179,7 +182,8 @@ def lean_call(params: Path | None, q: np.ndarray) -> dict:
     return {"ours_us": _best(lambda: ws(q, v), 20000, 5) * 1e6, "pinocchio_python_us": _best(pinocchio_terms, 2000, 5) * 1e6}
 
 
-def python_pinocchio(description, s0: np.ndarray, Hd: np.ndarray, K: np.ndarray, D: np.ndarray) -> float:
+def python_pinocchio(description, s0: np.ndarray, Hd: np.ndarray, K: np.ndarray, D: np.ndarray, Kp: np.ndarray,
+                     Kd: np.ndarray) -> float:
     """Steps/s of the same closed loop on numeric Pinocchio in a Python RK4 loop."""
     import pinocchio as pin
 
@@ -192,7 +196,6 @@ def python_pinocchio(description, s0: np.ndarray, Hd: np.ndarray, K: np.ndarray,
     tip = frame_index(model, description.params.tip_frame)
     rows = list(description.task_rows)
     nq, m = description.nq, len(rows)
-    Kp, Kd = np.full(m, 40.0), np.full(m, 10.0)
     lwa, zero = pin.LOCAL_WORLD_ALIGNED, np.zeros(model.nv)
 
     def rhs(z):
@@ -228,20 +231,26 @@ def python_pinocchio(description, s0: np.ndarray, Hd: np.ndarray, K: np.ndarray,
 
 
 def peer_executable() -> Path:
-    """Build the C++ peer once per source version (CMake, -O3, no -march=native)."""
+    """Build the C++ peer once per source and Pinocchio version (CMake, -O3, no -march=native)."""
     import cmeel
+    import pinocchio
 
-    digest = hashlib.sha256(b"".join(p.read_bytes() for p in sorted(PEER_SOURCE.iterdir()) if p.is_file())).hexdigest()[:16]
+    sources = b"".join(p.read_bytes() for p in sorted(PEER_SOURCE.iterdir()) if p.is_file())
+    digest = hashlib.sha256(sources + pinocchio.__version__.encode()).hexdigest()[:16]
     build = PEER_BUILD / f"pinocchio-peer-{digest}"
     exe = build / "pinocchio_cctc"
     if exe.is_file():
         return exe
     prefix = Path(cmeel.__path__[0]).parent / "cmeel.prefix"
     cmake = shutil.which("cmake", path=str(Path(sys.executable).parent)) or "cmake"
-    with tempfile.TemporaryDirectory(dir=PEER_BUILD.mkdir(parents=True, exist_ok=True) or PEER_BUILD) as tmp:
-        subprocess.run([cmake, "-S", str(PEER_SOURCE), "-B", tmp, f"-DCMAKE_PREFIX_PATH={prefix}"], check=True,
-                       capture_output=True)
-        subprocess.run([cmake, "--build", tmp, "-j", "2"], check=True, capture_output=True)
+    PEER_BUILD.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=PEER_BUILD) as tmp:
+        for step in ([cmake, "-S", str(PEER_SOURCE), "-B", tmp, f"-DCMAKE_PREFIX_PATH={prefix}"],
+                     [cmake, "--build", tmp, "-j", "2"]):
+            done = subprocess.run(step, capture_output=True, text=True)
+            if done.returncode:
+                tail = "\n".join((done.stdout + done.stderr).strip().splitlines()[-20:])
+                raise SystemExit(f"building the C++ Pinocchio peer failed ({' '.join(step[:2])} ...):\n{tail}")
         if build.exists():
             shutil.rmtree(build)
         shutil.copytree(tmp, build)
@@ -262,7 +271,7 @@ def cpp_pinocchio(description, s0, Hd, K, D, Kp, Kd, ours_q: np.ndarray) -> dict
                   *reduction.S.ravel(), *reduction.c, *K.ravel(), *D.ravel(), *s0[:nq], *Hd, DT, N_STEPS, len(Kp)]
         for kp, kd in zip(Kp, Kd):
             tokens += [*kp, *kd, *np.zeros(m)]
-        tokens += [THREADS, 3]
+        tokens += [THREADS, REPEATS]
         problem = Path(tmp) / "problem.txt"
         problem.write_text(" ".join(repr(float(t)) if isinstance(t, (float, np.floating)) else str(t) for t in tokens))
         out = subprocess.run([str(peer_executable()), str(problem), str(Path(tmp) / "q.bin")], check=True,
@@ -285,16 +294,21 @@ def closed_loop(params: Path | None) -> dict:
     sim = Simulator(Experiment(mode="continuous"), params=params)
     description = sim.description
     m = len(description.task_rows)
-    one = Gains.of(np.full(m, 40.0), np.full(m, 10.0), 0.0)
-    prep = sim.loop._prepare(sim.experiment, sim.p_plant[None, :])
-    inputs = dict(prep["inputs"], gains=sim.loop.gain_array(one, sim.experiment))
-    ours_one = N_STEPS / _best(lambda: sim.loop._call(prep["s0"], inputs, N_STEPS, DT, False, False, 1, "fast", False),
-                               number=5, repeat=5)
     rng = np.random.default_rng(0)
     Kp, Kd = rng.uniform(10, 50, (BATCH, m)), rng.uniform(5, 40, (BATCH, m))
     designs = Gains.of(Kp, Kd, 0.0)
-    sim.run(designs, store_trajectories=False, nthreads=THREADS)
-    ours_batch = BATCH * N_STEPS / _best(lambda: sim.run(designs, store_trajectories=False, nthreads=THREADS), repeat=5)
+    # One trajectory: the first design, as the C++ peer times it.
+    prep = sim.loop._prepare(sim.experiment, sim.p_plant[None, :])
+    inputs = dict(prep["inputs"], gains=sim.loop.gain_array(Gains.of(Kp[:1], Kd[:1], 0.0), sim.experiment))
+    ours_one = N_STEPS / _best(lambda: sim.loop._call(prep["s0"], inputs, N_STEPS, DT, False, False, 1, "fast", False),
+                               number=5, repeat=REPEATS)
+    batch = sim.run(designs, store_trajectories=False, nthreads=THREADS)
+    # A diverged design stops early in our kernel and would be counted as 2,000 steps.
+    if batch.metrics["diverged"].any():
+        raise SystemExit(f"{description.params.name}: {int(batch.metrics['diverged'].sum())} of the {BATCH} designs "
+                         "diverged: the steps/s would count steps not taken")
+    ours_batch = BATCH * N_STEPS / _best(lambda: sim.run(designs, store_trajectories=False, nthreads=THREADS),
+                                         repeat=REPEATS)
     # The C++ peer times its one trajectory on the first design, and is checked against ours there.
     first = sim.run(Gains.of(Kp[:1], Kd[:1], 0.0))
     s0 = prep["s0"][0]
@@ -309,7 +323,7 @@ def closed_loop(params: Path | None) -> dict:
         "ours_one_steps_per_s": ours_one, "ours_batch_steps_per_s": ours_batch,
         "cpp_one_steps_per_s": N_STEPS / cpp["one_trajectory_s"], "cpp_batch_steps_per_s": BATCH * N_STEPS / cpp["batch_s"],
         "cpp_terms_us": cpp["terms_s"] * 1e6, "cpp_max_abs_difference": cpp["max_abs_difference"],
-        "python_one_steps_per_s": python_pinocchio(description, s0, Hd, K, D),
+        "python_one_steps_per_s": python_pinocchio(description, s0, Hd, K, D, Kp[0], Kd[0]),
     }
 
 

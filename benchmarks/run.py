@@ -34,26 +34,27 @@ def main() -> int:
                         help=f"run only these sections ({', '.join(SECTIONS)}; tuning needs closed_loop)")
     parser.add_argument("--json", metavar="FILE", help="also write the raw results as JSON")
     args = parser.parse_args()
-    results = {}
-    if "dynamics" in args.only:
-        results["dynamics"] = bench_dynamics.run(skip_build=args.skip_build)
-    if "closed_loop" in args.only:
-        results["closed_loop"] = bench_closed_loop.run()
-    if "tuning" in args.only:
-        if "closed_loop" not in results:
-            parser.error("tuning compares with the closed loop's Pinocchio figure: add closed_loop")
-        results["tuning"] = bench_tuning.run(results["closed_loop"]["pinocchio_python_rk4"])
-    if "real_arms" in args.only:
-        results["real_arms"] = bench_real_arms.run()
-    if args.json:
-        Path(args.json).write_text(json.dumps(results, indent=2, default=float))
     modules = {"dynamics": bench_dynamics, "closed_loop": bench_closed_loop, "tuning": bench_tuning,
                "real_arms": bench_real_arms}
+    if "tuning" in args.only and "closed_loop" not in args.only:
+        parser.error("tuning compares with the closed loop's Pinocchio figure: add closed_loop")
+    results = {}
     for name in SECTIONS:
-        if name in results:
-            print(f"## {TITLES[name]}\n")
-            print(modules[name].markdown(results[name]))
-            print()
+        if name not in args.only:
+            continue
+        # Each section is printed (and the JSON rewritten) as it finishes: a later section that
+        # fails loses nothing measured before it.
+        if name == "dynamics":
+            results[name] = bench_dynamics.run(skip_build=args.skip_build)
+        elif name == "tuning":
+            results[name] = bench_tuning.run(results["closed_loop"]["pinocchio_python_rk4"])
+        else:
+            results[name] = modules[name].run()
+        print(f"## {TITLES[name]}\n")
+        print(modules[name].markdown(results[name]))
+        print(flush=True)
+        if args.json:
+            Path(args.json).write_text(json.dumps(results, indent=2, default=float))
     if "dynamics" not in results:  # whose section names the machine
         m = bench_dynamics.machine()
         print(f"Machine: {m['cpu']}, {m['cores']} cores; Python {m['python']}, numpy {m['numpy']}, "

@@ -78,21 +78,28 @@ def test_friction_and_double_damping_are_refused(dynamics, dampers, fragment, tm
 @pytest.mark.filterwarnings("ignore::oscarm.errors.OscarmWarning")
 def test_urdf_friction_can_be_left_out_by_name(tmp_path, capsys):
     """For a URDF one cannot edit (the xArm's): urdf_friction = "ignore" builds the model
-    without the Coulomb friction, says so on stderr, and changes nothing else."""
-    text = XACRO.read_text().replace(THETA2_LIMIT, THETA2_LIMIT + '\n    <dynamics damping="0.3" friction="0.2"/>', 1)
-    params = write_model(tmp_path, text, lambda s: s.replace('task_axes =', 'urdf_friction = "ignore"\ntask_axes =', 1))
+    without the Coulomb friction, says so on stderr, and changes nothing else: every term equals
+    that of the same URDF without the friction attribute."""
+    def model(folder, dynamics):
+        folder.mkdir()
+        text = XACRO.read_text().replace(THETA2_LIMIT, THETA2_LIMIT + f"\n    {dynamics}", 1)
+        return write_model(folder, text, lambda s: s.replace("task_axes =", 'urdf_friction = "ignore"\ntask_axes =', 1))
+
+    params = model(tmp_path / "friction", '<dynamics damping="0.3" friction="0.2"/>')
+    reference = model(tmp_path / "none", '<dynamics damping="0.3"/>')
     with pytest.warns(OscarmWarning, match="URDF friction left out of the model .* on theta1"):
         description = load_description(params)
     assert description.ignored_friction == {"theta1": 0.2}
-    compiled = oscarm.compile_model(params)
-    model = description.pinocchio_model()
-    data = model.createData()
+    compiled, plain = oscarm.compile_model(params), oscarm.compile_model(reference)
     q, v = np.array([0.01, 0.4, -1.1]), np.array([0.1, -0.3, 0.8])
-    np.testing.assert_allclose(compiled.nle(q, v), pin.nonLinearEffects(model, data, q, v), rtol=0, atol=1e-12)
+    for name in ("M", "g", "K", "D", "J", "tip"):
+        args = {"M": (q,), "g": (q,), "K": (), "D": (), "J": (q,), "tip": (q,)}[name]
+        np.testing.assert_array_equal(getattr(compiled, name)(*args), getattr(plain, name)(*args))
+    np.testing.assert_array_equal(compiled.nle(q, v), plain.nle(q, v))
     np.testing.assert_array_equal(compiled.D(), np.diag([2.0, 0.3, 0.0]))  # the URDF damping stays
     code, _, err = run_cli(["generate", "--params", str(params)], capsys)
-    assert code == 0 and err.strip() == (f'oscarm: warning: {tmp_path / "model.urdf.xacro"}: URDF friction left out of the '
-                                         'model (urdf_friction = "ignore") on theta1')
+    assert code == 0 and err.strip() == (f"oscarm: warning: {tmp_path / 'friction' / 'model.urdf.xacro'}: URDF friction "
+                                         'left out of the model (urdf_friction = "ignore") on theta1')
 
 
 @pytest.mark.parametrize("edit, fragment", [
@@ -106,16 +113,19 @@ def test_model_table_keys_are_checked(edit, fragment, tmp_path, capsys):
 
 
 def test_a_tip_link_named_like_a_joint(tmp_path, capsys):
-    """The SO-100 has a link and a joint both called ``gripper``: the tip frame is the link's."""
-    params = write_model(tmp_path, XACRO.read_text().replace('<joint name="tip_joint"', '<joint name="tip"', 1))
+    """The SO-100 has a link ``gripper`` and a joint ``gripper`` leaving it: the tip frame is the
+    link's. Here link2 and a fixed joint ``link2`` at the end of it (a2 = 0.2 m further)."""
+    params = write_model(tmp_path, XACRO.read_text().replace('<joint name="tip_joint"', '<joint name="link2"', 1),
+                         lambda s: s.replace('tip_frame = "tip"', 'tip_frame = "link2"'))
     description = load_description(params)
     model = description.pinocchio_model()
-    assert sum(f.name == "tip" for f in model.frames) == 2
     data = model.createData()
     q = np.array([0.01, 0.4, -1.1])
     pin.framesForwardKinematics(model, data, q)
-    link = next(i for i, f in enumerate(model.frames) if f.name == "tip" and f.type == pin.FrameType.BODY)
-    np.testing.assert_allclose(oscarm.compile_model(params).tip(q), data.oMf[link].translation[:2], rtol=0, atol=1e-14)
+    frames = {f.type: data.oMf[i].translation[:2].copy() for i, f in enumerate(model.frames) if f.name == "link2"}
+    assert set(frames) == {pin.FrameType.BODY, pin.FrameType.FIXED_JOINT}
+    assert np.linalg.norm(frames[pin.FrameType.BODY] - frames[pin.FrameType.FIXED_JOINT]) == pytest.approx(0.2)
+    np.testing.assert_allclose(oscarm.compile_model(params).tip(q), frames[pin.FrameType.BODY], rtol=0, atol=1e-14)
     code, out, err = run_cli(["verify", "--params", str(params), "--samples", "5", "--json"], capsys)
     assert code == 0, err
 

@@ -100,7 +100,7 @@ Problem read_problem(const char* path) {
   }
   in >> p.threads >> p.repeats;
   if (!in) throw std::runtime_error("truncated input");
-  p.frame = p.model.getFrameId(tip);
+  p.frame = p.model.getFrameId(tip, pin::BODY);  // the link's frame, as oscarm's tip frame
   if (p.frame >= p.model.frames.size()) throw std::runtime_error("no frame " + tip);
   return p;
 }
@@ -202,18 +202,23 @@ class Loop {
   // The same terms as oscarm's `terms` (M, nle, g, C, J, J-dot), as bench_dynamics times them;
   // for a mimic model those of the model with every joint its own coordinate, at q_all, v_all.
   void terms(const VectorXd& q, const VectorXd& v) {
-    qa_.noalias() = p_.S * q;
-    qa_ += p_.c;
-    va_.noalias() = p_.S * v;
+    if (p_.reduced) {
+      qa_.noalias() = p_.S * q;
+      qa_ += p_.c;
+      va_.noalias() = p_.S * v;
+    } else {
+      qa_ = q;
+      va_ = v;
+    }
     pin::crba(p_.model, data_, qa_);
     pin::nonLinearEffects(p_.model, data_, qa_, va_);
     pin::computeGeneralizedGravity(p_.model, data_, qa_);
     pin::computeCoriolisMatrix(p_.model, data_, qa_, va_);
-    pin::computeJointJacobians(p_.model, data_, qa_);
-    pin::updateFramePlacements(p_.model, data_);
+    // Fills the joint Jacobians and their time variation in one pass (and the placements).
+    pin::computeJointJacobiansTimeVariation(p_.model, data_, qa_, va_);
+    pin::updateFramePlacement(p_.model, data_, p_.frame);
     J6_.setZero();
     pin::getFrameJacobian(p_.model, data_, p_.frame, pin::LOCAL_WORLD_ALIGNED, J6_);
-    pin::computeJointJacobiansTimeVariation(p_.model, data_, qa_, va_);
     dJ6_.setZero();
     pin::getFrameJacobianTimeVariation(p_.model, data_, p_.frame, pin::LOCAL_WORLD_ALIGNED, dJ6_);
   }
@@ -270,7 +275,7 @@ int main(int argc, char** argv) {
     }
 
     double batch = std::numeric_limits<double>::infinity();
-    for (int r = 0; r < std::max(1, repeats / 3); ++r) {
+    for (int r = 0; r < repeats; ++r) {
       const auto start = std::chrono::steady_clock::now();
       std::vector<std::thread> pool;
       for (int t = 0; t < threads; ++t) {
