@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from oscarm.coordinates import PAPER_ORDER
-from oscarm.errors import OscarmError
+from oscarm.errors import FileProblem, OscarmError, file_problem
 from oscarm.runtime.simulation import SimulationResult
 
 
@@ -74,24 +74,89 @@ def plot_response(result: SimulationResult, path: Path, design: int = 0, title: 
     plt.close(fig)
 
 
-def write_outputs(out_dir: str | Path, files: dict[str, callable]) -> list[Path]:
-    """Write files atomically: ``files`` maps a name to a writer ``f(path)``.
+def check_output_folder(out_dir: str | Path) -> Path:
+    """Refuse, before any work is done, an output folder that could not be written.
 
-    All writers run into a temporary folder first; only if all succeed are the files moved
-    into ``out_dir`` (created if needed).
+    ``out_dir`` must be a folder or not exist yet; its nearest existing ancestor must be a
+    writable folder.
+
+    Raises
+    ------
+    FileProblem
+        Naming the path and what is in the way.
     """
     out_dir = Path(out_dir)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".oscarm-out-", dir=out_dir.parent))
+    if out_dir.exists() and not out_dir.is_dir():
+        raise FileProblem(f"output folder {out_dir}: a file is in the way")
+    ancestor = out_dir if out_dir.exists() else out_dir.parent
+    while not ancestor.exists():
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise FileProblem(f"output folder {out_dir}: {ancestor} is a file, not a folder")
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        raise FileProblem(f"output folder {out_dir}: {ancestor} is not writable")
+    return out_dir
+
+
+def _sweep_staging(parent: Path, stem: str) -> None:
+    """Remove staging folders of earlier runs into the same output that were killed."""
+    for old in parent.glob(f"{stem}*"):
+        try:
+            pid = int(old.name[len(stem):].split("-", 1)[0])
+        except ValueError:
+            continue
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            shutil.rmtree(old, ignore_errors=True)
+        except PermissionError:  # another user's live process
+            pass
+
+
+def write_outputs(out_dir: str | Path, files: dict[str, callable]) -> list[Path]:
+    """Write files all or nothing: ``files`` maps a name to a writer ``f(path)``.
+
+    All writers run into a staging folder beside ``out_dir`` first; only if all succeed are the
+    files moved into ``out_dir`` (created if needed). Files of the same names already there are
+    put back if a move fails. Staging folders left by a killed run into the same ``out_dir``
+    are removed first.
+
+    Raises
+    ------
+    FileProblem
+        If the folder cannot be written (checked before any writer runs) or a write fails.
+    """
+    out_dir = check_output_folder(out_dir)
+    try:
+        out_dir.parent.mkdir(parents=True, exist_ok=True)
+        stem = f".oscarm-out-{out_dir.name}-"
+        _sweep_staging(out_dir.parent, stem)
+        tmp = Path(tempfile.mkdtemp(prefix=f"{stem}{os.getpid()}-", dir=out_dir.parent))
+    except OSError as exc:
+        raise file_problem(exc, f"output folder {out_dir}") from None
     try:
         for name, writer in files.items():
             writer(tmp / name)
         out_dir.mkdir(parents=True, exist_ok=True)
-        written = []
-        for name in files:
-            os.replace(tmp / name, out_dir / name)
-            written.append(out_dir / name)
-        return written
+        previous = tmp / ".previous"
+        previous.mkdir()
+        moved = []
+        try:
+            for name in files:
+                if (out_dir / name).exists():
+                    os.replace(out_dir / name, previous / name)
+                moved.append(name)
+                os.replace(tmp / name, out_dir / name)
+        except OSError:
+            for name in moved:  # undo: the earlier files back in place
+                if (previous / name).exists():
+                    os.replace(previous / name, out_dir / name)
+                elif (out_dir / name).exists():
+                    (out_dir / name).unlink()
+            raise
+        return [out_dir / name for name in files]
+    except OSError as exc:
+        raise file_problem(exc, f"writing into {out_dir}") from None
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

@@ -20,7 +20,7 @@ import oscarm
 
 PACKAGE = Path(oscarm.__file__).parent
 REPO = Path(__file__).resolve().parents[1]
-NEUTRAL = {"oscarm.errors", "oscarm.manifest", "oscarm.experiment", "oscarm.records", "oscarm.machine",
+NEUTRAL = {"oscarm.errors", "oscarm.checks", "oscarm.manifest", "oscarm.experiment", "oscarm.records", "oscarm.machine",
            "oscarm.coordinates"}
 BUILDING = {"oscarm", "oscarm.__main__", "oscarm.cli", "oscarm.generation", "oscarm.simulation", "oscarm.report",
             "oscarm.verify"}

@@ -21,12 +21,13 @@ The building layer joins them: :func:`generate` and :func:`generate_closed_loop`
 on first use, so ``import oscarm.runtime`` on a machine without CasADi or Pinocchio works.
 """
 
-from oscarm.errors import OscarmError
+from oscarm.errors import FileProblem, InternalError, InvalidType, InvalidValue, MissingFile, OscarmError, OscarmWarning
 
 #: The package version (the one place it is written; pyproject.toml reads it from here).
 __version__ = "0.1.0"
 
-__all__ = ["OscarmError", "Simulator", "__version__", "compile_model", "generate", "generate_closed_loop", "simulate"]
+__all__ = ["FileProblem", "InternalError", "InvalidType", "InvalidValue", "MissingFile", "OscarmError", "OscarmWarning",
+           "Simulator", "__version__", "compile_model", "generate", "generate_closed_loop", "simulate"]
 
 _LAZY = {
     "generate": "oscarm.generation",

@@ -747,12 +747,16 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"oscarm: warning: {message}", file=sys.stderr)
 
     try:
+        if getattr(args, "out", None):  # before any work: a study must not end in an unwritable folder
+            from oscarm.runtime.output import check_output_folder
+
+            check_output_folder(args.out)
         with warnings.catch_warnings():
             warnings.simplefilter("default", OscarmWarning)
             warnings.showwarning = showwarning
             return args.run(args)
     except OscarmError as exc:
-        print(f"oscarm: error: {exc}", file=sys.stderr)
+        print(f"oscarm: error: {_one_line(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("oscarm: interrupted", file=sys.stderr)
@@ -760,6 +764,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BrokenPipeError:  # the reader went away (e.g. `| head`): not an error of ours
         sys.stderr.close()
         return 0
+    except OSError as exc:  # a file the user can mend: permissions, a full disk, a folder in the way
+        from oscarm.errors import file_problem
+
+        print(f"oscarm: error: {_one_line(file_problem(exc))}", file=sys.stderr)
+        return 2
+    except Exception as exc:  # a bug: say so in one line, the traceback on request
+        if os.environ.get("OSCARM_DEBUG") == "1":
+            raise
+        print(f"oscarm: internal error: {type(exc).__name__}: {_one_line(exc)} (OSCARM_DEBUG=1 shows the traceback)",
+              file=sys.stderr)
+        return 70
+
+
+def _one_line(exc: BaseException) -> str:
+    """An exception's message on one line."""
+    return " ".join(str(exc).split()) or type(exc).__name__
 
 
 if __name__ == "__main__":

@@ -1,7 +1,22 @@
-"""The exception oscarm raises for bad input, and the warning it gives for doubtful input.
+"""The exceptions oscarm raises for bad input, and the warning it gives for doubtful input.
 
-Both are one line that names the culprit, so the CLI can print them as ``oscarm: error: ...``
-and ``oscarm: warning: ...``.
+Every message is one line that names the culprit, so the CLI can print it as
+``oscarm: error: ...`` (exit status 2) or ``oscarm: warning: ...``. Each specific class also
+derives from the built-in exception a Python user would catch for that kind of problem, so
+``except ValueError`` keeps working around oscarm calls:
+
+================  =====================  ==========================================================
+class             also a                 raised for
+================  =====================  ==========================================================
+OscarmError       Exception              the base of all of them: anything the user can mend
+InvalidValue      ValueError             a value out of range, of the wrong shape, or not one of
+                                         the allowed names
+InvalidType       TypeError              a value of the wrong type (a string for a number, ...)
+MissingFile       FileNotFoundError      a file or folder that does not exist
+FileProblem       OSError                a file that cannot be read or written (permissions, a
+                                         folder where a file should be, a full disk)
+InternalError     RuntimeError           a state oscarm should never reach: a bug to report
+================  =====================  ==========================================================
 """
 
 
@@ -12,6 +27,35 @@ class OscarmError(Exception):
     corrupt generated code, a missing C compiler, or arrays of the wrong shape. The command line
     prints ``oscarm: error: <message>`` and exits with status 2.
     """
+
+
+class InvalidValue(OscarmError, ValueError):
+    """A value out of range, of the wrong shape, or not one of the allowed names."""
+
+
+class InvalidType(OscarmError, TypeError):
+    """A value of the wrong type, e.g. a string where a number belongs."""
+
+
+class MissingFile(OscarmError, FileNotFoundError):
+    """A file or folder that does not exist."""
+
+
+class FileProblem(OscarmError, OSError):
+    """A file that cannot be read or written: permissions, a folder in the way, a full disk."""
+
+
+class InternalError(OscarmError, RuntimeError):
+    """A state oscarm should never reach (a bug): the message says what was found."""
+
+
+def file_problem(exc: OSError, doing: str = "") -> OscarmError:
+    """The one-line error for an ``OSError``, naming the file and, if given, what was being done
+    (e.g. ``file_problem(exc, "writing the report")``)."""
+    reason = exc.strerror or str(exc) or type(exc).__name__
+    culprit = ": ".join(str(x) for x in (doing, exc.filename) if x)
+    cls = MissingFile if isinstance(exc, FileNotFoundError) else FileProblem
+    return cls(f"{culprit}: {reason}" if culprit else reason)
 
 
 class OscarmWarning(UserWarning):

@@ -22,7 +22,7 @@ import numpy as np
 
 from oscarm.experiment import DEFAULT_GAINS, Experiment, Gains
 from oscarm.machine import cpu_name
-from oscarm.runtime.output import write_outputs
+from oscarm.runtime.output import check_output_folder, write_outputs
 from oscarm.simulation import Simulator, simulate
 from oscarm.tuning.modification import PAPER_SEQUENCE_X, PAPER_SEQUENCE_Y, ZN_HORIZON, modification_process, zn_comparison
 from oscarm.tuning.search import robustness
@@ -127,6 +127,7 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
 
     from oscarm import __version__
 
+    check_output_folder(out)  # before the study, not after it
     say = progress or (lambda message: None)
     started = time.perf_counter()
     base = experiment or Experiment()

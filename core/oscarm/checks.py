@@ -1,0 +1,134 @@
+"""Strict checks of user input, shared by every stage (a neutral module).
+
+One rule for every file and call: a value has the type it is documented with. An integer is
+accepted where a float belongs (TOML writes ``horizon = 2``), never the reverse; numpy's real
+scalars (``np.float32``, ``np.int64``) count as the numbers they are; a boolean is never a
+number and only a boolean is a boolean (``delay = "no"`` is refused, not read as true); an
+enumerated option is one of its strings. An unknown name is refused with the nearest valid one.
+Each failure raises one of :mod:`oscarm.errors`' classes with a one-line message naming the
+culprit.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import numbers
+import os
+import re
+from pathlib import Path
+from typing import Iterable, Sequence
+
+from oscarm.errors import InvalidType, InvalidValue, file_problem
+
+#: Model names become folder and lock-file names: no path separators, no leading dot.
+MODEL_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*\Z")
+
+
+def nearest(name: str, known: Iterable[str]) -> str:
+    """`` (did you mean 'X'?)`` for the valid name nearest ``name``, or ``""`` if none is near."""
+    close = difflib.get_close_matches(str(name), [str(k) for k in known], n=1, cutoff=0.6)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def refuse_unknown(given: Iterable[str], known: Sequence[str], what: str) -> None:
+    """Raise :class:`InvalidValue` for the first of ``given`` not in ``known``, naming the nearest.
+
+    ``what`` names the kind of key with its place, e.g. ``"gain in [gains] of run.toml"``.
+    """
+    for name in given:
+        if name not in known:
+            raise InvalidValue(f"unknown {what} {name!r}{nearest(name, known)}; known: {', '.join(map(str, known))}")
+
+
+def number(raw: object, what: str, *, parse_strings: bool = False, finite: bool = True) -> float:
+    """``raw`` as a float: an int, a float or a numpy real scalar (never a bool).
+
+    ``parse_strings``: also read a string as a number (the command line's ``--set m1=0.6``).
+    ``finite``: refuse infinities (NaN is always refused).
+    """
+    if isinstance(raw, str) and parse_strings:
+        try:
+            value = float(raw.strip())
+        except ValueError:
+            raise InvalidValue(f"{what}: {raw!r} is not a number") from None
+    elif isinstance(raw, numbers.Real) and not isinstance(raw, bool):
+        value = float(raw)
+    else:
+        raise InvalidType(f"{what}: {raw!r} is not a number")
+    if math.isnan(value):
+        raise InvalidValue(f"{what} is NaN")
+    if finite and math.isinf(value):
+        raise InvalidValue(f"{what} is infinite")
+    return value
+
+
+def integer(raw: object, what: str, *, minimum: int | None = None, maximum: int | None = None) -> int:
+    """``raw`` as an int (an int or a numpy integer, never a bool or a float), within bounds."""
+    if not isinstance(raw, numbers.Integral) or isinstance(raw, bool):
+        raise InvalidType(f"{what} must be an integer (got {raw!r})")
+    value = int(raw)
+    if (minimum is not None and value < minimum) or (maximum is not None and value > maximum):
+        bounds = (f"between {minimum} and {maximum}" if minimum is not None and maximum is not None
+                  else f">= {minimum}" if minimum is not None else f"<= {maximum}")
+        raise InvalidValue(f"{what} must be an integer {bounds} (got {value})")
+    return value
+
+
+def boolean(raw: object, what: str) -> bool:
+    """``raw`` if it is a boolean (Python's or numpy's); a string such as "no" is refused."""
+    if isinstance(raw, bool) or type(raw).__name__ == "bool_":
+        return bool(raw)
+    raise InvalidType(f"{what} must be true or false (got {raw!r})")
+
+
+def choice(raw: object, options: Sequence[str], what: str) -> str:
+    """``raw`` if it is one of the strings ``options``, else one line naming the nearest."""
+    if not isinstance(raw, str):
+        raise InvalidType(f"{what} must be one of {', '.join(options)} (got {raw!r})")
+    if raw not in options:
+        raise InvalidValue(f"unknown {what} {raw!r}{nearest(raw, options)}; one of {', '.join(options)}")
+    return raw
+
+
+def string(raw: object, what: str) -> str:
+    """``raw`` if it is a non-empty string."""
+    if not isinstance(raw, str) or not raw:
+        raise InvalidType(f"{what} must be a non-empty string (got {raw!r})")
+    return raw
+
+
+def model_name(raw: object, what: str = "model name") -> str:
+    """``raw`` if it is a valid model name (:data:`MODEL_NAME`: it names files and folders)."""
+    name = string(raw, what)
+    if not MODEL_NAME.match(name):
+        raise InvalidValue(f"{what} {name!r} must match [A-Za-z0-9_][A-Za-z0-9_.-]* (it names the generated "
+                           "folder and its lock file)")
+    return name
+
+
+def read_text(path: str | Path, what: str) -> str:
+    """The text of a UTF-8 file (a leading byte-order mark, as Excel writes, is dropped).
+
+    Raises :class:`~oscarm.errors.MissingFile` or :class:`~oscarm.errors.FileProblem` for a file
+    that cannot be read and :class:`InvalidValue` for one that is not UTF-8, naming ``what``.
+    """
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise file_problem(exc, f"cannot read {what}") from None
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise InvalidValue(f"{what} {path} is not UTF-8 text (byte 0x{data[exc.start]:02x} at offset {exc.start})") from None
+
+
+def max_threads() -> int:
+    """The most threads one call may ask for: max(4 x the cores, 64)."""
+    return max(4 * (os.cpu_count() or 1), 64)
+
+
+def thread_count(raw: object, what: str = "nthreads") -> int:
+    """A thread count, 1 <= n <= :func:`max_threads` (more would only exhaust the OS's threads)."""
+    return integer(raw, what, minimum=1, maximum=max_threads())
