@@ -26,7 +26,7 @@ with tempfile.TemporaryDirectory() as elsewhere:
     shutil.copytree(built.folder, copy)
     loop = load_closed_loop(copy)
     print("structure:", dict(loop.structure))
-    gains = Gains.of(np.array([20.0, 40.0, 80.0]), 10.0, 0.0)       # three designs in one call
+    gains = Gains.of(np.array([[20.0], [40.0], [80.0]]), 10.0, 0.0)  # three designs (rows) in one call
     longer = Experiment(mode="continuous", disturbance="impulse", disturbance_amplitude=20.0,
                         null_space_gain=20.0, horizon=3.0)           # same structure, other numbers
     alone = loop.run(gains, longer)

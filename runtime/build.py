@@ -8,7 +8,14 @@ computer) can build them: :func:`compile_folder`.
 The cache: one folder per content hash under :func:`generated_root`. A build happens in a
 private temporary folder that is renamed into place under an exclusive lock
 (:func:`build_cached`), so concurrent builders leave one good copy, a reader never sees a
-half-written folder, and a failed build leaves nothing behind.
+half-written folder, and a failed build leaves nothing behind. A build killed outright leaves
+its ``.tmp-<name>-*`` folder; the next build of that name removes it, and so does :func:`clean`,
+each only once it holds that name's lock (no live build holds it then).
+
+The locks: one file per folder name in ``<root>/.locks``, held with ``flock`` for the whole
+build. A lock file may be removed only by whoever holds it (:func:`clean` does); a process
+that then gets the lock of a removed file notices (its path names another file, or none) and
+takes the lock again.
 """
 
 from __future__ import annotations
@@ -18,28 +25,53 @@ import functools
 import json
 import os
 import platform
+import re
 import shutil
 import subprocess
 import tempfile
 import time
+import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
-from oscarm.errors import OscarmError
+from oscarm.checks import MODEL_NAME, model_name
+from oscarm.errors import FileProblem, InternalError, OscarmError, OscarmWarning, file_problem
 from oscarm.machine import cpu_flags, features_from_macros, missing_features
-from oscarm.manifest import LIBRARY, MANIFEST, MANIFEST_SCHEMA, REBUILD_HINT, SOURCE, read_manifest, sha256_file
+from oscarm.manifest import (
+    LIBRARY,
+    MANIFEST,
+    MANIFEST_SCHEMA,
+    REBUILD_HINT,
+    SOURCE,
+    library_digest,
+    manifest_sha256,
+    read_manifest,
+    sha256_file,
+)
 
 ENV_DIR = "OSCARM_GENERATED_DIR"
 #: Optimisation flags for the generated C. No -ffast-math: results must match Pinocchio to
 #: 1e-10 and CasADi's virtual machine to 1e-12. The code links no Eigen, so -march=native is
 #: safe here (it is not for code that links Pinocchio's libraries). -fno-math-errno changes no
 #: result (nothing reads errno); without it sqrt keeps a call for setting errno, which stops a
-#: lane loop with a square root (damped least squares) from vectorising.
-CFLAGS = ("-O3", "-march=native", "-fno-math-errno", "-fPIC", "-shared", "-std=gnu11")
+#: lane loop with a square root (damped least squares) from vectorising. -fno-trapping-math
+#: changes no result either (nothing enables floating-point traps; it is not one of the
+#: value-changing parts of -ffast-math): without it GCC may not if-convert a select whose value
+#: it computes only on one side (an addition "could trap"), which AVX-512's masked instructions
+#: absorb but AVX2 cannot, so on an AVX2 machine the emitted 8-lane step stayed scalar code.
+CFLAGS = ("-O3", "-march=native", "-fno-math-errno", "-fno-trapping-math", "-fPIC", "-shared", "-std=gnu11")
 #: The checkout this module runs from, when it runs from one (an editable install).
 _CHECKOUT = Path(__file__).resolve().parent.parent
+#: The folder of lock files under the generated root.
+LOCKS = ".locks"
+#: A build's private folders under the root: ``.tmp-<name>-<random>`` (the build) and
+#: ``.old-<name>-<random>`` (the folder a forced build replaces, on its way out). tempfile's
+#: random part has no "-", so the name is everything before the last one.
+_PRIVATE = re.compile(r"\.(?:tmp|old)-(?P<name>.+)-[a-z0-9_]+\Z")
+#: Attempts at a lock whose file a clean keeps removing under us (one retry is the usual case).
+_LOCK_TRIES = 100
 
 
 @dataclass(frozen=True)
@@ -169,20 +201,34 @@ def compile_library(folder: Path, compiler: dict | None = None) -> dict:
     return {**compiler, "seconds": round(time.perf_counter() - started, 3)}
 
 
-def write_manifest(folder: Path, manifest: dict) -> None:
-    """Write ``manifest.json`` atomically (a reader sees the old or the new one, whole)."""
+def write_manifest(folder: Path, manifest: dict) -> dict:
+    """Seal ``manifest`` and write it as ``manifest.json`` atomically (a reader sees the old or
+    the new one, whole).
+
+    Sealing sets ``manifest["manifest_sha256"]`` (:func:`oscarm.manifest.manifest_sha256`) in
+    place; the sealed manifest is returned. Whoever changes a manifest on purpose (a test
+    simulating another machine's build record) writes it through here.
+    """
+    manifest["manifest_sha256"] = manifest_sha256(manifest)
     tmp = folder / f".{MANIFEST}.{os.getpid()}.tmp"
-    tmp.write_text(json.dumps(manifest, indent=2), encoding="utf-8")
-    os.replace(tmp, folder / MANIFEST)
+    try:
+        tmp.write_text(json.dumps(manifest, indent=2), encoding="utf-8")
+        os.replace(tmp, folder / MANIFEST)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise file_problem(exc, "cannot write the manifest") from None
+    return manifest
 
 
 def compile_folder(folder: str | Path, *, force: bool = False) -> dict:
     """Build a generated folder's library from its C source with this machine's compiler.
 
     For a folder that travelled without its library, or whose library was built for CPU
-    features this machine lacks: the source is verified against the manifest's checksum,
-    compiled into a temporary file, moved into place, and the manifest's ``build`` record and
-    checksum updated, all under the folder's lock. Needs a C compiler, not CasADi or Pinocchio.
+    features this machine lacks: the source is verified against the manifest's checksum (and
+    must carry the manifest's digest, :func:`oscarm.manifest.library_digest`, which the new
+    library then carries too), compiled into a temporary file, moved into place, and the
+    manifest's ``build`` record and checksum updated and the manifest re-sealed, all under the
+    folder's lock. Needs a C compiler, not CasADi or Pinocchio.
 
     Parameters
     ----------
@@ -197,8 +243,13 @@ def compile_folder(folder: str | Path, *, force: bool = False) -> dict:
         The updated manifest.
     """
     folder = Path(folder)
+    if not folder.is_dir():
+        read_manifest(folder)  # the one-line MissingFile, before a lock folder is made beside it
     with _locked(folder.parent, folder.name):
         manifest = read_manifest(folder, verify_files=[SOURCE])
+        # Private build folders of compile_folder runs that were killed (we hold the lock).
+        for stale in folder.glob(".build-*"):
+            shutil.rmtree(stale, ignore_errors=True)
         library = folder / LIBRARY
         runs_here = not missing_features(manifest["build"].get("target_features", ()))
         if not force and runs_here and library.is_file() and manifest["files"].get(LIBRARY) == sha256_file(library):
@@ -213,26 +264,91 @@ def compile_folder(folder: str | Path, *, force: bool = False) -> dict:
     return manifest
 
 
-@contextmanager
-def _locked(root: Path, name: str):
-    locks = root / ".locks"
-    locks.mkdir(parents=True, exist_ok=True)
-    with open(locks / f"{name}.lock", "w") as fh:
-        fcntl.flock(fh, fcntl.LOCK_EX)
+def _make_folder(path: Path, what: str) -> None:
+    """``path`` as a folder (made if missing), or a one-line :class:`FileProblem`."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise FileProblem(f"{what} {path} is a file, not a folder: move it away") from None
+    except OSError as exc:
+        raise file_problem(exc, f"cannot create {what}") from None
+
+
+def _take_lock(root: Path, name: str, wait: bool) -> int | None:
+    """The descriptor of ``root/.locks/<name>.lock``, locked exclusively; ``None`` if another
+    process holds it and ``wait`` is False."""
+    model_name(name, "generated folder name")  # a name such as "../x" would lock outside
+    locks = root / LOCKS
+    path = locks / f"{name}.lock"
+    for _ in range(_LOCK_TRIES):
+        _make_folder(locks, "the build-lock folder")
         try:
-            yield
-        finally:
-            fcntl.flock(fh, fcntl.LOCK_UN)
+            # Read-only: flock needs no write access, so a shared read-only cache whose lock
+            # files exist can still be read under its locks.
+            fd = os.open(path, os.O_RDONLY | os.O_CREAT, 0o666)
+        except FileNotFoundError:
+            continue  # a clean removed the lock folder between the two steps
+        except OSError as exc:
+            raise file_problem(exc, "cannot open the build lock") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
+        except BlockingIOError:
+            os.close(fd)
+            return None
+        except OSError as exc:
+            os.close(fd)
+            raise file_problem(exc, "cannot take the build lock") from None
+        try:
+            on_disk, held = os.stat(path), os.fstat(fd)
+            if (on_disk.st_dev, on_disk.st_ino) == (held.st_dev, held.st_ino):
+                return fd
+        except FileNotFoundError:
+            pass
+        os.close(fd)  # a clean removed this lock file while we waited for it: take the new one
+    raise FileProblem(f"cannot take the build lock {path}: it keeps being removed")
+
+
+@contextmanager
+def _locked(root: Path, name: str, *, wait: bool = True, drop: bool = False) -> Iterator[bool]:
+    """Hold the build lock of folder ``name`` under ``root``; yields whether it is held.
+
+    ``wait=False``: do not wait for another holder (yields False then). ``drop=True``: remove
+    the lock file before letting go of it (:func:`clean`; see the module docstring).
+    """
+    fd = _take_lock(root, name, wait)
+    try:
+        yield fd is not None
+    finally:
+        if fd is not None:
+            if drop:
+                (root / LOCKS / f"{name}.lock").unlink(missing_ok=True)
+            os.close(fd)  # closing the only descriptor releases the flock
+
+
+def _private_folders(root: Path, name: str | None = None) -> list[Path]:
+    """The ``.tmp-`` and ``.old-`` folders of builds under ``root`` (of ``name`` only, if given)."""
+    found = []
+    for entry in root.iterdir():
+        match = _PRIVATE.match(entry.name)
+        if match and (name is None or match["name"] == name) and entry.is_dir():
+            found.append(entry)
+    return found
 
 
 def finish_manifest(tmp: Path, manifest: dict, files: tuple[str, ...], started: float) -> dict:
-    """Add schema, checksums and timing to a manifest and write it (a build's last step)."""
+    """Add schema, checksums and timing to a manifest, seal it and write it (a build's last step).
+
+    The source, and the library compiled from it, must already carry
+    :func:`oscarm.manifest.library_digest` of the result (the fields added here are not in it);
+    a source that does not is a bug of the generator, refused before the folder is published.
+    """
     manifest = {"schema": MANIFEST_SCHEMA, **manifest}
     manifest["files"] = {n: sha256_file(tmp / n) for n in files}
     manifest["created"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
     manifest["build_seconds"] = round(time.perf_counter() - started, 3)
-    write_manifest(tmp, manifest)
-    return manifest
+    if SOURCE in files and library_digest(manifest).encode() not in (tmp / SOURCE).read_bytes():
+        raise InternalError(f"the generated {SOURCE} carries another manifest's digest than the one written")
+    return write_manifest(tmp, manifest)
 
 
 def build_cached(root: Path, name: str, digest: str, builder: Callable[[Path], dict], force: bool) -> GeneratedModel:
@@ -240,14 +356,28 @@ def build_cached(root: Path, name: str, digest: str, builder: Callable[[Path], d
 
     The build runs in a private temporary folder that is renamed into place under an exclusive
     lock: concurrent callers wait and then find the finished folder; a failed build leaves
-    nothing behind.
+    nothing behind, and the leftovers of a killed one (``.tmp-<name>-*``, ``.old-<name>-*``)
+    are removed here, under the lock, before anything else.
+
+    Raises
+    ------
+    FileProblem
+        If ``root`` or its ``.locks`` is a file, or cannot be written.
+    InvalidValue
+        If ``name`` is not a valid folder name (:func:`oscarm.checks.model_name`).
     """
+    model_name(name, "generated folder name")
     folder = root / name
-    root.mkdir(parents=True, exist_ok=True)
+    _make_folder(root, "the generated-code folder")
     with _locked(root, name):
+        for stale in _private_folders(root, name):  # no live build of `name`: we hold its lock
+            shutil.rmtree(stale, ignore_errors=True)
         if folder.exists() and not force:
             return GeneratedModel(folder, digest, True, read_manifest(folder))
-        tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{name}-", dir=root))
+        try:
+            tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{name}-", dir=root))
+        except OSError as exc:
+            raise file_problem(exc, "cannot create a build folder in the generated-code folder") from None
         try:
             manifest = builder(tmp)
             if folder.exists():
@@ -257,6 +387,10 @@ def build_cached(root: Path, name: str, digest: str, builder: Callable[[Path], d
                 shutil.rmtree(trash, ignore_errors=True)
             else:
                 os.rename(tmp, folder)
+        except OscarmError:
+            raise
+        except OSError as exc:  # a full disk, a permission: one line, not a traceback
+            raise file_problem(exc, f"building {name}") from None
         finally:
             if tmp.exists():
                 shutil.rmtree(tmp, ignore_errors=True)
@@ -264,22 +398,79 @@ def build_cached(root: Path, name: str, digest: str, builder: Callable[[Path], d
 
 
 def clean(root: str | Path | None = None) -> list[Path]:
-    """Remove every generated folder under ``root``; return what was removed."""
+    """Remove every generated folder under ``root`` that no build holds; return what was removed.
+
+    Every folder, and every leftover of a killed build, is removed under its build lock, taken
+    without waiting: a folder being built or rebuilt at this moment (its lock held by a live
+    process) is skipped, kept whole, and named in one :class:`~oscarm.errors.OscarmWarning`,
+    so a clean never breaks a build in progress nor waits for one. The lock files go too (each
+    removed by its holder, see the module docstring), and ``.locks`` once empty; ``README.md``
+    stays.
+
+    Parameters
+    ----------
+    root : str or Path, optional
+        The generated-code folder (default: :func:`generated_root`).
+
+    Returns
+    -------
+    list of Path
+        The entries removed.
+
+    Raises
+    ------
+    FileProblem
+        If ``root`` is a file, or an entry cannot be removed.
+    """
     root = Path(root) if root is not None else generated_root()
-    removed = []
-    if not root.is_dir():
+    removed: list[Path] = []
+    if not root.exists():
         return removed
+    if not root.is_dir():
+        raise FileProblem(f"the generated-code folder {root} is a file, not a folder")
+    busy = []
     for entry in sorted(root.iterdir()):
-        if entry.name == "README.md":
+        if entry.name in ("README.md", LOCKS):
             continue
-        if entry.is_dir():
-            shutil.rmtree(entry, ignore_errors=True)
-        else:
-            entry.unlink(missing_ok=True)
+        private = _PRIVATE.match(entry.name)
+        name = private["name"] if private else entry.name
+        if entry.is_dir() and not entry.is_symlink() and MODEL_NAME.match(name):
+            with _locked(root, name, wait=False, drop=not private) as held:
+                if not held:
+                    busy.append(entry.name)
+                    continue
+                _remove(entry)
+        else:  # a stray file: no build writes it
+            _remove(entry)
         removed.append(entry)
+    locks = root / LOCKS
+    if locks.is_dir() and not locks.is_symlink():
+        for lock in sorted(locks.iterdir()):
+            name = lock.name.removesuffix(".lock")
+            if lock.name.endswith(".lock") and MODEL_NAME.match(name):
+                with _locked(root, name, wait=False, drop=True):
+                    pass  # held by a live build: kept
+        try:
+            locks.rmdir()
+            removed.append(locks)
+        except OSError:
+            pass  # a lock still held (or just taken): the folder stays
+    if busy:
+        warnings.warn(OscarmWarning(f"clean kept {len(busy)} folder(s) a build is writing now: {', '.join(busy)}; "
+                                    "run it again when the build ends"), stacklevel=2)
     return removed
 
 
-__all__ = ["CFLAGS", "ENV_DIR", "GeneratedModel", "REBUILD_HINT", "build_cached", "clean", "compile_folder",
+def _remove(entry: Path) -> None:
+    try:
+        if entry.is_dir() and not entry.is_symlink():
+            shutil.rmtree(entry)
+        else:
+            entry.unlink(missing_ok=True)
+    except OSError as exc:
+        raise file_problem(exc, "cannot remove a generated folder") from None
+
+
+__all__ = ["CFLAGS", "ENV_DIR", "LOCKS", "GeneratedModel", "REBUILD_HINT", "build_cached", "clean", "compile_folder",
            "compile_library", "compiler_identity", "find_compiler", "finish_manifest", "generated_root",
            "write_manifest"]

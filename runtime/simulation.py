@@ -32,8 +32,9 @@ from typing import Mapping
 
 import numpy as np
 
-from oscarm.errors import OscarmError
-from oscarm.experiment import Experiment, Gains
+from oscarm.checks import in_kind_range, thread_count
+from oscarm.errors import InvalidValue, OscarmError
+from oscarm.experiment import MAX_SUBSTEPS, Experiment, Gains
 from oscarm.manifest import (
     DIVERGED_BASE,
     DIVERGED_JOINT,
@@ -48,9 +49,32 @@ from oscarm.manifest import (
 from oscarm.records import FrozenDict, finite_or_none, freeze, freeze_array
 from oscarm.runtime.library import CompiledModel, open_library
 
-#: Stored trajectories larger than this (bytes) are refused unless ``allow_large=True``: a
-#: sweep that asks for them by mistake should fail at once, not exhaust the machine's memory.
-MAX_TRAJECTORY_BYTES = 2 * 1024**3
+#: The most bytes of stored trajectories a run may ask for, whatever the machine: 4 GiB.
+TRAJECTORY_CAP = 4 * 1024**3
+
+
+def trajectory_bound() -> int:
+    """The bound on one run's stored trajectories, bytes: min(4 GiB, a quarter of the RAM).
+
+    The RAM is ``os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")``; where the system
+    does not say (not POSIX), the bound is :data:`TRAJECTORY_CAP`.
+
+    Returns
+    -------
+    int
+        Bytes.
+    """
+    try:
+        ram = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (AttributeError, ValueError, OSError):
+        return TRAJECTORY_CAP
+    return min(TRAJECTORY_CAP, ram // 4) if ram > 0 else TRAJECTORY_CAP
+
+
+#: Stored trajectories larger than this (bytes, :func:`trajectory_bound`) are refused unless
+#: ``allow_large=True``: a sweep that asks for them by mistake should fail at once, not
+#: exhaust the machine's memory.
+MAX_TRAJECTORY_BYTES = trajectory_bound()
 #: Newton steps of the static equilibrium (quadratic convergence; 3 reach rounding).
 EQUILIBRIUM_ITERATIONS = 3
 #: The automatic start pose: each joint's range shrunk by this fraction at either end (a range
@@ -89,6 +113,31 @@ class StartPose:
         object.__setattr__(self, "q0", FrozenDict(self.q0))
 
 
+def check_substeps(experiment: Experiment, allow_large: bool = False) -> None:
+    """Refuse, in one line, more than :data:`~oscarm.experiment.MAX_SUBSTEPS` RK4 sub-steps per sample.
+
+    Each sub-step costs about what a sample costs (the controller's work aside), so T / dt
+    beyond the bound is more often a unit slip (dt in ms) than a plan.
+
+    Parameters
+    ----------
+    experiment : Experiment
+        Its ``substeps`` (T / dt) is checked.
+    allow_large : bool, default False
+        Accept any count.
+
+    Raises
+    ------
+    InvalidValue
+        If ``experiment.substeps`` (T / dt) exceeds the bound and ``allow_large`` is False.
+    """
+    if experiment.substeps > MAX_SUBSTEPS and not allow_large:
+        raise InvalidValue(
+            f"T / dt = {experiment.T:g} s / {experiment.dt:g} s = {experiment.substeps} RK4 sub-steps per sample "
+            f"exceeds {MAX_SUBSTEPS} (each costs about a sample's work); pass allow_large=True / --allow-large "
+            "to run it")
+
+
 class LoopArgs(ctypes.Structure):
     """The C drivers' argument struct, ``oscarm_loop_args`` (symbolic/templates/loop.c)."""
 
@@ -96,6 +145,8 @@ class LoopArgs(ctypes.Structure):
         ("n_designs", ctypes.c_longlong),
         ("n_samples", ctypes.c_longlong),
         ("T", ctypes.c_double),
+        ("substeps", ctypes.c_longlong),
+        ("dt", ctypes.c_double),
         ("s0", ctypes.c_void_p),
         ("s0_stride", ctypes.c_longlong),
         ("inputs", ctypes.c_void_p),
@@ -264,7 +315,7 @@ class ClosedLoop:
 
     Use :func:`load_closed_loop`. The kernel was generated for one
     :meth:`Experiment.structural_key` (controller, mode, reference kind, ...); every other
-    field of an experiment (horizon, T, the step, offsets, noise, limits, ...) is a run-time
+    field of an experiment (horizon, T, dt, the step, offsets, noise, limits, ...) is a run-time
     input, as are the gains and the plant's and controller's parameters.
 
     Attributes
@@ -357,8 +408,8 @@ class ClosedLoop:
         experiment = self.resolve(experiment)
         key = experiment.structural_key()
         if key != dict(self.structure):
-            diff = ", ".join(f"{k} = {key[k]!r} (kernel: {self.structure.get(k)!r})"
-                             for k in key if key[k] != self.structure.get(k))
+            diff = ", ".join(f"{k} = {key.get(k)!r} (kernel: {self.structure.get(k)!r})"
+                             for k in dict.fromkeys([*key, *self.structure]) if key.get(k) != self.structure.get(k))
             raise OscarmError(f"this kernel was generated for another experiment structure: {diff}; "
                               "generate one for it (oscarm generate --closed-loop, or oscarm.simulation.Simulator)")
         for joint in experiment.initial_joints:
@@ -486,6 +537,15 @@ class ClosedLoop:
         q0 = np.repeat(q0[None, :], rows, axis=0)
         x_eq = static_equilibrium(model, q0, p_plant, base)
         q0[:, base] = x_eq + experiment.initial_base_offset
+        lo, hi = self.lower[base], self.upper[base]
+        outside = ~((np.isnan(lo) | (q0[:, base] >= lo)) & (np.isnan(hi) | (q0[:, base] <= hi)))
+        if outside.any():
+            # The base would start beyond its travel: a spring too soft for the mass it carries
+            # (or an offset too large), which a run would only report as diverged at t = 0.
+            k = int(np.argmax(outside))
+            raise InvalidValue(f"the base joint {self.joint_names[base]} would start at {q0[k, base]:.4g} m (static "
+                               f"equilibrium {x_eq[k]:.4g} m + initial_base_offset), outside its URDF limits "
+                               f"[{lo:g}, {hi:g}] m: stiffen the spring, lighten the load or widen the limits")
         v0 = np.zeros((rows, nq))
         v0[:, base] = experiment.initial_base_velocity
         if rows > 1:
@@ -546,9 +606,11 @@ class ClosedLoop:
         allow_unstable : bool, default False
             Run designs that violate the Routh condition (Eq. 22) instead of refusing them.
         allow_large : bool, default False
-            Store trajectories beyond :data:`MAX_TRAJECTORY_BYTES`.
+            Run beyond the bounds of one run: stored trajectories of more than
+            :data:`MAX_TRAJECTORY_BYTES` (min(4 GiB, RAM / 4)) and more than
+            :data:`~oscarm.experiment.MAX_SUBSTEPS` RK4 sub-steps (T / dt) per sample.
         nthreads : int, optional
-            Threads (default: all cores).
+            Threads, 1 to :func:`oscarm.checks.max_threads` (default: all cores).
         path : {"fast", "scalar", "reference"}, default "fast"
             The compiled driver: the emitted step 8 designs per vector, the remainder one at a
             time (``"fast"``; bit-identical to ``"scalar"``, which runs every design one at a
@@ -560,9 +622,19 @@ class ClosedLoop:
         Returns
         -------
         SimulationResult
+
+        Raises
+        ------
+        InvalidValue
+            Beyond a bound of one run without ``allow_large`` (before any work), or for a
+            thread count out of range (:class:`~oscarm.errors.InvalidType` for one that is not
+            an integer).
         """
         experiment = self.resolve(experiment)
         self.check(experiment)
+        if nthreads is not None:
+            nthreads = thread_count(nthreads)
+        check_substeps(experiment, allow_large)
         if not self.parametric and (p_plant is not None or p_ctrl is not None):
             raise OscarmError("this kernel is baked (its model's parameters enter non-affinely, or it was asked so): "
                               "its parameters are compiled in, so p_plant and p_ctrl are refused")
@@ -576,12 +648,14 @@ class ClosedLoop:
             raise OscarmError(f"p_plant needs {len(names)} columns ({', '.join(names)})")
         if not np.all(np.isfinite(p_plant)):
             raise OscarmError("p_plant has non-finite entries")
+        self._check_parameters(p_plant, "p_plant")
         if p_plant.shape[0] not in (1, n):
             if n == 1:
                 n = p_plant.shape[0]
                 gain_array = np.repeat(gain_array, n, axis=0)
             else:
                 raise OscarmError(f"p_plant has {p_plant.shape[0]} rows for {n} designs")
+        self.check_memory(n, experiment, store_trajectories, allow_large)  # before any work
         prep = self._prepare(experiment, np.ascontiguousarray(p_plant))
         s0 = prep["s0"] if prep["rows"] == n else np.repeat(prep["s0"], n, axis=0)
         inputs = dict(prep["inputs"], gains=gain_array)
@@ -593,10 +667,10 @@ class ClosedLoop:
                 raise OscarmError(f"p_ctrl must have shape (1 or {n}, {len(names)})")
             if not np.all(np.isfinite(p_ctrl)):
                 raise OscarmError("p_ctrl has non-finite entries")
+            self._check_parameters(p_ctrl, "p_ctrl")
             inputs["p_ctrl"] = p_ctrl if p_ctrl.shape[0] > 1 else p_ctrl[0]
         N = experiment.n_samples
-        metrics_raw, obs, states = self._call(s0, inputs, N, experiment.T, store_trajectories, allow_large, nthreads,
-                                              path, progress)
+        metrics_raw, obs, states = self._call(s0, inputs, experiment, store_trajectories, nthreads, path, progress)
         trajectories = {}
         if store_trajectories:
             # Read-only at the source: the result's arrays are views that cannot be made writable.
@@ -623,18 +697,76 @@ class ClosedLoop:
             **trajectories,
         )
 
-    def _call(self, s0: np.ndarray, inputs: dict[str, np.ndarray], n_samples: int, T: float, store: bool,
-              allow_large: bool, nthreads: int | None, path: str, progress: bool):
+    def _check_parameters(self, p: np.ndarray, what: str) -> None:
+        """Refuse a parameter row out of its kind's range (a negative mass, ...), as the parameter
+        files are checked: the kernel would return normal-looking numbers for it."""
+        for k, row in enumerate(p):
+            at = f"{k}, " if p.shape[0] > 1 else ""
+            for value, name in zip(row, self.parameter_names):
+                in_kind_range(float(value), self.parameter_kinds[name], f"{what}[{at}{name}]")
+
+    def memory_bytes(self, n_designs: int, experiment: Experiment, store_trajectories: bool = True) -> int:
+        """Bytes a run holds that grow with its horizon: the stored trajectories (states and
+        observations of N + 1 samples per design) and the measurement-noise draws.
+
+        Parameters
+        ----------
+        n_designs : int
+            Designs in the batch.
+        experiment : Experiment
+            Its ``n_samples`` (N) counts, and whether it has noise.
+        store_trajectories : bool, default True
+            Whether the trajectories are kept.
+
+        Returns
+        -------
+        int
+            n_designs (N + 1) (observations + states) 8 bytes if stored, plus (N + 1) 2 nq 8 bytes
+            of noise if ``noise_std > 0``, as the drivers and the noise draw allocate them.
+        """
+        samples = experiment.n_samples + 1
+        size = n_designs * samples * (self.layouts["obs"].size + self.layouts["state"].size) * 8 if store_trajectories else 0
+        if experiment.noise_std > 0:
+            size += samples * self.layouts["w"].size * 8
+        return size
+
+    def check_memory(self, n_designs: int, experiment: Experiment, store_trajectories: bool = True,
+                     allow_large: bool = False) -> None:
+        """Refuse, in one line, a run that would hold more than :data:`MAX_TRAJECTORY_BYTES`
+        (:meth:`memory_bytes`) unless allowed. Metrics alone take constant memory: a long horizon
+        without stored trajectories or noise is never refused.
+
+        Parameters
+        ----------
+        n_designs : int
+            Designs in the batch.
+        experiment : Experiment
+            What runs (its N samples).
+        store_trajectories : bool, default True
+            Whether the trajectories are kept.
+        allow_large : bool, default False
+            Accept any size.
+
+        Raises
+        ------
+        InvalidValue
+            If :meth:`memory_bytes` exceeds the bound and ``allow_large`` is False.
+        """
+        size, bound = self.memory_bytes(n_designs, experiment, store_trajectories), MAX_TRAJECTORY_BYTES
+        if size > bound and not allow_large:
+            held = (f"the trajectories of {n_designs} designs x {experiment.n_samples + 1} samples"
+                    if store_trajectories else f"the measurement noise of {experiment.n_samples + 1} samples")
+            raise InvalidValue(
+                f"storing {held} needs {size / 1e9:.1f} GB (bound {bound / 1e9:.1f} GB, min(4 GiB, RAM / 4)): keep "
+                "only the metrics (store_trajectories=False; oscarm simulate without --out), shorten the horizon, or "
+                "pass allow_large=True / --allow-large")
+
+    def _call(self, s0: np.ndarray, inputs: dict[str, np.ndarray], experiment: Experiment, store: bool,
+              nthreads: int | None, path: str, progress: bool):
         """Run a driver; returns (metrics, obs or None, states or None)."""
         n = s0.shape[0]
+        n_samples, T = experiment.n_samples, experiment.T
         nobs, ns = self.layouts["obs"].size, self.layouts["state"].size
-        if store:
-            size = n * (n_samples + 1) * (nobs + ns) * 8
-            if size > MAX_TRAJECTORY_BYTES and not allow_large:
-                raise OscarmError(
-                    f"storing the trajectories of {n} designs x {n_samples + 1} samples needs {size / 1e9:.1f} GB "
-                    f"(bound {MAX_TRAJECTORY_BYTES / 1e9:.1f} GB): keep only the metrics (store_trajectories=False) "
-                    "or pass allow_large=True")
         count = len(self._inputs)
         ptrs = (ctypes.c_void_p * count)()
         s_design = (ctypes.c_longlong * count)()
@@ -660,7 +792,8 @@ class ClosedLoop:
         obs = np.empty((n, n_samples + 1, nobs)) if store else None
         states = np.empty((n, n_samples + 1, ns)) if store else None
         job = LoopArgs(
-            n_designs=n, n_samples=n_samples, T=T, s0=s0.ctypes.data, s0_stride=ns,
+            n_designs=n, n_samples=n_samples, T=T, substeps=experiment.substeps, dt=experiment.dt,
+            s0=s0.ctypes.data, s0_stride=ns,
             inputs=ctypes.addressof(ptrs), stride_design=ctypes.addressof(s_design),
             stride_sample=ctypes.addressof(s_sample),
             obs_out=None if obs is None else obs.ctypes.data, state_out=None if states is None else states.ctypes.data,

@@ -1,10 +1,14 @@
-"""The closed loop as one CasADi Function: controller (Eqs. 18-20, 31) + plant + RK4.
+"""The closed loop as two CasADi Functions: controller (Eqs. 18-20, 31) + plant + RK4.
 
-``step(s, t, w, gains, p_plant, p_ctrl, ref, cfg) -> (s_next, obs)`` advances the closed loop by
-one sampling period T and reports the sample at t. The plant is Pinocchio's model through the
-parametric functions at ``p_plant``; the controller is a *separate* computation with its own
-model (the same functions at ``p_ctrl``: exact CCTC when p_ctrl = p_plant, ACCTC otherwise; or
-the paper's printed terms), so the closed loop never collapses algebraically into xddot = J+ a.
+``step(s, t, w, gains, p_plant, p_ctrl, ref, cfg, T) -> (s_next, obs)`` does a sample's work and
+the first RK4 sub-step of dt: it reports the sample at t and advances the loop to t + dt;
+``substep(s, t, w, gains, p_plant, p_ctrl, ref, cfg, T, tau) -> s_next`` does one further
+sub-step of dt from t. The drivers call ``step`` once per sample and ``substep`` T / dt - 1
+times after it (a run-time count, so one kernel serves every dt; with the default dt = T they
+never call it). The plant is Pinocchio's model through the parametric functions at
+``p_plant``; the controller is a *separate* computation with its own model (the same functions
+at ``p_ctrl``: exact CCTC when p_ctrl = p_plant, ACCTC otherwise; or the paper's printed
+terms), so the closed loop never collapses algebraically into xddot = J+ a.
 
 Inputs (all column vectors; m task axes, nq joints, np parameters):
 
@@ -13,7 +17,12 @@ Inputs (all column vectors; m task axes, nq joints, np parameters):
 - ``t``: time of the sample, s; ``w``: measurement noise [on q, on v] for this sample;
 - ``gains``: [Kp (m), Kd (m), Ki (m)], or for ZN [ku (m), tu (m), N (m)];
 - ``ref``: [H0 (m), step (m), move_time, circle_radius, circle_period];
-- ``cfg``: see :data:`oscarm.manifest.CFG`.
+- ``cfg``: see :data:`oscarm.manifest.CFG` (``dt`` there is the RK4 sub-step, s);
+- ``T``: the sampling period, s (the integral eps_next = eps + T e and the ZN filter's
+  discretisation use it; ``substep`` takes it only to share ``step``'s argument list);
+- ``tau`` (``substep`` only): the actuator efforts held since the sample (sampled mode: the
+  ``tau`` block of the sample's ``obs``, nq values, N or N m); continuous mode ignores it, its
+  controller runs in every RK4 stage.
 
 ``obs`` is [H, Hd, e, tau, x_b - x_eq, bad, progress, outside]: the true tip (plant
 kinematics) and error, the torque applied over [t, t + T) (sampled mode) or the controller's
@@ -23,11 +32,11 @@ outside the 2 % band. Every one of these layouts is defined once, in :mod:`oscar
 the step is sliced with them, the C drivers get their offsets from them, the manifest records
 them and the runtime reads them from there.
 
-:func:`write_loop_sources` writes the whole kernel's C into a folder: CasADi's step (the
-reference path), the step emitted in structure-of-arrays layout for 8 lanes and for one (the
-fast and scalar paths), the drivers over samples and designs (``templates/loop*.c``), and the
-parametric ``g``, ``tip`` and ``K`` the runtime needs for the start state, so that the folder
-runs with nothing else present.
+:func:`write_loop_sources` writes the whole kernel's C into a folder: CasADi's step and
+sub-step (the reference path), the two emitted in structure-of-arrays layout for 8 lanes and
+for one (the fast and scalar paths), the drivers over samples and designs
+(``templates/loop*.c``), and the parametric ``g``, ``tip`` and ``K`` the runtime needs for the
+start state, so that the folder runs with nothing else present.
 """
 
 from __future__ import annotations
@@ -114,7 +123,16 @@ class _Model:
 
 
 def build_step(symbolic, experiment: Experiment, controller_functions: dict | None = None) -> ca.Function:
-    """Build the closed-loop ``step`` Function (see the module docstring).
+    """The closed-loop ``step`` Function alone (see :func:`build_loop` and the module docstring)."""
+    return build_loop(symbolic, experiment, controller_functions)["step"]
+
+
+def build_loop(symbolic, experiment: Experiment, controller_functions: dict | None = None) -> dict[str, ca.Function]:
+    """Build the closed-loop ``step`` and ``substep`` Functions (see the module docstring).
+
+    The number of sub-steps per sample, T / dt, is not compiled in: ``step`` holds the first
+    RK4 sub-step, the drivers call ``substep`` for the others, so the code's size does not grow
+    with it and one kernel serves every dt (T and dt are run-time inputs).
 
     Parameters
     ----------
@@ -126,6 +144,11 @@ def build_step(symbolic, experiment: Experiment, controller_functions: dict | No
     controller_functions : dict of str to casadi.Function, optional
         The controller's model (M, nle, K, D, J, Jdot, tip taking ``p``), e.g. the paper's
         printed terms; defaults to ``symbolic.functions``.
+
+    Returns
+    -------
+    dict of str to casadi.Function
+        ``"step"`` and ``"substep"``.
     """
     description = symbolic.description
     nq, m, npar = description.nq, len(description.task_rows), len(symbolic.parameter_names)
@@ -147,6 +170,8 @@ def build_step(symbolic, experiment: Experiment, controller_functions: dict | No
     p_ctrl = ca.SX.sym("p_ctrl", npar)
     ref = ca.SX.sym("ref", layouts["ref"].size)
     cfg = ca.SX.sym("cfg", layouts["cfg"].size)
+    T = ca.SX.sym("T")
+    tau_held = ca.SX.sym("tau", nq)
     c = {name: cfg[F[name]] if F[name].stop - F[name].start > 1 else cfg[F[name].start] for name in CFG}
     H0, step_size = ref[R["H0"]], ref[R["step"]]
     move_time, radius, period = ref[R["move_time"].start], ref[R["circle_radius"].start], ref[R["circle_period"].start]
@@ -207,8 +232,28 @@ def build_step(symbolic, experiment: Experiment, controller_functions: dict | No
     q, v = s[S["q"]], s[S["v"]]
     eps, yf = s[S["eps"]], s[S["yf"]]
     dt = c["dt"]
-    n_sub = experiment.substeps
-    T = n_sub * dt
+
+    def rk4_held(qk, vk, tau, t0):
+        """One RK4 step of dt from t0 with the efforts tau held (sampled mode): (q, v) after it."""
+        k1q, k1v = vk, accel(qk, vk, tau, t0)
+        k2q, k2v = vk + dt / 2 * k1v, accel(qk + dt / 2 * k1q, vk + dt / 2 * k1v, tau, t0 + dt / 2)
+        k3q, k3v = vk + dt / 2 * k2v, accel(qk + dt / 2 * k2q, vk + dt / 2 * k2v, tau, t0 + dt / 2)
+        k4q, k4v = vk + dt * k3v, accel(qk + dt * k3q, vk + dt * k3v, tau, t0 + dt)
+        return qk + dt / 6 * (k1q + 2 * k2q + 2 * k3q + k4q), vk + dt / 6 * (k1v + 2 * k2v + 2 * k3v + k4v)
+
+    def rhs(z, time):
+        """The continuous-mode state's derivative: the controller evaluated at z itself."""
+        qz, vz = z[S["q"]], z[S["v"]]
+        tau_z, e_z, dyf_z = controller(qz, vz, z[S["eps"]], z[S["yf"]], time)
+        return ca.vertcat(vz, accel(qz, vz, tau_z, time), e_z, dyf_z)
+
+    def rk4_continuous(z, t0):
+        """One RK4 step of dt from t0 of the whole continuous-mode state."""
+        k1 = rhs(z, t0)
+        k2 = rhs(z + dt / 2 * k1, t0 + dt / 2)
+        k3 = rhs(z + dt / 2 * k2, t0 + dt / 2)
+        k4 = rhs(z + dt * k3, t0 + dt)
+        return z + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
     if experiment.mode == "sampled":
         noisy = experiment.noise_std > 0
@@ -223,15 +268,9 @@ def build_step(symbolic, experiment: Experiment, controller_functions: dict | No
         else:
             qm, vm = qm_now, vm_now
         tau, e_ctrl, dyf = controller(qm, vm, eps, yf, t)
-        qk, vk = q, v
-        for j in range(n_sub):
-            t0 = t + j * dt
-            k1q, k1v = vk, accel(qk, vk, tau, t0)
-            k2q, k2v = vk + dt / 2 * k1v, accel(qk + dt / 2 * k1q, vk + dt / 2 * k1v, tau, t0 + dt / 2)
-            k3q, k3v = vk + dt / 2 * k2v, accel(qk + dt / 2 * k2q, vk + dt / 2 * k2v, tau, t0 + dt / 2)
-            k4q, k4v = vk + dt * k3v, accel(qk + dt * k3q, vk + dt * k3v, tau, t0 + dt)
-            qk = qk + dt / 6 * (k1q + 2 * k2q + 2 * k3q + k4q)
-            vk = vk + dt / 6 * (k1v + 2 * k2v + 2 * k3v + k4v)
+        qk, vk = rk4_held(q, v, tau, t)
+        # The controller's integral and filter advance by the whole period here: the further
+        # sub-steps (substep) move the plant alone, under the same held efforts.
         eps_next = eps + T * e_ctrl
         if experiment.controller == "zn":
             # Exact discretisation of the first-order filter over one period.
@@ -243,22 +282,13 @@ def build_step(symbolic, experiment: Experiment, controller_functions: dict | No
         parts = {"q": qk, "v": vk, "eps": eps_next, "yf": yf_next, "q_prev": qm_now, "v_prev": vm_now}
         s_next = ca.vertcat(*(parts[name] for name in layouts["state"].names))
         tau_obs = tau
+        q_sub, v_sub = rk4_held(q, v, tau_held, t)
+        kept = {name: s[sl] for name, sl in S.items()}  # eps, yf and the delayed measurement stay
+        s_sub = ca.vertcat(*(dict(kept, q=q_sub, v=v_sub)[name] for name in layouts["state"].names))
     else:
-        def rhs(z, time):
-            qz, vz = z[S["q"]], z[S["v"]]
-            tau_z, e_z, dyf_z = controller(qz, vz, z[S["eps"]], z[S["yf"]], time)
-            return ca.vertcat(vz, accel(qz, vz, tau_z, time), e_z, dyf_z)
-
-        z = s
-        for j in range(n_sub):
-            t0 = t + j * dt
-            k1 = rhs(z, t0)
-            k2 = rhs(z + dt / 2 * k1, t0 + dt / 2)
-            k3 = rhs(z + dt / 2 * k2, t0 + dt / 2)
-            k4 = rhs(z + dt * k3, t0 + dt)
-            z = z + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        s_next = z
+        s_next = rk4_continuous(s, t)
         tau_obs = controller(q, v, eps, yf, t)[0]
+        s_sub = s_next  # every sub-step is the same RK4 step of the whole state
 
     H_true = plant.tip(q)
     Hd, _, _ = reference(experiment.reference, t, H0, step_size, move_time, radius, period, plane)
@@ -266,8 +296,8 @@ def build_step(symbolic, experiment: Experiment, controller_functions: dict | No
     base_rel = q[base] - c["x_eq"]
     # Why the state is out of bounds (0: it is not): the base first, then the first joint.
     bad = ca.SX(DIVERGED_NONE)
-    for i in reversed(range(nq)):
-        if i != base and np.isfinite(lower[i]) and np.isfinite(upper[i]):
+    for i in reversed(range(nq)):  # the base too: beyond its URDF travel, whatever base_bound says
+        if np.isfinite(lower[i]) and np.isfinite(upper[i]):
             bad = ca.if_else(ca.logic_or(q[i] < lower[i], q[i] > upper[i]), DIVERGED_JOINT + i, bad)
     bad = ca.if_else(ca.fabs(base_rel) > c["base_bound"], DIVERGED_BASE, bad)
     has_step = ca.fabs(step_size) > 0
@@ -277,17 +307,25 @@ def build_step(symbolic, experiment: Experiment, controller_functions: dict | No
     parts = {"H": H_true, "Hd": Hd, "e": e_true, "tau": tau_obs, "base": base_rel,
              "bad": bad, "progress": progress, "outside": outside}
     obs = ca.vertcat(*(parts[name] for name in layouts["obs"].names))
-    return ca.Function(
-        "step", [s, t, w, gains, p_plant, p_ctrl, ref, cfg], [s_next, obs],
-        ["s", "t", *LOOP_INPUTS], ["s_next", "obs"],
-    )
+    inputs, names = [s, t, w, gains, p_plant, p_ctrl, ref, cfg, T], ["s", "t", *LOOP_INPUTS, "T"]
+    step = ca.Function("step", inputs, [s_next, obs], names, ["s_next", "obs"])
+    if experiment.mode == "continuous":
+        # Every sub-step is the step itself (the controller in each RK4 stage), its observations
+        # unused: a call of step, not a second copy of its code (which doubled a kernel's C and
+        # its build time). loop_drivers emits the vector versions as calls too.
+        args = [ca.MX.sym(name, step.size1_in(k)) for k, name in enumerate(names)] + [ca.MX.sym("tau", nq)]
+        substep = ca.Function("substep", args, [step(*args[:-1])[0]], [*names, "tau"], ["s_next"])
+    else:
+        substep = ca.Function("substep", [*inputs, tau_held], [s_sub], [*names, "tau"], ["s_next"])
+    return {"step": step, "substep": substep}
 
 
 #: Lanes of the vectorised driver: 8 doubles fill an AVX-512 register.
 SIMD_WIDTH = 8
-#: Inputs of ``step`` that stay fixed over a design's samples (gains, p_plant, p_ctrl, ref, cfg):
-#: the fast and scalar paths compute what depends on them alone once per design.
-INVARIANT_INPUTS = (3, 4, 5, 6, 7)
+#: Inputs of ``step`` and ``substep`` that stay fixed over a design's samples (gains, p_plant,
+#: p_ctrl, ref, cfg, T): the fast and scalar paths compute what depends on them alone once per
+#: design, for each of the two.
+INVARIANT_INPUTS = (3, 4, 5, 6, 7, 8)
 #: The dynamics a kernel folder carries besides its step, parametric like it: what the runtime
 #: needs to put the plant at static equilibrium (K, g), the reference at the tip (tip) and to
 #: choose a regular start pose (J).
@@ -296,26 +334,47 @@ START_FUNCTIONS = ("K", "g", "tip", "J")
 DRIVERS = {"reference": "oscarm_simulate", "fast": "oscarm_simulate_fast", "scalar": "oscarm_simulate_scalar"}
 
 
-def loop_drivers(step: ca.Function, layouts: dict[str, Layout]) -> tuple[str, dict[int, int]]:
-    """C of the drivers (reference, fast, scalar) and the emitted step, for this step Function.
+def loop_drivers(step: ca.Function, substep: ca.Function,
+                 layouts: dict[str, Layout]) -> tuple[str, dict[str, dict[int, int]]]:
+    """C of the drivers (reference, fast, scalar) and the emitted step and sub-step.
 
-    Returns the C and, per lane width, the hoisted values per lane of the emitted step.
+    Parameters
+    ----------
+    step, substep : casadi.Function
+        The loop's Functions (:func:`build_loop`).
+    layouts : dict of str to Layout
+        The kernel's layouts (:func:`oscarm.manifest.loop_layouts`).
+
+    Returns
+    -------
+    (str, dict)
+        The C, and the hoisted values per lane of each emitted Function by name
+        (``"step"``, ``"substep"``) and lane width.
     """
     sizes = [layouts[name].size for name in LOOP_INPUTS]
-    if sizes != [step.size1_in(k) for k in range(2, 2 + len(LOOP_INPUTS))] or step.size1_in(0) != layouts["state"].size:
-        raise OscarmError("the closed-loop step's inputs do not match their layouts")
+    nq = layouts["state"]["q"].stop
+    expected = [layouts["state"].size, 1, *sizes, 1]  # s, t, the loop inputs, T
+    for fn, want in ((step, expected), (substep, [*expected, nq])):  # the sub-step's held tau last
+        if [fn.size1_in(k) for k in range(fn.n_in())] != want or fn.size1_out(0) != layouts["state"].size:
+            raise OscarmError(f"the closed-loop {fn.name()}'s inputs do not match their layouts")
     defines = [f"#define OSC_NS {layouts['state'].size}", f"#define OSC_NOBS {layouts['obs'].size}",
                f"#define OSC_NMET {layouts['metrics'].size}", f"#define OSC_DIVERGED_NAN {DIVERGED_NAN}"]
     for layout, prefix in (("obs", "OSC_OBS"), ("metrics", "OSC_MET")):
         defines += [f"#define {prefix}_{block.upper()} {sl.start}" for block, sl in layouts[layout].slices().items()]
-    m, nq = layouts["obs"]["H"].stop, layouts["state"]["q"].stop
+    m = layouts["obs"]["H"].stop
     code = render("loop.c", LAYOUTS="\n".join(defines), M=m, NQ=nq, NIN=len(LOOP_INPUTS),
                   INNAMES=", ".join(LOOP_INPUTS), INSIZES=", ".join(map(str, sizes)))
-    hoisted = {}
+    hoisted: dict[str, dict[int, int]] = {"step": {}, "substep": {}}
     for width in (1, SIMD_WIDTH):
         emitted = emit_soa(step, f"oscarm_loop_soa{width}", width, INVARIANT_INPUTS)
-        hoisted[width] = emitted.n_invariant
-        code += emitted.source + render("loop_block.c", W=width, MAXIN=max(sizes), NINV=emitted.n_invariant)
+        if substep.is_a("MXFunction"):  # the step itself (continuous mode, see build_loop)
+            source, n_sub = render("loop_substep_is_step.c", W=width), emitted.n_invariant
+        else:
+            sub = emit_soa(substep, f"oscarm_loop_substep_soa{width}", width, INVARIANT_INPUTS)
+            source, n_sub = sub.source, sub.n_invariant
+        hoisted["step"][width], hoisted["substep"][width] = emitted.n_invariant, n_sub
+        code += emitted.source + source + render("loop_block.c", W=width, MAXIN=max(sizes),
+                                                 NINV=emitted.n_invariant, NINVSUB=n_sub)
     return code + render("loop_drivers.c", W=SIMD_WIDTH), hoisted
 
 
@@ -354,13 +413,14 @@ def write_loop_sources(symbolic, experiment: Experiment, folder) -> dict:
         values = symbolic.description.params.values()
         scaled = {name: values[name] * factor for name, factor in experiment.model_error.items()}
         controller_functions = derive(describe(symbolic.description.params.with_values(scaled))).functions
-    step = build_step(symbolic, experiment, controller_functions)
+    loop = build_loop(symbolic, experiment, controller_functions)
+    step = loop["step"]
     description = symbolic.description
     experiment = experiment.resolve(description.params.task_axes, description.pinocchio_model().effortLimit)
     layouts = loop_layouts(description.nq, len(description.task_rows), experiment.controller, experiment.delay,
                            len(symbolic.parameter_names))
-    drivers, hoisted = loop_drivers(step, layouts)
-    functions = {"step": step, **{name: symbolic.functions[name] for name in START_FUNCTIONS}}
+    drivers, hoisted = loop_drivers(step, loop["substep"], layouts)
+    functions = {**loop, **{name: symbolic.functions[name] for name in START_FUNCTIONS}}
     table = write_sources(functions, folder, batch=START_FUNCTIONS, extra_c=drivers)
     pmodel = description.pinocchio_model()
 
@@ -384,7 +444,10 @@ def write_loop_sources(symbolic, experiment: Experiment, folder) -> dict:
             "inputs": list(LOOP_INPUTS),
             "drivers": dict(DRIVERS),
             "simd_width": SIMD_WIDTH,
-            "hoisted_per_lane": {str(width): n for width, n in hoisted.items()},
+            "hoisted_per_lane": {str(width): n for width, n in hoisted["step"].items()},
             "step_instructions": int(step.n_instructions()),
+            # The sub-steps after a sample's first (T / dt - 1 of them, a run-time count).
+            "substep_hoisted_per_lane": {str(width): n for width, n in hoisted["substep"].items()},
+            "substep_instructions": int(loop["substep"].n_instructions()),
         },
     }

@@ -26,8 +26,8 @@ from typing import Iterable, Mapping
 import casadi as ca
 
 import oscarm.manifest
-from oscarm.errors import OscarmError
-from oscarm.manifest import FUNCTIONS, SOURCE, sha256_json
+from oscarm.errors import InternalError, OscarmError
+from oscarm.manifest import DIGEST_SYMBOL, FUNCTIONS, SOURCE, sha256_json
 from oscarm.symbolic import _bridge
 from oscarm.symbolic.soa import emit_soa
 from oscarm.urdf.description import ModelDescription
@@ -35,6 +35,7 @@ from oscarm.urdf.description import ModelDescription
 SYMBOL_PREFIX = "oscarm_"
 TEMPLATES = Path(__file__).resolve().parent / "templates"
 _FIELD = re.compile(r"@([A-Z][A-Z0-9_]*)@")
+_HEX64 = re.compile(r"[0-9a-f]{64}\Z")
 
 
 def render(template: str, **fields) -> str:
@@ -208,3 +209,28 @@ def write_sources(functions: Mapping[str, ca.Function], folder: Path, *, batch: 
         fh.write(extra_c)
     (folder / FUNCTIONS).write_text(json.dumps({n: f.serialize() for n, f in functions.items()}))
     return table
+
+
+def append_manifest_digest(folder: Path, digest: str) -> None:
+    """Append to ``folder/oscarm_model.c`` the C function that returns the manifest's digest.
+
+    ``const char* oscarm_manifest_digest(void)`` (:data:`oscarm.manifest.DIGEST_SYMBOL`)
+    returns ``digest``, the 64 hex digits of :func:`oscarm.manifest.library_digest`: the
+    building layer appends it after the sources are written and before they are compiled, when
+    all of the manifest but its checksums, timing and build record is known. It is a step apart
+    from :func:`write_sources` because the function table that returns is part of what is
+    digested.
+
+    Parameters
+    ----------
+    folder : Path
+        A folder holding the written source.
+    digest : str
+        Lower-case hex SHA-256.
+    """
+    if not _HEX64.match(digest):
+        raise InternalError(f"a manifest digest must be 64 lower-case hex digits, not {digest!r}")
+    with open(folder / SOURCE, "a") as fh:
+        fh.write(f"\n/* The digest of the manifest this library was generated for (oscarm.manifest.library_digest):\n"
+                 f"   the runtime refuses the folder when its manifest.json no longer matches it. */\n"
+                 f"CASADI_SYMBOL_EXPORT const char* {DIGEST_SYMBOL}(void) {{ return \"{digest}\"; }}\n")

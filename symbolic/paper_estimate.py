@@ -16,7 +16,7 @@ import casadi as ca
 import numpy as np
 
 from oscarm.coordinates import PAPER_ORDER, paper_permutation
-from oscarm.errors import OscarmError
+from oscarm.errors import InvalidValue
 
 REQUIRED_PARAMETERS = ("a1", "a2", "m1", "m2", "Mb", "Kb", "Cb", "g")
 
@@ -26,9 +26,9 @@ def paper_functions(symbolic, corrected: bool) -> dict[str, ca.Function]:
     names = symbolic.parameter_names
     joints = symbolic.description.joint_names
     if not set(REQUIRED_PARAMETERS) <= set(names) or sorted(joints) != sorted(PAPER_ORDER):
-        raise OscarmError("the paper's printed model applies to the default 2R-on-spring-base model only")
+        raise InvalidValue("the paper's printed model applies to the default 2R-on-spring-base model only")
     if tuple(symbolic.description.params.task_axes) != ("x", "y"):
-        raise OscarmError("the paper's printed model has task axes x, y")
+        raise InvalidValue("the paper's printed model has task axes x, y")
     nq = 3
     q = ca.SX.sym("q", nq)
     v = ca.SX.sym("v", nq)

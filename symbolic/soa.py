@@ -112,7 +112,11 @@ def emit_soa(fn: ca.Function, name: str, width: int, invariant_inputs: tuple[int
     moved into ``void name_invariant(const double* const* in, double* c)``, which stores the
     values the step reads in ``c`` (:attr:`EmittedFunction.n_invariant` of them per lane, at
     ``[slot * W + l]``), and ``name`` takes ``c`` as a third argument and reads them from there:
-    the divisions and products of parameters are done once per design, not once per step.
+    the divisions and products of parameters are done once per design, not once per step. The
+    invariant inputs' elements the step reads are copied into ``c`` too, so the step takes no
+    pointer to an invariant input: in a loop short of general-purpose registers, each pointer
+    held costs spills (the sub-step count made T one more such input; measured ~2 % of the
+    8-lane step without the copy).
 
     Only values that an output needs are written (a dead-value pass over the instruction list,
     after multiply-adds are fused); what is written is unchanged by it.
@@ -237,6 +241,8 @@ def emit_soa(fn: ca.Function, name: str, width: int, invariant_inputs: tuple[int
         if op[j] == ca.OP_CONST:
             return _literal(fn.instruction_constant(j))
         if op[j] == ca.OP_INPUT and not varying[j]:
+            if step:  # copied into c by the hoisted function
+                return f"c[{slot[j] * W} + l]"
             k_in, e = fn.instruction_input(j)
             return f"in{k_in}[{e * W} + l]"
         if step and is_hoisted(j):
@@ -271,6 +277,13 @@ def emit_soa(fn: ca.Function, name: str, width: int, invariant_inputs: tuple[int
     # The hoisted function first: it assigns the slots the step reads.
     invariant_body: list[str] = []
     for k in range(n):
+        if op[k] == ca.OP_INPUT and not varying[k] and k in step_reads:
+            # An invariant input the step reads is copied beside the hoisted values: the step
+            # then needs no pointer to it (one general-purpose register fewer per input in a
+            # loop that is short of them).
+            slot[k] = len(slot)
+            k_in, e = fn.instruction_input(k)
+            invariant_body.append(f"c[{slot[k] * W} + l] = in{k_in}[{e * W} + l];")
         den = next((d for d, at in reciprocal_at.items() if at == k), None)
         if den is not None and is_fixed(den):
             slot[("r", den)] = len(slot)
@@ -294,8 +307,10 @@ def emit_soa(fn: ca.Function, name: str, width: int, invariant_inputs: tuple[int
             body = [ln.replace("oscarm_vexp(", "exp(").replace("oscarm_vlog(", "log(").replace("oscarm_vpow(", "pow(")
                     for ln in body]
         return [
-            # noinline keeps the step a function of its own, so its machine code can be counted.
-            f"__attribute__((noinline)) static void {fname}({signature}) {{",
+            # noinline keeps the step a function of its own, so its machine code can be counted;
+            # noclone keeps it under its own name (GCC's IPA-SRA would otherwise rename a step
+            # that reads few of its inputs' pointers to name.isra.0).
+            f"__attribute__((noinline)) OSCARM_NOCLONE static void {fname}({signature}) {{",
             *pointers,
             "  long long l;",
             "#pragma omp simd" if W > 1 else "",
@@ -311,15 +326,26 @@ def emit_soa(fn: ca.Function, name: str, width: int, invariant_inputs: tuple[int
     # Hoisting the array pointers out of the lane loop lets GCC see unit-stride vector accesses.
     in_ptrs = [f"  const double* restrict in{k} = in[{k}];" for k in range(fn.n_in())]
     out_ptrs = [f"  double* restrict out{k} = out[{k}];" for k in range(fn.n_out())]
-    lines = [f"/* {name}: {n_values} values per lane ({n_dead} dead ones left out), {len(slot)} hoisted */"]
+    lines = [_NOCLONE, f"/* {name}: {n_values} values per lane ({n_dead} dead ones left out), {len(slot)} hoisted */"]
     if invariant_inputs:
         lines += function(f"{name}_invariant", "const double* const* in, double* restrict c",
                           invariant_body, [p for k, p in enumerate(in_ptrs) if k in invariant_inputs])
         signature = "const double* const* in, double* const* out, const double* restrict c"
     else:
         signature = "const double* const* in, double* const* out"
-    lines += function(name, signature, step_body, in_ptrs + out_ptrs)
+    step_ptrs = [p for k, p in enumerate(in_ptrs) if k not in invariant_inputs]
+    lines += function(name, signature, step_body, step_ptrs + out_ptrs)
     return EmittedFunction(name, W, "\n".join(lines) + "\n", len(slot), n_values, n_dead)
+
+#: GCC's noclone attribute (clang has none, and no IPA-SRA to rename functions), defined once.
+_NOCLONE = """#ifndef OSCARM_NOCLONE
+#if defined(__GNUC__) && !defined(__clang__)
+#define OSCARM_NOCLONE __attribute__((noclone))
+#else
+#define OSCARM_NOCLONE
+#endif
+#endif"""
+
 
 def _literal(x: float) -> str:
     if x != x:

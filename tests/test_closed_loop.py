@@ -170,6 +170,37 @@ def test_emitted_paths_equal_casadi_generated_reference_path(name):
             np.testing.assert_allclose(emitted.metrics[key], values, rtol=1e-10, atol=1e-13, err_msg=f"{path} {key}")
 
 
+def test_paths_agree_on_the_error_absolutely_where_relative_rms_would_not():
+    """Circle and dynamically consistent J+: the tracking error is tiny (exact CCTC tracks the
+    circle to rounding), so its RMS differs between paths by ~1e-9 relative while the error
+    trajectories agree to 1e-12 of the task's scale, max(|step|, radius): the comparison the
+    README states, absolute on e and on its RMS."""
+    from oscarm.simulation import Simulator
+
+    sim = Simulator(Experiment(reference="circle", pseudo_inverse="dynamic", horizon=1.0))
+    rng = np.random.default_rng(11)
+    gains = Gains.of(rng.uniform(10, 50, (9, 2)), rng.uniform(5, 30, (9, 2)), rng.uniform(0, 5, (9, 2)))
+    reference = sim.run(gains, path="reference")
+    scale = max(np.abs(sim.experiment.step).max(), sim.experiment.circle_radius)
+    for path in ("fast", "scalar"):
+        emitted = sim.run(gains, path=path)
+        assert np.max(np.abs(emitted.e - reference.e)) <= 1e-12 * scale, path
+        assert np.max(np.abs(emitted.metrics["rms"] - reference.metrics["rms"])) <= 1e-12 * scale, path
+
+
+def test_the_base_beyond_its_urdf_travel_is_a_flagged_divergence():
+    """base_bound is measured from equilibrium; the base joint's own URDF limits (+-0.5 m here)
+    bound it too: pushed at 20 m/s with base_bound out of the way, the run is flagged at the
+    first sample beyond the limit."""
+    result = simulate(Experiment(horizon=0.5, base_bound=10.0, initial_base_velocity=20.0))
+    summary = result.summary()
+    assert summary["diverged"] and summary["diverged_reason"] == "joint_limit:x_b"
+    base = result.joint_names.index("x_b")
+    at = int(round(summary["diverged_at"] / result.experiment.T))
+    assert 0 < at < result.experiment.n_samples
+    assert np.all(np.abs(result.q[0, :at, base]) <= 0.5)  # within the travel until then
+
+
 def test_compiled_loop_equals_casadi_generated_mapaccum(tmp_path):
     """Our driver (loop in C over CasADi's step) against CasADi's own generated mapaccum loop."""
     experiment = Experiment(horizon=0.1)
@@ -188,7 +219,7 @@ def test_compiled_loop_equals_casadi_generated_mapaccum(tmp_path):
     s0 = np.concatenate([result.q[0, 0], result.v[0, 0], np.zeros(2), kernel_inputs["H0_ctrl"]])
     t = result.t[None, :]
     out = sim_c(s0, t, np.zeros(6), result.gains[0], kernel_inputs["p"], kernel_inputs["p"], kernel_inputs["ref"],
-                kernel_inputs["cfg"])
+                kernel_inputs["cfg"], experiment.T)
     obs = np.array(out[1]).T  # (N + 1, nobs)
     ours = np.concatenate([result.H[0], result.Hd[0], result.e[0], result.tau[0]], axis=1)
     ref = obs[:, :ours.shape[1]]
@@ -414,12 +445,12 @@ def test_progress_counts_every_sample_and_changes_nothing(path, monkeypatch):
 def test_gains_broadcasting():
     assert Gains.of(40, 10, 0).Kp.tolist() == [[40.0, 40.0]]
     assert Gains.of([40, 30], 10, 0).Kp.tolist() == [[40.0, 30.0]]
-    assert Gains.of(np.linspace(10, 40, 4), 10, 0).Kp[:, 1].tolist() == [10.0, 20.0, 30.0, 40.0]
+    assert Gains.of(np.linspace(10, 40, 4)[:, None], 10, 0).Kp[:, 1].tolist() == [10.0, 20.0, 30.0, 40.0]
     g = Gains.of(np.ones((3, 2)), 2.0, [0.5, 1.5])
     assert g.n == 3 and g.Ki.tolist() == [[0.5, 1.5]] * 3
     assert g.routh_stable().all()
     assert not Gains.of(1.0, 1.0, 1.0).routh_stable().any()  # ki = kd kp is marginal, not stable
-    with pytest.raises(OscarmError, match="gains must be"):
+    with pytest.raises(OscarmError, match="Kp must be a scalar, a vector of 2"):
         Gains.of(np.ones((2, 3)), 1.0, 0.0)
 
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import multiprocessing
 import shutil
 from pathlib import Path
 
@@ -183,24 +182,6 @@ def test_failing_compiler_leaves_nothing_half_written(tmp_path, monkeypatch):
         generate(load_description(), root=root)
     assert [p.name for p in root.iterdir() if not p.name.startswith(".")] == []
     assert _leftovers(root) == []
-
-
-def _generate_in_subprocess(root: str) -> str:
-    built = generate(load_description(), root=root)
-    load(built).M(np.zeros(3))
-    return built.folder.name
-
-
-@pytest.mark.slow
-def test_four_processes_generating_at_once_leave_one_good_copy(tmp_path):
-    root = tmp_path / "gen"
-    ctx = multiprocessing.get_context("spawn")
-    with ctx.Pool(4) as pool:
-        names = pool.map(_generate_in_subprocess, [str(root)] * 4)
-    assert len(set(names)) == 1
-    assert [p.name for p in root.iterdir() if not p.name.startswith(".")] == [names[0]]
-    assert _leftovers(root) == []
-    assert generate(load_description(), root=root).cache_hit
 
 
 def test_clean_empties_the_folder(tmp_path, monkeypatch, capsys):

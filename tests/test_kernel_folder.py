@@ -27,13 +27,14 @@ from oscarm.experiment import Experiment, Gains
 from oscarm.manifest import LIBRARY, MANIFEST, loop_layouts
 from oscarm.records import FrozenDict
 from oscarm.runtime import load, load_closed_loop
+from oscarm.runtime.build import write_manifest
 from oscarm.simulation import Simulator
 
 #: Numeric fields all differ from the defaults: they must reach the kernel from the experiment.
 EXPERIMENT = Experiment(horizon=0.4, T=0.002, dt=0.001, step=(0.01, -0.02), delay=True, noise_std=2e-4, noise_seed=7,
                         initial_base_offset=0.003, initial_base_velocity=-0.01, quantization=1e-5,
                         initial_joints={"theta1": 0.7, "theta2": 1.4})
-GAINS = Gains.of(np.array([20.0, 35.0, 60.0]), np.array([8.0, 12.0, 15.0]), 0.3)
+GAINS = Gains.of(np.array([[20.0], [35.0], [60.0]]), np.array([[8.0], [12.0], [15.0]]), 0.3)
 FIELDS = ("H", "Hd", "e", "q", "v", "tau", "base", "x_eq", "H0", "t", "gains")
 METRICS = ("rms", "settling_time", "overshoot", "steady_state_error", "base_rms", "base_peak", "effort_rms",
            "diverged", "diverged_at")
@@ -76,7 +77,7 @@ loop = load_closed_loop({folder})
 experiment = Experiment(horizon=0.4, T=0.002, dt=0.001, step=(0.01, -0.02), delay=True, noise_std=2e-4, noise_seed=7,
                         initial_base_offset=0.003, initial_base_velocity=-0.01, quantization=1e-5,
                         initial_joints={{"theta1": 0.7, "theta2": 1.4}})
-r = loop.run(Gains.of(np.array([20.0, 35.0, 60.0]), np.array([8.0, 12.0, 15.0]), 0.3), experiment)
+r = loop.run(Gains.of(np.array([[20.0], [35.0], [60.0]]), np.array([[8.0], [12.0], [15.0]]), 0.3), experiment)
 out = {{name: np.asarray(getattr(r, name)) for name in {fields}}}
 out.update({{"metric_" + name: np.asarray(r.metrics[name]) for name in {metrics}}})
 np.savez({out}, **out)
@@ -141,7 +142,7 @@ def test_a_library_built_for_other_cpu_features_is_rebuilt(simulator, tmp_path):
     shutil.copytree(simulator.loop.folder, folder)
     manifest = json.loads((folder / MANIFEST).read_text())
     manifest["build"]["target_features"] += ["avx_10_9"]
-    (folder / MANIFEST).write_text(json.dumps(manifest))
+    write_manifest(folder, manifest)  # as another machine's build would have sealed it
     with pytest.raises(OscarmError, match="compile_folder"):
         load_closed_loop(folder)
     assert "avx_10_9" not in compile_folder(folder)["build"]["target_features"]
@@ -155,7 +156,7 @@ def test_a_cpu_without_the_build_features_is_refused_in_one_line(simulator, tmp_
     needed = manifest["build"]["target_features"]
     assert "sse2" in needed  # the resolved target of any x86-64 build
     manifest["build"]["target_features"] = needed + ["avx_10_9"]
-    (folder / MANIFEST).write_text(json.dumps(manifest))
+    write_manifest(folder, manifest)
     with pytest.raises(OscarmError) as info:
         load_closed_loop(folder)
     message = str(info.value)
@@ -284,7 +285,7 @@ def test_cli_generates_a_kernel_apart(capsys):
     (["--mode", "continuous"], "--mode is an experiment option: add --closed-loop"),
     (["--closed-loop", "--parametric"], "a closed-loop kernel is always parametric"),
     (["--closed-loop", "--mode", "fast"], "unknown mode 'fast'"),
-    (["--closed-loop", "--horizon", "inf"], "horizon must be finite"),
+    (["--closed-loop", "--horizon", "inf"], "horizon is infinite"),
     (["--closed-loop", "--T", "1e-320"], "samples of"),
     (["--closed-loop", "--noise-seed", "-1"], "noise_seed must be an integer >= 0"),
 ])

@@ -72,11 +72,15 @@ def test_gra_grades_a_csv_like_the_papers_spreadsheet(tmp_path, capsys):
     ("family,gain,value,x_j\nKp,Kp,10,0.01\nKp,Kp,20,0\n", [], "x_j must be > 0"),
     ("family,gain,value,x_j\nKp,Kp,10,0.01\nKp,Kp,20,-0.01\n", [], "x_j must be > 0"),
     ("family,gain,value,x_j\nKp,Kp,10,0.01\nKp,Kp,20,nan\n", [], "NaN"),
-    ("family,gain,value,x_j\nKp,Kp,10,0.01\nKp,Kp,20,abc\n", [], "must be numbers"),
+    ("family,gain,value,x_j\nKp,Kp,10,0.01\nKp,Kp,20,abc\n", [], "x_j: 'abc' is not a number"),
     ("family,gain,value,x_j\nKp,Kp,10,0.01\nKp,Kp,20,0.02\n", ["--zeta", "2"], "zeta must be in [0, 1]"),
     ("family,gain,value,x_j\nKp,Kp,10,0.01\nKp,Kp,20,0.02\n", ["--form", "other"], "unknown form"),
     ("family,gain,value,x_j\nKx,Kp,10,0.01\nKx,Kp,20,0.02\n", [], "unknown family 'Kx'"),
     ("family,gain,value,x_j\nKp,Kz,10,0.01\nKp,Kp,20,0.02\n", [], "unknown gain 'Kz'"),
+    ("family,gain,value,x_j\nKp,Kp,inf,0.01\nKp,Kp,20,0.02\n", [], "value is infinite"),
+    ("family,gain,value,x_j\nKp,Kp,10,0.01\nKp,Kp,10,0.02\n", [], "Kp = 10 repeats line 2"),
+    ("family,gain,value,x_j\nKp,Kp,10,0.01\nKp,Kd,20,0.02\n", [], "a row of family Kp varies Kd"),
+    ("family,gain,value,x_j\nKp,Kp,10,0.01\nKp,Kp,20\n", [], "expected the 4 columns"),
 ])
 def test_gra_bad_input(tmp_path, capsys, content, args, fragment):
     csv_path = tmp_path / "m.csv"

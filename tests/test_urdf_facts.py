@@ -104,8 +104,9 @@ def test_urdf_friction_can_be_left_out_by_name(tmp_path, capsys):
 
 @pytest.mark.parametrize("edit, fragment", [
     (lambda s: s.replace('task_axes =', 'urdf_friction = "keep"\ntask_axes =', 1),
-     "[model] urdf_friction must be 'refuse' or 'ignore' (got 'keep')"),
-    (lambda s: s.replace('task_axes =', 'tip_link = "tip"\ntask_axes =', 1), "[model] has unknown key(s) tip_link"),
+     "unknown [model] urdf_friction 'keep'; one of refuse, ignore"),
+    (lambda s: s.replace('task_axes =', 'tip_link = "tip"\ntask_axes =', 1),
+     "unknown key in [model] 'tip_link'"),
 ])
 def test_model_table_keys_are_checked(edit, fragment, tmp_path, capsys):
     params = write_model(tmp_path, None, edit)

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from oscarm.errors import OscarmError
+from oscarm.errors import InvalidValue
 
 
 @dataclass(frozen=True)
@@ -61,9 +61,9 @@ def fit_gm11(x0) -> GM11:
     """
     x0 = np.asarray(x0, dtype=float)
     if x0.ndim != 1 or x0.size < 4:
-        raise OscarmError("GM(1,1) needs a series of at least 4 values")
+        raise InvalidValue("GM(1,1) needs a series of at least 4 values")
     if not np.all(np.isfinite(x0)) or np.any(x0 <= 0):
-        raise OscarmError("GM(1,1) needs positive, finite values")
+        raise InvalidValue("GM(1,1) needs positive, finite values")
     x1 = np.cumsum(x0)
     z1 = 0.5 * (x1[1:] + x1[:-1])
     B = np.column_stack([-z1, np.ones_like(z1)])

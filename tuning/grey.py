@@ -30,7 +30,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from oscarm.errors import OscarmError
+from oscarm.errors import InvalidValue
 from oscarm.records import FrozenDict, finite_or_none, freeze, jsonable
 
 FORMS = ("paper", "deng")
@@ -140,22 +140,22 @@ def grey_relational_grades(
         zero or negative x_j.
     """
     if not (0.0 <= zeta <= 1.0) or math.isnan(zeta):
-        raise OscarmError(f"zeta must be in [0, 1] (got {zeta})")
+        raise InvalidValue(f"zeta must be in [0, 1] (got {zeta})")
     if form not in FORMS:
-        raise OscarmError(f"unknown form {form!r} (one of {', '.join(FORMS)})")
+        raise InvalidValue(f"unknown form {form!r} (one of {', '.join(FORMS)})")
     if not families:
-        raise OscarmError("no gain families to grade")
+        raise InvalidValue("no gain families to grade")
     rows: dict[str, list[tuple[float, float, bool]]] = {}
     for name, values in families.items():
         x = np.asarray(values, dtype=float)
         if x.size < 2:
-            raise OscarmError(f"family {name!r} has {x.size} design(s); grey relational analysis needs at least 2")
+            raise InvalidValue(f"family {name!r} has {x.size} design(s); grey relational analysis needs at least 2")
         flags = np.array(diverged[name], dtype=bool) if diverged and name in diverged else np.zeros(x.size, bool)
         flags = flags | ~np.isfinite(x)
         if np.any(x[~flags] <= 0):
-            raise OscarmError(f"family {name!r}: x_j must be > 0 (an RMS error in metres)")
+            raise InvalidValue(f"family {name!r}: x_j must be > 0 (an RMS error in metres)")
         if flags.all():
-            raise OscarmError(f"family {name!r}: every design diverged")
+            raise InvalidValue(f"family {name!r}: every design diverged")
         best = x[~flags].min()
         x_i = np.where(flags, 0.0, best / np.where(flags, 1.0, x))  # Eq. 25
         if form == "paper":

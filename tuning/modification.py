@@ -25,7 +25,7 @@ from typing import Mapping
 
 import numpy as np
 
-from oscarm.errors import OscarmError
+from oscarm.errors import InvalidValue
 from oscarm.experiment import Gains, routh_stable, ziegler_nichols
 from oscarm.records import FrozenDict, finite_or_none, freeze, jsonable
 from oscarm.runtime.simulation import BoundLoop
@@ -138,10 +138,10 @@ def modification_process(start=(50.0, 60.0, 70.0), axes=("x", "y"), *, simulator
     task_axes = tuple(sim.task_axes)
     for axis in axes:
         if axis not in task_axes:
-            raise OscarmError(f"unknown axis {axis!r} (one of {', '.join(task_axes)})")
+            raise InvalidValue(f"unknown axis {axis!r} (one of {', '.join(task_axes)})")
     lo, hi = gain_range
     if not (0 < lo < hi) or points < 2:
-        raise OscarmError("the search range must be 0 < low < high with at least 2 points")
+        raise InvalidValue("the search range must be 0 < low < high with at least 2 points")
     m = len(task_axes)
     gains = {g: np.full(m, float(v)) for g, v in zip(GAIN_NAMES, start)}
     Gains.of(gains["Kp"], gains["Kd"], gains["Ki"], m).check()
@@ -171,7 +171,7 @@ def modification_process(start=(50.0, 60.0, 70.0), axes=("x", "y"), *, simulator
             result = evaluate({g: v[stable] for g, v in batch.items()})
             rms = np.where(result.metrics["diverged"], np.inf, result.metrics["rms"][:, a])
             if not np.isfinite(rms).any():
-                raise OscarmError(f"every value of {gain} on axis {axis} diverged")
+                raise InvalidValue(f"every value of {gain} on axis {axis} diverged")
             best = int(np.argmin(rms))
             gains[gain][a] = candidates[stable][best]
             steps.append(Step(axis, gain, {g: float(gains[g][a]) for g in GAIN_NAMES}, *_metrics(result, best, a)))
@@ -236,14 +236,14 @@ def zn_comparison(tuned: Mapping[str, Mapping[str, float]], *, simulator: BoundL
     """
     zx, gx = zn_simulator.experiment, simulator.experiment
     if zx.controller != "zn":
-        raise OscarmError("zn_simulator must run controller = 'zn'")
+        raise InvalidValue("zn_simulator must run controller = 'zn'")
     if (zx.horizon, zx.T) != (gx.horizon, gx.T):
-        raise OscarmError(f"compare over one horizon and period: ZN runs {zx.horizon:g} s at T = {zx.T:g} s, "
+        raise InvalidValue(f"compare over one horizon and period: ZN runs {zx.horizon:g} s at T = {zx.T:g} s, "
                           f"the grey-tuned gains {gx.horizon:g} s at T = {gx.T:g} s")
     axes = tuple(simulator.task_axes)
     missing = [a for a in axes if a not in tuned]
     if missing:
-        raise OscarmError(f"tuned gains are missing for axis {', '.join(missing)}")
+        raise InvalidValue(f"tuned gains are missing for axis {', '.join(missing)}")
     zn = zn_simulator.run()
     gains = Gains.of(*([tuned[a][g] for a in axes] for g in GAIN_NAMES), m=len(axes))
     grey = simulator.run(gains, allow_unstable=True)

@@ -20,7 +20,7 @@ from typing import Mapping
 
 import numpy as np
 
-from oscarm.errors import OscarmError
+from oscarm.errors import InvalidValue
 from oscarm.experiment import Gains
 from oscarm.records import FrozenDict, freeze, freeze_array, jsonable
 from oscarm.runtime.simulation import BoundLoop
@@ -103,7 +103,7 @@ def grid_sweep(Kp_values, Kd_values, Ki_values, axis: str = "x", *, simulator: B
         settling[stable] = run.metrics["settling_time"][:, a]
         diverged[stable] = run.metrics["diverged"]
     if np.isnan(rms).all():
-        raise OscarmError("no design of the grid is stable and converges")
+        raise InvalidValue("no design of the grid is stable and converges")
     best = int(np.nanargmin(rms))
     return GridResult(rms.reshape(shape), settling.reshape(shape), stable.reshape(shape), diverged.reshape(shape),
                       P[:, 0, 0], D[0, :, 0], I[0, 0, :],
@@ -235,12 +235,12 @@ def robustness(gains: Mapping[str, Mapping[str, float]], *, simulator: BoundLoop
 
     sim = simulator
     if not sim.loop.parametric:
-        raise OscarmError("robustness draws the controller's model per sample, which needs a parametric kernel; this "
+        raise InvalidValue("robustness draws the controller's model per sample, which needs a parametric kernel; this "
                           "one is baked (the model's parameters enter non-affinely)")
     if not (0 <= spread < 1):
-        raise OscarmError(f"spread must be in [0, 1) (got {spread!r})")
+        raise InvalidValue(f"spread must be in [0, 1) (got {spread!r})")
     if samples < 1:
-        raise OscarmError(f"samples must be >= 1 (got {samples!r})")
+        raise InvalidValue(f"samples must be >= 1 (got {samples!r})")
     names = tuple(sim.parameter_names)
     kinds = sim.parameter_kinds
     rng = np.random.default_rng(seed)

@@ -21,7 +21,8 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from oscarm.errors import OscarmError
+import oscarm.checks as checks
+from oscarm.errors import InvalidValue
 from oscarm.experiment import DEFAULT_GAINS, Gains
 from oscarm.runtime.simulation import BoundLoop
 from oscarm.tuning.grey import GreyTable, grey_relational_grades
@@ -51,7 +52,7 @@ def axis_gains(simulator: BoundLoop, axis: str, Kp, Kd, Ki) -> tuple[Gains, int]
     """
     axes = tuple(simulator.task_axes)
     if axis not in axes:
-        raise OscarmError(f"unknown axis {axis!r} (one of {', '.join(axes)})")
+        raise InvalidValue(f"unknown axis {axis!r} (one of {', '.join(axes)})")
     a, m, n = axes.index(axis), len(axes), len(Kp)
     G = {g: np.full((n, m), DEFAULT_GAINS[g]) for g in GAIN_FAMILIES}
     G["Kp"][:, a], G["Kd"][:, a], G["Ki"][:, a] = Kp, Kd, Ki
@@ -126,36 +127,39 @@ def read_measurements(path: str | Path) -> tuple[dict[str, list[float]], dict[st
         For a missing file or column, a non-numeric, zero, negative or NaN value.
     """
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise OscarmError(f"cannot read {path}: {exc.strerror}") from None
+    # Excel's "CSV UTF-8" starts with a byte-order mark, which read_text drops.
+    text = checks.read_text(path, "measurements file")
     reader = csv.DictReader(text.splitlines())
     required = ["family", "gain", "value", "x_j"]
     if reader.fieldnames is None or any(c not in reader.fieldnames for c in required):
         missing = [c for c in required if reader.fieldnames is None or c not in reader.fieldnames]
-        raise OscarmError(f"{path}: missing column(s) {', '.join(missing)} (header must be family,gain,value,x_j)")
+        raise InvalidValue(f"{path}: missing column(s) {', '.join(missing)} (header must be family,gain,value,x_j)")
     x: dict[str, list[float]] = {}
     gains: dict[str, list[dict]] = {}
+    seen: dict[tuple[str, float], int] = {}
     for line, row in enumerate(reader, start=2):
-        family, gain = (row["family"] or "").strip(), (row["gain"] or "").strip()
+        if None in row or any(row[c] is None for c in required):
+            raise InvalidValue(f"{path}:{line}: expected the 4 columns family,gain,value,x_j")
+        family, gain = row["family"].strip(), row["gain"].strip()
         if not family or not gain:
-            raise OscarmError(f"{path}:{line}: empty family or gain")
+            raise InvalidValue(f"{path}:{line}: empty family or gain")
         for what, name in (("family", family), ("gain", gain)):
-            if name not in GAIN_FAMILIES:
-                raise OscarmError(f"{path}:{line}: unknown {what} {name!r} (one of {', '.join(GAIN_FAMILIES)})")
-        try:
-            value, x_j = float(row["value"]), float(row["x_j"])
-        except (TypeError, ValueError):
-            raise OscarmError(f"{path}:{line}: value and x_j must be numbers") from None
-        if math.isnan(x_j) or math.isnan(value):
-            raise OscarmError(f"{path}:{line}: NaN")
+            checks.choice(name, GAIN_FAMILIES, what, f"{path}:{line}")
+        if gain != family:
+            # A family is the sweep of one gain (Tables 1-2): its rows vary that gain.
+            raise InvalidValue(f"{path}:{line}: a row of family {family} varies {gain}; a family's rows vary its own "
+                               "gain")
+        value = checks.number(row["value"], f"{path}:{line}: value", parse_strings=True)
+        x_j = checks.number(row["x_j"], f"{path}:{line}: x_j", parse_strings=True)
         if x_j <= 0:
-            raise OscarmError(f"{path}:{line}: x_j must be > 0 (an RMS error in metres), got {x_j:g}")
+            raise InvalidValue(f"{path}:{line}: x_j must be > 0 (an RMS error in metres), got {x_j:g}")
+        if (family, value) in seen:
+            raise InvalidValue(f"{path}:{line}: {family} = {value:g} repeats line {seen[family, value]}")
+        seen[family, value] = line
         x.setdefault(family, []).append(x_j)
         gains.setdefault(family, []).append({gain: value})
     if not x:
-        raise OscarmError(f"{path}: no rows")
+        raise InvalidValue(f"{path}: no rows")
     return x, gains
 
 

@@ -20,7 +20,7 @@ from xml.etree import ElementTree
 
 import numpy as np
 
-from oscarm.errors import OscarmError, OscarmWarning
+from oscarm.errors import InvalidValue, OscarmError, OscarmWarning, file_problem
 from oscarm.urdf.packages import resolving_packages
 from oscarm.urdf.params import AXES, ParameterSet, load_parameters
 
@@ -120,8 +120,8 @@ def frame_index(model, name: str) -> int:
     if len(matches) == 1:
         return matches[0]
     if not matches:
-        raise OscarmError(f"no frame {name!r} in the model")
-    raise OscarmError(f"{len(matches)} frames are called {name!r} and none is a link's: name a link as the tip frame")
+        raise InvalidValue(f"no frame {name!r} in the model")
+    raise InvalidValue(f"{len(matches)} frames are called {name!r} and none is a link's: name a link as the tip frame")
 
 
 def xacro_arguments(path: Path) -> list[str]:
@@ -129,9 +129,9 @@ def xacro_arguments(path: Path) -> list[str]:
     try:
         root = ElementTree.parse(path).getroot()
     except ElementTree.ParseError as exc:
-        raise OscarmError(f"{path}: malformed XML: {exc}") from None
+        raise InvalidValue(f"{path}: malformed XML: {exc}") from None
     except OSError as exc:
-        raise OscarmError(f"cannot read xacro file {path}: {exc.strerror}") from None
+        raise file_problem(exc, "cannot read xacro file") from None
     return [el.get("name") for el in root.iter(f"{XACRO_NS}arg")]
 
 
@@ -148,26 +148,26 @@ def expand_xacro(params: ParameterSet, includes: list[str] | None = None) -> str
     declared = xacro_arguments(path)
     missing = [a for a in declared if a not in params.parameters]
     if missing:
-        raise OscarmError(
+        raise InvalidValue(
             f"{path}: xacro argument(s) {', '.join(missing)} have no parameter in {params.path}"
         )
     # Every parameter, not just the top file's arguments: files it includes declare their own.
     mappings = {name: repr(p.value) for name, p in params.parameters.items()}
     with resolving_packages():
-        first_include = len(xacro.all_includes)
         try:
             doc = xacro.process_file(str(path), mappings=mappings)
         except OscarmError:
             raise
         except xml.parsers.expat.ExpatError as exc:
-            raise OscarmError(f"{path}: malformed XML: {exc}") from None
+            raise InvalidValue(f"{path}: malformed XML: {exc}") from None
         except Exception as exc:  # xacro raises bare exceptions of several types
             cause = getattr(exc, "exc", None)
             if isinstance(cause, OscarmError):  # a package not found, wrapped by xacro
-                raise OscarmError(f"{path}: {cause}") from None
-            raise OscarmError(f"{path}: xacro failed: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
+                raise InvalidValue(f"{path}: {cause}") from None
+            raise InvalidValue(f"{path}: xacro failed: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
         if includes is not None:
-            includes.extend(str(Path(f).resolve()) for f in xacro.all_includes[first_include:])
+            # process_file empties xacro's module-level record first: all of it is this file's.
+            includes.extend(str(Path(f).resolve()) for f in xacro.all_includes)
     return doc.toprettyxml(indent="  ")
 
 
@@ -176,7 +176,65 @@ def _number_of(value) -> float:
     try:
         return float(value) if value is not None else 0.0
     except (TypeError, ValueError):
-        raise OscarmError(f"a URDF <dynamics> value is not a number ({value!r})") from None
+        raise InvalidValue(f"a URDF <dynamics> value is not a number ({value!r})") from None
+
+
+def check_tree(urdf_xml: str, where: str) -> None:
+    """Refuse a URDF whose links and joints do not form one tree, naming the culprit.
+
+    Every joint's parent and child must be declared links, no link may be the child of two
+    joints, and exactly one link (the root) is no joint's child; with n links and n - 1 joints
+    that leaves no room for a cycle. (yourdfpy and Pinocchio fail on such files with messages
+    about their internals.)
+    """
+    try:
+        root = ElementTree.fromstring(urdf_xml)
+    except ElementTree.ParseError as exc:
+        raise InvalidValue(f"{where}: malformed URDF XML: {exc}") from None
+    links = [link.get("name") for link in root.findall("link")]
+    if not links:
+        raise InvalidValue(f"{where}: the URDF has no <link>")
+    duplicated = sorted({n for n in links if links.count(n) > 1})
+    if duplicated:
+        raise InvalidValue(f"{where}: link {duplicated[0]!r} is declared twice")
+    parent_of: dict[str, str] = {}
+    for joint in root.findall("joint"):
+        name = joint.get("name")
+        ends = {}
+        for end in ("parent", "child"):
+            element = joint.find(end)
+            ends[end] = element.get("link") if element is not None else None
+            if ends[end] is None:
+                raise InvalidValue(f"{where}: joint {name!r} has no <{end} link=...>")
+            if ends[end] not in links:
+                raise InvalidValue(f"{where}: joint {name!r} names {end} link {ends[end]!r}, which is not declared")
+        if ends["child"] in parent_of:
+            raise InvalidValue(f"{where}: link {ends['child']!r} is the child of two joints ({parent_of[ends['child']]!r} "
+                               f"and {name!r})")
+        parent_of[ends["child"]] = name
+    roots = [n for n in links if n not in parent_of]
+    if len(roots) != 1:
+        raise InvalidValue(f"{where}: the links form {'a cycle' if not roots else 'several trees'} (root links: "
+                           f"{', '.join(roots) or 'none'}); a URDF is one tree")
+
+
+def check_inertial(link, where: str) -> None:
+    """Refuse a link with a negative or non-finite mass or an inertia matrix that is not
+    symmetric positive semi-definite (semi: the paper's point masses have no inertia about their
+    centres)."""
+    inertial = getattr(link, "inertial", None)
+    if inertial is None:
+        return
+    mass = float(inertial.mass if inertial.mass is not None else 0.0)
+    if not np.isfinite(mass) or mass < 0:
+        raise InvalidValue(f"{where}: link {link.name!r} has mass {mass:g}: a mass must be >= 0")
+    inertia = np.asarray(inertial.inertia if inertial.inertia is not None else np.zeros((3, 3)), dtype=float)
+    if not np.all(np.isfinite(inertia)):
+        raise InvalidValue(f"{where}: link {link.name!r} has a non-finite inertia")
+    smallest = float(np.linalg.eigvalsh(inertia).min())
+    if smallest < -1e-12 * max(1.0, float(np.abs(inertia).max())):
+        raise InvalidValue(f"{where}: link {link.name!r} has an inertia matrix with eigenvalue {smallest:.3g}: it must be "
+                           "positive semi-definite")
 
 
 def check_urdf(urdf_xml: str, params: ParameterSet):
@@ -196,6 +254,7 @@ def check_urdf(urdf_xml: str, params: ParameterSet):
     import yourdfpy
 
     where = str(params.xacro)
+    check_tree(urdf_xml, where)
     # yourdfpy logs through the root logger while it parses; the checks below report instead.
     logging.getLogger("yourdfpy").setLevel(logging.ERROR)
     try:
@@ -204,36 +263,43 @@ def check_urdf(urdf_xml: str, params: ParameterSet):
             build_collision_scene_graph=False,
         )
     except Exception as exc:
-        raise OscarmError(f"{where}: the URDF does not load: {exc}") from None
+        raise InvalidValue(f"{where}: the URDF does not load: {exc}") from None
     joints = {j.name: j for j in robot.robot.joints}
     for joint in robot.robot.joints:
         if joint.type not in SUPPORTED_URDF_JOINTS:
-            raise OscarmError(
+            raise InvalidValue(
                 f"{where}: joint {joint.name!r} has unsupported type {joint.type!r} "
                 f"(oscarm models revolute, prismatic and fixed joints)"
             )
         if joint.type in ("revolute", "prismatic") and joint.limit is None:
-            raise OscarmError(f"{where}: joint {joint.name!r} has no <limit>")
+            raise InvalidValue(f"{where}: joint {joint.name!r} has no <limit>")
+        if joint.type != "fixed":
+            axis = np.asarray(joint.axis if joint.axis is not None else (1.0, 0.0, 0.0), dtype=float)
+            if not np.all(np.isfinite(axis)) or np.linalg.norm(axis) < 1e-9:
+                raise InvalidValue(f"{where}: joint {joint.name!r} has axis {axis.tolist()}: a joint axis needs a "
+                                   "non-zero length (it is normalised)")
         friction = _number_of(getattr(joint.dynamics, "friction", None))
         if friction and params.urdf_friction == "refuse":
-            raise OscarmError(f"{where}: joint {joint.name!r} has URDF friction {friction:g}: oscarm models viscous "
+            raise InvalidValue(f"{where}: joint {joint.name!r} has URDF friction {friction:g}: oscarm models viscous "
                               'damping only (set urdf_friction = "ignore" in [model] to leave it out, or model it '
                               "as damping)")
         damping = _number_of(getattr(joint.dynamics, "damping", None))
         if damping and joint.name in params.dampers:
-            raise OscarmError(f"{where}: joint {joint.name!r} has URDF damping {damping:g} and a [dampers] entry in "
+            raise InvalidValue(f"{where}: joint {joint.name!r} has URDF damping {damping:g} and a [dampers] entry in "
                               f"{params.path}: give one")
+    for link in robot.robot.links:
+        check_inertial(link, where)
     base = joints.get(params.base_joint)
     if base is None:
-        raise OscarmError(f"{where}: no base joint {params.base_joint!r}")
+        raise InvalidValue(f"{where}: no base joint {params.base_joint!r}")
     if base.type != "prismatic":
-        raise OscarmError(f"{where}: base joint {params.base_joint!r} is {base.type}, not prismatic")
+        raise InvalidValue(f"{where}: base joint {params.base_joint!r} is {base.type}, not prismatic")
     if params.tip_frame not in {link.name for link in robot.robot.links}:
-        raise OscarmError(f"{where}: no tip frame (link) {params.tip_frame!r}")
+        raise InvalidValue(f"{where}: no tip frame (link) {params.tip_frame!r}")
     for table, mapping in (("springs", params.springs), ("dampers", params.dampers)):
         for joint in mapping:
             if joint not in joints or joints[joint].type == "fixed":
-                raise OscarmError(f"{params.path}: [{table}] names {joint!r}, which is not a moving joint")
+                raise InvalidValue(f"{params.path}: [{table}] names {joint!r}, which is not a moving joint")
     return robot
 
 
@@ -312,7 +378,7 @@ class ModelDescription:
         try:
             model = pin.buildModelFromXML(self.pinocchio_xml, mimic=mimic)
         except Exception as exc:
-            raise OscarmError(f"{self.params.xacro}: Pinocchio cannot build the model: {exc}") from None
+            raise InvalidValue(f"{self.params.xacro}: Pinocchio cannot build the model: {exc}") from None
         g = self.params.parameters[self.params.gravity_parameter].value
         model.gravity.linear = g * np.asarray(self.params.gravity_direction)
         lower, upper = model.lowerPositionLimit.copy(), model.upperPositionLimit.copy()
@@ -336,7 +402,7 @@ class ModelDescription:
         for j in range(1, model.njoints):
             short = model.joints[j].shortname()
             if short not in BRIDGE_JOINTS:
-                raise OscarmError(
+                raise InvalidValue(
                     f"{self.params.xacro}: joint {model.names[j]!r} becomes Pinocchio's {short}, "
                     "which oscarm does not support"
                 )
@@ -346,29 +412,29 @@ class ModelDescription:
         try:
             tip = model.frames[frame_index(model, self.params.tip_frame)]
         except OscarmError as exc:
-            raise OscarmError(f"{self.params.xacro}: tip frame: {exc}") from None
+            raise InvalidValue(f"{self.params.xacro}: tip frame: {exc}") from None
         names = tuple(model.names[j] for j in range(1, model.njoints))
         mimic = []
         for joint in self.robot.robot.joints:
             if joint.mimic is None or joint.type == "fixed":
                 continue
             if joint.mimic.joint not in names:
-                raise OscarmError(f"{self.params.xacro}: joint {joint.name!r} mimics {joint.mimic.joint!r}, "
+                raise InvalidValue(f"{self.params.xacro}: joint {joint.name!r} mimics {joint.mimic.joint!r}, "
                                   "which is not a moving joint")
             follower, leader = names.index(joint.name), names.index(joint.mimic.joint)
             if leader >= follower:
-                raise OscarmError(f"{self.params.xacro}: joint {joint.name!r} mimics {joint.mimic.joint!r}, which comes "
+                raise InvalidValue(f"{self.params.xacro}: joint {joint.name!r} mimics {joint.mimic.joint!r}, which comes "
                                   "after it in the tree (Pinocchio builds a mimic joint after the joint it follows)")
             mimic.append((follower, leader, float(joint.mimic.multiplier if joint.mimic.multiplier is not None else 1.0),
                           float(joint.mimic.offset or 0.0)))
         followers = {m[0] for m in mimic}
         for index, leader, _, _ in mimic:
             if leader in followers:
-                raise OscarmError(f"{self.params.xacro}: joint {names[index]!r} mimics {names[leader]!r}, itself a mimic "
+                raise InvalidValue(f"{self.params.xacro}: joint {names[index]!r} mimics {names[leader]!r}, itself a mimic "
                                   "joint: chains of mimic joints are not supported")
             for table, mapping in (("springs", self.params.springs), ("dampers", self.params.dampers)):
                 if names[index] in mapping:
-                    raise OscarmError(f"{self.params.path}: [{table}] names the mimic joint {names[index]!r}, which has "
+                    raise InvalidValue(f"{self.params.path}: [{table}] names the mimic joint {names[index]!r}, which has "
                                       "no coordinate of its own")
         return Structure(
             joint_types=tuple(types),
@@ -431,14 +497,46 @@ def describe(params: ParameterSet) -> ModelDescription:
         joints = ", ".join(description.ignored_friction)
         warnings.warn(OscarmWarning(f"{params.xacro}: URDF friction left out of the model (urdf_friction = "
                                     f'"ignore") on {joints}'), stacklevel=2)
+    check_task_axes(description)
     for joint in params.initial:
         if joint not in description.joint_names:
-            raise OscarmError(f"{params.path}: [initial] names {joint!r}, which is not a joint "
+            raise InvalidValue(f"{params.path}: [initial] names {joint!r}, which is not a joint "
                               f"({', '.join(description.joint_names)})")
         if joint == params.base_joint:
-            raise OscarmError(f"{params.path}: [initial] names the base joint {joint!r}, which always starts at "
+            raise InvalidValue(f"{params.path}: [initial] names the base joint {joint!r}, which always starts at "
                               "static equilibrium (use initial_base_offset)")
     return description
+
+
+def check_task_axes(description: ModelDescription, samples: int = 8, seed: int = 0) -> None:
+    """Refuse task axes the tip cannot move along: J (rows of ``task_axes``) of full rank m at no
+    pose of ``samples`` random ones within the joint limits (a planar arm cannot track z).
+
+    Such a task is not an error the closed loop would show: J+ would drop the row and the run
+    would end "not diverged" with that axis never tracked.
+    """
+    import pinocchio as pin
+
+    model = description.pinocchio_model()
+    data = model.createData()
+    frame = frame_index(model, description.params.tip_frame)
+    lower = np.where(np.isfinite(model.lowerPositionLimit), model.lowerPositionLimit, -np.pi)
+    upper = np.where(np.isfinite(model.upperPositionLimit), model.upperPositionLimit, np.pi)
+    rows = list(description.task_rows)
+    rng = np.random.default_rng(seed)
+    best = np.zeros(len(rows))
+    for _ in range(samples):
+        q = rng.uniform(lower, upper)
+        J = pin.computeFrameJacobian(model, data, q, frame, pin.LOCAL_WORLD_ALIGNED)[rows]
+        if np.linalg.matrix_rank(J, tol=1e-9) == len(rows):
+            return
+        best = np.maximum(best, np.abs(J).max(axis=1))
+    axes = description.params.task_axes
+    dead = [a for a, b in zip(axes, best) if b < 1e-9]
+    why = (f"the tip cannot move along {', '.join(dead)}" if dead else
+           f"the tip's motion along {', '.join(axes)} is not independent")
+    raise InvalidValue(f"{description.params.path}: task_axes {list(axes)}: {why} at any of {samples} random poses "
+                       "(J has rank < m); choose axes the arm can move along")
 
 
 def load_description(

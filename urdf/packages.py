@@ -20,7 +20,7 @@ import threading
 from contextlib import contextmanager
 from pathlib import Path
 
-from oscarm.errors import OscarmError
+from oscarm.errors import InvalidValue, MissingFile
 
 #: xacro keeps its state in module globals: one expansion at a time.
 _XACRO_LOCK = threading.RLock()
@@ -45,7 +45,7 @@ def package_share(name: str) -> Path:
         If no prefix or package path holds it (the message lists where it looked).
     """
     if not name or "/" in name or name in (".", ".."):
-        raise OscarmError(f"{name!r} is not a package name")
+        raise InvalidValue(f"{name!r} is not a package name")
     for prefix in search_prefixes():
         share = prefix / "share" / name
         if share.is_dir():
@@ -55,7 +55,7 @@ def package_share(name: str) -> Path:
         if entry and (candidate / "package.xml").is_file():
             return candidate.resolve()
     where = ", ".join(str(p / "share") for p in search_prefixes())
-    raise OscarmError(f"cannot find package {name!r} for $(find {name}) or package://{name}/ (looked in {where} "
+    raise MissingFile(f"cannot find package {name!r} for $(find {name}) or package://{name}/ (looked in {where} "
                       "and $ROS_PACKAGE_PATH): install it (e.g. pip install example-robot-data) or set AMENT_PREFIX_PATH")
 
 

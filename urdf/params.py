@@ -9,6 +9,7 @@ direction, and every parameter with its value, unit, kind, source and note. See
 from __future__ import annotations
 
 import math
+import os
 import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -16,20 +17,14 @@ from typing import Mapping
 
 import numpy as np
 
-from oscarm.errors import OscarmError
+import oscarm.checks as checks
+from oscarm.errors import InvalidType, InvalidValue
 
 PACKAGE_DIR = Path(__file__).resolve().parent
 DEFAULT_PARAMS = PACKAGE_DIR / "params" / "default.toml"
 
-#: Allowed range per parameter kind: (lower bound, lower bound is inclusive).
-KIND_RANGES: dict[str, tuple[float, bool]] = {
-    "mass": (0.0, False),
-    "length": (0.0, False),
-    "range": (0.0, False),
-    "stiffness": (0.0, True),
-    "damping": (0.0, True),
-    "gravity": (0.0, True),
-}
+#: Allowed range per parameter kind (the one table, in the neutral :mod:`oscarm.checks`).
+KIND_RANGES = checks.KIND_RANGES
 AXES = ("x", "y", "z")
 
 
@@ -140,121 +135,104 @@ class ParameterSet:
         """
         params = dict(self.parameters)
         for name, raw in overrides.items():
-            if name not in params:
-                raise OscarmError(
-                    f"unknown parameter {name!r} (known: {', '.join(self.parameters)})"
-                )
-            value = _number(raw, f"parameter {name!r}")
-            _check_range(params[name].kind, value, f"parameter {name!r}")
+            checks.refuse_unknown([name], tuple(self.parameters), "parameter")
+            value = checks.number(raw, f"parameter {name!r}", parse_strings=True)
+            checks.in_kind_range(value, params[name].kind, f"parameter {name!r}")
             params[name] = replace(params[name], value=value)
         return replace(self, parameters=params)
-
-
-def _number(raw: object, what: str) -> float:
-    if isinstance(raw, bool):
-        raise OscarmError(f"{what}: {raw!r} is not a number")
-    if isinstance(raw, str):
-        try:
-            value = float(raw.strip())
-        except ValueError:
-            raise OscarmError(f"{what}: {raw!r} is not a number") from None
-    elif isinstance(raw, (int, float)):
-        value = float(raw)
-    else:
-        raise OscarmError(f"{what}: {raw!r} is not a number")
-    if math.isnan(value):
-        raise OscarmError(f"{what} is NaN")
-    if math.isinf(value):
-        raise OscarmError(f"{what} is infinite")
-    return value
-
-
-def _check_range(kind: str, value: float, what: str) -> None:
-    lower, inclusive = KIND_RANGES[kind]
-    if value < lower or (value == lower and not inclusive):
-        op = ">=" if inclusive else ">"
-        raise OscarmError(f"{what}: a {kind} must be {op} {lower:g} (got {value:g})")
 
 
 def _table(data: dict, key: str, where: str) -> dict:
     value = data.get(key, {})
     if not isinstance(value, dict):
-        raise OscarmError(f"{where}: [{key}] must be a table")
+        raise InvalidType(f"{where}: [{key}] must be a table")
     return value
 
 
+#: The tables of a parameter file, and the fields of one ``[parameters.NAME]`` table.
+TABLES = ("model", "springs", "dampers", "parameters", "initial")
+PARAMETER_FIELDS = ("value", "unit", "kind", "source", "note")
+
+
 def parse_parameters(text: str, path: Path) -> ParameterSet:
-    """Parse and validate the text of a parameter file (see :func:`load_parameters`)."""
+    """Parse and validate the text of a parameter file (see :func:`load_parameters`).
+
+    Every value is typed strictly (:mod:`oscarm.checks`): strings where names belong, numbers
+    (an integer is accepted) where values do, a list of strings for ``task_axes``; an unknown
+    table or key is refused with the nearest valid name.
+    """
     where = str(path)
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise OscarmError(f"{where}: invalid TOML: {exc}") from None
+        raise InvalidValue(f"{where}: invalid TOML: {exc}") from None
 
+    checks.refuse_unknown(data, TABLES, "table", where)
     model = _table(data, "model", where)
+    checks.refuse_unknown(model, MODEL_KEYS, "key in [model]", where)
     for key in ("name", "xacro", "base_joint", "tip_frame"):
-        if not isinstance(model.get(key), str) or not model[key]:
-            raise OscarmError(f"{where}: [model] needs a string {key!r}")
-    unknown = set(data) - {"model", "springs", "dampers", "parameters", "initial"}
-    if unknown:
-        raise OscarmError(f"{where}: unknown table(s) {', '.join(sorted(unknown))}")
-    unknown = set(model) - set(MODEL_KEYS)
-    if unknown:
-        raise OscarmError(f"{where}: [model] has unknown key(s) {', '.join(sorted(unknown))} "
-                          f"(known: {', '.join(MODEL_KEYS)})")
-    friction = model.get("urdf_friction", "refuse")
-    if friction not in ("refuse", "ignore"):
-        raise OscarmError(f"{where}: [model] urdf_friction must be 'refuse' or 'ignore' (got {friction!r})")
+        if key not in model:
+            raise InvalidValue(f"{where}: [model] needs a string {key!r}")
+        checks.string(model[key], f"{where}: [model] {key}")
+    checks.model_name(model["name"], f"{where}: [model] name")
+    friction = checks.choice(model.get("urdf_friction", "refuse"), ("refuse", "ignore"), "[model] urdf_friction", where)
 
     parameters: dict[str, Parameter] = {}
     for name, entry in _table(data, "parameters", where).items():
         what = f"{where}: parameter {name!r}"
         if not isinstance(entry, dict):
-            raise OscarmError(f"{what} must be a table with value, unit, kind, source")
-        missing = [k for k in ("value", "unit", "kind", "source") if k not in entry]
+            raise InvalidType(f"{what} must be a table with value, unit, kind, source")
+        missing = [k for k in PARAMETER_FIELDS[:4] if k not in entry]
         if missing:
-            raise OscarmError(f"{what} lacks {', '.join(missing)}")
-        extra = set(entry) - {"value", "unit", "kind", "source", "note"}
-        if extra:
-            raise OscarmError(f"{what}: unknown field(s) {', '.join(sorted(extra))}")
-        kind = entry["kind"]
-        if kind not in KIND_RANGES:
-            raise OscarmError(f"{what}: unknown kind {kind!r} (one of {', '.join(KIND_RANGES)})")
-        if entry["source"] not in ("paper", "assumption"):
-            raise OscarmError(f"{what}: source must be 'paper' or 'assumption'")
-        value = _number(entry["value"], what)
-        _check_range(kind, value, what)
-        parameters[name] = Parameter(
-            name, value, str(entry["unit"]), kind, entry["source"], str(entry.get("note", ""))
-        )
+            raise InvalidValue(f"{what} lacks {', '.join(missing)}")
+        checks.refuse_unknown(entry, PARAMETER_FIELDS, f"field of parameter {name!r}", where)
+        kind = checks.choice(entry["kind"], tuple(KIND_RANGES), "kind", what)
+        source = checks.choice(entry["source"], ("paper", "assumption"), "source", what)
+        unit = checks.string(entry["unit"], f"{what}: unit")
+        note = entry.get("note", "")
+        if not isinstance(note, str):
+            raise InvalidType(f"{what}: note must be a string (got {note!r})")
+        value = checks.number(entry["value"], what)
+        checks.in_kind_range(value, kind, what)
+        parameters[name] = Parameter(name, value, unit, kind, source, note)
     if not parameters:
-        raise OscarmError(f"{where}: no [parameters]")
+        raise InvalidValue(f"{where}: no [parameters]")
 
     def joint_map(key: str, kind: str) -> dict[str, str]:
         mapping = {}
         for joint, pname in _table(data, key, where).items():
+            if not isinstance(pname, str):
+                raise InvalidType(f"{where}: [{key}] {joint} must name a parameter (got {pname!r})")
             if pname not in parameters:
-                raise OscarmError(f"{where}: [{key}] {joint} = {pname!r} is not a parameter")
+                raise InvalidValue(f"{where}: [{key}] {joint} = {pname!r} is not a parameter"
+                                   f"{checks.nearest(pname, parameters)}")
             if parameters[pname].kind != kind:
-                raise OscarmError(f"{where}: [{key}] {joint} = {pname!r} is not a {kind}")
+                raise InvalidValue(f"{where}: [{key}] {joint} = {pname!r} is not a {kind}")
             mapping[joint] = pname
         return mapping
 
     gravity = model.get("gravity", {})
     if not isinstance(gravity, dict) or "parameter" not in gravity or "direction" not in gravity:
-        raise OscarmError(f"{where}: [model] gravity needs parameter and direction")
-    if gravity["parameter"] not in parameters or parameters[gravity["parameter"]].kind != "gravity":
-        raise OscarmError(f"{where}: gravity parameter {gravity['parameter']!r} is not a gravity parameter")
-    direction = [_number(x, f"{where}: gravity direction") for x in gravity["direction"]]
+        raise InvalidValue(f"{where}: [model] gravity needs parameter and direction")
+    checks.refuse_unknown(gravity, ("parameter", "direction"), "key in [model] gravity", where)
+    gparam = gravity["parameter"]
+    if not isinstance(gparam, str) or gparam not in parameters or parameters[gparam].kind != "gravity":
+        raise InvalidValue(f"{where}: gravity parameter {gparam!r} is not a gravity parameter")
+    if not isinstance(gravity["direction"], list) or len(gravity["direction"]) != 3:
+        raise InvalidValue(f"{where}: gravity direction must be a unit 3-vector (got {gravity['direction']!r})")
+    direction = [checks.number(x, f"{where}: gravity direction") for x in gravity["direction"]]
     norm = math.sqrt(sum(x * x for x in direction))
-    if len(direction) != 3 or abs(norm - 1.0) > 1e-12:
-        raise OscarmError(f"{where}: gravity direction must be a unit 3-vector (got {direction})")
+    if abs(norm - 1.0) > 1e-12:
+        raise InvalidValue(f"{where}: gravity direction must be a unit 3-vector (got {direction})")
 
-    axes = tuple(model.get("task_axes", ("x", "y")))
+    axes = model.get("task_axes", ["x", "y"])
+    if not isinstance(axes, list) or not all(isinstance(a, str) for a in axes):
+        raise InvalidType(f"{where}: task_axes must be a list of axis names such as [\"x\", \"y\"] (got {axes!r})")
+    axes = tuple(axes)
     if not axes or len(set(axes)) != len(axes) or any(a not in AXES for a in axes):
-        raise OscarmError(f"{where}: task_axes must be distinct axes among x, y, z (got {axes})")
+        raise InvalidValue(f"{where}: task_axes must be distinct axes among x, y, z (got {list(axes)})")
 
-    initial = {str(joint): _number(value, f"{where}: [initial] {joint}")
+    initial = {str(joint): checks.number(value, f"{where}: [initial] {joint}")
                for joint, value in _table(data, "initial", where).items()}
     xacro = (path.parent / model["xacro"]).resolve()
     return ParameterSet(
@@ -264,7 +242,7 @@ def parse_parameters(text: str, path: Path) -> ParameterSet:
         base_joint=model["base_joint"],
         tip_frame=model["tip_frame"],
         task_axes=axes,
-        gravity_parameter=gravity["parameter"],
+        gravity_parameter=gparam,
         gravity_direction=(direction[0], direction[1], direction[2]),
         springs=joint_map("springs", "stiffness"),
         dampers=joint_map("dampers", "damping"),
@@ -295,11 +273,12 @@ def load_parameters(
     OscarmError
         If the file is missing or invalid, or an override is unknown or out of range.
     """
+    if path is not None and not isinstance(path, (str, os.PathLike)):
+        raise InvalidType(f"the parameter file must be a path (got {path!r})")
+    if overrides is not None and not isinstance(overrides, Mapping):
+        raise InvalidType(f"parameter overrides must be a mapping of names to values (got {overrides!r})")
     path = Path(path) if path is not None else DEFAULT_PARAMS
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise OscarmError(f"cannot read parameter file {path}: {exc.strerror}") from None
+    text = checks.read_text(path, "parameter file")
     pset = parse_parameters(text, path.resolve())
     return pset.with_values(overrides) if overrides else pset
 
@@ -310,6 +289,6 @@ def parse_assignments(items: list[str] | None) -> dict[str, str]:
     for item in items or []:
         name, sep, value = item.partition("=")
         if not sep or not name.strip():
-            raise OscarmError(f"--set expects NAME=VALUE (got {item!r})")
+            raise InvalidValue(f"--set expects NAME=VALUE (got {item!r})")
         out[name.strip()] = value
     return out

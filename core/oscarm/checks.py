@@ -31,14 +31,15 @@ def nearest(name: str, known: Iterable[str]) -> str:
     return f" (did you mean {close[0]!r}?)" if close else ""
 
 
-def refuse_unknown(given: Iterable[str], known: Sequence[str], what: str) -> None:
+def refuse_unknown(given: Iterable[str], known: Sequence[str], what: str, where: str = "") -> None:
     """Raise :class:`InvalidValue` for the first of ``given`` not in ``known``, naming the nearest.
 
-    ``what`` names the kind of key with its place, e.g. ``"gain in [gains] of run.toml"``.
+    ``what`` names the kind of key (``"gain in [gains]"``), ``where`` the file, if any.
     """
     for name in given:
         if name not in known:
-            raise InvalidValue(f"unknown {what} {name!r}{nearest(name, known)}; known: {', '.join(map(str, known))}")
+            prefix = f"{where}: " if where else ""
+            raise InvalidValue(f"{prefix}unknown {what} {name!r}{nearest(name, known)}; known: {', '.join(map(str, known))}")
 
 
 def number(raw: object, what: str, *, parse_strings: bool = False, finite: bool = True) -> float:
@@ -82,12 +83,16 @@ def boolean(raw: object, what: str) -> bool:
     raise InvalidType(f"{what} must be true or false (got {raw!r})")
 
 
-def choice(raw: object, options: Sequence[str], what: str) -> str:
-    """``raw`` if it is one of the strings ``options``, else one line naming the nearest."""
+def choice(raw: object, options: Sequence[str], what: str, where: str = "") -> str:
+    """``raw`` if it is one of the strings ``options``, else one line naming the nearest.
+
+    ``what`` names the option (``"mode"``), ``where`` the file or line, if any.
+    """
+    prefix = f"{where}: " if where else ""
     if not isinstance(raw, str):
-        raise InvalidType(f"{what} must be one of {', '.join(options)} (got {raw!r})")
+        raise InvalidType(f"{prefix}{what} must be one of {', '.join(options)} (got {raw!r})")
     if raw not in options:
-        raise InvalidValue(f"unknown {what} {raw!r}{nearest(raw, options)}; one of {', '.join(options)}")
+        raise InvalidValue(f"{prefix}unknown {what} {raw!r}{nearest(raw, options)}; one of {', '.join(options)}")
     return raw
 
 
@@ -132,3 +137,29 @@ def max_threads() -> int:
 def thread_count(raw: object, what: str = "nthreads") -> int:
     """A thread count, 1 <= n <= :func:`max_threads` (more would only exhaust the OS's threads)."""
     return integer(raw, what, minimum=1, maximum=max_threads())
+
+
+#: Allowed range per parameter kind: (lower bound, whether the bound itself is allowed). The one
+#: table: the parameter files (oscarm.urdf.params) and the compiled models' run-time parameters
+#: (oscarm.runtime.library, which may not import oscarm.urdf) are both checked against it.
+KIND_RANGES: dict[str, tuple[float, bool]] = {
+    "mass": (0.0, False),
+    "length": (0.0, False),
+    "range": (0.0, False),
+    "stiffness": (0.0, True),
+    "damping": (0.0, True),
+    "gravity": (0.0, True),
+}
+
+
+def in_kind_range(value: float, kind: str, what: str) -> float:
+    """``value`` if it lies in the range of its parameter ``kind`` (:data:`KIND_RANGES`), else
+    :class:`InvalidValue` naming ``what``, e.g. ``"m2: a mass must be > 0 (got -0.3)"``.
+
+    ``value`` is a finite float (in the kind's SI unit); a kind not in the table has no range.
+    """
+    if kind in KIND_RANGES:
+        lower, inclusive = KIND_RANGES[kind]
+        if value < lower or (value == lower and not inclusive):
+            raise InvalidValue(f"{what}: a {kind} must be {'>=' if inclusive else '>'} {lower:g} (got {value:g})")
+    return value

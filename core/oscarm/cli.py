@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import sys
 from typing import Sequence
 
@@ -22,7 +23,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "passive")
 
 import numpy as np  # noqa: E402
 
-from oscarm.errors import OscarmError
+from oscarm.errors import InvalidValue, OscarmError
 
 #: Options that take a comma-separated vector, which may start with '-' (``--q -0.5,1,0``).
 VECTOR_OPTIONS = ("--q", "--v", "--kp", "--kd", "--ki", "--step", "--start")
@@ -47,10 +48,10 @@ def _vector(text: str, name: str) -> np.ndarray:
     try:
         values = [float(x) for x in text.split(",") if x.strip() != ""]
     except ValueError:
-        raise OscarmError(f"--{name} expects comma-separated numbers (got {text!r})") from None
+        raise InvalidValue(f"--{name} expects comma-separated numbers (got {text!r})") from None
     array = np.array(values)
     if not np.all(np.isfinite(array)):
-        raise OscarmError(f"--{name} has non-finite entries ({text!r})")
+        raise InvalidValue(f"--{name} has non-finite entries ({text!r})")
     return array
 
 
@@ -67,9 +68,11 @@ def _parameter_set(args):
     if getattr(args, "urdf", None):
         path = Path(args.urdf).resolve()
         if not path.is_file():
-            raise OscarmError(f"cannot read URDF/xacro file {args.urdf}")
+            raise InvalidValue(f"cannot read URDF/xacro file {args.urdf}")
         changes["xacro"] = path
-        changes["name"] = path.name.split(".")[0]
+        # The file's stem names the generated folder: kept to the model-name characters.
+        stem = re.sub(r"[^A-Za-z0-9_.-]", "_", path.name.split(".")[0])
+        changes["name"] = stem if stem[:1] not in ("", ".", "-") else f"_{stem}"
     if getattr(args, "base_joint", None):
         changes["base_joint"] = args.base_joint
     if getattr(args, "tip_frame", None):
@@ -89,14 +92,14 @@ def cmd_generate(args) -> int:
     description = _description(args)
     if args.closed_loop:
         if args.parametric:
-            raise OscarmError("--parametric is for the dynamics; a closed-loop kernel is always parametric")
+            raise InvalidValue("--parametric is for the dynamics; a closed-loop kernel is always parametric")
         experiment, _ = _experiment(args, description)
         result = generate_closed_loop(description, experiment, force=args.force)
     else:
         given = [f"--{flag.replace('_', '-')}" for flag in (*EXPERIMENT_FLAGS, "config", "model_error", "step", "circle_axes")
                  if getattr(args, flag, None) is not None] + (["--delay"] if args.delay else [])
         if given:
-            raise OscarmError(f"{given[0]} is an experiment option: add --closed-loop to generate that experiment's kernel")
+            raise InvalidValue(f"{given[0]} is an experiment option: add --closed-loop to generate that experiment's kernel")
         result = generate(description, parametric=args.parametric, force=args.force)
     if args.json:
         print(json.dumps({"folder": str(result.folder), "hash": result.hash, "cache_hit": result.cache_hit}))
@@ -117,7 +120,7 @@ def cmd_eval(args) -> int:
     v = _vector(args.v, "v") if args.v is not None else np.zeros(nq)
     for name, x in (("q", q), ("v", v)):
         if x.shape != (nq,):
-            raise OscarmError(
+            raise InvalidValue(
                 f"--{name} needs {nq} values ({', '.join(description.joint_names)}), got {x.size}"
             )
     model = load(generate(description))
@@ -167,7 +170,7 @@ def _vector_option(text, name, m):
     if values.size == 1:
         values = np.repeat(values, m)
     if values.size != m:
-        raise OscarmError(f"--{name} needs {m} values (one per task axis), got {values.size}")
+        raise InvalidValue(f"--{name} needs {m} values (one per task axis), got {values.size}")
     return values
 
 
@@ -202,7 +205,7 @@ def _experiment(args, description):
                     try:  # inf is allowed: an actuator without a limit
                         values = [float(x) for x in value.split(",")]
                     except ValueError:
-                        raise OscarmError(f"--torque-limit expects N, N1,...,Nk (one per actuator) or urdf "
+                        raise InvalidValue(f"--torque-limit expects N, N1,...,Nk (one per actuator) or urdf "
                                           f"(got {value!r})") from None
                     value = tuple(values) if len(values) > 1 else values[0]
             elif kind in (float, int):
@@ -210,7 +213,7 @@ def _experiment(args, description):
                     value = kind(value)
                 except ValueError:
                     what = "an integer" if kind is int else "a number"
-                    raise OscarmError(f"--{flag.replace('_', '-')} expects {what} (got {value!r})") from None
+                    raise InvalidValue(f"--{flag.replace('_', '-')} expects {what} (got {value!r})") from None
             fields[name] = value
     if args.delay:
         fields["delay"] = True
@@ -242,9 +245,9 @@ def _start_pose_option(args) -> dict[str, float]:
                 raise ValueError
             out[name.strip()] = float(value)
         except ValueError:
-            raise OscarmError(f"--q0 expects NAME=VALUE[,NAME=VALUE...] in rad or m (got {item!r})") from None
+            raise InvalidValue(f"--q0 expects NAME=VALUE[,NAME=VALUE...] in rad or m (got {item!r})") from None
         if not np.isfinite(out[name.strip()]):
-            raise OscarmError(f"--q0 {name.strip()} must be finite (got {value!r})")
+            raise InvalidValue(f"--q0 {name.strip()} must be finite (got {value!r})")
     return out
 
 
@@ -272,7 +275,7 @@ def cmd_simulate(args) -> int:
     from oscarm.simulation import Simulator
 
     if args.animate and not args.out:
-        raise OscarmError("--animate needs --out DIR (the GIF is written there)")
+        raise InvalidValue("--animate needs --out DIR (the GIF is written there)")
     description = _description(args)
     m = len(description.task_rows)
     experiment, gains_table = _experiment(args, description)
@@ -284,16 +287,19 @@ def cmd_simulate(args) -> int:
         if key in gains_table:
             values = np.atleast_1d(np.asarray(gains_table[key], dtype=float))
             if values.shape not in ((1,), (m,)):
-                raise OscarmError(f"{args.config}: gains.{key} needs 1 or {m} values (one per task axis), got {values.size}")
+                raise InvalidValue(f"{args.config}: gains.{key} needs 1 or {m} values (one per task axis), got {values.size}")
             return np.broadcast_to(values, (m,))
         return np.full(m, default)
 
     gains = Gains.of(*(gain(g.lower(), g, DEFAULT_GAINS[g]) for g in ("Kp", "Kd", "Ki")), m=m)
 
     # A progress bar on stderr for runs long enough to notice (about a second or more).
+    from oscarm.runtime.simulation import check_substeps
+
+    check_substeps(experiment, args.allow_large)  # before the kernel is built
     long_run = experiment.n_samples * experiment.substeps > 2_000_000
     result = Simulator(experiment, description.params).run(
-        gains, allow_unstable=args.allow_unstable, store_trajectories=bool(args.out),
+        gains, allow_unstable=args.allow_unstable, allow_large=args.allow_large, store_trajectories=bool(args.out),
         progress=long_run and not args.quiet and not args.json)
     summary = result.summary(0)
     public = {axis: summary[axis] for axis in result.task_axes}
@@ -362,7 +368,7 @@ def _zeta(text) -> float:
     try:
         return float(text)
     except ValueError:
-        raise OscarmError(f"--zeta expects a number in [0, 1] (got {text!r})") from None
+        raise InvalidValue(f"--zeta expects a number in [0, 1] (got {text!r})") from None
 
 
 def _print_table(table, paper=None) -> None:
@@ -377,15 +383,15 @@ def _axes(text: str, task_axes: tuple[str, ...]) -> tuple[str, ...]:
     """``--axis NAME[,NAME...]|all`` (``both``: ``all`` on a two-axis model) as task axes."""
     if text in ("all", "both"):
         if text == "both" and len(task_axes) != 2:
-            raise OscarmError(f"--axis both is for two task axes; this model has {len(task_axes)} "
+            raise InvalidValue(f"--axis both is for two task axes; this model has {len(task_axes)} "
                               f"({', '.join(task_axes)}): use all")
         return task_axes
     axes = tuple(a.strip() for a in text.split(","))
     for axis in axes:
         if axis not in task_axes:
-            raise OscarmError(f"unknown axis {axis!r} (one of {', '.join(task_axes)}, or all)")
+            raise InvalidValue(f"unknown axis {axis!r} (one of {', '.join(task_axes)}, or all)")
     if len(set(axes)) != len(axes):
-        raise OscarmError(f"--axis names an axis twice ({text!r})")
+        raise InvalidValue(f"--axis names an axis twice ({text!r})")
     return axes
 
 
@@ -461,7 +467,7 @@ def cmd_tune(args) -> int:
 
     start = _vector(args.start, "start")
     if start.size != 3:
-        raise OscarmError(f"--start needs 3 values KP,KD,KI (got {start.size})")
+        raise InvalidValue(f"--start needs 3 values KP,KD,KI (got {start.size})")
     experiment = _experiment_of_config(args)
     pset = _parameter_set(args)
     sim = Simulator(experiment, pset)
@@ -551,7 +557,7 @@ def _count(text: str, name: str) -> int:
     try:
         return int(text)
     except ValueError:
-        raise OscarmError(f"--{name} expects an integer (got {text!r})") from None
+        raise InvalidValue(f"--{name} expects an integer (got {text!r})") from None
 
 
 def cmd_bench(args) -> int:
@@ -562,7 +568,7 @@ def cmd_bench(args) -> int:
 
     script = Path(_bridge.SOURCE_DIR) / "benchmarks" / "run.py"
     if not script.is_file():
-        raise OscarmError(f"no benchmarks at {script.parent} (oscarm bench runs from the source checkout)")
+        raise InvalidValue(f"no benchmarks at {script.parent} (oscarm bench runs from the source checkout)")
     cmd = ([sys.executable, str(script)] + (["--skip-build"] if args.skip_build else [])
            + (["--only", *args.only] if args.only else []) + (["--json", args.json] if args.json else []))
     return subprocess.call(cmd)
@@ -668,6 +674,9 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--kd", metavar="KX,KY", help="derivative gains [1/s]; default 10")
     sim.add_argument("--ki", metavar="KX,KY", help="integral gains [1/s^3]; default 0")
     sim.add_argument("--allow-unstable", action="store_true", help="run gains that violate Eq. 22")
+    sim.add_argument("--allow-large", action="store_true",
+                     help="run beyond the bounds of one run: more than 64 RK4 sub-steps per sample (T / dt), or "
+                          "--out trajectories of more than min(4 GiB, RAM / 4)")
     sim.add_argument("--out", metavar="DIR", help="write trajectory.csv, metrics.json and response.png here")
     sim.add_argument("--animate", action="store_true", help="also write animation.gif of the arm on its base (needs --out)")
     sim.set_defaults(run=cmd_simulate)

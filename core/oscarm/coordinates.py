@@ -11,7 +11,7 @@ from typing import Sequence
 
 import numpy as np
 
-from oscarm.errors import OscarmError
+from oscarm.errors import InvalidValue
 
 #: The paper's coordinates x = [theta1, theta2, x_b] (Eq. 3), by the default model's joint names.
 PAPER_ORDER = ("theta1", "theta2", "x_b")
@@ -33,5 +33,5 @@ def paper_permutation(joint_names: Sequence[str], paper_order: Sequence[str] = P
         Apply to vectors as ``x[..., perm]`` and to matrices as ``A[..., perm][..., perm, :]``.
     """
     if sorted(joint_names) != sorted(paper_order):
-        raise OscarmError(f"coordinates {list(joint_names)} are not the paper's {list(paper_order)}")
+        raise InvalidValue(f"coordinates {list(joint_names)} are not the paper's {list(paper_order)}")
     return np.array([list(joint_names).index(n) for n in paper_order])

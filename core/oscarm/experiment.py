@@ -23,7 +23,8 @@ from typing import Mapping
 
 import numpy as np
 
-from oscarm.errors import OscarmError
+import oscarm.checks as checks
+from oscarm.errors import InvalidType, InvalidValue, OscarmError
 from oscarm.records import FrozenDict, freeze_array
 
 CONTROLLERS = ("cctc", "zn")
@@ -40,9 +41,13 @@ DEFAULT_STEP = FrozenDict(x=TABLE_STEP[0], y=TABLE_STEP[1], z=TABLE_STEP[1])
 #: The outer-loop gains of every axis unless told otherwise (Kp in 1/s^2, Kd in 1/s, Ki in
 #: 1/s^3); Tables 1-2 hold the gains they do not sweep at these values.
 DEFAULT_GAINS = FrozenDict(Kp=40.0, Kd=10.0, Ki=0.0)
-#: Bounds of one run: samples per design (N = horizon / T) and RK4 steps per sample (T / dt).
+#: Bounds of one run: samples per design (N = horizon / T), and the same bound on RK4 steps per
+#: sample (T / dt), beyond which an experiment is refused as a typo (the counts must also fit the
+#: drivers' 64-bit integers) ...
 MAX_SAMPLES = 10**10
-MAX_SUBSTEPS = 10**6
+#: ... and RK4 sub-steps per sample (T / dt) beyond which a run is refused unless asked for
+#: (``allow_large=True``, ``--allow-large``): each costs about a sample's work.
+MAX_SUBSTEPS = 64
 #: Eq. 31's Ziegler-Nichols rule: k_c = 0.6 k_u, T_i = 0.5 t_u, T_d = 0.125 t_u.
 ZN_RULE = FrozenDict(kc=0.6, Ti=0.5, Td=0.125)
 
@@ -191,22 +196,28 @@ class Experiment:
         for name in ("initial_joints", "model_error"):
             value = getattr(self, name)
             if not isinstance(value, Mapping):
-                raise OscarmError(f"experiment field {name} must be a mapping of names to numbers (got {value!r})")
-            object.__setattr__(self, name, FrozenDict(value))
-        try:
-            if self.step is not None:
-                object.__setattr__(self, "step", tuple(float(x) for x in np.atleast_1d(self.step)))
-        except (TypeError, ValueError):
-            raise OscarmError(f"experiment field step must be numbers, one per task axis (got {self.step!r})") from None
+                raise InvalidType(f"experiment field {name} must be a mapping of names to numbers (got {value!r})")
+            object.__setattr__(self, name, FrozenDict(
+                {checks.string(k, f"a name in {name}"): checks.number(x, f"{name}[{k!r}]") for k, x in value.items()}))
+        # numpy's scalars (np.float32(1e-3), np.int64(0)) are the numbers they hold.
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, np.generic) and not isinstance(value, (np.str_, np.bool_)):
+                object.__setattr__(self, f.name, value.item())
+        if self.step is not None:
+            step = np.atleast_1d(np.asarray(self.step, dtype=object)) if not isinstance(self.step, str) else None
+            if step is None or step.ndim != 1 or step.size == 0:
+                raise InvalidType(f"experiment field step must be numbers, one per task axis (got {self.step!r})")
+            object.__setattr__(self, "step", tuple(checks.number(x, "experiment field step") for x in step))
         if self.circle_axes is not None:
             axes = tuple(self.circle_axes) if isinstance(self.circle_axes, (list, tuple)) else (self.circle_axes,)
             if len(axes) != 2 or len(set(axes)) != 2 or not all(isinstance(a, str) for a in axes):
-                raise OscarmError(f"circle_axes must name two different task axes (got {self.circle_axes!r})")
+                raise InvalidValue(f"circle_axes must name two different task axes (got {self.circle_axes!r})")
             object.__setattr__(self, "circle_axes", axes)
         limit = self.torque_limit
         if isinstance(limit, str):
             if limit != "urdf":
-                raise OscarmError(f"torque_limit must be a number, one per actuator, or 'urdf' (got {limit!r})")
+                raise InvalidValue(f"torque_limit must be a number, one per actuator, or 'urdf' (got {limit!r})")
         elif isinstance(limit, (list, tuple, np.ndarray)):
             object.__setattr__(self, "torque_limit", tuple(float(x) for x in limit) if all(
                 isinstance(x, (int, float)) and not isinstance(x, bool) for x in limit) else tuple(limit))
@@ -224,23 +235,23 @@ class Experiment:
         limit = self.torque_limit
         if isinstance(limit, str):
             if effort is None:
-                raise OscarmError("torque_limit = 'urdf' needs the model's effort limits")
+                raise InvalidValue("torque_limit = 'urdf' needs the model's effort limits")
             limit = tuple(float(e) if e is not None and e > 0 and math.isfinite(e) else math.inf for e in effort)
         elif isinstance(limit, tuple) and effort is not None and len(limit) != len(effort):
-            raise OscarmError(f"torque_limit needs one value for all actuators or {len(effort)} (one per actuator in "
+            raise InvalidValue(f"torque_limit needs one value for all actuators or {len(effort)} (one per actuator in "
                               f"model order), got {len(limit)}")
         step = self.step if self.step is not None else tuple(DEFAULT_STEP[a] for a in task_axes)
         if len(step) != len(task_axes):
-            raise OscarmError(f"step needs {len(task_axes)} values (one per task axis {', '.join(task_axes)})")
+            raise InvalidValue(f"step needs {len(task_axes)} values (one per task axis {', '.join(task_axes)})")
         circle = self.circle_axes
         if self.reference == "circle":
             if circle is None:
                 if len(task_axes) < 2:
-                    raise OscarmError("the circle reference needs two task axes")
+                    raise InvalidValue("the circle reference needs two task axes")
                 circle = task_axes[:2]
             for axis in circle:
                 if axis not in task_axes:
-                    raise OscarmError(f"circle_axes names {axis!r}, which is not a task axis ({', '.join(task_axes)})")
+                    raise InvalidValue(f"circle_axes names {axis!r}, which is not a task axis ({', '.join(task_axes)})")
         if step == self.step and circle == self.circle_axes and limit == self.torque_limit:
             return self
         return replace(self, step=step, circle_axes=circle, torque_limit=limit)
@@ -255,7 +266,6 @@ class Experiment:
         return {
             "controller": self.controller,
             "mode": self.mode,
-            "substeps": self.substeps,
             "reference": self.reference,
             # The plane of a circle picks the code's rows (None where there is no circle).
             "circle_axes": list(self.circle_axes) if self.reference == "circle" and self.circle_axes else None,
@@ -292,57 +302,56 @@ class Experiment:
                   "disturbance": DISTURBANCES, "pseudo_inverse": PSEUDO_INVERSES,
                   "estimate": ("model", "paper-printed", "paper-corrected")}
         for name, options in choice.items():
-            if not isinstance(getattr(self, name), str) or getattr(self, name) not in options:
-                raise OscarmError(f"unknown {name.replace('_', ' ')} {getattr(self, name)!r} (one of {', '.join(options)})")
+            checks.choice(getattr(self, name), options, name.replace("_", " "))
         for f in fields(self):
             value = getattr(self, f.name)
-            if f.name in choice or f.name in ("cancel_spring", "cancel_damper", "delay", "circle_axes") or value is None:
+            if f.name in choice or f.name in ("cancel_spring", "cancel_damper", "delay", "circle_axes") or (
+                    value is None and f.name == "step"):
                 continue
             if f.name == "torque_limit" and value == "urdf":
                 continue
-            values = list(value.values()) if isinstance(value, Mapping) else list(value) if isinstance(value, tuple) else [value]
+            if f.name in ("initial_joints", "model_error"):
+                values = list(value.values())
+            elif f.name in ("step", "torque_limit") and isinstance(value, tuple):
+                values = list(value)
+            else:
+                values = [value]
             for x in values:
-                if isinstance(x, bool) or not isinstance(x, (int, float)):
-                    raise OscarmError(f"experiment field {f.name} must be a number (got {x!r})")
                 # An infinite torque limit means none; every other field must be finite.
-                if math.isnan(x):
-                    raise OscarmError(f"experiment field {f.name} is NaN")
-                if math.isinf(x) and f.name != "torque_limit":
-                    raise OscarmError(f"experiment field {f.name} must be finite (got {x!r})")
+                checks.number(x, f"experiment field {f.name}", finite=f.name != "torque_limit")
         for name in ("cancel_spring", "cancel_damper", "delay"):
-            if not isinstance(getattr(self, name), bool):
-                raise OscarmError(f"experiment field {name} must be true or false (got {getattr(self, name)!r})")
-        if not isinstance(self.noise_seed, int) or isinstance(self.noise_seed, bool) or self.noise_seed < 0:
-            raise OscarmError(f"noise_seed must be an integer >= 0 (got {self.noise_seed!r})")
+            checks.boolean(getattr(self, name), f"experiment field {name}")
+        checks.integer(self.noise_seed, "noise_seed", minimum=0)
         if not self.horizon > 0:
-            raise OscarmError(f"horizon must be > 0 s (got {self.horizon:g})")
+            raise InvalidValue(f"horizon must be > 0 s (got {self.horizon:g})")
         if not self.T > 0 or not self.dt > 0:
-            raise OscarmError(f"T and dt must be > 0 s (got T={self.T:g}, dt={self.dt:g})")
+            raise InvalidValue(f"T and dt must be > 0 s (got T={self.T:g}, dt={self.dt:g})")
         if self.dt > self.T * (1 + 1e-12):
-            raise OscarmError(f"dt ({self.dt:g} s) must not exceed the sampling period T ({self.T:g} s)")
+            raise InvalidValue(f"dt ({self.dt:g} s) must not exceed the sampling period T ({self.T:g} s)")
         # Bounded up front: a run of more samples or sub-steps than this is a typo, not a plan.
-        if self.horizon / self.T > MAX_SAMPLES or self.T / self.dt > MAX_SUBSTEPS:
-            raise OscarmError(f"horizon / T and T / dt give {self.horizon / self.T:.3g} samples of {self.T / self.dt:.3g} "
-                              f"RK4 steps (at most {MAX_SAMPLES:.0e} and {MAX_SUBSTEPS:.0e})")
+        # (More than MAX_SUBSTEPS sub-steps per sample is refused by the run, unless allowed.)
+        if self.horizon / self.T > MAX_SAMPLES or self.T / self.dt > MAX_SAMPLES:
+            raise InvalidValue(f"horizon / T and T / dt give {self.horizon / self.T:.3g} samples of {self.T / self.dt:.3g} "
+                               f"RK4 steps (at most {MAX_SAMPLES:.0e} of each)")
         if abs(self.substeps * self.dt - self.T) > 1e-9 * self.T:
-            raise OscarmError(f"T ({self.T:g} s) must be an integer multiple of dt ({self.dt:g} s)")
+            raise InvalidValue(f"T ({self.T:g} s) must be an integer multiple of dt ({self.dt:g} s)")
         if abs(self.n_samples * self.T - self.horizon) > 1e-9 * self.horizon:
-            raise OscarmError(f"horizon ({self.horizon:g} s) must be an integer multiple of T ({self.T:g} s)")
+            raise InvalidValue(f"horizon ({self.horizon:g} s) must be an integer multiple of T ({self.T:g} s)")
         for name in ("move_time", "circle_period", "impulse_width", "zn_ku", "zn_tu", "zn_N", "base_bound"):
             if not getattr(self, name) > 0:
-                raise OscarmError(f"{name} must be > 0 (got {getattr(self, name):g})")
+                raise InvalidValue(f"{name} must be > 0 (got {getattr(self, name):g})")
         for name in ("dls_damping", "dls_threshold", "null_space_gain", "quantization", "noise_std", "circle_radius"):
             if not getattr(self, name) >= 0:
-                raise OscarmError(f"{name} must be >= 0 (got {getattr(self, name):g})")
+                raise InvalidValue(f"{name} must be >= 0 (got {getattr(self, name):g})")
         if self.torque_limit != "urdf" and not all(x > 0 for x in np.atleast_1d(self.torque_limit)):
-            raise OscarmError(f"torque_limit must be > 0 (got {self.torque_limit!r})")
+            raise InvalidValue(f"torque_limit must be > 0 (got {self.torque_limit!r})")
         for name, factor in self.model_error.items():
             if not (isinstance(factor, (int, float)) and factor > 0 and math.isfinite(factor)):
-                raise OscarmError(f"model error factor for {name!r} must be a positive number (got {factor!r})")
+                raise InvalidValue(f"model error factor for {name!r} must be a positive number (got {factor!r})")
         if self.mode == "continuous" and (self.quantization or self.noise_std or self.delay):
-            raise OscarmError("quantization, noise and delay need mode = 'sampled'")
+            raise InvalidValue("quantization, noise and delay need mode = 'sampled'")
         if self.estimate != "model" and self.model_error:
-            raise OscarmError("model_error and a paper estimate are alternatives; give one")
+            raise InvalidValue("model_error and a paper estimate are alternatives; give one")
 
     @property
     def label(self) -> str:
@@ -374,10 +383,11 @@ class Gains:
     Ki: np.ndarray
 
     def __post_init__(self):
-        arrays = [np.array(getattr(self, name), dtype=float, copy=True) for name in ("Kp", "Kd", "Ki")]
+        arrays = [_gain_array(getattr(self, name), name) for name in ("Kp", "Kd", "Ki")]
         for a in arrays:
-            if a.ndim != 2 or a.shape != arrays[0].shape:
-                raise OscarmError("Gains needs Kp, Kd and Ki of one shape (n_designs, m); use Gains.of to broadcast")
+            if a.ndim != 2 or a.shape != arrays[0].shape or a.shape[0] == 0 or a.shape[1] == 0:
+                raise InvalidValue("Gains needs Kp, Kd and Ki of one shape (n_designs, m), both at least 1, got "
+                                   f"{', '.join(str(x.shape) for x in arrays)}; use Gains.of to broadcast")
         for name, a in zip(("Kp", "Kd", "Ki"), arrays):
             object.__setattr__(self, name, freeze_array(a))
 
@@ -393,20 +403,44 @@ class Gains:
 
     @classmethod
     def of(cls, Kp, Kd, Ki, m: int = 2) -> "Gains":
-        """Broadcast scalars, per-axis vectors or (n, m) arrays to a batch of designs."""
+        """Broadcast scalars, per-axis vectors or (n, m) arrays to a batch of designs.
+
+        Parameters
+        ----------
+        Kp, Kd, Ki : float or array_like
+            Each a scalar (every design and axis), a vector of length m (one design's gains per
+            axis), or an array of shape (n, 1) (one gain per design, on every axis) or (n, m).
+            Units 1/s^2, 1/s, 1/s^3. A vector of another length is refused rather than read as
+            n designs, which would mean something else when n = m.
+        m : int, default 2
+            Number of task axes.
+
+        Returns
+        -------
+        Gains
+            n designs, n the largest row count given (the others broadcast from 1).
+        """
+        m = checks.integer(m, "m (the number of task axes)", minimum=1)
         arrays = []
-        for x in (Kp, Kd, Ki):
-            a = np.asarray(x, dtype=float)
+        for name, x in zip(("Kp", "Kd", "Ki"), (Kp, Kd, Ki)):
+            a = _gain_array(x, name)
             if a.ndim == 0:
                 a = a.reshape(1, 1)
             elif a.ndim == 1:
-                # A vector of length m is one design's per-axis gains; any other length is one
-                # gain per design, shared by the axes.
-                a = a.reshape(1, m) if a.size == m else a.reshape(-1, 1)
-            if a.ndim != 2 or a.shape[1] not in (1, m):
-                raise OscarmError(f"gains must be scalars, per-axis vectors of {m} or arrays of shape (n, {m})")
-            arrays.append(np.broadcast_to(a, (a.shape[0], m)))
-        n = max(a.shape[0] for a in arrays)
+                # Only one reading of a vector: one design's gains per axis. A length-based
+                # guess (n designs when the length is not m) would flip meaning at n = m.
+                if a.size != m:
+                    raise InvalidValue(f"{name} has {a.size} values for {m} task axes: a vector is one design's gains "
+                                       f"per axis (length {m}); pass n designs as an (n, 1) column or an (n, {m}) array")
+                a = a.reshape(1, m)
+            if a.ndim != 2 or a.shape[0] == 0 or a.shape[1] not in (1, m):
+                raise InvalidValue(f"{name} must be a scalar, a vector of {m} (one per task axis) or an array of shape "
+                                   f"(n, 1) or (n, {m}); got shape {a.shape}")
+            arrays.append(a)
+        rows = {a.shape[0] for a in arrays} - {1}
+        if len(rows) > 1:
+            raise InvalidValue(f"Kp, Kd and Ki give different numbers of designs ({', '.join(map(str, sorted(rows)))})")
+        n = rows.pop() if rows else 1
         arrays = [np.ascontiguousarray(np.broadcast_to(a, (n, m))) for a in arrays]
         return cls(*arrays)
 
@@ -423,15 +457,15 @@ class Gains:
         """Refuse non-positive gains, and gains that violate Eq. 22 unless allowed."""
         for name, a in (("Kp", self.Kp), ("Kd", self.Kd), ("Ki", self.Ki)):
             if not np.all(np.isfinite(a)):
-                raise OscarmError(f"{name} must be finite on every axis (got {a[~np.isfinite(a)][0]:g})")
+                raise InvalidValue(f"{name} must be finite on every axis (got {a[~np.isfinite(a)][0]:g})")
         for name, a in (("Kp", self.Kp), ("Kd", self.Kd)):
             if np.any(a <= 0):
-                raise OscarmError(f"{name} must be > 0 on every axis (got {a[~(a > 0)][0]:g})")
+                raise InvalidValue(f"{name} must be > 0 on every axis (got {a[~(a > 0)][0]:g})")
         if np.any(self.Ki < 0):
-            raise OscarmError(f"Ki must be >= 0 on every axis (got {self.Ki[self.Ki < 0][0]:g})")
+            raise InvalidValue(f"Ki must be >= 0 on every axis (got {self.Ki[self.Ki < 0][0]:g})")
         if not allow_unstable and not np.all(self.routh_stable()):
             i, a = np.argwhere(~self.routh_stable())[0]
-            raise OscarmError(
+            raise InvalidValue(
                 f"design {i} axis {a}: Ki = {self.Ki[i, a]:g} >= Kd Kp = {self.Kd[i, a] * self.Kp[i, a]:g} "
                 "violates the Routh condition (Eq. 22); pass allow_unstable / --allow-unstable to run it"
             )
@@ -439,6 +473,17 @@ class Gains:
     def as_array(self) -> np.ndarray:
         """Shape (n, 3 m): [Kp per axis, Kd per axis, Ki per axis] per design."""
         return np.ascontiguousarray(np.hstack([self.Kp, self.Kd, self.Ki]))
+
+
+def _gain_array(x, name: str) -> np.ndarray:
+    """Gains as a float array: numbers only (no strings, no booleans) and finite."""
+    a = np.array(x, copy=True)
+    if a.dtype.kind not in "iuf":
+        raise InvalidType(f"{name} must be numbers (got {x!r})")
+    a = a.astype(float)
+    if not np.all(np.isfinite(a)):
+        raise InvalidValue(f"{name} must be finite (got {a[~np.isfinite(a)][0]:g})")
+    return a
 
 
 def ziegler_nichols(ku: float, tu: float) -> dict[str, float]:
@@ -456,29 +501,23 @@ _MAPPING_FIELDS = {"initial_joints", "model_error"}
 
 def experiment_from_mapping(data: Mapping, where: str = "experiment") -> Experiment:
     """Build an Experiment from a mapping (a TOML table); unknown keys are errors."""
-    known = {f.name: f for f in fields(Experiment)}
+    known = tuple(f.name for f in fields(Experiment))
+    checks.refuse_unknown(data, known, "experiment field", where)
     kwargs = {}
     for key, value in data.items():
-        if key not in known:
-            raise OscarmError(f"{where}: unknown experiment field {key!r}")
-        try:
-            if value is None:
-                pass  # a default that depends on the model (step, circle_axes)
-            elif key in _TUPLE_FIELDS:
-                value = tuple(float(x) for x in (value if isinstance(value, (list, tuple)) else [value]))
-            elif key in _MAPPING_FIELDS:
-                if not isinstance(value, Mapping):
-                    raise OscarmError(f"{where}: {key} must be a table of names and numbers")
-                value = {str(k): float(v) for k, v in value.items()}
-        except (TypeError, ValueError):
-            raise OscarmError(f"{where}: {key} must be numbers (got {value!r})") from None
+        if key in _TUPLE_FIELDS and value is not None and not isinstance(value, (list, tuple)):
+            value = [value]  # one number for a one-axis task
+        if key in _TUPLE_FIELDS | {"circle_axes", "torque_limit"} and isinstance(value, list):
+            value = tuple(value)
+        if key in _MAPPING_FIELDS and not isinstance(value, Mapping):
+            raise InvalidType(f"{where}: {key} must be a table of names and numbers (got {value!r})")
         kwargs[key] = value
     try:
         return Experiment(**kwargs)
+    except InvalidType as exc:
+        raise InvalidType(f"{where}: {exc}") from None
     except OscarmError as exc:
-        raise OscarmError(f"{where}: {exc}") from None
-    except (TypeError, ValueError, OverflowError) as exc:
-        raise OscarmError(f"{where}: {exc}") from None
+        raise InvalidValue(f"{where}: {exc}") from None
 
 
 def load_experiment(path: str | Path) -> tuple[Experiment, dict]:
@@ -490,31 +529,23 @@ def load_experiment(path: str | Path) -> tuple[Experiment, dict]:
         The experiment and the raw ``[gains]`` table (``Kp``, ``Kd``, ``Ki``: per-axis lists).
     """
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise OscarmError(f"cannot read experiment file {path}: {exc.strerror}") from None
+    text = checks.read_text(path, "experiment file")
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise OscarmError(f"{path}: invalid TOML: {exc}") from None
-    unknown = set(data) - {"experiment", "gains", "model"}
-    if unknown:
-        raise OscarmError(f"{path}: unknown table(s) {', '.join(sorted(unknown))}")
+        raise InvalidValue(f"{path}: invalid TOML: {exc}") from None
+    checks.refuse_unknown(data, ("experiment", "gains"), "table", str(path))
+    for table in ("experiment", "gains"):
+        if not isinstance(data.get(table, {}), Mapping):
+            raise InvalidType(f"{path}: [{table}] must be a table")
     gains = data.get("gains", {})
-    if not isinstance(gains, Mapping):
-        raise OscarmError(f"{path}: [gains] must be a table")
+    checks.refuse_unknown(gains, ("Kp", "Kd", "Ki"), "gain in [gains]", str(path))
     for key, value in gains.items():
-        if key not in ("Kp", "Kd", "Ki"):
-            raise OscarmError(f"{path}: unknown gain {key!r} in [gains] (Kp, Kd, Ki)")
-        try:
-            flat = np.atleast_1d(np.asarray(value, dtype=float))
-        except (TypeError, ValueError):
-            raise OscarmError(f"{path}: gains.{key} must be a number or a list of numbers (got {value!r})") from None
-        if np.any(np.isnan(flat)):
-            raise OscarmError(f"{path}: gains.{key} is NaN")
-        if not np.all(np.isfinite(flat)):
-            raise OscarmError(f"{path}: gains.{key} must be finite (got {value!r})")
+        values = value if isinstance(value, list) else [value]
+        if not values:
+            raise InvalidValue(f"{path}: gains.{key} is an empty list")
+        for x in values:
+            checks.number(x, f"{path}: gains.{key}")
     return experiment_from_mapping(data.get("experiment", {}), str(path)), gains
 
 
@@ -539,9 +570,9 @@ def parse_model_error(spec: str, names, kinds: Mapping[str, str]) -> dict[str, f
             width = float(parts[1])
             seed = int(parts[2]) if len(parts) > 2 else 0
         except (IndexError, ValueError):
-            raise OscarmError(f"model error {spec!r}: expected {head}:WIDTH[:SEED]") from None
+            raise InvalidValue(f"model error {spec!r}: expected {head}:WIDTH[:SEED]") from None
         if not (width >= 0 and math.isfinite(width)):
-            raise OscarmError(f"model error {spec!r}: the width must be a finite number >= 0")
+            raise InvalidValue(f"model error {spec!r}: the width must be a finite number >= 0")
         rng = np.random.default_rng(seed)
         chosen = [n for n in names if kinds[n] in ("mass", "length", "stiffness")]
         draws = rng.uniform(1 - width, 1 + width, len(chosen)) if head == "uniform" else rng.normal(1, width, len(chosen))
@@ -551,14 +582,14 @@ def parse_model_error(spec: str, names, kinds: Mapping[str, str]) -> dict[str, f
         name, sep, value = item.partition("=")
         name = name.strip()
         if not sep:
-            raise OscarmError(f"model error {item!r}: expected NAME=FACTOR, uniform:SPREAD[:SEED] or normal:SIGMA[:SEED]")
+            raise InvalidValue(f"model error {item!r}: expected NAME=FACTOR, uniform:SPREAD[:SEED] or normal:SIGMA[:SEED]")
         if name not in names:
-            raise OscarmError(f"model error names {name!r}, which is not a parameter ({', '.join(names)})")
+            raise InvalidValue(f"model error names {name!r}, which is not a parameter ({', '.join(names)})")
         try:
             factor = float(value)
         except ValueError:
-            raise OscarmError(f"model error factor for {name!r} is not a number ({value!r})") from None
+            raise InvalidValue(f"model error factor for {name!r} is not a number ({value!r})") from None
         if not (factor > 0 and math.isfinite(factor)):
-            raise OscarmError(f"model error factor for {name!r} must be a positive number (got {value})")
+            raise InvalidValue(f"model error factor for {name!r} must be a positive number (got {value})")
         factors[name] = factor
     return factors

@@ -13,22 +13,30 @@ one content hash, so a folder is built once and reused until an input changes:
 The hash covers the model's inputs (:func:`oscarm.symbolic.codegen.hash_inputs`), the
 generator's sources and templates, and this machine's compiler, flags and resolved target
 (:func:`oscarm.runtime.build.compiler_identity`); the manifest records all of them.
+
+The order of a build: derive, write the sources, append to them the digest of the manifest
+as far as it is known before compiling (:func:`oscarm.manifest.library_digest`: everything
+but the checksums, the timing and the build record), compile, then write the manifest with
+the checksums and seal it. The library thus answers for its manifest: a folder whose manifest
+was edited, even re-sealed, is refused when loaded.
 """
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 
 import oscarm.coordinates
 import oscarm.experiment
 import oscarm.manifest
+from oscarm.checks import model_name
 from oscarm.errors import OscarmError
 from oscarm.experiment import Experiment
-from oscarm.manifest import FUNCTIONS, LIBRARY, SOURCE
+from oscarm.manifest import FUNCTIONS, LIBRARY, MANIFEST_SCHEMA, SOURCE, library_digest
 from oscarm.runtime.build import GeneratedModel, build_cached, compile_library, compiler_identity, finish_manifest, generated_root
 from oscarm.symbolic.closed_loop import write_loop_sources
-from oscarm.symbolic.codegen import code_digest, generator_sha256, hash_inputs, write_sources
+from oscarm.symbolic.codegen import append_manifest_digest, code_digest, generator_sha256, hash_inputs, write_sources
 from oscarm.symbolic.derive import derive, derive_field_map
 from oscarm.urdf.description import ModelDescription
 
@@ -151,6 +159,8 @@ def _generate(description: ModelDescription, kind: str, label: str, parametric: 
     """Hash the inputs, and unless a folder of that hash exists: derive, write the sources
     (``write(symbolic, tmp) -> manifest entries``), compile, record, publish atomically."""
     root = Path(root) if root is not None else generated_root()
+    # The name becomes the folder's and its lock file's: "../x" would write outside the root.
+    model = model_name(description.params.name)
     compiler = compiler_identity()
     inputs = {**hash_inputs(description, parametric), **compiler, **extra_inputs}
     digest = code_digest(inputs)
@@ -159,10 +169,14 @@ def _generate(description: ModelDescription, kind: str, label: str, parametric: 
         started = time.perf_counter()
         symbolic = derive(description, parametric=parametric)
         entries = write(symbolic, tmp)
+        # Everything the manifest says before the build, as JSON will store it; its digest is
+        # compiled into the library, which then vouches for it (see the module docstring).
+        signed = json.loads(json.dumps({
+            "schema": MANIFEST_SCHEMA, "kind": kind, "variant": inputs["variant"], "parametric": parametric,
+            "hash": digest, **_model_record(description, symbolic), "inputs": inputs, **entries,
+        }))
+        append_manifest_digest(tmp, library_digest(signed))
         build = compile_library(tmp, compiler)
-        return finish_manifest(tmp, {
-            "kind": kind, "variant": inputs["variant"], "parametric": parametric, "hash": digest,
-            **_model_record(description, symbolic), "inputs": inputs, **entries, "build": build,
-        }, (SOURCE, LIBRARY, FUNCTIONS), started)
+        return finish_manifest(tmp, {**signed, "build": build}, (SOURCE, LIBRARY, FUNCTIONS), started)
 
-    return build_cached(root, f"{description.params.name}-{label}-{digest}", digest, builder, force)
+    return build_cached(root, f"{model}-{label}-{digest}", digest, builder, force)

@@ -7,6 +7,13 @@ signature of every compiled function, the SHA-256 of every file, the target the 
 built for and, for a closed-loop kernel, every vector layout the runtime needs (state, inputs,
 observations, metrics), so it can be run on another machine with nothing but numpy.
 
+A manifest cannot be edited unnoticed: ``manifest_sha256`` is the SHA-256 of the rest of it
+(:func:`manifest_sha256`), and the library carries, compiled in, the digest of everything in
+it that is known before the build (:func:`library_digest`, returned by the C function
+:data:`DIGEST_SYMBOL`), so a manifest edited and re-sealed still disagrees with its library.
+A folder is used only when both match (:func:`read_manifest`, and
+:func:`oscarm.runtime.library.open_library` for the library's own answer).
+
 A :class:`Layout` names consecutive blocks of a flat float64 vector. The closed loop's layouts
 are defined here once (:func:`state_layout`, :func:`observation_layout`, ...): the symbolic
 stage slices its symbols with them and writes their offsets into the generated C, the manifest
@@ -17,20 +24,83 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable
 
-from oscarm.errors import OscarmError
+from oscarm.errors import MissingFile, OscarmError
 
 MANIFEST = "manifest.json"
 #: Version of the manifest's format; a folder of another schema is rebuilt, never guessed at.
-MANIFEST_SCHEMA = 2
+#: 3: ``manifest_sha256`` and the library's compiled-in digest.
+MANIFEST_SCHEMA = 3
 LIBRARY = "liboscarm_model.so"
 SOURCE = "oscarm_model.c"
 FUNCTIONS = "functions.json"
-#: The rebuild hint of every corrupt-folder message.
-REBUILD_HINT = "run `oscarm generate --force` (with --closed-loop for a kernel) to rebuild it"
+#: The files every build writes: a manifest whose ``files`` lacks one of them is refused (an
+#: empty ``files`` would otherwise switch every checksum off).
+REQUIRED_FILES = (SOURCE, LIBRARY, FUNCTIONS)
+#: The C function of every generated library that returns :func:`library_digest` of its manifest.
+DIGEST_SYMBOL = "oscarm_manifest_digest"
+#: Top-level manifest fields the library's digest leaves out: what is only known after the build
+#: (the files' checksums, the timing, the ``build`` record, which
+#: :func:`oscarm.runtime.build.compile_folder` rewrites when it rebuilds the library on another
+#: machine) and the seal itself.
+UNSIGNED = ("files", "created", "build_seconds", "build", "manifest_sha256")
+#: The rebuild hint of a corrupt folder whose kind is not known (:func:`rebuild_hint` names the
+#: one command for a folder it recognises).
+REBUILD_HINT = ("rebuild it with `oscarm generate --force` (dynamics; add --parametric for the parametric variant) "
+                "or `oscarm generate --closed-loop --force` with the experiment's options (a closed-loop kernel), "
+                "or delete the folder: the next use rebuilds it")
+#: A generated folder's name: ``<model>-<label>-<16 hex digits>`` (oscarm.generation).
+_FOLDER_NAME = re.compile(r".+?-(?P<label>loop-baked|loop|parametric|baked)-[0-9a-f]{16}\Z")
+#: What rebuilds each kind of folder. A kernel is rebuilt by the experiment options it was made
+#: for (they set its hash); `oscarm generate --closed-loop` builds only the parametric kernel, so
+#: a baked one (a model not affine in its parameters) is rebuilt by the simulation that needs it.
+_HINTS = {
+    "baked": "rebuild it with `oscarm generate --force` and the --params/--set it was generated from, "
+             "or delete the folder",
+    "parametric": "rebuild it with `oscarm generate --parametric --force` and the --params it was generated from, "
+                  "or delete the folder",
+    "loop": "rebuild it with `oscarm generate --closed-loop --force` and the --params and experiment options "
+            "(--config, --mode, --delay, ...) it was generated for, or delete the folder: the next simulation "
+            "rebuilds it",
+    "loop-baked": "delete the folder: the next simulation of that experiment rebuilds it (`oscarm generate "
+                  "--closed-loop` builds only the parametric kernel)",
+}
+
+
+def rebuild_hint(folder: str | Path) -> str:
+    """How to rebuild the generated folder ``folder``, told by its name (not by its manifest,
+    which may be the corrupt part): one clause for the end of an error message."""
+    match = _FOLDER_NAME.match(Path(folder).name)
+    return _HINTS[match["label"]] if match else REBUILD_HINT
+
+
+def canonical_json(data) -> bytes:
+    """``data`` as the canonical JSON the digests hash: keys sorted, no spaces.
+
+    The data goes through one JSON round trip first, so a dict built in Python (tuples,
+    integer keys) and the same manifest read back from its file hash alike.
+    """
+    plain = json.loads(json.dumps(data))
+    return json.dumps(plain, sort_keys=True, separators=(",", ":")).encode()
+
+
+def manifest_sha256(manifest: dict) -> str:
+    """SHA-256 of the manifest's canonical JSON without its ``manifest_sha256`` field (the seal
+    :func:`oscarm.runtime.build.write_manifest` writes)."""
+    return hashlib.sha256(canonical_json({k: v for k, v in manifest.items() if k != "manifest_sha256"})).hexdigest()
+
+
+def library_digest(manifest: dict) -> str:
+    """SHA-256 of the manifest's canonical JSON without the :data:`UNSIGNED` fields.
+
+    Everything it covers is known before the C is compiled, so the generator compiles it into
+    the library (:data:`DIGEST_SYMBOL`): a manifest edited and re-sealed no longer matches it.
+    """
+    return hashlib.sha256(canonical_json({k: v for k, v in manifest.items() if k not in UNSIGNED})).hexdigest()
 
 
 def sha256_file(path: Path) -> str:
@@ -50,8 +120,10 @@ def sha256_json(data) -> str:
 def read_manifest(folder: str | Path, *, verify_files: Iterable[str] | None = None) -> dict:
     """Read and verify a generated folder's manifest.
 
-    Checks that the manifest parses, has this schema, names the folder's own hash, and that
-    every file it lists exists with the recorded SHA-256 (or only those in ``verify_files``).
+    Checks that the manifest parses, has this schema, matches its ``manifest_sha256``, names the
+    folder's own hash, lists every file of :data:`REQUIRED_FILES`, and that every file it lists
+    exists with the recorded SHA-256 (or only those in ``verify_files``); the source and the
+    library, when checked, must carry the manifest's :func:`library_digest`.
 
     Parameters
     ----------
@@ -68,34 +140,51 @@ def read_manifest(folder: str | Path, *, verify_files: Iterable[str] | None = No
 
     Raises
     ------
+    MissingFile
+        If there is no folder.
     OscarmError
-        If the folder is missing or corrupt (the message says how to rebuild it).
+        If the folder is corrupt or its manifest was edited (the message names the command
+        that rebuilds it, :func:`rebuild_hint`).
     """
     folder = Path(folder)
     path = folder / MANIFEST
     if not folder.is_dir():
-        raise OscarmError(f"no generated folder at {folder}")
+        raise MissingFile(f"no generated folder at {folder}")
+    hint = rebuild_hint(folder)
     try:
         manifest = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
-        raise OscarmError(f"{folder} is corrupt: it has no {MANIFEST}; {REBUILD_HINT}") from None
+        raise OscarmError(f"{folder} is corrupt: it has no {MANIFEST}; {hint}") from None
     except (OSError, ValueError) as exc:
-        raise OscarmError(f"{folder} is corrupt: {MANIFEST} does not parse ({exc}); {REBUILD_HINT}") from None
+        raise OscarmError(f"{folder} is corrupt: {MANIFEST} does not parse ({exc}); {hint}") from None
     if not isinstance(manifest, dict) or manifest.get("schema") != MANIFEST_SCHEMA:
-        raise OscarmError(f"{folder} is corrupt or from another oscarm: {MANIFEST} has an unknown schema; {REBUILD_HINT}")
+        raise OscarmError(f"{folder} is corrupt or from another oscarm: {MANIFEST} has an unknown schema; {hint}")
+    if manifest.get("manifest_sha256") != manifest_sha256(manifest):
+        raise OscarmError(f"{folder} is corrupt or was edited: {MANIFEST} does not match its manifest_sha256; {hint}")
     for key in ("hash", "files", "functions", "joint_names", "parametric", "build"):
         if key not in manifest:
-            raise OscarmError(f"{folder} is corrupt: {MANIFEST} lacks {key!r}; {REBUILD_HINT}")
-    if not folder.name.endswith(manifest["hash"]):
-        raise OscarmError(f"{folder} is corrupt: its manifest belongs to another build; {REBUILD_HINT}")
-    names = manifest["files"] if verify_files is None else list(verify_files)
-    for name in names:
-        digest = manifest["files"].get(name)
+            raise OscarmError(f"{folder} is corrupt: {MANIFEST} lacks {key!r}; {hint}")
+    if not isinstance(manifest["hash"], str) or not folder.name.endswith(manifest["hash"]):
+        raise OscarmError(f"{folder} is corrupt: its manifest belongs to another build; {hint}")
+    files = manifest["files"]
+    unlisted = [n for n in REQUIRED_FILES if not isinstance(files, dict) or not isinstance(files.get(n), str)]
+    if unlisted:
+        raise OscarmError(f"{folder} is corrupt or was edited: {MANIFEST} lists no checksum of {unlisted[0]}; {hint}")
+    digest = library_digest(manifest).encode()
+    for name in (files if verify_files is None else list(verify_files)):
         file = folder / name
-        if digest is None or not file.is_file():
-            raise OscarmError(f"{folder} is corrupt: {name} is missing; {REBUILD_HINT}")
-        if sha256_file(file) != digest:
-            raise OscarmError(f"{folder} is corrupt: {name} does not match its checksum; {REBUILD_HINT}")
+        if files.get(name) is None or not file.is_file():
+            raise OscarmError(f"{folder} is corrupt: {name} is missing; {hint}")
+        if name in (SOURCE, LIBRARY):
+            # Read whole: the same bytes are hashed and searched for the compiled-in digest.
+            data = file.read_bytes()
+            actual = hashlib.sha256(data).hexdigest()
+        else:
+            data, actual = b"", sha256_file(file)
+        if actual != files[name]:
+            raise OscarmError(f"{folder} is corrupt: {name} does not match its checksum; {hint}")
+        if name in (SOURCE, LIBRARY) and digest not in data:
+            raise OscarmError(f"{folder} is corrupt or was edited: {name} was built from another manifest; {hint}")
     return manifest
 
 

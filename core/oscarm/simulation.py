@@ -14,6 +14,7 @@ from typing import Mapping
 
 import numpy as np
 
+from oscarm.checks import thread_count
 from oscarm.experiment import Experiment, Gains
 from oscarm.generation import generate_closed_loop
 from oscarm.runtime.simulation import BoundLoop, SimulationResult, load_closed_loop
@@ -73,6 +74,7 @@ def simulate(
     p_plant: np.ndarray | None = None,
     store_trajectories: bool = True,
     allow_unstable: bool = False,
+    allow_large: bool = False,
     nthreads: int | None = None,
 ) -> SimulationResult:
     """Simulate a closed-loop experiment for a batch of gain designs.
@@ -95,14 +97,26 @@ def simulate(
         Keep the trajectories; False keeps only the metrics (for large sweeps).
     allow_unstable : bool, default False
         Run designs that violate the Routh condition (Eq. 22) instead of refusing them.
+    allow_large : bool, default False
+        Run beyond the bounds of one run (stored trajectories of more than min(4 GiB, RAM / 4),
+        more than :data:`~oscarm.experiment.MAX_SUBSTEPS` RK4 sub-steps per sample):
+        :meth:`oscarm.runtime.ClosedLoop.run`.
     nthreads : int, optional
-        Threads (default: all cores).
+        Threads, 1 to :func:`oscarm.checks.max_threads` (default: all cores).
 
     Returns
     -------
     SimulationResult
+
+    Raises
+    ------
+    InvalidValue, InvalidType
+        For a thread count out of range or not an integer, before the kernel is generated;
+        beyond a bound of one run without ``allow_large``.
     """
+    if nthreads is not None:
+        nthreads = thread_count(nthreads)  # before the build, which takes seconds
     return Simulator(experiment, params, overrides).run(
         gains, p_plant=p_plant, store_trajectories=store_trajectories, allow_unstable=allow_unstable,
-        nthreads=nthreads,
+        allow_large=allow_large, nthreads=nthreads,
     )

@@ -19,7 +19,7 @@ from typing import Callable
 
 import numpy as np
 
-from oscarm.errors import OscarmError
+from oscarm.errors import InvalidValue, OscarmError
 from oscarm.generation import generate
 from oscarm.records import jsonable
 from oscarm.runtime import CompiledModel, load
@@ -302,9 +302,9 @@ def verify(description, *, samples: int = 100, seed: int = 0, progress: Callable
     Verification
     """
     if samples < 1:
-        raise OscarmError(f"--samples must be >= 1 (got {samples})")
+        raise InvalidValue(f"--samples must be >= 1 (got {samples})")
     if seed < 0:
-        raise OscarmError(f"--seed must be >= 0 (got {seed})")
+        raise InvalidValue(f"--seed must be >= 0 (got {seed})")
     say = progress or (lambda message: None)
     reference = _Reference(description)
     states = random_states(description, samples, seed)

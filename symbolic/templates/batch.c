@@ -14,11 +14,14 @@ static const int oscarm_n_out[] = {@NOUT@};
 static const int* const oscarm_in_sizes[] = {@INSZ@};
 static const int* const oscarm_out_sizes[] = {@OUTSZ@};
 #define OSCARM_N_BATCH ((int)(sizeof(oscarm_n_in) / sizeof(int)))
+/* The most inputs or outputs oscarm_batch_fast gathers (its pointer arrays are on the stack). */
+#define OSCARM_MAX_ARGS 16
 
 /* Evaluate function `fid` for states i = 0..n-1 with CasADi's code, one state at a time.
    Input k of state i starts at in[k] + i * in_stride[k] (a stride of 0 shares one input by all
    states); output k at out[k] + i * out_stride[k]. Returns 0, or 1 + the first state whose
-   evaluation failed. */
+   evaluation failed (1 also for an unknown fid or a failed allocation). The caller checks the
+   arrays' sizes and nthreads (oscarm.runtime.library); this code trusts them. */
 CASADI_SYMBOL_EXPORT long long oscarm_batch(int fid, long long n, const casadi_real* const* in,
     const long long* in_stride, casadi_real* const* out, const long long* out_stride,
     int nthreads) {
@@ -33,10 +36,16 @@ CASADI_SYMBOL_EXPORT long long oscarm_batch(int fid, long long n, const casadi_r
     casadi_int* iw = (casadi_int*)malloc((sz_iw + 1) * sizeof(*iw));
     casadi_real* w = (casadi_real*)malloc((sz_w + 1) * sizeof(*w));
     const int n_in = oscarm_n_in[fid], n_out = oscarm_n_out[fid];
+    const int ok = arg && res && iw && w;
     long long i;
     int k;
+    if (!ok) {
+#pragma omp critical
+      failed = 1;
+    }
 #pragma omp for schedule(static)
     for (i = 0; i < n; ++i) {
+      if (!ok) continue;  /* every thread reaches the worksharing loop, as OpenMP requires */
       for (k = 0; k < n_in; ++k) arg[k] = in[k] + i * in_stride[k];
       for (k = 0; k < n_out; ++k) res[k] = out[k] + i * out_stride[k];
       if (oscarm_eval_table[fid](arg, res, iw, w, 0)) {
@@ -58,8 +67,9 @@ CASADI_SYMBOL_EXPORT long long oscarm_batch_fast(int fid, long long n, const cas
   const int* isz;
   const int* osz;
   long long n_blocks = (n + 7) / 8;
+  long long failed = 0;
   int total_in = 0, total_out = 0, k;
-  if (fid < 0 || fid >= OSCARM_N_BATCH) return 1;
+  if (fid < 0 || fid >= OSCARM_N_BATCH || n_in > OSCARM_MAX_ARGS || n_out > OSCARM_MAX_ARGS) return 1;
   isz = oscarm_in_sizes[fid];
   osz = oscarm_out_sizes[fid];
   for (k = 0; k < n_in; ++k) total_in += isz[k];
@@ -68,16 +78,22 @@ CASADI_SYMBOL_EXPORT long long oscarm_batch_fast(int fid, long long n, const cas
   {
     double* ibuf = (double*)malloc((total_in * 8 + 1) * sizeof(double));
     double* obuf = (double*)malloc((total_out * 8 + 1) * sizeof(double));
-    const double* iptr[16];
-    double* optr[16];
+    const double* iptr[OSCARM_MAX_ARGS];
+    double* optr[OSCARM_MAX_ARGS];
+    const int ok = ibuf && obuf;
     long long b;
     int at = 0, kk, e, l;
+    if (!ok) {
+#pragma omp critical
+      failed = 1;
+    }
     for (kk = 0; kk < n_in; ++kk) { iptr[kk] = ibuf + at * 8; at += isz[kk]; }
     at = 0;
     for (kk = 0; kk < n_out; ++kk) { optr[kk] = obuf + at * 8; at += osz[kk]; }
 #pragma omp for schedule(static)
     for (b = 0; b < n_blocks; ++b) {
       long long lanes = n - b * 8 < 8 ? n - b * 8 : 8;
+      if (!ok) continue;
       for (kk = 0; kk < n_in; ++kk) {
         double* dst = (double*)iptr[kk];
         for (l = 0; l < 8; ++l) {
@@ -94,5 +110,5 @@ CASADI_SYMBOL_EXPORT long long oscarm_batch_fast(int fid, long long n, const cas
     }
     free(ibuf); free(obuf);
   }
-  return 0;
+  return failed;
 }

@@ -1,23 +1,28 @@
 /* A template of oscarm.symbolic.closed_loop, filled once per lane width W = @W@.
-   One block of the fast driver: the emitted step, @W@ designs per call in structure-of-arrays
-   layout, designs d0 .. d0 + lanes - 1 (a short block would repeat its last design in the
+   One block of the fast driver: the emitted step and sub-step, @W@ designs per call in
+   structure-of-arrays layout, designs d0 .. d0 + lanes - 1 (a short block would repeat its last design in the
    spare lanes and discard them; oscarm_simulate_fast gives this code full blocks). The metrics
    are accumulated lane-parallel for every lane, diverged or not: a diverged design's metrics
    are discarded at the end, so no lane needs masking in the loop. */
 static void osc_run_block@W@(const oscarm_loop_args* job, long long d0, long long lanes) {
   OSC_UNPACK(job);
-  double s[OSC_NS * @W@], s_next[OSC_NS * @W@], obs[OSC_NOBS * @W@], tt[@W@];
-  double inbuf[OSC_NIN][@MAXIN@ * @W@], invariant[@NINV@ * @W@ + 1];
+  double s[OSC_NS * @W@], s_next[OSC_NS * @W@], s_sub[OSC_NS * @W@], obs[OSC_NOBS * @W@], tt[@W@], t_sub[@W@], TT[@W@];
+  double inbuf[OSC_NIN][@MAXIN@ * @W@], invariant[@NINV@ * @W@ + 1], sub_invariant[@NINVSUB@ * @W@ + 1];
   double sum_e2[OSC_M][@W@], sum_tail[OSC_M][@W@], max_progress[OSC_M][@W@], last_out[OSC_M][@W@];
   double sum_tau2[OSC_NQ][@W@], sum_base2[@W@], max_base[@W@], nonfinite[@W@], diverged_at[@W@], reason[@W@];
-  const double* args[2 + OSC_NIN];
+  /* The step's arguments (s, t, the loop inputs, T) and the sub-step's (the same, from s_next
+     at t_sub, and the efforts held since the sample: the tau block of the step's obs). */
+  const double* args[3 + OSC_NIN];
+  const double* sub_args[4 + OSC_NIN];
   double* outs[2];
+  double* sub_outs[1];
   int done[@W@];
   long long k, n_tail = 0;
   int i, j, l, a, alive = (int)lanes;
   for (l = 0; l < @W@; ++l) {
     long long d = d0 + (l < lanes ? l : lanes - 1);
     done[l] = l >= lanes;
+    TT[l] = T;
     diverged_at[l] = NAN;
     reason[l] = 0;
     sum_base2[l] = 0; max_base[l] = 0;
@@ -29,9 +34,17 @@ static void osc_run_block@W@(const oscarm_loop_args* job, long long d0, long lon
   }
   args[0] = s; args[1] = tt;
   for (j = 0; j < OSC_NIN; ++j) args[2 + j] = inbuf[j];
+  args[2 + OSC_NIN] = TT;
   outs[0] = s_next; outs[1] = obs;
-  /* What depends on the design's gains, parameters, reference and options alone, once. */
+  sub_args[0] = s_next; sub_args[1] = t_sub;
+  for (j = 0; j < OSC_NIN; ++j) sub_args[2 + j] = inbuf[j];
+  sub_args[2 + OSC_NIN] = TT;
+  sub_args[3 + OSC_NIN] = obs + OSC_OBS_TAU * @W@;
+  sub_outs[0] = s_sub;
+  /* What depends on the design's gains, parameters, reference and options alone, once (the
+     sub-step's only when it runs: with dt = T it never does). */
   oscarm_loop_soa@W@_invariant(args, invariant);
+  if (substeps > 1) oscarm_loop_substep_soa@W@_invariant(sub_args, sub_invariant);
   long long counted = 0;
   for (k = 0; k <= n_samples && alive > 0; ++k) {
     double t = (double)k * T;
@@ -46,7 +59,10 @@ static void osc_run_block@W@(const oscarm_loop_args* job, long long d0, long lon
           for (i = 0; i < osc_in_size[j]; ++i) inbuf[j][i * @W@ + l] = in[j][d * stride_design[j] + k * stride_sample[j] + i];
         }
       }
-    if (refresh) oscarm_loop_soa@W@_invariant(args, invariant);
+    if (refresh) {
+      oscarm_loop_soa@W@_invariant(args, invariant);
+      if (substeps > 1) oscarm_loop_substep_soa@W@_invariant(sub_args, sub_invariant);
+    }
     oscarm_loop_soa@W@(args, outs, invariant);
     if (state_out || obs_out)
       for (l = 0; l < lanes; ++l) {
@@ -84,6 +100,14 @@ static void osc_run_block@W@(const oscarm_loop_args* job, long long d0, long lon
       }
     }
     if (k == n_samples) break;
+    /* The sample's further sub-steps, from s_next into s_sub (the emitted code's restrict
+       pointers may not alias), then back. The state is checked once, after the last of them,
+       as when they were unrolled into the step (a NaN carries through RK4's sums). */
+    for (long long j_sub = 1; j_sub < substeps; ++j_sub) {
+      for (l = 0; l < @W@; ++l) t_sub[l] = t + (double)j_sub * dt;
+      oscarm_loop_substep_soa@W@(sub_args, sub_outs, sub_invariant);
+      memcpy(s_next, s_sub, sizeof(s_next));
+    }
     for (l = 0; l < @W@; ++l) nonfinite[l] = 0;
     for (i = 0; i < OSC_NS; ++i)
       for (l = 0; l < @W@; ++l) nonfinite[l] += s_next[i * @W@ + l] * 0.0;

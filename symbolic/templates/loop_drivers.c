@@ -1,4 +1,4 @@
-/* ---- oscarm closed-loop drivers over the emitted step (the fast and the scalar path) ----
+/* ---- oscarm closed-loop drivers over the emitted step and sub-step (the fast and the scalar path) ----
    A template of oscarm.symbolic.closed_loop (its fields, upper-case names between at signs, are filled by the generator). */
 CASADI_SYMBOL_EXPORT int oscarm_simulate_fast(const oscarm_loop_args* job) {
   /* Full blocks of @W@ designs run in the vector code, the n_designs % @W@ left over one at a time
