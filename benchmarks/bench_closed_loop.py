@@ -36,11 +36,12 @@ def ours(batch: int = 1000) -> dict:
     for mode in ("continuous", "sampled"):
         sim = Simulator(Experiment(mode=mode))
         one = Gains.of(40.0, 10.0, 0.0)
+        assert sim.experiment.n_samples == N_STEPS and sim.experiment.T == DT  # what the ratios count
         prep = sim.loop._prepare(sim.experiment, sim.description.params.vector()[None, :])
         inputs = dict(prep["inputs"], gains=sim.loop.gain_array(one, sim.experiment))
         for path in ("reference", "scalar", "fast"):
             # Best of 7: the minimum filters out the moments another VM takes the core.
-            seconds = _best(lambda: sim.loop._call(prep["s0"], inputs, N_STEPS, DT, False, False, 1, path, False),
+            seconds = _best(lambda: sim.loop._call(prep["s0"], inputs, sim.experiment, False, 1, path, False),
                             number=20, repeat=7)
             out[f"{mode} one trajectory, {path} path"] = N_STEPS / seconds
         for threads in (1, 2):

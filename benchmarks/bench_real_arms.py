@@ -298,9 +298,10 @@ def closed_loop(params: Path | None) -> dict:
     Kp, Kd = rng.uniform(10, 50, (BATCH, m)), rng.uniform(5, 40, (BATCH, m))
     designs = Gains.of(Kp, Kd, 0.0)
     # One trajectory: the first design, as the C++ peer times it.
+    assert sim.experiment.n_samples == N_STEPS and sim.experiment.T == DT  # what the ratios count
     prep = sim.loop._prepare(sim.experiment, sim.p_plant[None, :])
     inputs = dict(prep["inputs"], gains=sim.loop.gain_array(Gains.of(Kp[:1], Kd[:1], 0.0), sim.experiment))
-    ours_one = N_STEPS / _best(lambda: sim.loop._call(prep["s0"], inputs, N_STEPS, DT, False, False, 1, "fast", False),
+    ours_one = N_STEPS / _best(lambda: sim.loop._call(prep["s0"], inputs, sim.experiment, False, 1, "fast", False),
                                number=5, repeat=REPEATS)
     batch = sim.run(designs, store_trajectories=False, nthreads=THREADS)
     # A diverged design stops early in our kernel and would be counted as 2,000 steps.

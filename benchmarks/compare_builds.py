@@ -50,7 +50,7 @@ for mode in ("continuous", "sampled"):
     if NEW:
         prep = sim.loop._prepare(sim.experiment, p)
         inputs = dict(prep["inputs"], gains=sim.loop.gain_array(one, sim.experiment))
-        call = lambda path: sim.loop._call(prep["s0"], inputs, N, DT, False, False, 1, path, False)
+        call = lambda path: sim.loop._call(prep["s0"], inputs, sim.experiment, False, 1, path, False)
     else:
         prep = sim._prepare(p)
         inputs = dict(prep["inputs"], gains=sim.gain_array(one))

@@ -101,10 +101,12 @@ def check_output_folder(out_dir: str | Path) -> Path:
 def _sweep_staging(parent: Path, stem: str) -> None:
     """Remove staging folders of earlier runs into the same output that were killed."""
     for old in parent.glob(f"{stem}*"):
-        try:
-            pid = int(old.name[len(stem):].split("-", 1)[0])
-        except ValueError:
+        # Exactly <pid>-<random> after the stem (tempfile's random part has no "-"): the
+        # staging of an output named "<name>-<digits>..." is not this output's.
+        pid, sep, rest = old.name[len(stem):].partition("-")
+        if not (sep and pid.isdigit() and rest and "-" not in rest):
             continue
+        pid = int(pid)
         try:
             os.kill(pid, 0)
         except ProcessLookupError:

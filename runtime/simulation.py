@@ -33,7 +33,7 @@ from typing import Mapping
 import numpy as np
 
 from oscarm.checks import in_kind_range, thread_count
-from oscarm.errors import InvalidValue, OscarmError
+from oscarm.errors import InvalidType, InvalidValue, OscarmError
 from oscarm.experiment import MAX_SUBSTEPS, Experiment, Gains
 from oscarm.manifest import (
     DIVERGED_BASE,
@@ -134,8 +134,16 @@ def check_substeps(experiment: Experiment, allow_large: bool = False) -> None:
     if experiment.substeps > MAX_SUBSTEPS and not allow_large:
         raise InvalidValue(
             f"T / dt = {experiment.T:g} s / {experiment.dt:g} s = {experiment.substeps} RK4 sub-steps per sample "
-            f"exceeds {MAX_SUBSTEPS} (each costs about a sample's work); pass allow_large=True / --allow-large "
-            "to run it")
+            f"exceeds {MAX_SUBSTEPS} (each costs about a sample's work); pass allow_large=True "
+            "(oscarm simulate --allow-large) to run it")
+
+
+def _parameter_rows(p, what: str) -> np.ndarray:
+    """Parameter sets as a float array of at least two dimensions (rows), or a one-line error."""
+    try:
+        return np.atleast_2d(np.asarray(p, dtype=float))
+    except (TypeError, ValueError):
+        raise InvalidType(f"{what} must be numbers, one row of parameters per design (got {p!r})") from None
 
 
 class LoopArgs(ctypes.Structure):
@@ -643,7 +651,7 @@ class ClosedLoop:
         names, m = self.parameter_names, self.m
         gain_array = self.gain_array(gains, experiment, allow_unstable)
         n = gain_array.shape[0]
-        p_plant = self.default_parameters[None, :] if p_plant is None else np.atleast_2d(np.asarray(p_plant, dtype=float))
+        p_plant = self.default_parameters[None, :] if p_plant is None else _parameter_rows(p_plant, "p_plant")
         if p_plant.ndim != 2 or p_plant.shape[1] != len(names):
             raise OscarmError(f"p_plant needs {len(names)} columns ({', '.join(names)})")
         if not np.all(np.isfinite(p_plant)):
@@ -662,7 +670,7 @@ class ClosedLoop:
         if p_ctrl is not None:
             if experiment.controller == "zn":
                 raise OscarmError("p_ctrl per design is for the CCTC/ACCTC controller")
-            p_ctrl = np.ascontiguousarray(np.atleast_2d(np.asarray(p_ctrl, dtype=float)))
+            p_ctrl = np.ascontiguousarray(_parameter_rows(p_ctrl, "p_ctrl"))
             if p_ctrl.ndim != 2 or p_ctrl.shape[1] != len(names) or p_ctrl.shape[0] not in (1, n):
                 raise OscarmError(f"p_ctrl must have shape (1 or {n}, {len(names)})")
             if not np.all(np.isfinite(p_ctrl)):
@@ -754,12 +762,14 @@ class ClosedLoop:
         """
         size, bound = self.memory_bytes(n_designs, experiment, store_trajectories), MAX_TRAJECTORY_BYTES
         if size > bound and not allow_large:
-            held = (f"the trajectories of {n_designs} designs x {experiment.n_samples + 1} samples"
-                    if store_trajectories else f"the measurement noise of {experiment.n_samples + 1} samples")
+            if store_trajectories:
+                held = f"the trajectories of {n_designs} designs x {experiment.n_samples + 1} samples"
+                advice = "keep only the metrics (store_trajectories=False; oscarm simulate without --out), "
+            else:
+                held, advice = f"the measurement noise of {experiment.n_samples + 1} samples", ""
             raise InvalidValue(
-                f"storing {held} needs {size / 1e9:.1f} GB (bound {bound / 1e9:.1f} GB, min(4 GiB, RAM / 4)): keep "
-                "only the metrics (store_trajectories=False; oscarm simulate without --out), shorten the horizon, or "
-                "pass allow_large=True / --allow-large")
+                f"storing {held} needs {size / 1e9:.1f} GB (bound {bound / 1e9:.1f} GB, min(4 GiB, RAM / 4)): {advice}"
+                "shorten the horizon, or pass allow_large=True (oscarm simulate --allow-large)")
 
     def _call(self, s0: np.ndarray, inputs: dict[str, np.ndarray], experiment: Experiment, store: bool,
               nthreads: int | None, path: str, progress: bool):

@@ -163,8 +163,20 @@ def _edit_output_shape(m, function="M"):
     m["functions"][function]["outputs"][0]["shape"] = [2, 2]
 
 
+def _edit_files_outside(m):
+    m["files"]["../../etc/passwd"] = "0" * 64
+
+
+def _edit_build(m):
+    m["build"] = "x"
+
+
 ATTACKS = {"joint_names": _edit_joint_names, "default m2 = 99": _edit_default_m2, "files: {}": _edit_files,
-           "output shape [2, 2]": _edit_output_shape}
+           "output shape [2, 2]": _edit_output_shape, "files lists ../../etc/passwd": _edit_files_outside,
+           "build: x": _edit_build}
+#: Edits of what the library's digest leaves out (the file list, the build record): the
+#: manifest's own checks refuse them, the library cannot.
+UNSIGNED_ATTACKS = ("files: {}", "files lists ../../etc/passwd", "build: x")
 
 
 def _attacked_copy(folder: Path, tmp_path: Path, attack, reseal: bool, **kw) -> tuple[Path, dict]:
@@ -187,7 +199,7 @@ def test_an_edited_dynamics_manifest_is_refused_with_its_rebuild_command(baked, 
         load(copy)
     message = one_line(info)
     assert "corrupt" in message and "`oscarm generate --force`" in message
-    if reseal and attack != "files: {}":
+    if reseal and attack not in UNSIGNED_ATTACKS:
         # The library's own answer, apart from the byte check read_manifest makes.
         with pytest.raises(OscarmError, match="is not the one liboscarm_model.so was generated for"):
             open_library(copy, manifest)
@@ -202,7 +214,7 @@ def test_an_edited_kernel_manifest_is_refused_with_its_rebuild_command(kernel, t
         load_closed_loop(copy)
     message = one_line(info)
     assert "corrupt" in message and "`oscarm generate --closed-loop --force`" in message
-    if reseal and attack != "files: {}":
+    if reseal and attack not in UNSIGNED_ATTACKS:
         with pytest.raises(OscarmError, match="is not the one liboscarm_model.so was generated for"):
             open_library(copy, manifest)
 

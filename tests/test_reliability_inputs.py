@@ -140,6 +140,13 @@ CLI_CASES = [
      ["base joint 'x_b' is revolute, not prismatic"]),
     ("urdf-no-limit", ["generate", "--params", xacro('<limit lower="${-pi}" upper="${pi}" effort="100" velocity="20"/>', "")],
      ["joint 'theta1' has no <limit>"]),
+    ("urdf-limits-inverted", ["generate", "--params", xacro('<limit lower="${-pi}" upper="${pi}" effort="100" velocity="20"/>',
+                                                            '<limit lower="1" upper="-1" effort="100" velocity="20"/>')],
+     ["joint 'theta1' has limits lower = 1 > upper = -1"]),
+    ("urdf-duplicate-joint", ["generate", "--params", xacro('<link name="tip"/>', '<link name="tip"/>\n<link name="x"/>'
+                                                            '<joint name="theta2" type="fixed"><parent link="tip"/>'
+                                                            '<child link="x"/></joint>')],
+     ["joint 'theta2' is declared twice"]),
     ("urdf-missing-file", ["generate", "--urdf", "/nonexistent/robot.urdf"], ["cannot read URDF/xacro file"]),
     ("urdf-tip-frame", ["generate", "--tip-frame", "hand"], ["no tip frame (link) 'hand'"]),
     ("urdf-base-joint", ["generate", "--base-joint", "slider"], ["no base joint 'slider'"]),
@@ -177,6 +184,9 @@ CLI_CASES = [
     ("config-dt-above-T", ["simulate", "--config", config("[experiment]\nT = 0.001\ndt = 0.002\n")],
      ["must not exceed the sampling period"]),
     ("config-horizon-negative", ["simulate", "--config", config("[experiment]\nhorizon = -1.0\n")], ["horizon must be > 0"]),
+    ("config-integer-overflow", ["simulate", "--config", config("[experiment]\nhorizon = 1" + "0" * 400 + "\n")],
+     ["is too large for a number"]),
+    ("sweep-substeps", ["sweep", "--config", config("[experiment]\ndt = 1e-5\n")], ["exceeds 64"]),
     ("config-experiment-not-table", ["simulate", "--config", config("experiment = 5\n")], ["[experiment] must be a table"]),
     # --- experiment flags ---
     ("flag-horizon-inf", ["simulate", "--horizon", "inf"], ["horizon is infinite"]),
@@ -222,6 +232,7 @@ CLI_CASES = [
     ("gra-not-utf8", ["gra", csv(b"family,gain,value,x_j\nKp,Kp,10,0.01\xff\n")], ["not UTF-8"]),
     ("gra-short-row", ["gra", csv("family,gain,value,x_j\nKp,Kp,10,0.01\nKp,Kp,20\n")], ["expected the 4 columns"]),
     ("gra-family-typo", ["gra", csv("family,gain,value,x_j\nKq,Kq,10,0.01\nKq,Kq,20,0.02\n")], ["unknown family 'Kq'"]),
+    ("gra-negative-gain", ["gra", csv("family,gain,value,x_j\nKp,Kp,-10,0.01\nKp,Kp,20,0.02\n")], ["Kp must be > 0"]),
     ("gra-zeta", ["gra", csv(GOOD_CSV), "--zeta", "2"], ["zeta must be in [0, 1]"]),
     ("gra-form", ["gra", csv(GOOD_CSV), "--form", "other"], ["unknown form 'other'"]),
     # --- sweep, tune, verify ---
@@ -345,6 +356,37 @@ def test_an_unexpected_exception_is_an_internal_error(monkeypatch, capsys):
     monkeypatch.setenv("OSCARM_DEBUG", "1")
     with pytest.raises(KeyError):
         cli.main(["clean"])
+
+
+def test_an_internal_error_exits_70_like_any_bug(monkeypatch, capsys):
+    import oscarm.cli as cli
+    from oscarm.errors import InternalError
+
+    def inconsistent(args):
+        raise InternalError("a state never reached")
+
+    monkeypatch.setattr(cli, "cmd_clean", inconsistent)
+    code, out, err = run_cli(["clean"], capsys)
+    assert code == 70 and err.startswith("oscarm: internal error: InternalError: a state never reached")
+
+
+def test_numpy_scalars_are_the_values_they_hold():
+    from oscarm.experiment import Experiment
+
+    e = Experiment(delay=np.True_, horizon=np.int64(1), noise_seed=np.int64(3), dls_damping=np.float32(0.5))
+    assert e.delay is True and e.horizon == 1 and e.noise_seed == 3 and e.dls_damping == 0.5
+
+
+def test_a_staging_folder_of_another_output_is_not_swept(tmp_path):
+    """--out res must not take .oscarm-out-res-99999-<pid>-<x>, the live staging of --out res-99999."""
+    import os
+
+    from oscarm.runtime.output import write_outputs
+
+    live = tmp_path / f".oscarm-out-res-99999-{os.getpid()}-abcd"
+    live.mkdir()
+    write_outputs(tmp_path / "res", {"a.txt": lambda path: path.write_text("x")})
+    assert live.exists()
 
 
 def test_an_os_error_is_a_one_line_error(monkeypatch, capsys, tmp_path):

@@ -114,7 +114,8 @@ def test_stored_trajectories_beyond_the_bound_are_refused_before_any_work():
     long = Experiment(horizon=3e4)
     assert sim.loop.memory_bytes(1, long) == (3 * 10**7 + 1) * 25 * 8
     with pytest.raises(InvalidValue, match=r"1 designs x 30000001 samples needs 6\.0 GB \(bound .* GB, min\(4 GiB, "
-                                           r"RAM / 4\)\): keep only the metrics .*allow_large=True / --allow-large"):
+                                           r"RAM / 4\)\): keep only the metrics .*allow_large=True "
+                                           r"\(oscarm simulate --allow-large\)"):
         sim.with_experiment(long).run(GAINS)
     # Metrics alone are never refused; measurement noise is drawn for every sample: 3e7 x 6 x 8 B.
     assert sim.loop.memory_bytes(1, long, store_trajectories=False) == 0

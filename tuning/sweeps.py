@@ -150,6 +150,8 @@ def read_measurements(path: str | Path) -> tuple[dict[str, list[float]], dict[st
             raise InvalidValue(f"{path}:{line}: a row of family {family} varies {gain}; a family's rows vary its own "
                                "gain")
         value = checks.number(row["value"], f"{path}:{line}: value", parse_strings=True)
+        if value < 0 or (value == 0 and gain != "Ki"):  # Eq. 22: kp, kd > 0, ki >= 0
+            raise InvalidValue(f"{path}:{line}: {gain} = {value:g}: {gain} must be {'>= 0' if gain == 'Ki' else '> 0'}")
         x_j = checks.number(row["x_j"], f"{path}:{line}: x_j", parse_strings=True)
         if x_j <= 0:
             raise InvalidValue(f"{path}:{line}: x_j must be > 0 (an RMS error in metres), got {x_j:g}")

@@ -176,7 +176,7 @@ def _number_of(value) -> float:
     try:
         return float(value) if value is not None else 0.0
     except (TypeError, ValueError):
-        raise InvalidValue(f"a URDF <dynamics> value is not a number ({value!r})") from None
+        raise InvalidValue(f"a URDF <dynamics> or <limit> value is not a number ({value!r})") from None
 
 
 def check_tree(urdf_xml: str, where: str) -> None:
@@ -198,6 +198,10 @@ def check_tree(urdf_xml: str, where: str) -> None:
     if duplicated:
         raise InvalidValue(f"{where}: link {duplicated[0]!r} is declared twice")
     parent_of: dict[str, str] = {}
+    joints = [joint.get("name") for joint in root.findall("joint")]
+    duplicated = sorted({n for n in joints if joints.count(n) > 1})
+    if duplicated:
+        raise InvalidValue(f"{where}: joint {duplicated[0]!r} is declared twice")
     for joint in root.findall("joint"):
         name = joint.get("name")
         ends = {}
@@ -258,10 +262,11 @@ def check_urdf(urdf_xml: str, params: ParameterSet):
     # yourdfpy logs through the root logger while it parses; the checks below report instead.
     logging.getLogger("yourdfpy").setLevel(logging.ERROR)
     try:
-        robot = yourdfpy.URDF.load(
-            io.StringIO(urdf_xml), build_scene_graph=True, load_meshes=False,
-            build_collision_scene_graph=False,
-        )
+        with np.errstate(invalid="ignore", divide="ignore"):  # a zero axis is refused below, in one line
+            robot = yourdfpy.URDF.load(
+                io.StringIO(urdf_xml), build_scene_graph=True, load_meshes=False,
+                build_collision_scene_graph=False,
+            )
     except Exception as exc:
         raise InvalidValue(f"{where}: the URDF does not load: {exc}") from None
     joints = {j.name: j for j in robot.robot.joints}
@@ -273,6 +278,12 @@ def check_urdf(urdf_xml: str, params: ParameterSet):
             )
         if joint.type in ("revolute", "prismatic") and joint.limit is None:
             raise InvalidValue(f"{where}: joint {joint.name!r} has no <limit>")
+        if joint.limit is not None and joint.type in ("revolute", "prismatic"):
+            lower, upper = (_number_of(x) for x in (joint.limit.lower, joint.limit.upper))
+            if not (np.isfinite(lower) and np.isfinite(upper)):
+                raise InvalidValue(f"{where}: joint {joint.name!r} has non-finite limits")
+            if lower > upper:
+                raise InvalidValue(f"{where}: joint {joint.name!r} has limits lower = {lower:g} > upper = {upper:g}")
         if joint.type != "fixed":
             axis = np.asarray(joint.axis if joint.axis is not None else (1.0, 0.0, 0.0), dtype=float)
             if not np.all(np.isfinite(axis)) or np.linalg.norm(axis) < 1e-9:

@@ -19,6 +19,8 @@ import re
 from pathlib import Path
 from typing import Iterable, Sequence
 
+import numpy as np
+
 from oscarm.errors import InvalidType, InvalidValue, file_problem
 
 #: Model names become folder and lock-file names: no path separators, no leading dot.
@@ -53,8 +55,11 @@ def number(raw: object, what: str, *, parse_strings: bool = False, finite: bool 
             value = float(raw.strip())
         except ValueError:
             raise InvalidValue(f"{what}: {raw!r} is not a number") from None
-    elif isinstance(raw, numbers.Real) and not isinstance(raw, bool):
-        value = float(raw)
+    elif isinstance(raw, numbers.Real) and not isinstance(raw, (bool, np.bool_)):
+        try:
+            value = float(raw)
+        except OverflowError:  # an integer beyond any double (TOML integers are unbounded)
+            raise InvalidValue(f"{what}: {raw} is too large for a number") from None
     else:
         raise InvalidType(f"{what}: {raw!r} is not a number")
     if math.isnan(value):
@@ -66,7 +71,7 @@ def number(raw: object, what: str, *, parse_strings: bool = False, finite: bool 
 
 def integer(raw: object, what: str, *, minimum: int | None = None, maximum: int | None = None) -> int:
     """``raw`` as an int (an int or a numpy integer, never a bool or a float), within bounds."""
-    if not isinstance(raw, numbers.Integral) or isinstance(raw, bool):
+    if not isinstance(raw, numbers.Integral) or isinstance(raw, (bool, np.bool_)):
         raise InvalidType(f"{what} must be an integer (got {raw!r})")
     value = int(raw)
     if (minimum is not None and value < minimum) or (maximum is not None and value > maximum):
@@ -78,7 +83,7 @@ def integer(raw: object, what: str, *, minimum: int | None = None, maximum: int 
 
 def boolean(raw: object, what: str) -> bool:
     """``raw`` if it is a boolean (Python's or numpy's); a string such as "no" is refused."""
-    if isinstance(raw, bool) or type(raw).__name__ == "bool_":
+    if isinstance(raw, (bool, np.bool_)):
         return bool(raw)
     raise InvalidType(f"{what} must be true or false (got {raw!r})")
 

@@ -23,7 +23,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "passive")
 
 import numpy as np  # noqa: E402
 
-from oscarm.errors import InvalidValue, OscarmError
+from oscarm.errors import InternalError, InvalidValue, OscarmError
 
 #: Options that take a comma-separated vector, which may start with '-' (``--q -0.5,1,0``).
 VECTOR_OPTIONS = ("--q", "--v", "--kp", "--kd", "--ki", "--step", "--start")
@@ -256,8 +256,10 @@ def _experiment_of_config(args):
     from dataclasses import replace
 
     from oscarm.experiment import Experiment, load_experiment
+    from oscarm.runtime.simulation import check_substeps
 
     experiment = load_experiment(args.config)[0] if args.config else Experiment()
+    check_substeps(experiment)  # before any kernel is built (sweeps and tuning take no --allow-large)
     q0 = _start_pose_option(args)
     return replace(experiment, initial_joints={**experiment.initial_joints, **q0}) if q0 else experiment
 
@@ -764,6 +766,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             warnings.simplefilter("default", OscarmWarning)
             warnings.showwarning = showwarning
             return args.run(args)
+    except InternalError as exc:  # a state oscarm should never reach: a bug, like the last clause
+        return _internal_error(exc)
     except OscarmError as exc:
         print(f"oscarm: error: {_one_line(exc)}", file=sys.stderr)
         return 2
@@ -779,11 +783,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"oscarm: error: {_one_line(file_problem(exc))}", file=sys.stderr)
         return 2
     except Exception as exc:  # a bug: say so in one line, the traceback on request
-        if os.environ.get("OSCARM_DEBUG") == "1":
-            raise
-        print(f"oscarm: internal error: {type(exc).__name__}: {_one_line(exc)} (OSCARM_DEBUG=1 shows the traceback)",
-              file=sys.stderr)
-        return 70
+        return _internal_error(exc)
+
+
+def _internal_error(exc: Exception) -> int:
+    """A bug of ours in one line, exit status 70 (re-raised with OSCARM_DEBUG=1)."""
+    if os.environ.get("OSCARM_DEBUG") == "1":
+        raise exc
+    print(f"oscarm: internal error: {type(exc).__name__}: {_one_line(exc)} (OSCARM_DEBUG=1 shows the traceback)",
+          file=sys.stderr)
+    return 70
 
 
 def _one_line(exc: BaseException) -> str:

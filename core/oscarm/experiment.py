@@ -202,7 +202,7 @@ class Experiment:
         # numpy's scalars (np.float32(1e-3), np.int64(0)) are the numbers they hold.
         for f in fields(self):
             value = getattr(self, f.name)
-            if isinstance(value, np.generic) and not isinstance(value, (np.str_, np.bool_)):
+            if isinstance(value, np.generic) and not isinstance(value, np.str_):
                 object.__setattr__(self, f.name, value.item())
         if self.step is not None:
             step = np.atleast_1d(np.asarray(self.step, dtype=object)) if not isinstance(self.step, str) else None

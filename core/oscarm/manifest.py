@@ -170,6 +170,13 @@ def read_manifest(folder: str | Path, *, verify_files: Iterable[str] | None = No
     unlisted = [n for n in REQUIRED_FILES if not isinstance(files, dict) or not isinstance(files.get(n), str)]
     if unlisted:
         raise OscarmError(f"{folder} is corrupt or was edited: {MANIFEST} lists no checksum of {unlisted[0]}; {hint}")
+    # Files of the folder itself: a listed path elsewhere ("../x") would have it hash any file.
+    foreign = [n for n in files if not isinstance(n, str) or Path(n).name != n or n.startswith(".")]
+    if foreign:
+        raise OscarmError(f"{folder} is corrupt or was edited: {MANIFEST} lists {foreign[0]!r}, not a file of the "
+                          f"folder; {hint}")
+    if not isinstance(manifest["build"], dict):
+        raise OscarmError(f"{folder} is corrupt or was edited: {MANIFEST} has no build record; {hint}")
     digest = library_digest(manifest).encode()
     for name in (files if verify_files is None else list(verify_files)):
         file = folder / name
