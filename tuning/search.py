@@ -24,10 +24,8 @@ from oscarm.errors import InvalidValue
 from oscarm.experiment import Gains
 from oscarm.records import FrozenDict, freeze, freeze_array, jsonable
 from oscarm.runtime.simulation import BoundLoop
+from oscarm.tuning.study import UNCERTAIN_KINDS, montecarlo_factors
 from oscarm.tuning.sweeps import GAIN_FAMILIES, axis_gains
-
-#: The parameter kinds a Monte Carlo of model error scales.
-UNCERTAIN_KINDS = ("mass", "length", "stiffness")
 
 
 @dataclass(frozen=True)
@@ -225,7 +223,9 @@ def robustness(gains: Mapping[str, Mapping[str, float]], *, simulator: BoundLoop
     samples : int
         Number of draws.
     seed : int
-        Seed of ``numpy.random.default_rng``.
+        Seed: sample i draws from ``numpy.random.default_rng([seed, i])``
+        (:func:`oscarm.tuning.study.montecarlo_factors`), so sample i does not depend on how
+        many are drawn.
 
     Returns
     -------
@@ -243,10 +243,10 @@ def robustness(gains: Mapping[str, Mapping[str, float]], *, simulator: BoundLoop
         raise InvalidValue(f"samples must be >= 1 (got {samples!r})")
     names = tuple(sim.parameter_names)
     kinds = sim.parameter_kinds
-    rng = np.random.default_rng(seed)
     scaled = np.array([kinds[n] in UNCERTAIN_KINDS for n in names])
     factors = np.ones((samples, len(names)))
-    factors[:, scaled] = rng.uniform(1 - spread, 1 + spread, (samples, int(scaled.sum())))
+    # The stream of oscarm.tuning.study's Monte Carlo: sample i from default_rng([seed, i]).
+    factors[:, scaled] = montecarlo_factors(seed, spread, int(scaled.sum()), 0, samples)
     axes = tuple(sim.task_axes)
     G = Gains.of(*([gains[a][g] for a in axes] for g in GAIN_FAMILIES), m=len(axes))
     p = np.asarray(sim.p_plant)
