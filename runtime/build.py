@@ -40,6 +40,7 @@ from oscarm.checks import MODEL_NAME, model_name
 from oscarm.errors import FileProblem, InternalError, OscarmError, OscarmWarning, file_problem
 from oscarm.machine import cpu_flags, features_from_macros, missing_features
 from oscarm.manifest import (
+    FOLDER_NAME,
     LIBRARY,
     MANIFEST,
     MANIFEST_SCHEMA,
@@ -400,7 +401,9 @@ def build_cached(root: Path, name: str, digest: str, builder: Callable[[Path], d
 def clean(root: str | Path | None = None) -> list[Path]:
     """Remove every generated folder under ``root`` that no build holds; return what was removed.
 
-    Every folder, and every leftover of a killed build, is removed under its build lock, taken
+    Only what oscarm wrote is removed (build folders named ``<model>-<variant>-<hash>`` with a
+    manifest, and the private folders of builds); anything else is left alone and named in a
+    warning. Every folder, and every leftover of a killed build, is removed under its build lock, taken
     without waiting: a folder being built or rebuilt at this moment (its lock held by a live
     process) is skipped, kept whole, and named in one :class:`~oscarm.errors.OscarmWarning`,
     so a clean never breaks a build in progress nor waits for one. The lock files go too (each
@@ -428,19 +431,24 @@ def clean(root: str | Path | None = None) -> list[Path]:
         return removed
     if not root.is_dir():
         raise FileProblem(f"the generated-code folder {root} is a file, not a folder")
-    busy = []
+    busy, foreign = [], []
     for entry in sorted(root.iterdir()):
         if entry.name in ("README.md", LOCKS):
             continue
         private = _PRIVATE.match(entry.name)
         name = private["name"] if private else entry.name
-        if entry.is_dir() and not entry.is_symlink() and MODEL_NAME.match(name):
-            with _locked(root, name, wait=False, drop=not private) as held:
-                if not held:
-                    busy.append(entry.name)
-                    continue
-                _remove(entry)
-        else:  # a stray file: no build writes it
+        # Only what oscarm writes: a build folder (<model>-<variant>-<hash>, with its manifest)
+        # or a build's private folder. Anything else is someone's file in a folder that
+        # OSCARM_GENERATED_DIR named by mistake ($HOME, say): left alone, and said so.
+        ours = entry.is_dir() and not entry.is_symlink() and MODEL_NAME.match(name) and (
+            private or (FOLDER_NAME.match(entry.name) and (entry / MANIFEST).is_file()))
+        if not ours:
+            foreign.append(entry.name)
+            continue
+        with _locked(root, name, wait=False, drop=not private) as held:
+            if not held:
+                busy.append(entry.name)
+                continue
             _remove(entry)
         removed.append(entry)
     locks = root / LOCKS
@@ -458,6 +466,10 @@ def clean(root: str | Path | None = None) -> list[Path]:
     if busy:
         warnings.warn(OscarmWarning(f"clean kept {len(busy)} folder(s) a build is writing now: {', '.join(busy)}; "
                                     "run it again when the build ends"), stacklevel=2)
+    if foreign:
+        shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
+        warnings.warn(OscarmWarning(f"clean left {len(foreign)} entr{'y' if len(foreign) == 1 else 'ies'} of {root} "
+                                    f"alone that oscarm did not write: {shown}"), stacklevel=2)
     return removed
 
 

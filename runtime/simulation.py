@@ -32,7 +32,7 @@ from typing import Mapping
 
 import numpy as np
 
-from oscarm.checks import in_kind_range, thread_count
+from oscarm.checks import boolean, in_kind_range, thread_count
 from oscarm.errors import InvalidType, InvalidValue, OscarmError
 from oscarm.experiment import MAX_SUBSTEPS, Experiment, Gains
 from oscarm.manifest import (
@@ -638,6 +638,9 @@ class ClosedLoop:
             thread count out of range (:class:`~oscarm.errors.InvalidType` for one that is not
             an integer).
         """
+        for flag, value in (("store_trajectories", store_trajectories), ("allow_unstable", allow_unstable),
+                            ("allow_large", allow_large), ("progress", progress)):
+            boolean(value, flag)  # "no" is not False
         experiment = self.resolve(experiment)
         self.check(experiment)
         if nthreads is not None:

@@ -247,6 +247,7 @@ NAME = "demo-baked-0123456789abcdef"
 
 def _fake_build(tmp: Path) -> dict:
     (tmp / "payload").write_text("built")
+    (tmp / MANIFEST).write_text("{}")  # every build writes one (clean takes only such folders)
     return {"hash": "0123456789abcdef"}
 
 

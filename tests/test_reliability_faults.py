@@ -175,3 +175,23 @@ def test_outputs_are_all_or_nothing(tmp_path, monkeypatch):
     (killed / "a.txt").write_text("half")
     write_outputs(out, {"a.txt": text("new a")})
     assert contents()["a.txt"] == "new a" and not killed.exists()
+
+
+def test_clean_removes_only_what_oscarm_wrote(tmp_path):
+    """OSCARM_GENERATED_DIR pointed at a folder of one's own by mistake: clean takes the build
+    folders and build leftovers, and leaves (and names) everything else."""
+    from oscarm.errors import OscarmWarning
+    from oscarm.runtime.build import clean
+
+    build = tmp_path / "arm-baked-0123456789abcdef"
+    build.mkdir()
+    (build / "manifest.json").write_text("{}")
+    leftover = tmp_path / ".tmp-arm-baked-0123456789abcdef-k3j_x"
+    leftover.mkdir()
+    (tmp_path / "docs").mkdir()
+    (tmp_path / "thesis.txt").write_text("mine")
+    (tmp_path / "notes-baked-0123456789abcdef").mkdir()  # named like a build, no manifest: not ours
+    with pytest.warns(OscarmWarning, match="left 3 entries .* alone that oscarm did not write"):
+        removed = clean(tmp_path)
+    assert sorted(p.name for p in removed if p.name != ".locks") == sorted([build.name, leftover.name])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["docs", "notes-baked-0123456789abcdef", "thesis.txt"]

@@ -241,7 +241,10 @@ CLI_CASES = [
     ("tune-start-count", ["tune", "--start", "1,2"], ["--start needs 3 values"]),
     ("tune-axis", ["tune", "--axis", "z"], ["unknown axis 'z'"]),
     ("verify-samples-text", ["verify", "--samples", "abc"], ["--samples expects an integer"]),
-    ("verify-samples-zero", ["verify", "--samples", "0"], ["--samples must be >= 1"]),
+    ("verify-samples-zero", ["verify", "--samples", "0"], ["--samples must be between 1 and 1,000,000"]),
+    ("verify-samples-huge", ["verify", "--samples", "99999999999999999999"], ["--samples must be between 1 and"]),
+    ("flag-model-error-seed", ["simulate", "--model-error", "uniform:0.1:-1"], ["SEED an integer >= 0"]),
+    ("flag-model-error-parts", ["simulate", "--model-error", "uniform:0.1:1:junk"], ["expected uniform:WIDTH[:SEED]"]),
 ]
 
 
@@ -306,6 +309,10 @@ def _api_cases():
         ("grey-zeta", lambda: grey_relational_grades({"Kp": [0.1, 0.2]}, zeta=2.0), InvalidValue, "zeta"),
         ("grey-negative", lambda: grey_relational_grades({"Kp": [0.1, -0.2]}), InvalidValue, "x_j must be > 0"),
         ("model-error-spec", lambda: parse_model_error("m2=abc", ("m2",), {"m2": "mass"}), InvalidValue, "not a number"),
+        ("simulate-flag-string", lambda: oscarm.simulate(Experiment(horizon=0.01), allow_unstable="no"), InvalidType,
+         "allow_unstable must be true or false"),
+        ("compile-model-flag-string", lambda: oscarm.compile_model(parametric="no"), InvalidType,
+         "parametric must be true or false"),
         ("simulator-params-int", lambda: oscarm.Simulator(Experiment(), 5), InvalidType, "must be a path"),
         ("simulate-nthreads", lambda: oscarm.simulate(Experiment(horizon=0.01), nthreads=10**5), InvalidValue,
          "nthreads must be an integer between 1 and"),

@@ -69,7 +69,7 @@ def oscarm_compiled(description):
 
 
 @pytest.mark.parametrize("args, fragment", [
-    (["--samples", "0"], "--samples must be >= 1"),
+    (["--samples", "0"], "--samples must be between 1 and 1,000,000"),
     (["--samples", "x"], "--samples expects an integer"),
     (["--seed", "-1"], "--seed must be >= 0"),
 ])

@@ -64,9 +64,13 @@ def compile_model(params=None, overrides=None, *, parametric: bool = False, forc
     -------
     oscarm.runtime.CompiledModel
     """
+    from oscarm.checks import boolean
     from oscarm.generation import generate
     from oscarm.runtime import load
     from oscarm.urdf import load_description
+
+    boolean(parametric, "parametric")
+    boolean(force, "force")
 
     description = load_description(params, overrides)
     model = load(generate(description, parametric=parametric, force=force))

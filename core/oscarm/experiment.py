@@ -567,10 +567,14 @@ def parse_model_error(spec: str, names, kinds: Mapping[str, str]) -> dict[str, f
     if head in ("uniform", "normal"):
         parts = spec.split(":")
         try:
+            if len(parts) > 3:
+                raise ValueError
             width = float(parts[1])
             seed = int(parts[2]) if len(parts) > 2 else 0
+            if seed < 0:
+                raise ValueError
         except (IndexError, ValueError):
-            raise InvalidValue(f"model error {spec!r}: expected {head}:WIDTH[:SEED]") from None
+            raise InvalidValue(f"model error {spec!r}: expected {head}:WIDTH[:SEED] (SEED an integer >= 0)") from None
         if not (width >= 0 and math.isfinite(width)):
             raise InvalidValue(f"model error {spec!r}: the width must be a finite number >= 0")
         rng = np.random.default_rng(seed)

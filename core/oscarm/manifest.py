@@ -54,7 +54,7 @@ REBUILD_HINT = ("rebuild it with `oscarm generate --force` (dynamics; add --para
                 "or `oscarm generate --closed-loop --force` with the experiment's options (a closed-loop kernel), "
                 "or delete the folder: the next use rebuilds it")
 #: A generated folder's name: ``<model>-<label>-<16 hex digits>`` (oscarm.generation).
-_FOLDER_NAME = re.compile(r".+?-(?P<label>loop-baked|loop|parametric|baked)-[0-9a-f]{16}\Z")
+FOLDER_NAME = re.compile(r".+?-(?P<label>loop-baked|loop|parametric|baked)-[0-9a-f]{16}\Z")
 #: What rebuilds each kind of folder. A kernel is rebuilt by the experiment options it was made
 #: for (they set its hash); `oscarm generate --closed-loop` builds only the parametric kernel, so
 #: a baked one (a model not affine in its parameters) is rebuilt by the simulation that needs it.
@@ -74,7 +74,7 @@ _HINTS = {
 def rebuild_hint(folder: str | Path) -> str:
     """How to rebuild the generated folder ``folder``, told by its name (not by its manifest,
     which may be the corrupt part): one clause for the end of an error message."""
-    match = _FOLDER_NAME.match(Path(folder).name)
+    match = FOLDER_NAME.match(Path(folder).name)
     return _HINTS[match["label"]] if match else REBUILD_HINT
 
 

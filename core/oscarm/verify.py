@@ -25,6 +25,9 @@ from oscarm.records import jsonable
 from oscarm.runtime import CompiledModel, load
 from oscarm.urdf import frame_index
 
+#: The most random states one verify draws (each costs a Pinocchio evaluation per function:
+#: a million take minutes; more is a typo, and would exhaust memory).
+MAX_SAMPLES = 1_000_000
 #: Relative tolerance against Pinocchio, of the finite-difference checks, of fast against single.
 PINOCCHIO_RTOL = 1e-12
 FD_RTOL = 1e-6
@@ -301,8 +304,8 @@ def verify(description, *, samples: int = 100, seed: int = 0, progress: Callable
     -------
     Verification
     """
-    if samples < 1:
-        raise InvalidValue(f"--samples must be >= 1 (got {samples})")
+    if not 1 <= samples <= MAX_SAMPLES:
+        raise InvalidValue(f"--samples must be between 1 and {MAX_SAMPLES:,} (got {samples})")
     if seed < 0:
         raise InvalidValue(f"--seed must be >= 0 (got {seed})")
     say = progress or (lambda message: None)
