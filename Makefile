@@ -50,7 +50,7 @@ $(ROBOTS): pyproject.toml | $(STAMP)
 # --no-build-isolation with a persistent build folder: an unchanged bridge is not recompiled.
 $(STAMP): $(BUILD_INPUTS) | $(PY)
 	$(PY) -m pip install --quiet $(BUILD_REQS) "cmake>=3.24" "ninja>=1.10"
-	$(PY) -m pip install --quiet --no-build-isolation -Cbuild-dir=build --editable ".[test,lint]"
+	$(PY) -m pip install --quiet --no-build-isolation -Cbuild-dir=build --editable ".[test,lint,cluster]"
 	touch $(STAMP)
 
 clean:

@@ -54,7 +54,8 @@ def test_every_verb_that_runs_something_has_json_and_quiet():
 
     parser = build_parser()
     verbs = parser._subparsers._group_actions[0].choices
-    assert set(verbs) == {"generate", "eval", "verify", "simulate", "sweep", "gra", "tune", "reproduce", "bench", "clean"}
+    assert set(verbs) == {"generate", "eval", "verify", "simulate", "sweep", "gra", "tune", "reproduce", "bench", "clean",
+                          "grid", "montecarlo"}
     for name, sub in verbs.items():
         options = {o for a in sub._actions for o in a.option_strings}
         if name != "bench":

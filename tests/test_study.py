@@ -78,3 +78,77 @@ def test_bad_study_input_is_one_line(call, fragment):
     with pytest.raises(InvalidValue) as info:
         call()
     assert fragment in str(info.value) and "\n" not in str(info.value)
+
+
+def _read(folder):
+    from oscarm.tuning.study import read_study
+
+    table = read_study(folder)
+    return {name: table[name].to_numpy(zero_copy_only=False) for name in table.column_names}
+
+
+GRID = ["grid", "--kp", "10:60:3", "--kd", "5:20:3", "--ki", "0:400:3", "--axis", "x", "--horizon", "0.5", "--chunk", "7"]
+
+
+def test_the_grid_verb_writes_every_row_as_run_chunk_computes_it(sim, tmp_path, capsys):
+    import json
+
+    from test_bad_input import run_cli
+
+    out = tmp_path / "grid"
+    code, stdout, err = run_cli([*GRID, "--out", str(out), "--json"], capsys)
+    assert code == 0, err
+    summary = json.loads(stdout)
+    assert summary["designs"] == 27 and summary["chunks"] == 4
+    assert sorted(p.name for p in out.iterdir()) == ["_study.json", *(f"part-{s:012d}.parquet" for s in (0, 7, 14, 21))]
+    rows = _read(out)
+    plan = GridPlan(tuple(gain_values(10, 60, 3)), tuple(gain_values(5, 20, 3)), tuple(gain_values(0, 400, 3)), ("x",),
+                    tuple(sim.task_axes))
+    expected = run_chunk(plan, sim, 0, 27)
+    for name, column in expected.items():
+        if name == "diverged_reason":
+            assert [r or "" for r in rows[name]] == list(column)
+        else:
+            np.testing.assert_array_equal(rows[name], column, err_msg=name)  # NaN stored as null, read back as NaN
+    best = int(np.nanargmin(expected["rms_x"]))
+    assert summary["best"]["design"] == best and summary["best"]["rms"] == expected["rms_x"][best]
+
+
+def test_resume_computes_only_the_missing_parts_and_force_only_removes_the_studys_files(tmp_path, capsys):
+    from test_bad_input import assert_one_line_error, run_cli
+
+    out = tmp_path / "grid"
+    assert run_cli([*GRID, "--out", str(out), "--quiet"], capsys)[0] == 0
+    before = _read(out)
+    kept = out / "part-000000000007.parquet"
+    stamp = kept.stat().st_mtime_ns
+    (out / "part-000000000014.parquet").unlink()
+    assert_one_line_error(*run_cli([*GRID, "--out", str(out)], capsys), "is not empty", "--resume", "--force")
+    assert run_cli([*GRID, "--out", str(out), "--resume", "--quiet"], capsys)[0] == 0
+    assert kept.stat().st_mtime_ns == stamp  # not recomputed
+    after = _read(out)
+    for name in before:
+        np.testing.assert_array_equal(after[name], before[name], err_msg=name)
+    other = [a if a != "0:400:3" else "0:300:3" for a in GRID]
+    assert_one_line_error(*run_cli([*other, "--out", str(out), "--resume"], capsys), "holds another study")
+    (out / "mine.txt").write_text("not the study's")
+    assert run_cli([*other, "--out", str(out), "--force", "--quiet"], capsys)[0] == 0
+    assert (out / "mine.txt").read_text() == "not the study's"
+    assert _read(out)["Ki_x"].max() == 300.0
+
+
+@pytest.mark.parametrize("args, fragment", [
+    (["grid", "--kp", "10:5:3", "--kd", "5:20:2", "--ki", "0:1:2"], "--kp 10:5:3 is decreasing"),
+    (["grid", "--kp", "0:50:3", "--kd", "5:20:2", "--ki", "0:1:2", "--log"], "log spacing needs LO > 0"),
+    (["grid", "--kp", "abc", "--kd", "5:20:2", "--ki", "0:1:2"], "--kp expects LO:HI:N"),
+    (["grid", "--kp", "10:50:3", "--kd", "5:20:2", "--ki", "0:1:2", "--chunk", "0"], "chunk must be an integer >= 1"),
+    (["montecarlo", "--samples", "10", "--spread", "1.5"], "spread must be in (0, 1)"),
+    (["montecarlo", "--samples", "0", "--spread", "0.1"], "samples must be an integer >= 1"),
+    (["montecarlo", "--samples", "10", "--spread", "0.1", "--resume", "--force"], "alternatives"),
+])
+def test_bad_study_options_are_one_line(args, fragment, tmp_path, capsys):
+    from test_bad_input import assert_one_line_error, run_cli
+
+    out = tmp_path / "study"
+    assert_one_line_error(*run_cli([*args, "--horizon", "0.2", "--out", str(out)], capsys), fragment)
+    assert not any(out.glob("part-*"))

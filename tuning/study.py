@@ -222,3 +222,217 @@ def concatenate(chunks: list[Mapping[str, np.ndarray]]) -> dict[str, np.ndarray]
     """Chunks' columns joined in design order."""
     chunks = sorted(chunks, key=lambda c: int(c["design"][0]))
     return {name: np.concatenate([c[name] for c in chunks]) for name in chunks[0]}
+
+
+#: The study's description beside its parts.
+STUDY_FILE = "_study.json"
+#: Units of the columns, by column-name prefix (recorded in every part's schema metadata).
+UNITS = {"Kp": "1/s^2", "Kd": "1/s", "Ki": "1/s^3", "f": "1", "rms": "m", "settling_time": "s", "overshoot": "1",
+         "steady_state_error": "m", "base_rms": "m", "base_peak": "m", "effort_rms": "N or N m", "diverged_at": "s"}
+
+
+def part_name(start: int) -> str:
+    """The file of the chunk whose first design is ``start``."""
+    return f"part-{start:012d}.parquet"
+
+
+@dataclass(frozen=True)
+class StudyResult:
+    """A study written to ``out``: a Parquet dataset of one row per design.
+
+    Attributes
+    ----------
+    out : str
+        The folder (``part-<first design>.parquet`` files and ``_study.json``).
+    designs, chunks, diverged : int
+        Rows, parts, and the rows that diverged.
+    best : mapping or None
+        A grid's design of least mean RMS over its axes (its ``design``, gains and ``rms``, m).
+    seconds : float
+        Wall time of this run (the chunks it computed).
+    provenance : mapping
+        The study's inputs and the kernel's, as ``_study.json`` records them.
+    """
+
+    out: str
+    designs: int
+    chunks: int
+    diverged: int
+    best: Mapping | None
+    seconds: float
+    provenance: Mapping
+
+    def table(self, columns=None):
+        """Every part, in design order, as one ``pyarrow.Table`` (``columns``: only those)."""
+        return read_study(self.out, columns)
+
+    def as_dict(self) -> dict:
+        """JSON-able: out, designs, chunks, diverged, best, seconds, provenance."""
+        from oscarm.records import jsonable
+
+        return jsonable({"out": self.out, "designs": self.designs, "chunks": self.chunks, "diverged": self.diverged,
+                         "best": self.best, "seconds": self.seconds, "provenance": self.provenance})
+
+
+def read_study(out, columns=None):
+    """The parts of the study in ``out`` (only ``part-*.parquet``: other files in the folder are
+    not the study's), in design order, as one ``pyarrow.Table``.
+
+    Parameters
+    ----------
+    out : str or Path
+        The study folder.
+    columns : sequence of str, optional
+        Only these columns.
+
+    Returns
+    -------
+    pyarrow.Table
+    """
+    from pathlib import Path
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    parts = sorted(Path(out).glob("part-*.parquet"))
+    if not parts:
+        raise InvalidValue(f"study folder {out} has no parts")
+    return pa.concat_tables([pq.read_table(p, columns=columns) for p in parts])
+
+
+def _write_part(folder, start: int, columns: Mapping[str, np.ndarray], metadata: Mapping) -> None:
+    """One chunk's rows as ``part-<start>.parquet``, written under a temporary name and renamed."""
+    import json
+    import os
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    arrays = {}
+    for name, values in columns.items():
+        if name == "diverged_reason":
+            arrays[name] = pa.array([v or None for v in values.tolist()], type=pa.string())
+        elif values.dtype.kind == "f":
+            arrays[name] = pa.array(values, mask=np.isnan(values))  # NaN is null: no value, not a number
+        else:
+            arrays[name] = pa.array(values)
+    table = pa.table(arrays).replace_schema_metadata({"oscarm": json.dumps(metadata, sort_keys=True)})
+    final = folder / part_name(start)
+    tmp = folder / f".{final.name}.{os.getpid()}.tmp"
+    try:
+        pq.write_table(table, tmp)
+        os.replace(tmp, final)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        from oscarm.errors import file_problem
+
+        raise file_problem(exc, f"writing {final}") from None
+
+
+def _prepare_folder(out, study: Mapping, resume: bool, force: bool):
+    """The output folder, ready: created if missing or empty; a non-empty one only with
+    ``resume`` (the same study) or ``force`` (which removes the study's own files, nothing else)."""
+    import json
+    from pathlib import Path
+
+    from oscarm.errors import FileProblem, file_problem
+
+    out = Path(out)
+    if resume and force:
+        raise InvalidValue("--resume and --force are alternatives: give one")
+    if out.exists() and not out.is_dir():
+        raise FileProblem(f"study folder {out}: a file is in the way")
+    ours = [p for p in out.glob("*") if p.name == STUDY_FILE or p.name.startswith("part-")
+            or (p.name.startswith(".part-") and p.name.endswith(".tmp"))] if out.exists() else []
+    if out.exists() and any(out.iterdir()):
+        if force:
+            for p in ours:
+                p.unlink()
+        elif resume:
+            try:
+                recorded = json.loads((out / STUDY_FILE).read_text())
+            except (OSError, ValueError):
+                raise InvalidValue(f"study folder {out} has no readable {STUDY_FILE}: not a study to resume") from None
+            if recorded.get("study") != json.loads(json.dumps(study, sort_keys=True, default=str)):
+                raise InvalidValue(f"study folder {out} holds another study ({STUDY_FILE} differs): --resume continues "
+                                   "the same one; use another folder or --force")
+            for p in out.glob(".part-*.tmp"):
+                p.unlink()
+        else:
+            raise InvalidValue(f"study folder {out} is not empty: --resume to complete the study in it, --force to "
+                               "replace it")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise file_problem(exc, f"study folder {out}") from None
+    return out
+
+
+def run_study(plan: GridPlan | MonteCarloPlan, *, simulator: BoundLoop, out, study: Mapping, chunk: int = 10000,
+              resume: bool = False, force: bool = False, progress: bool = False) -> StudyResult:
+    """Run ``plan`` chunk by chunk on this machine, each chunk one batch on all cores, each
+    written as a part as soon as it is done (memory holds one chunk whatever the study's size).
+
+    Parameters
+    ----------
+    plan : GridPlan or MonteCarloPlan
+    simulator : BoundLoop
+    out : str or Path
+        The study folder.
+    study : mapping
+        The study's inputs (JSON-able), recorded in ``_study.json``; ``resume`` compares them.
+    chunk : int, default 10000
+        Designs per part.
+    resume, force : bool
+        Complete the parts missing from ``out``; or replace the study in it.
+    progress : bool
+        A progress bar over chunks on stderr.
+
+    Returns
+    -------
+    StudyResult
+    """
+    import json
+    import time
+
+    from importlib.metadata import version
+
+    chunk = checks.integer(chunk, "chunk", minimum=1)
+    for flag, value in (("resume", resume), ("force", force), ("progress", progress)):
+        checks.boolean(value, flag)
+    out = _prepare_folder(out, study, resume, force)
+    inputs = simulator.loop.manifest["inputs"]
+    provenance = {"oscarm": version("oscarm"), "kernel": simulator.loop.hash, "model": simulator.loop.manifest["model"],
+                  "casadi": inputs.get("casadi_version"), "pinocchio": inputs.get("pinocchio_version"),
+                  "numpy": np.__version__, "chunk": chunk}
+    record = {"study": json.loads(json.dumps(study, sort_keys=True, default=str)), "provenance": provenance}
+    (out / STUDY_FILE).write_text(json.dumps(record, indent=2, sort_keys=True))
+    metadata = {"units": UNITS, "provenance": {**provenance, "study": record["study"]}}
+    starts = list(range(0, plan.designs, chunk))
+    todo = [s for s in starts if not (out / part_name(s)).is_file()]
+    started = time.perf_counter()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(todo), unit="chunk", file=__import__("sys").stderr)
+    for start in todo:
+        _write_part(out, start, run_chunk(plan, simulator, start, min(start + chunk, plan.designs)), metadata)
+        if bar:
+            bar.update(1)
+    if bar:
+        bar.close()
+    table = read_study(out, columns=["design", "diverged", *(f"rms_{a}" for a in simulator.task_axes),
+                                        *(f"{g}_{a}" for g in GAIN_FAMILIES for a in simulator.task_axes)])
+    diverged = int(np.asarray(table["diverged"]).sum())
+    best = None
+    if isinstance(plan, GridPlan):
+        rms = np.column_stack([table[f"rms_{a}"].to_numpy(zero_copy_only=False) for a in plan.axes]).astype(float)
+        score = rms.mean(axis=1)  # NaN (not a candidate) where an axis has no RMS: unstable or diverged
+        if np.isfinite(score).any():
+            k = int(np.nanargmin(score))
+            a0 = plan.axes[0]
+            best = {"design": int(table["design"][k].as_py()), "Kp": table[f"Kp_{a0}"][k].as_py(),
+                    "Kd": table[f"Kd_{a0}"][k].as_py(), "Ki": table[f"Ki_{a0}"][k].as_py(), "rms": float(score[k])}
+    return StudyResult(str(out), table.num_rows, len(starts), diverged, best, round(time.perf_counter() - started, 3),
+                       provenance)

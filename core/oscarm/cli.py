@@ -523,6 +523,70 @@ def _shown(value, spec: str) -> str:
     return "-" if value is None else format(value, spec)
 
 
+def _range_option(text: str, name: str, log: bool) -> np.ndarray:
+    """``--kp LO:HI:N`` as its values."""
+    from oscarm.tuning.study import gain_values
+
+    parts = text.split(":")
+    try:
+        if len(parts) != 3:
+            raise ValueError
+        lo, hi, n = float(parts[0]), float(parts[1]), int(parts[2])
+    except ValueError:
+        raise InvalidValue(f"--{name} expects LO:HI:N (got {text!r})") from None
+    return gain_values(lo, hi, n, log=log, what=f"--{name}")
+
+
+def _study_output(args, result) -> int:
+    if args.json:
+        print(json.dumps(result.as_dict(), allow_nan=False))
+    elif not args.quiet:
+        best = f"; best {result.best}" if result.best else ""
+        print(f"wrote {result.designs} designs in {result.chunks} parts to {result.out} ({result.diverged} diverged, "
+              f"{result.seconds:g} s){best}")
+    return 0
+
+
+def cmd_grid(args) -> int:
+    from oscarm.simulation import Simulator
+    from oscarm.tuning.study import GridPlan, run_study
+
+    description = _description(args)
+    experiment, _ = _experiment(args, description)
+    sim = Simulator(experiment, description.params)
+    axes = _axes(args.axis, tuple(sim.task_axes))
+    values = {g: _range_option(getattr(args, g), g, args.log) for g in ("kp", "kd", "ki")}
+    plan = GridPlan(*(tuple(values[g]) for g in ("kp", "kd", "ki")), axes, tuple(sim.task_axes))
+    study = {"kind": "grid", "kp": args.kp, "kd": args.kd, "ki": args.ki, "log": args.log, "axes": list(axes),
+             "experiment": _jsonable(fields_of(sim.experiment)), "parameters": description.params.values()}
+    return _study_output(args, run_study(plan, simulator=sim, out=args.out, study=study, chunk=_count(args.chunk, "chunk"),
+                                         resume=args.resume, force=args.force, progress=not (args.quiet or args.json)))
+
+
+def cmd_montecarlo(args) -> int:
+    from oscarm.experiment import DEFAULT_GAINS, Gains
+    from oscarm.simulation import Simulator
+    from oscarm.tuning.study import UNCERTAIN_KINDS, MonteCarloPlan, run_study
+
+    description = _description(args)
+    experiment, _ = _experiment(args, description)
+    sim = Simulator(experiment, description.params)
+    m = len(sim.task_axes)
+    gains = Gains.of(*(_vector_option(getattr(args, g.lower()), g.lower(), m) if getattr(args, g.lower())
+                       else np.full(m, DEFAULT_GAINS[g]) for g in ("Kp", "Kd", "Ki")), m=m)
+    try:
+        spread = float(args.spread)
+    except ValueError:
+        raise InvalidValue(f"--spread expects a number in (0, 1) (got {args.spread!r})") from None
+    scaled = tuple(n for n in sim.parameter_names if sim.parameter_kinds[n] in UNCERTAIN_KINDS)
+    plan = MonteCarloPlan(_count(args.samples, "samples"), spread, _count(args.seed, "seed"), gains, scaled)
+    study = {"kind": "montecarlo", "samples": plan.samples, "spread": spread, "seed": plan.seed,
+             "gains": {g: getattr(gains, g)[0].tolist() for g in ("Kp", "Kd", "Ki")}, "scaled": list(scaled),
+             "experiment": _jsonable(fields_of(sim.experiment)), "parameters": description.params.values()}
+    return _study_output(args, run_study(plan, simulator=sim, out=args.out, study=study, chunk=_count(args.chunk, "chunk"),
+                                         resume=args.resume, force=args.force, progress=not (args.quiet or args.json)))
+
+
 def cmd_reproduce(args) -> int:
     from oscarm.experiment import load_experiment
     from oscarm.report import reproduce
@@ -709,6 +773,35 @@ def build_parser() -> argparse.ArgumentParser:
     start_pose_option(tu)
     tu.add_argument("--zn", action="store_true", help="also compare with Ziegler-Nichols (Eq. 31) over 20 s")
     tu.set_defaults(run=cmd_tune)
+
+    def study_options(p):
+        p.add_argument("--out", required=True, metavar="DIR", help="the study folder: part-*.parquet and _study.json")
+        p.add_argument("--chunk", default="10000", metavar="DESIGNS", help="designs per part; default 10000")
+        p.add_argument("--resume", action="store_true", help="compute only the parts missing from DIR (the same study)")
+        p.add_argument("--force", action="store_true", help="replace the study in DIR (its own files only)")
+
+    gd = verbs.add_parser("grid", help="every (Kp, Kd, Ki) of three ranges, streamed to a Parquet dataset")
+    model_options(gd)
+    experiment_options(gd)
+    for g, unit in (("kp", "1/s^2"), ("kd", "1/s"), ("ki", "1/s^3")):
+        gd.add_argument(f"--{g}", required=True, metavar="LO:HI:N", help=f"N values from LO to HI [{unit}]")
+    gd.add_argument("--log", action="store_true", help="geometric spacing (LO > 0)")
+    gd.add_argument("--axis", default="all", metavar="NAME[,NAME...]|all",
+                    help="task axes given these gains (the others at 40, 10, 0); default all")
+    study_options(gd)
+    gd.set_defaults(run=cmd_grid)
+
+    mc = verbs.add_parser("montecarlo", help="ACCTC under random model error, one row per sample, to a Parquet dataset")
+    model_options(mc)
+    experiment_options(mc)
+    mc.add_argument("--samples", required=True, metavar="N", help="number of samples")
+    mc.add_argument("--spread", required=True, metavar="S", help="factors from U(1 - S, 1 + S), 0 < S < 1")
+    mc.add_argument("--seed", default="0", metavar="SEED", help="sample i draws from default_rng([SEED, i]); default 0")
+    mc.add_argument("--kp", metavar="KX,KY", help="proportional gains per task axis [1/s^2]; default 40")
+    mc.add_argument("--kd", metavar="KX,KY", help="derivative gains [1/s]; default 10")
+    mc.add_argument("--ki", metavar="KX,KY", help="integral gains [1/s^3]; default 0")
+    study_options(mc)
+    mc.set_defaults(run=cmd_montecarlo)
 
     rp = verbs.add_parser("reproduce", help="run the paper's study and write a report with tables and figures")
     rp.add_argument("--out", default="out", metavar="DIR", help="report folder; default out/")
