@@ -394,7 +394,6 @@ def run_study(plan: GridPlan | MonteCarloPlan, *, simulator: BoundLoop, out, stu
     """
     import json
     import time
-
     from importlib.metadata import version
 
     chunk = checks.integer(chunk, "chunk", minimum=1)
