@@ -89,7 +89,7 @@ def test_sigkill_of_generate_force_at_several_moments_then_the_next_run_recovers
 
 
 @pytest.mark.slow
-def test_sigkill_of_reproduce_at_several_moments_then_the_next_run_recovers(tmp_path, generated_dir):
+def test_sigkill_of_reproduce_while_it_writes_then_the_next_run_recovers(tmp_path, generated_dir):
     out = tmp_path / "report"
     env = {**os.environ, "OSCARM_GENERATED_DIR": str(generated_dir)}
     cmd = [*OSCARM, "reproduce", "--quick", "--quiet", "--out", str(out)]
@@ -97,10 +97,11 @@ def test_sigkill_of_reproduce_at_several_moments_then_the_next_run_recovers(tmp_
     def staging():
         return [p for p in tmp_path.iterdir() if p.name.startswith(".oscarm-out-")]
 
-    for ready in (lambda t: t > 1.0,  # during the study
-                  lambda t: any(len(list(p.iterdir())) >= 3 for p in staging())):  # while writing the report
-        _kill_when(cmd, env, ready)
-        assert not out.exists()  # all or nothing: no report until every file of it is written
+    # While writing the report: its first files are staged (a kill during the study leaves
+    # nothing at all; this moment leaves the most behind).
+    _kill_when(cmd, env, lambda t: any(len(list(p.iterdir())) >= 3 for p in staging()))
+    assert not out.exists()  # all or nothing: no report until every file of it is written
+    assert staging()  # the killed run's staging folder, for the next run to sweep
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
     results = json.loads((out / "results.json").read_text())

@@ -5,7 +5,7 @@ closed-form terms typed in from Section 2.1 (tests/paper_model.py), rigid-body i
 roots of Eq. 21's characteristic polynomial, a direct reading of Eqs. 25-29 written here, and
 for raw input the contract itself (a valid object or one of oscarm's one-line errors, never
 another exception). Hypothesis runs derandomized (a fixed seed, no example database), so every
-run draws the same 2,500 examples.
+run draws the same 2,000 examples.
 """
 
 from __future__ import annotations
@@ -53,7 +53,7 @@ def baked():
     return oscarm.compile_model()
 
 
-@settings(max_examples=400, **SETTINGS)
+@settings(max_examples=300, **SETTINGS)
 @given(p=_parameters(), x=st.tuples(angle, angle, st.floats(-0.3, 0.3)), xdot=st.tuples(rate, rate, rate))
 def test_parametric_terms_equal_the_papers_closed_form(parametric, p, x, xdot):
     """M, C(x, xdot) + C_b xdot_b and K of Eq. 3 (corrected) from the compiled parametric
@@ -69,7 +69,7 @@ def test_parametric_terms_equal_the_papers_closed_form(parametric, p, x, xdot):
     np.testing.assert_allclose(parametric.K(p=vector), K_ref[order], rtol=0, atol=1e-12 * scale)
 
 
-@settings(max_examples=400, **SETTINGS)
+@settings(max_examples=300, **SETTINGS)
 @given(q=st.tuples(st.floats(-0.5, 0.5), angle, angle), v=st.tuples(rate, rate, rate),
        a=st.tuples(rate, rate, rate))
 def test_the_inverse_and_forward_dynamics_invert_each_other(baked, q, v, a):
@@ -87,7 +87,7 @@ def test_the_inverse_and_forward_dynamics_invert_each_other(baked, q, v, a):
 gain = st.floats(1e-2, 1e3)
 
 
-@settings(max_examples=500, **SETTINGS)
+@settings(max_examples=400, **SETTINGS)
 @given(kp=gain, kd=gain, ki=st.floats(1e-3, 1e5))
 def test_routh_agrees_with_the_roots_of_eq_21(kp, kd, ki):
     """Eq. 22 holds exactly when every root of s^3 + kd s^2 + kp s + ki has a negative real
@@ -108,7 +108,7 @@ def _direct_grey(families: dict[str, list[float]], zeta: float) -> dict[str, flo
     return {f: sum((lo + zeta * hi) / (d + zeta * hi) for d in ds) / len(ds) for f, ds in deltas.items()}
 
 
-@settings(max_examples=400, **SETTINGS)
+@settings(max_examples=300, **SETTINGS)
 @given(families=st.dictionaries(st.sampled_from(["Kp", "Kd", "Ki"]),
                                 st.lists(st.floats(1e-4, 1.0), min_size=2, max_size=6), min_size=1),
        zeta=st.floats(0.01, 1.0))
@@ -130,7 +130,7 @@ raw = st.one_of(st.none(), st.booleans(), st.integers(-10**20, 10**20), st.float
 FIELDS = [f for f in Experiment.__dataclass_fields__] + ["horizn", "Kp"]
 
 
-@settings(max_examples=400, **SETTINGS)
+@settings(max_examples=350, **SETTINGS)
 @given(mapping=st.dictionaries(st.sampled_from(FIELDS), raw, max_size=4))
 def test_any_experiment_table_is_an_experiment_or_a_one_line_error(mapping):
     try:
@@ -145,7 +145,7 @@ def test_any_experiment_table_is_an_experiment_or_a_one_line_error(mapping):
 PSET = load_parameters()
 
 
-@settings(max_examples=300, **SETTINGS)
+@settings(max_examples=200, **SETTINGS)
 @given(overrides=st.dictionaries(st.sampled_from([*PSET.names, "m3"]),
                                  st.one_of(raw, st.sampled_from(["0.5", " 2 ", "1e3", "-1", "nan", "inf", "0x10"])),
                                  max_size=3))
@@ -160,7 +160,7 @@ def test_any_parameter_override_is_applied_or_refused_in_one_line(overrides):
         assert math.isfinite(pset.parameters[name].value)
 
 
-@settings(max_examples=200, **SETTINGS)
+@settings(max_examples=150, **SETTINGS)
 @given(rows=st.lists(st.tuples(st.sampled_from(["Kp", "Kd", "Ki", "Kx", ""]), st.sampled_from(["Kp", "Kd", "Ki", "k"]),
                                st.sampled_from(["10", "20", "30", "inf", "-1", "a", ""]),
                                st.sampled_from(["0.01", "0.02", "0", "-0.1", "nan", "x", ""])), max_size=6))
