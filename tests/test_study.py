@@ -152,3 +152,28 @@ def test_bad_study_options_are_one_line(args, fragment, tmp_path, capsys):
     out = tmp_path / "study"
     assert_one_line_error(*run_cli([*args, "--horizon", "0.2", "--out", str(out)], capsys), fragment)
     assert not any(out.glob("part-*"))
+
+
+@pytest.mark.slow
+def test_a_local_dask_cluster_writes_the_same_rows_as_this_process(tmp_path, capsys):
+    """Two single-threaded Dask worker processes (a LocalCluster on 127.0.0.1), each loading
+    the kernel folder through the runtime alone: every column equal to the local run's."""
+    from test_bad_input import run_cli
+
+    for verb in (GRID, ["montecarlo", "--samples", "23", "--spread", "0.1", "--seed", "5", "--horizon", "0.5",
+                        "--chunk", "6"]):
+        local, dask = tmp_path / f"{verb[0]}-local", tmp_path / f"{verb[0]}-dask"
+        assert run_cli([*verb, "--out", str(local), "--quiet"], capsys)[0] == 0
+        code, _, err = run_cli([*verb, "--out", str(dask), "--quiet", "--workers", "2"], capsys)
+        assert code == 0, err
+        a, b = _read(local), _read(dask)
+        assert list(a) == list(b)
+        for name in a:
+            np.testing.assert_array_equal(b[name], a[name], err_msg=f"{verb[0]} {name}")
+
+
+def test_bad_worker_counts_are_one_line(tmp_path, capsys):
+    from test_bad_input import assert_one_line_error, run_cli
+
+    for workers, fragment in (("0", "workers must be an integer between 1 and"), ("two", "--workers expects an integer")):
+        assert_one_line_error(*run_cli([*GRID, "--out", str(tmp_path / "s"), "--workers", workers], capsys), fragment)

@@ -139,7 +139,8 @@ class MonteCarloPlan:
         return self.samples
 
 
-def run_chunk(plan: GridPlan | MonteCarloPlan, simulator: BoundLoop, start: int, stop: int) -> dict[str, np.ndarray]:
+def run_chunk(plan: GridPlan | MonteCarloPlan, simulator: BoundLoop, start: int, stop: int, *,
+              nthreads: int | None = None) -> dict[str, np.ndarray]:
     """Designs ``start <= i < stop`` of ``plan`` as named columns (one row each).
 
     Columns: ``design``; the gains per task axis (``Kp_x``, ``Kd_x``, ``Ki_x``, ...); for a Monte
@@ -156,6 +157,8 @@ def run_chunk(plan: GridPlan | MonteCarloPlan, simulator: BoundLoop, start: int,
         The kernel, experiment and plant.
     start, stop : int
         ``0 <= start < stop <= plan.designs``.
+    nthreads : int, optional
+        Threads of the batch (default: all cores; a Dask worker passes its own count).
 
     Returns
     -------
@@ -198,7 +201,7 @@ def run_chunk(plan: GridPlan | MonteCarloPlan, simulator: BoundLoop, start: int,
 
         base = sim.with_experiment(replace(sim.experiment, model_error={})) if p_ctrl is not None else sim
         run = base.run(Gains(gains.Kp[stable], gains.Kd[stable], gains.Ki[stable]), store_trajectories=False,
-                       **({"p_ctrl": p_ctrl[stable]} if p_ctrl is not None else {}))
+                       nthreads=nthreads, **({"p_ctrl": p_ctrl[stable]} if p_ctrl is not None else {}))
         m = run.metrics
         ok = ~m["diverged"]
         rows = np.flatnonzero(stable)
@@ -368,10 +371,63 @@ def _prepare_folder(out, study: Mapping, resume: bool, force: bool):
     return out
 
 
+#: Each Dask worker process's loaded kernels, by folder (a kernel loads once per process).
+_WORKER_KERNELS: dict = {}
+
+
+def _worker_chunk(folder: str, experiment, p_plant, plan, start: int, stop: int) -> dict[str, np.ndarray]:
+    """One chunk in a Dask worker: the kernel folder loaded through the runtime alone (no
+    CasADi, no Pinocchio), the batch on the worker's one thread."""
+    from oscarm.runtime.simulation import load_closed_loop
+
+    loop = _WORKER_KERNELS.get(folder)
+    if loop is None:
+        loop = _WORKER_KERNELS[folder] = load_closed_loop(folder)
+    return run_chunk(plan, loop.bind(experiment, p_plant), start, stop, nthreads=1)
+
+
+def _chunks_on_dask(plan, simulator: BoundLoop, todo: list[int], chunk: int, workers: int):
+    """(start, columns) of every chunk in ``todo``, computed on a Dask ``LocalCluster`` of
+    ``workers`` single-threaded worker processes, as they finish. At most two chunks per worker
+    are in flight, so the client holds a bounded number of results whatever the study's size."""
+    import logging
+
+    from distributed import Client, LocalCluster, as_completed
+
+    logging.getLogger("distributed").setLevel(logging.ERROR)
+    folder, experiment, p_plant = str(simulator.loop.folder), simulator.experiment, np.asarray(simulator.p_plant)
+    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        pending, first_design = iter(todo), {}
+
+        def submit(start):
+            stop = min(start + chunk, plan.designs)
+            future = client.submit(_worker_chunk, folder, experiment, p_plant, plan, start, stop, pure=False)
+            first_design[future.key] = start
+            return future
+
+        running = as_completed([submit(s) for s, _ in zip(pending, range(2 * workers))])
+        for future in running:
+            start = first_design.pop(future.key)
+            try:
+                columns = future.result()
+            except Exception as exc:  # a chunk that raises: its range and the error, in one line
+                from oscarm.errors import OscarmError
+
+                raise OscarmError(f"designs {start}..{min(start + chunk, plan.designs) - 1} failed on a worker: "
+                                  f"{type(exc).__name__}: {' '.join(str(exc).split())}") from None
+            following = next(pending, None)
+            if following is not None:
+                running.add(submit(following))
+            yield start, columns
+
+
 def run_study(plan: GridPlan | MonteCarloPlan, *, simulator: BoundLoop, out, study: Mapping, chunk: int = 10000,
-              resume: bool = False, force: bool = False, progress: bool = False) -> StudyResult:
-    """Run ``plan`` chunk by chunk on this machine, each chunk one batch on all cores, each
-    written as a part as soon as it is done (memory holds one chunk whatever the study's size).
+              resume: bool = False, force: bool = False, progress: bool = False,
+              workers: int | None = None) -> StudyResult:
+    """Run ``plan`` chunk by chunk, each chunk one batch, each written as a part as soon as it is
+    done (memory holds a few chunks whatever the study's size): on this machine's cores, or on
+    a Dask ``LocalCluster`` of ``workers`` single-threaded processes (the same rows, bit for bit).
 
     Parameters
     ----------
@@ -387,6 +443,8 @@ def run_study(plan: GridPlan | MonteCarloPlan, *, simulator: BoundLoop, out, stu
         Complete the parts missing from ``out``; or replace the study in it.
     progress : bool
         A progress bar over chunks on stderr.
+    workers : int, optional
+        Dask worker processes (one thread each); None: this process, OpenMP on all cores.
 
     Returns
     -------
@@ -397,6 +455,8 @@ def run_study(plan: GridPlan | MonteCarloPlan, *, simulator: BoundLoop, out, stu
     from importlib.metadata import version
 
     chunk = checks.integer(chunk, "chunk", minimum=1)
+    if workers is not None:
+        workers = checks.integer(workers, "workers", minimum=1, maximum=checks.max_threads())
     for flag, value in (("resume", resume), ("force", force), ("progress", progress)):
         checks.boolean(value, flag)
     out = _prepare_folder(out, study, resume, force)
@@ -415,8 +475,12 @@ def run_study(plan: GridPlan | MonteCarloPlan, *, simulator: BoundLoop, out, stu
         from tqdm import tqdm
 
         bar = tqdm(total=len(todo), unit="chunk", file=__import__("sys").stderr)
-    for start in todo:
-        _write_part(out, start, run_chunk(plan, simulator, start, min(start + chunk, plan.designs)), metadata)
+    if workers is not None:
+        done = _chunks_on_dask(plan, simulator, todo, chunk, workers)
+    else:
+        done = ((start, run_chunk(plan, simulator, start, min(start + chunk, plan.designs))) for start in todo)
+    for start, columns in done:
+        _write_part(out, start, columns, metadata)  # only the client writes
         if bar:
             bar.update(1)
     if bar:

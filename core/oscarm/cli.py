@@ -560,7 +560,8 @@ def cmd_grid(args) -> int:
     study = {"kind": "grid", "kp": args.kp, "kd": args.kd, "ki": args.ki, "log": args.log, "axes": list(axes),
              "experiment": _jsonable(fields_of(sim.experiment)), "parameters": description.params.values()}
     return _study_output(args, run_study(plan, simulator=sim, out=args.out, study=study, chunk=_count(args.chunk, "chunk"),
-                                         resume=args.resume, force=args.force, progress=not (args.quiet or args.json)))
+                                         resume=args.resume, force=args.force, progress=not (args.quiet or args.json),
+                                         workers=None if args.workers is None else _count(args.workers, "workers")))
 
 
 def cmd_montecarlo(args) -> int:
@@ -584,7 +585,8 @@ def cmd_montecarlo(args) -> int:
              "gains": {g: getattr(gains, g)[0].tolist() for g in ("Kp", "Kd", "Ki")}, "scaled": list(scaled),
              "experiment": _jsonable(fields_of(sim.experiment)), "parameters": description.params.values()}
     return _study_output(args, run_study(plan, simulator=sim, out=args.out, study=study, chunk=_count(args.chunk, "chunk"),
-                                         resume=args.resume, force=args.force, progress=not (args.quiet or args.json)))
+                                         resume=args.resume, force=args.force, progress=not (args.quiet or args.json),
+                                         workers=None if args.workers is None else _count(args.workers, "workers")))
 
 
 def cmd_reproduce(args) -> int:
@@ -779,6 +781,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--chunk", default="10000", metavar="DESIGNS", help="designs per part; default 10000")
         p.add_argument("--resume", action="store_true", help="compute only the parts missing from DIR (the same study)")
         p.add_argument("--force", action="store_true", help="replace the study in DIR (its own files only)")
+        p.add_argument("--workers", metavar="N",
+                       help="run the chunks on a Dask LocalCluster of N single-threaded worker processes")
 
     gd = verbs.add_parser("grid", help="every (Kp, Kd, Ki) of three ranges, streamed to a Parquet dataset")
     model_options(gd)
