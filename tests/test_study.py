@@ -129,6 +129,8 @@ def test_resume_computes_only_the_missing_parts_and_force_only_removes_the_study
     after = _read(out)
     for name in before:
         np.testing.assert_array_equal(after[name], before[name], err_msg=name)
+    rechunked = [a if a != "7" else "5" for a in GRID]  # other part boundaries would overlap these
+    assert_one_line_error(*run_cli([*rechunked, "--out", str(out), "--resume"], capsys), "holds another study")
     other = [a if a != "0:400:3" else "0:300:3" for a in GRID]
     assert_one_line_error(*run_cli([*other, "--out", str(out), "--resume"], capsys), "holds another study")
     (out / "mine.txt").write_text("not the study's")

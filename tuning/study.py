@@ -459,6 +459,7 @@ def run_study(plan: GridPlan | MonteCarloPlan, *, simulator: BoundLoop, out, stu
         workers = checks.integer(workers, "workers", minimum=1, maximum=checks.max_threads())
     for flag, value in (("resume", resume), ("force", force), ("progress", progress)):
         checks.boolean(value, flag)
+    study = {**study, "chunk": chunk}  # the parts' boundaries: a resume with another chunk would overlap them
     out = _prepare_folder(out, study, resume, force)
     inputs = simulator.loop.manifest["inputs"]
     provenance = {"oscarm": version("oscarm"), "kernel": simulator.loop.hash, "model": simulator.loop.manifest["model"],
