@@ -174,8 +174,22 @@ def test_a_local_dask_cluster_writes_the_same_rows_as_this_process(tmp_path, cap
             np.testing.assert_array_equal(b[name], a[name], err_msg=f"{verb[0]} {name}")
 
 
-def test_bad_worker_counts_are_one_line(tmp_path, capsys):
+@pytest.mark.parametrize("options, fragment", [
+    (["--workers", "0"], "workers must be an integer between 1 and"),
+    (["--workers", "two"], "--workers expects an integer"),
+    (["--scheduler", "localhost:8786"], "a Dask scheduler address is tcp://HOST:PORT"),
+    (["--scheduler", "tcp://localhost:99999"], "a Dask scheduler address is tcp://HOST:PORT"),
+    (["--scheduler", "tcp://127.0.0.1:8786", "--workers", "2"], "alternatives"),
+    (["--scheduler", "tcp://127.0.0.1:8786", "--timeout", "0"], "timeout must be > 0 s"),
+    (["--scheduler", "tcp://127.0.0.1:9", "--timeout", "1"], "cannot reach the Dask scheduler at tcp://127.0.0.1:9 within 1 s"),
+])
+def test_bad_dask_options_are_one_line(options, fragment, tmp_path, capsys):
+    """Port 9 (discard) on 127.0.0.1 has no scheduler: refused within the timeout, in one line."""
+    import time
+
     from test_bad_input import assert_one_line_error, run_cli
 
-    for workers, fragment in (("0", "workers must be an integer between 1 and"), ("two", "--workers expects an integer")):
-        assert_one_line_error(*run_cli([*GRID, "--out", str(tmp_path / "s"), "--workers", workers], capsys), fragment)
+    started = time.monotonic()
+    assert_one_line_error(*run_cli([*GRID, "--out", str(tmp_path / "s"), *options], capsys), fragment)
+    assert time.monotonic() - started < 30
+    assert not any((tmp_path / "s").glob("part-*"))

@@ -13,13 +13,15 @@ stream.)
 
 from __future__ import annotations
 
+import re
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Mapping
 
 import numpy as np
 
 import oscarm.checks as checks
-from oscarm.errors import InvalidValue
+from oscarm.errors import FileProblem, InvalidValue
 from oscarm.experiment import DEFAULT_GAINS, Gains, routh_stable
 from oscarm.runtime.simulation import BoundLoop
 from oscarm.tuning.sweeps import GAIN_FAMILIES
@@ -386,18 +388,53 @@ def _worker_chunk(folder: str, experiment, p_plant, plan, start: int, stop: int)
     return run_chunk(plan, loop.bind(experiment, p_plant), start, stop, nthreads=1)
 
 
-def _chunks_on_dask(plan, simulator: BoundLoop, todo: list[int], chunk: int, workers: int):
-    """(start, columns) of every chunk in ``todo``, computed on a Dask ``LocalCluster`` of
-    ``workers`` single-threaded worker processes, as they finish. At most two chunks per worker
-    are in flight, so the client holds a bounded number of results whatever the study's size."""
+#: A Dask scheduler's address as --scheduler takes it.
+SCHEDULER_ADDRESS = re.compile(r"tcp://(?P<host>[A-Za-z0-9_.\-]+|\[[0-9A-Fa-f:]+\]):(?P<port>[0-9]{1,5})\Z")
+
+
+def check_scheduler(address: object) -> str:
+    """``address`` if it is ``tcp://HOST:PORT`` (a port 1..65535), else one line."""
+    match = SCHEDULER_ADDRESS.match(address) if isinstance(address, str) else None
+    if not match or not 1 <= int(match["port"]) <= 65535:
+        raise InvalidValue(f"a Dask scheduler address is tcp://HOST:PORT (got {address!r})")
+    return address
+
+
+@contextmanager
+def _dask_client(workers: int | None, scheduler: str | None, timeout: float):
+    """A client of a new ``LocalCluster`` of ``workers`` single-threaded processes, or of the
+    running scheduler at ``scheduler`` (reached within ``timeout`` s, or one line)."""
     import logging
 
-    from distributed import Client, LocalCluster, as_completed
+    from distributed import Client, LocalCluster
 
     logging.getLogger("distributed").setLevel(logging.ERROR)
+    if scheduler is None:
+        with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
+                Client(cluster) as client:
+            yield client
+        return
+    try:
+        client = Client(scheduler, timeout=f"{timeout}s")
+    except (OSError, TimeoutError) as exc:
+        raise FileProblem(f"cannot reach the Dask scheduler at {scheduler} within {timeout:g} s "
+                          f"({type(exc).__name__})") from None
+    with client:
+        yield client
+
+
+def _chunks_on_dask(plan, simulator: BoundLoop, todo: list[int], chunk: int, workers: int | None,
+                    scheduler: str | None = None, timeout: float = 10.0):
+    """(start, columns) of every chunk in ``todo``, computed on Dask as they finish: a
+    ``LocalCluster`` of ``workers`` single-threaded worker processes, or the cluster of
+    ``scheduler`` (whose workers must see the kernel folder: this machine, or a shared
+    filesystem). At most two chunks per worker are in flight, so the client holds a bounded
+    number of results whatever the study's size."""
+    from distributed import as_completed
+
     folder, experiment, p_plant = str(simulator.loop.folder), simulator.experiment, np.asarray(simulator.p_plant)
-    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
-            Client(cluster) as client:
+    with _dask_client(workers, scheduler, timeout) as client:
+        workers = workers or max(1, len(client.scheduler_info().get("workers", {})))
         pending, first_design = iter(todo), {}
 
         def submit(start):
@@ -424,7 +461,7 @@ def _chunks_on_dask(plan, simulator: BoundLoop, todo: list[int], chunk: int, wor
 
 def run_study(plan: GridPlan | MonteCarloPlan, *, simulator: BoundLoop, out, study: Mapping, chunk: int = 10000,
               resume: bool = False, force: bool = False, progress: bool = False,
-              workers: int | None = None) -> StudyResult:
+              workers: int | None = None, scheduler: str | None = None, timeout: float = 10.0) -> StudyResult:
     """Run ``plan`` chunk by chunk, each chunk one batch, each written as a part as soon as it is
     done (memory holds a few chunks whatever the study's size): on this machine's cores, or on
     a Dask ``LocalCluster`` of ``workers`` single-threaded processes (the same rows, bit for bit).
@@ -444,7 +481,13 @@ def run_study(plan: GridPlan | MonteCarloPlan, *, simulator: BoundLoop, out, stu
     progress : bool
         A progress bar over chunks on stderr.
     workers : int, optional
-        Dask worker processes (one thread each); None: this process, OpenMP on all cores.
+        Dask worker processes (one thread each) of a new ``LocalCluster``; None (and no
+        ``scheduler``): this process, OpenMP on all cores.
+    scheduler : str, optional
+        ``tcp://HOST:PORT`` of a running Dask scheduler (``dask scheduler``, ``dask worker``);
+        its workers must see the kernel folder. Not with ``workers``.
+    timeout : float, default 10
+        Seconds to reach ``scheduler``.
 
     Returns
     -------
@@ -455,8 +498,15 @@ def run_study(plan: GridPlan | MonteCarloPlan, *, simulator: BoundLoop, out, stu
     from importlib.metadata import version
 
     chunk = checks.integer(chunk, "chunk", minimum=1)
+    if workers is not None and scheduler is not None:
+        raise InvalidValue("--workers and --scheduler are alternatives: give one")
     if workers is not None:
         workers = checks.integer(workers, "workers", minimum=1, maximum=checks.max_threads())
+    if scheduler is not None:
+        scheduler = check_scheduler(scheduler)
+        timeout = checks.number(timeout, "timeout")
+        if timeout <= 0:
+            raise InvalidValue(f"timeout must be > 0 s (got {timeout:g})")
     for flag, value in (("resume", resume), ("force", force), ("progress", progress)):
         checks.boolean(value, flag)
     study = {**study, "chunk": chunk}  # the parts' boundaries: a resume with another chunk would overlap them
@@ -472,20 +522,22 @@ def run_study(plan: GridPlan | MonteCarloPlan, *, simulator: BoundLoop, out, stu
     todo = [s for s in starts if not (out / part_name(s)).is_file()]
     started = time.perf_counter()
     bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(todo), unit="chunk", file=__import__("sys").stderr)
-    if workers is not None:
-        done = _chunks_on_dask(plan, simulator, todo, chunk, workers)
+    if workers is not None or scheduler is not None:
+        done = _chunks_on_dask(plan, simulator, todo, chunk, workers, scheduler, timeout)
     else:
         done = ((start, run_chunk(plan, simulator, start, min(start + chunk, plan.designs))) for start in todo)
-    for start, columns in done:
-        _write_part(out, start, columns, metadata)  # only the client writes
+    try:
+        for start, columns in done:
+            _write_part(out, start, columns, metadata)  # only the client writes
+            if progress and bar is None:  # from the first chunk on: a refusal before it prints one line alone
+                from tqdm import tqdm
+
+                bar = tqdm(total=len(todo), unit="chunk", file=__import__("sys").stderr)
+            if bar:
+                bar.update(1)
+    finally:
         if bar:
-            bar.update(1)
-    if bar:
-        bar.close()
+            bar.close()
     table = read_study(out, columns=["design", "diverged", *(f"rms_{a}" for a in simulator.task_axes),
                                         *(f"{g}_{a}" for g in GAIN_FAMILIES for a in simulator.task_axes)])
     diverged = int(np.asarray(table["diverged"]).sum())

@@ -547,6 +547,16 @@ def _study_output(args, result) -> int:
     return 0
 
 
+def _dask_options(args) -> dict:
+    """--workers, --scheduler and --timeout as run_study's keywords."""
+    try:
+        timeout = float(args.timeout)
+    except ValueError:
+        raise InvalidValue(f"--timeout expects seconds (got {args.timeout!r})") from None
+    return {"workers": None if args.workers is None else _count(args.workers, "workers"), "scheduler": args.scheduler,
+            "timeout": timeout}
+
+
 def cmd_grid(args) -> int:
     from oscarm.simulation import Simulator
     from oscarm.tuning.study import GridPlan, run_study
@@ -561,7 +571,7 @@ def cmd_grid(args) -> int:
              "experiment": _jsonable(fields_of(sim.experiment)), "parameters": description.params.values()}
     return _study_output(args, run_study(plan, simulator=sim, out=args.out, study=study, chunk=_count(args.chunk, "chunk"),
                                          resume=args.resume, force=args.force, progress=not (args.quiet or args.json),
-                                         workers=None if args.workers is None else _count(args.workers, "workers")))
+                                         **_dask_options(args)))
 
 
 def cmd_montecarlo(args) -> int:
@@ -586,7 +596,7 @@ def cmd_montecarlo(args) -> int:
              "experiment": _jsonable(fields_of(sim.experiment)), "parameters": description.params.values()}
     return _study_output(args, run_study(plan, simulator=sim, out=args.out, study=study, chunk=_count(args.chunk, "chunk"),
                                          resume=args.resume, force=args.force, progress=not (args.quiet or args.json),
-                                         workers=None if args.workers is None else _count(args.workers, "workers")))
+                                         **_dask_options(args)))
 
 
 def cmd_reproduce(args) -> int:
@@ -783,6 +793,9 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--force", action="store_true", help="replace the study in DIR (its own files only)")
         p.add_argument("--workers", metavar="N",
                        help="run the chunks on a Dask LocalCluster of N single-threaded worker processes")
+        p.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                       help="run the chunks on a running Dask cluster (its workers must see the kernel folder)")
+        p.add_argument("--timeout", default="10", metavar="S", help="seconds to reach --scheduler; default 10")
 
     gd = verbs.add_parser("grid", help="every (Kp, Kd, Ki) of three ranges, streamed to a Parquet dataset")
     model_options(gd)
