@@ -537,7 +537,13 @@ def _range_option(text: str, name: str, log: bool) -> np.ndarray:
     return gain_values(lo, hi, n, log=log, what=f"--{name}")
 
 
-def _study_output(args, result) -> int:
+def _run_study(args, plan, sim, study: dict) -> int:
+    """Run a grid or Monte Carlo plan with the study options of ``args`` and print its summary."""
+    from oscarm.tuning.study import run_study
+
+    study = {**study, "experiment": _jsonable(fields_of(sim.experiment)), "parameters": sim.description.params.values()}
+    result = run_study(plan, simulator=sim, out=args.out, study=study, chunk=_count(args.chunk, "chunk"),
+                       resume=args.resume, force=args.force, progress=not (args.quiet or args.json), **_dask_options(args))
     if args.json:
         print(json.dumps(result.as_dict(), allow_nan=False))
     elif not args.quiet:
@@ -559,7 +565,7 @@ def _dask_options(args) -> dict:
 
 def cmd_grid(args) -> int:
     from oscarm.simulation import Simulator
-    from oscarm.tuning.study import GridPlan, run_study
+    from oscarm.tuning.study import GridPlan
 
     description = _description(args)
     experiment, _ = _experiment(args, description)
@@ -567,17 +573,14 @@ def cmd_grid(args) -> int:
     axes = _axes(args.axis, tuple(sim.task_axes))
     values = {g: _range_option(getattr(args, g), g, args.log) for g in ("kp", "kd", "ki")}
     plan = GridPlan(*(tuple(values[g]) for g in ("kp", "kd", "ki")), axes, tuple(sim.task_axes))
-    study = {"kind": "grid", "kp": args.kp, "kd": args.kd, "ki": args.ki, "log": args.log, "axes": list(axes),
-             "experiment": _jsonable(fields_of(sim.experiment)), "parameters": description.params.values()}
-    return _study_output(args, run_study(plan, simulator=sim, out=args.out, study=study, chunk=_count(args.chunk, "chunk"),
-                                         resume=args.resume, force=args.force, progress=not (args.quiet or args.json),
-                                         **_dask_options(args)))
+    study = {"kind": "grid", "kp": args.kp, "kd": args.kd, "ki": args.ki, "log": args.log, "axes": list(axes)}
+    return _run_study(args, plan, sim, study)
 
 
 def cmd_montecarlo(args) -> int:
     from oscarm.experiment import DEFAULT_GAINS, Gains
     from oscarm.simulation import Simulator
-    from oscarm.tuning.study import UNCERTAIN_KINDS, MonteCarloPlan, run_study
+    from oscarm.tuning.study import UNCERTAIN_KINDS, MonteCarloPlan
 
     description = _description(args)
     experiment, _ = _experiment(args, description)
@@ -592,11 +595,8 @@ def cmd_montecarlo(args) -> int:
     scaled = tuple(n for n in sim.parameter_names if sim.parameter_kinds[n] in UNCERTAIN_KINDS)
     plan = MonteCarloPlan(_count(args.samples, "samples"), spread, _count(args.seed, "seed"), gains, scaled)
     study = {"kind": "montecarlo", "samples": plan.samples, "spread": spread, "seed": plan.seed,
-             "gains": {g: getattr(gains, g)[0].tolist() for g in ("Kp", "Kd", "Ki")}, "scaled": list(scaled),
-             "experiment": _jsonable(fields_of(sim.experiment)), "parameters": description.params.values()}
-    return _study_output(args, run_study(plan, simulator=sim, out=args.out, study=study, chunk=_count(args.chunk, "chunk"),
-                                         resume=args.resume, force=args.force, progress=not (args.quiet or args.json),
-                                         **_dask_options(args)))
+             "gains": {g: getattr(gains, g)[0].tolist() for g in ("Kp", "Kd", "Ki")}, "scaled": list(scaled)}
+    return _run_study(args, plan, sim, study)
 
 
 def cmd_reproduce(args) -> int:
