@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import fcntl
 import functools
+import hashlib
 import json
 import os
 import platform
@@ -37,24 +38,34 @@ from pathlib import Path
 from typing import Callable, Iterator
 
 from oscarm.checks import MODEL_NAME, model_name
-from oscarm.errors import FileProblem, InternalError, OscarmError, OscarmWarning, file_problem
-from oscarm.machine import cpu_flags, features_from_macros, missing_features
+from oscarm.errors import FileProblem, InternalError, InvalidValue, OscarmError, OscarmWarning, file_problem
+from oscarm.machine import features_from_macros, missing_features
 from oscarm.manifest import (
     FOLDER_NAME,
     LIBRARY,
     MANIFEST,
     MANIFEST_SCHEMA,
     REBUILD_HINT,
+    UNSIGNED,
     SOURCE,
+    SOURCE_FILES,
+    build_key,
+    build_key_id,
     library_digest,
     manifest_sha256,
     read_manifest,
     sha256_file,
+    source_hash,
 )
 
 ENV_DIR = "OSCARM_GENERATED_DIR"
+#: The target the generated C is compiled for (GCC's -march): ``native`` unless this variable
+#: names one (``x86-64-v3``, say), for a library that must run on every node of a mixed cluster.
+ENV_MARCH = "OSCARM_MARCH"
+_MARCH = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}\Z")
 #: Optimisation flags for the generated C. No -ffast-math: results must match Pinocchio to
-#: 1e-10 and CasADi's virtual machine to 1e-12. The code links no Eigen, so -march=native is
+#: 1e-10 and CasADi's virtual machine to 1e-12. The target flag (-march=native, or
+#: $OSCARM_MARCH) goes after -O3 (:func:`compiler_identity`). The code links no Eigen, so -march=native is
 #: safe here (it is not for code that links Pinocchio's libraries). -fno-math-errno changes no
 #: result (nothing reads errno); without it sqrt keeps a call for setting errno, which stops a
 #: lane loop with a square root (damped least squares) from vectorising. -fno-trapping-math
@@ -62,7 +73,7 @@ ENV_DIR = "OSCARM_GENERATED_DIR"
 #: value-changing parts of -ffast-math): without it GCC may not if-convert a select whose value
 #: it computes only on one side (an addition "could trap"), which AVX-512's masked instructions
 #: absorb but AVX2 cannot, so on an AVX2 machine the emitted 8-lane step stayed scalar code.
-CFLAGS = ("-O3", "-march=native", "-fno-math-errno", "-fno-trapping-math", "-fPIC", "-shared", "-std=gnu11")
+CFLAGS = ("-O3", "-fno-math-errno", "-fno-trapping-math", "-fPIC", "-shared", "-std=gnu11")
 #: The checkout this module runs from, when it runs from one (an editable install).
 _CHECKOUT = Path(__file__).resolve().parent.parent
 #: The folder of lock files under the generated root.
@@ -125,6 +136,9 @@ def _run(cmd: list[str], what: str, cwd: Path | None = None, stdin: str | None =
 def compiler_identity(cc: tuple[str, ...] | None = None) -> dict:
     """This machine's C compiler as the hash and the manifest record it (cached per command).
 
+    The target is ``-march=native``, or ``-march=$OSCARM_MARCH`` where that is set
+    (:data:`ENV_MARCH`).
+
     Returns
     -------
     dict
@@ -133,15 +147,24 @@ def compiler_identity(cc: tuple[str, ...] | None = None) -> dict:
         -march) and ``target_features``: the CPU flags the resolved target needs
         (:func:`oscarm.machine.features_from_macros`), checked when a library is loaded.
     """
-    return _compiler_identity(tuple(cc) if cc else tuple(find_compiler()))
+    march = os.environ.get(ENV_MARCH) or "native"
+    if not _MARCH.match(march):
+        raise InvalidValue(f"{ENV_MARCH}={march!r} is not a -march target (native, x86-64-v3, znver3, ...)")
+    return _compiler_identity(tuple(cc) if cc else tuple(find_compiler()), march)
 
 
 @functools.lru_cache(maxsize=8)
-def _compiler_identity(cc: tuple[str, ...]) -> dict:
+def _compiler_identity(cc: tuple[str, ...], march_flag: str) -> dict:
     version = _run([*cc, "--version"], "querying the C compiler").splitlines()[0]
+    target_flag = f"-march={march_flag}"
+    if march_flag != "native":  # a target the compiler does not know: one line here, not at the first build
+        try:
+            _run([*cc, target_flag, "-fsyntax-only", "-x", "c", "-"], f"the C compiler with {target_flag}", stdin="")
+        except OscarmError as exc:
+            raise InvalidValue(f"{exc} (is {ENV_MARCH}={march_flag} a target this compiler knows?)") from None
     march = "unknown"
     try:
-        target = _run([*cc, "-march=native", "-Q", "--help=target"], "querying the target")
+        target = _run([*cc, target_flag, "-Q", "--help=target"], "querying the target")
         for line in target.splitlines():
             parts = line.split()
             if len(parts) >= 2 and parts[0] == "-march=":
@@ -150,9 +173,10 @@ def _compiler_identity(cc: tuple[str, ...]) -> dict:
     except OscarmError:
         pass
     try:
-        macros = _run([*cc, "-march=native", "-dM", "-E", "-x", "c", "-"], "querying the target's features", stdin="")
+        macros = _run([*cc, target_flag, "-dM", "-E", "-x", "c", "-"], "querying the target's features", stdin="")
     except OscarmError:  # a compiler that cannot tell: nothing to check at load time
         macros = ""
+    features = features_from_macros(macros)
     with tempfile.TemporaryDirectory() as tmp:
         probe = Path(tmp) / "omp.c"
         probe.write_text("#include <omp.h>\nint f(void){return omp_get_max_threads();}\n")
@@ -161,10 +185,10 @@ def _compiler_identity(cc: tuple[str, ...]) -> dict:
             openmp = True
         except OscarmError:
             openmp = False
-    flags = list(CFLAGS) + (["-fopenmp"] if openmp else [])
+    flags = [CFLAGS[0], target_flag, *CFLAGS[1:]] + (["-fopenmp"] if openmp else [])
     # GCC prefers 256-bit vectors even where AVX-512 exists; the SoA kernels are written for
     # 8 lanes of doubles.
-    if "avx512f" in cpu_flags():
+    if "avx512f" in features:
         flags.append("-mprefer-vector-width=512")
     libs = ["-lm"]
     with tempfile.TemporaryDirectory() as tmp:
@@ -177,7 +201,7 @@ def _compiler_identity(cc: tuple[str, ...]) -> dict:
         except OscarmError:
             pass
     return {"compiler": list(cc), "compiler_version": version, "flags": flags, "libs": libs, "openmp": openmp,
-            "target_isa": f"{platform.machine()}/{march}", "target_features": features_from_macros(macros)}
+            "target_isa": f"{platform.machine()}/{march}", "target_features": features}
 
 
 def compile_library(folder: Path, compiler: dict | None = None) -> dict:
@@ -206,10 +230,14 @@ def write_manifest(folder: Path, manifest: dict) -> dict:
     """Seal ``manifest`` and write it as ``manifest.json`` atomically (a reader sees the old or
     the new one, whole).
 
-    Sealing sets ``manifest["manifest_sha256"]`` (:func:`oscarm.manifest.manifest_sha256`) in
-    place; the sealed manifest is returned. Whoever changes a manifest on purpose (a test
+    Sealing sets, in place, the fields derived from the rest: ``source_hash`` and ``build_key``
+    (:func:`oscarm.manifest.source_hash`, :func:`oscarm.manifest.build_key`) and then
+    ``manifest_sha256`` (:func:`oscarm.manifest.manifest_sha256`); the sealed manifest is
+    returned. Whoever changes a manifest on purpose (a test
     simulating another machine's build record) writes it through here.
     """
+    manifest["source_hash"] = source_hash(manifest)
+    manifest["build_key"] = build_key(manifest.get("build"))
     manifest["manifest_sha256"] = manifest_sha256(manifest)
     tmp = folder / f".{MANIFEST}.{os.getpid()}.tmp"
     try:
@@ -263,6 +291,116 @@ def compile_folder(folder: str | Path, *, force: bool = False) -> dict:
         manifest["files"][LIBRARY] = sha256_file(library)
         write_manifest(folder, manifest)
     return manifest
+
+
+@dataclass(frozen=True)
+class KernelSource:
+    """A generated folder's sources and manifest, as bytes: what a machine without the folder (a
+    cluster worker with no shared filesystem) needs to build its library (:func:`build_source`).
+
+    Attributes
+    ----------
+    folder : str
+        Where the folder is on the machine that packed it (:func:`pack_source`).
+    manifest : dict
+        Its sealed manifest (with ``source_hash``, and the packer's ``build_key``).
+    files : dict of str to bytes
+        The :data:`~oscarm.manifest.SOURCE_FILES`.
+    oscarm : str
+        The oscarm version that packed it: a builder of another version refuses it.
+    """
+
+    folder: str
+    manifest: dict
+    files: dict
+    oscarm: str
+
+    @property
+    def source_hash(self) -> str:
+        return self.manifest["source_hash"]
+
+
+def pack_source(folder: str | Path) -> KernelSource:
+    """A generated folder's :class:`KernelSource` (its sources verified against the manifest)."""
+    from importlib.metadata import version
+
+    folder = Path(getattr(folder, "folder", folder))
+    manifest = read_manifest(folder, verify_files=SOURCE_FILES)
+    return KernelSource(str(folder), manifest, {n: (folder / n).read_bytes() for n in SOURCE_FILES}, version("oscarm"))
+
+
+def check_source(source: KernelSource) -> None:
+    """Refuse a :class:`KernelSource` whose manifest, seal, files or ``source_hash`` disagree, or
+    that another oscarm packed (one line)."""
+    from importlib.metadata import version
+
+    if not isinstance(source, KernelSource):
+        raise InvalidValue(f"a kernel source is a KernelSource (got {type(source).__name__})")
+    mine = version("oscarm")
+    if source.oscarm != mine:
+        raise OscarmError(f"the kernel source comes from oscarm {source.oscarm}, this is oscarm {mine}: install the "
+                          "client's version")
+    m = source.manifest
+    what = f"the kernel source of {Path(source.folder).name}"
+    if not isinstance(m, dict) or m.get("schema") != MANIFEST_SCHEMA or m.get("manifest_sha256") != manifest_sha256(m):
+        raise OscarmError(f"{what} is corrupt: its manifest is not sealed by this oscarm")
+    files = m.get("files") if isinstance(m.get("files"), dict) else {}
+    for name in SOURCE_FILES:
+        data = source.files.get(name) if isinstance(source.files, dict) else None
+        if not isinstance(data, bytes) or hashlib.sha256(data).hexdigest() != files.get(name):
+            raise OscarmError(f"{what} is corrupt: {name} does not match its checksum")
+    if m.get("source_hash") != source_hash(m) or library_digest(m).encode() not in source.files[SOURCE]:
+        raise OscarmError(f"{what} is corrupt: its source_hash or digest does not match its manifest")
+
+
+def build_source(source: KernelSource, root: str | Path | None = None) -> GeneratedModel:
+    """This machine's build of a :class:`KernelSource`: its library compiled here, once.
+
+    The folder is ``<model>-<label>-<source_hash>-<build key id>`` under ``root``: one per
+    source and per compiler, flags and target (:func:`oscarm.manifest.build_key`), built under
+    its own lock like every generated folder (:func:`build_cached`) and reused after. The
+    packer's own folder is used instead when it is in ``root`` already and its build key is
+    this machine's (a ``LocalCluster`` on the client's machine). Needs a C compiler, not
+    CasADi or Pinocchio.
+
+    Parameters
+    ----------
+    source : KernelSource
+        From :func:`pack_source`, checked (:func:`check_source`).
+    root : str or Path, optional
+        The generated-code folder (default: :func:`generated_root`).
+
+    Returns
+    -------
+    GeneratedModel
+    """
+    check_source(source)
+    root = Path(root) if root is not None else generated_root()
+    key = build_key(compiler_identity())
+    packed = Path(source.folder)
+    if packed.parent == root and source.manifest["build_key"] == key and packed.is_dir():
+        try:
+            manifest = read_manifest(packed, verify_files=[LIBRARY])
+            if manifest["source_hash"] == source.source_hash and manifest["build_key"] == key:
+                return GeneratedModel(packed, source.source_hash, True, manifest)
+        except OscarmError:
+            pass  # not usable here: build our own
+    match = FOLDER_NAME.match(packed.name)
+    label = match["label"] if match else "loop"
+    name = f"{model_name(source.manifest['model'])}-{label}-{source.source_hash}-{build_key_id(key)}"
+
+    def builder(tmp: Path) -> dict:
+        started = time.perf_counter()
+        for file in SOURCE_FILES:
+            (tmp / file).write_bytes(source.files[file])
+        build = compile_library(tmp, compiler_identity())
+        signed = {k: v for k, v in source.manifest.items() if k not in UNSIGNED}
+        manifest = finish_manifest(tmp, {**signed, "build": build}, (*SOURCE_FILES, LIBRARY), started)
+        if manifest["source_hash"] != source.source_hash:
+            raise InternalError(f"building {name} changed its source_hash")
+        return manifest
+
+    return build_cached(root, name, source.source_hash, builder, force=False)
 
 
 def _make_folder(path: Path, what: str) -> None:
@@ -483,6 +621,7 @@ def _remove(entry: Path) -> None:
         raise file_problem(exc, "cannot remove a generated folder") from None
 
 
-__all__ = ["CFLAGS", "ENV_DIR", "LOCKS", "GeneratedModel", "REBUILD_HINT", "build_cached", "clean", "compile_folder",
+__all__ = ["CFLAGS", "ENV_DIR", "ENV_MARCH", "LOCKS", "GeneratedModel", "KernelSource", "REBUILD_HINT", "build_cached",
+           "build_source", "check_source", "clean", "compile_folder", "pack_source",
            "compile_library", "compiler_identity", "find_compiler", "finish_manifest", "generated_root",
            "write_manifest"]

@@ -234,9 +234,16 @@ def test_a_sealed_folder_reads_back_and_its_digests_are_the_documented_ones(bake
 
     canonical = json.dumps(body, sort_keys=True, separators=(",", ":")).encode()
     assert manifest["manifest_sha256"] == hashlib.sha256(canonical).hexdigest() == manifest_sha256(manifest)
-    unsigned = {k: v for k, v in body.items() if k not in ("files", "created", "build_seconds", "build")}
+    unsigned = {k: v for k, v in body.items()
+                if k not in ("files", "created", "build_seconds", "build", "build_key", "source_hash")}
     digest = hashlib.sha256(json.dumps(unsigned, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
     assert digest == library_digest(manifest)
+    # source_hash: the digest and the sources' checksums, nothing of the build (README, "Studies on a cluster").
+    sources = {"digest": digest, "sources": {n: manifest["files"][n] for n in ("oscarm_model.c", "functions.json")}}
+    assert manifest["source_hash"] == hashlib.sha256(json.dumps(sources, sort_keys=True, separators=(",", ":"))
+                                                     .encode()).hexdigest()[:16]
+    assert manifest["build_key"] == {k: manifest["build"][k] for k in
+                                     ("compiler_version", "flags", "libs", "target_isa", "target_features")}
     assert baked._lib.oscarm_manifest_digest() is not None
 
 

@@ -13,8 +13,6 @@ stream.)
 
 from __future__ import annotations
 
-import re
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Mapping
 
@@ -24,6 +22,7 @@ import oscarm.checks as checks
 from oscarm.errors import FileProblem, InvalidValue
 from oscarm.experiment import DEFAULT_GAINS, Gains, routh_stable
 from oscarm.runtime.simulation import BoundLoop
+from oscarm.tuning.cluster import check_scheduler, chunks_on_dask
 from oscarm.tuning.sweeps import GAIN_FAMILIES
 
 #: The parameter kinds a Monte Carlo of model error scales.
@@ -373,92 +372,6 @@ def _prepare_folder(out, study: Mapping, resume: bool, force: bool):
     return out
 
 
-#: Each Dask worker process's loaded kernels, by folder (a kernel loads once per process).
-_WORKER_KERNELS: dict = {}
-
-
-def _worker_chunk(folder: str, experiment, p_plant, plan, start: int, stop: int) -> dict[str, np.ndarray]:
-    """One chunk in a Dask worker: the kernel folder loaded through the runtime alone (no
-    CasADi, no Pinocchio), the batch on the worker's one thread."""
-    from oscarm.runtime.simulation import load_closed_loop
-
-    loop = _WORKER_KERNELS.get(folder)
-    if loop is None:
-        loop = _WORKER_KERNELS[folder] = load_closed_loop(folder)
-    return run_chunk(plan, loop.bind(experiment, p_plant), start, stop, nthreads=1)
-
-
-#: A Dask scheduler's address as --scheduler takes it.
-SCHEDULER_ADDRESS = re.compile(r"tcp://(?P<host>[A-Za-z0-9_.\-]+|\[[0-9A-Fa-f:]+\]):(?P<port>[0-9]{1,5})\Z")
-
-
-def check_scheduler(address: object) -> str:
-    """``address`` if it is ``tcp://HOST:PORT`` (a port 1..65535), else one line."""
-    match = SCHEDULER_ADDRESS.match(address) if isinstance(address, str) else None
-    if not match or not 1 <= int(match["port"]) <= 65535:
-        raise InvalidValue(f"a Dask scheduler address is tcp://HOST:PORT (got {address!r})")
-    return address
-
-
-@contextmanager
-def _dask_client(workers: int | None, scheduler: str | None, timeout: float):
-    """A client of a new ``LocalCluster`` of ``workers`` single-threaded processes, or of the
-    running scheduler at ``scheduler`` (reached within ``timeout`` s, or one line)."""
-    import logging
-
-    from distributed import Client, LocalCluster
-
-    logging.getLogger("distributed").setLevel(logging.ERROR)
-    if scheduler is None:
-        with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
-                Client(cluster) as client:
-            yield client
-        return
-    try:
-        client = Client(scheduler, timeout=f"{timeout}s")
-    except (OSError, TimeoutError) as exc:
-        raise FileProblem(f"cannot reach the Dask scheduler at {scheduler} within {timeout:g} s "
-                          f"({type(exc).__name__})") from None
-    with client:
-        yield client
-
-
-def _chunks_on_dask(plan, simulator: BoundLoop, todo: list[int], chunk: int, workers: int | None,
-                    scheduler: str | None = None, timeout: float = 10.0):
-    """(start, columns) of every chunk in ``todo``, computed on Dask as they finish: a
-    ``LocalCluster`` of ``workers`` single-threaded worker processes, or the cluster of
-    ``scheduler`` (whose workers must see the kernel folder: this machine, or a shared
-    filesystem). At most two chunks per worker are in flight, so the client holds a bounded
-    number of results whatever the study's size."""
-    from distributed import as_completed
-
-    folder, experiment, p_plant = str(simulator.loop.folder), simulator.experiment, np.asarray(simulator.p_plant)
-    with _dask_client(workers, scheduler, timeout) as client:
-        workers = workers or max(1, len(client.scheduler_info().get("workers", {})))
-        pending, first_design = iter(todo), {}
-
-        def submit(start):
-            stop = min(start + chunk, plan.designs)
-            future = client.submit(_worker_chunk, folder, experiment, p_plant, plan, start, stop, pure=False)
-            first_design[future.key] = start
-            return future
-
-        running = as_completed([submit(s) for s, _ in zip(pending, range(2 * workers))])
-        for future in running:
-            start = first_design.pop(future.key)
-            try:
-                columns = future.result()
-            except Exception as exc:  # a chunk that raises: its range and the error, in one line
-                from oscarm.errors import OscarmError
-
-                raise OscarmError(f"designs {start}..{min(start + chunk, plan.designs) - 1} failed on a worker: "
-                                  f"{type(exc).__name__}: {' '.join(str(exc).split())}") from None
-            following = next(pending, None)
-            if following is not None:
-                running.add(submit(following))
-            yield start, columns
-
-
 def run_study(plan: GridPlan | MonteCarloPlan, *, simulator: BoundLoop, out, study: Mapping, chunk: int = 10000,
               resume: bool = False, force: bool = False, progress: bool = False,
               workers: int | None = None, scheduler: str | None = None, timeout: float = 10.0) -> StudyResult:
@@ -523,7 +436,7 @@ def run_study(plan: GridPlan | MonteCarloPlan, *, simulator: BoundLoop, out, stu
     started = time.perf_counter()
     bar = None
     if workers is not None or scheduler is not None:
-        done = _chunks_on_dask(plan, simulator, todo, chunk, workers, scheduler, timeout)
+        done = chunks_on_dask(run_chunk, plan, simulator, todo, chunk, workers, scheduler, timeout)
     else:
         done = ((start, run_chunk(plan, simulator, start, min(start + chunk, plan.designs))) for start in todo)
     try:
@@ -552,3 +465,113 @@ def run_study(plan: GridPlan | MonteCarloPlan, *, simulator: BoundLoop, out, stu
                     "Kd": table[f"Kd_{a0}"][k].as_py(), "Ki": table[f"Ki_{a0}"][k].as_py(), "rms": float(score[k])}
     return StudyResult(str(out), table.num_rows, len(starts), diverged, best, round(time.perf_counter() - started, 3),
                        provenance)
+
+
+def _study_record(kind: str, simulator: BoundLoop, **inputs) -> dict:
+    """What ``_study.json`` records of a study's inputs: its kind and plan, the experiment and the
+    plant's parameters (``--resume`` continues only a study whose record is the same)."""
+    from dataclasses import fields
+
+    from oscarm.records import config_value
+
+    experiment = {f.name: getattr(simulator.experiment, f.name) for f in fields(simulator.experiment)}
+    return config_value({"kind": kind, **inputs, "experiment": experiment,
+                         "parameters": dict(zip(simulator.parameter_names, simulator.p_plant))})
+
+
+def grid(kp, kd, ki, *, simulator: BoundLoop, axes="all", out, workers: int | None = None, scheduler: str | None = None,
+         chunk: int = 10000, resume: bool = False, force: bool = False, progress: bool = False,
+         timeout: float = 10.0) -> StudyResult:
+    """Every (Kp, Kd, Ki) of three value lists on ``axes``, written to ``out`` as a Parquet dataset.
+
+    The same gains on each of ``axes``, the other task axes at (40, 10, 0); design ``i`` is the
+    C-order index of (Kp, Kd, Ki), Ki fastest (:class:`GridPlan`). Every design has a row; those
+    that violate the Routh condition of Eq. 22 are not run (``routh_stable`` false, metrics null).
+    ``oscarm grid`` is this function.
+
+    Parameters
+    ----------
+    kp, kd, ki : sequence of float
+        The values of each gain (1/s^2, 1/s, 1/s^3); :func:`gain_values` spaces them.
+    simulator : BoundLoop
+        The kernel, experiment and plant (:class:`oscarm.simulation.Simulator`).
+    axes : str or sequence of str, default "all"
+        The task axes whose gains vary.
+    out : str or Path
+        The study folder: ``part-<first design:012d>.parquet`` files and ``_study.json``.
+    workers : int, optional
+        Run on a new Dask ``LocalCluster`` of this many single-threaded worker processes.
+    scheduler : str, optional
+        Run on the Dask cluster of the scheduler at ``tcp://HOST:PORT`` (no shared filesystem
+        needed). Neither: this process, OpenMP on every core.
+    chunk : int, default 10000
+        Designs per part (and per task on a cluster).
+    resume, force : bool, default False
+        Compute only the parts missing from ``out`` (the same study); or replace the study in it.
+    progress : bool, default False
+        A progress bar over chunks on stderr.
+    timeout : float, default 10
+        Seconds to reach ``scheduler``.
+
+    Returns
+    -------
+    StudyResult
+        With ``best``: the design of least mean RMS over ``axes``.
+    """
+    task_axes = tuple(simulator.task_axes)
+    if isinstance(axes, str):
+        axes = task_axes if axes == "all" else tuple(a.strip() for a in axes.split(","))
+    values = {}
+    for name, given in (("kp", kp), ("kd", kd), ("ki", ki)):
+        if isinstance(given, (str, bytes)) or not hasattr(given, "__len__"):
+            raise InvalidValue(f"{name} is a sequence of values (got {type(given).__name__}); gain_values spaces them")
+        values[name] = tuple(checks.number(v, name) for v in given)
+    plan = GridPlan(values["kp"], values["kd"], values["ki"], tuple(axes), task_axes)
+    record = _study_record("grid", simulator, **values, axes=list(plan.axes))
+    return run_study(plan, simulator=simulator, out=out, study=record, chunk=chunk, resume=resume, force=force,
+                     progress=progress, workers=workers, scheduler=scheduler, timeout=timeout)
+
+
+def montecarlo(samples: int, spread: float, seed: int, *, simulator: BoundLoop, gains: Gains | None = None, out,
+               workers: int | None = None, scheduler: str | None = None, chunk: int = 10000, resume: bool = False,
+               force: bool = False, progress: bool = False, timeout: float = 10.0) -> StudyResult:
+    """A Monte Carlo of model error: ``samples`` controller models, one gain design, to ``out``.
+
+    Design ``i`` scales every mass, length and stiffness of the controller's model
+    (:data:`UNCERTAIN_KINDS`) by a factor from U(1 - spread, 1 + spread), drawn with
+    ``numpy.random.default_rng([seed, i])``; the plant is exact. A row never depends on the
+    chunking or the worker. :func:`oscarm.tuning.search.robustness` draws the same stream.
+    ``oscarm montecarlo`` is this function.
+
+    Parameters
+    ----------
+    samples : int
+        Designs, >= 1.
+    spread : float
+        Half-width of the factors' range, in (0, 1).
+    seed : int
+        >= 0.
+    simulator : BoundLoop
+        A parametric kernel (a baked one has the controller's model compiled in: refused).
+    gains : Gains, optional
+        One design (default: (40, 10, 0) on every axis).
+    out, workers, scheduler, chunk, resume, force, progress, timeout
+        As for :func:`grid`.
+
+    Returns
+    -------
+    StudyResult
+    """
+    if not simulator.loop.parametric:
+        raise InvalidValue("montecarlo draws the controller's model per design, which needs a parametric kernel; this "
+                           "one is baked (the model's parameters enter non-affinely)")
+    m = len(simulator.task_axes)
+    gains = Gains.default(m) if gains is None else gains
+    if not isinstance(gains, Gains):
+        raise InvalidValue(f"gains is a Gains (got {type(gains).__name__})")
+    scaled = tuple(n for n in simulator.parameter_names if simulator.parameter_kinds[n] in UNCERTAIN_KINDS)
+    plan = MonteCarloPlan(samples, spread, seed, gains, scaled)
+    record = _study_record("montecarlo", simulator, samples=plan.samples, spread=float(plan.spread), seed=plan.seed,
+                           gains={g: getattr(gains, g)[0].tolist() for g in GAIN_FAMILIES}, scaled=list(scaled))
+    return run_study(plan, simulator=simulator, out=out, study=record, chunk=chunk, resume=resume, force=force,
+                     progress=progress, workers=workers, scheduler=scheduler, timeout=timeout)

@@ -537,13 +537,19 @@ def _range_option(text: str, name: str, log: bool) -> np.ndarray:
     return gain_values(lo, hi, n, log=log, what=f"--{name}")
 
 
-def _run_study(args, plan, sim, study: dict) -> int:
-    """Run a grid or Monte Carlo plan with the study options of ``args`` and print its summary."""
-    from oscarm.tuning.study import run_study
+def _study_options(args) -> dict:
+    """The study options of ``args`` (--out, --chunk, --resume, --force, --workers, --scheduler,
+    --timeout, the progress bar) as grid's and montecarlo's keywords."""
+    try:
+        timeout = float(args.timeout)
+    except ValueError:
+        raise InvalidValue(f"--timeout expects seconds (got {args.timeout!r})") from None
+    return {"out": args.out, "chunk": _count(args.chunk, "chunk"), "resume": args.resume, "force": args.force,
+            "progress": not (args.quiet or args.json), "workers": None if args.workers is None else
+            _count(args.workers, "workers"), "scheduler": args.scheduler, "timeout": timeout}
 
-    study = {**study, "experiment": _jsonable(fields_of(sim.experiment)), "parameters": sim.description.params.values()}
-    result = run_study(plan, simulator=sim, out=args.out, study=study, chunk=_count(args.chunk, "chunk"),
-                       resume=args.resume, force=args.force, progress=not (args.quiet or args.json), **_dask_options(args))
+
+def _print_study(args, result) -> int:
     if args.json:
         print(json.dumps(result.as_dict(), allow_nan=False))
     elif not args.quiet:
@@ -553,38 +559,28 @@ def _run_study(args, plan, sim, study: dict) -> int:
     return 0
 
 
-def _dask_options(args) -> dict:
-    """--workers, --scheduler and --timeout as run_study's keywords."""
-    try:
-        timeout = float(args.timeout)
-    except ValueError:
-        raise InvalidValue(f"--timeout expects seconds (got {args.timeout!r})") from None
-    return {"workers": None if args.workers is None else _count(args.workers, "workers"), "scheduler": args.scheduler,
-            "timeout": timeout}
-
-
-def cmd_grid(args) -> int:
+def _study_simulator(args):
     from oscarm.simulation import Simulator
-    from oscarm.tuning.study import GridPlan
 
     description = _description(args)
     experiment, _ = _experiment(args, description)
-    sim = Simulator(experiment, description.params)
+    return Simulator(experiment, description.params)
+
+
+def cmd_grid(args) -> int:
+    from oscarm.tuning.study import grid
+
+    sim = _study_simulator(args)
     axes = _axes(args.axis, tuple(sim.task_axes))
     values = {g: _range_option(getattr(args, g), g, args.log) for g in ("kp", "kd", "ki")}
-    plan = GridPlan(*(tuple(values[g]) for g in ("kp", "kd", "ki")), axes, tuple(sim.task_axes))
-    study = {"kind": "grid", "kp": args.kp, "kd": args.kd, "ki": args.ki, "log": args.log, "axes": list(axes)}
-    return _run_study(args, plan, sim, study)
+    return _print_study(args, grid(*values.values(), simulator=sim, axes=axes, **_study_options(args)))
 
 
 def cmd_montecarlo(args) -> int:
     from oscarm.experiment import DEFAULT_GAINS, Gains
-    from oscarm.simulation import Simulator
-    from oscarm.tuning.study import UNCERTAIN_KINDS, MonteCarloPlan
+    from oscarm.tuning.study import montecarlo
 
-    description = _description(args)
-    experiment, _ = _experiment(args, description)
-    sim = Simulator(experiment, description.params)
+    sim = _study_simulator(args)
     m = len(sim.task_axes)
     gains = Gains.of(*(_vector_option(getattr(args, g.lower()), g.lower(), m) if getattr(args, g.lower())
                        else np.full(m, DEFAULT_GAINS[g]) for g in ("Kp", "Kd", "Ki")), m=m)
@@ -592,11 +588,8 @@ def cmd_montecarlo(args) -> int:
         spread = float(args.spread)
     except ValueError:
         raise InvalidValue(f"--spread expects a number in (0, 1) (got {args.spread!r})") from None
-    scaled = tuple(n for n in sim.parameter_names if sim.parameter_kinds[n] in UNCERTAIN_KINDS)
-    plan = MonteCarloPlan(_count(args.samples, "samples"), spread, _count(args.seed, "seed"), gains, scaled)
-    study = {"kind": "montecarlo", "samples": plan.samples, "spread": spread, "seed": plan.seed,
-             "gains": {g: getattr(gains, g)[0].tolist() for g in ("Kp", "Kd", "Ki")}, "scaled": list(scaled)}
-    return _run_study(args, plan, sim, study)
+    return _print_study(args, montecarlo(_count(args.samples, "samples"), spread, _count(args.seed, "seed"),
+                                         simulator=sim, gains=gains, **_study_options(args)))
 
 
 def cmd_reproduce(args) -> int:

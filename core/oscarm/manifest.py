@@ -33,28 +33,36 @@ from oscarm.errors import MissingFile, OscarmError
 
 MANIFEST = "manifest.json"
 #: Version of the manifest's format; a folder of another schema is rebuilt, never guessed at.
-#: 3: ``manifest_sha256`` and the library's compiled-in digest.
-MANIFEST_SCHEMA = 3
+#: 3: ``manifest_sha256`` and the library's compiled-in digest. 4: ``source_hash`` and
+#: ``build_key`` (a folder's sources built elsewhere, :func:`source_hash`, :func:`build_key`).
+MANIFEST_SCHEMA = 4
 LIBRARY = "liboscarm_model.so"
 SOURCE = "oscarm_model.c"
 FUNCTIONS = "functions.json"
 #: The files every build writes: a manifest whose ``files`` lacks one of them is refused (an
 #: empty ``files`` would otherwise switch every checksum off).
 REQUIRED_FILES = (SOURCE, LIBRARY, FUNCTIONS)
+#: The files a folder's library is built from: what travels to a machine that builds it.
+SOURCE_FILES = (SOURCE, FUNCTIONS)
+#: The fields of a build record that decide what the compiled library is: who compiled it, with
+#: which flags, for which resolved target (the timing and the compiler's path do not).
+BUILD_KEY_FIELDS = ("compiler_version", "flags", "libs", "target_isa", "target_features")
 #: The C function of every generated library that returns :func:`library_digest` of its manifest.
 DIGEST_SYMBOL = "oscarm_manifest_digest"
 #: Top-level manifest fields the library's digest leaves out: what is only known after the build
 #: (the files' checksums, the timing, the ``build`` record, which
 #: :func:`oscarm.runtime.build.compile_folder` rewrites when it rebuilds the library on another
 #: machine) and the seal itself.
-UNSIGNED = ("files", "created", "build_seconds", "build", "manifest_sha256")
+UNSIGNED = ("files", "created", "build_seconds", "build", "build_key", "source_hash", "manifest_sha256")
 #: The rebuild hint of a corrupt folder whose kind is not known (:func:`rebuild_hint` names the
 #: one command for a folder it recognises).
 REBUILD_HINT = ("rebuild it with `oscarm generate --force` (dynamics; add --parametric for the parametric variant) "
                 "or `oscarm generate --closed-loop --force` with the experiment's options (a closed-loop kernel), "
                 "or delete the folder: the next use rebuilds it")
-#: A generated folder's name: ``<model>-<label>-<16 hex digits>`` (oscarm.generation).
-FOLDER_NAME = re.compile(r".+?-(?P<label>loop-baked|loop|parametric|baked)-[0-9a-f]{16}\Z")
+#: A generated folder's name: ``<model>-<label>-<16 hex digits>`` (oscarm.generation), or, for
+#: a folder built from another machine's sources (a cluster worker's,
+#: :func:`oscarm.runtime.build.build_source`), ``<model>-<label>-<source_hash>-<build key id>``.
+FOLDER_NAME = re.compile(r".+?-(?P<label>loop-baked|loop|parametric|baked)-[0-9a-f]{16}(?P<built>-[0-9a-f]{16})?\Z")
 #: What rebuilds each kind of folder. A kernel is rebuilt by the experiment options it was made
 #: for (they set its hash); `oscarm generate --closed-loop` builds only the parametric kernel, so
 #: a baked one (a model not affine in its parameters) is rebuilt by the simulation that needs it.
@@ -75,6 +83,8 @@ def rebuild_hint(folder: str | Path) -> str:
     """How to rebuild the generated folder ``folder``, told by its name (not by its manifest,
     which may be the corrupt part): one clause for the end of an error message."""
     match = FOLDER_NAME.match(Path(folder).name)
+    if match and match["built"]:
+        return "delete the folder: the next study that needs it builds it again from the client's sources"
     return _HINTS[match["label"]] if match else REBUILD_HINT
 
 
@@ -101,6 +111,29 @@ def library_digest(manifest: dict) -> str:
     the library (:data:`DIGEST_SYMBOL`): a manifest edited and re-sealed no longer matches it.
     """
     return hashlib.sha256(canonical_json({k: v for k, v in manifest.items() if k not in UNSIGNED})).hexdigest()
+
+
+def source_hash(manifest: dict) -> str:
+    """The identity of a folder's sources: 16 hex digits of the SHA-256 of its
+    :func:`library_digest` (the semantic fields) and the checksums of :data:`SOURCE_FILES`.
+
+    The same wherever the sources are built: the build record is not in it, so a worker that
+    compiles the client's sources with its own compiler keeps the client's ``source_hash``.
+    """
+    files = manifest.get("files") if isinstance(manifest.get("files"), dict) else {}
+    return hashlib.sha256(canonical_json({"digest": library_digest(manifest),
+                                          "sources": {n: files.get(n) for n in SOURCE_FILES}})).hexdigest()[:16]
+
+
+def build_key(build: dict) -> dict:
+    """The :data:`BUILD_KEY_FIELDS` of a build record (or of a compiler identity): what makes two
+    libraries of the same sources the same bytes of machine code."""
+    return {k: build.get(k) if isinstance(build, dict) else None for k in BUILD_KEY_FIELDS}
+
+
+def build_key_id(key: dict) -> str:
+    """16 hex digits of the SHA-256 of a :func:`build_key`, as a folder name carries it."""
+    return hashlib.sha256(canonical_json(key)).hexdigest()[:16]
 
 
 def sha256_file(path: Path) -> str:
@@ -161,11 +194,9 @@ def read_manifest(folder: str | Path, *, verify_files: Iterable[str] | None = No
         raise OscarmError(f"{folder} is corrupt or from another oscarm: {MANIFEST} has an unknown schema; {hint}")
     if manifest.get("manifest_sha256") != manifest_sha256(manifest):
         raise OscarmError(f"{folder} is corrupt or was edited: {MANIFEST} does not match its manifest_sha256; {hint}")
-    for key in ("hash", "files", "functions", "joint_names", "parametric", "build"):
+    for key in ("hash", "files", "functions", "joint_names", "parametric", "build", "source_hash", "build_key"):
         if key not in manifest:
             raise OscarmError(f"{folder} is corrupt: {MANIFEST} lacks {key!r}; {hint}")
-    if not isinstance(manifest["hash"], str) or not folder.name.endswith(manifest["hash"]):
-        raise OscarmError(f"{folder} is corrupt: its manifest belongs to another build; {hint}")
     files = manifest["files"]
     unlisted = [n for n in REQUIRED_FILES if not isinstance(files, dict) or not isinstance(files.get(n), str)]
     if unlisted:
@@ -177,6 +208,14 @@ def read_manifest(folder: str | Path, *, verify_files: Iterable[str] | None = No
                           f"folder; {hint}")
     if not isinstance(manifest["build"], dict):
         raise OscarmError(f"{folder} is corrupt or was edited: {MANIFEST} has no build record; {hint}")
+    if manifest["source_hash"] != source_hash(manifest) or manifest["build_key"] != build_key(manifest["build"]):
+        raise OscarmError(f"{folder} is corrupt or was edited: its source_hash or build_key does not match the rest "
+                          f"of {MANIFEST}; {hint}")
+    # The folder's own name: <model>-<label>-<hash>, or, built from another machine's sources,
+    # <model>-<label>-<source_hash>-<build key id>.
+    built = f"{manifest['source_hash']}-{build_key_id(manifest['build_key'])}"
+    if not isinstance(manifest["hash"], str) or not folder.name.endswith((f"-{manifest['hash']}", f"-{built}")):
+        raise OscarmError(f"{folder} is corrupt: its manifest belongs to another build; {hint}")
     digest = library_digest(manifest).encode()
     for name in (files if verify_files is None else list(verify_files)):
         file = folder / name

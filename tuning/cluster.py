@@ -1,0 +1,185 @@
+"""A study's chunks on Dask distributed: a ``LocalCluster`` here, or the workers of a running scheduler.
+
+The client sends each worker the kernel's *sources*, not a path: one
+:class:`~oscarm.runtime.build.KernelSource` (the C, the function table and the sealed
+manifest, a few hundred kB) per study, broadcast to every worker with
+``client.scatter(..., broadcast=True)``. A worker checks, once per process, that it runs the
+client's oscarm and has a C compiler (one line naming the worker otherwise), verifies the
+source's ``source_hash``, and builds the library into its own cache
+(:func:`oscarm.runtime.build.build_source`: ``<model>-loop-<source_hash>-<build key id>``, under
+its own lock), or uses a build it already has. No shared filesystem is needed, nor CasADi or
+Pinocchio on a worker: only oscarm's runtime, numpy and a C compiler.
+
+Rows are the same wherever a chunk runs: design ``i`` depends on ``i`` alone
+(:mod:`oscarm.tuning.study`), and a worker whose build key equals the client's runs the same
+machine code. A worker built for another target (another ``-march``, no FMA) agrees to
+rounding, not bit for bit (README, "Studies on a cluster").
+
+At most two chunks per worker thread are in flight: the client holds a bounded number of
+results whatever the study's size, and only the client writes them.
+"""
+
+from __future__ import annotations
+
+import re
+from contextlib import contextmanager
+from typing import Callable, Iterator
+
+import numpy as np
+
+from oscarm.errors import FileProblem, InvalidValue, OscarmError
+
+#: A Dask scheduler's address as --scheduler takes it.
+SCHEDULER_ADDRESS = re.compile(r"tcp://(?P<host>[A-Za-z0-9_.\-]+|\[[0-9A-Fa-f:]+\]):(?P<port>[0-9]{1,5})\Z")
+#: Chunks in flight per worker thread: one running, one queued behind it.
+IN_FLIGHT_PER_THREAD = 2
+
+
+def check_scheduler(address: object) -> str:
+    """``address`` if it is ``tcp://HOST:PORT`` (a port 1..65535), else one line."""
+    match = SCHEDULER_ADDRESS.match(address) if isinstance(address, str) else None
+    if not match or not 1 <= int(match["port"]) <= 65535:
+        raise InvalidValue(f"a Dask scheduler address is tcp://HOST:PORT (got {address!r})")
+    return address
+
+
+@contextmanager
+def dask_client(workers: int | None, scheduler: str | None, timeout: float) -> Iterator:
+    """A ``distributed.Client`` of a new ``LocalCluster`` of ``workers`` single-threaded
+    processes, or of the running scheduler at ``scheduler`` (reached within ``timeout`` s, or
+    one line)."""
+    import logging
+
+    from distributed import Client, LocalCluster
+
+    logging.getLogger("distributed").setLevel(logging.ERROR)
+    if scheduler is None:
+        with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
+                Client(cluster) as client:
+            yield client
+        return
+    try:
+        client = Client(scheduler, timeout=f"{timeout}s")
+    except (OSError, TimeoutError) as exc:
+        raise FileProblem(f"cannot reach the Dask scheduler at {scheduler} within {timeout:g} s "
+                          f"({type(exc).__name__})") from None
+    with client:
+        yield client
+
+
+#: Each worker process's loaded kernels, by source_hash (a kernel is built and loaded once per process).
+_WORKER_KERNELS: dict = {}
+
+
+def _worker_name() -> str:
+    from distributed import get_worker
+
+    try:
+        return f"worker {get_worker().address}"
+    except ValueError:
+        return "this process"
+
+
+def worker_kernel(source):
+    """The :class:`~oscarm.runtime.simulation.ClosedLoop` of a kernel source in this worker process:
+    the oscarm version and the compiler checked, the source verified, built here if this
+    process's cache has no build of it for this CPU, loaded once."""
+    from oscarm.runtime.build import build_source, check_source, compiler_identity
+    from oscarm.runtime.simulation import load_closed_loop
+
+    loop = _WORKER_KERNELS.get(getattr(source, "source_hash", None))
+    if loop is None:
+        try:
+            check_source(source)
+            compiler_identity()
+            loop = load_closed_loop(build_source(source).folder)
+        except OscarmError as exc:
+            raise OscarmError(f"{_worker_name()}: {exc}") from None
+        _WORKER_KERNELS[source.source_hash] = loop
+    return loop
+
+
+def worker_threads() -> int:
+    """Threads for one chunk's batch in this worker: its thread count shared by the chunks it runs
+    now (1 outside a worker); never ``os.cpu_count()``, which counts cores other workers use."""
+    from distributed import get_worker
+
+    try:
+        state = get_worker().state
+    except ValueError:
+        return 1
+    return max(1, state.nthreads // max(1, len(state.executing)))
+
+
+def _worker_chunk(run_chunk: Callable, source, experiment, p_plant, plan, start: int, stop: int) -> dict:
+    loop = worker_kernel(source)
+    return run_chunk(plan, loop.bind(experiment, p_plant), start, stop, nthreads=worker_threads())
+
+
+def chunks_on_dask(run_chunk: Callable, plan, simulator, todo: list[int], chunk: int, workers: int | None,
+                   scheduler: str | None = None, timeout: float = 10.0) -> Iterator[tuple[int, dict]]:
+    """``(start, columns)`` of every chunk of ``todo``, as the chunks finish, computed on Dask.
+
+    Parameters
+    ----------
+    run_chunk : callable
+        :func:`oscarm.tuning.study.run_chunk` (what a worker runs on each chunk).
+    plan : GridPlan or MonteCarloPlan
+    simulator : BoundLoop
+        The client's kernel, experiment and plant: its folder's sources go to the workers.
+    todo : list of int
+        The first design of each chunk to run.
+    chunk : int
+        Designs per chunk.
+    workers : int or None
+        Worker processes of a new ``LocalCluster`` (one thread each); None with ``scheduler``.
+    scheduler : str, optional
+        ``tcp://HOST:PORT`` of a running scheduler.
+    timeout : float
+        Seconds to reach it.
+
+    Raises
+    ------
+    OscarmError
+        If a chunk raises on a worker: its design range and the error, in one line. A chunk
+        whose worker dies is run again by Dask on another worker (up to Dask's
+        ``allowed-failures``), not reported.
+    """
+    from distributed import as_completed
+
+    from oscarm.runtime.build import pack_source
+
+    source = pack_source(simulator.loop.folder)
+    experiment, p_plant = simulator.experiment, np.asarray(simulator.p_plant)
+    with dask_client(workers, scheduler, timeout) as client:
+        shared = client.scatter(source, broadcast=True)
+        pending, first_design = iter(todo), {}
+        running = as_completed()
+
+        def fill():
+            # Re-read as workers join or leave: a cluster that grows gets more in flight.
+            threads = sum(w.get("nthreads", 1) for w in client.scheduler_info().get("workers", {}).values())
+            while len(first_design) < IN_FLIGHT_PER_THREAD * max(1, threads):
+                start = next(pending, None)
+                if start is None:
+                    return
+                future = client.submit(_worker_chunk, run_chunk, shared, experiment, p_plant, plan, start,
+                                       min(start + chunk, plan.designs), pure=False)
+                first_design[future.key] = start
+                running.add(future)
+
+        fill()
+        for future in running:
+            start = first_design.pop(future.key)
+            try:
+                columns = future.result()
+            except Exception as exc:  # a chunk that raises: its range and the error, in one line
+                kind = "" if isinstance(exc, OscarmError) else f"{type(exc).__name__}: "
+                raise OscarmError(f"designs {start}..{min(start + chunk, plan.designs) - 1} failed: "
+                                  f"{kind}{' '.join(str(exc).split())}") from None
+            fill()
+            yield start, columns
+
+
+__all__ = ["IN_FLIGHT_PER_THREAD", "SCHEDULER_ADDRESS", "check_scheduler", "chunks_on_dask", "dask_client",
+           "worker_kernel", "worker_threads"]
