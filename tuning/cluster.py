@@ -54,8 +54,10 @@ def dask_client(workers: int | None, scheduler: str | None, timeout: float) -> I
 
     logging.getLogger("distributed").setLevel(logging.ERROR)
     if scheduler is None:
-        with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
-                Client(cluster) as client:
+        # The workers' own log lines ("Compute Failed" and a traceback) would print beside the one
+        # line the client reports for a chunk that raises.
+        with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                          silence_logs=logging.CRITICAL) as cluster, Client(cluster) as client:
             yield client
         return
     try:
