@@ -6,6 +6,8 @@ a Monte Carlo, numpy's own generator for the draws, robustness for the Monte Car
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -118,14 +120,21 @@ def test_resume_computes_only_the_missing_parts_and_force_only_removes_the_study
     from test_bad_input import assert_one_line_error, run_cli
 
     out = tmp_path / "grid"
-    assert run_cli([*GRID, "--out", str(out), "--quiet"], capsys)[0] == 0
+    code, first, _ = run_cli([*GRID, "--out", str(out), "--json"], capsys)
+    assert code == 0
     before = _read(out)
     kept = out / "part-000000000007.parquet"
     stamp = kept.stat().st_mtime_ns
     (out / "part-000000000014.parquet").unlink()
     assert_one_line_error(*run_cli([*GRID, "--out", str(out)], capsys), "is not empty", "--resume", "--force")
-    assert run_cli([*GRID, "--out", str(out), "--resume", "--quiet"], capsys)[0] == 0
+    code, resumed, _ = run_cli([*GRID, "--out", str(out), "--resume", "--json"], capsys)
+    assert code == 0
     assert kept.stat().st_mtime_ns == stamp  # not recomputed
+    # The summary covers the kept parts too (read back one at a time), not only the one computed now.
+    first, resumed = json.loads(first), json.loads(resumed)
+    assert {k: resumed[k] for k in ("designs", "chunks", "diverged", "best")} == \
+        {k: first[k] for k in ("designs", "chunks", "diverged", "best")}
+    assert resumed["designs"] == 27 and resumed["best"] is not None
     after = _read(out)
     for name in before:
         np.testing.assert_array_equal(after[name], before[name], err_msg=name)

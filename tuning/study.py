@@ -1,26 +1,36 @@
-"""Studies bigger than one batch: gain grids and Monte Carlo of model error, in chunks of designs.
+"""Studies bigger than one batch: gain grids and Monte Carlo of model error, in chunks, to Parquet.
 
 A study is a *plan* (what design ``i`` is: its gains and, for a Monte Carlo, the factors of the
 controller's model) and a chunk runner (:func:`run_chunk`: designs ``start <= i < stop`` through
 the batched compiled loop, metrics only, as named columns). Design ``i`` depends on ``i`` alone,
 never on the chunking: a grid numbers its designs in C order of (Kp, Kd, Ki), Ki fastest; a
-Monte Carlo draws design ``i``'s factors from ``numpy.random.default_rng([seed, i])``. So any
-split of the designs into chunks, run in any order on any worker, gives the same rows, and a
-study can be resumed chunk by chunk. (Issue 12 builds the Parquet output, the verbs and the Dask
-scheduling on this; :func:`oscarm.tuning.search.robustness` already draws from the same
-stream.)
+Monte Carlo draws design ``i``'s factors from ``numpy.random.default_rng([seed, i])``
+(:func:`oscarm.tuning.search.robustness` draws the same stream). So any split of the designs
+into chunks, run in any order on any worker, gives the same rows, and a study can be resumed
+chunk by chunk.
+
+:func:`grid` and :func:`montecarlo` (the ``oscarm grid`` and ``oscarm montecarlo`` verbs) run a
+plan through :func:`run_study`: chunk by chunk, on this process's cores or on Dask
+(:mod:`oscarm.tuning.cluster`), each chunk written as a Parquet part by this process alone.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass, field, fields, replace
+from importlib.metadata import version
+from pathlib import Path
 from typing import Mapping
 
 import numpy as np
 
 import oscarm.checks as checks
-from oscarm.errors import FileProblem, InvalidValue
+from oscarm.errors import FileProblem, InvalidValue, file_problem
 from oscarm.experiment import DEFAULT_GAINS, Gains, routh_stable
+from oscarm.records import config_value, jsonable
 from oscarm.runtime.simulation import BoundLoop
 from oscarm.tuning.cluster import check_scheduler, chunks_on_dask
 from oscarm.tuning.sweeps import GAIN_FAMILIES
@@ -198,8 +208,6 @@ def run_chunk(plan: GridPlan | MonteCarloPlan, simulator: BoundLoop, start: int,
     diverged, diverged_at = np.zeros(n, bool), np.full(n, np.nan)
     reason = np.full(n, "", dtype=object)
     if stable.any():
-        from dataclasses import replace
-
         base = sim.with_experiment(replace(sim.experiment, model_error={})) if p_ctrl is not None else sim
         run = base.run(Gains(gains.Kp[stable], gains.Kd[stable], gains.Ki[stable]), store_trajectories=False,
                        nthreads=nthreads, **({"p_ctrl": p_ctrl[stable]} if p_ctrl is not None else {}))
@@ -272,8 +280,6 @@ class StudyResult:
 
     def as_dict(self) -> dict:
         """JSON-able: out, designs, chunks, diverged, best, seconds, provenance."""
-        from oscarm.records import jsonable
-
         return jsonable({"out": self.out, "designs": self.designs, "chunks": self.chunks, "diverged": self.diverged,
                          "best": self.best, "seconds": self.seconds, "provenance": self.provenance})
 
@@ -293,8 +299,6 @@ def read_study(out, columns=None):
     -------
     pyarrow.Table
     """
-    from pathlib import Path
-
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -306,9 +310,6 @@ def read_study(out, columns=None):
 
 def _write_part(folder, start: int, columns: Mapping[str, np.ndarray], metadata: Mapping) -> None:
     """One chunk's rows as ``part-<start>.parquet``, written under a temporary name and renamed."""
-    import json
-    import os
-
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -328,19 +329,12 @@ def _write_part(folder, start: int, columns: Mapping[str, np.ndarray], metadata:
         os.replace(tmp, final)
     except OSError as exc:
         tmp.unlink(missing_ok=True)
-        from oscarm.errors import file_problem
-
         raise file_problem(exc, f"writing {final}") from None
 
 
 def _prepare_folder(out, study: Mapping, resume: bool, force: bool):
     """The output folder, ready: created if missing or empty; a non-empty one only with
     ``resume`` (the same study) or ``force`` (which removes the study's own files, nothing else)."""
-    import json
-    from pathlib import Path
-
-    from oscarm.errors import FileProblem, file_problem
-
     out = Path(out)
     if resume and force:
         raise InvalidValue("--resume and --force are alternatives: give one")
@@ -376,8 +370,9 @@ def run_study(plan: GridPlan | MonteCarloPlan, *, simulator: BoundLoop, out, stu
               resume: bool = False, force: bool = False, progress: bool = False,
               workers: int | None = None, scheduler: str | None = None, timeout: float = 10.0) -> StudyResult:
     """Run ``plan`` chunk by chunk, each chunk one batch, each written as a part as soon as it is
-    done (memory holds a few chunks whatever the study's size): on this machine's cores, or on
-    a Dask ``LocalCluster`` of ``workers`` single-threaded processes (the same rows, bit for bit).
+    done (memory holds a few chunks whatever the study's size): on this machine's cores, on a
+    Dask ``LocalCluster`` of ``workers`` single-threaded processes, or on the cluster of
+    ``scheduler`` (the same rows, bit for bit, where the workers' build key is this machine's).
 
     Parameters
     ----------
@@ -398,7 +393,8 @@ def run_study(plan: GridPlan | MonteCarloPlan, *, simulator: BoundLoop, out, stu
         ``scheduler``): this process, OpenMP on all cores.
     scheduler : str, optional
         ``tcp://HOST:PORT`` of a running Dask scheduler (``dask scheduler``, ``dask worker``);
-        its workers must see the kernel folder. Not with ``workers``.
+        its workers build the kernel from the sources this process sends
+        (:mod:`oscarm.tuning.cluster`). Not with ``workers``.
     timeout : float, default 10
         Seconds to reach ``scheduler``.
 
@@ -406,10 +402,6 @@ def run_study(plan: GridPlan | MonteCarloPlan, *, simulator: BoundLoop, out, stu
     -------
     StudyResult
     """
-    import json
-    import time
-    from importlib.metadata import version
-
     chunk = checks.integer(chunk, "chunk", minimum=1)
     if workers is not None and scheduler is not None:
         raise InvalidValue("--workers and --scheduler are alternatives: give one")
@@ -439,41 +431,72 @@ def run_study(plan: GridPlan | MonteCarloPlan, *, simulator: BoundLoop, out, stu
         done = chunks_on_dask(run_chunk, plan, simulator, todo, chunk, workers, scheduler, timeout)
     else:
         done = ((start, run_chunk(plan, simulator, start, min(start + chunk, plan.designs))) for start in todo)
+    summary, computed = _Summary(plan), set()
     try:
         for start, columns in done:
             _write_part(out, start, columns, metadata)  # only the client writes
+            summary.add(columns)
+            computed.add(start)
             if progress and bar is None:  # from the first chunk on: a refusal before it prints one line alone
                 from tqdm import tqdm
 
-                bar = tqdm(total=len(todo), unit="chunk", file=__import__("sys").stderr)
+                bar = tqdm(total=len(todo), unit="chunk", file=sys.stderr)
             if bar:
                 bar.update(1)
     finally:
         if bar:
             bar.close()
-    table = read_study(out, columns=["design", "diverged", *(f"rms_{a}" for a in simulator.task_axes),
-                                        *(f"{g}_{a}" for g in GAIN_FAMILIES for a in simulator.task_axes)])
-    diverged = int(np.asarray(table["diverged"]).sum())
-    best = None
-    if isinstance(plan, GridPlan):
-        rms = np.column_stack([table[f"rms_{a}"].to_numpy(zero_copy_only=False) for a in plan.axes]).astype(float)
-        score = rms.mean(axis=1)  # NaN (not a candidate) where an axis has no RMS: unstable or diverged
+    for start in starts:  # the parts of earlier runs (--resume): one at a time
+        if start not in computed:
+            summary.add(_read_part(out / part_name(start), summary.columns(simulator.task_axes)))
+    return StudyResult(str(out), summary.rows, len(starts), summary.diverged, summary.best(),
+                       round(time.perf_counter() - started, 3), provenance)
+
+
+class _Summary:
+    """A study's row count, diverged rows and (a grid's) best design, gathered part by part, so the
+    client never holds more than one part for it whatever the study's size."""
+
+    def __init__(self, plan):
+        self.plan, self.rows, self.diverged, self._best = plan, 0, 0, None
+
+    def columns(self, task_axes) -> list[str]:
+        """The columns :meth:`add` reads."""
+        axes = self.plan.axes if isinstance(self.plan, GridPlan) else ()
+        return ["design", "diverged", *(f"rms_{a}" for a in axes), *(f"{g}_{axes[0]}" for g in GAIN_FAMILIES if axes)]
+
+    def add(self, columns: Mapping[str, np.ndarray]) -> None:
+        self.rows += len(columns["design"])
+        self.diverged += int(np.count_nonzero(columns["diverged"]))
+        if not isinstance(self.plan, GridPlan):
+            return
+        # Mean RMS over the grid's axes; NaN (not a candidate) where an axis has none: unstable or diverged.
+        score = np.column_stack([np.asarray(columns[f"rms_{a}"], dtype=float) for a in self.plan.axes]).mean(axis=1)
         if np.isfinite(score).any():
             k = int(np.nanargmin(score))
-            a0 = plan.axes[0]
-            best = {"design": int(table["design"][k].as_py()), "Kp": table[f"Kp_{a0}"][k].as_py(),
-                    "Kd": table[f"Kd_{a0}"][k].as_py(), "Ki": table[f"Ki_{a0}"][k].as_py(), "rms": float(score[k])}
-    return StudyResult(str(out), table.num_rows, len(starts), diverged, best, round(time.perf_counter() - started, 3),
-                       provenance)
+            candidate = (float(score[k]), int(columns["design"][k]))  # ties: the first design, as in one pass
+            if self._best is None or candidate < self._best[:2]:
+                a0 = self.plan.axes[0]
+                self._best = (*candidate, {g: float(columns[f"{g}_{a0}"][k]) for g in GAIN_FAMILIES})
+
+    def best(self) -> dict | None:
+        if self._best is None:
+            return None
+        rms, design, gains = self._best
+        return {"design": design, **gains, "rms": rms}
+
+
+def _read_part(path: Path, columns: list[str]) -> dict[str, np.ndarray]:
+    """One part's ``columns`` as arrays (null floats as NaN)."""
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(path, columns=columns)
+    return {name: table[name].to_numpy(zero_copy_only=False) for name in columns}
 
 
 def _study_record(kind: str, simulator: BoundLoop, **inputs) -> dict:
     """What ``_study.json`` records of a study's inputs: its kind and plan, the experiment and the
     plant's parameters (``--resume`` continues only a study whose record is the same)."""
-    from dataclasses import fields
-
-    from oscarm.records import config_value
-
     experiment = {f.name: getattr(simulator.experiment, f.name) for f in fields(simulator.experiment)}
     return config_value({"kind": kind, **inputs, "experiment": experiment,
                          "parameters": dict(zip(simulator.parameter_names, simulator.p_plant))})

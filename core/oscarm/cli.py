@@ -787,7 +787,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--workers", metavar="N",
                        help="run the chunks on a Dask LocalCluster of N single-threaded worker processes")
         p.add_argument("--scheduler", metavar="tcp://HOST:PORT",
-                       help="run the chunks on a running Dask cluster (its workers must see the kernel folder)")
+                       help="run the chunks on a running Dask cluster (whose workers build the kernel from the sources sent)")
         p.add_argument("--timeout", default="10", metavar="S", help="seconds to reach --scheduler; default 10")
 
     gd = verbs.add_parser("grid", help="every (Kp, Kd, Ki) of three ranges, streamed to a Parquet dataset")
