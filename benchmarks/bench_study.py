@@ -9,6 +9,8 @@ Three measurements, one run:
 - the client's peak memory for 10^7 designs (0.01 s horizon), polled in the client process of
   ``oscarm montecarlo --workers N`` (client and scheduler; the workers are separate
   processes, measured too);
+- the client's writing: parts of 10,000 rows written one after another (every part of a study
+  goes through the one client, so this rate bounds a study on a large cluster);
 - the per-chunk overhead: 400 chunks of 10 designs at 0.01 s, whose computing is negligible,
   locally and on the cluster, less a run of one chunk (the fixed cost: on Dask the cluster's
   start): the wall time per chunk is the overhead of a chunk (the batch call, writing its part;
@@ -84,6 +86,25 @@ def _client_memory(samples: int, workers: int) -> dict:
             "worker_peak_bytes": worker_peak, "parts": parts, "bytes_on_disk": size}
 
 
+def _write_rate(rows: int = 10000, parts: int = 20) -> dict:
+    """The client's rate of writing parts of ``rows`` rows (the bound of a study on a large
+    cluster: every part goes through this one writer)."""
+    from oscarm.experiment import Experiment, Gains
+    from oscarm.simulation import Simulator
+    from oscarm.tuning.study import UNCERTAIN_KINDS, UNITS, MonteCarloPlan, _write_part, run_chunk
+
+    sim = Simulator(Experiment(horizon=0.01))
+    scaled = tuple(n for n in sim.parameter_names if sim.parameter_kinds[n] in UNCERTAIN_KINDS)
+    columns = run_chunk(MonteCarloPlan(rows, 0.1, 1, Gains.default(len(sim.task_axes)), scaled), sim, 0, rows)
+    with tempfile.TemporaryDirectory() as tmp:
+        started = time.perf_counter()
+        for i in range(parts):
+            _write_part(Path(tmp), i * rows, columns, {"units": UNITS})
+        seconds = (time.perf_counter() - started) / parts
+        size = (Path(tmp) / "part-000000000000.parquet").stat().st_size
+    return {"rows": rows, "s": seconds, "bytes": size}
+
+
 def _draws_us() -> float:
     import timeit
 
@@ -97,11 +118,11 @@ def _draws_us() -> float:
 def run() -> dict:
     workers = os.cpu_count() or 1
     return {"workers": workers, "throughput": _throughput(1_000_000, workers), "overhead": _overhead(workers),
-            "memory": _client_memory(10_000_000, workers), "draw_us": _draws_us()}
+            "memory": _client_memory(10_000_000, workers), "draw_us": _draws_us(), "write": _write_rate()}
 
 
 def markdown(r: dict) -> str:
-    t, o, m, n = r["throughput"], r["overhead"], r["memory"], r["workers"]
+    t, o, m, n, w = r["throughput"], r["overhead"], r["memory"], r["workers"], r["write"]
     designs = t["local"]["designs"]
     return "\n".join([
         f"| task | this process, OpenMP on {n} threads | LocalCluster of {n} single-threaded workers | ratio |",
@@ -116,7 +137,10 @@ def markdown(r: dict) -> str:
         f"{m['parts']:,} parts ({m['bytes_on_disk'] / 1e6:.0f} MB on disk); peak resident memory of the client "
         f"process (client and scheduler) {m['client_peak_bytes'] / 2**20:.0f} MiB, of a worker "
         f"{m['worker_peak_bytes'] / 2**20:.0f} MiB. Drawing one design's factors "
-        f"(`numpy.random.default_rng([seed, i])`, 7 factors) costs {r['draw_us']:.0f} us.",
+        f"(`numpy.random.default_rng([seed, i])`, 7 factors) costs {r['draw_us']:.0f} us. The client writes a part "
+        f"of {w['rows']:,} rows in {w['s'] * 1e3:.1f} ms ({w['rows'] / w['s']:,.0f} rows/s, "
+        f"{w['bytes'] / w['s'] / 1e6:.0f} MB/s, "
+        f"{w['bytes'] / w['rows']:.0f} B a row).",
     ])
 
 

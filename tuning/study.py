@@ -325,7 +325,9 @@ def _write_part(folder, start: int, columns: Mapping[str, np.ndarray], metadata:
     final = folder / part_name(start)
     tmp = folder / f".{final.name}.{os.getpid()}.tmp"
     try:
-        pq.write_table(table, tmp)
+        # Dictionary encoding only where values repeat (the reason): on the float columns it
+        # tripled the writing time, which bounds a study's rate at its one writer (README).
+        pq.write_table(table, tmp, compression="zstd", use_dictionary=["diverged_reason"])
         os.replace(tmp, final)
     except OSError as exc:
         tmp.unlink(missing_ok=True)
