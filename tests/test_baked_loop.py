@@ -50,8 +50,13 @@ def test_auto_picks_baked_where_parameters_enter_non_affinely(capsys):
         assert data.get("variant", data.get("provenance", {}).get("variant")) == "baked"
 
 
-def test_what_a_baked_kernel_refuses():
+def test_what_a_baked_kernel_refuses(tmp_path):
+    from oscarm.tuning.study import montecarlo
+
     baked = Simulator(Experiment(horizon=0.2), variant="baked")
+    with pytest.raises(OscarmError, match="montecarlo .* needs a parametric kernel"):
+        montecarlo(10, 0.1, 0, simulator=baked, out=tmp_path / "mc")
+    assert not (tmp_path / "mc").exists()
     with pytest.raises(OscarmError, match="p_plant and p_ctrl are refused"):
         baked.loop.run(GAINS, baked.experiment, p_plant=np.ones(9))
     with pytest.raises(OscarmError, match=r"compiles in the model error none; the experiment asks for \{'m2': 1.2\}"):

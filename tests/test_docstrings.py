@@ -11,7 +11,8 @@ import pytest
 MODULES = ["oscarm", "oscarm.errors", "oscarm.manifest", "oscarm.experiment", "oscarm.records", "oscarm.machine",
            "oscarm.generation", "oscarm.simulation", "oscarm.report", "oscarm.urdf", "oscarm.symbolic",
            "oscarm.runtime", "oscarm.runtime.build", "oscarm.runtime.simulation", "oscarm.tuning", "oscarm.tuning.grey",
-           "oscarm.tuning.sweeps", "oscarm.tuning.modification", "oscarm.tuning.search", "oscarm.tuning.gm11"]
+           "oscarm.tuning.sweeps", "oscarm.tuning.modification", "oscarm.tuning.search", "oscarm.tuning.gm11",
+           "oscarm.tuning.study", "oscarm.tuning.cluster"]
 ENTRY_POINTS = ["oscarm.compile_model", "oscarm.simulation.simulate", "oscarm.generation.generate",
                 "oscarm.generation.generate_closed_loop", "oscarm.runtime.load_closed_loop",
                 "oscarm.runtime.simulation.ClosedLoop.run", "oscarm.runtime.build.compile_folder",
@@ -19,7 +20,10 @@ ENTRY_POINTS = ["oscarm.compile_model", "oscarm.simulation.simulate", "oscarm.ge
                 "oscarm.tuning.search.differential_evolution_gains", "oscarm.tuning.modification.zn_comparison",
                 "oscarm.symbolic.derive", "oscarm.urdf.load_description", "oscarm.tuning.grey.grey_relational_grades",
                 "oscarm.tuning.sweeps.sweep", "oscarm.tuning.modification.modification_process",
-                "oscarm.report.reproduce", "oscarm.runtime.library.CompiledModel.batch"]
+                "oscarm.report.reproduce", "oscarm.runtime.library.CompiledModel.batch",
+                "oscarm.tuning.study.grid", "oscarm.tuning.study.montecarlo", "oscarm.tuning.study.run_study",
+                "oscarm.tuning.study.run_chunk", "oscarm.tuning.cluster.chunks_on_dask",
+                "oscarm.runtime.build.build_source"]
 
 
 @pytest.mark.parametrize("module", MODULES)

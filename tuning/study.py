@@ -600,3 +600,8 @@ def montecarlo(samples: int, spread: float, seed: int, *, simulator: BoundLoop, 
                            gains={g: getattr(gains, g)[0].tolist() for g in GAIN_FAMILIES}, scaled=list(scaled))
     return run_study(plan, simulator=simulator, out=out, study=record, chunk=chunk, resume=resume, force=force,
                      progress=progress, workers=workers, scheduler=scheduler, timeout=timeout)
+
+
+__all__ = ["AXIS_METRICS", "STUDY_FILE", "UNCERTAIN_KINDS", "UNITS", "GridPlan", "MonteCarloPlan", "StudyResult",
+           "concatenate", "gain_values", "grid", "montecarlo", "montecarlo_factors", "part_name", "read_study",
+           "run_chunk", "run_study"]
