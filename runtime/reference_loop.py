@@ -3,7 +3,7 @@
 Each RK4 stage calls the compiled dynamics (:class:`~oscarm.runtime.CompiledModel`, parametric
 variant) and computes Eq. 19 with numpy. It is slow (tens of microseconds a step) and exists to
 be read and to check the generated loop against (tests/test_closed_loop.py). It covers the
-controllers, modes, references, disturbances, pseudo-inverses and the measurement realism
+controllers, modes, references, disturbances, pseudo-inverses, the passive base and the measurement realism
 (noise, quantisation, one-sample delay, torque limits) of
 :class:`~oscarm.experiment.Experiment`.
 """
@@ -65,8 +65,45 @@ def pseudo_inverse(experiment: Experiment, J: np.ndarray, M: np.ndarray) -> np.n
     return Minv_Jt @ np.linalg.inv(J @ Minv_Jt)
 
 
-def controller(experiment, model, p_ctrl, gains, q, v, eps, yf, t, H0, plane=(0, 1)):
-    """Eq. 19 (or the ZN outer loop of Eq. 31): returns tau, the controller's e, dyf/dt."""
+def passive_base_efforts(experiment, model, p_ctrl, J, a, q, v, passive) -> np.ndarray:
+    """CCTC on a passive base (README, "A passive base"): tau with 0 on the ``passive`` coordinates.
+
+    J* = J_a - J_p M_pp^-1 M_pa; qdd_a = J*+ (a + J_p M_pp^-1 h_p); tau_a = Mbar qdd_a + hbar_a,
+    Mbar = M_aa - M_ap M_pp^-1 M_pa, hbar_a = h_a - M_ap M_pp^-1 h_p, h = nle + K q + D v (K q,
+    D v on the arm's rows only as cancel_spring, cancel_damper say); the optional null-space
+    and base damping as :attr:`Experiment.null_space_gain`, :attr:`Experiment.base_damping_gain`.
+    """
+    nq = len(q)
+    P = list(passive)
+    A = [i for i in range(nq) if i not in passive]
+    M = model.M(q, p=p_ctrl)
+    arm_k = 1.0 if experiment.cancel_spring else 0.0
+    arm_d = 1.0 if experiment.cancel_damper else 0.0
+    keep_k = np.array([1.0 if i in passive else arm_k for i in range(nq)])
+    keep_d = np.array([1.0 if i in passive else arm_d for i in range(nq)])
+    h = model.nle(q, v, p=p_ctrl) + keep_k * (model.K(p=p_ctrl) @ q) + keep_d * (model.D(p=p_ctrl) @ v)
+    Mpp, Mpa, Map, Maa = M[np.ix_(P, P)], M[np.ix_(P, A)], M[np.ix_(A, P)], M[np.ix_(A, A)]
+    X, y = np.linalg.solve(Mpp, Mpa), np.linalg.solve(Mpp, h[P])
+    J_star = J[:, A] - J[:, P] @ X
+    M_bar, h_bar = Maa - Map @ X, h[A] - Map @ y
+    J_star_plus = pseudo_inverse(experiment, J_star, M_bar)
+    qdd_a = J_star_plus @ (a + J[:, P] @ y)
+    N_star = np.eye(len(A)) - J_star_plus @ J_star
+    qdd_a = qdd_a + N_star @ (-experiment.null_space_gain * v[A])
+    if experiment.base_damping_gain > 0:
+        R = Mpa @ N_star
+        delta = 1e-12 * np.sum(Mpa**2) + 1e-300
+        qdd_a = qdd_a + N_star @ (R.T @ np.linalg.solve(R @ R.T + delta * np.eye(len(P)),
+                                                        Mpp @ (experiment.base_damping_gain * v[P])))
+    tau = np.zeros(nq)
+    tau[A] = M_bar @ qdd_a + h_bar
+    return tau
+
+
+def controller(experiment, model, p_ctrl, gains, q, v, eps, yf, t, H0, plane=(0, 1), passive=(0,)):
+    """Eq. 19 (or the ZN outer loop of Eq. 31): returns tau, the controller's e, dyf/dt.
+
+    ``passive``: the base's coordinates, unactuated when ``experiment.passive_base``."""
     m = len(H0)
     H, J, Jdot = model.tip(q, p=p_ctrl), model.J(q, p=p_ctrl), model.Jdot(q, v, p=p_ctrl)
     Hd, dHd, ddHd = reference_signal(experiment, t, H0, plane)
@@ -82,14 +119,17 @@ def controller(experiment, model, p_ctrl, gains, q, v, eps, yf, t, H0, plane=(0,
         dyf = (H - yf) * N / Td
         u = kc * (e + eps / Ti - Td * dyf)
     a = ddHd - Jdot @ v + u
-    M = model.M(q, p=p_ctrl)
-    Jp = pseudo_inverse(experiment, J, M)
-    qdd = Jp @ a + (np.eye(len(q)) - Jp @ J) @ (-experiment.null_space_gain * v)
-    tau = M @ qdd + model.nle(q, v, p=p_ctrl)
-    if experiment.cancel_spring:
-        tau = tau + model.K(p=p_ctrl) @ q
-    if experiment.cancel_damper:
-        tau = tau + model.D(p=p_ctrl) @ v
+    if experiment.passive_base:
+        tau = passive_base_efforts(experiment, model, p_ctrl, J, a, q, v, passive)
+    else:
+        M = model.M(q, p=p_ctrl)
+        Jp = pseudo_inverse(experiment, J, M)
+        qdd = Jp @ a + (np.eye(len(q)) - Jp @ J) @ (-experiment.null_space_gain * v)
+        tau = M @ qdd + model.nle(q, v, p=p_ctrl)
+        if experiment.cancel_spring:
+            tau = tau + model.K(p=p_ctrl) @ q
+        if experiment.cancel_damper:
+            tau = tau + model.D(p=p_ctrl) @ v
     limit = np.asarray(experiment.torque_limit, dtype=float)
     return np.clip(tau, -limit, limit), e, dyf
 
@@ -142,7 +182,7 @@ def simulate_reference(experiment: Experiment, gains: np.ndarray, model, p_plant
             qm_now, vm_now = measure(experiment, q, v, None if noise is None else noise[k])
             # With the delay, the controller acts on the previous sample's measurement.
             qm, vm = (s[2 * nq + 2 * m:3 * nq + 2 * m], s[3 * nq + 2 * m:]) if experiment.delay else (qm_now, vm_now)
-        tau, e_ctrl, dyf = controller(experiment, model, p_ctrl, gains, qm, vm, eps, yf, t, H0, plane)
+        tau, e_ctrl, dyf = controller(experiment, model, p_ctrl, gains, qm, vm, eps, yf, t, H0, plane, (base,))
         states.append(s.copy())
         H.append(model.tip(q, p=p_plant))
         Hd.append(reference_signal(experiment, t, H0, plane)[0])
@@ -164,7 +204,7 @@ def simulate_reference(experiment: Experiment, gains: np.ndarray, model, p_plant
         else:
             def rhs(z, time):
                 tz, ez, dz = controller(experiment, model, p_ctrl, gains, z[:nq], z[nq:2 * nq],
-                                        z[2 * nq:2 * nq + m], z[2 * nq + m:], time, H0, plane)
+                                        z[2 * nq:2 * nq + m], z[2 * nq + m:], time, H0, plane, (base,))
                 return np.concatenate([z[nq:2 * nq], accel(z[:nq], z[nq:2 * nq], tz, time), ez, dz])
 
             for j in range(n_sub):

@@ -103,6 +103,50 @@ def pseudo_inverse(kind: str, J, M, damping, threshold):
     raise OscarmError(f"unknown pseudo-inverse {kind!r}")
 
 
+def passive_base_law(ctrl, q, v, J, a, passive: tuple[int, ...], experiment: Experiment, c: dict):
+    """The efforts of CCTC on a passive base (README, "A passive base"): tau (nq), 0 on ``passive``.
+
+    With passive coordinates p and actuated a, h = nle + K q + D v (the spring and damper terms
+    on the arm's rows only as ``cancel_spring``/``cancel_damper`` say), the passive rows
+    M_pp qdd_p + M_pa qdd_a + h_p = 0 give the task acceleration
+    Hdd = J* qdd_a + Jdot v - J_p M_pp^-1 h_p with J* = J_a - J_p M_pp^-1 M_pa. So
+    qdd_a = J*+ (a + J_p M_pp^-1 h_p), where a = Hdd_d - Jdot v + u is Eq. 19's command, and
+    tau_a = Mbar qdd_a + hbar_a with Mbar = M_aa - M_ap M_pp^-1 M_pa and
+    hbar_a = h_a - M_ap M_pp^-1 h_p (collocated partial feedback linearisation, Spong 1994).
+    Optional: null-space damping of the arm's self-motion, (I - J*+ J*)(-K_n v_a), and base
+    damping q_dd_a += N* z, z = (M_pa N*)+ M_pp K_B v_p with N* = I - J*+ J*; the pseudo-inverse
+    of M_pa N* is damped by 1e-12 |M_pa|^2 so that it is 0, not a division by zero, where N*
+    vanishes (J* square).
+    """
+    nq = q.size1()
+    P, A = list(passive), [i for i in range(nq) if i not in passive]
+    M = ctrl.M(q)
+    Kq, Dv = ca.mtimes(ctrl.K(), q), ca.mtimes(ctrl.D(), v)
+    keep_k = ca.DM([1.0 if (i in passive or experiment.cancel_spring) else 0.0 for i in range(nq)])
+    keep_d = ca.DM([1.0 if (i in passive or experiment.cancel_damper) else 0.0 for i in range(nq)])
+    h = ctrl.nle(q, v) + keep_k * Kq + keep_d * Dv
+    Mpp, Mpa, Map, Maa = M[P, P], M[P, A], M[A, P], M[A, A]
+    X, y = ca.solve(Mpp, Mpa), ca.solve(Mpp, h[P])
+    Jp = J[:, P]
+    J_star = J[:, A] - ca.mtimes(Jp, X)
+    M_bar, h_bar = Maa - ca.mtimes(Map, X), h[A] - ca.mtimes(Map, y)
+    J_star_plus = pseudo_inverse(experiment.pseudo_inverse, J_star, M_bar, c["dls_damping"], c["dls_threshold"])
+    qdd_a = ca.mtimes(J_star_plus, a + ca.mtimes(Jp, y))
+    v_a, v_p = v[A], v[P]
+    N_star = ca.SX.eye(len(A)) - ca.mtimes(J_star_plus, J_star)
+    if experiment.null_space_gain > 0:
+        qdd_a += -c["null_space_gain"] * ca.mtimes(N_star, v_a)
+    if experiment.base_damping_gain > 0:
+        R = ca.mtimes(Mpa, N_star)
+        delta = 1e-12 * ca.sumsqr(Mpa) + 1e-300
+        z = ca.mtimes(R.T, ca.solve(ca.mtimes(R, R.T) + delta * ca.SX.eye(len(P)),
+                                    ca.mtimes(Mpp, c["base_damping_gain"] * v_p)))
+        qdd_a += ca.mtimes(N_star, z)
+    tau = ca.SX.zeros(nq)
+    tau[A] = ca.mtimes(M_bar, qdd_a) + h_bar
+    return tau
+
+
 class _Model:
     """The terms one side of the loop (plant or controller) needs, as casadi calls."""
 
@@ -180,6 +224,7 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
     ctrl = _Model(controller_functions or symbolic.functions, p_ctrl if symbolic.parametric else None)
     B = ca.DM.zeros(nq)
     B[base] = 1.0
+    passive = (base,)  # the unactuated coordinates when experiment.passive_base
 
     def f_d(time):
         kind = experiment.disturbance
@@ -207,19 +252,22 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
             dyf = (H - yf) * N / Td
             u = kc * (e + eps / Ti - Td * dyf)
         a = ddHd - ca.mtimes(Jd, vm) + u
-        # M is needed for the dynamically consistent J+; otherwise M qdd + nle is one pass of
-        # the recursive Newton-Euler algorithm (same value, without the joint-space inertia).
-        M = ctrl.M(qm) if experiment.pseudo_inverse == "dynamic" or not ctrl.has("rnea") else None
-        Jp = pseudo_inverse(experiment.pseudo_inverse, J, M, c["dls_damping"], c["dls_threshold"])
-        qdd = ca.mtimes(Jp, a)
-        if experiment.null_space_gain > 0:
-            # (I - J+ J)(-K_n v), with J v shared with the error rate above.
-            qdd += -c["null_space_gain"] * (vm - ca.mtimes(Jp, Jv))
-        tau = ctrl.rnea(qm, vm, qdd) if M is None else ca.mtimes(M, qdd) + ctrl.nle(qm, vm)
-        if experiment.cancel_spring:
-            tau += ca.mtimes(ctrl.K(), qm)
-        if experiment.cancel_damper:
-            tau += ca.mtimes(ctrl.D(), vm)
+        if experiment.passive_base:
+            tau = passive_base_law(ctrl, qm, vm, J, a, passive, experiment, c)
+        else:
+            # M is needed for the dynamically consistent J+; otherwise M qdd + nle is one pass of
+            # the recursive Newton-Euler algorithm (same value, without the joint-space inertia).
+            M = ctrl.M(qm) if experiment.pseudo_inverse == "dynamic" or not ctrl.has("rnea") else None
+            Jp = pseudo_inverse(experiment.pseudo_inverse, J, M, c["dls_damping"], c["dls_threshold"])
+            qdd = ca.mtimes(Jp, a)
+            if experiment.null_space_gain > 0:
+                # (I - J+ J)(-K_n v), with J v shared with the error rate above.
+                qdd += -c["null_space_gain"] * (vm - ca.mtimes(Jp, Jv))
+            tau = ctrl.rnea(qm, vm, qdd) if M is None else ca.mtimes(M, qdd) + ctrl.nle(qm, vm)
+            if experiment.cancel_spring:
+                tau += ca.mtimes(ctrl.K(), qm)
+            if experiment.cancel_damper:
+                tau += ca.mtimes(ctrl.D(), vm)
         if experiment.structural_key()["saturated"]:
             limit = c["torque_limit"]  # one per actuator (inf where none)
             tau = ca.fmin(ca.fmax(tau, -limit), limit)

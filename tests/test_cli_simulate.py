@@ -12,7 +12,8 @@ from test_bad_input import assert_one_line_error, run_cli
 from oscarm.experiment import TABLE_STEP, Experiment, Gains
 from oscarm.simulation import simulate
 
-KEYS = {"x", "y", "base_rms", "base_peak", "diverged", "diverged_at", "diverged_reason", "variant", "q0", "q0_source"}
+KEYS = {"x", "y", "base_rms", "base_peak", "diverged", "diverged_at", "diverged_reason", "variant", "q0", "q0_source",
+        "passive_base_joints"}
 AXIS_KEYS = {"rms", "settling_time", "overshoot", "steady_state_error"}
 
 

@@ -97,7 +97,8 @@ def cmd_generate(args) -> int:
         result = generate_closed_loop(description, experiment, force=args.force)
     else:
         given = [f"--{flag.replace('_', '-')}" for flag in (*EXPERIMENT_FLAGS, "config", "model_error", "step", "circle_axes")
-                 if getattr(args, flag, None) is not None] + (["--delay"] if args.delay else [])
+                 if getattr(args, flag, None) is not None] + [f"--{flag.replace('_', '-')}" for flag in
+                                                               ("delay", "passive_base") if getattr(args, flag)]
         if given:
             raise InvalidValue(f"{given[0]} is an experiment option: add --closed-loop to generate that experiment's kernel")
         result = generate(description, parametric=args.parametric, force=args.force)
@@ -179,6 +180,7 @@ EXPERIMENT_FLAGS = {
     "horizon": ("horizon", float), "T": ("T", float), "dt": ("dt", float), "mode": ("mode", str),
     "reference": ("reference", str), "disturbance": ("disturbance", str), "controller": ("controller", str),
     "pseudo_inverse": ("pseudo_inverse", str), "null_space_gain": ("null_space_gain", float),
+    "base_damping_gain": ("base_damping_gain", float),
     "estimate": ("estimate", str), "initial_base_offset": ("initial_base_offset", float),
     "initial_base_velocity": ("initial_base_velocity", float),
     "torque_limit": ("torque_limit", "limits"), "noise_std": ("noise_std", float), "noise_seed": ("noise_seed", int),
@@ -215,8 +217,9 @@ def _experiment(args, description):
                     what = "an integer" if kind is int else "a number"
                     raise InvalidValue(f"--{flag.replace('_', '-')} expects {what} (got {value!r})") from None
             fields[name] = value
-    if args.delay:
-        fields["delay"] = True
+    for flag in ("delay", "passive_base"):
+        if getattr(args, flag):
+            fields[flag] = True
     if args.T is not None and args.dt is None:
         fields["dt"] = fields["T"]
     if args.step is not None:
@@ -252,7 +255,7 @@ def _start_pose_option(args) -> dict[str, float]:
 
 
 def _experiment_of_config(args):
-    """The Experiment of ``--config`` (or the default) with ``--q0`` applied (sweep, tune)."""
+    """The Experiment of ``--config`` (or the default) with ``--passive-base`` and ``--q0`` applied (sweep, tune)."""
     from dataclasses import replace
 
     from oscarm.experiment import Experiment, load_experiment
@@ -260,6 +263,8 @@ def _experiment_of_config(args):
 
     experiment = load_experiment(args.config)[0] if args.config else Experiment()
     check_substeps(experiment)  # before any kernel is built (sweeps and tuning take no --allow-large)
+    if args.passive_base:
+        experiment = replace(experiment, passive_base=True)
     q0 = _start_pose_option(args)
     return replace(experiment, initial_joints={**experiment.initial_joints, **q0}) if q0 else experiment
 
@@ -309,6 +314,7 @@ def cmd_simulate(args) -> int:
     public["variant"] = result.provenance["variant"]
     public["q0"] = dict(result.provenance["q0"])
     public["q0_source"] = _q0_source(args, experiment, result.provenance["q0_source"])
+    public["passive_base_joints"] = [description.params.base_joint] if experiment.passive_base else []
     if args.out:
         columns, data = trajectory_table(result, description.structure.coordinate_types)
         title = (f"{experiment.label} ({experiment.mode}), Kp={gains.Kp[0].tolist()}, "
@@ -694,6 +700,10 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--q0", metavar="NAME=VALUE,...",
                        help="start pose of arm joints [rad, m]; the rest: the parameter file's [initial], then automatic")
 
+    def passive_base_option(p):
+        p.add_argument("--passive-base", dest="passive_base", action="store_true",
+                       help="the base has no actuator: CCTC through the coupling Jacobian J* (README, A passive base)")
+
     def experiment_options(p):
         p.add_argument("--config", metavar="FILE", help="experiment file (TOML: [experiment], [gains])")
         p.add_argument("--step", metavar="DX,DY", help="step from the initial tip position [m]; default the Table 1 step")
@@ -721,6 +731,9 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--circle-axes", dest="circle_axes", metavar="A,B",
                        help="the task axes of a circle reference's plane; default the first two")
         p.add_argument("--delay", action="store_true", help="the controller acts on the previous sample's measurement")
+        passive_base_option(p)
+        p.add_argument("--base-damping-gain", dest="base_damping_gain", metavar="KB",
+                       help="damp a passive base through the arm's null space [1/s]; default 0")
 
     gen = verbs.add_parser("generate", help="generate and compile the model's code, or a closed-loop kernel (or reuse it)")
     model_options(gen)
@@ -758,6 +771,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="task axes swept and graded, one table each; default x")
     sw.add_argument("--config", metavar="FILE", help="experiment file (TOML [experiment]); default the Table 1 step")
     start_pose_option(sw)
+    passive_base_option(sw)
     grey_options(sw)
     sw.set_defaults(run=cmd_sweep)
 
@@ -776,6 +790,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="axes to tune, in order (both: all of two); default all")
     tu.add_argument("--config", metavar="FILE", help="experiment file (TOML [experiment])")
     start_pose_option(tu)
+    passive_base_option(tu)
     tu.add_argument("--zn", action="store_true", help="also compare with Ziegler-Nichols (Eq. 31) over 20 s")
     tu.set_defaults(run=cmd_tune)
 

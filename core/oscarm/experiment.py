@@ -126,7 +126,19 @@ class Experiment:
         Whether the controller cancels K x and D xdot (Eq. 19 cancels both).
     null_space_gain : float
         K_n of the optional term (I - J+ J)(-K_n xdot) that damps the self-motion (0: off, as in
-        the paper).
+        the paper). On a passive base: (I - J*+ J*)(-K_n xdot_a) over the arm's coordinates.
+    passive_base : bool
+        The base joint has no actuator (False, as in the paper: a force generator pushes it, tau_2
+        of Eq. 3). True: the controller commands the arm alone by collocated partial feedback
+        linearisation through the coupling Jacobian J* = J_a - J_p M_pp^-1 M_pa (README, "A
+        passive base"); the base's effort is exactly 0. ``cancel_spring`` and ``cancel_damper``
+        then act on the arm's joints only: the base's spring, damper and weight always enter
+        the passive rows h_p.
+    base_damping_gain : float
+        K_B of the optional base damping through the null space of J* (1/s; 0: off; passive
+        base only): q_dd_a += N* z, N* = I - J*+ J*, z = (M_pa N*)+ M_pp K_B xdot_p, which adds
+        -K_B xdot_p to the base's acceleration as far as M_pa N* allows and leaves the task
+        untouched (J* N* = 0).
     zn_ku, zn_tu, zn_N : float
         Ultimate gain, ultimate period (s) and derivative filter constant of Eq. 31.
     model_error : mapping of str to float
@@ -179,6 +191,8 @@ class Experiment:
     cancel_spring: bool = True
     cancel_damper: bool = True
     null_space_gain: float = 0.0
+    passive_base: bool = False
+    base_damping_gain: float = 0.0
     zn_ku: float = 3.43
     zn_tu: float = 2.88
     zn_N: float = 10.0
@@ -282,6 +296,8 @@ class Experiment:
             # Null-space damping and torque limits cost ~15 % of a continuous-mode step: a kernel
             # without them is built when they are off (their values stay run-time inputs).
             "null_space": self.null_space_gain > 0,
+            "passive_base": self.passive_base,
+            "base_damping": self.base_damping_gain > 0,
             # (An unresolved "urdf" is taken as limited; resolved, it is the effort limits.)
             "saturated": self.torque_limit == "urdf" or bool(np.isfinite(np.asarray(self.torque_limit, dtype=float)).any()),
         }
@@ -305,7 +321,8 @@ class Experiment:
             checks.choice(getattr(self, name), options, name.replace("_", " "))
         for f in fields(self):
             value = getattr(self, f.name)
-            if f.name in choice or f.name in ("cancel_spring", "cancel_damper", "delay", "circle_axes") or (
+            if f.name in choice or f.name in ("cancel_spring", "cancel_damper", "delay", "passive_base",
+                                              "circle_axes") or (
                     value is None and f.name == "step"):
                 continue
             if f.name == "torque_limit" and value == "urdf":
@@ -319,7 +336,7 @@ class Experiment:
             for x in values:
                 # An infinite torque limit means none; every other field must be finite.
                 checks.number(x, f"experiment field {f.name}", finite=f.name != "torque_limit")
-        for name in ("cancel_spring", "cancel_damper", "delay"):
+        for name in ("cancel_spring", "cancel_damper", "delay", "passive_base"):
             checks.boolean(getattr(self, name), f"experiment field {name}")
         checks.integer(self.noise_seed, "noise_seed", minimum=0)
         if not self.horizon > 0:
@@ -340,7 +357,8 @@ class Experiment:
         for name in ("move_time", "circle_period", "impulse_width", "zn_ku", "zn_tu", "zn_N", "base_bound"):
             if not getattr(self, name) > 0:
                 raise InvalidValue(f"{name} must be > 0 (got {getattr(self, name):g})")
-        for name in ("dls_damping", "dls_threshold", "null_space_gain", "quantization", "noise_std", "circle_radius"):
+        for name in ("dls_damping", "dls_threshold", "null_space_gain", "base_damping_gain", "quantization", "noise_std",
+                     "circle_radius"):
             if not getattr(self, name) >= 0:
                 raise InvalidValue(f"{name} must be >= 0 (got {getattr(self, name):g})")
         if self.torque_limit != "urdf" and not all(x > 0 for x in np.atleast_1d(self.torque_limit)):
@@ -350,6 +368,9 @@ class Experiment:
                 raise InvalidValue(f"model error factor for {name!r} must be a positive number (got {factor!r})")
         if self.mode == "continuous" and (self.quantization or self.noise_std or self.delay):
             raise InvalidValue("quantization, noise and delay need mode = 'sampled'")
+        if self.base_damping_gain > 0 and not self.passive_base:
+            raise InvalidValue("base_damping_gain damps a passive base through the arm's null space: it needs "
+                               "passive_base = true (an actuated base is damped by its own actuator)")
         if self.estimate != "model" and self.model_error:
             raise InvalidValue("model_error and a paper estimate are alternatives; give one")
 
