@@ -75,8 +75,9 @@ def trajectory_bound() -> int:
 #: ``allow_large=True``: a sweep that asks for them by mistake should fail at once, not
 #: exhaust the machine's memory.
 MAX_TRAJECTORY_BYTES = trajectory_bound()
-#: Newton steps of the static equilibrium (quadratic convergence; 3 reach rounding).
-EQUILIBRIUM_ITERATIONS = 3
+#: Most iterations of the static equilibrium's fixed point x <- x - (k x + g(x)) / k: one is exact
+#: for a prismatic base along gravity; a revolute base contracts by |dg/dx| / k an iteration.
+EQUILIBRIUM_ITERATIONS = 200
 #: The automatic start pose: each joint's range shrunk by this fraction at either end (a range
 #: of [-pi, pi] where a revolute joint has no limits, [-0.5, 0.5] m for a prismatic one) ...
 POSE_MARGIN = 0.1
@@ -268,7 +269,8 @@ def _reference_call(model: CompiledModel, name: str, *inputs: np.ndarray) -> np.
 def static_equilibrium(model: CompiledModel, q: np.ndarray, p: np.ndarray, base: int) -> np.ndarray:
     """Base coordinate where the spring holds the weight: K q + g(q) = 0 along the base joint.
 
-    Newton's method on the base coordinate alone, the arm joints fixed.
+    A fixed-point iteration on the base coordinate alone, the arm joints fixed (see
+    :data:`EQUILIBRIUM_ITERATIONS`); refused in one line where it finds no equilibrium.
 
     Parameters
     ----------
@@ -291,8 +293,20 @@ def static_equilibrium(model: CompiledModel, q: np.ndarray, p: np.ndarray, base:
     if k <= 0:
         raise OscarmError("the base joint has no spring (Kb = 0): it has no static equilibrium")
     for _ in range(EQUILIBRIUM_ITERATIONS):
-        residual = k * q[:, base] + (model.g(q, p=p) if model.parametric else model.g(q))[:, base]
+        g = model.g(q, p=p) if model.parametric else model.g(q)
+        residual = k * q[:, base] + g[:, base]
+        if np.all(np.abs(residual) <= 1e-13 * np.maximum(1.0, np.abs(g[:, base]))):
+            break
         q[:, base] -= residual / k
+    # A prismatic base along gravity converges in one step (its weight does not depend on x_b);
+    # a revolute one converges while the spring is stiffer than the weight's torque varies with
+    # the angle. Where it does not, the spring cannot hold the arm up: no equilibrium to start from.
+    g = model.g(q, p=p) if model.parametric else model.g(q)
+    residual = np.abs(k * q[:, base] + g[:, base])
+    if not np.all(residual <= 1e-9 * np.maximum(1.0, np.abs(g[:, base]))) or not np.isfinite(q[:, base]).all():
+        raise OscarmError(f"the base joint's spring (stiffness {k:g}) cannot hold the arm's weight: no static "
+                          f"equilibrium of the base found (residual {np.nanmax(residual):.3g} after "
+                          f"{EQUILIBRIUM_ITERATIONS} iterations); stiffen the spring or lighten the arm")
     return q[:, base]
 
 
@@ -391,6 +405,8 @@ class ClosedLoop:
         self.layouts = FrozenDict((k, Layout.from_json(v)) for k, v in info["layouts"].items())
         self.nq, self.m = len(self.joint_names), len(self.task_axes)
         self.base = self.joint_names.index(info["base_joint"])
+        #: The coordinates without an actuator (their effort is 0): the passive base's, or none.
+        self.passive_joints: tuple[str, ...] = tuple(info["passive_joints"])
         self._inputs = tuple(info["inputs"])
         self.lower = np.array([np.nan if x is None else float(x) for x in info["limits"]["lower"]])
         self.upper = np.array([np.nan if x is None else float(x) for x in info["limits"]["upper"]])
@@ -551,9 +567,10 @@ class ClosedLoop:
             # The base would start beyond its travel: a spring too soft for the mass it carries
             # (or an offset too large), which a run would only report as diverged at t = 0.
             k = int(np.argmax(outside))
-            raise InvalidValue(f"the base joint {self.joint_names[base]} would start at {q0[k, base]:.4g} m (static "
-                               f"equilibrium {x_eq[k]:.4g} m + initial_base_offset), outside its URDF limits "
-                               f"[{lo:g}, {hi:g}] m: stiffen the spring, lighten the load or widen the limits")
+            unit = "rad" if self.joint_types[base].startswith("R") else "m"
+            raise InvalidValue(f"the base joint {self.joint_names[base]} would start at {q0[k, base]:.4g} {unit} (static "
+                               f"equilibrium {x_eq[k]:.4g} {unit} + initial_base_offset), outside its URDF limits "
+                               f"[{lo:g}, {hi:g}] {unit}: stiffen the spring, lighten the load or widen the limits")
         v0 = np.zeros((rows, nq))
         v0[:, base] = experiment.initial_base_velocity
         if rows > 1:

@@ -103,6 +103,13 @@ def pseudo_inverse(kind: str, J, M, damping, threshold):
     raise OscarmError(f"unknown pseudo-inverse {kind!r}")
 
 
+def passive_coordinates(description, experiment: Experiment) -> tuple[int, ...]:
+    """The coordinates without an actuator: the base's with ``experiment.passive_base``, else
+    the base joints the parameter file's ``[base] actuated`` marks false."""
+    base = description.joint_names.index(description.params.base_joint)
+    return (base,) if experiment.passive_base or not description.params.base_actuated[0] else ()
+
+
 def passive_base_law(ctrl, q, v, J, a, passive: tuple[int, ...], experiment: Experiment, c: dict):
     """The efforts of CCTC on a passive base (README, "A passive base"): tau (nq), 0 on ``passive``.
 
@@ -224,7 +231,7 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
     ctrl = _Model(controller_functions or symbolic.functions, p_ctrl if symbolic.parametric else None)
     B = ca.DM.zeros(nq)
     B[base] = 1.0
-    passive = (base,)  # the unactuated coordinates when experiment.passive_base
+    passive = passive_coordinates(description, experiment)
 
     def f_d(time):
         kind = experiment.disturbance
@@ -252,7 +259,7 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
             dyf = (H - yf) * N / Td
             u = kc * (e + eps / Ti - Td * dyf)
         a = ddHd - ca.mtimes(Jd, vm) + u
-        if experiment.passive_base:
+        if passive:
             tau = passive_base_law(ctrl, qm, vm, J, a, passive, experiment, c)
         else:
             # M is needed for the dynamically consistent J+; otherwise M qdd + nle is one pass of
@@ -482,6 +489,7 @@ def write_loop_sources(symbolic, experiment: Experiment, folder) -> dict:
             # A baked kernel compiles its controller's model error in; a parametric one takes it.
             "model_error": dict(experiment.model_error) if not symbolic.parametric else None,
             "base_joint": description.params.base_joint,
+            "passive_joints": [description.joint_names[i] for i in passive_coordinates(description, experiment)],
             # Position limits per coordinate (None: none) and the parameter file's start pose.
             "limits": {"lower": [finite(x) for x in pmodel.lowerPositionLimit],
                        "upper": [finite(x) for x in pmodel.upperPositionLimit]},

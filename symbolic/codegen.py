@@ -81,7 +81,7 @@ def hash_inputs(description: ModelDescription, parametric: bool) -> dict:
         # The included files too: the parametric variant is reused across parameter values, so
         # the expanded URDF cannot stand for the xacro's structure.
         "xacro_sha256": _sha256_files([pset.xacro, *description.xacro_includes]),
-        "base_joint": pset.base_joint,
+        "base": {"joints": list(pset.base_joints), "actuated": list(pset.base_actuated), "excited": pset.base_excited},
         "tip_frame": pset.tip_frame,
         "task_axes": list(pset.task_axes),
         "gravity": {"parameter": pset.gravity_parameter, "direction": list(pset.gravity_direction)},

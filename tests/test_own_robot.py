@@ -58,6 +58,6 @@ def test_sweep_the_own_robot(capsys):
 def test_own_robot_errors_name_the_culprit(capsys):
     assert_one_line_error(*run_cli(["generate", *OWN[:4], "--tip-frame", "claw"], capsys), "no tip frame (link) 'claw'")
     assert_one_line_error(*run_cli(["generate", *OWN[:4], "--base-joint", "theta1"], capsys),
-                          "base joint 'theta1' is revolute, not prismatic")
+                          "base joint 'theta1' comes after 'slider', which is not a base joint")
     assert_one_line_error(*run_cli(["generate", "--params", str(PARAMS), "--urdf", "missing.urdf"], capsys),
                           "cannot read URDF/xacro file")

@@ -136,8 +136,8 @@ CLI_CASES = [
     ("urdf-two-parents", ["generate", "--params", xacro('<link name="tip"/>', '<link name="tip"/>\n<joint name="twice" '
                                                         'type="fixed"><parent link="base"/><child link="link2"/></joint>')],
      ["link 'link2' is the child of two joints"]),
-    ("urdf-base-revolute", ["generate", "--params", xacro('name="x_b" type="prismatic"', 'name="x_b" type="revolute"')],
-     ["base joint 'x_b' is revolute, not prismatic"]),
+    ("urdf-base-continuous", ["generate", "--params", xacro('name="x_b" type="prismatic"', 'name="x_b" type="continuous"')],
+     ["base joint 'x_b' is continuous, not prismatic or revolute"]),
     ("urdf-no-limit", ["generate", "--params", xacro('<limit lower="${-pi}" upper="${pi}" effort="100" velocity="20"/>', "")],
      ["joint 'theta1' has no <limit>"]),
     ("urdf-limits-inverted", ["generate", "--params", xacro('<limit lower="${-pi}" upper="${pi}" effort="100" velocity="20"/>',

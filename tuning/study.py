@@ -240,7 +240,7 @@ def concatenate(chunks: list[Mapping[str, np.ndarray]]) -> dict[str, np.ndarray]
 STUDY_FILE = "_study.json"
 #: Units of the columns, by column-name prefix (recorded in every part's schema metadata).
 UNITS = {"Kp": "1/s^2", "Kd": "1/s", "Ki": "1/s^3", "f": "1", "rms": "m", "settling_time": "s", "overshoot": "1",
-         "steady_state_error": "m", "base_rms": "m", "base_peak": "m", "effort_rms": "N or N m", "diverged_at": "s"}
+         "steady_state_error": "m", "base_rms": "m or rad", "base_peak": "m or rad", "effort_rms": "N or N m", "diverged_at": "s"}
 
 
 def part_name(start: int) -> str:

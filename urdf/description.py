@@ -300,18 +300,47 @@ def check_urdf(urdf_xml: str, params: ParameterSet):
                               f"{params.path}: give one")
     for link in robot.robot.links:
         check_inertial(link, where)
-    base = joints.get(params.base_joint)
-    if base is None:
-        raise InvalidValue(f"{where}: no base joint {params.base_joint!r}")
-    if base.type != "prismatic":
-        raise InvalidValue(f"{where}: base joint {params.base_joint!r} is {base.type}, not prismatic")
+    for name in params.base_joints:
+        base = joints.get(name)
+        if base is None:
+            raise InvalidValue(f"{where}: no base joint {name!r}")
+        if base.type not in ("prismatic", "revolute"):
+            raise InvalidValue(f"{where}: base joint {name!r} is {base.type}, not prismatic or revolute")
     if params.tip_frame not in {link.name for link in robot.robot.links}:
         raise InvalidValue(f"{where}: no tip frame (link) {params.tip_frame!r}")
+    check_base_on_chain(robot, params, where)
     for table, mapping in (("springs", params.springs), ("dampers", params.dampers)):
         for joint in mapping:
             if joint not in joints or joints[joint].type == "fixed":
                 raise InvalidValue(f"{params.path}: [{table}] names {joint!r}, which is not a moving joint")
     return robot
+
+
+def check_base_on_chain(robot, params, where: str) -> None:
+    """Refuse base joints that are not the first moving joints of the chain from the root to the tip.
+
+    The base carries the arm: walking from the root towards the tip frame, the moving joints
+    met first are the base's (in any order), then the arm's. A base joint off that chain, or
+    one after an arm joint, is named.
+    """
+    parent_joint = {joint.child: joint for joint in robot.robot.joints}
+    chain, link = [], params.tip_frame
+    while link in parent_joint:
+        joint = parent_joint[link]
+        chain.append(joint)
+        link = joint.parent
+    moving = [j.name for j in reversed(chain) if j.type != "fixed"]
+    for name in params.base_joints:
+        if name not in moving:
+            raise InvalidValue(f"{where}: base joint {name!r} is not on the chain from the root to the tip frame "
+                               f"{params.tip_frame!r} ({', '.join(moving)})")
+    first = moving[:len(params.base_joints)]
+    late = [name for name in params.base_joints if name not in first]
+    if late:
+        arm = next(n for n in first if n not in params.base_joints)
+        raise InvalidValue(f"{where}: base joint {late[0]!r} comes after {arm!r}, which is not a base joint, on the "
+                           f"chain from the root: the base's joints are the chain's first moving joints "
+                           f"({', '.join(moving)})")
 
 
 @dataclass(frozen=True)
@@ -513,7 +542,7 @@ def describe(params: ParameterSet) -> ModelDescription:
         if joint not in description.joint_names:
             raise InvalidValue(f"{params.path}: [initial] names {joint!r}, which is not a joint "
                               f"({', '.join(description.joint_names)})")
-        if joint == params.base_joint:
+        if joint in params.base_joints:
             raise InvalidValue(f"{params.path}: [initial] names the base joint {joint!r}, which always starts at "
                               "static equilibrium (use initial_base_offset)")
     return description

@@ -1,6 +1,7 @@
 """Parameter files: the single source of truth for a model's numbers.
 
-A parameter file (TOML) names the xacro it parameterises, the base joint, the tip frame, the
+A parameter file (TOML) names the xacro it parameterises, the base joint (``[model] base_joint``)
+or the base's joints (a ``[base]`` table: ``joints``, ``actuated``, ``excited``), the tip frame, the
 task axes, which parameter is the stiffness or damping of which joint, the gravity parameter and
 direction, and every parameter with its value, unit, kind, source and note. See
 ``urdf/params/default.toml`` for the built-in model.
@@ -58,6 +59,8 @@ class Parameter:
 
 #: The keys of a parameter file's ``[model]`` table.
 MODEL_KEYS = ("name", "xacro", "base_joint", "tip_frame", "task_axes", "gravity", "urdf_friction")
+#: The keys of a parameter file's ``[base]`` table.
+BASE_KEYS = ("joints", "actuated", "excited")
 
 
 @dataclass(frozen=True)
@@ -72,8 +75,17 @@ class ParameterSet:
         Model name, used in the generated folder's name.
     xacro : Path
         The parameterised xacro (absolute).
-    base_joint, tip_frame : str
-        Name of the oscillatory base's joint and of the end-effector frame.
+    base_joints : tuple of str
+        The oscillatory base's joints, each prismatic or revolute, the first moving joints of the
+        chain from the root to the arm (``[base] joints``, or ``[model] base_joint`` for one).
+    base_actuated : tuple of bool
+        Whether each base joint has an actuator (``[base] actuated``; default all, as in the
+        paper's force-generated base).
+    base_excited : str
+        The base joint on which impulse and sine excitations act (``[base] excited``; default
+        the first).
+    tip_frame : str
+        Name of the end-effector frame.
     task_axes : tuple of str
         World axes (``"x"``, ``"y"``, ``"z"``) of the task coordinates H, in order.
     gravity_parameter : str
@@ -96,7 +108,7 @@ class ParameterSet:
     path: Path
     name: str
     xacro: Path
-    base_joint: str
+    base_joints: tuple[str, ...]
     tip_frame: str
     task_axes: tuple[str, ...]
     gravity_parameter: str
@@ -106,6 +118,37 @@ class ParameterSet:
     parameters: dict[str, Parameter] = field(default_factory=dict)
     initial: dict[str, float] = field(default_factory=dict)
     urdf_friction: str = "refuse"
+    base_actuated: tuple[bool, ...] = ()
+    base_excited: str = ""
+
+    def __post_init__(self):
+        joints = tuple(self.base_joints)
+        object.__setattr__(self, "base_joints", joints)
+        if not joints or len(set(joints)) != len(joints):
+            raise InvalidValue(f"{self.path}: the base needs one or more distinct joints (got {list(joints)})")
+        actuated = tuple(self.base_actuated) if self.base_actuated else (True,) * len(joints)
+        if len(actuated) != len(joints) or not all(isinstance(a, bool) for a in actuated):
+            raise InvalidValue(f"{self.path}: [base] actuated needs one boolean per base joint ({len(joints)}: "
+                               f"{', '.join(joints)}), got {list(self.base_actuated)}")
+        object.__setattr__(self, "base_actuated", actuated)
+        excited = self.base_excited or joints[0]
+        checks.choice(excited, joints, "[base] excited joint", str(self.path))
+        object.__setattr__(self, "base_excited", excited)
+
+    @property
+    def base_joint(self) -> str:
+        """The base's joint, for a base of one joint (the paper's); a base of several is refused
+        by name where only one is handled yet (the closed loop)."""
+        if len(self.base_joints) != 1:
+            raise InvalidValue(f"{self.path}: the base has {len(self.base_joints)} joints ({', '.join(self.base_joints)}): "
+                               "the closed loop handles a one-joint base so far (the dynamics, eval and verify handle "
+                               "any base)")
+        return self.base_joints[0]
+
+    def with_base_joints(self, joints) -> "ParameterSet":
+        """A copy whose base is ``joints`` (all actuated, the first excited): ``--base-joint A,B``."""
+        joints = tuple(joints)
+        return replace(self, base_joints=joints, base_actuated=(True,) * len(joints), base_excited=joints[0])
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -150,7 +193,7 @@ def _table(data: dict, key: str, where: str) -> dict:
 
 
 #: The tables of a parameter file, and the fields of one ``[parameters.NAME]`` table.
-TABLES = ("model", "springs", "dampers", "parameters", "initial")
+TABLES = ("model", "base", "springs", "dampers", "parameters", "initial")
 PARAMETER_FIELDS = ("value", "unit", "kind", "source", "note")
 
 
@@ -170,10 +213,26 @@ def parse_parameters(text: str, path: Path) -> ParameterSet:
     checks.refuse_unknown(data, TABLES, "table", where)
     model = _table(data, "model", where)
     checks.refuse_unknown(model, MODEL_KEYS, "key in [model]", where)
-    for key in ("name", "xacro", "base_joint", "tip_frame"):
+    for key in ("name", "xacro", "tip_frame"):
         if key not in model:
             raise InvalidValue(f"{where}: [model] needs a string {key!r}")
         checks.string(model[key], f"{where}: [model] {key}")
+    base = _table(data, "base", where)
+    checks.refuse_unknown(base, BASE_KEYS, "key in [base]", where)
+    if ("base_joint" in model) == ("joints" in base):
+        raise InvalidValue(f"{where}: name the base with [model] base_joint = \"NAME\" (one joint) or [base] joints = "
+                           "[\"A\", \"B\", ...], one of the two")
+    if "base_joint" in model:  # the one-joint shorthand; [base] may still say actuated and excited
+        base_joints = (checks.string(model["base_joint"], f"{where}: [model] base_joint"),)
+    else:
+        names = base["joints"]
+        if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
+            raise InvalidType(f"{where}: [base] joints must be a list of joint names (got {names!r})")
+        base_joints = tuple(names)
+    actuated = base.get("actuated", [True] * len(base_joints))
+    if not isinstance(actuated, list) or not all(isinstance(a, bool) for a in actuated):
+        raise InvalidType(f"{where}: [base] actuated must be a list of booleans, one per base joint (got {actuated!r})")
+    excited = checks.string(base.get("excited", base_joints[0]), f"{where}: [base] excited")
     checks.model_name(model["name"], f"{where}: [model] name")
     friction = checks.choice(model.get("urdf_friction", "refuse"), ("refuse", "ignore"), "[model] urdf_friction", where)
 
@@ -239,7 +298,9 @@ def parse_parameters(text: str, path: Path) -> ParameterSet:
         path=path,
         name=model["name"],
         xacro=xacro,
-        base_joint=model["base_joint"],
+        base_joints=base_joints,
+        base_actuated=tuple(actuated),
+        base_excited=excited,
         tip_frame=model["tip_frame"],
         task_axes=axes,
         gravity_parameter=gparam,

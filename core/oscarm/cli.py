@@ -73,11 +73,12 @@ def _parameter_set(args):
         # The file's stem names the generated folder: kept to the model-name characters.
         stem = re.sub(r"[^A-Za-z0-9_.-]", "_", path.name.split(".")[0])
         changes["name"] = stem if stem[:1] not in ("", ".", "-") else f"_{stem}"
-    if getattr(args, "base_joint", None):
-        changes["base_joint"] = args.base_joint
     if getattr(args, "tip_frame", None):
         changes["tip_frame"] = args.tip_frame
-    return replace(pset, **changes) if changes else pset
+    pset = replace(pset, **changes) if changes else pset
+    if getattr(args, "base_joint", None):
+        pset = pset.with_base_joints(name.strip() for name in args.base_joint.split(","))
+    return pset
 
 
 def _description(args):
@@ -305,7 +306,8 @@ def cmd_simulate(args) -> int:
 
     check_substeps(experiment, args.allow_large)  # before the kernel is built
     long_run = experiment.n_samples * experiment.substeps > 2_000_000
-    result = Simulator(experiment, description.params).run(
+    sim = Simulator(experiment, description.params)
+    result = sim.run(
         gains, allow_unstable=args.allow_unstable, allow_large=args.allow_large, store_trajectories=bool(args.out),
         progress=long_run and not args.quiet and not args.json)
     summary = result.summary(0)
@@ -314,7 +316,7 @@ def cmd_simulate(args) -> int:
     public["variant"] = result.provenance["variant"]
     public["q0"] = dict(result.provenance["q0"])
     public["q0_source"] = _q0_source(args, experiment, result.provenance["q0_source"])
-    public["passive_base_joints"] = [description.params.base_joint] if experiment.passive_base else []
+    public["passive_base_joints"] = list(sim.loop.passive_joints)
     if args.out:
         columns, data = trajectory_table(result, description.structure.coordinate_types)
         title = (f"{experiment.label} ({experiment.mode}), Kp={gains.Kp[0].tolist()}, "
@@ -684,7 +686,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--params", metavar="FILE", help="parameter file (TOML); default: the built-in model")
         p.add_argument("--set", action="append", metavar="NAME=VALUE", help="override a parameter (repeatable)")
         p.add_argument("--urdf", metavar="FILE", help="your own URDF/xacro in place of the parameter file's")
-        p.add_argument("--base-joint", dest="base_joint", metavar="NAME", help="name of the oscillatory base's (prismatic) joint")
+        p.add_argument("--base-joint", dest="base_joint", metavar="NAME[,NAME...]",
+                       help="the oscillatory base's joint(s), prismatic or revolute, all actuated")
         p.add_argument("--tip-frame", dest="tip_frame", metavar="NAME", help="name of the end-effector frame (link)")
         output_options(p)
 

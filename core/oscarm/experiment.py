@@ -107,7 +107,8 @@ class Experiment:
         during [``disturbance_time``, ``disturbance_time`` + ``impulse_width``); ``"sine"`` is
         ``disturbance_amplitude`` sin(2 pi ``disturbance_frequency`` t).
     initial_base_offset, initial_base_velocity : float
-        Initial base displacement from static equilibrium (m) and base velocity (m/s).
+        Initial base displacement from static equilibrium (m) and base velocity (m/s); rad and
+        rad/s for a revolute base.
     initial_joints : mapping of str to float
         Start angles (rad) or positions (m) of arm joints by name. Empty (the default): the
         parameter file's ``[initial]`` table, then an automatic regular pose for the joints
@@ -163,7 +164,7 @@ class Experiment:
     delay : bool
         Controller acts on the previous sample's measurement (one-sample delay).
     base_bound : float
-        |x_b - equilibrium| above this (m) flags a design as diverged.
+        |x_b - equilibrium| above this (m, or rad for a revolute base) flags a design as diverged.
     """
 
     controller: str = "cctc"

@@ -138,6 +138,7 @@ def generate_closed_loop(description: ModelDescription, experiment: Experiment, 
     -------
     GeneratedModel
     """
+    description.params.base_joint  # a base of several joints: one line, before anything is built
     if variant == "auto":
         variant = loop_variant(description)
     if variant not in ("parametric", "baked"):

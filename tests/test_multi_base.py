@@ -1,0 +1,118 @@
+"""Bases of several joints and revolute bases (issue 13, item 1, first part: the model).
+
+References: numeric Pinocchio built independently from the same URDF (oscarm verify's checks:
+M, nle, g, C, J, Jdot, rnea, aba, energy), the closed-form solution of the linear error
+dynamics for a passive revolute base.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.linalg import expm
+
+from oscarm.errors import InvalidValue, OscarmError
+from oscarm.experiment import Experiment, Gains
+from oscarm.simulation import Simulator
+from oscarm.urdf import load_description, load_parameters
+
+FIXTURES = Path(__file__).parent / "fixtures"
+HEAVE_PITCH = FIXTURES / "heave_pitch_2r.toml"
+
+
+def test_a_two_joint_base_is_read_from_the_base_table():
+    params = load_parameters(HEAVE_PITCH)
+    assert params.base_joints == ("heave", "pitch")
+    assert params.base_actuated == (False, False) and params.base_excited == "heave"
+    default = load_parameters()
+    assert default.base_joints == ("x_b",) and default.base_actuated == (True,) and default.base_excited == "x_b"
+
+
+@pytest.mark.slow
+def test_the_dynamics_of_a_heave_and_pitch_base_match_pinocchio():
+    from oscarm.verify import verify
+
+    result = verify(load_description(HEAVE_PITCH), samples=10)
+    assert result.passed and len(result.checks) >= 60
+
+
+def _variant(tmp_path: Path, base: str, toml_edit=lambda s: s, xacro_edit=lambda s: s) -> Path:
+    """A copy of the heave-pitch fixture with its [base] table replaced and its files edited."""
+    text = HEAVE_PITCH.read_text()
+    start, end = text.index("[base]"), text.index("[springs]")
+    text = toml_edit(text[:start] + base + "\n\n" + text[end:])
+    (tmp_path / "heave_pitch_2r.urdf.xacro").write_text(xacro_edit((FIXTURES / "heave_pitch_2r.urdf.xacro").read_text()))
+    path = tmp_path / "model.toml"
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize("base, fragment", [
+    ('[base]\njoints = ["heave", "theta1"]', "base joint 'theta1' comes after 'pitch', which is not a base joint"),
+    ('[base]\njoints = ["heave", "tip_joint"]', "base joint 'tip_joint' is fixed, not prismatic or revolute"),
+    ('[base]\njoints = ["heave", "nope"]', "no base joint 'nope'"),
+    ('[base]\njoints = ["heave", "pitch"]\nactuated = [true]', "actuated needs one boolean per base joint"),
+    ('[base]\njoints = ["heave", "pitch"]\nexcited = "theta1"', "unknown [base] excited joint 'theta1'"),
+    ('[base]\njoints = ["heave", "heave"]', "one or more distinct joints"),
+    ('[base]\nactuated = [false]', "or [base] joints = [\"A\", \"B\", ...], one of the two"),
+    ('[base]\njoints = []', "[base] joints must be a list of joint names"),
+])
+def test_bad_base_tables_are_one_line(tmp_path, base, fragment):
+    path = _variant(tmp_path, base)
+    with pytest.raises((InvalidValue, TypeError)) as info:
+        load_description(path)
+    assert fragment in str(info.value) and "\n" not in str(info.value)
+
+
+def test_base_joint_and_a_base_table_are_alternatives(tmp_path):
+    path = _variant(tmp_path, '[base]\njoints = ["heave", "pitch"]',
+                    toml_edit=lambda s: s.replace('tip_frame = "tip"', 'tip_frame = "tip"\nbase_joint = "heave"'))
+    with pytest.raises(InvalidValue, match="one of the two"):
+        load_parameters(path)
+
+
+def test_the_closed_loop_refuses_a_base_of_several_joints_in_one_line(tmp_path):
+    with pytest.raises(InvalidValue) as info:
+        Simulator(Experiment(horizon=0.1), HEAVE_PITCH)
+    message = str(info.value)
+    assert "the base has 2 joints (heave, pitch)" in message and "one-joint base" in message and "\n" not in message
+    assert not list(tmp_path.iterdir())
+
+
+def _pitch_only(tmp_path: Path, stiffness: float = 200.0) -> Path:
+    """The fixture with its heave joint fixed: a 2R arm on a passive, torsionally sprung pitch base."""
+    return _variant(
+        tmp_path, '[base]\njoints = ["pitch"]\nactuated = [false]',
+        toml_edit=lambda s: s.replace('heave = "Kh"\n', "").replace('heave = "Ch"\n', "")
+        .replace("value = 200.0", f"value = {stiffness}"),
+        xacro_edit=lambda s: s.replace('<joint name="heave" type="prismatic">', '<joint name="heave" type="fixed">'))
+
+
+def test_a_passive_revolute_base_holds_the_task_exactly(tmp_path, capsys):
+    from test_bad_input import run_cli
+
+    kp, kd, ki = 40.0, 10.0, 3.0
+    experiment = Experiment(horizon=2.0, mode="continuous", initial_base_offset=0.02)  # rad
+    sim = Simulator(experiment, _pitch_only(tmp_path))
+    assert sim.loop.passive_joints == ("pitch",)
+    result = sim.run(Gains.of(kp, kd, ki))
+    step = np.asarray(sim.experiment.step)
+    A = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [-ki, -kp, -kd]])
+    t = np.arange(result.e.shape[1]) * experiment.T
+    exact = np.array([expm(A * tk)[1, 1] * step for tk in t])
+    assert np.max(np.abs(result.e[0] - exact) / np.abs(step)) <= 1e-9
+    assert np.all(result.tau[0][:, 0] == 0.0)
+    assert np.abs(result.base[0]).max() > 1e-3  # the deck pitches (rad) while the tip holds
+    code, out, err = run_cli(["simulate", "--params", str(tmp_path / "model.toml"), "--horizon", "0.1", "--json"], capsys)
+    assert code == 0, err
+    assert json.loads(out)["passive_base_joints"] == ["pitch"]
+
+
+def test_a_torsional_spring_too_soft_for_the_arm_is_refused_in_one_line(tmp_path):
+    with pytest.raises(OscarmError) as info:
+        Simulator(Experiment(horizon=0.1), _pitch_only(tmp_path, stiffness=0.5)).run(Gains.of(40.0, 10.0, 0.0))
+    message = str(info.value)
+    assert "cannot hold the arm's weight" in message and "\n" not in message
