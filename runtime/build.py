@@ -177,6 +177,10 @@ def _compiler_identity(cc: tuple[str, ...], march_flag: str) -> dict:
     except OscarmError:  # a compiler that cannot tell: nothing to check at load time
         macros = ""
     features = features_from_macros(macros)
+    missing = missing_features(features) if march_flag != "native" else []
+    if missing:  # a library built for it would not load here
+        raise InvalidValue(f"{ENV_MARCH}={march_flag} needs CPU features this machine lacks ({', '.join(missing)}): "
+                           "name a target this CPU runs (x86-64-v3, say), or unset it")
     with tempfile.TemporaryDirectory() as tmp:
         probe = Path(tmp) / "omp.c"
         probe.write_text("#include <omp.h>\nint f(void){return omp_get_max_threads();}\n")
@@ -307,17 +311,43 @@ class KernelSource:
     files : dict of str to bytes
         The :data:`~oscarm.manifest.SOURCE_FILES`.
     oscarm : str
-        The oscarm version that packed it: a builder of another version refuses it.
+        The oscarm version that packed it, and ``code``, the hash of its Python sources
+        (:func:`oscarm_code_hash`): a builder of another version or code refuses it, since the
+        rows a worker computes depend on its Python (the metrics, the columns) as well.
     """
 
     folder: str
     manifest: dict
     files: dict
     oscarm: str
+    code: str = ""
 
     @property
     def source_hash(self) -> str:
         return self.manifest["source_hash"]
+
+
+@functools.lru_cache(maxsize=1)
+def oscarm_code_hash() -> str:
+    """16 hex digits of the SHA-256 of every Python source of the installed oscarm package (its
+    subpackages followed where they are links, as in a checkout), by relative path."""
+    import importlib.util
+
+    sources = {}  # relative path -> bytes, over every folder the package spans (an editable install: two)
+    for location in importlib.util.find_spec("oscarm").submodule_search_locations:
+        root = Path(location)
+        for folder, dirs, names in os.walk(root, followlinks=True):
+            dirs[:] = [d for d in dirs if d != "__pycache__"]
+            for name in names:
+                if name.endswith(".py"):
+                    path = Path(folder) / name
+                    sources[str(path.relative_to(root))] = path.read_bytes()
+    if not sources:
+        raise InternalError("no Python sources of oscarm found to hash")
+    h = hashlib.sha256()
+    for name in sorted(sources):
+        h.update(name.encode() + b"\0" + sources[name] + b"\0")
+    return h.hexdigest()[:16]
 
 
 def pack_source(folder: str | Path) -> KernelSource:
@@ -326,7 +356,8 @@ def pack_source(folder: str | Path) -> KernelSource:
 
     folder = Path(getattr(folder, "folder", folder))
     manifest = read_manifest(folder, verify_files=SOURCE_FILES)
-    return KernelSource(str(folder), manifest, {n: (folder / n).read_bytes() for n in SOURCE_FILES}, version("oscarm"))
+    return KernelSource(str(folder), manifest, {n: (folder / n).read_bytes() for n in SOURCE_FILES}, version("oscarm"),
+                        oscarm_code_hash())
 
 
 def check_source(source: KernelSource) -> None:
@@ -336,10 +367,10 @@ def check_source(source: KernelSource) -> None:
 
     if not isinstance(source, KernelSource):
         raise InvalidValue(f"a kernel source is a KernelSource (got {type(source).__name__})")
-    mine = version("oscarm")
-    if source.oscarm != mine:
-        raise OscarmError(f"the kernel source comes from oscarm {source.oscarm}, this is oscarm {mine}: install the "
-                          "client's version")
+    mine, code = version("oscarm"), oscarm_code_hash()
+    if (source.oscarm, source.code) != (mine, code):
+        raise OscarmError(f"the kernel source comes from oscarm {source.oscarm} (code {source.code or '?'}), this is "
+                          f"oscarm {mine} (code {code}): install the client's version")
     m = source.manifest
     what = f"the kernel source of {Path(source.folder).name}"
     if not isinstance(m, dict) or m.get("schema") != MANIFEST_SCHEMA or m.get("manifest_sha256") != manifest_sha256(m):
@@ -622,6 +653,6 @@ def _remove(entry: Path) -> None:
 
 
 __all__ = ["CFLAGS", "ENV_DIR", "ENV_MARCH", "LOCKS", "GeneratedModel", "KernelSource", "REBUILD_HINT", "build_cached",
-           "build_source", "check_source", "clean", "compile_folder", "pack_source",
+           "build_source", "check_source", "clean", "compile_folder", "oscarm_code_hash", "pack_source",
            "compile_library", "compiler_identity", "find_compiler", "finish_manifest", "generated_root",
            "write_manifest"]

@@ -45,7 +45,8 @@ def open_library(folder: Path, manifest: dict) -> ctypes.CDLL:
     """Load a generated folder's shared library, after checking this CPU can run it, and
     check that the library was generated for this manifest.
 
-    The library was compiled for the build machine's resolved ``-march=native``; the manifest
+    The library was compiled for the build machine's resolved ``-march=native`` (or
+    ``-march=$OSCARM_MARCH``, :data:`oscarm.runtime.build.ENV_MARCH`); the manifest
     records the instruction-set extensions that target needs, and a CPU without one of them
     would crash on the first such instruction, so it is refused here in one line. Once loaded,
     the library's :data:`oscarm.manifest.DIGEST_SYMBOL` must return the manifest's

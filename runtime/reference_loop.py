@@ -88,7 +88,9 @@ def passive_base_efforts(experiment, model, p_ctrl, J, a, q, v, passive) -> np.n
     M_bar, h_bar = Maa - Map @ X, h[A] - Map @ y
     J_star_plus = pseudo_inverse(experiment, J_star, M_bar)
     qdd_a = J_star_plus @ (a + J[:, P] @ y)
-    N_star = np.eye(len(A)) - J_star_plus @ J_star
+    # From an exact inverse: the damped least-squares one would leak the base damping into the task.
+    exact = J_star_plus if experiment.pseudo_inverse != "dls" else J_star.T @ np.linalg.inv(J_star @ J_star.T)
+    N_star = np.eye(len(A)) - exact @ J_star
     qdd_a = qdd_a + N_star @ (-experiment.null_space_gain * v[A])
     if experiment.base_damping_gain > 0:
         R = Mpa @ N_star
@@ -100,7 +102,7 @@ def passive_base_efforts(experiment, model, p_ctrl, J, a, q, v, passive) -> np.n
     return tau
 
 
-def controller(experiment, model, p_ctrl, gains, q, v, eps, yf, t, H0, plane=(0, 1), passive=(0,)):
+def controller(experiment, model, p_ctrl, gains, q, v, eps, yf, t, H0, plane=(0, 1), *, passive):
     """Eq. 19 (or the ZN outer loop of Eq. 31): returns tau, the controller's e, dyf/dt.
 
     ``passive``: the base's coordinates, unactuated when ``experiment.passive_base``."""
@@ -182,7 +184,7 @@ def simulate_reference(experiment: Experiment, gains: np.ndarray, model, p_plant
             qm_now, vm_now = measure(experiment, q, v, None if noise is None else noise[k])
             # With the delay, the controller acts on the previous sample's measurement.
             qm, vm = (s[2 * nq + 2 * m:3 * nq + 2 * m], s[3 * nq + 2 * m:]) if experiment.delay else (qm_now, vm_now)
-        tau, e_ctrl, dyf = controller(experiment, model, p_ctrl, gains, qm, vm, eps, yf, t, H0, plane, (base,))
+        tau, e_ctrl, dyf = controller(experiment, model, p_ctrl, gains, qm, vm, eps, yf, t, H0, plane, passive=(base,))
         states.append(s.copy())
         H.append(model.tip(q, p=p_plant))
         Hd.append(reference_signal(experiment, t, H0, plane)[0])
@@ -204,7 +206,7 @@ def simulate_reference(experiment: Experiment, gains: np.ndarray, model, p_plant
         else:
             def rhs(z, time):
                 tz, ez, dz = controller(experiment, model, p_ctrl, gains, z[:nq], z[nq:2 * nq],
-                                        z[2 * nq:2 * nq + m], z[2 * nq + m:], time, H0, plane, (base,))
+                                        z[2 * nq:2 * nq + m], z[2 * nq + m:], time, H0, plane, passive=(base,))
                 return np.concatenate([z[nq:2 * nq], accel(z[:nq], z[nq:2 * nq], tz, time), ez, dz])
 
             for j in range(n_sub):

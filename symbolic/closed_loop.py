@@ -120,10 +120,11 @@ def passive_base_law(ctrl, q, v, J, a, passive: tuple[int, ...], experiment: Exp
     qdd_a = J*+ (a + J_p M_pp^-1 h_p), where a = Hdd_d - Jdot v + u is Eq. 19's command, and
     tau_a = Mbar qdd_a + hbar_a with Mbar = M_aa - M_ap M_pp^-1 M_pa and
     hbar_a = h_a - M_ap M_pp^-1 h_p (collocated partial feedback linearisation, Spong 1994).
-    Optional: null-space damping of the arm's self-motion, (I - J*+ J*)(-K_n v_a), and base
-    damping q_dd_a += N* z, z = (M_pa N*)+ M_pp K_B v_p with N* = I - J*+ J*; the pseudo-inverse
-    of M_pa N* is damped by 1e-12 |M_pa|^2 so that it is 0, not a division by zero, where N*
-    vanishes (J* square).
+    Optional: null-space damping of the arm's self-motion, N* (-K_n v_a), and base damping
+    q_dd_a += N* z, z = (M_pa N*)+ M_pp K_B v_p, with N* = I - J*+ J* (J*+ the exact
+    pseudo-inverse where the task's is damped least squares, so that J* N* = 0); the
+    pseudo-inverse of M_pa N* is damped by 1e-12 |M_pa|^2 so that it is 0, not a division by
+    zero, where M_pa N* vanishes.
     """
     nq = q.size1()
     P, A = list(passive), [i for i in range(nq) if i not in passive]
@@ -140,7 +141,10 @@ def passive_base_law(ctrl, q, v, J, a, passive: tuple[int, ...], experiment: Exp
     J_star_plus = pseudo_inverse(experiment.pseudo_inverse, J_star, M_bar, c["dls_damping"], c["dls_threshold"])
     qdd_a = ca.mtimes(J_star_plus, a + ca.mtimes(Jp, y))
     v_a, v_p = v[A], v[P]
-    N_star = ca.SX.eye(len(A)) - ca.mtimes(J_star_plus, J_star)
+    # The null space of J* from an exact inverse: the damped least-squares one is no generalised
+    # inverse (J* J*+ != I), and its I - J*+ J* would leak the base damping into the task.
+    exact = J_star_plus if experiment.pseudo_inverse != "dls" else pseudo_inverse("pinv", J_star, None, 0, 0)
+    N_star = ca.SX.eye(len(A)) - ca.mtimes(exact, J_star)
     if experiment.null_space_gain > 0:
         qdd_a += -c["null_space_gain"] * ca.mtimes(N_star, v_a)
     if experiment.base_damping_gain > 0:

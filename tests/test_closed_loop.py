@@ -89,7 +89,7 @@ def test_rk4_converges_with_order_four(parametric):
 
     def rhs(t, z):
         q, v = z[:3], z[3:6]
-        tau, e, dyf = controller(exp0, parametric, p, ref.gains[0], q, v, z[6:8], z[8:10], t, H0)
+        tau, e, dyf = controller(exp0, parametric, p, ref.gains[0], q, v, z[6:8], z[8:10], t, H0, passive=(0,))
         force = tau - K @ q - D @ v + np.array([1.0, 0, 0]) * base_force(exp0, t)
         return np.concatenate([v, parametric.aba(q, v, force, p=p), e, dyf])
 

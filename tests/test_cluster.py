@@ -26,7 +26,7 @@ pytest.importorskip("distributed")
 
 from oscarm.errors import OscarmError  # noqa: E402
 from oscarm.experiment import Experiment  # noqa: E402
-from oscarm.manifest import FOLDER_NAME, build_key_id, read_manifest  # noqa: E402
+from oscarm.manifest import FOLDER_NAME, build_key_id, manifest_sha256, read_manifest  # noqa: E402
 from oscarm.runtime.build import build_source, check_source, pack_source  # noqa: E402
 from oscarm.simulation import Simulator  # noqa: E402
 from oscarm.tuning.study import montecarlo, read_study  # noqa: E402
@@ -135,8 +135,14 @@ def test_a_worker_killed_mid_study_changes_nothing(sim, tmp_path):
     local = montecarlo(**study, simulator=sim, out=tmp_path / "local")
     with dask_cluster(tmp_path) as (address, workers):
         out, result = tmp_path / "remote", {}
-        run = threading.Thread(target=lambda: result.update(r=montecarlo(**study, simulator=sim, out=out,
-                                                                          scheduler=address, timeout=20)))
+
+        def client():
+            try:
+                result["r"] = montecarlo(**study, simulator=sim, out=out, scheduler=address, timeout=20)
+            except Exception as exc:  # the test's failure, not a KeyError after it
+                result["error"] = exc
+
+        run = threading.Thread(target=client)
         run.start()
         while len(list(out.glob("part-*.parquet"))) < 2:
             assert run.is_alive(), "the study ended before a worker could be killed"
@@ -145,6 +151,7 @@ def test_a_worker_killed_mid_study_changes_nothing(sim, tmp_path):
         parts_at_kill = len(list(out.glob("part-*.parquet")))
         run.join(LIMIT_S)
     assert parts_at_kill < 40, "the kill came after the study's end"
+    assert "error" not in result, result.get("error")
     assert result["r"].chunks == 40
     _assert_identical(_columns(out), _columns(local.out))
 
@@ -209,12 +216,19 @@ def test_a_worker_without_a_compiler_is_named_in_one_line(sim, tmp_path, monkeyp
 def test_a_kernel_source_from_another_version_or_altered_is_refused(sim, tmp_path):
     source = pack_source(sim.loop.folder)
     check_source(source)
-    with pytest.raises(OscarmError, match=r"comes from oscarm 0\.0\.1, this is oscarm .*install the client's version"):
+    with pytest.raises(OscarmError, match=r"comes from oscarm 0\.0\.1 \(code [0-9a-f]{16}\), this is oscarm .*install the "
+                                          "client's version"):
         check_source(replace(source, oscarm="0.0.1"))
+    with pytest.raises(OscarmError, match=r"\(code 0000000000000000\), this is oscarm"):  # the same version, other code
+        check_source(replace(source, code="0" * 16))
     altered = {**source.files, "oscarm_model.c": source.files["oscarm_model.c"].replace(b"double", b"float ", 1)}
     with pytest.raises(OscarmError, match="oscarm_model.c does not match its checksum"):
         build_source(replace(source, files=altered), tmp_path)
-    resealed = dict(source.manifest, hash="0" * 16)
+    edited = dict(source.manifest, hash="0" * 16)
     with pytest.raises(OscarmError, match="not sealed"):
+        build_source(replace(source, manifest=edited), tmp_path)
+    resealed = dict(source.manifest, source_hash="0" * 16)
+    resealed["manifest_sha256"] = manifest_sha256(resealed)  # sealed again by hand: the source_hash still disagrees
+    with pytest.raises(OscarmError, match="its source_hash or digest does not match its manifest"):
         build_source(replace(source, manifest=resealed), tmp_path)
     assert not list(tmp_path.iterdir())  # nothing built from a refused source

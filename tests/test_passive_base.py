@@ -123,7 +123,6 @@ def test_base_damping_leaves_the_task_and_lowers_the_base_motion_on_the_3r():
 
 
 @pytest.mark.parametrize("fields, fragment", [
-    (dict(base_damping_gain=1.0), "base_damping_gain damps a passive base"),
     (dict(passive_base=True, base_damping_gain=-1.0), "base_damping_gain must be >= 0"),
     (dict(passive_base="yes"), "passive_base"),
 ])
@@ -131,6 +130,39 @@ def test_bad_passive_base_fields_are_one_line(fields, fragment):
     with pytest.raises((InvalidValue, TypeError)) as info:
         Experiment(**fields)
     assert fragment in str(info.value) and "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("params, fields, fragment", [
+    (PLANAR3R, dict(base_damping_gain=1.0), "base_damping_gain damps a passive base"),
+    (None, dict(passive_base=True, base_damping_gain=1.0), "(2 arm coordinates for 2 task axes: J* is square)"),
+])
+def test_base_damping_where_it_cannot_act_is_refused_before_a_build(params, fields, fragment, tmp_path, monkeypatch):
+    monkeypatch.setenv("OSCARM_GENERATED_DIR", str(tmp_path))
+    with pytest.raises(InvalidValue) as info:
+        Simulator(Experiment(horizon=0.1, **fields), params)
+    assert fragment in str(info.value) and "\n" not in str(info.value)
+    assert not [p for p in tmp_path.iterdir() if "-loop-" in p.name]
+
+
+def test_base_damping_with_damped_least_squares_leaves_the_tip_acceleration():
+    """Near a singularity the DLS inverse is no generalised inverse: the null space comes from the
+    exact one, so the tip still accelerates as the DLS command says, with or without K_B."""
+    import pinocchio
+
+    description = load_description(PLANAR3R)
+    model = oscarm.compile_model(PLANAR3R, parametric=True)
+    p = description.params.vector()
+    pin = description.pinocchio_model()
+    data = pin.createData()
+    q, v, a = np.array([0.0, 0.4, 0.05, 0.02]), np.array([0.3, 0.2, -0.1, 0.4]), np.array([0.5, -0.3])
+    J = model.J(q, p=p)
+    K, D = model.K(p=p), model.D(p=p)
+    tips = []
+    for kb in (0.0, 3.0):
+        options = dict(passive_base=True, pseudo_inverse="dls", dls_threshold=0.2, base_damping_gain=kb)
+        tau = passive_base_efforts(Experiment(**options), model, p, J, a, q, v, (0,))
+        tips.append(J @ pinocchio.aba(pin, data, q, v, tau - K @ q - D @ v))
+    np.testing.assert_allclose(tips[1], tips[0], rtol=0, atol=1e-10)
 
 
 def test_the_simulate_verb_names_the_passive_joints(capsys):

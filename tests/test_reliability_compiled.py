@@ -238,7 +238,7 @@ def test_a_sealed_folder_reads_back_and_its_digests_are_the_documented_ones(bake
                 if k not in ("files", "created", "build_seconds", "build", "build_key", "source_hash")}
     digest = hashlib.sha256(json.dumps(unsigned, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
     assert digest == library_digest(manifest)
-    # source_hash: the digest and the sources' checksums, nothing of the build (README, "Studies on a cluster").
+    # source_hash: the digest and the sources' checksums, nothing of the build (README, "Studies bigger than one machine").
     sources = {"digest": digest, "sources": {n: manifest["files"][n] for n in ("oscarm_model.c", "functions.json")}}
     assert manifest["source_hash"] == hashlib.sha256(json.dumps(sources, sort_keys=True, separators=(",", ":"))
                                                      .encode()).hexdigest()[:16]

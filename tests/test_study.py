@@ -102,7 +102,9 @@ def test_the_grid_verb_writes_every_row_as_run_chunk_computes_it(sim, tmp_path, 
     assert code == 0, err
     summary = json.loads(stdout)
     assert summary["designs"] == 27 and summary["chunks"] == 4
-    assert sorted(p.name for p in out.iterdir()) == ["_study.json", *(f"part-{s:012d}.parquet" for s in (0, 7, 14, 21))]
+    # The study's files, and the lock its runs hold (one run at a time writes a study).
+    assert sorted(p.name for p in out.iterdir()) == [".study.lock", "_study.json",
+                                                     *(f"part-{s:012d}.parquet" for s in (0, 7, 14, 21))]
     rows = _read(out)
     plan = GridPlan(tuple(gain_values(10, 60, 3)), tuple(gain_values(5, 20, 3)), tuple(gain_values(0, 400, 3)), ("x",),
                     tuple(sim.task_axes))
@@ -202,3 +204,42 @@ def test_bad_dask_options_are_one_line(options, fragment, tmp_path, capsys):
     assert_one_line_error(*run_cli([*GRID, "--out", str(tmp_path / "s"), *options], capsys), fragment)
     assert time.monotonic() - started < 30
     assert not any((tmp_path / "s").glob("part-*"))
+
+
+def test_one_run_at_a_time_writes_a_study_and_resume_needs_the_same_kernel(sim, tmp_path):
+    import fcntl
+    import os
+
+    from oscarm.errors import FileProblem
+    from oscarm.tuning.study import grid
+
+    out = tmp_path / "grid"
+    grid([10.0, 20.0], [5.0], [0.0], simulator=sim, axes="x", out=out, chunk=1)
+    fd = os.open(out / ".study.lock", os.O_RDWR)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as a run still writing would hold it
+        with pytest.raises(FileProblem, match="being written by another run"):
+            grid([10.0, 20.0], [5.0], [0.0], simulator=sim, axes="x", out=out, chunk=1, resume=True)
+    finally:
+        os.close(fd)
+    record = json.loads((out / "_study.json").read_text())
+    record["provenance"]["kernel"] = "0" * 16  # another build computed the parts there
+    (out / "_study.json").write_text(json.dumps(record))
+    (out / "part-000000000001.parquet").unlink()
+    with pytest.raises(InvalidValue, match="was computed by kernel 0000000000000000.*would mix two builds"):
+        grid([10.0, 20.0], [5.0], [0.0], simulator=sim, axes="x", out=out, chunk=1, resume=True)
+    assert not (out / "part-000000000001.parquet").exists()
+
+
+def test_bad_api_study_input_is_refused_before_the_folder_is_touched(sim, tmp_path):
+    from oscarm.errors import InvalidType
+    from oscarm.tuning.study import grid, montecarlo
+
+    out = tmp_path / "study"
+    with pytest.raises(InvalidValue, match="kp is a sequence of values"):
+        grid(np.array(5.0), [1.0], [0.0], simulator=sim, out=out)
+    with pytest.raises(InvalidType, match="simulator is a Simulator or a BoundLoop"):
+        montecarlo(10, 0.1, 0, simulator=None, out=out)
+    with pytest.raises(InvalidValue, match="gains has 3 values per gain, the model 2 task axes"):
+        montecarlo(10, 0.1, 0, simulator=sim, gains=Gains.of(40.0, 10.0, 0.0, m=3), out=out)
+    assert not out.exists()

@@ -5,7 +5,7 @@ The client sends each worker the kernel's *sources*, not a path: one
 manifest, a few hundred kB) per study, broadcast to every worker with
 ``client.scatter(..., broadcast=True)``. A worker checks, once per process, that it runs the
 client's oscarm and has a C compiler (one line naming the worker otherwise), verifies the
-source's ``source_hash``, and builds the library into its own cache
+source's ``source_hash`` (once per kernel source and process), and builds the library into its own cache
 (:func:`oscarm.runtime.build.build_source`: ``<model>-loop-<source_hash>-<build key id>``, under
 its own lock), or uses a build it already has. No shared filesystem is needed, nor CasADi or
 Pinocchio on a worker: only oscarm's runtime, numpy and a C compiler.
@@ -13,7 +13,7 @@ Pinocchio on a worker: only oscarm's runtime, numpy and a C compiler.
 Rows are the same wherever a chunk runs: design ``i`` depends on ``i`` alone
 (:mod:`oscarm.tuning.study`), and a worker whose build key equals the client's runs the same
 machine code. A worker built for another target (another ``-march``, no FMA) agrees to
-rounding, not bit for bit (README, "Studies on a cluster").
+rounding, not bit for bit (README, "Studies bigger than one machine").
 
 At most two chunks per worker thread are in flight: the client holds a bounded number of
 results whatever the study's size, and only the client writes them.
@@ -21,7 +21,9 @@ results whatever the study's size, and only the client writes them.
 
 from __future__ import annotations
 
+import math
 import re
+import time
 from contextlib import contextmanager
 from typing import Callable, Iterator
 
@@ -33,6 +35,8 @@ from oscarm.errors import FileProblem, InvalidValue, OscarmError
 SCHEDULER_ADDRESS = re.compile(r"tcp://(?P<host>[A-Za-z0-9_.\-]+|\[[0-9A-Fa-f:]+\]):(?P<port>[0-9]{1,5})\Z")
 #: Chunks in flight per worker thread: one running, one queued behind it.
 IN_FLIGHT_PER_THREAD = 2
+#: Seconds between two readings of the cluster's thread count.
+THREADS_REFRESH_S = 2.0
 
 
 def check_scheduler(address: object) -> str:
@@ -86,15 +90,13 @@ def worker_kernel(source):
     """The :class:`~oscarm.runtime.simulation.ClosedLoop` of a kernel source in this worker process:
     the oscarm version and the compiler checked, the source verified, built here if this
     process's cache has no build of it for this CPU, loaded once."""
-    from oscarm.runtime.build import build_source, check_source, compiler_identity
+    from oscarm.runtime.build import build_source
     from oscarm.runtime.simulation import load_closed_loop
 
     loop = _WORKER_KERNELS.get(getattr(source, "source_hash", None))
     if loop is None:
         try:
-            check_source(source)
-            compiler_identity()
-            loop = load_closed_loop(build_source(source).folder)
+            loop = load_closed_loop(build_source(source).folder)  # checks the source, then the compiler
         except OscarmError as exc:
             raise OscarmError(f"{_worker_name()}: {exc}") from None
         _WORKER_KERNELS[source.source_hash] = loop
@@ -157,11 +159,19 @@ def chunks_on_dask(run_chunk: Callable, plan, simulator, todo: list[int], chunk:
         shared = client.scatter(source, broadcast=True)
         pending, first_design = iter(todo), {}
         running = as_completed()
+        threads = {"count": 1, "read": -math.inf}
+
+        def capacity() -> int:
+            # The cluster's thread count, re-read every few seconds (not per chunk: a round trip
+            # to the scheduler), so that a cluster that grows gets more chunks in flight.
+            now = time.monotonic()
+            if now - threads["read"] > THREADS_REFRESH_S:
+                threads["count"] = max(1, int(client.scheduler_info(n_workers=0).get("total_threads", 1)))
+                threads["read"] = now
+            return IN_FLIGHT_PER_THREAD * threads["count"]
 
         def fill():
-            # Re-read as workers join or leave: a cluster that grows gets more in flight.
-            threads = sum(w.get("nthreads", 1) for w in client.scheduler_info().get("workers", {}).values())
-            while len(first_design) < IN_FLIGHT_PER_THREAD * max(1, threads):
+            while len(first_design) < capacity():
                 start = next(pending, None)
                 if start is None:
                     return

@@ -16,10 +16,12 @@ plan through :func:`run_study`: chunk by chunk, on this process's cores or on Da
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import sys
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field, fields, replace
 from importlib.metadata import version
 from pathlib import Path
@@ -28,7 +30,7 @@ from typing import Mapping
 import numpy as np
 
 import oscarm.checks as checks
-from oscarm.errors import FileProblem, InvalidValue, file_problem
+from oscarm.errors import FileProblem, InvalidType, InvalidValue, file_problem
 from oscarm.experiment import DEFAULT_GAINS, Gains, routh_stable
 from oscarm.records import config_value, jsonable
 from oscarm.runtime.simulation import BoundLoop
@@ -334,38 +336,74 @@ def _write_part(folder, start: int, columns: Mapping[str, np.ndarray], metadata:
         raise file_problem(exc, f"writing {final}") from None
 
 
-def _prepare_folder(out, study: Mapping, resume: bool, force: bool):
-    """The output folder, ready: created if missing or empty; a non-empty one only with
-    ``resume`` (the same study) or ``force`` (which removes the study's own files, nothing else)."""
-    out = Path(out)
-    if resume and force:
-        raise InvalidValue("--resume and --force are alternatives: give one")
+#: The lock a study's run holds on its folder (one run at a time writes a study).
+LOCK_FILE = ".study.lock"
+
+
+@contextmanager
+def _study_lock(out: Path):
+    """Hold ``out/.study.lock`` (made with the folder if missing) for a run, without waiting: a
+    second run on the same folder (a --resume while the first still writes) is refused."""
     if out.exists() and not out.is_dir():
         raise FileProblem(f"study folder {out}: a file is in the way")
-    ours = [p for p in out.glob("*") if p.name == STUDY_FILE or p.name.startswith("part-")
-            or (p.name.startswith(".part-") and p.name.endswith(".tmp"))] if out.exists() else []
-    if out.exists() and any(out.iterdir()):
-        if force:
-            for p in ours:
-                p.unlink()
-        elif resume:
-            try:
-                recorded = json.loads((out / STUDY_FILE).read_text())
-            except (OSError, ValueError):
-                raise InvalidValue(f"study folder {out} has no readable {STUDY_FILE}: not a study to resume") from None
-            if recorded.get("study") != json.loads(json.dumps(study, sort_keys=True, default=str)):
-                raise InvalidValue(f"study folder {out} holds another study ({STUDY_FILE} differs): --resume continues "
-                                   "the same one; use another folder or --force")
-            for p in out.glob(".part-*.tmp"):
-                p.unlink()
-        else:
-            raise InvalidValue(f"study folder {out} is not empty: --resume to complete the study in it, --force to "
-                               "replace it")
     try:
         out.mkdir(parents=True, exist_ok=True)
+        fd = os.open(out / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o666)
     except OSError as exc:
         raise file_problem(exc, f"study folder {out}") from None
-    return out
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise FileProblem(f"study folder {out} is being written by another run (it holds {LOCK_FILE}): wait for "
+                              "it to end, or use another folder") from None
+        yield
+    finally:
+        os.close(fd)
+
+
+def _prepare_folder(out: Path, record: Mapping, resume: bool, force: bool) -> None:
+    """The (locked) output folder, ready: used as it is if empty; a non-empty one only with
+    ``resume`` (the same study, from the same kernel) or ``force`` (which removes the study's own
+    files, nothing else)."""
+    entries = [p for p in out.iterdir() if p.name != LOCK_FILE]
+    ours = [p for p in entries if p.name == STUDY_FILE or p.name.startswith("part-")
+            or (p.name.startswith(".") and p.name.endswith(".tmp"))]
+    if not entries:
+        return
+    if force:
+        for p in ours:
+            p.unlink()
+    elif resume:
+        try:
+            recorded = json.loads((out / STUDY_FILE).read_text())
+        except (OSError, ValueError):
+            raise InvalidValue(f"study folder {out} has no readable {STUDY_FILE}: not a study to resume") from None
+        if recorded.get("study") != record["study"]:
+            raise InvalidValue(f"study folder {out} holds another study ({STUDY_FILE} differs): --resume continues "
+                               "the same one; use another folder or --force")
+        before = recorded.get("provenance", {})
+        if before.get("kernel") != record["provenance"]["kernel"]:
+            raise InvalidValue(f"study folder {out} was computed by kernel {before.get('kernel')}, this run's is "
+                               f"{record['provenance']['kernel']} (another oscarm, compiler or OSCARM_MARCH): its rows "
+                               "would mix two builds; use another folder or --force")
+        for p in out.glob(".*.tmp"):  # a killed run's (no run holds the folder: we have its lock)
+            p.unlink()
+    else:
+        raise InvalidValue(f"study folder {out} is not empty: --resume to complete the study in it, --force to "
+                           "replace it")
+
+
+def _write_record(out: Path, record: Mapping) -> None:
+    """``_study.json``, written under a temporary name and renamed (a killed run leaves the old one
+    or the new one, whole)."""
+    final, tmp = out / STUDY_FILE, out / f".{STUDY_FILE}.{os.getpid()}.tmp"
+    try:
+        tmp.write_text(json.dumps(record, indent=2, sort_keys=True))
+        os.replace(tmp, final)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise file_problem(exc, f"writing {final}") from None
 
 
 def run_study(plan: GridPlan | MonteCarloPlan, *, simulator: BoundLoop, out, study: Mapping, chunk: int = 10000,
@@ -416,20 +454,32 @@ def run_study(plan: GridPlan | MonteCarloPlan, *, simulator: BoundLoop, out, stu
             raise InvalidValue(f"timeout must be > 0 s (got {timeout:g})")
     for flag, value in (("resume", resume), ("force", force), ("progress", progress)):
         checks.boolean(value, flag)
+    if resume and force:
+        raise InvalidValue("--resume and --force are alternatives: give one")
     study = {**study, "chunk": chunk}  # the parts' boundaries: a resume with another chunk would overlap them
-    out = _prepare_folder(out, study, resume, force)
     inputs = simulator.loop.manifest["inputs"]
     provenance = {"oscarm": version("oscarm"), "kernel": simulator.loop.hash, "model": simulator.loop.manifest["model"],
                   "casadi": inputs.get("casadi_version"), "pinocchio": inputs.get("pinocchio_version"),
                   "numpy": np.__version__, "chunk": chunk}
     record = {"study": json.loads(json.dumps(study, sort_keys=True, default=str)), "provenance": provenance}
-    (out / STUDY_FILE).write_text(json.dumps(record, indent=2, sort_keys=True))
-    metadata = {"units": UNITS, "provenance": {**provenance, "study": record["study"]}}
+    out = Path(out)
+    with _study_lock(out):
+        _prepare_folder(out, record, resume, force)
+        _write_record(out, record)
+        return _run_chunks(plan, simulator, out, record, chunk, progress, workers, scheduler, timeout)
+
+
+def _run_chunks(plan, simulator: BoundLoop, out: Path, record: Mapping, chunk: int, progress: bool,
+                workers: int | None, scheduler: str | None, timeout: float) -> StudyResult:
+    """The missing parts of a prepared, locked study folder, then the study's summary."""
+    metadata = {"units": UNITS, "provenance": {**record["provenance"], "study": record["study"]}}
     starts = list(range(0, plan.designs, chunk))
     todo = [s for s in starts if not (out / part_name(s)).is_file()]
     started = time.perf_counter()
     bar = None
-    if workers is not None or scheduler is not None:
+    if not todo:
+        done = iter(())  # a finished study: no cluster to start
+    elif workers is not None or scheduler is not None:
         done = chunks_on_dask(run_chunk, plan, simulator, todo, chunk, workers, scheduler, timeout)
     else:
         done = ((start, run_chunk(plan, simulator, start, min(start + chunk, plan.designs))) for start in todo)
@@ -450,9 +500,9 @@ def run_study(plan: GridPlan | MonteCarloPlan, *, simulator: BoundLoop, out, stu
             bar.close()
     for start in starts:  # the parts of earlier runs (--resume): one at a time
         if start not in computed:
-            summary.add(_read_part(out / part_name(start), summary.columns(simulator.task_axes)))
+            summary.add(_read_part(out / part_name(start), summary.columns()))
     return StudyResult(str(out), summary.rows, len(starts), summary.diverged, summary.best(),
-                       round(time.perf_counter() - started, 3), provenance)
+                       round(time.perf_counter() - started, 3), record["provenance"])
 
 
 class _Summary:
@@ -462,7 +512,7 @@ class _Summary:
     def __init__(self, plan):
         self.plan, self.rows, self.diverged, self._best = plan, 0, 0, None
 
-    def columns(self, task_axes) -> list[str]:
+    def columns(self) -> list[str]:
         """The columns :meth:`add` reads."""
         axes = self.plan.axes if isinstance(self.plan, GridPlan) else ()
         return ["design", "diverged", *(f"rms_{a}" for a in axes), *(f"{g}_{axes[0]}" for g in GAIN_FAMILIES if axes)]
@@ -494,6 +544,12 @@ def _read_part(path: Path, columns: list[str]) -> dict[str, np.ndarray]:
 
     table = pq.read_table(path, columns=columns)
     return {name: table[name].to_numpy(zero_copy_only=False) for name in columns}
+
+
+def _simulator(simulator) -> BoundLoop:
+    if not isinstance(simulator, BoundLoop):
+        raise InvalidType(f"simulator is a Simulator or a BoundLoop (got {type(simulator).__name__})")
+    return simulator
 
 
 def _study_record(kind: str, simulator: BoundLoop, **inputs) -> dict:
@@ -543,12 +599,12 @@ def grid(kp, kd, ki, *, simulator: BoundLoop, axes="all", out, workers: int | No
     StudyResult
         With ``best``: the design of least mean RMS over ``axes``.
     """
-    task_axes = tuple(simulator.task_axes)
+    task_axes = tuple(_simulator(simulator).task_axes)
     if isinstance(axes, str):
         axes = task_axes if axes == "all" else tuple(a.strip() for a in axes.split(","))
     values = {}
     for name, given in (("kp", kp), ("kd", kd), ("ki", ki)):
-        if isinstance(given, (str, bytes)) or not hasattr(given, "__len__"):
+        if isinstance(given, (str, bytes)) or not hasattr(given, "__len__") or np.ndim(given) != 1:
             raise InvalidValue(f"{name} is a sequence of values (got {type(given).__name__}); gain_values spaces them")
         values[name] = tuple(checks.number(v, name) for v in given)
     plan = GridPlan(values["kp"], values["kd"], values["ki"], tuple(axes), task_axes)
@@ -587,13 +643,15 @@ def montecarlo(samples: int, spread: float, seed: int, *, simulator: BoundLoop, 
     -------
     StudyResult
     """
-    if not simulator.loop.parametric:
+    if not _simulator(simulator).loop.parametric:
         raise InvalidValue("montecarlo draws the controller's model per design, which needs a parametric kernel; this "
                            "one is baked (the model's parameters enter non-affinely)")
     m = len(simulator.task_axes)
     gains = Gains.default(m) if gains is None else gains
     if not isinstance(gains, Gains):
         raise InvalidValue(f"gains is a Gains (got {type(gains).__name__})")
+    if gains.m != m:
+        raise InvalidValue(f"gains has {gains.m} values per gain, the model {m} task axes ({', '.join(simulator.task_axes)})")
     scaled = tuple(n for n in simulator.parameter_names if simulator.parameter_kinds[n] in UNCERTAIN_KINDS)
     plan = MonteCarloPlan(samples, spread, seed, gains, scaled)
     record = _study_record("montecarlo", simulator, samples=plan.samples, spread=float(plan.spread), seed=plan.seed,

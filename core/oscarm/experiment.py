@@ -136,10 +136,10 @@ class Experiment:
         then act on the arm's joints only: the base's spring, damper and weight always enter
         the passive rows h_p.
     base_damping_gain : float
-        K_B of the optional base damping through the null space of J* (1/s; 0: off; passive
-        base only): q_dd_a += N* z, N* = I - J*+ J*, z = (M_pa N*)+ M_pp K_B xdot_p, which adds
-        -K_B xdot_p to the base's acceleration as far as M_pa N* allows and leaves the task
-        untouched (J* N* = 0).
+        K_B of the optional base damping through the null space of J* (1/s; 0: off; for a
+        passive base under an arm with more coordinates than task axes): q_dd_a += N* z with
+        N* = I - J*+ J* and z = (M_pa N*)+ M_pp K_B xdot_p, which adds -K_B xdot_p to the base's
+        acceleration as far as M_pa N* allows and leaves the task untouched (J* N* = 0).
     zn_ku, zn_tu, zn_N : float
         Ultimate gain, ultimate period (s) and derivative filter constant of Eq. 31.
     model_error : mapping of str to float
@@ -369,9 +369,6 @@ class Experiment:
                 raise InvalidValue(f"model error factor for {name!r} must be a positive number (got {factor!r})")
         if self.mode == "continuous" and (self.quantization or self.noise_std or self.delay):
             raise InvalidValue("quantization, noise and delay need mode = 'sampled'")
-        if self.base_damping_gain > 0 and not self.passive_base:
-            raise InvalidValue("base_damping_gain damps a passive base through the arm's null space: it needs "
-                               "passive_base = true (an actuated base is damped by its own actuator)")
         if self.estimate != "model" and self.model_error:
             raise InvalidValue("model_error and a paper estimate are alternatives; give one")
 

@@ -31,11 +31,11 @@ import oscarm.coordinates
 import oscarm.experiment
 import oscarm.manifest
 from oscarm.checks import model_name
-from oscarm.errors import OscarmError
+from oscarm.errors import InvalidValue, OscarmError
 from oscarm.experiment import Experiment
 from oscarm.manifest import FUNCTIONS, LIBRARY, MANIFEST_SCHEMA, SOURCE, library_digest
 from oscarm.runtime.build import GeneratedModel, build_cached, compile_library, compiler_identity, finish_manifest, generated_root
-from oscarm.symbolic.closed_loop import write_loop_sources
+from oscarm.symbolic.closed_loop import passive_coordinates, write_loop_sources
 from oscarm.symbolic.codegen import append_manifest_digest, code_digest, generator_sha256, hash_inputs, write_sources
 from oscarm.symbolic.derive import derive, derive_field_map
 from oscarm.urdf.description import ModelDescription
@@ -139,6 +139,15 @@ def generate_closed_loop(description: ModelDescription, experiment: Experiment, 
     GeneratedModel
     """
     description.params.base_joint  # a base of several joints: one line, before anything is built
+    if experiment.base_damping_gain > 0:
+        passive = passive_coordinates(description, experiment)
+        arm, m = description.nq - len(passive), len(description.params.task_axes)
+        if not passive:
+            raise InvalidValue("base_damping_gain damps a passive base through the arm's null space: it needs "
+                               "--passive-base (passive_base = true) or [base] actuated = [false]")
+        if arm <= m:
+            raise InvalidValue(f"base_damping_gain acts through the null space of J*, which this arm lacks ({arm} arm "
+                               f"coordinates for {m} task axes: J* is square)")
     if variant == "auto":
         variant = loop_variant(description)
     if variant not in ("parametric", "baked"):
