@@ -126,7 +126,8 @@ def controller(experiment, model, p_ctrl, gains, q, v, eps, yf, t, H0, plane=(0,
     else:
         M = model.M(q, p=p_ctrl)
         Jp = pseudo_inverse(experiment, J, M)
-        qdd = Jp @ a + (np.eye(len(q)) - Jp @ J) @ (-experiment.null_space_gain * v)
+        exact = Jp if experiment.pseudo_inverse != "dls" else J.T @ np.linalg.inv(J @ J.T)  # a projector: J exact = I
+        qdd = Jp @ a + (np.eye(len(q)) - exact @ J) @ (-experiment.null_space_gain * v)
         tau = M @ qdd + model.nle(q, v, p=p_ctrl)
         if experiment.cancel_spring:
             tau = tau + model.K(p=p_ctrl) @ q

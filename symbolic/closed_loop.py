@@ -272,8 +272,10 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
             Jp = pseudo_inverse(experiment.pseudo_inverse, J, M, c["dls_damping"], c["dls_threshold"])
             qdd = ca.mtimes(Jp, a)
             if experiment.null_space_gain > 0:
-                # (I - J+ J)(-K_n v), with J v shared with the error rate above.
-                qdd += -c["null_space_gain"] * (vm - ca.mtimes(Jp, Jv))
+                # (I - J+ J)(-K_n v), with J v shared with the error rate above; the projector from
+                # an exact inverse (the damped least-squares one is none: J J+ != I).
+                exact = Jp if experiment.pseudo_inverse != "dls" else pseudo_inverse("pinv", J, None, 0, 0)
+                qdd += -c["null_space_gain"] * (vm - ca.mtimes(exact, Jv))
             tau = ctrl.rnea(qm, vm, qdd) if M is None else ca.mtimes(M, qdd) + ctrl.nle(qm, vm)
             if experiment.cancel_spring:
                 tau += ca.mtimes(ctrl.K(), qm)

@@ -174,3 +174,27 @@ def test_the_simulate_verb_names_the_passive_joints(capsys):
     assert summary["passive_base_joints"] == ["x_b"]
     code, out, _ = run_cli(["simulate", "--horizon", "0.2", "--json"], capsys)
     assert json.loads(out)["passive_base_joints"] == []
+
+
+def test_null_space_damping_under_dls_leaves_the_tip_acceleration_on_an_actuated_base():
+    """The same rule on an actuated base: (I - J+ J) from the exact J+, not from the DLS one."""
+    import pinocchio
+
+    from oscarm.runtime.reference_loop import controller
+
+    description = load_description(PLANAR3R)
+    model = oscarm.compile_model(PLANAR3R, parametric=True)
+    p = description.params.vector()
+    pin = description.pinocchio_model()
+    data = pin.createData()
+    q, v = np.array([0.0, 0.4, 0.05, 0.02]), np.array([0.3, 0.2, -0.1, 0.4])
+    K, D = model.K(p=p), model.D(p=p)
+    H0 = model.tip(q, p=p)
+    tips = []
+    for kn in (0.0, 20.0):
+        experiment = Experiment(pseudo_inverse="dls", dls_threshold=0.2, null_space_gain=kn).resolve(("x", "y"))
+        tau = controller(experiment, model, p, np.array([40.0, 40, 10, 10, 0, 0]), q, v, np.zeros(2), H0, 0.0, H0,
+                         passive=(0,))[0]
+        qdd = pinocchio.aba(pin, data, q, v, tau - K @ q - D @ v)
+        tips.append(model.J(q, p=p) @ qdd)
+    np.testing.assert_allclose(tips[1], tips[0], rtol=0, atol=1e-10)

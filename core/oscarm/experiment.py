@@ -127,7 +127,9 @@ class Experiment:
         Whether the controller cancels K x and D xdot (Eq. 19 cancels both).
     null_space_gain : float
         K_n of the optional term (I - J+ J)(-K_n xdot) that damps the self-motion (0: off, as in
-        the paper). On a passive base: (I - J*+ J*)(-K_n xdot_a) over the arm's coordinates.
+        the paper). On a passive base: (I - J*+ J*)(-K_n xdot_a) over the arm's coordinates. The
+        projector comes from the exact pseudo-inverse even with ``pseudo_inverse = "dls"``, so
+        that the term never reaches the task.
     passive_base : bool
         The base joint has no actuator (False, as in the paper: a force generator pushes it, tau_2
         of Eq. 3). True: the controller commands the arm alone by collocated partial feedback
