@@ -56,11 +56,57 @@ def test_figures_have_the_expected_axes(report):
     assert axes["fig10c_base_vibration.png"] == {"xlabel": "time [s]", "ylabel": "base from equilibrium [mm]"}
 
 
-def test_html_has_the_tables_and_figures(report):
+def _html_references(html: str) -> tuple[list[dict], list[str], int]:
+    """The page's images (their attributes), every src/href it holds, and its tables."""
+    from html.parser import HTMLParser
+
+    images, references, tables = [], [], []
+
+    class Page(HTMLParser):
+        def handle_starttag(self, tag, attrs):
+            attrs = dict(attrs)
+            if tag == "img":
+                images.append(attrs)
+            if tag == "table":
+                tables.append(tag)
+            references.extend(value for key, value in attrs.items() if key in ("src", "href") and value)
+
+    Page().feed(html)
+    return images, references, len(tables)
+
+
+def test_the_html_report_is_self_contained_with_every_table_and_figure(report):
+    """Every figure is embedded as a PNG data URI, the same bytes as the file beside the page;
+    nothing is referenced outside the page; every table of report.md is there."""
+    import base64
+
     html = (report / "report.html").read_text()
-    assert html.count("<table>") >= 6
-    for name in FIGURES:
-        assert f'src="{name}"' in html
+    images, references, tables = _html_references(html)
+    assert tables == (report / "report.md").read_text().count("\n|---") and tables >= 6
+    assert sorted(img["title"] for img in images) == sorted(FIGURES)
+    for img in images:
+        prefix = "data:image/png;base64,"
+        assert img["src"].startswith(prefix)
+        data = base64.b64decode(img["src"][len(prefix):], validate=True)
+        assert data.startswith(b"\x89PNG\r\n\x1a\n") and data == (report / img["title"]).read_bytes()
+    assert all(ref.startswith("data:") for ref in references)
+
+
+def test_the_html_report_renders_in_headless_chromium(report, tmp_path):
+    """A screenshot of the page in a real browser (skipped where no Chromium is installed; see the
+    README's Reproduce section): it loads alone and draws the figures (a page of tall height)."""
+    import shutil
+    import subprocess
+
+    browser = next((shutil.which(b) for b in ("chromium", "chromium-browser", "google-chrome") if shutil.which(b)), None)
+    if browser is None:
+        pytest.skip("no chromium on PATH")
+    shot = tmp_path / "page.png"
+    subprocess.run([browser, "--headless", "--no-sandbox", "--disable-gpu", f"--screenshot={shot}",
+                    "--window-size=1200,4000", (report / "report.html").as_uri()], check=True, capture_output=True,
+                   timeout=60)
+    data = shot.read_bytes()
+    assert data.startswith(b"\x89PNG\r\n\x1a\n") and len(data) > 50_000  # a blank page is a few kB
 
 
 def test_provenance_is_recorded(report):

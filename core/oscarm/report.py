@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from oscarm.errors import InternalError
 from oscarm.experiment import DEFAULT_GAINS, Experiment, Gains
 from oscarm.machine import cpu_name
 from oscarm.runtime.output import check_output_folder, write_outputs
@@ -288,9 +289,12 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
     results["provenance"]["seconds"] = round(time.perf_counter() - started, 2)
     md += ["## Provenance", "", "```", json.dumps(results["provenance"], indent=2), "```", ""]
     report = "\n".join(md)
-    html = _html(report)
+    # The figures are drawn first, into memory: report.html carries them itself (a page that can
+    # be mailed or archived alone), and the PNG files beside it are the same bytes.
+    images = _render(figures)
+    html = _html(report, images)
 
-    files = dict(figures)
+    files = {name: (lambda data: lambda p: p.write_bytes(data))(data) for name, data in images.items()}
     files["report.md"] = lambda p: p.write_text(report)
     files["report.html"] = lambda p: p.write_text(html)
     files["results.json"] = lambda p: p.write_text(json.dumps(dict(results, figures=axes_of), indent=2, allow_nan=False,
@@ -300,8 +304,23 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
     return results
 
 
-def _html(markdown_text: str) -> str:
-    """A self-contained HTML page of the report (tables, headings, images, code)."""
+def _render(figures: dict) -> dict[str, bytes]:
+    """Each figure's PNG bytes: its writer run into a temporary folder."""
+    import tempfile
+
+    images = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, write in figures.items():
+            path = Path(tmp) / name
+            write(path)
+            images[name] = path.read_bytes()
+    return images
+
+
+def _html(markdown_text: str, images: dict[str, bytes]) -> str:
+    """A self-contained HTML page of the report (tables, headings, code, and every figure
+    embedded as a ``data:image/png;base64`` URI: no reference outside the page)."""
+    import base64
     import html as html_lib
 
     body, in_table, in_code = [], False, False
@@ -332,7 +351,12 @@ def _html(markdown_text: str) -> str:
             body.append(f"<h{level}>{html_lib.escape(line.lstrip('#').strip())}</h{level}>")
         elif line.startswith("!["):
             alt, src = line[2:].split("](", 1)
-            body.append(f'<p><img src="{html_lib.escape(src.rstrip(")"))}" alt="{html_lib.escape(alt)}"></p>')
+            name = src.rstrip(")")
+            if name not in images:
+                raise InternalError(f"the report shows {name}, which no figure drew")
+            data = base64.b64encode(images[name]).decode("ascii")
+            body.append(f'<p><img src="data:image/png;base64,{data}" alt="{html_lib.escape(alt)}" '
+                        f'title="{html_lib.escape(name)}"></p>')
         elif line.strip():
             body.append(f"<p>{html_lib.escape(line)}</p>")
     if in_table:
