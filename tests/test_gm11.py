@@ -40,3 +40,64 @@ def test_constant_series_has_zero_development_coefficient():
 def test_bad_series(series):
     with pytest.raises(OscarmError):
         fit_gm11(series)
+
+
+def _table(series: dict, gains: dict):
+    from oscarm.tuning.grey import grey_relational_grades
+
+    return grey_relational_grades(series, {f: [{f: g} for g in gains[f]] for f in series})
+
+
+def test_a_family_forecast_is_the_closed_form_next_value():
+    """Geometric families at equally spaced gains: the forecast at the next gain is the closed
+    form of test_geometric_series at k = n, and the fit error that closed form's residual."""
+    from oscarm.tuning.gm11 import predict_families
+
+    c, r = 0.0076, 0.8
+    gains = {"Kp": [40.0, 10.0, 30.0, 20.0], "Kd": [5.0, 10.0, 15.0, 20.0, 25.0]}  # Kp given out of order
+    series = {"Kp": [c * r ** (g / 10 - 1) for g in gains["Kp"]], "Kd": list(0.0043 * 1.2 ** np.arange(5))}
+    forecast = predict_families(_table(series, gains))
+    a = 2 * (1 - r) / (1 + r)
+    assert forecast["Kp"]["gain"] == 50.0 and forecast["Kd"]["gain"] == 30.0
+    assert forecast["Kp"]["x_j"] == pytest.approx((np.exp(a) - 1) * c * r / (1 - r) * np.exp(-a * 4), rel=1e-10)
+    k = np.arange(1, 4)
+    fitted = (np.exp(a) - 1) * c * r / (1 - r) * np.exp(-a * k)  # the whitened equation's x0_hat(2..4)
+    residual = np.mean(np.abs(fitted - c * r ** k) / (c * r ** k))
+    assert forecast["Kp"]["fit_error"] == pytest.approx(residual, rel=1e-9) and 0 < residual < 0.01
+
+
+@pytest.mark.parametrize("gains, fragment", [
+    ({"Kp": [10.0, 20.0, 30.0]}, "4 or more equally spaced gains; Kp has 3 (10, 20, 30)"),
+    ({"Kp": [10.0, 20.0, 35.0, 40.0]}, "equally spaced gains; Kp's are 10, 20, 35, 40"),
+])
+def test_a_family_gm11_cannot_forecast_is_one_line(gains, fragment):
+    from oscarm.errors import InvalidValue
+    from oscarm.tuning.gm11 import predict_families
+
+    series = {"Kp": [0.007, 0.006, 0.005, 0.0045][:len(gains["Kp"])]}
+    with pytest.raises(InvalidValue) as info:
+        predict_families(_table(series, gains))
+    assert fragment in str(info.value) and "\n" not in str(info.value)
+
+
+def test_gra_predict_prints_the_forecast_of_the_papers_table_1(tmp_path, capsys):
+    import json
+
+    from test_bad_input import run_cli
+
+    from oscarm.tuning.gm11 import predict_families
+    from oscarm.tuning.sweeps import PAPER_X_J, read_measurements
+
+    rows = ["family,gain,value,x_j"] + [f"{family},{family},{10 * (k + 1)},{x}" for family, xs in PAPER_X_J["x"].items()
+                                        for k, x in enumerate(xs)]
+    csv = tmp_path / "table1.csv"
+    csv.write_text("\n".join(rows) + "\n")
+    code, out, err = run_cli(["gra", str(csv), "--predict", "--json"], capsys)
+    assert code == 0, err
+    data = json.loads(out)
+    values, gains = read_measurements(csv)
+    from oscarm.tuning.grey import grey_relational_grades
+
+    assert data["prediction"] == predict_families(grey_relational_grades(values, gains))
+    assert set(data["prediction"]) == {"Kp", "Kd", "Ki"} and data["prediction"]["Kp"]["gain"] == 50.0
+    assert data["prediction"]["Kd"]["x_j"] > PAPER_X_J["x"]["Kd"][-1]  # Kd's errors grow: so does the forecast

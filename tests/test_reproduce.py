@@ -9,6 +9,7 @@ import pytest
 from oscarm.cli import main
 from oscarm.experiment import Experiment
 from oscarm.simulation import Simulator
+from oscarm.tuning.gm11 import predict_families
 from oscarm.tuning.sweeps import sweep
 
 FIGURES = ["fig5_tracking_error_x.png", "fig6_tracking_error_y.png", "fig8a_modification_x.png",
@@ -28,7 +29,9 @@ def test_report_tables_equal_direct_api_calls(report):
     results = json.loads((report / "results.json").read_text())
     sim = Simulator(Experiment(horizon=1.0))
     for axis in ("x", "y"):
-        direct = sweep(axis, simulator=sim).as_dict()
+        table = sweep(axis, simulator=sim)
+        direct = table.as_dict()
+        assert results["prediction"][axis] == predict_families(table)  # GM(1,1) of each family, in the report too
         assert results["tables"][axis]["Gamma"] == direct["Gamma"]
         assert results["tables"][axis]["families"] == direct["families"]
     md = (report / "report.md").read_text()

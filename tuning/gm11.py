@@ -69,3 +69,53 @@ def fit_gm11(x0) -> GM11:
     B = np.column_stack([-z1, np.ones_like(z1)])
     (a, b), *_ = np.linalg.lstsq(B, x0[1:], rcond=None)
     return GM11(float(a), float(b), x0)
+
+
+def predict_families(table) -> dict[str, dict]:
+    """GM(1,1) forecast of each gain family's next x_j (Section 3.1): ``oscarm gra --predict``.
+
+    Each family's designs, in increasing gain, must be four or more at equally spaced gains; the
+    forecast is at the next gain of that spacing.
+
+    Parameters
+    ----------
+    table : GreyTable
+        Graded families (:func:`oscarm.tuning.grey.grey_relational_grades`); a design's gain is
+        its entry named after the family (``Kp`` for family ``Kp``), or its only entry.
+
+    Returns
+    -------
+    dict of str to dict
+        Per family: ``gain`` (the next gain, 1/s^2, 1/s or 1/s^3), ``x_j`` (the forecast RMS error,
+        m) and ``fit_error`` (the mean relative residual of the fit on the family's points,
+        k = 2..n, :meth:`GM11.relative_error`).
+
+    Raises
+    ------
+    InvalidValue
+        For a family of fewer than four designs, of gains not equally spaced, or with a diverged
+        design (no x_j).
+    """
+    out = {}
+    for family, designs in table.families.items():
+        points = []
+        for d in designs:
+            gain = d.gains[family] if family in d.gains else (next(iter(d.gains.values())) if len(d.gains) == 1 else None)
+            if gain is None:
+                raise InvalidValue(f"family {family}: its designs name no {family} gain to forecast along")
+            points.append((float(gain), d.x_j, d.diverged))
+        points.sort()
+        gains = np.array([g for g, _, _ in points])
+        if len(points) < 4:
+            raise InvalidValue(f"GM(1,1) forecasts a family of 4 or more equally spaced gains; {family} has "
+                               f"{len(points)} ({', '.join(f'{g:g}' for g in gains)})")
+        step = np.diff(gains)
+        if step[0] <= 0 or not np.allclose(step, step[0], rtol=1e-9, atol=0):
+            raise InvalidValue(f"GM(1,1) forecasts a family of equally spaced gains; {family}'s are "
+                               f"{', '.join(f'{g:g}' for g in gains)}")
+        if any(diverged or not np.isfinite(x) for _, x, diverged in points):
+            raise InvalidValue(f"family {family} has a diverged design (no x_j): GM(1,1) needs every value")
+        model = fit_gm11([x for _, x, _ in points])
+        out[family] = {"gain": float(gains[-1] + step[0]), "x_j": float(model.predict(steps=1)[-1]),
+                       "fit_error": model.relative_error()}
+    return out

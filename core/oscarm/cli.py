@@ -439,6 +439,12 @@ def cmd_gra(args) -> int:
     values, gains = read_measurements(args.file)
     table = grey_relational_grades(values, gains, zeta=_zeta(args.zeta), form=args.form)
     table = replace(table, provenance={"source": str(args.file)})
+    prediction = None
+    if args.predict:
+        from oscarm.tuning.gm11 import predict_families
+
+        prediction = predict_families(table)
+    record = {**table.as_dict(), **({"prediction": prediction} if prediction is not None else {})}
     if args.out:
         def write_csv(path):
             import csv
@@ -453,13 +459,16 @@ def cmd_gra(args) -> int:
 
         write_outputs(args.out, {
             "grey.csv": write_csv,
-            "grey.json": lambda path: write_json(path, table.as_dict()),
+            "grey.json": lambda path: write_json(path, record),
             "grey.md": lambda path: path.write_text(table_markdown(table) + "\n"),
         })
     if args.json:
-        print(json.dumps(table.as_dict(), allow_nan=False))
+        print(json.dumps(record, allow_nan=False))
     elif not args.quiet:
         _print_table(table)
+        for family, forecast in (prediction or {}).items():
+            print(f"GM(1,1) forecast (Section 3.1): {family} = {forecast['gain']:g}: x_j = {forecast['x_j']:.5f} m "
+                  f"(fit error {forecast['fit_error']:.1%})")
     return 0
 
 
@@ -781,6 +790,8 @@ def build_parser() -> argparse.ArgumentParser:
     gr = verbs.add_parser("gra", help="grade your own measurements (CSV: family,gain,value,x_j)")
     gr.add_argument("file", metavar="FILE.csv", help="one row per design: family,gain,value,x_j (x_j in m)")
     gr.add_argument("--out", metavar="DIR", help="write grey.csv, grey.json and grey.md here")
+    gr.add_argument("--predict", action="store_true",
+                    help="forecast each family's next x_j by GM(1,1) (Section 3.1; 4 or more equally spaced gains)")
     output_options(gr)
     grey_options(gr)
     gr.set_defaults(run=cmd_gra)

@@ -25,6 +25,7 @@ from oscarm.experiment import DEFAULT_GAINS, Experiment, Gains
 from oscarm.machine import cpu_name
 from oscarm.runtime.output import check_output_folder, write_outputs
 from oscarm.simulation import Simulator, simulate
+from oscarm.tuning.gm11 import predict_families
 from oscarm.tuning.modification import PAPER_SEQUENCE_X, PAPER_SEQUENCE_Y, ZN_HORIZON, modification_process, zn_comparison
 from oscarm.tuning.search import robustness
 from oscarm.tuning.sweeps import PAPER_X_J, sweep, table_markdown
@@ -141,6 +142,8 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
     say("Tables 1-2: grey relational analysis of the gain families")
     tables = {axis: sweep(axis, simulator=sim) for axis in ("x", "y")}
     results["tables"] = {axis: t.as_dict() for axis, t in tables.items()}
+    # GM(1,1) of Section 3.1: each family's next x_j, from its four simulated ones.
+    results["prediction"] = {axis: predict_families(t) for axis, t in tables.items()}
 
     say("Fig. 7: the modification process, X then Y")
     order = {axis: sorted(t.rank, key=t.rank.get) for axis, t in tables.items()}  # the sweeps just run
@@ -235,6 +238,9 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
     for axis, number in (("x", 1), ("y", 2)):
         md += [f"## Table {number}: grey relational grade, {axis} direction", "",
                table_markdown(tables[axis], PAPER_X_J[axis] if not quick else None), "",
+               "GM(1,1) forecast of each family's next x_j (Section 3.1), from its four values above: "
+               + "; ".join(f"{family} = {f['gain']:g}: {f['x_j'] * 1e3:.3f} mm (fit error {f['fit_error']:.1%})"
+                           for family, f in results["prediction"][axis].items()) + ".", "",
                f"![Fig. {5 if axis == 'x' else 6}](fig{5 if axis == 'x' else 6}_tracking_error_{axis}.png)", ""]
     rows = []
     paper = {"x": PAPER_SEQUENCE_X, "y": PAPER_SEQUENCE_Y}
