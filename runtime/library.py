@@ -319,9 +319,14 @@ class CompiledModel:
         arrays = []
         for (iname, (rows, _)), x in zip(sig.inputs, given):
             try:
-                a = np.asarray(x, dtype=float)
+                a = x if isinstance(x, np.ndarray) else np.asarray(x)
+                # Real numbers only: numpy would read "0.5" as 0.5, True as 1 and drop an imaginary part.
+                if a.dtype.kind not in "fiu":
+                    raise TypeError
+                a = np.asarray(a, dtype=float)
             except (TypeError, ValueError):
-                raise InvalidType(f"{sig.name}: {iname} must be an array of numbers (got {type(x).__name__})") from None
+                raise InvalidType(f"{sig.name}: {iname} must be an array of real numbers (got "
+                                  f"{a.dtype if isinstance(x, np.ndarray) else type(x).__name__})") from None
             if a.ndim not in (1, 2) or a.shape[-1] != rows:
                 raise InvalidValue(
                     f"{sig.name}: {iname} must have shape ({rows},) or (N, {rows}), got {a.shape}"
@@ -425,6 +430,9 @@ class CompiledModel:
             For an array that is not a float64 numpy array, or an nthreads that is not an integer.
         """
         sig = self._signature(name)
+        if isinstance(out, np.ndarray) or not isinstance(out, (list, tuple)):
+            raise InvalidType(f"{name}: out is a list or tuple of {len(sig.outputs)} output array(s) "
+                              f"({', '.join(sig.output_names)}), got {type(out).__name__}")
         if len(inputs) != len(sig.inputs) or len(out) != len(sig.outputs):
             raise InvalidValue(f"{name}: expected {len(sig.inputs)} inputs and {len(sig.outputs)} outputs, got "
                                f"{len(inputs)} and {len(out)}")

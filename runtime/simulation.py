@@ -32,7 +32,7 @@ from typing import Mapping
 
 import numpy as np
 
-from oscarm.checks import boolean, in_kind_range, thread_count
+from oscarm.checks import boolean, in_kind_range, nearest, thread_count
 from oscarm.errors import InvalidType, InvalidValue, OscarmError
 from oscarm.experiment import MAX_SUBSTEPS, Experiment, Gains
 from oscarm.manifest import (
@@ -142,9 +142,12 @@ def check_substeps(experiment: Experiment, allow_large: bool = False) -> None:
 def _parameter_rows(p, what: str) -> np.ndarray:
     """Parameter sets as a float array of at least two dimensions (rows), or a one-line error."""
     try:
-        return np.atleast_2d(np.asarray(p, dtype=float))
+        a = p if isinstance(p, np.ndarray) else np.asarray(p)
+        if a.dtype.kind not in "fiu":  # numpy would read "1" as 1.0
+            raise TypeError
+        return np.atleast_2d(np.asarray(a, dtype=float))
     except (TypeError, ValueError):
-        raise InvalidType(f"{what} must be numbers, one row of parameters per design (got {p!r})") from None
+        raise InvalidType(f"{what} must be real numbers, one row of parameters per design (got {p!r})") from None
 
 
 class LoopArgs(ctypes.Structure):
@@ -526,6 +529,9 @@ class ClosedLoop:
 
     def resolve(self, experiment: Experiment | None = None) -> Experiment:
         """The experiment with this model's defaults filled in (:meth:`Experiment.resolve`)."""
+        if experiment is not None and not isinstance(experiment, Experiment):
+            raise InvalidType(f"experiment is an Experiment (got {type(experiment).__name__}): Experiment(**fields), or "
+                              "oscarm.experiment.experiment_from_mapping for a mapping")
         return (experiment if experiment is not None else Experiment()).resolve(self.task_axes, self.effort)
 
     def bind(self, experiment: Experiment | None = None, p_plant: np.ndarray | None = None) -> "BoundLoop":
@@ -539,6 +545,8 @@ class ClosedLoop:
             g = np.array([experiment.zn_ku] * m + [experiment.zn_tu] * m + [experiment.zn_N] * m)[None, :]
             return g if gains is None else np.repeat(g, gains.n, axis=0)
         gains = gains if gains is not None else Gains.default(m)
+        if not isinstance(gains, Gains):
+            raise InvalidType(f"gains is a Gains (got {type(gains).__name__}): Gains.of(Kp, Kd, Ki)")
         if gains.m != m:
             raise OscarmError(f"gains have {gains.m} axes; the task has {m} ({', '.join(self.task_axes)})")
         gains.check(allow_unstable)
@@ -867,6 +875,12 @@ class ClosedLoop:
         return out
 
 
+#: The keywords of :meth:`ClosedLoop.run` a :meth:`BoundLoop.run` passes on (its experiment and
+#: p_plant are the bound ones).
+_RUN_OPTIONS = frozenset({"p_ctrl", "store_trajectories", "allow_unstable", "allow_large", "nthreads", "path",
+                          "progress"})
+
+
 class BoundLoop:
     """A :class:`ClosedLoop` with its experiment (and plant) fixed: ``run(gains)`` runs them.
 
@@ -918,6 +932,10 @@ class BoundLoop:
         return BoundLoop(self.loop, experiment, self.p_plant)
 
     def run(self, gains: Gains | None = None, *, p_plant: np.ndarray | None = None, **options) -> SimulationResult:
+        unknown = sorted(set(options) - _RUN_OPTIONS)
+        if unknown:
+            raise InvalidType(f"run() got an unknown keyword {unknown[0]!r}{nearest(unknown[0], _RUN_OPTIONS)} "
+                              f"(it takes p_plant and {', '.join(sorted(_RUN_OPTIONS))})")
         """:meth:`ClosedLoop.run` with this experiment and plant (``p_plant`` per design overrides it)."""
         if p_plant is None and self.loop.parametric:
             p_plant = self.p_plant

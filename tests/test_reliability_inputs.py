@@ -245,6 +245,9 @@ CLI_CASES = [
     ("verify-samples-huge", ["verify", "--samples", "99999999999999999999"], ["--samples must be between 1 and"]),
     ("flag-model-error-seed", ["simulate", "--model-error", "uniform:0.1:-1"], ["SEED an integer >= 0"]),
     ("flag-model-error-parts", ["simulate", "--model-error", "uniform:0.1:1:junk"], ["expected uniform:WIDTH[:SEED]"]),
+    ("flag-model-error-twice", ["simulate", "--model-error", "m2=1.2,m2=5"], ["names 'm2' twice"]),
+    ("flag-q0-twice", ["simulate", "--q0", "theta1=0.5,theta1=0.7"], ["--q0 names 'theta1' twice"]),
+    ("flag-out-empty", ["simulate", "--out", ""], ["--out needs a folder name"]),
 ]
 
 
@@ -318,6 +321,22 @@ def _api_cases():
          "nthreads must be an integer between 1 and"),
         ("simulate-substeps", lambda: oscarm.simulate(Experiment(horizon=0.01, dt=1e-5)), InvalidValue,
          "exceeds 64"),
+        ("grey-families-list", lambda: grey_relational_grades([0.1, 0.2]), InvalidType, "families is a mapping"),
+        ("grey-x-strings", lambda: grey_relational_grades({"Kp": ["0.1", "0.2"]}), InvalidType, "sequence of numbers"),
+        ("grey-zeta-string", lambda: grey_relational_grades({"Kp": [0.1, 0.2]}, zeta="0.5"), InvalidType,
+         "is not a number"),
+        ("grey-gains-short", lambda: grey_relational_grades({"Kp": [0.1, 0.2]}, {"Kp": [{"Kp": 1.0}]}), InvalidValue,
+         "1 gains entries for 2 x_j"),
+        ("grey-diverged-short", lambda: grey_relational_grades({"Kp": [0.1, 0.2]}, diverged={"Kp": [True]}),
+         InvalidValue, "1 diverged entries for 2 x_j"),
+        ("simulate-experiment-dict", lambda: oscarm.simulate({"horizon": 1.0}), InvalidType,
+         "experiment is an Experiment (got dict)"),
+        ("model-q-strings", lambda: oscarm.compile_model().M(["0", "0.5", "0.5"]), InvalidType,
+         "q must be an array of real numbers"),
+        ("model-q-complex", lambda: oscarm.compile_model().M(np.array([0, 0.5, 0.5j])), InvalidType,
+         "real numbers (got complex128)"),
+        ("model-batch-out-none", lambda: oscarm.compile_model().batch("M", np.zeros((2, 3)), out=None), InvalidType,
+         "out is a list or tuple of 1 output array(s)"),
     ]
 
 

@@ -24,13 +24,14 @@ Gamma; in the Deng form Delta = 1 and it counts (as the worst possible design).
 
 from __future__ import annotations
 
-import math
+import numbers
 from dataclasses import dataclass
 from typing import Mapping, Sequence
 
 import numpy as np
 
-from oscarm.errors import InvalidValue
+import oscarm.checks as checks
+from oscarm.errors import InvalidType, InvalidValue
 from oscarm.records import FrozenDict, finite_or_none, freeze, jsonable
 
 FORMS = ("paper", "deng")
@@ -139,18 +140,30 @@ def grey_relational_grades(
         For a family with fewer than two designs, zeta outside [0, 1], an unknown form, or a
         zero or negative x_j.
     """
-    if not (0.0 <= zeta <= 1.0) or math.isnan(zeta):
+    zeta = checks.number(zeta, "zeta")
+    if not (0.0 <= zeta <= 1.0):
         raise InvalidValue(f"zeta must be in [0, 1] (got {zeta})")
-    if form not in FORMS:
-        raise InvalidValue(f"unknown form {form!r} (one of {', '.join(FORMS)})")
+    checks.choice(form, FORMS, "form")
+    for what, mapping in (("families", families), ("gains", gains), ("diverged", diverged)):
+        if mapping is not None and not isinstance(mapping, Mapping):
+            raise InvalidType(f"{what} is a mapping of family names to sequences (got {type(mapping).__name__})")
     if not families:
         raise InvalidValue("no gain families to grade")
     rows: dict[str, list[tuple[float, float, bool]]] = {}
     for name, values in families.items():
+        if isinstance(values, (str, bytes)) or np.ndim(values) != 1:
+            raise InvalidType(f"family {name!r}: x_j is a sequence of numbers (got {values!r})")
+        # NaN is allowed here (it marks a diverged design); strings and booleans are not numbers.
+        if any(isinstance(v, (bool, np.bool_)) or not isinstance(v, numbers.Real) for v in values):
+            raise InvalidType(f"family {name!r}: x_j is a sequence of numbers (got {list(values)!r})")
         x = np.asarray(values, dtype=float)
         if x.size < 2:
             raise InvalidValue(f"family {name!r} has {x.size} design(s); grey relational analysis needs at least 2")
-        flags = np.array(diverged[name], dtype=bool) if diverged and name in diverged else np.zeros(x.size, bool)
+        for what, mapping in (("gains", gains), ("diverged", diverged)):
+            if mapping and name in mapping and len(mapping[name]) != x.size:
+                raise InvalidValue(f"family {name!r}: {len(mapping[name])} {what} entries for {x.size} x_j")
+        flags = np.array([checks.boolean(f, f"family {name!r}: a diverged flag") for f in diverged[name]], dtype=bool) \
+            if diverged and name in diverged else np.zeros(x.size, bool)
         flags = flags | ~np.isfinite(x)
         if np.any(x[~flags] <= 0):
             raise InvalidValue(f"family {name!r}: x_j must be > 0 (an RMS error in metres)")

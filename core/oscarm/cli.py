@@ -247,9 +247,12 @@ def _start_pose_option(args) -> dict[str, float]:
         try:
             if not sep or not name.strip():
                 raise ValueError
-            out[name.strip()] = float(value)
+            number = float(value)
         except ValueError:
             raise InvalidValue(f"--q0 expects NAME=VALUE[,NAME=VALUE...] in rad or m (got {item!r})") from None
+        if name.strip() in out:
+            raise InvalidValue(f"--q0 names {name.strip()!r} twice: give each joint once")
+        out[name.strip()] = number
         if not np.isfinite(out[name.strip()]):
             raise InvalidValue(f"--q0 {name.strip()} must be finite (got {value!r})")
     return out
@@ -890,6 +893,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"oscarm: warning: {message}", file=sys.stderr)
 
     try:
+        if getattr(args, "out", None) is not None and not str(args.out).strip():
+            raise InvalidValue("--out needs a folder name (got an empty one)")
         if getattr(args, "out", None):  # before any work: a study must not end in an unwritable folder
             from oscarm.runtime.output import check_output_folder
 

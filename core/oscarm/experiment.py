@@ -488,7 +488,8 @@ class Gains:
             i, a = np.argwhere(~self.routh_stable())[0]
             raise InvalidValue(
                 f"design {i} axis {a}: Ki = {self.Ki[i, a]:g} >= Kd Kp = {self.Kd[i, a] * self.Kp[i, a]:g} "
-                "violates the Routh condition (Eq. 22); pass allow_unstable / --allow-unstable to run it"
+                "violates the Routh condition (Eq. 22): raise Kd or Kp, or lower Ki (simulate runs it with "
+                "--allow-unstable, the API with allow_unstable=True)"
             )
 
     def as_array(self) -> np.ndarray:
@@ -610,6 +611,8 @@ def parse_model_error(spec: str, names, kinds: Mapping[str, str]) -> dict[str, f
             raise InvalidValue(f"model error {item!r}: expected NAME=FACTOR, uniform:SPREAD[:SEED] or normal:SIGMA[:SEED]")
         if name not in names:
             raise InvalidValue(f"model error names {name!r}, which is not a parameter ({', '.join(names)})")
+        if name in factors:
+            raise InvalidValue(f"model error names {name!r} twice: give each parameter's factor once")
         try:
             factor = float(value)
         except ValueError:

@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from oscarm.errors import InvalidType
+
 
 class FrozenDict(dict):
     """A dict that cannot be edited: hashable, picklable, and JSON-serialisable as a dict.
@@ -59,6 +61,10 @@ def freeze_array(a, dtype=None) -> np.ndarray:
     if (isinstance(a, np.ndarray) and (dtype is None or a.dtype == np.dtype(dtype)) and not a.flags.writeable
             and a.base is not None and not getattr(a.base, "flags", a.flags).writeable):
         return a
+    if dtype is not None and np.dtype(dtype).kind == "f":
+        kind = (a if isinstance(a, np.ndarray) else np.asarray(a)).dtype.kind
+        if kind not in "fiu":  # numpy would read "1" as 1.0 and True as 1.0
+            raise InvalidType(f"expected an array of real numbers, got {kind!r} ({np.asarray(a).dtype}) data")
     owner = np.array(a, dtype=dtype, copy=True)
     owner.flags.writeable = False
     return owner.view()
