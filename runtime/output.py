@@ -38,7 +38,10 @@ def trajectory_table(result: SimulationResult, joint_types, design: int = 0) -> 
     columns += [f"q_{j} [{u[0]}]" for j, u in zip(result.joint_names, units)]
     columns += [f"v_{j} [{u[1]}]" for j, u in zip(result.joint_names, units)]
     columns += [f"tau_{j} [{u[2]}]" for j, u in zip(result.joint_names, units)]
-    columns += ["base_from_equilibrium [m]"]
+    base_joints = list(result.provenance.get("base_joints", ["base"]))
+    base_units = [units[result.joint_names.index(j)][0] if j in result.joint_names else "m" for j in base_joints]
+    columns += ([f"base_from_equilibrium [{base_units[0]}]"] if len(base_joints) == 1 else
+                [f"base_{j}_from_equilibrium [{u}]" for j, u in zip(base_joints, base_units)])
     data = np.column_stack([
         result.t, result.H[design], result.Hd[design], result.e[design], result.q[design],
         result.v[design], result.tau[design], result.base[design],
@@ -60,8 +63,12 @@ def plot_response(result: SimulationResult, path: Path, design: int = 0, title: 
         axes[1].plot(result.t, result.e[design, :, a] * 1e3, label=f"e_{axis}")
     axes[0].set_ylabel("tip position [m]")
     axes[1].set_ylabel("error [mm]")
-    axes[2].plot(result.t, result.base[design] * 1e3, color="k")
-    axes[2].set_ylabel("base from equilibrium [mm]")
+    base = result.base[design].reshape(len(result.t), -1)
+    for k, joint in enumerate(result.provenance.get("base_joints", ["base"])[:base.shape[1]]):
+        axes[2].plot(result.t, base[:, k] * 1e3, label=joint)
+    axes[2].set_ylabel("base from equilibrium [mm or mrad]")
+    if base.shape[1] > 1:
+        axes[2].legend(fontsize=8)
     axes[2].set_xlabel("time [s]")
     for ax in axes:
         ax.grid(True, alpha=0.3)

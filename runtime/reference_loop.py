@@ -105,7 +105,8 @@ def passive_base_efforts(experiment, model, p_ctrl, J, a, q, v, passive) -> np.n
 def controller(experiment, model, p_ctrl, gains, q, v, eps, yf, t, H0, plane=(0, 1), *, passive):
     """Eq. 19 (or the ZN outer loop of Eq. 31): returns tau, the controller's e, dyf/dt.
 
-    ``passive``: the base's coordinates, unactuated when ``experiment.passive_base``."""
+    ``passive``: the coordinates without an actuator (empty: every coordinate is actuated, as on
+    the paper's base)."""
     m = len(H0)
     H, J, Jdot = model.tip(q, p=p_ctrl), model.J(q, p=p_ctrl), model.Jdot(q, v, p=p_ctrl)
     Hd, dHd, ddHd = reference_signal(experiment, t, H0, plane)
@@ -121,7 +122,7 @@ def controller(experiment, model, p_ctrl, gains, q, v, eps, yf, t, H0, plane=(0,
         dyf = (H - yf) * N / Td
         u = kc * (e + eps / Ti - Td * dyf)
     a = ddHd - Jdot @ v + u
-    if experiment.passive_base:
+    if passive:
         tau = passive_base_efforts(experiment, model, p_ctrl, J, a, q, v, passive)
     else:
         M = model.M(q, p=p_ctrl)
@@ -150,13 +151,16 @@ def measure(experiment: Experiment, q: np.ndarray, v: np.ndarray, noise_k: np.nd
 
 
 def simulate_reference(experiment: Experiment, gains: np.ndarray, model, p_plant, p_ctrl, s0, H0, x_eq, base,
-                       noise: np.ndarray | None = None):
+                       noise: np.ndarray | None = None, *, passive=None, excited: int | None = None):
     """Run one design; returns (states (N+1, ns), obs dict of arrays over the N+1 samples).
 
     ``model`` is the parametric CompiledModel; ``gains`` the kernel's gain vector; ``s0`` the
     initial [q, v, eps, yf] (and, with ``experiment.delay``, the measurement held from before
     the start, [q_prev, v_prev]); ``noise``, shape (N+1, 2 nq), the sensor noise on [q, v] at
-    each sample, needed when ``experiment.noise_std > 0``.
+    each sample, needed when ``experiment.noise_std > 0``; ``base`` the base coordinate (or
+    coordinates) and ``x_eq`` its equilibrium; ``passive`` the coordinates without an actuator
+    (default: the base's with ``experiment.passive_base``, else none); ``excited`` the
+    coordinate impulse and sine act on (default the first base coordinate).
     """
     realism = experiment.quantization or experiment.noise_std or experiment.delay
     if realism and experiment.mode != "sampled":
@@ -168,7 +172,9 @@ def simulate_reference(experiment: Experiment, gains: np.ndarray, model, p_plant
     experiment = experiment.resolve(task_axes)
     plane = tuple(task_axes.index(a) for a in experiment.circle_axes) if experiment.circle_axes else (0, 1)
     B = np.zeros(nq)
-    B[base] = 1.0
+    bases = [int(base)] if np.ndim(base) == 0 else [int(b) for b in base]
+    passive = tuple(bases if experiment.passive_base else ()) if passive is None else tuple(passive)
+    B[bases[0] if excited is None else excited] = 1.0
     K, D = model.K(p=p_plant), model.D(p=p_plant)
 
     def accel(q, v, tau, t):
@@ -185,7 +191,7 @@ def simulate_reference(experiment: Experiment, gains: np.ndarray, model, p_plant
             qm_now, vm_now = measure(experiment, q, v, None if noise is None else noise[k])
             # With the delay, the controller acts on the previous sample's measurement.
             qm, vm = (s[2 * nq + 2 * m:3 * nq + 2 * m], s[3 * nq + 2 * m:]) if experiment.delay else (qm_now, vm_now)
-        tau, e_ctrl, dyf = controller(experiment, model, p_ctrl, gains, qm, vm, eps, yf, t, H0, plane, passive=(base,))
+        tau, e_ctrl, dyf = controller(experiment, model, p_ctrl, gains, qm, vm, eps, yf, t, H0, plane, passive=passive)
         states.append(s.copy())
         H.append(model.tip(q, p=p_plant))
         Hd.append(reference_signal(experiment, t, H0, plane)[0])
@@ -207,7 +213,7 @@ def simulate_reference(experiment: Experiment, gains: np.ndarray, model, p_plant
         else:
             def rhs(z, time):
                 tz, ez, dz = controller(experiment, model, p_ctrl, gains, z[:nq], z[nq:2 * nq],
-                                        z[2 * nq:2 * nq + m], z[2 * nq + m:], time, H0, plane, passive=(base,))
+                                        z[2 * nq:2 * nq + m], z[2 * nq + m:], time, H0, plane, passive=passive)
                 return np.concatenate([z[nq:2 * nq], accel(z[:nq], z[nq:2 * nq], tz, time), ez, dz])
 
             for j in range(n_sub):
@@ -219,4 +225,4 @@ def simulate_reference(experiment: Experiment, gains: np.ndarray, model, p_plant
                 s = s + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
     states = np.array(states)
     return states, {"H": np.array(H), "Hd": np.array(Hd), "e": np.array(e), "tau": np.array(tau_log),
-                    "base": states[:, base] - x_eq}
+                    "base": (states[:, bases] - x_eq) if len(bases) > 1 else states[:, bases[0]] - x_eq}

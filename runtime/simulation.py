@@ -36,7 +36,6 @@ from oscarm.checks import boolean, in_kind_range, nearest, thread_count
 from oscarm.errors import InvalidType, InvalidValue, OscarmError
 from oscarm.experiment import MAX_SUBSTEPS, Experiment, Gains
 from oscarm.manifest import (
-    DIVERGED_BASE,
     DIVERGED_JOINT,
     DIVERGED_NAN,
     DIVERGED_NONE,
@@ -190,12 +189,12 @@ class SimulationResult:
         Sample times, s.
     metrics : mapping of str to ndarray
         ``rms``, ``settling_time``, ``overshoot``, ``steady_state_error`` (n, m); ``base_rms``,
-        ``base_peak`` (n,); ``effort_rms`` (n, nq); ``diverged`` (n,) bool; ``diverged_at``
-        (n,), s, NaN where not diverged; ``diverged_reason`` (n,) str: ``""`` where not
-        diverged, else ``"nan"`` (a non-finite state), ``"base_bound"`` or
-        ``"joint_limit:<joint>"``.
-    x_eq : ndarray, shape (n,)
-        Static equilibrium of the base, m.
+        ``base_peak`` (n,), or (n, nb) for a base of nb > 1 joints; ``effort_rms`` (n, nq);
+        ``diverged`` (n,) bool; ``diverged_at`` (n,), s, NaN where not diverged;
+        ``diverged_reason`` (n,) str: ``""`` where not diverged, else ``"nan"`` (a non-finite
+        state), ``"base_bound:<base joint>"`` or ``"joint_limit:<joint>"``.
+    x_eq : ndarray, shape (n,), or (n, nb) for a base of several joints
+        Static equilibrium of the base, m (rad on a revolute base joint).
     H0 : ndarray, shape (n, m)
         Initial tip position, m.
     H, Hd, e : ndarray, shape (n, N + 1, m)
@@ -204,8 +203,8 @@ class SimulationResult:
         Joint positions (m, rad) and velocities (m/s, rad/s), model order.
     tau : ndarray, shape (n, N + 1, nq)
         Actuator efforts (N, N m): held over [t, t + T) in sampled mode.
-    base : ndarray, shape (n, N + 1)
-        Base displacement from static equilibrium, m.
+    base : ndarray, shape (n, N + 1), or (n, N + 1, nb) for a base of several joints
+        Base displacement from static equilibrium, m (rad on a revolute base joint).
     provenance : mapping
         Kernel folder and hash, model, parameter values, code path.
     """
@@ -245,8 +244,10 @@ class SimulationResult:
         out = {}
         for a, axis in enumerate(self.task_axes):
             out[axis] = {name: finite_or_none(self.metrics[name][i, a]) for name in METRIC_AXIS}
-        out["base_rms"] = finite_or_none(self.metrics["base_rms"][i])
-        out["base_peak"] = finite_or_none(self.metrics["base_peak"][i])
+        for name in ("base_rms", "base_peak"):  # a number for a base of one joint, {joint: value} for several
+            value = self.metrics[name][i]
+            out[name] = finite_or_none(value) if np.ndim(value) == 0 else {
+                joint: finite_or_none(x) for joint, x in zip(self.provenance.get("base_joints", ()), value)}
         out["effort_rms"] = {j: finite_or_none(x) for j, x in zip(self.joint_names, self.metrics["effort_rms"][i])}
         out["diverged"] = bool(self.metrics["diverged"][i])
         out["diverged_at"] = finite_or_none(self.metrics["diverged_at"][i])
@@ -269,8 +270,8 @@ def _reference_call(model: CompiledModel, name: str, *inputs: np.ndarray) -> np.
     return out.reshape((n, rows, cols) if cols > 1 else (n, rows))
 
 
-def static_equilibrium(model: CompiledModel, q: np.ndarray, p: np.ndarray, base: int) -> np.ndarray:
-    """Base coordinate where the spring holds the weight: K q + g(q) = 0 along the base joint.
+def static_equilibrium(model: CompiledModel, q: np.ndarray, p: np.ndarray, bases) -> np.ndarray:
+    """Base coordinates where the springs hold the weight: K q + g(q) = 0 along the base joints.
 
     A fixed-point iteration on the base coordinate alone, the arm joints fixed (see
     :data:`EQUILIBRIUM_ITERATIONS`); refused in one line where it finds no equilibrium.
@@ -283,34 +284,41 @@ def static_equilibrium(model: CompiledModel, q: np.ndarray, p: np.ndarray, base:
         Configurations (the base coordinate is the starting guess).
     p : ndarray, shape (n, n_parameters)
         Parameter set per configuration.
-    base : int
-        Index of the base coordinate.
+    bases : int or sequence of int
+        The base coordinates.
 
     Returns
     -------
-    ndarray, shape (n,)
+    ndarray, shape (n,) for one base coordinate, (n, nb) for several
         x_eq, m (or rad).
     """
+    one = isinstance(bases, (int, np.integer))
+    bases = [int(bases)] if one else [int(b) for b in bases]
     q = np.array(q, dtype=float)
-    k = _reference_call(model, "K", p[:1])[0][base, base]
-    if k <= 0:
-        raise OscarmError("the base joint has no spring (Kb = 0): it has no static equilibrium")
-    for _ in range(EQUILIBRIUM_ITERATIONS):
+    K = _reference_call(model, "K", p[:1])[0]
+    k = np.array([K[b, b] for b in bases])
+    if np.any(k <= 0):
+        raise OscarmError("a base joint has no spring (its stiffness is 0): it has no static equilibrium")
+
+    def residual_of(q):
         g = model.g(q, p=p) if model.parametric else model.g(q)
-        residual = k * q[:, base] + g[:, base]
-        if np.all(np.abs(residual) <= 1e-13 * np.maximum(1.0, np.abs(g[:, base]))):
+        return (q @ K.T)[:, bases] + g[:, bases], g[:, bases]
+
+    for _ in range(EQUILIBRIUM_ITERATIONS):
+        residual, g = residual_of(q)
+        if np.all(np.abs(residual) <= 1e-13 * np.maximum(1.0, np.abs(g))):
             break
-        q[:, base] -= residual / k
+        q[:, bases] -= residual / k
     # A prismatic base along gravity converges in one step (its weight does not depend on x_b);
     # a revolute one converges while the spring is stiffer than the weight's torque varies with
     # the angle. Where it does not, the spring cannot hold the arm up: no equilibrium to start from.
-    g = model.g(q, p=p) if model.parametric else model.g(q)
-    residual = np.abs(k * q[:, base] + g[:, base])
-    if not np.all(residual <= 1e-9 * np.maximum(1.0, np.abs(g[:, base]))) or not np.isfinite(q[:, base]).all():
-        raise OscarmError(f"the base joint's spring (stiffness {k:g}) cannot hold the arm's weight: no static "
-                          f"equilibrium of the base found (residual {np.nanmax(residual):.3g} after "
+    residual, g = residual_of(q)
+    residual = np.abs(residual)
+    if not np.all(residual <= 1e-9 * np.maximum(1.0, np.abs(g))) or not np.isfinite(q[:, bases]).all():
+        raise OscarmError(f"the base's spring(s) (stiffness {', '.join(f'{x:g}' for x in k)}) cannot hold the arm's "
+                          f"weight: no static equilibrium of the base found (residual {np.nanmax(residual):.3g} after "
                           f"{EQUILIBRIUM_ITERATIONS} iterations); stiffen the spring or lighten the arm")
-    return q[:, base]
+    return q[:, bases[0]] if one else q[:, bases]
 
 
 def _run_with_progress(call, total: int) -> int:
@@ -407,7 +415,12 @@ class ClosedLoop:
         self.baked_parameters = FrozenDict((n, p["value"]) for n, p in manifest["inputs"]["parameters"].items())
         self.layouts = FrozenDict((k, Layout.from_json(v)) for k, v in info["layouts"].items())
         self.nq, self.m = len(self.joint_names), len(self.task_axes)
-        self.base = self.joint_names.index(info["base_joint"])
+        #: The base joints and their coordinates (the parameter file's order); ``base`` is the first's.
+        self.base_joints: tuple[str, ...] = tuple(info["base_joints"])
+        self.bases: tuple[int, ...] = tuple(self.joint_names.index(n) for n in self.base_joints)
+        self.base = self.bases[0]
+        #: The base joint impulse and sine excitations act on.
+        self.base_excited: str = info["base_excited"]
         #: The coordinates without an actuator (their effort is 0): the passive base's, or none.
         self.passive_joints: tuple[str, ...] = tuple(info["passive_joints"])
         self._inputs = tuple(info["inputs"])
@@ -482,15 +495,15 @@ class ClosedLoop:
         """
         experiment = experiment if experiment is not None else Experiment()
         p = self.default_parameters if p is None else np.asarray(p, dtype=float)
-        base_name = self.joint_names[self.base]
         named, source = {}, "auto"
         for where, table in (("params", self.initial), ("experiment", experiment.initial_joints)):
             if table:
                 named.update(table)
                 source = where
-        if base_name in named:
-            raise OscarmError(f"the start pose names the base joint {base_name!r}, which starts at static equilibrium "
-                              "(use initial_base_offset)")
+        for base_name in self.base_joints:
+            if base_name in named:
+                raise OscarmError(f"the start pose names the base joint {base_name!r}, which starts at static "
+                                  "equilibrium (use initial_base_offset)")
         for joint in named:
             if joint not in self.joint_names:
                 raise OscarmError(f"the start pose names {joint!r}, which is not a joint ({', '.join(self.joint_names)})")
@@ -500,10 +513,10 @@ class ClosedLoop:
         hi = np.where(bounded, self.upper, span)
         shrunk_lo, shrunk_hi = lo + POSE_MARGIN * (hi - lo), hi - POSE_MARGIN * (hi - lo)
         q = np.where(bounded, 0.5 * (self.lower + self.upper), 0.0)
-        q[self.base] = 0.0
+        q[list(self.bases)] = 0.0
         for joint, value in named.items():
             q[self.joint_names.index(joint)] = value
-        free = [i for i, name in enumerate(self.joint_names) if i != self.base and name not in named]
+        free = [i for i, name in enumerate(self.joint_names) if i not in self.bases and name not in named]
         sigma = self._singular_values(q[None, :], p)[0]
         if free and sigma[-1] < POSE_REGULARITY * sigma[0]:
             draws = np.repeat(q[None, :], POSE_SAMPLES, axis=0)
@@ -513,14 +526,14 @@ class ClosedLoop:
             best = int(np.argmax(sigmas[:, -1]))
             q, sigma = draws[best], sigmas[best]
         for i, name in enumerate(self.joint_names):
-            if i != self.base and bounded[i] and not (self.lower[i] <= q[i] <= self.upper[i]):
+            if i not in self.bases and bounded[i] and not (self.lower[i] <= q[i] <= self.upper[i]):
                 raise OscarmError(f"the start pose puts {name} at {q[i]:g}, outside its limits "
                                   f"[{self.lower[i]:g}, {self.upper[i]:g}]")
+        arm = {n: float(q[i]) for i, n in enumerate(self.joint_names) if i not in self.bases}
         if sigma[-1] < POSE_SINGULAR:
             raise OscarmError(f"the start pose is singular: sigma_min(J) = {sigma[-1]:.3g} < {POSE_SINGULAR:g} "
-                              f"(at {', '.join(f'{n} = {q[i]:.4g}' for i, n in enumerate(self.joint_names) if i != self.base)})")
-        return StartPose({n: float(q[i]) for i, n in enumerate(self.joint_names) if i != self.base}, source,
-                         float(sigma[-1]), float(sigma[0]))
+                              f"(at {', '.join(f'{n} = {x:.4g}' for n, x in arm.items())})")
+        return StartPose(arm, source, float(sigma[-1]), float(sigma[0]))
 
     def _singular_values(self, q: np.ndarray, p: np.ndarray) -> np.ndarray:
         """Singular values of J (descending) at each row of q, shape (n, min(m, nq))."""
@@ -558,7 +571,7 @@ class ClosedLoop:
         cached = self._prepared  # read once: another thread may replace it
         if cached and cached[0] == key:
             return cached[1]
-        nq, m, base, model = self.nq, self.m, self.base, self.model
+        nq, m, bases, model = self.nq, self.m, list(self.bases), self.model
         factors = np.array([experiment.model_error.get(name, 1.0) for name in self.parameter_names])
         p_ctrl = p_plant * factors
         pose = self.start_pose(experiment, p_plant[0])
@@ -567,20 +580,22 @@ class ClosedLoop:
             q0[self.joint_names.index(joint)] = value
         rows = p_plant.shape[0]
         q0 = np.repeat(q0[None, :], rows, axis=0)
-        x_eq = static_equilibrium(model, q0, p_plant, base)
-        q0[:, base] = x_eq + experiment.initial_base_offset
-        lo, hi = self.lower[base], self.upper[base]
-        outside = ~((np.isnan(lo) | (q0[:, base] >= lo)) & (np.isnan(hi) | (q0[:, base] <= hi)))
-        if outside.any():
-            # The base would start beyond its travel: a spring too soft for the mass it carries
-            # (or an offset too large), which a run would only report as diverged at t = 0.
-            k = int(np.argmax(outside))
-            unit = "rad" if self.joint_types[base].startswith("R") else "m"
-            raise InvalidValue(f"the base joint {self.joint_names[base]} would start at {q0[k, base]:.4g} {unit} (static "
-                               f"equilibrium {x_eq[k]:.4g} {unit} + initial_base_offset), outside its URDF limits "
-                               f"[{lo:g}, {hi:g}] {unit}: stiffen the spring, lighten the load or widen the limits")
+        x_eq = static_equilibrium(model, q0, p_plant, bases)  # (rows, nb)
+        q0[:, bases] = x_eq + self.base_vector(experiment.initial_base_offset, "initial_base_offset")
+        for k, base in enumerate(bases):
+            lo, hi = self.lower[base], self.upper[base]
+            outside = ~((np.isnan(lo) | (q0[:, base] >= lo)) & (np.isnan(hi) | (q0[:, base] <= hi)))
+            if outside.any():
+                # The base would start beyond its travel: a spring too soft for the mass it carries
+                # (or an offset too large), which a run would only report as diverged at t = 0.
+                row = int(np.argmax(outside))
+                unit = "rad" if self.joint_types[base].startswith("R") else "m"
+                raise InvalidValue(f"the base joint {self.joint_names[base]} would start at {q0[row, base]:.4g} {unit} "
+                                   f"(static equilibrium {x_eq[row, k]:.4g} {unit} + initial_base_offset), outside its "
+                                   f"URDF limits [{lo:g}, {hi:g}] {unit}: stiffen the spring, lighten the load or widen "
+                                   "the limits")
         v0 = np.zeros((rows, nq))
-        v0[:, base] = experiment.initial_base_velocity
+        v0[:, bases] = self.base_vector(experiment.initial_base_velocity, "initial_base_velocity")
         if rows > 1:
             H0 = model.tip(q0, p=p_plant) if model.parametric else model.tip(q0)
             H0_ctrl = model.tip(q0, p=p_ctrl) if model.parametric else H0
@@ -594,10 +609,14 @@ class ClosedLoop:
                      "circle_period": np.full((rows, 1), experiment.circle_period)}
         ref = np.hstack([reference[name] for name in self.layouts["ref"].names])
         C = self.layouts["cfg"]
+        bound = np.asarray(experiment.base_bound, float)
+        if bound.ndim and bound.size != len(bases):
+            raise InvalidValue(f"base_bound needs one value or {len(bases)} (one per base joint: "
+                               f"{', '.join(self.base_joints)}), got {bound.size}")
         options = np.concatenate([np.broadcast_to(np.asarray(0.0 if name == "x_eq" else getattr(experiment, name), float),
                                                   (size,)) for name, size in C.blocks])
         cfg = np.tile(options, (rows, 1))
-        cfg[:, C["x_eq"].start] = x_eq
+        cfg[:, C["x_eq"]] = x_eq
         N = experiment.n_samples
         if experiment.noise_std > 0:
             rng = np.random.default_rng(experiment.noise_seed)
@@ -606,7 +625,7 @@ class ClosedLoop:
             w = np.zeros((1, self.layouts["w"].size))
         one = rows == 1
         prepared = {
-            "rows": rows, "s0": s0, "x_eq": x_eq, "H0": H0, "pose": pose,
+            "rows": rows, "s0": s0, "x_eq": x_eq if len(bases) > 1 else x_eq[:, 0], "H0": H0, "pose": pose,
             "inputs": {"w": w, "p_plant": p_plant[0] if one else p_plant, "p_ctrl": p_ctrl[0] if one else p_ctrl,
                        "ref": ref[0] if one else ref, "cfg": cfg[0] if one else cfg},
         }
@@ -714,7 +733,8 @@ class ClosedLoop:
             states.flags.writeable = False
             O, S = self.layouts["obs"], self.layouts["state"]
             trajectories = {"H": obs[:, :, O["H"]], "Hd": obs[:, :, O["Hd"]], "e": obs[:, :, O["e"]],
-                            "tau": obs[:, :, O["tau"]], "base": obs[:, :, O["base"].start],
+                            "tau": obs[:, :, O["tau"]],
+                            "base": obs[:, :, O["base"]] if len(self.bases) > 1 else obs[:, :, O["base"].start],
                             "q": states[:, :, S["q"]], "v": states[:, :, S["v"]]}
         return SimulationResult(
             experiment=experiment,
@@ -723,13 +743,14 @@ class ClosedLoop:
             task_axes=self.task_axes,
             t=np.arange(N + 1) * experiment.T,
             metrics=self._metrics(metrics_raw, experiment),
-            x_eq=np.broadcast_to(prep["x_eq"], (n,)).copy(),
+            x_eq=np.broadcast_to(prep["x_eq"], (n, *prep["x_eq"].shape[1:])).copy(),
             H0=np.broadcast_to(prep["H0"], (n, m)).copy(),
             provenance={"kernel": str(self.folder), "kernel_hash": self.hash, "model": self.manifest["model"],
                         "variant": "parametric" if self.parametric else "baked",
                         "parameters": dict(zip(names, p_plant[0].tolist())) if self.parametric else dict(self.baked_parameters),
                         "parameter_sets": p_plant.shape[0],
-                        "path": path, "q0": dict(prep["pose"].q0), "q0_source": prep["pose"].source},
+                        "path": path, "q0": dict(prep["pose"].q0), "q0_source": prep["pose"].source,
+                        "base_joints": list(self.base_joints), "passive_joints": list(self.passive_joints)},
             **trajectories,
         )
 
@@ -850,20 +871,35 @@ class ClosedLoop:
         return metrics, obs, states
 
     def diverged_reason(self, code: float) -> str:
-        """The name of a divergence code: "" (none), "nan", "base_bound" or "joint_limit:<joint>"."""
+        """The name of a divergence code: "" (none), "nan", "base_bound:<base joint>" or
+        "joint_limit:<joint>"."""
         code = int(code)
         if code == DIVERGED_NONE:
             return ""
         if code == DIVERGED_NAN:
             return "nan"
-        if code == DIVERGED_BASE:
-            return "base_bound"
+        if code >= DIVERGED_JOINT + self.nq:
+            return f"base_bound:{self.base_joints[code - DIVERGED_JOINT - self.nq]}"
         return f"joint_limit:{self.joint_names[code - DIVERGED_JOINT]}"
+
+    def base_vector(self, value, what: str) -> np.ndarray:
+        """An initial base offset or velocity per base joint: a number acts on the excited joint
+        (the others 0), a sequence gives one per base joint."""
+        nb = len(self.bases)
+        if np.ndim(value) == 0:
+            out = np.zeros(nb)
+            out[self.base_joints.index(self.base_excited)] = float(value)
+            return out
+        out = np.asarray(value, dtype=float)
+        if out.shape != (nb,):
+            raise InvalidValue(f"{what} needs one value (for the excited joint {self.base_excited}) or {nb} (one per "
+                               f"base joint: {', '.join(self.base_joints)}), got {out.size}")
+        return out
 
     def _metrics(self, raw: np.ndarray, experiment: Experiment) -> dict[str, np.ndarray]:
         """The metrics vector per design, split by the manifest's metrics layout."""
         out = {name: raw[:, sl].copy() for name, sl in self.layouts["metrics"].slices().items()}
-        for name in ("base_rms", "base_peak", "diverged_at"):
+        for name in ("base_rms", "base_peak", "diverged_at") if len(self.bases) == 1 else ("diverged_at",):
             out[name] = out[name][:, 0]
         out["diverged"] = out["diverged"][:, 0] == 1
         out["diverged_reason"] = np.array([self.diverged_reason(code) for code in out["diverged_reason"][:, 0]])

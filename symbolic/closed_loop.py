@@ -46,7 +46,7 @@ import numpy as np
 
 from oscarm.errors import OscarmError
 from oscarm.experiment import Experiment, zn_settings
-from oscarm.manifest import CFG, DIVERGED_BASE, DIVERGED_JOINT, DIVERGED_NAN, DIVERGED_NONE, LOOP_INPUTS, Layout, loop_layouts
+from oscarm.manifest import CFG, DIVERGED_JOINT, DIVERGED_NAN, DIVERGED_NONE, LOOP_INPUTS, Layout, base_bound_code, loop_layouts
 from oscarm.symbolic.codegen import render, write_sources
 from oscarm.symbolic.soa import emit_soa
 
@@ -103,11 +103,16 @@ def pseudo_inverse(kind: str, J, M, damping, threshold):
     raise OscarmError(f"unknown pseudo-inverse {kind!r}")
 
 
+def base_coordinates(description) -> tuple[int, ...]:
+    """The base joints' coordinates, in the parameter file's order."""
+    return tuple(description.joint_names.index(name) for name in description.params.base_joints)
+
+
 def passive_coordinates(description, experiment: Experiment) -> tuple[int, ...]:
-    """The coordinates without an actuator: the base's with ``experiment.passive_base``, else
-    the base joints the parameter file's ``[base] actuated`` marks false."""
-    base = description.joint_names.index(description.params.base_joint)
-    return (base,) if experiment.passive_base or not description.params.base_actuated[0] else ()
+    """The coordinates without an actuator: every base joint's with ``experiment.passive_base``,
+    else those the parameter file's ``[base] actuated`` marks false."""
+    bases, actuated = base_coordinates(description), description.params.base_actuated
+    return bases if experiment.passive_base else tuple(b for b, a in zip(bases, actuated) if not a)
 
 
 def passive_base_law(ctrl, q, v, J, a, passive: tuple[int, ...], experiment: Experiment, c: dict):
@@ -209,12 +214,13 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
     nq, m, npar = description.nq, len(description.task_rows), len(symbolic.parameter_names)
     pmodel = description.pinocchio_model()
     lower, upper = pmodel.lowerPositionLimit, pmodel.upperPositionLimit
-    base = description.joint_names.index(description.params.base_joint)
+    bases = base_coordinates(description)
+    excited = description.joint_names.index(description.params.base_excited)
     delayed = experiment.delay
     task_axes = tuple(description.params.task_axes)
     experiment = experiment.resolve(task_axes, pmodel.effortLimit)
     plane = tuple(task_axes.index(a) for a in experiment.circle_axes) if experiment.circle_axes else (0, 1)
-    layouts = loop_layouts(nq, m, experiment.controller, delayed, npar)
+    layouts = loop_layouts(nq, m, experiment.controller, delayed, npar, len(bases))
     S, G, R, F = layouts["state"].slices(), layouts["gains"], layouts["ref"].slices(), layouts["cfg"].slices()
 
     s = ca.SX.sym("s", layouts["state"].size)
@@ -233,8 +239,8 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
     gain_1, gain_2, gain_3 = (gains[sl] for sl in G.slices().values())
     plant = _Model(symbolic.functions, p_plant if symbolic.parametric else None)
     ctrl = _Model(controller_functions or symbolic.functions, p_ctrl if symbolic.parametric else None)
-    B = ca.DM.zeros(nq)
-    B[base] = 1.0
+    B = ca.DM.zeros(nq)  # where impulse and sine act: the excited base joint
+    B[excited] = 1.0
     passive = passive_coordinates(description, experiment)
 
     def f_d(time):
@@ -354,13 +360,15 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
     H_true = plant.tip(q)
     Hd, _, _ = reference(experiment.reference, t, H0, step_size, move_time, radius, period, plane)
     e_true = Hd - H_true
-    base_rel = q[base] - c["x_eq"]
-    # Why the state is out of bounds (0: it is not): the base first, then the first joint.
+    base_rel = q[list(bases)] - c["x_eq"]
+    # Why the state is out of bounds (0: it is not): a base bound first (the first base joint's),
+    # then a joint's limits (the first joint's).
     bad = ca.SX(DIVERGED_NONE)
     for i in reversed(range(nq)):  # the base too: beyond its URDF travel, whatever base_bound says
         if np.isfinite(lower[i]) and np.isfinite(upper[i]):
             bad = ca.if_else(ca.logic_or(q[i] < lower[i], q[i] > upper[i]), DIVERGED_JOINT + i, bad)
-    bad = ca.if_else(ca.fabs(base_rel) > c["base_bound"], DIVERGED_BASE, bad)
+    for k in reversed(range(len(bases))):
+        bad = ca.if_else(ca.fabs(base_rel[k]) > c["base_bound"][k], base_bound_code(nq, k), bad)
     has_step = ca.fabs(step_size) > 0
     safe_step = ca.if_else(has_step, step_size, 1)
     progress = ca.if_else(has_step, (H_true - H0) / safe_step, 0)
@@ -423,7 +431,8 @@ def loop_drivers(step: ca.Function, substep: ca.Function,
     for layout, prefix in (("obs", "OSC_OBS"), ("metrics", "OSC_MET")):
         defines += [f"#define {prefix}_{block.upper()} {sl.start}" for block, sl in layouts[layout].slices().items()]
     m = layouts["obs"]["H"].stop
-    code = render("loop.c", LAYOUTS="\n".join(defines), M=m, NQ=nq, NIN=len(LOOP_INPUTS),
+    nb = layouts["obs"]["base"].stop - layouts["obs"]["base"].start
+    code = render("loop.c", LAYOUTS="\n".join(defines), M=m, NQ=nq, NB=nb, NIN=len(LOOP_INPUTS),
                   INNAMES=", ".join(LOOP_INPUTS), INSIZES=", ".join(map(str, sizes)))
     hoisted: dict[str, dict[int, int]] = {"step": {}, "substep": {}}
     for width in (1, SIMD_WIDTH):
@@ -479,7 +488,7 @@ def write_loop_sources(symbolic, experiment: Experiment, folder) -> dict:
     description = symbolic.description
     experiment = experiment.resolve(description.params.task_axes, description.pinocchio_model().effortLimit)
     layouts = loop_layouts(description.nq, len(description.task_rows), experiment.controller, experiment.delay,
-                           len(symbolic.parameter_names))
+                           len(symbolic.parameter_names), len(description.params.base_joints))
     drivers, hoisted = loop_drivers(step, loop["substep"], layouts)
     functions = {**loop, **{name: symbolic.functions[name] for name in START_FUNCTIONS}}
     table = write_sources(functions, folder, batch=START_FUNCTIONS, extra_c=drivers)
@@ -494,7 +503,8 @@ def write_loop_sources(symbolic, experiment: Experiment, folder) -> dict:
             "structure": experiment.structural_key(),
             # A baked kernel compiles its controller's model error in; a parametric one takes it.
             "model_error": dict(experiment.model_error) if not symbolic.parametric else None,
-            "base_joint": description.params.base_joint,
+            "base_joints": list(description.params.base_joints),
+            "base_excited": description.params.base_excited,
             "passive_joints": [description.joint_names[i] for i in passive_coordinates(description, experiment)],
             # Position limits per coordinate (None: none) and the parameter file's start pose.
             "limits": {"lower": [finite(x) for x in pmodel.lowerPositionLimit],

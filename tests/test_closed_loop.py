@@ -89,7 +89,7 @@ def test_rk4_converges_with_order_four(parametric):
 
     def rhs(t, z):
         q, v = z[:3], z[3:6]
-        tau, e, dyf = controller(exp0, parametric, p, ref.gains[0], q, v, z[6:8], z[8:10], t, H0, passive=(0,))
+        tau, e, dyf = controller(exp0, parametric, p, ref.gains[0], q, v, z[6:8], z[8:10], t, H0, passive=())
         force = tau - K @ q - D @ v + np.array([1.0, 0, 0]) * base_force(exp0, t)
         return np.concatenate([v, parametric.aba(q, v, force, p=p), e, dyf])
 
@@ -334,7 +334,7 @@ def test_divergence_is_flagged_and_does_not_stop_the_batch():
     assert summary["diverged"] is True and summary["x"]["rms"] is None
     assert json.dumps(summary)  # no NaN reaches JSON
     assert result.summary(0)["diverged_reason"] is None and result.metrics["diverged_reason"][0] == ""
-    assert summary["diverged_reason"] in ("nan", "base_bound", "joint_limit:theta1", "joint_limit:theta2")
+    assert summary["diverged_reason"] in ("nan", "base_bound:x_b", "joint_limit:theta1", "joint_limit:theta2")
 
 
 @pytest.mark.parametrize("path", ["fast", "scalar", "reference"])
@@ -343,7 +343,7 @@ def test_why_a_design_diverged(path, tmp_path):
     from test_bad_input import XACRO, write_model
 
     pushed = simulate(Experiment(disturbance="impulse", disturbance_amplitude=50.0, base_bound=0.001))
-    assert pushed.summary()["diverged_reason"] == "base_bound"
+    assert pushed.summary()["diverged_reason"] == "base_bound:x_b"
     assert np.all(np.abs(pushed.base[0][pushed.t < pushed.summary()["diverged_at"]]) <= 0.001)
     text = XACRO.read_text()
     start = text.index('<limit lower="${-pi}" upper="${pi}"', text.index('<joint name="theta2"'))

@@ -122,10 +122,10 @@ def test_tune_zn_reports_a_diverged_ziegler_nichols_run(tmp_path, capsys):
     code, out, err = run_cli(["tune", "--axis", "x", "--zn", "--config", str(config), "--json"], capsys)
     assert code == 0, err
     zn = json.loads(out)["ziegler_nichols_comparison"]["ziegler_nichols"]["metrics"]
-    assert zn["diverged"] and zn["diverged_reason"] == "base_bound" and zn["x"]["rms"] is None
+    assert zn["diverged"] and zn["diverged_reason"] == "base_bound:x_b" and zn["x"]["rms"] is None
     code, out, err = run_cli(["tune", "--axis", "x", "--zn", "--config", str(config)], capsys)
     assert code == 0, err
-    assert f"  ziegler_nichols diverged at t = {zn['diverged_at']:.3f} s (base_bound)" in out.splitlines()
+    assert f"  ziegler_nichols diverged at t = {zn['diverged_at']:.3f} s (base_bound:x_b)" in out.splitlines()
     assert "  grey            x: RMS " in out
 
 

@@ -74,12 +74,82 @@ def test_base_joint_and_a_base_table_are_alternatives(tmp_path):
         load_parameters(path)
 
 
-def test_the_closed_loop_refuses_a_base_of_several_joints_in_one_line(tmp_path):
-    with pytest.raises(InvalidValue) as info:
-        Simulator(Experiment(horizon=0.1), HEAVE_PITCH)
-    message = str(info.value)
-    assert "the base has 2 joints (heave, pitch)" in message and "one-joint base" in message and "\n" not in message
-    assert not list(tmp_path.iterdir())
+def _exact_error(step: np.ndarray, t: np.ndarray, kp: float, kd: float, ki: float) -> np.ndarray:
+    A = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [-ki, -kp, -kd]])
+    return np.array([expm(A * tk)[1, 1] * step for tk in t])
+
+
+def test_a_passive_heave_and_pitch_base_holds_the_task_exactly():
+    """Both base joints passive ([base] actuated = [false, false]), started off equilibrium: the
+    task error is the closed-form linear one, no effort on either base joint, both move."""
+    experiment = Experiment(horizon=2.0, mode="continuous", initial_base_offset=(0.005, 0.02))
+    sim = Simulator(experiment, HEAVE_PITCH)
+    assert sim.loop.passive_joints == ("heave", "pitch") and sim.loop.base_joints == ("heave", "pitch")
+    result = sim.run(Gains.of(40.0, 10.0, 3.0))
+    step = np.asarray(sim.experiment.step)
+    t = np.arange(result.e.shape[1]) * experiment.T
+    assert np.max(np.abs(result.e[0] - _exact_error(step, t, 40.0, 10.0, 3.0)) / np.abs(step)) <= 1e-9
+    assert np.all(result.tau[0][:, :2] == 0.0)
+    assert result.base.shape == (1, 2001, 2) and result.x_eq.shape == (1, 2)
+    np.testing.assert_allclose(result.base[0, 0], [0.005, 0.02], atol=1e-15)  # the offsets, per joint
+    assert np.all(np.abs(result.base[0]).max(axis=0) > 1e-3)
+    summary = result.summary(0)
+    assert set(summary["base_rms"]) == {"heave", "pitch"} and set(summary["base_peak"]) == {"heave", "pitch"}
+    assert summary["base_peak"]["pitch"] == pytest.approx(np.abs(result.base[0, 1:, 1]).max(), rel=1e-12)
+
+
+@pytest.mark.parametrize("actuated, options", [
+    ("[false, false]", dict(mode="sampled", disturbance="impulse")),
+    ("[false, false]", dict(mode="continuous")),
+    ("[true, false]", dict(mode="continuous", disturbance="sine")),   # heave actuated, pitch passive
+    ("[true, true]", dict(mode="sampled")),                           # the paper's kind of base, in two joints
+], ids=["passive, sampled, impulse on heave", "passive, continuous", "mixed, continuous, sine", "actuated, sampled"])
+def test_the_compiled_multi_joint_base_loop_equals_the_reference_loop(actuated, options, tmp_path):
+    import oscarm
+    from oscarm.runtime.reference_loop import simulate_reference
+
+    params = _variant(tmp_path, f'[base]\njoints = ["heave", "pitch"]\nactuated = {actuated}\nexcited = "heave"')
+    experiment = Experiment(horizon=0.3, initial_base_offset=(0.004, -0.01), initial_base_velocity=(0.0, 0.1),
+                            **options)
+    sim = Simulator(experiment, params)
+    result = sim.run(Gains.of(40.0, 10.0, 3.0))
+    assert sim.loop.passive_joints == tuple(j for j, a in zip(("heave", "pitch"), json.loads(actuated)) if not a)
+    model = oscarm.compile_model(params, parametric=True)
+    p = sim.description.params.vector()
+    q0, v0 = result.q[0, 0], result.v[0, 0]
+    s0 = np.concatenate([q0, v0, np.zeros(2), model.tip(q0, p=p)])
+    bases = sim.loop.bases
+    passive = tuple(sim.joint_names.index(j) for j in sim.loop.passive_joints)
+    states, obs = simulate_reference(sim.experiment, result.gains[0], model, p, p, s0, result.H0[0], result.x_eq[0],
+                                     bases, passive=passive, excited=sim.joint_names.index("heave"))
+    ours = np.concatenate([result.q[0], result.v[0]], axis=1)
+    assert np.max(np.abs(states[:, :8] - ours)) <= 1e-12 * max(1, np.abs(ours).max())
+    for key in ("H", "e", "tau", "base"):
+        assert np.max(np.abs(obs[key] - getattr(result, key)[0])) <= 1e-12 * max(1, np.abs(obs[key]).max()), key
+
+
+def test_a_base_joint_beyond_its_bound_is_named(tmp_path):
+    result = Simulator(Experiment(horizon=0.5, initial_base_offset=(0.0, 0.05), base_bound=(0.25, 0.03)),
+                       HEAVE_PITCH).run(Gains.of(40.0, 10.0, 0.0))
+    assert result.metrics["diverged"][0] and result.metrics["diverged_reason"][0] == "base_bound:pitch"
+    with pytest.raises(InvalidValue, match="initial_base_offset needs one value .* or 2 .*heave, pitch.*got 3"):
+        Simulator(Experiment(horizon=0.1, initial_base_offset=(0.0, 0.1, 0.2)), HEAVE_PITCH).run()
+
+
+def test_a_multi_joint_base_study_and_the_cli(tmp_path, capsys):
+    from test_bad_input import run_cli
+
+    from oscarm.tuning.study import montecarlo, read_study
+
+    sim = Simulator(Experiment(horizon=0.2), HEAVE_PITCH)
+    table = read_study(montecarlo(6, 0.1, 0, simulator=sim, out=tmp_path / "mc").out)
+    assert {"base_rms_heave", "base_rms_pitch", "base_peak_heave", "base_peak_pitch"} <= set(table.column_names)
+    assert "base_rms" not in table.column_names
+    code, out, err = run_cli(["simulate", "--params", str(HEAVE_PITCH), "--horizon", "0.2",
+                              "--initial-base-offset", "0.004,0.01", "--json"], capsys)
+    assert code == 0, err
+    data = json.loads(out)
+    assert set(data["base_rms"]) == {"heave", "pitch"} and data["passive_base_joints"] == ["heave", "pitch"]
 
 
 def _pitch_only(tmp_path: Path, stiffness: float = 200.0) -> Path:

@@ -194,7 +194,7 @@ def test_null_space_damping_under_dls_leaves_the_tip_acceleration_on_an_actuated
     for kn in (0.0, 20.0):
         experiment = Experiment(pseudo_inverse="dls", dls_threshold=0.2, null_space_gain=kn).resolve(("x", "y"))
         tau = controller(experiment, model, p, np.array([40.0, 40, 10, 10, 0, 0]), q, v, np.zeros(2), H0, 0.0, H0,
-                         passive=(0,))[0]
+                         passive=())[0]
         qdd = pinocchio.aba(pin, data, q, v, tau - K @ q - D @ v)
         tips.append(model.J(q, p=p) @ qdd)
     np.testing.assert_allclose(tips[1], tips[0], rtol=0, atol=1e-10)

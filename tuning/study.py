@@ -158,7 +158,8 @@ def run_chunk(plan: GridPlan | MonteCarloPlan, simulator: BoundLoop, start: int,
 
     Columns: ``design``; the gains per task axis (``Kp_x``, ``Kd_x``, ``Ki_x``, ...); for a Monte
     Carlo the factor of every scaled parameter (``f_m1``, ...); every per-axis metric
-    (``rms_x``, ...: m, s, 1, m), ``base_rms``, ``base_peak`` (m), ``effort_rms_<joint>``
+    (``rms_x``, ...: m, s, 1, m), ``base_rms``, ``base_peak`` (m or rad; ``base_rms_<joint>``,
+    ``base_peak_<joint>`` for a base of several joints), ``effort_rms_<joint>``
     (N or N m), ``routh_stable``, ``diverged``, ``diverged_at`` (s) and ``diverged_reason``.
     Metrics are NaN (and ``diverged_at`` NaN, ``diverged_reason`` "") where Eq. 22 is violated
     (such designs are not run) or the design diverged.
@@ -205,7 +206,10 @@ def run_chunk(plan: GridPlan | MonteCarloPlan, simulator: BoundLoop, start: int,
                 columns[f"f_{name}"] = factors[:, k]
     stable = routh_stable(gains.Kp, gains.Kd, gains.Ki).all(axis=1)
     metrics = {f"{name}_{axis}": np.full(n, np.nan) for name in AXIS_METRICS for axis in axes}
-    metrics.update({"base_rms": np.full(n, np.nan), "base_peak": np.full(n, np.nan)})
+    base_joints = tuple(sim.loop.base_joints)
+    base_columns = {name: ([name] if len(base_joints) == 1 else [f"{name}_{j}" for j in base_joints])
+                    for name in ("base_rms", "base_peak")}  # base_rms, or base_rms_<joint> for several
+    metrics.update({column: np.full(n, np.nan) for names_ in base_columns.values() for column in names_})
     metrics.update({f"effort_rms_{joint}": np.full(n, np.nan) for joint in joints})
     diverged, diverged_at = np.zeros(n, bool), np.full(n, np.nan)
     reason = np.full(n, "", dtype=object)
@@ -219,8 +223,10 @@ def run_chunk(plan: GridPlan | MonteCarloPlan, simulator: BoundLoop, start: int,
         for name in AXIS_METRICS:
             for a, axis in enumerate(axes):
                 metrics[f"{name}_{axis}"][rows] = np.where(ok, m[name][:, a], np.nan)
-        for name in ("base_rms", "base_peak"):
-            metrics[name][rows] = np.where(ok, m[name], np.nan)
+        for name, names_ in base_columns.items():
+            values = np.asarray(m[name]).reshape(len(rows), -1)
+            for k, column in enumerate(names_):
+                metrics[column][rows] = np.where(ok, values[:, k], np.nan)
         for j, joint in enumerate(joints):
             metrics[f"effort_rms_{joint}"][rows] = np.where(ok, m["effort_rms"][:, j], np.nan)
         diverged[rows] = m["diverged"]

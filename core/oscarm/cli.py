@@ -182,8 +182,8 @@ EXPERIMENT_FLAGS = {
     "reference": ("reference", str), "disturbance": ("disturbance", str), "controller": ("controller", str),
     "pseudo_inverse": ("pseudo_inverse", str), "null_space_gain": ("null_space_gain", float),
     "base_damping_gain": ("base_damping_gain", float),
-    "estimate": ("estimate", str), "initial_base_offset": ("initial_base_offset", float),
-    "initial_base_velocity": ("initial_base_velocity", float),
+    "estimate": ("estimate", str), "initial_base_offset": ("initial_base_offset", "per_base"),
+    "initial_base_velocity": ("initial_base_velocity", "per_base"),
     "torque_limit": ("torque_limit", "limits"), "noise_std": ("noise_std", float), "noise_seed": ("noise_seed", int),
     "quantization": ("quantization", float),
 }
@@ -211,6 +211,13 @@ def _experiment(args, description):
                         raise InvalidValue(f"--torque-limit expects N, N1,...,Nk (one per actuator) or urdf "
                                           f"(got {value!r})") from None
                     value = tuple(values) if len(values) > 1 else values[0]
+            elif kind == "per_base":  # X (the excited base joint) or X1,X2,... (one per base joint)
+                try:
+                    values = [float(x) for x in value.split(",")]
+                except ValueError:
+                    raise InvalidValue(f"--{flag.replace('_', '-')} expects a number, or one per base joint "
+                                       f"(got {value!r})") from None
+                value = tuple(values) if len(values) > 1 else values[0]
             elif kind in (float, int):
                 try:
                     value = kind(value)
@@ -352,7 +359,12 @@ def cmd_simulate(args) -> int:
             d = summary[axis]
             print(f"{axis:<6}{fmt(d['rms'], '14.6g')}{fmt(d['settling_time'], '14.4g')}{fmt(d['overshoot'], '15.4g')}"
                   f"{fmt(d['steady_state_error'], '18.4g')}")
-        print(f"base from equilibrium: RMS {fmt(summary['base_rms'], '.4g')} m, peak {fmt(summary['base_peak'], '.4g')} m")
+        rms, peak = summary["base_rms"], summary["base_peak"]
+        if isinstance(rms, dict):  # a base of several joints (m or rad each)
+            for joint in rms:
+                print(f"base {joint} from equilibrium: RMS {fmt(rms[joint], '.4g')}, peak {fmt(peak[joint], '.4g')}")
+        else:
+            print(f"base from equilibrium: RMS {fmt(rms, '.4g')} m, peak {fmt(peak, '.4g')} m")
         if summary["diverged"]:
             print(f"DIVERGED at t = {summary['diverged_at']:.4g} s ({summary['diverged_reason']})")
         if args.out:
@@ -734,9 +746,10 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--estimate", metavar="model|paper-printed|paper-corrected", help="controller model (ACCTC)")
         p.add_argument("--model-error", dest="model_error", metavar="SPEC",
                        help="ACCTC parameter errors: m2=1.2,Kb=0.9 or uniform:0.1[:SEED]")
-        p.add_argument("--initial-base-offset", dest="initial_base_offset", metavar="M",
+        p.add_argument("--initial-base-offset", dest="initial_base_offset", metavar="M[,M...]",
                        help="initial base offset from equilibrium [m]")
-        p.add_argument("--initial-base-velocity", dest="initial_base_velocity", metavar="M/S", help="initial base velocity [m/s]")
+        p.add_argument("--initial-base-velocity", dest="initial_base_velocity", metavar="M/S[,M/S...]",
+                       help="initial base velocity [m/s or rad/s]: the excited base joint's, or one per base joint")
         p.add_argument("--torque-limit", dest="torque_limit", metavar="N|N1,...,Nk|urdf",
                        help="actuator saturation [N or N m]: one for all, one per actuator, or the URDF effort limits")
         p.add_argument("--noise-std", dest="noise_std", metavar="STD",

@@ -71,6 +71,10 @@ def routh_stable(Kp, Kd, Ki) -> np.ndarray:
     return (Kp > 0) & (Kd > 0) & (Ki >= 0) & (Ki < Kd * Kp)
 
 
+#: Experiment fields that take one number, or one per base joint.
+PER_BASE_JOINT = ("initial_base_offset", "initial_base_velocity", "base_bound")
+
+
 @dataclass(frozen=True)
 class Experiment:
     """A closed-loop experiment (everything but the gain designs).
@@ -106,9 +110,10 @@ class Experiment:
         Base excitation f_d(t) (Eq. 1): ``"impulse"`` is a force ``disturbance_amplitude`` (N)
         during [``disturbance_time``, ``disturbance_time`` + ``impulse_width``); ``"sine"`` is
         ``disturbance_amplitude`` sin(2 pi ``disturbance_frequency`` t).
-    initial_base_offset, initial_base_velocity : float
+    initial_base_offset, initial_base_velocity : float or tuple of float
         Initial base displacement from static equilibrium (m) and base velocity (m/s); rad and
-        rad/s for a revolute base.
+        rad/s on a revolute base joint. One number acts on the excited base joint (the others
+        start at equilibrium, at rest); a tuple gives one per base joint.
     initial_joints : mapping of str to float
         Start angles (rad) or positions (m) of arm joints by name. Empty (the default): the
         parameter file's ``[initial]`` table, then an automatic regular pose for the joints
@@ -165,8 +170,9 @@ class Experiment:
         effort limit (a limit <= 0 meaning none).
     delay : bool
         Controller acts on the previous sample's measurement (one-sample delay).
-    base_bound : float
-        |x_b - equilibrium| above this (m, or rad for a revolute base) flags a design as diverged.
+    base_bound : float or tuple of float
+        |x_b - equilibrium| above this (m, or rad on a revolute base joint) flags a design as
+        diverged (``base_bound:<joint>``): one number for every base joint, or one per joint.
     """
 
     controller: str = "cctc"
@@ -185,8 +191,8 @@ class Experiment:
     disturbance_time: float = 0.5
     disturbance_frequency: float = 2.7
     impulse_width: float = 0.01
-    initial_base_offset: float = 0.0
-    initial_base_velocity: float = 0.0
+    initial_base_offset: float | tuple[float, ...] = 0.0
+    initial_base_velocity: float | tuple[float, ...] = 0.0
     initial_joints: Mapping[str, float] = field(default_factory=dict)
     pseudo_inverse: str = "pinv"
     dls_damping: float = 0.01
@@ -206,7 +212,7 @@ class Experiment:
     noise_seed: int = 0
     torque_limit: float | tuple[float, ...] | str = math.inf
     delay: bool = False
-    base_bound: float = 0.25
+    base_bound: float | tuple[float, ...] = 0.25
 
     def __post_init__(self):
         # Frozen in fact, not only by name: the mappings and the step cannot be edited later.
@@ -231,6 +237,12 @@ class Experiment:
             if len(axes) != 2 or len(set(axes)) != 2 or not all(isinstance(a, str) for a in axes):
                 raise InvalidValue(f"circle_axes must name two different task axes (got {self.circle_axes!r})")
             object.__setattr__(self, "circle_axes", axes)
+        for name in PER_BASE_JOINT:  # one number, or one per base joint
+            value = getattr(self, name)
+            if isinstance(value, (list, tuple, np.ndarray)):
+                if len(value) == 0:
+                    raise InvalidValue(f"experiment field {name} needs one number or one per base joint (got none)")
+                object.__setattr__(self, name, tuple(checks.number(x, f"experiment field {name}") for x in value))
         limit = self.torque_limit
         if isinstance(limit, str):
             if limit != "urdf":
@@ -332,7 +344,7 @@ class Experiment:
                 continue
             if f.name in ("initial_joints", "model_error"):
                 values = list(value.values())
-            elif f.name in ("step", "torque_limit") and isinstance(value, tuple):
+            elif f.name in ("step", "torque_limit", *PER_BASE_JOINT) and isinstance(value, tuple):
                 values = list(value)
             else:
                 values = [value]
@@ -357,9 +369,11 @@ class Experiment:
             raise InvalidValue(f"T ({self.T:g} s) must be an integer multiple of dt ({self.dt:g} s)")
         if abs(self.n_samples * self.T - self.horizon) > 1e-9 * self.horizon:
             raise InvalidValue(f"horizon ({self.horizon:g} s) must be an integer multiple of T ({self.T:g} s)")
-        for name in ("move_time", "circle_period", "impulse_width", "zn_ku", "zn_tu", "zn_N", "base_bound"):
+        for name in ("move_time", "circle_period", "impulse_width", "zn_ku", "zn_tu", "zn_N"):
             if not getattr(self, name) > 0:
                 raise InvalidValue(f"{name} must be > 0 (got {getattr(self, name):g})")
+        if not all(b > 0 for b in np.atleast_1d(self.base_bound)):
+            raise InvalidValue(f"base_bound must be > 0 (got {self.base_bound!r})")
         for name in ("dls_damping", "dls_threshold", "null_space_gain", "base_damping_gain", "quantization", "noise_std",
                      "circle_radius"):
             if not getattr(self, name) >= 0:

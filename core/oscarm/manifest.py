@@ -305,9 +305,14 @@ CFG = ("dt", "dls_damping", "dls_threshold", "null_space_gain", "base_damping_ga
 METRIC_AXIS = ("rms", "settling_time", "overshoot", "steady_state_error")
 
 #: Why a design diverged, as the observation's ``bad`` entry and the metric
-#: ``diverged_reason`` encode it: not at all, a non-finite state, the base beyond its bound,
-#: or coordinate i beyond its limits (DIVERGED_JOINT + i).
-DIVERGED_NONE, DIVERGED_NAN, DIVERGED_BASE, DIVERGED_JOINT = 0, 1, 2, 3
+#: ``diverged_reason`` encode it: not at all, a non-finite state, coordinate i beyond its limits
+#: (DIVERGED_JOINT + i), or base joint k beyond its bound (:func:`base_bound_code`).
+DIVERGED_NONE, DIVERGED_NAN, DIVERGED_JOINT = 0, 1, 3
+
+
+def base_bound_code(nq: int, k: int) -> int:
+    """The ``bad`` code of base joint k (in the base's order) beyond its ``base_bound``."""
+    return DIVERGED_JOINT + nq + k
 
 
 def state_layout(nq: int, m: int, delayed: bool) -> Layout:
@@ -333,28 +338,31 @@ def reference_layout(m: int) -> Layout:
     return Layout.of(("H0", m), ("step", m), ("move_time", 1), ("circle_radius", 1), ("circle_period", 1))
 
 
-def cfg_layout(nq: int) -> Layout:
-    """The numeric options of the loop, :data:`CFG`; ``torque_limit`` has one per actuator."""
-    return Layout.of(*((name, nq if name == "torque_limit" else 1) for name in CFG))
+def cfg_layout(nq: int, nb: int = 1) -> Layout:
+    """The numeric options of the loop, :data:`CFG`; ``torque_limit`` has one per actuator,
+    ``x_eq`` and ``base_bound`` one per base joint."""
+    sizes = {"torque_limit": nq, "x_eq": nb, "base_bound": nb}
+    return Layout.of(*((name, sizes.get(name, 1)) for name in CFG))
 
 
-def observation_layout(m: int, nq: int) -> Layout:
+def observation_layout(m: int, nq: int, nb: int = 1) -> Layout:
     """One sample's observation: true tip H, reference Hd, error e, effort tau, base from
-    equilibrium, ``bad`` (why the state is out of bounds, :data:`DIVERGED_BASE` and after, or
+    equilibrium per base joint, ``bad`` (why the state is out of bounds, :data:`DIVERGED_JOINT` and after, or
     0), the step-response progress and the 2 %-band flag."""
-    return Layout.of(("H", m), ("Hd", m), ("e", m), ("tau", nq), ("base", 1), ("bad", 1), ("progress", m),
+    return Layout.of(("H", m), ("Hd", m), ("e", m), ("tau", nq), ("base", nb), ("bad", 1), ("progress", m),
                      ("outside", m))
 
 
-def metrics_layout(m: int, nq: int) -> Layout:
+def metrics_layout(m: int, nq: int, nb: int = 1) -> Layout:
     """One design's metrics: :data:`METRIC_AXIS` per axis, base RMS and peak, effort RMS per
     actuator, the divergence flag, time and reason (:data:`DIVERGED_NONE` ...)."""
-    return Layout.of(*((name, m) for name in METRIC_AXIS), ("base_rms", 1), ("base_peak", 1), ("effort_rms", nq),
+    return Layout.of(*((name, m) for name in METRIC_AXIS), ("base_rms", nb), ("base_peak", nb), ("effort_rms", nq),
                      ("diverged", 1), ("diverged_at", 1), ("diverged_reason", 1))
 
 
-def loop_layouts(nq: int, m: int, controller: str, delayed: bool, n_parameters: int) -> dict[str, Layout]:
-    """Every layout of one closed-loop kernel, by name (as the manifest records them)."""
+def loop_layouts(nq: int, m: int, controller: str, delayed: bool, n_parameters: int, nb: int = 1) -> dict[str, Layout]:
+    """Every layout of one closed-loop kernel, by name (as the manifest records them); ``nb``
+    base joints."""
     return {
         "state": state_layout(nq, m, delayed),
         "w": noise_layout(nq),
@@ -363,7 +371,7 @@ def loop_layouts(nq: int, m: int, controller: str, delayed: bool, n_parameters: 
         "p_plant": Layout((("p", n_parameters),)),
         "p_ctrl": Layout((("p", n_parameters),)),
         "ref": reference_layout(m),
-        "cfg": cfg_layout(nq),
-        "obs": observation_layout(m, nq),
-        "metrics": metrics_layout(m, nq),
+        "cfg": cfg_layout(nq, nb),
+        "obs": observation_layout(m, nq, nb),
+        "metrics": metrics_layout(m, nq, nb),
     }

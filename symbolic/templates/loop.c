@@ -11,6 +11,7 @@
 @LAYOUTS@
 #define OSC_M @M@
 #define OSC_NQ @NQ@
+#define OSC_NB @NB@ /* base joints */
 #define OSC_NIN @NIN@ /* the inputs after s and t: @INNAMES@ */
 static const int osc_in_size[OSC_NIN] = {@INSIZES@};
 
@@ -59,7 +60,7 @@ CASADI_SYMBOL_EXPORT long long oscarm_loop_args_size(void) { return (long long)s
 /* Online metrics of one design; obs[i * stride] is observation entry i. */
 typedef struct {
   double sum_e2[OSC_M], sum_abs_tail[OSC_M], max_progress[OSC_M], sum_tau2[OSC_NQ];
-  double sum_base2, max_base, diverged_at, reason;
+  double sum_base2[OSC_NB], max_base[OSC_NB], diverged_at, reason;
   long long last_out[OSC_M], n_tail;
   int diverged;
 } osc_acc;
@@ -87,7 +88,11 @@ static int osc_acc_sample(osc_acc* a, const double* obs, long long stride, long 
     }
     if (k >= window_start) ++a->n_tail;
     for (i = 0; i < OSC_NQ; ++i) { double tau = obs[(OSC_OBS_TAU + i) * stride]; a->sum_tau2[i] += tau * tau; }
-    { double b = obs[OSC_OBS_BASE * stride]; a->sum_base2 += b * b; if (fabs(b) > a->max_base) a->max_base = fabs(b); }
+    for (i = 0; i < OSC_NB; ++i) {
+      double b = obs[(OSC_OBS_BASE + i) * stride];
+      a->sum_base2[i] += b * b;
+      if (fabs(b) > a->max_base[i]) a->max_base[i] = fabs(b);
+    }
   }
   return 0;
 }
@@ -107,8 +112,10 @@ static void osc_acc_finish(const osc_acc* a, double* met, long long n_samples, d
     met[OSC_MET_OVERSHOOT + i] = a->max_progress[i] > 1 ? a->max_progress[i] - 1 : 0.0;
     met[OSC_MET_STEADY_STATE_ERROR + i] = a->n_tail ? a->sum_abs_tail[i] / (double)a->n_tail : NAN;
   }
-  met[OSC_MET_BASE_RMS] = sqrt(a->sum_base2 / (double)n_samples);
-  met[OSC_MET_BASE_PEAK] = a->max_base;
+  for (i = 0; i < OSC_NB; ++i) {
+    met[OSC_MET_BASE_RMS + i] = sqrt(a->sum_base2[i] / (double)n_samples);
+    met[OSC_MET_BASE_PEAK + i] = a->max_base[i];
+  }
   for (i = 0; i < OSC_NQ; ++i) met[OSC_MET_EFFORT_RMS + i] = sqrt(a->sum_tau2[i] / (double)n_samples);
   met[OSC_MET_DIVERGED] = 0;
   met[OSC_MET_DIVERGED_AT] = NAN;

@@ -9,7 +9,7 @@ static void osc_run_block@W@(const oscarm_loop_args* job, long long d0, long lon
   double s[OSC_NS * @W@], s_next[OSC_NS * @W@], s_sub[OSC_NS * @W@], obs[OSC_NOBS * @W@], tt[@W@], t_sub[@W@], TT[@W@];
   double inbuf[OSC_NIN][@MAXIN@ * @W@], invariant[@NINV@ * @W@ + 1], sub_invariant[@NINVSUB@ * @W@ + 1];
   double sum_e2[OSC_M][@W@], sum_tail[OSC_M][@W@], max_progress[OSC_M][@W@], last_out[OSC_M][@W@];
-  double sum_tau2[OSC_NQ][@W@], sum_base2[@W@], max_base[@W@], nonfinite[@W@], diverged_at[@W@], reason[@W@];
+  double sum_tau2[OSC_NQ][@W@], sum_base2[OSC_NB][@W@], max_base[OSC_NB][@W@], nonfinite[@W@], diverged_at[@W@], reason[@W@];
   /* The step's arguments (s, t, the loop inputs, T) and the sub-step's (the same, from s_next
      at t_sub, and the efforts held since the sample: the tau block of the step's obs). */
   const double* args[3 + OSC_NIN];
@@ -25,7 +25,7 @@ static void osc_run_block@W@(const oscarm_loop_args* job, long long d0, long lon
     TT[l] = T;
     diverged_at[l] = NAN;
     reason[l] = 0;
-    sum_base2[l] = 0; max_base[l] = 0;
+    for (i = 0; i < OSC_NB; ++i) { sum_base2[i][l] = 0; max_base[i][l] = 0; }
     for (a = 0; a < OSC_M; ++a) { sum_e2[a][l] = 0; sum_tail[a][l] = 0; max_progress[a][l] = -INFINITY; last_out[a][l] = 0; }
     for (i = 0; i < OSC_NQ; ++i) sum_tau2[i][l] = 0;
     for (i = 0; i < OSC_NS; ++i) s[i * @W@ + l] = s0[d * s0_stride + i];
@@ -93,11 +93,12 @@ static void osc_run_block@W@(const oscarm_loop_args* job, long long d0, long lon
         }
       for (i = 0; i < OSC_NQ; ++i)
         for (l = 0; l < @W@; ++l) { double tau = obs[(OSC_OBS_TAU + i) * @W@ + l]; sum_tau2[i][l] += tau * tau; }
-      for (l = 0; l < @W@; ++l) {
-        double b = obs[OSC_OBS_BASE * @W@ + l];
-        sum_base2[l] += b * b;
-        max_base[l] = fabs(b) > max_base[l] ? fabs(b) : max_base[l];
-      }
+      for (i = 0; i < OSC_NB; ++i)
+        for (l = 0; l < @W@; ++l) {
+          double b = obs[(OSC_OBS_BASE + i) * @W@ + l];
+          sum_base2[i][l] += b * b;
+          max_base[i][l] = fabs(b) > max_base[i][l] ? fabs(b) : max_base[i][l];
+        }
     }
     if (k == n_samples) break;
     /* The sample's further sub-steps, from s_next into s_sub (the emitted code's restrict
@@ -132,7 +133,8 @@ static void osc_run_block@W@(const oscarm_loop_args* job, long long d0, long lon
       acc.max_progress[a] = max_progress[a][l]; acc.last_out[a] = (long long)last_out[a][l];
     }
     for (i = 0; i < OSC_NQ; ++i) acc.sum_tau2[i] = sum_tau2[i][l];
-    acc.sum_base2 = sum_base2[l]; acc.max_base = max_base[l]; acc.n_tail = n_tail;
+    for (i = 0; i < OSC_NB; ++i) { acc.sum_base2[i] = sum_base2[i][l]; acc.max_base[i] = max_base[i][l]; }
+    acc.n_tail = n_tail;
     osc_acc_finish(&acc, metrics + d * OSC_NMET, n_samples, T);
   }
   /* The samples not yet counted: all of them, less the multiples of 1024 counted in the loop. */
