@@ -137,12 +137,10 @@ class ParameterSet:
 
     @property
     def base_joint(self) -> str:
-        """The base's joint, for a base of one joint (the paper's); a base of several is refused
-        by name where only one is handled yet (the closed loop)."""
+        """The base's joint, for a base of one joint (the paper's); see :attr:`base_joints` for any."""
         if len(self.base_joints) != 1:
-            raise InvalidValue(f"{self.path}: the base has {len(self.base_joints)} joints ({', '.join(self.base_joints)}): "
-                               "the closed loop handles a one-joint base so far (the dynamics, eval and verify handle "
-                               "any base)")
+            raise InvalidValue(f"{self.path}: the base has {len(self.base_joints)} joints ({', '.join(self.base_joints)}); "
+                               "this asks for one: use base_joints")
         return self.base_joints[0]
 
     def with_base_joints(self, joints) -> "ParameterSet":
