@@ -39,6 +39,26 @@ def test_report_tables_equal_direct_api_calls(report):
     assert f"{gamma:.5f}" in md
 
 
+def test_the_passive_base_acctc_rows_equal_direct_calls(report):
+    """The report's ACCTC on a passive base: the summaries of direct simulate calls with the same
+    experiment (passive_base = true) and the tuned gains the report recorded."""
+    from dataclasses import replace
+
+    from oscarm.experiment import Gains
+    from oscarm.simulation import simulate
+
+    results = json.loads((report / "results.json").read_text())
+    final = results["modification"]["final"]
+    gains = Gains.of(*([final[a][g] for a in ("x", "y")] for g in ("Kp", "Kd", "Ki")))
+    base = Experiment(horizon=1.0, passive_base=True)
+    for name, experiment in (("CCTC (exact model)", base),
+                             ("ACCTC, the paper's printed model", replace(base, estimate="paper-printed"))):
+        direct = simulate(experiment, gains, allow_unstable=True).summary()
+        assert results["acctc_passive_base"][name]["x"] == direct["x"], name
+        assert results["acctc_passive_base"][name]["base_rms"] == direct["base_rms"], name
+    assert "### The same on a passive base" in (report / "report.md").read_text()
+
+
 def test_every_figure_is_a_png(report):
     for name in FIGURES:
         assert (report / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name

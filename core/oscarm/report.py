@@ -166,6 +166,10 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
     }
     acctc = {name: simulate(exp, tuned, allow_unstable=True) for name, exp in cases.items()}
     results["acctc"] = {name: r.summary() for name, r in acctc.items()}
+    # The same on a passive base (README, "A passive base"): the controller's model now enters the
+    # drift term J_p M_pp^-1 h_p, where the printed model's gravity term lands.
+    passive = {name: simulate(replace(exp, passive_base=True), tuned, allow_unstable=True) for name, exp in cases.items()}
+    results["acctc_passive_base"] = {name: r.summary() for name, r in passive.items()}
 
     say("ACCTC Monte Carlo: seeded model errors, with and without null-space damping")
     default_gains = {axis: dict(DEFAULT_GAINS) for axis in ("x", "y")}
@@ -233,6 +237,10 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
         "parameters": sim.description.params.values(), "seconds": None,
     }
 
+    def mm(value):
+        return "-" if value is None else f"{value * 1e3:.3f}"
+
+
     md = [f"# oscarm: the paper's study{' (quick)' if quick else ''}", "",
           "Every number below comes from the runs of this invocation (see results.json).", ""]
     for axis, number in (("x", 1), ("y", 2)):
@@ -274,8 +282,18 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
            _markdown_table(rows, ["controller model", "RMS e x [m]", "RMS e y [m]", "diverged"]), "",
            "![Fig. 12(a)](fig12a_acctc_x.png)", "![Fig. 12(b)](fig12b_acctc_y.png)",
            "![Fig. 12(c)](fig12c_acctc_tip_path.png)", ""]
-    def mm(value):
-        return "-" if value is None else f"{value * 1e3:.3f}"
+
+    def rms_or_diverged(value):
+        return "diverged" if value is None else f"{value:.5f}"
+
+    rows = [[name, rms_or_diverged(s["x"]["rms"]), rms_or_diverged(s["y"]["rms"]), mm(s["base_rms"]),
+             str(s["diverged"])] for name, s in results["acctc_passive_base"].items()]
+    md += ["### The same on a passive base (beyond the paper)", "",
+           "No force on the base: the controller commands the arm alone through the coupling Jacobian "
+           "J* = J_a - J_p M_pp^-1 M_pa, and its model of the base's rows enters the drift term J_p M_pp^-1 h_p "
+           "(README, \"A passive base\"). The printed model's gravity term (which the corrected one mends) lands "
+           "there rather than in an actuator's force.", "",
+           _markdown_table(rows, ["controller model", "RMS e x [m]", "RMS e y [m]", "base RMS [mm]", "diverged"]), ""]
 
     rows = [[name, f"{r['diverged']} of {r['samples']}", mm(r["x"]["mean"]), mm(r["x"]["p95"]), mm(r["y"]["mean"]),
              mm(r["y"]["p95"])] for name, r in results["monte_carlo"].items()]
