@@ -66,7 +66,9 @@ def plot_response(result: SimulationResult, path: Path, design: int = 0, title: 
     base = result.base[design].reshape(len(result.t), -1)
     for k, joint in enumerate(result.provenance.get("base_joints", ["base"])[:base.shape[1]]):
         axes[2].plot(result.t, base[:, k] * 1e3, label=joint)
-    axes[2].set_ylabel("base from equilibrium [mm or mrad]")
+    kinds = {"mrad" if result.provenance.get("base_units", {}).get(j) == "rad" else "mm"
+             for j in result.provenance.get("base_joints", ["base"])}
+    axes[2].set_ylabel(f"base from equilibrium [{' or '.join(sorted(kinds))}]")
     if base.shape[1] > 1:
         axes[2].legend(fontsize=8)
     axes[2].set_xlabel("time [s]")

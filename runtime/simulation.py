@@ -33,7 +33,7 @@ from typing import Mapping
 import numpy as np
 
 from oscarm.checks import boolean, in_kind_range, nearest, thread_count
-from oscarm.errors import InvalidType, InvalidValue, OscarmError
+from oscarm.errors import InternalError, InvalidType, InvalidValue, OscarmError
 from oscarm.experiment import MAX_SUBSTEPS, Experiment, Gains
 from oscarm.manifest import (
     DIVERGED_JOINT,
@@ -74,9 +74,8 @@ def trajectory_bound() -> int:
 #: ``allow_large=True``: a sweep that asks for them by mistake should fail at once, not
 #: exhaust the machine's memory.
 MAX_TRAJECTORY_BYTES = trajectory_bound()
-#: Most iterations of the static equilibrium's fixed point x <- x - (k x + g(x)) / k: one is exact
-#: for a prismatic base along gravity; a revolute base contracts by |dg/dx| / k an iteration.
-EQUILIBRIUM_ITERATIONS = 200
+#: Most Newton steps of the static equilibrium (one is exact for a prismatic base along gravity).
+EQUILIBRIUM_ITERATIONS = 50
 #: The automatic start pose: each joint's range shrunk by this fraction at either end (a range
 #: of [-pi, pi] where a revolute joint has no limits, [-0.5, 0.5] m for a prismatic one) ...
 POSE_MARGIN = 0.1
@@ -273,8 +272,10 @@ def _reference_call(model: CompiledModel, name: str, *inputs: np.ndarray) -> np.
 def static_equilibrium(model: CompiledModel, q: np.ndarray, p: np.ndarray, bases) -> np.ndarray:
     """Base coordinates where the springs hold the weight: K q + g(q) = 0 along the base joints.
 
-    A fixed-point iteration on the base coordinate alone, the arm joints fixed (see
-    :data:`EQUILIBRIUM_ITERATIONS`); refused in one line where it finds no equilibrium.
+    Newton's method on the base coordinates alone, the arm joints fixed, with the stiffness of
+    the potential K_bb + dg_b/dq_b (the weight's part by forward differences); refused in one
+    line where it finds no stable equilibrium (not converged, or that stiffness not positive
+    definite there). Each parameter row has its own K.
 
     Parameters
     ----------
@@ -295,29 +296,46 @@ def static_equilibrium(model: CompiledModel, q: np.ndarray, p: np.ndarray, bases
     one = isinstance(bases, (int, np.integer))
     bases = [int(bases)] if one else [int(b) for b in bases]
     q = np.array(q, dtype=float)
-    K = _reference_call(model, "K", p[:1])[0]
-    k = np.array([K[b, b] for b in bases])
-    if np.any(k <= 0):
+    K = _reference_call(model, "K", p)  # one stiffness matrix per parameter row (a baked model: one)
+    K_bb = K[:, bases][:, :, bases]
+    if np.any(np.diagonal(K_bb, axis1=1, axis2=2) <= 0):
         raise OscarmError("a base joint has no spring (its stiffness is 0): it has no static equilibrium")
 
+    def gravity(q):
+        return model.g(q, p=p) if model.parametric else model.g(q)
+
     def residual_of(q):
-        g = model.g(q, p=p) if model.parametric else model.g(q)
-        return (q @ K.T)[:, bases] + g[:, bases], g[:, bases]
+        g = gravity(q)
+        return np.einsum("nij,nj->ni", K, q)[:, bases] + g[:, bases], g
+
+    def stiffness_at(q, g):
+        """The potential's stiffness K_bb + dg_b/dq_b, the weight's part by forward differences
+        (it is 0 for a prismatic base along gravity)."""
+        G = np.empty((q.shape[0], len(bases), len(bases)))
+        for k, b in enumerate(bases):
+            h = 1e-7 * max(1.0, float(np.abs(q[:, b]).max()))
+            shifted = q.copy()
+            shifted[:, b] += h
+            G[:, :, k] = (gravity(shifted)[:, bases] - g[:, bases]) / h
+        return K_bb + G
 
     for _ in range(EQUILIBRIUM_ITERATIONS):
         residual, g = residual_of(q)
-        if np.all(np.abs(residual) <= 1e-13 * np.maximum(1.0, np.abs(g))):
+        if np.all(np.abs(residual) <= 1e-13 * np.maximum(1.0, np.abs(g[:, bases]))):
             break
-        q[:, bases] -= residual / k
-    # A prismatic base along gravity converges in one step (its weight does not depend on x_b);
-    # a revolute one converges while the spring is stiffer than the weight's torque varies with
-    # the angle. Where it does not, the spring cannot hold the arm up: no equilibrium to start from.
+        q[:, bases] -= np.linalg.solve(stiffness_at(q, g), residual[..., None])[..., 0]  # Newton
     residual, g = residual_of(q)
     residual = np.abs(residual)
-    if not np.all(residual <= 1e-9 * np.maximum(1.0, np.abs(g))) or not np.isfinite(q[:, bases]).all():
-        raise OscarmError(f"the base's spring(s) (stiffness {', '.join(f'{x:g}' for x in k)}) cannot hold the arm's "
-                          f"weight: no static equilibrium of the base found (residual {np.nanmax(residual):.3g} after "
-                          f"{EQUILIBRIUM_ITERATIONS} iterations); stiffen the spring or lighten the arm")
+    # A stable equilibrium: converged, and the potential's stiffness there positive definite.
+    stiffness = stiffness_at(q, g) if np.isfinite(q[:, bases]).all() else np.full_like(K_bb, np.nan)
+    stable = bool(np.all(np.linalg.eigvalsh(0.5 * (stiffness + np.swapaxes(stiffness, 1, 2))) > 0)) \
+        if np.isfinite(stiffness).all() else False
+    if not np.all(residual <= 1e-9 * np.maximum(1.0, np.abs(g[:, bases]))) or not np.isfinite(q[:, bases]).all() \
+            or not stable:
+        spring = ", ".join(f"{x:g}" for x in np.diagonal(K_bb[0]))
+        raise OscarmError(f"the base's spring(s) (stiffness {spring}) cannot hold the arm's weight: no stable static "
+                          f"equilibrium of the base found (residual {np.nanmax(residual):.3g}); stiffen the spring or "
+                          "lighten the arm")
     return q[:, bases[0]] if one else q[:, bases]
 
 
@@ -455,6 +473,7 @@ class ClosedLoop:
         for joint in experiment.initial_joints:
             if joint not in self.joint_names:
                 raise OscarmError(f"initial_joints names {joint!r}, which is not a joint ({', '.join(self.joint_names)})")
+        experiment.check_base(self.base_joints)
         if not self.parametric:
             baked = {k: v for k, v in (self.manifest["closed_loop"]["model_error"] or {}).items() if v != 1.0}
             given = {k: v for k, v in experiment.model_error.items() if v != 1.0}
@@ -750,7 +769,9 @@ class ClosedLoop:
                         "parameters": dict(zip(names, p_plant[0].tolist())) if self.parametric else dict(self.baked_parameters),
                         "parameter_sets": p_plant.shape[0],
                         "path": path, "q0": dict(prep["pose"].q0), "q0_source": prep["pose"].source,
-                        "base_joints": list(self.base_joints), "passive_joints": list(self.passive_joints)},
+                        "base_joints": list(self.base_joints), "passive_joints": list(self.passive_joints),
+                        "base_units": {j: "rad" if self.joint_types[b].startswith("R") else "m"
+                                       for j, b in zip(self.base_joints, self.bases)}},
             **trajectories,
         )
 
@@ -878,6 +899,8 @@ class ClosedLoop:
             return ""
         if code == DIVERGED_NAN:
             return "nan"
+        if code < DIVERGED_JOINT:
+            raise InternalError(f"the kernel reported the unknown divergence code {code}")
         if code >= DIVERGED_JOINT + self.nq:
             return f"base_bound:{self.base_joints[code - DIVERGED_JOINT - self.nq]}"
         return f"joint_limit:{self.joint_names[code - DIVERGED_JOINT]}"

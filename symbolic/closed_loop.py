@@ -26,7 +26,8 @@ Inputs (all column vectors; m task axes, nq joints, np parameters):
 
 ``obs`` is [H, Hd, e, tau, x_b - x_eq, bad, progress, outside]: the true tip (plant
 kinematics) and error, the torque applied over [t, t + T) (sampled mode) or the controller's
-output at t (continuous mode), the base displacement from static equilibrium, a flag for a
+output at t (continuous mode), the base displacement from static equilibrium (one per base
+joint), a flag for a
 state out of bounds, the step-response progress (H - H0)/step per axis and whether the error is
 outside the 2 % band. Every one of these layouts is defined once, in :mod:`oscarm.manifest`:
 the step is sliced with them, the C drivers get their offsets from them, the manifest records

@@ -59,6 +59,7 @@ def _variant(tmp_path: Path, base: str, toml_edit=lambda s: s, xacro_edit=lambda
     ('[base]\njoints = ["heave", "heave"]', "one or more distinct joints"),
     ('[base]\nactuated = [false]', "or [base] joints = [\"A\", \"B\", ...], one of the two"),
     ('[base]\njoints = []', "[base] joints must be a list of joint names"),
+    ('[base]\njoints = ["heave", "pitch"]\nactuated = []', "actuated must be a list of booleans, one per base joint"),
 ])
 def test_bad_base_tables_are_one_line(tmp_path, base, fragment):
     path = _variant(tmp_path, base)
@@ -132,8 +133,10 @@ def test_a_base_joint_beyond_its_bound_is_named(tmp_path):
     result = Simulator(Experiment(horizon=0.5, initial_base_offset=(0.0, 0.05), base_bound=(0.25, 0.03)),
                        HEAVE_PITCH).run(Gains.of(40.0, 10.0, 0.0))
     assert result.metrics["diverged"][0] and result.metrics["diverged_reason"][0] == "base_bound:pitch"
-    with pytest.raises(InvalidValue, match="initial_base_offset needs one value .* or 2 .*heave, pitch.*got 3"):
-        Simulator(Experiment(horizon=0.1, initial_base_offset=(0.0, 0.1, 0.2)), HEAVE_PITCH).run()
+    with pytest.raises(InvalidValue, match="initial_base_offset needs one value or 2 .*heave, pitch.*got 3"):
+        Simulator(Experiment(horizon=0.1, initial_base_offset=(0.0, 0.1, 0.2)), HEAVE_PITCH)  # before the build
+    with pytest.raises(InvalidValue, match=r"base_bound needs one value or 1 \(one per base joint: x_b\), got 2"):
+        Simulator(Experiment(horizon=0.1, base_bound=(0.1, 0.2)))
 
 
 def test_a_multi_joint_base_study_and_the_cli(tmp_path, capsys):
@@ -186,3 +189,36 @@ def test_a_torsional_spring_too_soft_for_the_arm_is_refused_in_one_line(tmp_path
         Simulator(Experiment(horizon=0.1), _pitch_only(tmp_path, stiffness=0.5)).run(Gains.of(40.0, 10.0, 0.0))
     message = str(info.value)
     assert "cannot hold the arm's weight" in message and "\n" not in message
+
+
+def test_an_arm_hanging_below_a_soft_pitch_spring_has_its_stable_equilibrium(tmp_path):
+    """The arm's weight stiffens the joint (it hangs below the pivot): a spring of 0.5 N m/rad,
+    far softer than the weight's torque gradient, still has a stable equilibrium, which Newton
+    finds (an iteration on the spring alone diverged there); the deck starts at rest in it."""
+    path = _pitch_only(tmp_path, stiffness=0.5)
+    path.write_text(path.read_text().replace("theta1 = 0.7853981633974483", "theta1 = -1.3")
+                    .replace("theta2 = 1.5707963267948966", "theta2 = 0.6"))
+    sim = Simulator(Experiment(horizon=0.2, mode="continuous"), path)
+    result = sim.run(Gains.of(40.0, 10.0, 0.0))
+    q0 = result.q[0, 0]
+    g = sim.description.pinocchio_model()
+    import pinocchio
+
+    data = g.createData()
+    torque = pinocchio.computeGeneralizedGravity(g, data, q0)[0] + 0.5 * q0[0]  # spring + weight at the pitch joint
+    assert abs(torque) <= 1e-9 and not result.metrics["diverged"][0]
+
+
+def test_each_plant_row_has_its_own_spring_equilibrium():
+    """Per-design plant parameters: each row's base sits at its own K x + g = 0 (it used the first
+    row's spring for all)."""
+    from oscarm.urdf import load_parameters
+
+    params = load_parameters()
+    names = params.names
+    rows = np.array([params.vector(), params.vector()])
+    rows[1, names.index("Kb")] *= 2.0
+    result = Simulator(Experiment(horizon=0.01)).run(Gains.default(2, 2), p_plant=rows)
+    v = params.values()
+    weight = (v["Mb"] + v["m1"] + v["m2"]) * v["g"]
+    np.testing.assert_allclose(result.x_eq, [-weight / v["Kb"], -weight / (2 * v["Kb"])], rtol=1e-12)

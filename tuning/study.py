@@ -478,7 +478,10 @@ def run_study(plan: GridPlan | MonteCarloPlan, *, simulator: BoundLoop, out, stu
 def _run_chunks(plan, simulator: BoundLoop, out: Path, record: Mapping, chunk: int, progress: bool,
                 workers: int | None, scheduler: str | None, timeout: float) -> StudyResult:
     """The missing parts of a prepared, locked study folder, then the study's summary."""
-    metadata = {"units": UNITS, "provenance": {**record["provenance"], "study": record["study"]}}
+    base_units = {"rad" if simulator.loop.joint_types[b].startswith("R") else "m" for b in simulator.loop.bases}
+    unit = " or ".join(sorted(base_units))  # m for the paper's base, rad for a pitch, both for a heave-pitch one
+    metadata = {"units": {**UNITS, "base_rms": unit, "base_peak": unit},
+                "provenance": {**record["provenance"], "study": record["study"]}}
     starts = list(range(0, plan.designs, chunk))
     todo = [s for s in starts if not (out / part_name(s)).is_file()]
     started = time.perf_counter()

@@ -228,7 +228,7 @@ def parse_parameters(text: str, path: Path) -> ParameterSet:
             raise InvalidType(f"{where}: [base] joints must be a list of joint names (got {names!r})")
         base_joints = tuple(names)
     actuated = base.get("actuated", [True] * len(base_joints))
-    if not isinstance(actuated, list) or not all(isinstance(a, bool) for a in actuated):
+    if not isinstance(actuated, list) or not actuated or not all(isinstance(a, bool) for a in actuated):
         raise InvalidType(f"{where}: [base] actuated must be a list of booleans, one per base joint (got {actuated!r})")
     excited = checks.string(base.get("excited", base_joints[0]), f"{where}: [base] excited")
     checks.model_name(model["name"], f"{where}: [model] name")

@@ -364,7 +364,8 @@ def cmd_simulate(args) -> int:
             for joint in rms:
                 print(f"base {joint} from equilibrium: RMS {fmt(rms[joint], '.4g')}, peak {fmt(peak[joint], '.4g')}")
         else:
-            print(f"base from equilibrium: RMS {fmt(rms, '.4g')} m, peak {fmt(peak, '.4g')} m")
+            unit = "rad" if sim.loop.joint_types[sim.loop.base].startswith("R") else "m"
+            print(f"base from equilibrium: RMS {fmt(rms, '.4g')} {unit}, peak {fmt(peak, '.4g')} {unit}")
         if summary["diverged"]:
             print(f"DIVERGED at t = {summary['diverged_at']:.4g} s ({summary['diverged_reason']})")
         if args.out:
@@ -747,7 +748,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--model-error", dest="model_error", metavar="SPEC",
                        help="ACCTC parameter errors: m2=1.2,Kb=0.9 or uniform:0.1[:SEED]")
         p.add_argument("--initial-base-offset", dest="initial_base_offset", metavar="M[,M...]",
-                       help="initial base offset from equilibrium [m]")
+                       help="initial base offset from equilibrium [m or rad]: the excited base joint's, or one per base joint")
         p.add_argument("--initial-base-velocity", dest="initial_base_velocity", metavar="M/S[,M/S...]",
                        help="initial base velocity [m/s or rad/s]: the excited base joint's, or one per base joint")
         p.add_argument("--torque-limit", dest="torque_limit", metavar="N|N1,...,Nk|urdf",

@@ -107,7 +107,8 @@ class Experiment:
     circle_axes : (str, str), optional
         The task axes of the circle's plane; None (the default): the first two.
     disturbance : {"none", "impulse", "sine"}
-        Base excitation f_d(t) (Eq. 1): ``"impulse"`` is a force ``disturbance_amplitude`` (N)
+        Base excitation f_d(t) (Eq. 1), on the excited base joint (``[base] excited``; a torque, N m,
+        on a revolute one): ``"impulse"`` is a force ``disturbance_amplitude`` (N)
         during [``disturbance_time``, ``disturbance_time`` + ``impulse_width``); ``"sine"`` is
         ``disturbance_amplitude`` sin(2 pi ``disturbance_frequency`` t).
     initial_base_offset, initial_base_velocity : float or tuple of float
@@ -239,7 +240,9 @@ class Experiment:
             object.__setattr__(self, "circle_axes", axes)
         for name in PER_BASE_JOINT:  # one number, or one per base joint
             value = getattr(self, name)
-            if isinstance(value, (list, tuple, np.ndarray)):
+            if isinstance(value, np.ndarray) and value.ndim == 0:
+                object.__setattr__(self, name, value.item())
+            elif isinstance(value, (list, tuple, np.ndarray)):
                 if len(value) == 0:
                     raise InvalidValue(f"experiment field {name} needs one number or one per base joint (got none)")
                 object.__setattr__(self, name, tuple(checks.number(x, f"experiment field {name}") for x in value))
@@ -316,6 +319,15 @@ class Experiment:
             # (An unresolved "urdf" is taken as limited; resolved, it is the effort limits.)
             "saturated": self.torque_limit == "urdf" or bool(np.isfinite(np.asarray(self.torque_limit, dtype=float)).any()),
         }
+
+    def check_base(self, base_joints) -> None:
+        """Refuse per-base-joint fields of another length than the model's base (one line)."""
+        names = tuple(base_joints)
+        for name in PER_BASE_JOINT:
+            value = getattr(self, name)
+            if isinstance(value, tuple) and len(value) != len(names):
+                raise InvalidValue(f"{name} needs one value or {len(names)} (one per base joint: {', '.join(names)}), "
+                                   f"got {len(value)}")
 
     @property
     def substeps(self) -> int:

@@ -141,6 +141,7 @@ def generate_closed_loop(description: ModelDescription, experiment: Experiment, 
     if not isinstance(experiment, Experiment):
         raise InvalidType(f"experiment is an Experiment (got {type(experiment).__name__}): Experiment(**fields), or "
                           "oscarm.experiment.experiment_from_mapping for a mapping")
+    experiment.check_base(description.params.base_joints)  # before anything is built
     if experiment.base_damping_gain > 0:
         passive = passive_coordinates(description, experiment)
         arm, m = description.nq - len(passive), len(description.params.task_axes)

@@ -296,7 +296,7 @@ class Layout:
 LOOP_INPUTS = ("w", "gains", "p_plant", "p_ctrl", "ref", "cfg")
 
 #: Numeric options of the loop, in the order of the ``cfg`` input (one value each, but
-#: ``torque_limit``: one per actuator).
+#: ``torque_limit``: one per actuator, and ``x_eq`` and ``base_bound``: one per base joint).
 CFG = ("dt", "dls_damping", "dls_threshold", "null_space_gain", "base_damping_gain", "quantization", "torque_limit",
        "disturbance_amplitude", "disturbance_time", "disturbance_frequency", "impulse_width",
        "x_eq", "base_bound")
