@@ -127,7 +127,8 @@ def _sweep_staging(parent: Path, stem: str) -> None:
 def write_outputs(out_dir: str | Path, files: dict[str, callable]) -> list[Path]:
     """Write files all or nothing: ``files`` maps a name to a writer ``f(path)``.
 
-    All writers run into a staging folder beside ``out_dir`` first; only if all succeed are the
+    All writers run, in the order given (a writer may read what the ones before it staged), into
+    a staging folder beside ``out_dir`` first; only if all succeed are the
     files moved into ``out_dir`` (created if needed). Files of the same names already there are
     put back if a move fails. Staging folders left by a killed run into the same ``out_dir``
     are removed first.

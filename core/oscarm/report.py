@@ -313,32 +313,16 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
     results["provenance"]["seconds"] = round(time.perf_counter() - started, 2)
     md += ["## Provenance", "", "```", json.dumps(results["provenance"], indent=2), "```", ""]
     report = "\n".join(md)
-    # The figures are drawn first, into memory: report.html carries them itself (a page that can
-    # be mailed or archived alone), and the PNG files beside it are the same bytes.
-    images = _render(figures)
-    html = _html(report, images)
-
-    files = {name: (lambda data: lambda p: p.write_bytes(data))(data) for name, data in images.items()}
+    files = dict(figures)  # drawn into the staging folder first (write_outputs keeps this order)
     files["report.md"] = lambda p: p.write_text(report)
-    files["report.html"] = lambda p: p.write_text(html)
+    # report.html carries its figures itself (a page that can be mailed or archived alone): the
+    # PNG bytes just staged beside it.
+    files["report.html"] = lambda p: p.write_text(_html(report, {name: (p.parent / name).read_bytes() for name in figures}))
     files["results.json"] = lambda p: p.write_text(json.dumps(dict(results, figures=axes_of), indent=2, allow_nan=False,
                                                               default=str))
     write_outputs(out, files)
     results["figures"] = axes_of
     return results
-
-
-def _render(figures: dict) -> dict[str, bytes]:
-    """Each figure's PNG bytes: its writer run into a temporary folder."""
-    import tempfile
-
-    images = {}
-    with tempfile.TemporaryDirectory() as tmp:
-        for name, write in figures.items():
-            path = Path(tmp) / name
-            write(path)
-            images[name] = path.read_bytes()
-    return images
 
 
 def _html(markdown_text: str, images: dict[str, bytes]) -> str:
