@@ -34,7 +34,7 @@ import numpy as np
 
 from oscarm.checks import boolean, in_kind_range, nearest, thread_count
 from oscarm.errors import InternalError, InvalidType, InvalidValue, OscarmError
-from oscarm.experiment import MAX_SUBSTEPS, Experiment, Gains
+from oscarm.experiment import MAX_SUBSTEPS, Experiment, Gains, check_experiment
 from oscarm.manifest import (
     DIVERGED_JOINT,
     DIVERGED_NAN,
@@ -561,10 +561,8 @@ class ClosedLoop:
 
     def resolve(self, experiment: Experiment | None = None) -> Experiment:
         """The experiment with this model's defaults filled in (:meth:`Experiment.resolve`)."""
-        if experiment is not None and not isinstance(experiment, Experiment):
-            raise InvalidType(f"experiment is an Experiment (got {type(experiment).__name__}): Experiment(**fields), or "
-                              "oscarm.experiment.experiment_from_mapping for a mapping")
-        return (experiment if experiment is not None else Experiment()).resolve(self.task_axes, self.effort)
+        return (check_experiment(experiment) if experiment is not None else Experiment()).resolve(self.task_axes,
+                                                                                                  self.effort)
 
     def bind(self, experiment: Experiment | None = None, p_plant: np.ndarray | None = None) -> "BoundLoop":
         """This kernel with a fixed experiment (and plant): what the tuning drivers take."""
@@ -600,7 +598,7 @@ class ClosedLoop:
         rows = p_plant.shape[0]
         q0 = np.repeat(q0[None, :], rows, axis=0)
         x_eq = static_equilibrium(model, q0, p_plant, bases)  # (rows, nb)
-        q0[:, bases] = x_eq + self.base_vector(experiment.initial_base_offset, "initial_base_offset")
+        q0[:, bases] = x_eq + self.base_vector(experiment.initial_base_offset)
         for k, base in enumerate(bases):
             lo, hi = self.lower[base], self.upper[base]
             outside = ~((np.isnan(lo) | (q0[:, base] >= lo)) & (np.isnan(hi) | (q0[:, base] <= hi)))
@@ -614,7 +612,7 @@ class ClosedLoop:
                                    f"URDF limits [{lo:g}, {hi:g}] {unit}: stiffen the spring, lighten the load or widen "
                                    "the limits")
         v0 = np.zeros((rows, nq))
-        v0[:, bases] = self.base_vector(experiment.initial_base_velocity, "initial_base_velocity")
+        v0[:, bases] = self.base_vector(experiment.initial_base_velocity)
         if rows > 1:
             H0 = model.tip(q0, p=p_plant) if model.parametric else model.tip(q0)
             H0_ctrl = model.tip(q0, p=p_ctrl) if model.parametric else H0
@@ -628,10 +626,6 @@ class ClosedLoop:
                      "circle_period": np.full((rows, 1), experiment.circle_period)}
         ref = np.hstack([reference[name] for name in self.layouts["ref"].names])
         C = self.layouts["cfg"]
-        bound = np.asarray(experiment.base_bound, float)
-        if bound.ndim and bound.size != len(bases):
-            raise InvalidValue(f"base_bound needs one value or {len(bases)} (one per base joint: "
-                               f"{', '.join(self.base_joints)}), got {bound.size}")
         options = np.concatenate([np.broadcast_to(np.asarray(0.0 if name == "x_eq" else getattr(experiment, name), float),
                                                   (size,)) for name, size in C.blocks])
         cfg = np.tile(options, (rows, 1))
@@ -905,19 +899,14 @@ class ClosedLoop:
             return f"base_bound:{self.base_joints[code - DIVERGED_JOINT - self.nq]}"
         return f"joint_limit:{self.joint_names[code - DIVERGED_JOINT]}"
 
-    def base_vector(self, value, what: str) -> np.ndarray:
+    def base_vector(self, value) -> np.ndarray:
         """An initial base offset or velocity per base joint: a number acts on the excited joint
         (the others 0), a sequence gives one per base joint."""
-        nb = len(self.bases)
         if np.ndim(value) == 0:
-            out = np.zeros(nb)
+            out = np.zeros(len(self.bases))
             out[self.base_joints.index(self.base_excited)] = float(value)
             return out
-        out = np.asarray(value, dtype=float)
-        if out.shape != (nb,):
-            raise InvalidValue(f"{what} needs one value (for the excited joint {self.base_excited}) or {nb} (one per "
-                               f"base joint: {', '.join(self.base_joints)}), got {out.size}")
-        return out
+        return np.asarray(value, dtype=float)  # its length checked by check (Experiment.check_base)
 
     def _metrics(self, raw: np.ndarray, experiment: Experiment) -> dict[str, np.ndarray]:
         """The metrics vector per design, split by the manifest's metrics layout."""

@@ -547,6 +547,14 @@ _TUPLE_FIELDS = {"step"}
 _MAPPING_FIELDS = {"initial_joints", "model_error"}
 
 
+def check_experiment(value) -> "Experiment":
+    """``value`` if it is an :class:`Experiment`, else one line saying how to make one."""
+    if not isinstance(value, Experiment):
+        raise InvalidType(f"experiment is an Experiment (got {type(value).__name__}): Experiment(**fields), or "
+                          "oscarm.experiment.experiment_from_mapping for a mapping")
+    return value
+
+
 def experiment_from_mapping(data: Mapping, where: str = "experiment") -> Experiment:
     """Build an Experiment from a mapping (a TOML table); unknown keys are errors."""
     known = tuple(f.name for f in fields(Experiment))

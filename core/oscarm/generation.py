@@ -31,8 +31,8 @@ import oscarm.coordinates
 import oscarm.experiment
 import oscarm.manifest
 from oscarm.checks import model_name
-from oscarm.errors import InvalidType, InvalidValue, OscarmError
-from oscarm.experiment import Experiment
+from oscarm.errors import InvalidValue, OscarmError
+from oscarm.experiment import Experiment, check_experiment
 from oscarm.manifest import FUNCTIONS, LIBRARY, MANIFEST_SCHEMA, SOURCE, library_digest
 from oscarm.runtime.build import GeneratedModel, build_cached, compile_library, compiler_identity, finish_manifest, generated_root
 from oscarm.symbolic.closed_loop import passive_coordinates, write_loop_sources
@@ -138,9 +138,7 @@ def generate_closed_loop(description: ModelDescription, experiment: Experiment, 
     -------
     GeneratedModel
     """
-    if not isinstance(experiment, Experiment):
-        raise InvalidType(f"experiment is an Experiment (got {type(experiment).__name__}): Experiment(**fields), or "
-                          "oscarm.experiment.experiment_from_mapping for a mapping")
+    check_experiment(experiment)
     experiment.check_base(description.params.base_joints)  # before anything is built
     if experiment.base_damping_gain > 0:
         passive = passive_coordinates(description, experiment)
