@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from oscarm.coordinates import PAPER_ORDER
+from oscarm.coordinates import PAPER_ORDER, axis_unit
 from oscarm.errors import FileProblem, OscarmError, file_problem
 from oscarm.runtime.simulation import SimulationResult
 
@@ -34,7 +34,7 @@ def trajectory_table(result: SimulationResult, joint_types, design: int = 0) -> 
     units = coordinate_units(joint_types)
     axes = result.task_axes
     columns = ["t [s]"]
-    columns += [f"H_{a} [m]" for a in axes] + [f"Hd_{a} [m]" for a in axes] + [f"e_{a} [m]" for a in axes]
+    columns += [f"{name}_{a} [{axis_unit(a)}]" for name in ("H", "Hd", "e") for a in axes]
     columns += [f"q_{j} [{u[0]}]" for j, u in zip(result.joint_names, units)]
     columns += [f"v_{j} [{u[1]}]" for j, u in zip(result.joint_names, units)]
     columns += [f"tau_{j} [{u[2]}]" for j, u in zip(result.joint_names, units)]
@@ -61,8 +61,9 @@ def plot_response(result: SimulationResult, path: Path, design: int = 0, title: 
         line = axes[0].plot(result.t, result.H[design, :, a], label=f"H_{axis}")[0]
         axes[0].plot(result.t, result.Hd[design, :, a], "--", color=line.get_color(), label=f"Hd_{axis}")
         axes[1].plot(result.t, result.e[design, :, a] * 1e3, label=f"e_{axis}")
-    axes[0].set_ylabel("tip position [m]")
-    axes[1].set_ylabel("error [mm]")
+    units = sorted({axis_unit(a) for a in result.task_axes}, reverse=True)  # m before rad
+    axes[0].set_ylabel("tip position [m]" if units == ["m"] else f"tip pose [{' or '.join(units)}]")
+    axes[1].set_ylabel(f"error [{' or '.join('m' + u for u in units)}]")
     base = result.base[design].reshape(len(result.t), -1)
     for k, joint in enumerate(result.provenance.get("base_joints", ["base"])[:base.shape[1]]):
         axes[2].plot(result.t, base[:, k] * 1e3, label=joint)

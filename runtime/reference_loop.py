@@ -3,7 +3,7 @@
 Each RK4 stage calls the compiled dynamics (:class:`~oscarm.runtime.CompiledModel`, parametric
 variant) and computes Eq. 19 with numpy. It is slow (tens of microseconds a step) and exists to
 be read and to check the generated loop against (tests/test_closed_loop.py). It covers the
-controllers, modes, references, disturbances, pseudo-inverses, the passive base and the measurement realism
+controllers, modes, references, disturbances, pseudo-inverses, rotational task axes, the passive base and the measurement realism
 (noise, quantisation, one-sample delay, torque limits) of
 :class:`~oscarm.experiment.Experiment`.
 """
@@ -13,7 +13,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
+from oscarm.coordinates import ROTATION_AXES, split_task_axes
 from oscarm.errors import OscarmError
 from oscarm.experiment import Experiment, zn_settings
 
@@ -46,6 +48,42 @@ def base_force(experiment: Experiment, t: float) -> float:
     if experiment.disturbance == "sine":
         return experiment.disturbance_amplitude * math.sin(2 * math.pi * experiment.disturbance_frequency * t)
     return 0.0
+
+
+class Task:
+    """The task coordinates of a model's task axes, measured as the kernel does, with SciPy's
+    rotations (an implementation of Exp and log independent of the kernel's).
+
+    A position axis' coordinate is the tip's position; a rotational axis' is the component of
+    the rotation vector log(R R0^T), R0 the tip's start orientation; its error is the component
+    of log(R_d R^T), R_d = Exp(phi_d) R0, phi_d the reference's rotation vector.
+    """
+
+    def __init__(self, task_axes, R0: np.ndarray | None):
+        self.position, self.rotation = split_task_axes(task_axes)
+        self.components = [ROTATION_AXES.index(task_axes[i]) for i in self.rotation]
+        self.R0, self.m = R0, len(task_axes)
+
+    def coordinates(self, model, q, p):
+        """H (m,) and the tip's orientation R (3, 3; None without rotational axes)."""
+        H = np.zeros(self.m)
+        if self.position:
+            H[list(self.position)] = model.tip(q, p=p)
+        if not self.rotation:
+            return H, None
+        R = model.tip_placement(q, p=p)[:3, :3]
+        H[list(self.rotation)] = Rotation.from_matrix(R @ self.R0.T).as_rotvec()[self.components]
+        return H, R
+
+    def error(self, Hd, H, R):
+        """e (m,): Hd - H on the position axes, log(R_d R^T) on the rotational ones."""
+        e = Hd - H
+        if self.rotation:
+            phi_d = np.zeros(3)
+            phi_d[self.components] = Hd[list(self.rotation)]
+            R_d = Rotation.from_rotvec(phi_d).as_matrix() @ self.R0
+            e[list(self.rotation)] = Rotation.from_matrix(R_d @ R.T).as_rotvec()[self.components]
+        return e
 
 
 def pseudo_inverse(experiment: Experiment, J: np.ndarray, M: np.ndarray) -> np.ndarray:
@@ -102,15 +140,15 @@ def passive_base_efforts(experiment, model, p_ctrl, J, a, q, v, passive) -> np.n
     return tau
 
 
-def controller(experiment, model, p_ctrl, gains, q, v, eps, yf, t, H0, plane=(0, 1), *, passive):
+def controller(experiment, model, p_ctrl, gains, q, v, eps, yf, t, H0, plane=(0, 1), *, passive, task: Task):
     """Eq. 19 (or the ZN outer loop of Eq. 31): returns tau, the controller's e, dyf/dt.
 
     ``passive``: the coordinates without an actuator (empty: every coordinate is actuated, as on
-    the paper's base)."""
+    the paper's base); ``task``: how the task coordinates are measured."""
     m = len(H0)
-    H, J, Jdot = model.tip(q, p=p_ctrl), model.J(q, p=p_ctrl), model.Jdot(q, v, p=p_ctrl)
+    (H, R), J, Jdot = task.coordinates(model, q, p_ctrl), model.J(q, p=p_ctrl), model.Jdot(q, v, p=p_ctrl)
     Hd, dHd, ddHd = reference_signal(experiment, t, H0, plane)
-    e = Hd - H
+    e = task.error(Hd, H, R)
     de = dHd - J @ v
     if experiment.controller == "cctc":
         Kp, Kd, Ki = gains[:m], gains[m:2 * m], gains[2 * m:]
@@ -176,6 +214,8 @@ def simulate_reference(experiment: Experiment, gains: np.ndarray, model, p_plant
     passive = tuple(bases if experiment.passive_base else ()) if passive is None else tuple(passive)
     B[bases[0] if excited is None else excited] = 1.0
     K, D = model.K(p=p_plant), model.D(p=p_plant)
+    rotational = split_task_axes(task_axes)[1]
+    task = Task(task_axes, model.tip_placement(np.asarray(s0[:nq], float), p=p_plant)[:3, :3] if rotational else None)
 
     def accel(q, v, tau, t):
         return model.aba(q, v, tau - K @ q - D @ v + B * base_force(experiment, t), p=p_plant)
@@ -191,11 +231,13 @@ def simulate_reference(experiment: Experiment, gains: np.ndarray, model, p_plant
             qm_now, vm_now = measure(experiment, q, v, None if noise is None else noise[k])
             # With the delay, the controller acts on the previous sample's measurement.
             qm, vm = (s[2 * nq + 2 * m:3 * nq + 2 * m], s[3 * nq + 2 * m:]) if experiment.delay else (qm_now, vm_now)
-        tau, e_ctrl, dyf = controller(experiment, model, p_ctrl, gains, qm, vm, eps, yf, t, H0, plane, passive=passive)
+        tau, e_ctrl, dyf = controller(experiment, model, p_ctrl, gains, qm, vm, eps, yf, t, H0, plane, passive=passive,
+                                      task=task)
         states.append(s.copy())
-        H.append(model.tip(q, p=p_plant))
+        H_k, R_k = task.coordinates(model, q, p_plant)
+        H.append(H_k)
         Hd.append(reference_signal(experiment, t, H0, plane)[0])
-        e.append(Hd[-1] - H[-1])
+        e.append(task.error(Hd[-1], H_k, R_k))
         tau_log.append(tau)
         if experiment.mode == "sampled":
             for j in range(n_sub):
@@ -208,12 +250,13 @@ def simulate_reference(experiment: Experiment, gains: np.ndarray, model, p_plant
                 v = v + dt / 6 * (k1v + 2 * k2v + 2 * k3v + k4v)
             if experiment.controller == "zn":
                 N, Td = gains[2 * m:], zn_settings(gains[:m], gains[m:2 * m])[2]
-                yf = yf + (1 - np.exp(-T * N / Td)) * (model.tip(qm, p=p_ctrl) - yf)
+                yf = yf + (1 - np.exp(-T * N / Td)) * (task.coordinates(model, qm, p_ctrl)[0] - yf)
             s = np.concatenate([q, v, eps + T * e_ctrl, yf] + ([qm_now, vm_now] if experiment.delay else []))
         else:
             def rhs(z, time):
                 tz, ez, dz = controller(experiment, model, p_ctrl, gains, z[:nq], z[nq:2 * nq],
-                                        z[2 * nq:2 * nq + m], z[2 * nq + m:], time, H0, plane, passive=passive)
+                                        z[2 * nq:2 * nq + m], z[2 * nq + m:], time, H0, plane, passive=passive,
+                                        task=task)
                 return np.concatenate([z[nq:2 * nq], accel(z[:nq], z[nq:2 * nq], tz, time), ez, dz])
 
             for j in range(n_sub):

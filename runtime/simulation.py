@@ -33,6 +33,7 @@ from typing import Mapping
 import numpy as np
 
 from oscarm.checks import boolean, in_kind_range, nearest, thread_count
+from oscarm.coordinates import ROTATION_AXES, split_task_axes
 from oscarm.errors import InternalError, InvalidType, InvalidValue, OscarmError
 from oscarm.experiment import MAX_SUBSTEPS, Experiment, Gains, check_experiment
 from oscarm.manifest import (
@@ -195,9 +196,11 @@ class SimulationResult:
     x_eq : ndarray, shape (n,), or (n, nb) for a base of several joints
         Static equilibrium of the base, m (rad on a revolute base joint).
     H0 : ndarray, shape (n, m)
-        Initial tip position, m.
+        Initial task coordinates: the tip's position, m (0 rad on a rotational axis, which is
+        measured from the start orientation).
     H, Hd, e : ndarray, shape (n, N + 1, m)
-        True tip position, reference and error Hd - H, m.
+        True task coordinates, reference and error, m on a position axis (e = Hd - H) and rad
+        on a rotational one (H the component of log(R R0^T), e that of log(R_d R^T)).
     q, v : ndarray, shape (n, N + 1, nq)
         Joint positions (m, rad) and velocities (m/s, rad/s), model order.
     tau : ndarray, shape (n, N + 1, nq)
@@ -267,6 +270,38 @@ def _reference_call(model: CompiledModel, name: str, *inputs: np.ndarray) -> np.
     out = np.empty((n, rows * cols))
     model.batch(name, *arrays, out=[out], path="reference")
     return out.reshape((n, rows, cols) if cols > 1 else (n, rows))
+
+
+def task_start(model: CompiledModel, task_axes, q0: np.ndarray, p: np.ndarray, R0: np.ndarray | None = None):
+    """The task coordinates at the start poses ``q0`` (shape (rows, nq)) and the tip's start
+    orientation: (H0, shape (rows, m); R0, shape (rows, 9), row by row, or (rows, 0) without
+    rotational axes).
+
+    A position axis' H0 is the tip's position; a rotational axis' is the component of
+    log(R R0^T), 0 at ``p`` itself (pass the plant's ``R0`` to have the controller's model
+    measure its own start orientation from it).
+    """
+    position, rotation = split_task_axes(task_axes)
+
+    def call(name):
+        if q0.shape[0] > 1:  # the batch in C; one state through CasADi's own code, bit-identical to single calls
+            return getattr(model, name)(q0, p=p) if model.parametric else getattr(model, name)(q0)
+        return _reference_call(model, name, q0, p)
+
+    H0 = np.zeros((q0.shape[0], len(task_axes)))
+    if position:
+        H0[:, list(position)] = call("tip")
+    if not rotation:
+        return H0, np.zeros((q0.shape[0], 0))
+    R = call("tip_placement")[:, :3, :3]
+    if R0 is None:
+        return H0, R.reshape(len(R), 9)
+    from scipy.spatial.transform import Rotation
+
+    components = [ROTATION_AXES.index(task_axes[i]) for i in rotation]
+    relative = R @ R0.reshape(-1, 3, 3).transpose(0, 2, 1)
+    H0[:, list(rotation)] = Rotation.from_matrix(relative).as_rotvec()[:, components]
+    return H0, R0
 
 
 def static_equilibrium(model: CompiledModel, q: np.ndarray, p: np.ndarray, bases) -> np.ndarray:
@@ -578,7 +613,8 @@ class ClosedLoop:
         if not isinstance(gains, Gains):
             raise InvalidType(f"gains is a Gains (got {type(gains).__name__}): Gains.of(Kp, Kd, Ki)")
         if gains.m != m:
-            raise OscarmError(f"gains have {gains.m} axes; the task has {m} ({', '.join(self.task_axes)})")
+            raise InvalidValue(f"gains have {gains.m} axes; the task has {m} ({', '.join(self.task_axes)}): "
+                               f"Gains.of(Kp, Kd, Ki, m={m})")
         gains.check(allow_unstable)
         return np.ascontiguousarray(gains.as_array())
 
@@ -613,17 +649,14 @@ class ClosedLoop:
                                    "the limits")
         v0 = np.zeros((rows, nq))
         v0[:, bases] = self.base_vector(experiment.initial_base_velocity)
-        if rows > 1:
-            H0 = model.tip(q0, p=p_plant) if model.parametric else model.tip(q0)
-            H0_ctrl = model.tip(q0, p=p_ctrl) if model.parametric else H0
-        else:
-            H0, H0_ctrl = _reference_call(model, "tip", q0, p_plant), _reference_call(model, "tip", q0, p_ctrl)
+        H0, R0 = task_start(model, self.task_axes, q0, p_plant)
+        H0_ctrl = task_start(model, self.task_axes, q0, p_ctrl, R0)[0] if model.parametric else H0
         state = {"q": q0, "v": v0, "eps": np.zeros((rows, m)), "yf": H0_ctrl, "q_prev": q0, "v_prev": v0}
         s0 = np.hstack([state[name] for name in self.layouts["state"].names])
         reference = {"H0": H0, "step": np.broadcast_to(np.asarray(experiment.step, float), (rows, m)),
                      "move_time": np.full((rows, 1), experiment.move_time),
                      "circle_radius": np.full((rows, 1), experiment.circle_radius),
-                     "circle_period": np.full((rows, 1), experiment.circle_period)}
+                     "circle_period": np.full((rows, 1), experiment.circle_period), "R0": R0}
         ref = np.hstack([reference[name] for name in self.layouts["ref"].names])
         C = self.layouts["cfg"]
         options = np.concatenate([np.broadcast_to(np.asarray(0.0 if name == "x_eq" else getattr(experiment, name), float),

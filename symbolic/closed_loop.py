@@ -16,7 +16,11 @@ Inputs (all column vectors; m task axes, nq joints, np parameters):
   (Eq. 18: the integral, not the printed e-dot), yf = the ZN filter state;
 - ``t``: time of the sample, s; ``w``: measurement noise [on q, on v] for this sample;
 - ``gains``: [Kp (m), Kd (m), Ki (m)], or for ZN [ku (m), tu (m), N (m)];
-- ``ref``: [H0 (m), step (m), move_time, circle_radius, circle_period];
+- ``ref``: [H0 (m), step (m), move_time, circle_radius, circle_period, R0 (9, row by row; only
+  with rotational task axes)]. On a rotational axis (rx, ry, rz) H is the component of
+  log(R R0^T) (rad), H0 is 0, the reference rotation is R_d = Exp(phi_d) R0 and the error is the
+  component of log(R_d R^T), not Hd - H; its rate is omega_d - J v, with the angular rows of the
+  Jacobian (LOCAL_WORLD_ALIGNED);
 - ``cfg``: see :data:`oscarm.manifest.CFG` (``dt`` there is the RK4 sub-step, s);
 - ``T``: the sampling period, s (the integral eps_next = eps + T e and the ZN filter's
   discretisation use it; ``substep`` takes it only to share ``step``'s argument list);
@@ -45,6 +49,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
+from oscarm.coordinates import split_task_axes
 from oscarm.errors import OscarmError
 from oscarm.experiment import Experiment, zn_settings
 from oscarm.manifest import CFG, DIVERGED_JOINT, DIVERGED_NAN, DIVERGED_NONE, LOOP_INPUTS, Layout, base_bound_code, loop_layouts
@@ -77,6 +82,33 @@ def reference(kind: str, t, H0, step, move_time, radius, period, plane: tuple[in
         centre = H0 - rows(radius, 0)
         return (centre + radius * rows(c, sn), radius * w * rows(-sn, c), -radius * w**2 * rows(c, sn))
     raise OscarmError(f"unknown reference {kind!r}")
+
+
+def skew(w):
+    """[w]x, the 3x3 matrix of the cross product with the 3-vector w."""
+    return ca.vertcat(ca.horzcat(0, -w[2], w[1]), ca.horzcat(w[2], 0, -w[0]), ca.horzcat(-w[1], w[0], 0))
+
+
+def rotation_exp(phi):
+    """Exp(phi): the rotation matrix of the rotation vector phi (Rodrigues' formula), accurate
+    at phi = 0 ((1 - cos a)/a^2 written as 2 sin^2(a/2)/a^2)."""
+    angle = ca.norm_2(phi)
+    safe = ca.fmax(angle, 1e-300)
+    W = skew(phi)
+    return ca.SX.eye(3) + ca.sin(safe) / safe * W + 2 * ca.sin(safe / 2) ** 2 / safe**2 * ca.mtimes(W, W)
+
+
+def rotation_log(R):
+    """log(R)v: the rotation vector of the rotation matrix R (the inverse of :func:`rotation_exp`).
+
+    The angle is atan2(|w|, (tr R - 1)/2) with w = vee((R - R^T)/2) = sin(angle) n, accurate from
+    0 to nearly pi; at pi exactly the axis is undefined (w = 0) and the result is 0. The loop
+    takes it of the orientation error R_d R^T, which a tracking controller keeps far from pi.
+    """
+    w = 0.5 * ca.vertcat(R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1])
+    sin_angle = ca.norm_2(w)
+    angle = ca.atan2(sin_angle, (R[0, 0] + R[1, 1] + R[2, 2] - 1) / 2)
+    return angle / ca.fmax(sin_angle, 1e-300) * w
 
 
 def pseudo_inverse(kind: str, J, M, damping, threshold):
@@ -219,9 +251,12 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
     excited = description.joint_names.index(description.params.base_excited)
     delayed = experiment.delay
     task_axes = tuple(description.params.task_axes)
+    position, rotation = split_task_axes(task_axes)
+    # The rotational axes' components of a rotation vector (rx -> 0, ry -> 1, rz -> 2).
+    components = [description.task_rows[i] - 3 for i in rotation]
     experiment = experiment.resolve(task_axes, pmodel.effortLimit)
     plane = tuple(task_axes.index(a) for a in experiment.circle_axes) if experiment.circle_axes else (0, 1)
-    layouts = loop_layouts(nq, m, experiment.controller, delayed, npar, len(bases))
+    layouts = loop_layouts(nq, m, experiment.controller, delayed, npar, len(bases), bool(rotation))
     S, G, R, F = layouts["state"].slices(), layouts["gains"], layouts["ref"].slices(), layouts["cfg"].slices()
 
     s = ca.SX.sym("s", layouts["state"].size)
@@ -237,6 +272,7 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
     c = {name: cfg[F[name]] if F[name].stop - F[name].start > 1 else cfg[F[name].start] for name in CFG}
     H0, step_size = ref[R["H0"]], ref[R["step"]]
     move_time, radius, period = ref[R["move_time"].start], ref[R["circle_radius"].start], ref[R["circle_period"].start]
+    R0 = ca.reshape(ref[R["R0"]], 3, 3).T if rotation else None  # stored row by row
     gain_1, gain_2, gain_3 = (gains[sl] for sl in G.slices().values())
     plant = _Model(symbolic.functions, p_plant if symbolic.parametric else None)
     ctrl = _Model(controller_functions or symbolic.functions, p_ctrl if symbolic.parametric else None)
@@ -253,11 +289,34 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
             return ca.if_else(ca.logic_and(time >= start, time < start + c["impulse_width"]), c["disturbance_amplitude"], 0)
         return c["disturbance_amplitude"] * ca.sin(2 * np.pi * c["disturbance_frequency"] * time)
 
+    def task(model, qx):
+        """The task coordinates H (m) at qx and the tip's orientation R (None without rotational
+        axes): positions, and on a rotational axis the rotation vector log(R R0^T)'s component."""
+        H = ca.SX.zeros(m)
+        if position:
+            H[list(position)] = model.tip(qx)
+        if not rotation:
+            return H, None
+        Rx = model.tip_placement(qx)[:3, :3]
+        H[list(rotation)] = rotation_log(ca.mtimes(Rx, R0.T))[components]
+        return H, Rx
+
+    def task_error(Hd, H, Rx):
+        """e = Hd - H on the position axes; on the rotational ones log(R_d R^T)'s component, with
+        R_d = Exp(phi_d) R0 and phi_d the reference's rotation vector (0 on the axes not in the task)."""
+        e = Hd - H
+        if rotation:
+            phi_d = ca.SX.zeros(3)
+            phi_d[components] = Hd[list(rotation)]
+            R_d = ca.mtimes(rotation_exp(phi_d), R0)
+            e[list(rotation)] = rotation_log(ca.mtimes(R_d, Rx.T))[components]
+        return e
+
     def controller(qm, vm, eps, yf, time):
         """tau (nq), the controller's error e (m) and the filter derivative dyf (m)."""
-        H, J, Jd = ctrl.tip(qm), ctrl.J(qm), ctrl.Jdot(qm, vm)
+        (H, Rm), J, Jd = task(ctrl, qm), ctrl.J(qm), ctrl.Jdot(qm, vm)
         Hd, dHd, ddHd = reference(experiment.reference, time, H0, step_size, move_time, radius, period, plane)
-        e = Hd - H
+        e = task_error(Hd, H, Rm)
         Jv = ca.mtimes(J, vm)
         de = dHd - Jv
         if experiment.controller == "cctc":
@@ -343,7 +402,7 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
         if experiment.controller == "zn":
             # Exact discretisation of the first-order filter over one period.
             ZN_N, Td = gain_3, zn_settings(gain_1, gain_2)[2]
-            H_meas = ctrl.tip(qm)
+            H_meas = task(ctrl, qm)[0]
             yf_next = yf + (1 - ca.exp(-T * ZN_N / Td)) * (H_meas - yf)
         else:
             yf_next = yf
@@ -358,9 +417,9 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
         tau_obs = controller(q, v, eps, yf, t)[0]
         s_sub = s_next  # every sub-step is the same RK4 step of the whole state
 
-    H_true = plant.tip(q)
+    H_true, R_true = task(plant, q)
     Hd, _, _ = reference(experiment.reference, t, H0, step_size, move_time, radius, period, plane)
-    e_true = Hd - H_true
+    e_true = task_error(Hd, H_true, R_true)
     base_rel = q[list(bases)] - c["x_eq"]
     # Why the state is out of bounds (0: it is not): a base bound first (the first base joint's),
     # then a joint's limits (the first joint's).
@@ -397,9 +456,10 @@ SIMD_WIDTH = 8
 #: design, for each of the two.
 INVARIANT_INPUTS = (3, 4, 5, 6, 7, 8)
 #: The dynamics a kernel folder carries besides its step, parametric like it: what the runtime
-#: needs to put the plant at static equilibrium (K, g), the reference at the tip (tip) and to
+#: needs to put the plant at static equilibrium (K, g), the reference at the tip (tip, and
+#: tip_placement for the start orientation R0 of rotational task axes) and to
 #: choose a regular start pose (J).
-START_FUNCTIONS = ("K", "g", "tip", "J")
+START_FUNCTIONS = ("K", "g", "tip", "tip_placement", "J")
 #: The C entry points of the three paths, by path name.
 DRIVERS = {"reference": "oscarm_simulate", "fast": "oscarm_simulate_fast", "scalar": "oscarm_simulate_scalar"}
 
@@ -489,7 +549,8 @@ def write_loop_sources(symbolic, experiment: Experiment, folder) -> dict:
     description = symbolic.description
     experiment = experiment.resolve(description.params.task_axes, description.pinocchio_model().effortLimit)
     layouts = loop_layouts(description.nq, len(description.task_rows), experiment.controller, experiment.delay,
-                           len(symbolic.parameter_names), len(description.params.base_joints))
+                           len(symbolic.parameter_names), len(description.params.base_joints),
+                           bool(split_task_axes(description.params.task_axes)[1]))
     drivers, hoisted = loop_drivers(step, loop["substep"], layouts)
     functions = {**loop, **{name: symbolic.functions[name] for name in START_FUNCTIONS}}
     table = write_sources(functions, folder, batch=START_FUNCTIONS, extra_c=drivers)

@@ -7,7 +7,10 @@ and assembles the paper's terms from its results (Eq. 4): ``M(q)``, ``nle(q, v)`
 vector C(x, xdot): Coriolis, centrifugal and gravity), ``g(q)``, the Coriolis matrix
 ``C(q, v)`` with ``C v + g = nle``, the stiffness ``K`` and damping ``D``, the task Jacobian
 ``J(q)`` (Eq. 6), its time derivative ``Jdot(q, v)`` (Eq. 7) and the tip position ``tip(q)``
-(the task coordinates H of Eq. 5; Eq. 30 for the default model).
+(the task coordinates H of Eq. 5; Eq. 30 for the default model). J and Jdot have one row per
+task axis: the linear rows of the tip frame's Jacobian in LOCAL_WORLD_ALIGNED for x, y, z and
+its angular rows for rx, ry, rz; ``tip`` has the position axes' rows only (the orientation is
+``tip_placement``'s rotation block; the closed loop measures it from the start orientation).
 
 Two variants share every name and signature: *baked* (the parameter values are constants of the
 code) and *parametric* (one more input ``p``, the parameter vector in file order).
@@ -273,6 +276,9 @@ def derive(description: ModelDescription, *, parametric: bool = False) -> Symbol
             D[coordinates.index(joint), coordinates.index(joint)] = damping
 
     rows = list(description.task_rows)
+    # The position rows of the task; a rotational axis has no coordinate of the tip alone (its
+    # task coordinate is measured from the start orientation, by the closed loop).
+    position_rows = [r for r in rows if r < 3]
     M = call("M", q)
     nle = call("nle", q, v)
     g = call("g", q)
@@ -280,7 +286,7 @@ def derive(description: ModelDescription, *, parametric: bool = False) -> Symbol
     J = call("J6", q)[rows, :]
     Jdot = call("Jdot6", q, v)[rows, :]
     placement = call("tip_placement", q)
-    tip = placement[rows, 3]
+    tip = placement[position_rows, 3]
     T = call("kinetic_energy", q, v)
     V_gravity = call("potential_energy", q)
     # With mimic joints the articulated-body recursion does not apply: M qdd = tau - nle, solved.

@@ -19,6 +19,7 @@ from typing import Mapping
 import numpy as np
 
 import oscarm.checks as checks
+from oscarm.coordinates import TASK_AXES
 from oscarm.errors import InvalidType, InvalidValue
 
 PACKAGE_DIR = Path(__file__).resolve().parent
@@ -26,7 +27,7 @@ DEFAULT_PARAMS = PACKAGE_DIR / "params" / "default.toml"
 
 #: Allowed range per parameter kind (the one table, in the neutral :mod:`oscarm.checks`).
 KIND_RANGES = checks.KIND_RANGES
-AXES = ("x", "y", "z")
+AXES = TASK_AXES
 
 
 @dataclass(frozen=True)
@@ -87,7 +88,9 @@ class ParameterSet:
     tip_frame : str
         Name of the end-effector frame.
     task_axes : tuple of str
-        World axes (``"x"``, ``"y"``, ``"z"``) of the task coordinates H, in order.
+        Axes of the task coordinates H, in order: the tip's position along the world axes
+        (``"x"``, ``"y"``, ``"z"``, m) and its orientation about them (``"rx"``, ``"ry"``,
+        ``"rz"``, rad, measured from the start orientation; :mod:`oscarm.coordinates`).
     gravity_parameter : str
         Name of the parameter holding the magnitude of gravity, in m/s^2.
     gravity_direction : tuple of float
@@ -287,7 +290,9 @@ def parse_parameters(text: str, path: Path) -> ParameterSet:
         raise InvalidType(f"{where}: task_axes must be a list of axis names such as [\"x\", \"y\"] (got {axes!r})")
     axes = tuple(axes)
     if not axes or len(set(axes)) != len(axes) or any(a not in AXES for a in axes):
-        raise InvalidValue(f"{where}: task_axes must be distinct axes among x, y, z (got {list(axes)})")
+        twice = sorted({a for a in axes if axes.count(a) > 1})
+        why = f"names {', '.join(twice)} twice" if twice else "must be distinct axes"
+        raise InvalidValue(f"{where}: task_axes {why} among {', '.join(AXES)} (got {list(axes)})")
 
     initial = {str(joint): checks.number(value, f"{where}: [initial] {joint}")
                for joint, value in _table(data, "initial", where).items()}

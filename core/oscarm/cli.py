@@ -23,6 +23,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "passive")
 
 import numpy as np  # noqa: E402
 
+from oscarm.coordinates import ROTATION_AXES, axis_unit
 from oscarm.errors import InternalError, InvalidValue, OscarmError
 
 #: Options that take a comma-separated vector, which may start with '-' (``--q -0.5,1,0``).
@@ -149,6 +150,7 @@ def cmd_eval(args) -> int:
         return 0
     np.set_printoptions(precision=6, suppress=True, linewidth=100)
     axes = ", ".join(description.params.task_axes)
+    positions = ", ".join(a for a in description.params.task_axes if a not in ROTATION_AXES)
     print(f"model {model.manifest['model']} ({model.folder.name})")
     print(f"coordinates (model order): {', '.join(model.joint_names)}")
     print(f"q = {q}  [m, rad]\nv = {v}  [m/s, rad/s]")
@@ -161,7 +163,7 @@ def cmd_eval(args) -> int:
         ("D", "D, damping [N s/m]"),
         ("J", f"J(q), task Jacobian, rows {axes}"),
         ("Jdot", f"Jdot(q, v), rows {axes}"),
-        ("tip", f"tip(q) = H, task coordinates ({axes}) [m]"),
+        ("tip", f"tip(q) = H, the tip's position along the position task axes ({positions}) [m]"),
     ):
         print(f"{label}:\n{np.array(result[key])}")
     return 0
@@ -350,7 +352,8 @@ def cmd_simulate(args) -> int:
         print(f"{experiment.label} ({experiment.mode}, {experiment.reference}), T = {experiment.T:g} s, "
               f"horizon {experiment.horizon:g} s; Kp = {gains.Kp[0].tolist()}, Kd = {gains.Kd[0].tolist()}, "
               f"Ki = {gains.Ki[0].tolist()}")
-        print(f"{'axis':<6}{'RMS e [m]':>14}{'settling [s]':>14}{'overshoot [1]':>15}{'steady-state [m]':>18}")
+        units = "m" if all(a not in ROTATION_AXES for a in result.task_axes) else "m|rad"
+        print(f"{'axis':<6}{f'RMS e [{units}]':>14}{'settling [s]':>14}{'overshoot [1]':>15}{f'steady-state [{units}]':>18}")
         def fmt(x, f):
             width = "".join(ch for ch in f.split(".")[0] if ch.isdigit())
             return format("-", f">{width}") if x is None else format(x, f)
@@ -546,8 +549,9 @@ def cmd_tune(args) -> int:
                 continue
             for axis in axes:
                 d = metrics[axis]
-                print(f"  {name:<16}{axis}: RMS {_shown(d['rms'], '.5f')} m, settling {_shown(d['settling_time'], '.3f')} s, "
-                      f"overshoot {_shown(d['overshoot'], '.3f')}, steady-state {_shown(d['steady_state_error'], '.3g')} m")
+                unit = axis_unit(axis)
+                print(f"  {name:<16}{axis}: RMS {_shown(d['rms'], '.5f')} {unit}, settling {_shown(d['settling_time'], '.3f')} s, "
+                      f"overshoot {_shown(d['overshoot'], '.3f')}, steady-state {_shown(d['steady_state_error'], '.3g')} {unit}")
     return 0
 
 
@@ -734,7 +738,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     def experiment_options(p):
         p.add_argument("--config", metavar="FILE", help="experiment file (TOML: [experiment], [gains])")
-        p.add_argument("--step", metavar="DX,DY", help="step from the initial tip position [m]; default the Table 1 step")
+        p.add_argument("--step", metavar="DX,DY", help="step from the initial tip position, one per task axis [m; rad on rx, ry, rz]; default the Table 1 step "
+                            "(0 rad on rotational axes)")
         p.add_argument("--horizon", metavar="SECONDS", help="simulated time [s]; default 2")
         p.add_argument("--T", metavar="SECONDS", help="sampling period [s]; default 0.001")
         p.add_argument("--dt", metavar="SECONDS", help="RK4 step [s], dividing T; default T")

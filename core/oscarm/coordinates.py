@@ -35,3 +35,24 @@ def paper_permutation(joint_names: Sequence[str], paper_order: Sequence[str] = P
     if sorted(joint_names) != sorted(paper_order):
         raise InvalidValue(f"coordinates {list(joint_names)} are not the paper's {list(paper_order)}")
     return np.array([list(joint_names).index(n) for n in paper_order])
+
+
+#: Task axes a parameter file may name: the tip's position along the world axes, m, and its
+#: orientation about them, rad (the rows of the frame Jacobian in LOCAL_WORLD_ALIGNED, in
+#: Pinocchio's order: linear, then angular).
+TASK_AXES = ("x", "y", "z", "rx", "ry", "rz")
+#: The rotational ones: their task coordinate is the rotation vector of the tip's orientation
+#: relative to its orientation at the start, log(R R_0^T), rad (see the README, "Orientation").
+ROTATION_AXES = ("rx", "ry", "rz")
+
+
+def split_task_axes(task_axes: Sequence[str]) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """Indices into ``task_axes`` of its position axes and of its rotational axes, each in order."""
+    position = tuple(i for i, a in enumerate(task_axes) if a not in ROTATION_AXES)
+    rotation = tuple(i for i, a in enumerate(task_axes) if a in ROTATION_AXES)
+    return position, rotation
+
+
+def axis_unit(axis: str) -> str:
+    """The unit of a task axis' coordinate: ``"rad"`` for a rotational axis, else ``"m"``."""
+    return "rad" if axis in ROTATION_AXES else "m"

@@ -24,6 +24,7 @@ from typing import Mapping
 import numpy as np
 
 import oscarm.checks as checks
+from oscarm.coordinates import ROTATION_AXES
 from oscarm.errors import InvalidType, InvalidValue, OscarmError
 from oscarm.records import FrozenDict, freeze_array
 
@@ -36,8 +37,9 @@ PSEUDO_INVERSES = ("pinv", "dls", "dynamic")
 #: fit of the exact-CCTC error RMS over 2 s at T = 1 ms to the x_j columns of Tables 1 and 2
 #: (see the tuning docs). With exact CCTC the error does not depend on the robot model.
 TABLE_STEP = (0.0145, 0.0329)
-#: The default step per task axis, m: the Tables 1-2 step on x and y, y's on z.
-DEFAULT_STEP = FrozenDict(x=TABLE_STEP[0], y=TABLE_STEP[1], z=TABLE_STEP[1])
+#: The default step per task axis: the Tables 1-2 step on x and y, y's on z (m); none about the
+#: rotational axes (rad): the tool holds its start orientation.
+DEFAULT_STEP = FrozenDict(x=TABLE_STEP[0], y=TABLE_STEP[1], z=TABLE_STEP[1], rx=0.0, ry=0.0, rz=0.0)
 #: The outer-loop gains of every axis unless told otherwise (Kp in 1/s^2, Kd in 1/s, Ki in
 #: 1/s^3); Tables 1-2 hold the gains they do not sweep at these values.
 DEFAULT_GAINS = FrozenDict(Kp=40.0, Kd=10.0, Ki=0.0)
@@ -102,10 +104,13 @@ class Experiment:
         ``circle_axes`` (a, b), centre H0 - r e_a, one turn per ``circle_period``, starting
         with the speed of the circle (so Hd is smooth); the other task axes hold H0.
     step : tuple of float, optional
-        Offset of the target from the initial tip position, m, one per task axis. None (the
-        default): :data:`DEFAULT_STEP` of each task axis (the Tables 1-2 step on x and y).
+        Offset of the target from the initial tip position, one per task axis: m on a position
+        axis, rad on a rotational one (a rotation about that world axis: R_d = Exp(step) R0).
+        None (the default): :data:`DEFAULT_STEP` of each task axis (the Tables 1-2 step on x
+        and y, 0 rad on rotational axes).
     circle_axes : (str, str), optional
-        The task axes of the circle's plane; None (the default): the first two.
+        The task axes of the circle's plane, position axes; None (the default): the first two
+        position axes.
     disturbance : {"none", "impulse", "sine"}
         Base excitation f_d(t) (Eq. 1), on the excited base joint (``[base] excited``; a torque, N m,
         on a revolute one): ``"impulse"`` is a force ``disturbance_amplitude`` (N)
@@ -277,11 +282,16 @@ class Experiment:
             raise InvalidValue(f"step needs {len(task_axes)} values (one per task axis {', '.join(task_axes)})")
         circle = self.circle_axes
         if self.reference == "circle":
+            positions = tuple(a for a in task_axes if a not in ROTATION_AXES)
             if circle is None:
-                if len(task_axes) < 2:
-                    raise InvalidValue("the circle reference needs two task axes")
-                circle = task_axes[:2]
+                if len(positions) < 2:
+                    raise InvalidValue(f"the circle reference needs two position task axes (the task has "
+                                       f"{', '.join(task_axes)})")
+                circle = positions[:2]
             for axis in circle:
+                if axis in ROTATION_AXES:
+                    raise InvalidValue(f"circle_axes names the rotational axis {axis!r}: a circle is drawn by "
+                                       "the tip's position (choose two of x, y, z)")
                 if axis not in task_axes:
                     raise InvalidValue(f"circle_axes names {axis!r}, which is not a task axis ({', '.join(task_axes)})")
         if step == self.step and circle == self.circle_axes and limit == self.torque_limit:

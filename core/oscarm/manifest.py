@@ -333,9 +333,12 @@ def gains_layout(m: int, controller: str) -> Layout:
     return Layout.of(*((name, m) for name in names))
 
 
-def reference_layout(m: int) -> Layout:
-    """The reference's numbers: the initial tip H0, the step, and the quintic's and circle's."""
-    return Layout.of(("H0", m), ("step", m), ("move_time", 1), ("circle_radius", 1), ("circle_period", 1))
+def reference_layout(m: int, rotation: bool = False) -> Layout:
+    """The reference's numbers: the initial task coordinates H0 (0 on a rotational axis), the
+    step, the quintic's and circle's, and with rotational task axes the tip's start orientation
+    R0 (9 values, row by row), from which those axes are measured."""
+    return Layout.of(("H0", m), ("step", m), ("move_time", 1), ("circle_radius", 1), ("circle_period", 1),
+                     ("R0", 9 if rotation else 0))
 
 
 def cfg_layout(nq: int, nb: int = 1) -> Layout:
@@ -360,9 +363,10 @@ def metrics_layout(m: int, nq: int, nb: int = 1) -> Layout:
                      ("diverged", 1), ("diverged_at", 1), ("diverged_reason", 1))
 
 
-def loop_layouts(nq: int, m: int, controller: str, delayed: bool, n_parameters: int, nb: int = 1) -> dict[str, Layout]:
+def loop_layouts(nq: int, m: int, controller: str, delayed: bool, n_parameters: int, nb: int = 1,
+                 rotation: bool = False) -> dict[str, Layout]:
     """Every layout of one closed-loop kernel, by name (as the manifest records them); ``nb``
-    base joints."""
+    base joints; ``rotation``: whether a task axis is rotational."""
     return {
         "state": state_layout(nq, m, delayed),
         "w": noise_layout(nq),
@@ -370,7 +374,7 @@ def loop_layouts(nq: int, m: int, controller: str, delayed: bool, n_parameters: 
         # Empty for a baked kernel, whose parameters are compiled in.
         "p_plant": Layout((("p", n_parameters),)),
         "p_ctrl": Layout((("p", n_parameters),)),
-        "ref": reference_layout(m),
+        "ref": reference_layout(m, rotation),
         "cfg": cfg_layout(nq, nb),
         "obs": observation_layout(m, nq, nb),
         "metrics": metrics_layout(m, nq, nb),

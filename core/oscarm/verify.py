@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from oscarm.errors import InvalidValue, OscarmError
 from oscarm.generation import generate
@@ -150,7 +151,7 @@ class _Reference:
             accel = pin.aba(model, data, x, v, tau)
         S = 0.5 * q @ self.K @ q
         return {"M": M, "nle": nle, "g": g, "C": C, "K": self.K, "D": self.D, "J": J, "Jdot": Jdot,
-                "tip": placement[self.rows, 3], "tip_placement": placement,
+                "tip": placement[[r for r in self.rows if r < 3], 3], "tip_placement": placement,
                 "rnea": pin.rnea(model, data, x, v, a), "aba": accel, "energy": np.array([T, V, S, T + V + S])}
 
 
@@ -209,15 +210,27 @@ def _check_variant(compiled: CompiledModel, variant: str, reference: _Reference,
                                 batch_flat, single_flat, BATCH_RTOL * scale))
     h = FD_STEP
     J = np.array(singles["J"])
+    position = [i for i, r in enumerate(reference.rows) if r < 3]
+    rotation = [(i, r - 3) for i, r in enumerate(reference.rows) if r >= 3]
     fd = []
     for q in Q:
         columns = []
         for i in range(len(q)):
             e = np.zeros(len(q))
             e[i] = h
-            columns.append((compiled.tip(q + e) - compiled.tip(q - e)) / (2 * h))
+            column = np.zeros(len(reference.rows))
+            column[position] = (compiled.tip(q + e) - compiled.tip(q - e)) / (2 * h)
+            if rotation:
+                # An angular row: log(R(q + h e_i) R(q - h e_i)^T) / 2h, the angular velocity of
+                # the tip frame in the world (LOCAL_WORLD_ALIGNED) per unit rate of coordinate i,
+                # to O(h^2).
+                ahead, behind = compiled.tip_placement(q + e)[:3, :3], compiled.tip_placement(q - e)[:3, :3]
+                omega = Rotation.from_matrix(ahead @ behind.T).as_rotvec() / (2 * h)
+                column[[k for k, _ in rotation]] = omega[[c for _, c in rotation]]
+            columns.append(column)
         fd.append(np.array(columns).T)
-    out.append(_compare("J", variant, "against finite differences of tip", J, np.array(fd), FD_RTOL))
+    what = "tip" if not rotation else "tip and of its orientation"
+    out.append(_compare("J", variant, f"against finite differences of {what}", J, np.array(fd), FD_RTOL))
     Jdot = np.array(singles["Jdot"])
     fd = np.array([(compiled.J(q + h * v) - compiled.J(q - h * v)) / (2 * h) for q, v in zip(Q, V)])
     out.append(_compare("Jdot", variant, "against finite differences of J along v", Jdot, fd, FD_RTOL))
