@@ -61,6 +61,8 @@ class Task:
 
     def __init__(self, task_axes, R0: np.ndarray | None):
         self.position, self.rotation = split_task_axes(task_axes)
+        if self.rotation and R0 is None:
+            raise OscarmError("rotational task axes are measured from the start orientation R0: pass it")
         self.components = [ROTATION_AXES.index(task_axes[i]) for i in self.rotation]
         self.R0, self.m = R0, len(task_axes)
 
@@ -140,12 +142,15 @@ def passive_base_efforts(experiment, model, p_ctrl, J, a, q, v, passive) -> np.n
     return tau
 
 
-def controller(experiment, model, p_ctrl, gains, q, v, eps, yf, t, H0, plane=(0, 1), *, passive, task: Task):
+def controller(experiment, model, p_ctrl, gains, q, v, eps, yf, t, H0, plane=(0, 1), *, passive,
+               task: Task | None = None):
     """Eq. 19 (or the ZN outer loop of Eq. 31): returns tau, the controller's e, dyf/dt.
 
     ``passive``: the coordinates without an actuator (empty: every coordinate is actuated, as on
-    the paper's base); ``task``: how the task coordinates are measured."""
+    the paper's base); ``task``: how the task coordinates are measured (needed with rotational
+    axes; default: the model's position axes)."""
     m = len(H0)
+    task = task if task is not None else Task(model.manifest["task_axes"], None)
     (H, R), J, Jdot = task.coordinates(model, q, p_ctrl), model.J(q, p=p_ctrl), model.Jdot(q, v, p=p_ctrl)
     Hd, dHd, ddHd = reference_signal(experiment, t, H0, plane)
     e = task.error(Hd, H, R)

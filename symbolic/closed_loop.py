@@ -91,9 +91,10 @@ def skew(w):
 
 def rotation_exp(phi):
     """Exp(phi): the rotation matrix of the rotation vector phi (Rodrigues' formula), accurate
-    at phi = 0 ((1 - cos a)/a^2 written as 2 sin^2(a/2)/a^2)."""
+    at phi = 0 ((1 - cos a)/a^2 written as 2 sin^2(a/2)/a^2; below an angle of 1e-100 rad both
+    coefficients are their limits 1 and 1/2 to the last bit, and a^2 would underflow)."""
     angle = ca.norm_2(phi)
-    safe = ca.fmax(angle, 1e-300)
+    safe = ca.fmax(angle, 1e-100)
     W = skew(phi)
     return ca.SX.eye(3) + ca.sin(safe) / safe * W + 2 * ca.sin(safe / 2) ** 2 / safe**2 * ca.mtimes(W, W)
 
