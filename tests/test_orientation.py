@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 from scipy.spatial.transform import Rotation
+from test_bad_input import assert_one_line_error, run_cli
 
 import oscarm
 from oscarm.errors import InvalidValue
@@ -23,7 +24,6 @@ from oscarm.experiment import Experiment, Gains
 from oscarm.runtime.reference_loop import simulate_reference
 from oscarm.simulation import Simulator
 from oscarm.urdf import frame_index, load_description
-from test_bad_input import assert_one_line_error, run_cli
 
 FIXTURES = Path(__file__).parent / "fixtures"
 POSE = ["x", "y", "z", "rx", "ry", "rz"]

@@ -550,8 +550,9 @@ def cmd_tune(args) -> int:
             for axis in axes:
                 d = metrics[axis]
                 unit = axis_unit(axis)
-                print(f"  {name:<16}{axis}: RMS {_shown(d['rms'], '.5f')} {unit}, settling {_shown(d['settling_time'], '.3f')} s, "
-                      f"overshoot {_shown(d['overshoot'], '.3f')}, steady-state {_shown(d['steady_state_error'], '.3g')} {unit}")
+                print(f"  {name:<16}{axis}: RMS {_shown(d['rms'], '.5f')} {unit}, "
+                      f"settling {_shown(d['settling_time'], '.3f')} s, overshoot {_shown(d['overshoot'], '.3f')}, "
+                      f"steady-state {_shown(d['steady_state_error'], '.3g')} {unit}")
     return 0
 
 
@@ -738,8 +739,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     def experiment_options(p):
         p.add_argument("--config", metavar="FILE", help="experiment file (TOML: [experiment], [gains])")
-        p.add_argument("--step", metavar="DX,DY", help="step from the initial tip position, one per task axis [m; rad on rx, ry, rz]; default the Table 1 step "
-                            "(0 rad on rotational axes)")
+        p.add_argument("--step", metavar="DX,DY",
+                       help="step from the initial tip position, one per task axis [m; rad on rx, ry, rz]; default "
+                            "the Table 1 step (0 rad on rotational axes)")
         p.add_argument("--horizon", metavar="SECONDS", help="simulated time [s]; default 2")
         p.add_argument("--T", metavar="SECONDS", help="sampling period [s]; default 0.001")
         p.add_argument("--dt", metavar="SECONDS", help="RK4 step [s], dividing T; default T")
