@@ -3,9 +3,9 @@
 Each RK4 stage calls the compiled dynamics (:class:`~oscarm.runtime.CompiledModel`, parametric
 variant) and computes Eq. 19 with numpy. It is slow (tens of microseconds a step) and exists to
 be read and to check the generated loop against (tests/test_closed_loop.py). It covers the
-controllers, modes, references, disturbances, pseudo-inverses, rotational task axes, the passive base and the measurement realism
-(noise, quantisation, one-sample delay, torque limits) of
-:class:`~oscarm.experiment.Experiment`.
+controllers, modes, references, disturbances (the streamed ones too), pseudo-inverses,
+rotational task axes, the passive base and the measurement realism (noise, quantisation,
+one-sample delay, torque limits) of :class:`~oscarm.experiment.Experiment`.
 """
 
 from __future__ import annotations
@@ -194,7 +194,7 @@ def measure(experiment: Experiment, q: np.ndarray, v: np.ndarray, noise_k: np.nd
 
 
 def simulate_reference(experiment: Experiment, gains: np.ndarray, model, p_plant, p_ctrl, s0, H0, x_eq, base,
-                       noise: np.ndarray | None = None, *, passive=None, excited: int | None = None):
+                       noise: np.ndarray | None = None, *, passive=None, excited: int | None = None, excitation=None):
     """Run one design; returns (states (N+1, ns), obs dict of arrays over the N+1 samples).
 
     ``model`` is the parametric CompiledModel; ``gains`` the kernel's gain vector; ``s0`` the
@@ -203,7 +203,9 @@ def simulate_reference(experiment: Experiment, gains: np.ndarray, model, p_plant
     each sample, needed when ``experiment.noise_std > 0``; ``base`` the base coordinate (or
     coordinates) and ``x_eq`` its equilibrium; ``passive`` the coordinates without an actuator
     (default: the base's with ``experiment.passive_base``, else none); ``excited`` the
-    coordinate impulse and sine act on (default the first base coordinate).
+    coordinate impulse and sine act on (default the first base coordinate); ``excitation`` the
+    streamed one (an :class:`~oscarm.runtime.excitation.Excitation`, evaluated at each RK4
+    stage's own time: force on the base joints and the pull K x_a + D xdot_a of the moving anchor).
     """
     realism = experiment.quantization or experiment.noise_std or experiment.delay
     if realism and experiment.mode != "sampled":
@@ -222,8 +224,19 @@ def simulate_reference(experiment: Experiment, gains: np.ndarray, model, p_plant
     rotational = split_task_axes(task_axes)[1]
     task = Task(task_axes, model.tip_placement(np.asarray(s0[:nq], float), p=p_plant)[:3, :3] if rotational else None)
 
+    def streamed(t):
+        if excitation is None:
+            return 0.0
+        nb = len(bases)
+        force, anchor, rate = np.split(excitation.at(t), 3)
+        out = np.zeros(nq)
+        out[bases] = force
+        x_a, v_a = np.zeros(nq), np.zeros(nq)
+        x_a[bases], v_a[bases] = anchor[:nb], rate[:nb]
+        return out + K @ x_a + D @ v_a
+
     def accel(q, v, tau, t):
-        return model.aba(q, v, tau - K @ q - D @ v + B * base_force(experiment, t), p=p_plant)
+        return model.aba(q, v, tau - K @ q - D @ v + B * base_force(experiment, t) + streamed(t), p=p_plant)
 
     dt, n_sub, T = experiment.dt, experiment.substeps, experiment.T
     s = np.array(s0, dtype=float)

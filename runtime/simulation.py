@@ -35,7 +35,7 @@ import numpy as np
 from oscarm.checks import boolean, in_kind_range, nearest, thread_count
 from oscarm.coordinates import ROTATION_AXES, split_task_axes
 from oscarm.errors import InternalError, InvalidType, InvalidValue, OscarmError
-from oscarm.experiment import MAX_SUBSTEPS, Experiment, Gains, check_experiment
+from oscarm.experiment import MAX_SUBSTEPS, STREAMED_DISTURBANCES, Experiment, Gains, check_experiment
 from oscarm.manifest import (
     DIVERGED_JOINT,
     DIVERGED_NAN,
@@ -47,6 +47,7 @@ from oscarm.manifest import (
     read_manifest,
 )
 from oscarm.records import FrozenDict, finite_or_none, freeze, freeze_array
+from oscarm.runtime.excitation import BaseGeometry, Excitation, excitation_stream
 from oscarm.runtime.library import CompiledModel, open_library
 
 #: The most bytes of stored trajectories a run may ask for, whatever the machine: 4 GiB.
@@ -474,6 +475,11 @@ class ClosedLoop:
         self.base = self.bases[0]
         #: The base joint impulse and sine excitations act on.
         self.base_excited: str = info["base_excited"]
+        #: The base joints' world axes at the neutral pose and gravity's direction and parameter
+        #: (what a sea needs, :class:`oscarm.runtime.excitation.BaseGeometry`).
+        self.base_axes = freeze_array(info["base_axes"], dtype=float)
+        self.gravity_direction = freeze_array(info["gravity_direction"], dtype=float)
+        self.gravity_parameter: str = info["gravity_parameter"]
         #: The coordinates without an actuator (their effort is 0): the passive base's, or none.
         self.passive_joints: tuple[str, ...] = tuple(info["passive_joints"])
         self._inputs = tuple(info["inputs"])
@@ -618,6 +624,23 @@ class ClosedLoop:
         gains.check(allow_unstable)
         return np.ascontiguousarray(gains.as_array())
 
+    def excitation(self, experiment: Experiment, p_plant: np.ndarray | None = None) -> Excitation | None:
+        """The streamed excitation of ``experiment`` on this kernel's base (None for the kinds the
+        kernel computes itself), its data read and checked (:mod:`oscarm.runtime.excitation`).
+
+        ``p_plant``: the plant's parameters (the sea's dispersion uses their gravity; default
+        the kernel's)."""
+        if experiment.disturbance not in STREAMED_DISTURBANCES:
+            return None
+        values = dict(zip(self.parameter_names, np.asarray(p_plant, float))) if (
+            self.parametric and p_plant is not None) else dict(self.baked_parameters)
+        if not values:
+            values = dict(zip(self.parameter_names, self.default_parameters))
+        base = BaseGeometry(joints=self.base_joints, revolute=tuple(self.joint_types[b].startswith("R") for b in self.bases),
+                            axes=np.asarray(self.base_axes, dtype=float), gravity_direction=np.asarray(self.gravity_direction),
+                            gravity=float(values[self.gravity_parameter]))
+        return Excitation(experiment, base)
+
     def _prepare(self, experiment: Experiment, p_plant: np.ndarray) -> dict:
         """Initial state, reference and configuration for each plant parameter set (cached)."""
         key = (experiment, p_plant.tobytes())
@@ -669,11 +692,14 @@ class ClosedLoop:
             w = experiment.noise_std * rng.standard_normal((N + 1, self.layouts["w"].size))
         else:
             w = np.zeros((1, self.layouts["w"].size))
+        excitation = self.excitation(experiment, p_plant[0])
+        exc = excitation_stream(excitation, experiment) if excitation else np.zeros((1, 0))
         one = rows == 1
         prepared = {
             "rows": rows, "s0": s0, "x_eq": x_eq if len(bases) > 1 else x_eq[:, 0], "H0": H0, "pose": pose,
-            "inputs": {"w": w, "p_plant": p_plant[0] if one else p_plant, "p_ctrl": p_ctrl[0] if one else p_ctrl,
-                       "ref": ref[0] if one else ref, "cfg": cfg[0] if one else cfg},
+            "excitation": excitation.provenance if excitation else {"kind": experiment.disturbance},
+            "inputs": {"w": w, "exc": exc, "p_plant": p_plant[0] if one else p_plant,
+                       "p_ctrl": p_ctrl[0] if one else p_ctrl, "ref": ref[0] if one else ref, "cfg": cfg[0] if one else cfg},
         }
         self._prepared = (key, prepared)
         return prepared
@@ -797,6 +823,7 @@ class ClosedLoop:
                         "parameter_sets": p_plant.shape[0],
                         "path": path, "q0": dict(prep["pose"].q0), "q0_source": prep["pose"].source,
                         "base_joints": list(self.base_joints), "passive_joints": list(self.passive_joints),
+                        "excitation": prep["excitation"],
                         "base_units": {j: "rad" if self.joint_types[b].startswith("R") else "m"
                                        for j, b in zip(self.base_joints, self.bases)}},
             **trajectories,
@@ -833,6 +860,8 @@ class ClosedLoop:
         size = n_designs * samples * (self.layouts["obs"].size + self.layouts["state"].size) * 8 if store_trajectories else 0
         if experiment.noise_std > 0:
             size += samples * self.layouts["w"].size * 8
+        if experiment.disturbance in STREAMED_DISTURBANCES:
+            size += (2 * experiment.n_samples * experiment.substeps + 1) * len(self.base_joints) * 3 * 8
         return size
 
     def check_memory(self, n_designs: int, experiment: Experiment, store_trajectories: bool = True,
@@ -882,8 +911,19 @@ class ClosedLoop:
         for j, name in enumerate(self._inputs):
             a = np.ascontiguousarray(inputs[name], dtype=float)
             size = self.layouts[name].size
-            if a.shape[-1] != size:
+            if name != "exc" and a.shape[-1] != size:
                 raise OscarmError(f"closed loop input {name} must have {size} columns, got {a.shape}")
+            if name == "exc":
+                # The excitation at every RK4 stage time i dt/2 (oscarm.runtime.excitation): each
+                # sample advances 2 T/dt stage times, its sub-steps read 3 of them each.
+                if size:
+                    times = 2 * n_samples * experiment.substeps + 1
+                    if a.shape != (times, size // 3):
+                        raise OscarmError(f"the excitation stream must have shape ({times}, {size // 3}), got {a.shape}")
+                    s_sample[j] = 2 * experiment.substeps * (size // 3)
+                keep.append(a)
+                ptrs[j] = a.ctypes.data
+                continue
             if a.ndim == 2 and name == "w":
                 if a.shape[0] not in (1, n_samples + 1):
                     raise OscarmError("measurement noise must have one row per sample")

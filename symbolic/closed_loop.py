@@ -1,8 +1,8 @@
 """The closed loop as two CasADi Functions: controller (Eqs. 18-20, 31) + plant + RK4.
 
-``step(s, t, w, gains, p_plant, p_ctrl, ref, cfg, T) -> (s_next, obs)`` does a sample's work and
+``step(s, t, w, exc, gains, p_plant, p_ctrl, ref, cfg, T) -> (s_next, obs)`` does a sample's work and
 the first RK4 sub-step of dt: it reports the sample at t and advances the loop to t + dt;
-``substep(s, t, w, gains, p_plant, p_ctrl, ref, cfg, T, tau) -> s_next`` does one further
+``substep(s, t, w, exc, gains, p_plant, p_ctrl, ref, cfg, T, tau) -> s_next`` does one further
 sub-step of dt from t. The drivers call ``step`` once per sample and ``substep`` T / dt - 1
 times after it (a run-time count, so one kernel serves every dt; with the default dt = T they
 never call it). The plant is Pinocchio's model through the parametric functions at
@@ -15,6 +15,9 @@ Inputs (all column vectors; m task axes, nq joints, np parameters):
 - ``s``: [q, v, eps, yf, (q_prev, v_prev if delayed)], eps = integral of the controller's error
   (Eq. 18: the integral, not the printed e-dot), yf = the ZN filter state;
 - ``t``: time of the sample, s; ``w``: measurement noise [on q, on v] for this sample;
+- ``exc``: the streamed base excitation at the sub-step's start, middle and end (each
+  [force (nb), anchor (nb), anchor rate (nb)], :func:`oscarm.manifest.excitation_layout`;
+  empty unless the experiment streams one: :mod:`oscarm.runtime.excitation`);
 - ``gains``: [Kp (m), Kd (m), Ki (m)], or for ZN [ku (m), tu (m), N (m)];
 - ``ref``: [H0 (m), step (m), move_time, circle_radius, circle_period, R0 (9, row by row; only
   with rotational task axes)]. On a rotational axis (rx, ry, rz) H is the component of
@@ -52,7 +55,8 @@ import numpy as np
 from oscarm.coordinates import split_task_axes
 from oscarm.errors import OscarmError
 from oscarm.experiment import Experiment, zn_settings
-from oscarm.manifest import CFG, DIVERGED_JOINT, DIVERGED_NAN, DIVERGED_NONE, LOOP_INPUTS, Layout, base_bound_code, loop_layouts
+from oscarm.manifest import (CFG, DIVERGED_JOINT, DIVERGED_NAN, DIVERGED_NONE, EXCITATION_CHANNELS, LOOP_INPUTS,
+                             STREAMED_INPUTS, Layout, base_bound_code, loop_layouts)
 from oscarm.symbolic.codegen import render, write_sources
 from oscarm.symbolic.soa import emit_soa
 
@@ -197,6 +201,14 @@ def passive_base_law(ctrl, q, v, J, a, passive: tuple[int, ...], experiment: Exp
     return tau
 
 
+def kernel_layouts(description, experiment: Experiment, n_parameters: int) -> dict[str, Layout]:
+    """The layouts of the kernel of ``experiment`` on ``description`` (:func:`oscarm.manifest.loop_layouts`)."""
+    return loop_layouts(description.nq, len(description.task_rows), experiment.controller, experiment.delay,
+                        n_parameters, len(description.params.base_joints),
+                        bool(split_task_axes(description.params.task_axes)[1]),
+                        experiment.structural_key()["disturbance"] == "streamed")
+
+
 class _Model:
     """The terms one side of the loop (plant or controller) needs, as casadi calls."""
 
@@ -257,12 +269,14 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
     components = [description.task_rows[i] - 3 for i in rotation]
     experiment = experiment.resolve(task_axes, pmodel.effortLimit)
     plane = tuple(task_axes.index(a) for a in experiment.circle_axes) if experiment.circle_axes else (0, 1)
-    layouts = loop_layouts(nq, m, experiment.controller, delayed, npar, len(bases), bool(rotation))
+    streamed = experiment.structural_key()["disturbance"] == "streamed"
+    layouts = kernel_layouts(description, experiment, npar)
     S, G, R, F = layouts["state"].slices(), layouts["gains"], layouts["ref"].slices(), layouts["cfg"].slices()
 
     s = ca.SX.sym("s", layouts["state"].size)
     t = ca.SX.sym("t")
     w = ca.SX.sym("w", layouts["w"].size)
+    exc = ca.SX.sym("exc", layouts["exc"].size)
     gains = ca.SX.sym("gains", G.size)
     p_plant = ca.SX.sym("p_plant", npar)
     p_ctrl = ca.SX.sym("p_ctrl", npar)
@@ -283,7 +297,7 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
 
     def f_d(time):
         kind = experiment.disturbance
-        if kind == "none":
+        if kind not in ("impulse", "sine"):  # none, or a streamed excitation (streamed_force)
             return 0
         if kind == "impulse":
             start = c["disturbance_time"]
@@ -353,8 +367,24 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
             tau = ca.fmin(ca.fmax(tau, -limit), limit)
         return tau, e, dyf
 
-    def accel(q, v, tau, time):
-        force = tau - ca.mtimes(plant.K(), q) - ca.mtimes(plant.D(), v) + B * f_d(time)
+    nb = len(bases)
+    E = ca.DM.zeros(nq, nb)  # a base-joint vector into the coordinates
+    for k, b in enumerate(bases):
+        E[b, k] = 1.0
+    X = layouts["exc"].slices()
+
+    def streamed_force(stage: str):
+        """The streamed excitation's generalised force at a sub-step's stage (start, middle,
+        end): the force channels plus K x_a + D xdot_a, the spring and damper's pull toward the
+        moving anchor (they act on x - x_a, xdot - xdot_a)."""
+        if not streamed:
+            return 0
+        values = exc[X[stage]]
+        force, anchor, rate = (ca.mtimes(E, values[i * nb:(i + 1) * nb]) for i in range(len(EXCITATION_CHANNELS)))
+        return force + ca.mtimes(plant.K(), anchor) + ca.mtimes(plant.D(), rate)
+
+    def accel(q, v, tau, time, stage):
+        force = tau - ca.mtimes(plant.K(), q) - ca.mtimes(plant.D(), v) + B * f_d(time) + streamed_force(stage)
         return plant.aba(q, v, force)
 
     q, v = s[S["q"]], s[S["v"]]
@@ -363,24 +393,24 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
 
     def rk4_held(qk, vk, tau, t0):
         """One RK4 step of dt from t0 with the efforts tau held (sampled mode): (q, v) after it."""
-        k1q, k1v = vk, accel(qk, vk, tau, t0)
-        k2q, k2v = vk + dt / 2 * k1v, accel(qk + dt / 2 * k1q, vk + dt / 2 * k1v, tau, t0 + dt / 2)
-        k3q, k3v = vk + dt / 2 * k2v, accel(qk + dt / 2 * k2q, vk + dt / 2 * k2v, tau, t0 + dt / 2)
-        k4q, k4v = vk + dt * k3v, accel(qk + dt * k3q, vk + dt * k3v, tau, t0 + dt)
+        k1q, k1v = vk, accel(qk, vk, tau, t0, "start")
+        k2q, k2v = vk + dt / 2 * k1v, accel(qk + dt / 2 * k1q, vk + dt / 2 * k1v, tau, t0 + dt / 2, "middle")
+        k3q, k3v = vk + dt / 2 * k2v, accel(qk + dt / 2 * k2q, vk + dt / 2 * k2v, tau, t0 + dt / 2, "middle")
+        k4q, k4v = vk + dt * k3v, accel(qk + dt * k3q, vk + dt * k3v, tau, t0 + dt, "end")
         return qk + dt / 6 * (k1q + 2 * k2q + 2 * k3q + k4q), vk + dt / 6 * (k1v + 2 * k2v + 2 * k3v + k4v)
 
-    def rhs(z, time):
+    def rhs(z, time, stage):
         """The continuous-mode state's derivative: the controller evaluated at z itself."""
         qz, vz = z[S["q"]], z[S["v"]]
         tau_z, e_z, dyf_z = controller(qz, vz, z[S["eps"]], z[S["yf"]], time)
-        return ca.vertcat(vz, accel(qz, vz, tau_z, time), e_z, dyf_z)
+        return ca.vertcat(vz, accel(qz, vz, tau_z, time, stage), e_z, dyf_z)
 
     def rk4_continuous(z, t0):
         """One RK4 step of dt from t0 of the whole continuous-mode state."""
-        k1 = rhs(z, t0)
-        k2 = rhs(z + dt / 2 * k1, t0 + dt / 2)
-        k3 = rhs(z + dt / 2 * k2, t0 + dt / 2)
-        k4 = rhs(z + dt * k3, t0 + dt)
+        k1 = rhs(z, t0, "start")
+        k2 = rhs(z + dt / 2 * k1, t0 + dt / 2, "middle")
+        k3 = rhs(z + dt / 2 * k2, t0 + dt / 2, "middle")
+        k4 = rhs(z + dt * k3, t0 + dt, "end")
         return z + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
     if experiment.mode == "sampled":
@@ -437,7 +467,7 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
     parts = {"H": H_true, "Hd": Hd, "e": e_true, "tau": tau_obs, "base": base_rel,
              "bad": bad, "progress": progress, "outside": outside}
     obs = ca.vertcat(*(parts[name] for name in layouts["obs"].names))
-    inputs, names = [s, t, w, gains, p_plant, p_ctrl, ref, cfg, T], ["s", "t", *LOOP_INPUTS, "T"]
+    inputs, names = [s, t, w, exc, gains, p_plant, p_ctrl, ref, cfg, T], ["s", "t", *LOOP_INPUTS, "T"]
     step = ca.Function("step", inputs, [s_next, obs], names, ["s_next", "obs"])
     if experiment.mode == "continuous":
         # Every sub-step is the step itself (the controller in each RK4 stage), its observations
@@ -453,9 +483,9 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
 #: Lanes of the vectorised driver: 8 doubles fill an AVX-512 register.
 SIMD_WIDTH = 8
 #: Inputs of ``step`` and ``substep`` that stay fixed over a design's samples (gains, p_plant,
-#: p_ctrl, ref, cfg, T): the fast and scalar paths compute what depends on them alone once per
+#: p_ctrl, ref, cfg, T; not the streamed w and exc): the fast and scalar paths compute what depends on them alone once per
 #: design, for each of the two.
-INVARIANT_INPUTS = (3, 4, 5, 6, 7, 8)
+INVARIANT_INPUTS = tuple(range(2 + STREAMED_INPUTS, 3 + len(LOOP_INPUTS)))
 #: The dynamics a kernel folder carries besides its step, parametric like it: what the runtime
 #: needs to put the plant at static equilibrium (K, g), the reference at the tip (tip, and
 #: tip_placement for the start orientation R0 of rotational task axes) and to
@@ -488,7 +518,10 @@ def loop_drivers(step: ca.Function, substep: ca.Function,
     for fn, want in ((step, expected), (substep, [*expected, nq])):  # the sub-step's held tau last
         if [fn.size1_in(k) for k in range(fn.n_in())] != want or fn.size1_out(0) != layouts["state"].size:
             raise OscarmError(f"the closed-loop {fn.name()}'s inputs do not match their layouts")
-    defines = [f"#define OSC_NS {layouts['state'].size}", f"#define OSC_NOBS {layouts['obs'].size}",
+    stage = layouts["exc"].size // 3  # one stage time's channels (0: no stream)
+    defines = [f"#define OSC_NSTREAM {STREAMED_INPUTS}", f"#define OSC_IN_EXC {LOOP_INPUTS.index('exc')}",
+               f"#define OSC_EXC_SUB {2 * stage}",
+               f"#define OSC_NS {layouts['state'].size}", f"#define OSC_NOBS {layouts['obs'].size}",
                f"#define OSC_NMET {layouts['metrics'].size}", f"#define OSC_DIVERGED_NAN {DIVERGED_NAN}"]
     for layout, prefix in (("obs", "OSC_OBS"), ("metrics", "OSC_MET")):
         defines += [f"#define {prefix}_{block.upper()} {sl.start}" for block, sl in layouts[layout].slices().items()]
@@ -549,9 +582,7 @@ def write_loop_sources(symbolic, experiment: Experiment, folder) -> dict:
     step = loop["step"]
     description = symbolic.description
     experiment = experiment.resolve(description.params.task_axes, description.pinocchio_model().effortLimit)
-    layouts = loop_layouts(description.nq, len(description.task_rows), experiment.controller, experiment.delay,
-                           len(symbolic.parameter_names), len(description.params.base_joints),
-                           bool(split_task_axes(description.params.task_axes)[1]))
+    layouts = kernel_layouts(description, experiment, len(symbolic.parameter_names))
     drivers, hoisted = loop_drivers(step, loop["substep"], layouts)
     functions = {**loop, **{name: symbolic.functions[name] for name in START_FUNCTIONS}}
     table = write_sources(functions, folder, batch=START_FUNCTIONS, extra_c=drivers)
@@ -568,6 +599,10 @@ def write_loop_sources(symbolic, experiment: Experiment, folder) -> dict:
             "model_error": dict(experiment.model_error) if not symbolic.parametric else None,
             "base_joints": list(description.params.base_joints),
             "base_excited": description.params.base_excited,
+            # What a sea needs to know of the base (oscarm.runtime.excitation.BaseGeometry).
+            "base_axes": [[float(x) for x in axis] for axis in description.base_axes()],
+            "gravity_direction": [float(x) for x in description.params.gravity_direction],
+            "gravity_parameter": description.params.gravity_parameter,
             "passive_joints": [description.joint_names[i] for i in passive_coordinates(description, experiment)],
             # Position limits per coordinate (None: none) and the parameter file's start pose.
             "limits": {"lower": [finite(x) for x in pmodel.lowerPositionLimit],

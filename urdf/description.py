@@ -429,6 +429,22 @@ class ModelDescription:
         model.lowerPositionLimit, model.upperPositionLimit = lower, upper
         return model
 
+    def base_axes(self) -> np.ndarray:
+        """Each base joint's axis in the world frame at the neutral pose, shape (nb, 3): the
+        direction it slides along (prismatic) or turns about (revolute), a unit vector."""
+        import pinocchio as pin
+
+        model = self.pinocchio_model()
+        data = model.createData()
+        pin.computeJointJacobians(model, data, pin.neutral(model))
+        axes = []
+        for name in self.params.base_joints:
+            joint = model.getJointId(name)
+            column = pin.getJointJacobian(model, data, joint, pin.LOCAL_WORLD_ALIGNED)[:, model.joints[joint].idx_v]
+            axis = column[3:] if np.linalg.norm(column[3:]) > 0.5 else column[:3]
+            axes.append(axis / np.linalg.norm(axis))
+        return np.array(axes)
+
     @cached_property
     def _model(self):
         """Every joint with its own type (mimic joints too): the bridge's view."""

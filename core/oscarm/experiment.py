@@ -31,7 +31,11 @@ from oscarm.records import FrozenDict, freeze_array
 CONTROLLERS = ("cctc", "zn")
 MODES = ("sampled", "continuous")
 REFERENCES = ("step", "quintic", "circle")
-DISTURBANCES = ("none", "impulse", "sine")
+#: Base excitations: none, the closed forms the kernel computes (Eq. 1's impulse and sine), and
+#: the ones it reads as a stream of values at the RK4 stage times (:mod:`oscarm.runtime.excitation`).
+STREAMED_DISTURBANCES = ("force", "anchor", "anchor-sines", "sea")
+DISTURBANCES = ("none", "impulse", "sine", *STREAMED_DISTURBANCES)
+SEA_SPECTRA = ("jonswap", "pm")
 PSEUDO_INVERSES = ("pinv", "dls", "dynamic")
 #: The step of Tables 1-2 (metres, X and Y from the initial tip position): the least-squares
 #: fit of the exact-CCTC error RMS over 2 s at T = 1 ms to the x_j columns of Tables 1 and 2
@@ -116,6 +120,25 @@ class Experiment:
         on a revolute one): ``"impulse"`` is a force ``disturbance_amplitude`` (N)
         during [``disturbance_time``, ``disturbance_time`` + ``impulse_width``); ``"sine"`` is
         ``disturbance_amplitude`` sin(2 pi ``disturbance_frequency`` t).
+        The streamed kinds (:mod:`oscarm.runtime.excitation`, README "Base motion from data"):
+        ``"force"`` and ``"anchor"`` read a CSV time series (``disturbance_file``) of forces
+        on, or anchor motion of, base joints; ``"anchor-sines"`` moves anchors by
+        ``anchor_sines``; ``"sea"`` moves them with a seeded sea state (``sea_*``). The
+        controller does not know them.
+    disturbance_file : str, optional
+        The CSV of ``"force"`` and ``"anchor"``: header ``t [s],joint,value [UNIT]``.
+    anchor_sines : tuple of (str, float, float, float)
+        ``(joint, amplitude, frequency, phase)`` per sine of ``"anchor-sines"``: the anchor of
+        that base joint moves by amplitude sin(2 pi frequency t + phase); m or rad, Hz, rad.
+    sea_spectrum : {"jonswap", "pm"}
+        The sea's spectrum: JONSWAP (gamma = 3.3) or Pierson-Moskowitz.
+    sea_Hs, sea_Tp : float
+        Significant wave height, m, and peak period, s (both > 0).
+    sea_seed : int
+        Seed of the 200 components' phases.
+    sea_heading : float
+        Direction the waves travel, rad, in the horizontal plane from its first axis (the world
+        x axis when gravity is along z).
     initial_base_offset, initial_base_velocity : float or tuple of float
         Initial base displacement from static equilibrium (m) and base velocity (m/s); rad and
         rad/s on a revolute base joint. One number acts on the excited base joint (the others
@@ -197,6 +220,13 @@ class Experiment:
     disturbance_time: float = 0.5
     disturbance_frequency: float = 2.7
     impulse_width: float = 0.01
+    disturbance_file: str | None = None
+    anchor_sines: tuple[tuple[str, float, float, float], ...] = ()
+    sea_spectrum: str = "jonswap"
+    sea_Hs: float = 0.5
+    sea_Tp: float = 6.0
+    sea_seed: int = 0
+    sea_heading: float = 0.0
     initial_base_offset: float | tuple[float, ...] = 0.0
     initial_base_velocity: float | tuple[float, ...] = 0.0
     initial_joints: Mapping[str, float] = field(default_factory=dict)
@@ -251,6 +281,19 @@ class Experiment:
                 if len(value) == 0:
                     raise InvalidValue(f"experiment field {name} needs one number or one per base joint (got none)")
                 object.__setattr__(self, name, tuple(checks.number(x, f"experiment field {name}") for x in value))
+        if isinstance(self.disturbance_file, Path):
+            object.__setattr__(self, "disturbance_file", str(self.disturbance_file))
+        if not isinstance(self.anchor_sines, (list, tuple)):
+            raise InvalidType(f"anchor_sines must be a list of (joint, amplitude, frequency, phase) (got {self.anchor_sines!r})")
+        sines = []
+        for entry in self.anchor_sines:
+            if not isinstance(entry, (list, tuple)) or len(entry) != 4:
+                raise InvalidValue(f"an anchor sine is (joint, amplitude, frequency, phase) (got {entry!r})")
+            joint, *numbers = entry
+            sines.append((checks.string(joint, "an anchor sine's joint"),
+                          *(checks.number(x, f"anchor sine {joint!r}: {what}")
+                            for x, what in zip(numbers, ("amplitude", "frequency", "phase")))))
+        object.__setattr__(self, "anchor_sines", tuple(sines))
         limit = self.torque_limit
         if isinstance(limit, str):
             if limit != "urdf":
@@ -311,7 +354,8 @@ class Experiment:
             "reference": self.reference,
             # The plane of a circle picks the code's rows (None where there is no circle).
             "circle_axes": list(self.circle_axes) if self.reference == "circle" and self.circle_axes else None,
-            "disturbance": self.disturbance,
+            # The streamed kinds share one kernel: it reads whatever the stream holds.
+            "disturbance": "streamed" if self.disturbance in STREAMED_DISTURBANCES else self.disturbance,
             "pseudo_inverse": self.pseudo_inverse,
             "cancel_spring": self.cancel_spring,
             "cancel_damper": self.cancel_damper,
@@ -352,14 +396,14 @@ class Experiment:
     def validate(self) -> None:
         """Raise OscarmError with a one-line message for any inconsistent field."""
         choice = {"controller": CONTROLLERS, "mode": MODES, "reference": REFERENCES,
-                  "disturbance": DISTURBANCES, "pseudo_inverse": PSEUDO_INVERSES,
+                  "disturbance": DISTURBANCES, "pseudo_inverse": PSEUDO_INVERSES, "sea_spectrum": SEA_SPECTRA,
                   "estimate": ("model", "paper-printed", "paper-corrected")}
         for name, options in choice.items():
             checks.choice(getattr(self, name), options, name.replace("_", " "))
         for f in fields(self):
             value = getattr(self, f.name)
             if f.name in choice or f.name in ("cancel_spring", "cancel_damper", "delay", "passive_base",
-                                              "circle_axes") or (
+                                              "circle_axes", "disturbance_file", "anchor_sines") or (
                     value is None and f.name == "step"):
                 continue
             if f.name == "torque_limit" and value == "urdf":
@@ -376,6 +420,23 @@ class Experiment:
         for name in ("cancel_spring", "cancel_damper", "delay", "passive_base"):
             checks.boolean(getattr(self, name), f"experiment field {name}")
         checks.integer(self.noise_seed, "noise_seed", minimum=0)
+        checks.integer(self.sea_seed, "sea_seed", minimum=0)
+        if self.disturbance in ("force", "anchor"):
+            if not isinstance(self.disturbance_file, str) or not self.disturbance_file:
+                raise InvalidValue(f"disturbance {self.disturbance!r} reads a CSV: give disturbance_file "
+                                   f"(--disturbance {self.disturbance}:PATH)")
+        elif self.disturbance_file is not None:
+            raise InvalidValue(f"disturbance_file is read by the force and anchor disturbances, not {self.disturbance!r}")
+        if self.disturbance == "anchor-sines" and not self.anchor_sines:
+            raise InvalidValue("disturbance 'anchor-sines' needs anchor_sines: (joint, amplitude, frequency, phase), ...")
+        if self.anchor_sines and self.disturbance != "anchor-sines":
+            raise InvalidValue(f"anchor_sines move the anchors with disturbance 'anchor-sines', not {self.disturbance!r}")
+        for name in ("sea_Hs", "sea_Tp"):
+            if not getattr(self, name) > 0:
+                raise InvalidValue(f"{name} must be > 0 (got {getattr(self, name):g})")
+        for joint, _, frequency, _ in self.anchor_sines:
+            if not frequency >= 0:
+                raise InvalidValue(f"anchor sine {joint!r}: frequency must be >= 0 Hz (got {frequency:g})")
         if not self.horizon > 0:
             raise InvalidValue(f"horizon must be > 0 s (got {self.horizon:g})")
         if not self.T > 0 or not self.dt > 0:

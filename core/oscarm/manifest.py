@@ -293,7 +293,13 @@ class Layout:
 
 #: The closed-loop step's inputs after the state s and the time t, in the order of the C
 #: drivers' input array (``in[j]``). Every layout below is one of them or an output.
-LOOP_INPUTS = ("w", "gains", "p_plant", "p_ctrl", "ref", "cfg")
+LOOP_INPUTS = ("w", "exc", "gains", "p_plant", "p_ctrl", "ref", "cfg")
+#: The first inputs are streamed (a value per sample, or per sub-step for ``exc``); the drivers
+#: refresh them as they go and hoist what depends on the others alone.
+STREAMED_INPUTS = 2
+#: The streamed excitation's channels per base joint at one time: a force on the joint (N, N m),
+#: its spring's anchor and the anchor's rate (m, m/s; rad, rad/s).
+EXCITATION_CHANNELS = ("force", "anchor", "anchor_rate")
 
 #: Numeric options of the loop, in the order of the ``cfg`` input (one value each, but
 #: ``torque_limit``: one per actuator, and ``x_eq`` and ``base_bound``: one per base joint).
@@ -325,6 +331,13 @@ def state_layout(nq: int, m: int, delayed: bool) -> Layout:
 def noise_layout(nq: int) -> Layout:
     """Measurement noise of one sample: on q, then on v."""
     return Layout.of(("on_q", nq), ("on_v", nq))
+
+
+def excitation_layout(nb: int, streamed: bool) -> Layout:
+    """A sub-step's excitation: the :data:`EXCITATION_CHANNELS` of every base joint at its start,
+    middle and end (RK4's stage times), or nothing when the experiment streams none."""
+    size = len(EXCITATION_CHANNELS) * nb if streamed else 0
+    return Layout.of(("start", size), ("middle", size), ("end", size))
 
 
 def gains_layout(m: int, controller: str) -> Layout:
@@ -364,12 +377,14 @@ def metrics_layout(m: int, nq: int, nb: int = 1) -> Layout:
 
 
 def loop_layouts(nq: int, m: int, controller: str, delayed: bool, n_parameters: int, nb: int = 1,
-                 rotation: bool = False) -> dict[str, Layout]:
+                 rotation: bool = False, streamed: bool = False) -> dict[str, Layout]:
     """Every layout of one closed-loop kernel, by name (as the manifest records them); ``nb``
-    base joints; ``rotation``: whether a task axis is rotational."""
+    base joints; ``rotation``: whether a task axis is rotational; ``streamed``: whether the
+    kernel reads a streamed excitation."""
     return {
         "state": state_layout(nq, m, delayed),
         "w": noise_layout(nq),
+        "exc": excitation_layout(nb, streamed),
         "gains": gains_layout(m, controller),
         # Empty for a baked kernel, whose parameters are compiled in.
         "p_plant": Layout((("p", n_parameters),)),

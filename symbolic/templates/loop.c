@@ -17,7 +17,9 @@ static const int osc_in_size[OSC_NIN] = {@INSIZES@};
 
 /* Everything a driver needs, in one struct (oscarm.runtime.simulation mirrors it in ctypes and
    checks its size against oscarm_loop_args_size() when it loads the kernel).
-   Input j of design d at sample k is in[j] + d * stride_design[j] + k * stride_sample[j]. */
+   Input j of design d at sample k is in[j] + d * stride_design[j] + k * stride_sample[j]; the
+   first OSC_NSTREAM inputs are streamed (w per sample, exc per sub-step: sub-step j_sub of the
+   sample reads OSC_EXC_SUB * j_sub values further on, its stage times' excitation). */
 typedef struct {
   long long n_designs;            /* designs in the batch */
   long long n_samples;            /* N: samples after t = 0 */
@@ -181,6 +183,9 @@ CASADI_SYMBOL_EXPORT int oscarm_simulate(const oscarm_loop_args* job) {
         arg[0] = s_next; arg[1] = &t_sub; res[0] = s_sub;
         for (j_sub = 1; j_sub < substeps; ++j_sub) {
           t_sub = t + (double)j_sub * dt;
+          /* The streamed excitation at this sub-step's stage times: OSC_EXC_SUB further on. */
+          arg[2 + OSC_IN_EXC] = in[OSC_IN_EXC] + d * stride_design[OSC_IN_EXC] + k * stride_sample[OSC_IN_EXC]
+                                + j_sub * OSC_EXC_SUB;
           if (oscarm_substep(arg, res, iw, w, 0)) { acc.diverged = 1; acc.diverged_at = t + T; acc.reason = OSC_DIVERGED_NAN; break; }
           memcpy(s_next, s_sub, sizeof(s_next));
         }

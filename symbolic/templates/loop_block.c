@@ -53,7 +53,7 @@ static void osc_run_block@W@(const oscarm_loop_args* job, long long d0, long lon
     int refresh = 0;
     for (j = 0; j < OSC_NIN; ++j)
       if (stride_sample[j] && k > 0) {
-        refresh |= j > 0; /* every input but w is hoisted */
+        refresh |= j >= OSC_NSTREAM; /* every input but the streamed w and exc is hoisted */
         for (l = 0; l < @W@; ++l) {
           long long d = d0 + (l < lanes ? l : lanes - 1);
           for (i = 0; i < osc_in_size[j]; ++i) inbuf[j][i * @W@ + l] = in[j][d * stride_design[j] + k * stride_sample[j] + i];
@@ -106,6 +106,13 @@ static void osc_run_block@W@(const oscarm_loop_args* job, long long d0, long lon
        as when they were unrolled into the step (a NaN carries through RK4's sums). */
     for (long long j_sub = 1; j_sub < substeps; ++j_sub) {
       for (l = 0; l < @W@; ++l) t_sub[l] = t + (double)j_sub * dt;
+      if (OSC_EXC_SUB && stride_sample[OSC_IN_EXC]) /* the excitation at this sub-step's stage times */
+        for (l = 0; l < @W@; ++l) {
+          long long d = d0 + (l < lanes ? l : lanes - 1);
+          for (i = 0; i < osc_in_size[OSC_IN_EXC]; ++i)
+            inbuf[OSC_IN_EXC][i * @W@ + l] = in[OSC_IN_EXC][d * stride_design[OSC_IN_EXC] + k * stride_sample[OSC_IN_EXC]
+                                                            + j_sub * OSC_EXC_SUB + i];
+        }
       oscarm_loop_substep_soa@W@(sub_args, sub_outs, sub_invariant);
       memcpy(s_next, s_sub, sizeof(s_next));
     }
