@@ -55,8 +55,18 @@ import numpy as np
 from oscarm.coordinates import split_task_axes
 from oscarm.errors import OscarmError
 from oscarm.experiment import Experiment, zn_settings
-from oscarm.manifest import (CFG, DIVERGED_JOINT, DIVERGED_NAN, DIVERGED_NONE, EXCITATION_CHANNELS, LOOP_INPUTS,
-                             STREAMED_INPUTS, Layout, base_bound_code, loop_layouts)
+from oscarm.manifest import (
+    CFG,
+    DIVERGED_JOINT,
+    DIVERGED_NAN,
+    DIVERGED_NONE,
+    EXCITATION_CHANNELS,
+    LOOP_INPUTS,
+    STREAMED_INPUTS,
+    Layout,
+    base_bound_code,
+    loop_layouts,
+)
 from oscarm.symbolic.codegen import render, write_sources
 from oscarm.symbolic.soa import emit_soa
 

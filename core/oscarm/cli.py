@@ -181,7 +181,7 @@ def _vector_option(text, name, m):
 #: Experiment fields settable by flag: flag name -> (field, type).
 EXPERIMENT_FLAGS = {
     "horizon": ("horizon", float), "T": ("T", float), "dt": ("dt", float), "mode": ("mode", str),
-    "reference": ("reference", str), "disturbance": ("disturbance", str), "controller": ("controller", str),
+    "reference": ("reference", str), "disturbance": ("disturbance", "disturbance"), "controller": ("controller", str),
     "pseudo_inverse": ("pseudo_inverse", str), "null_space_gain": ("null_space_gain", float),
     "base_damping_gain": ("base_damping_gain", float),
     "estimate": ("estimate", str), "initial_base_offset": ("initial_base_offset", "per_base"),
@@ -193,7 +193,7 @@ EXPERIMENT_FLAGS = {
 
 def _experiment(args, description):
     """The Experiment of ``--config`` and the experiment flags (flags win), and the config's [gains]."""
-    from oscarm.experiment import experiment_from_mapping, load_experiment, parse_model_error
+    from oscarm.experiment import disturbance_fields, experiment_from_mapping, load_experiment, parse_model_error
 
     fields: dict = {}
     gains_table: dict = {}
@@ -220,6 +220,9 @@ def _experiment(args, description):
                     raise InvalidValue(f"--{flag.replace('_', '-')} expects a number, or one per base joint "
                                        f"(got {value!r})") from None
                 value = tuple(values) if len(values) > 1 else values[0]
+            elif kind == "disturbance":
+                fields.update(disturbance_fields(value))
+                continue
             elif kind in (float, int):
                 try:
                     value = kind(value)
@@ -747,7 +750,9 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--dt", metavar="SECONDS", help="RK4 step [s], dividing T; default T")
         p.add_argument("--mode", metavar="sampled|continuous", help="controller mode; default sampled")
         p.add_argument("--reference", metavar="step|quintic|circle", help="reference; default step")
-        p.add_argument("--disturbance", metavar="none|impulse|sine", help="base excitation; default none")
+        p.add_argument("--disturbance", metavar="KIND",
+                       help="base excitation: none (default), impulse, sine, force:CSV, anchor:CSV, "
+                            "anchor-sines:JOINT:AMP:FREQ:PHASE[;...], sea:jonswap|pm:HS:TP:SEED[:HEADING]")
         p.add_argument("--controller", metavar="cctc|zn", help="outer loop: PID of Eq. 18 or ZN of Eq. 31")
         p.add_argument("--pseudo-inverse", dest="pseudo_inverse", metavar="pinv|dls|dynamic", help="J+ of Eq. 13 or alternatives")
         p.add_argument("--null-space-gain", dest="null_space_gain", metavar="KN", help="null-space damping K_n [1/s]; default 0")

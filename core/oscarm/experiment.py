@@ -614,6 +614,46 @@ def ziegler_nichols(ku: float, tu: float) -> dict[str, float]:
     return {"kc": kc, "Ti": Ti, "Td": Td, "Kp": kc, "Ki": kc / Ti, "Kd": kc * Td}
 
 
+def disturbance_fields(spec: str) -> dict:
+    """The experiment fields of a ``--disturbance`` specification.
+
+    ``none``, ``impulse``, ``sine``; ``force:PATH`` and ``anchor:PATH`` (a CSV);
+    ``anchor-sines:JOINT:AMP:FREQ:PHASE[;JOINT:AMP:FREQ:PHASE...]`` (m or rad, Hz, rad);
+    ``sea:SPECTRUM:HS:TP:SEED[:HEADING]`` (jonswap or pm, m, s, an integer, rad). The fields of
+    the other kinds are reset, so a flag replaces a config file's excitation whole.
+    """
+    spec = checks.string(spec, "--disturbance").strip()
+    kind, _, rest = spec.partition(":")
+    out: dict = {"disturbance": kind, "disturbance_file": None, "anchor_sines": ()}
+    usage = ("--disturbance expects none, impulse, sine, force:PATH, anchor:PATH, "
+             "anchor-sines:JOINT:AMP:FREQ:PHASE[;...] or sea:SPECTRUM:HS:TP:SEED[:HEADING]")
+    if kind in ("none", "impulse", "sine"):
+        if rest:
+            raise InvalidValue(f"{usage} (got {spec!r}: {kind} takes no ':' part)")
+        return out
+    if kind in ("force", "anchor"):
+        if not rest:
+            raise InvalidValue(f"{usage} (got {spec!r}: the CSV's path is missing)")
+        return dict(out, disturbance_file=rest)
+    try:
+        if kind == "anchor-sines":
+            sines = []
+            for item in rest.split(";"):
+                joint, amplitude, frequency, phase = item.split(":")
+                sines.append((joint.strip(), float(amplitude), float(frequency), float(phase)))
+            return dict(out, anchor_sines=tuple(sines))
+        if kind == "sea":
+            parts = rest.split(":")
+            if len(parts) not in (4, 5):
+                raise ValueError
+            spectrum, hs, tp, seed, *heading = parts
+            return dict(out, sea_spectrum=spectrum.strip(), sea_Hs=float(hs), sea_Tp=float(tp), sea_seed=int(seed),
+                        **({"sea_heading": float(heading[0])} if heading else {}))
+    except ValueError:
+        raise InvalidValue(f"{usage} (got {spec!r})") from None
+    raise InvalidValue(f"{usage} (got {spec!r})")
+
+
 _TUPLE_FIELDS = {"step"}
 _MAPPING_FIELDS = {"initial_joints", "model_error"}
 

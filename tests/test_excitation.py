@@ -1,0 +1,225 @@
+"""Base excitation from data (README, "Base motion from data"): force and anchor CSVs, anchor
+sines and a seeded sea state, streamed to the kernel at every RK4 stage time.
+
+References: the kernel's own closed-form sine of Eq. 1 (an anchor moving by A sin through a
+spring K, undamped, is the force K A sin), the closed-form integral of the Pierson-Moskowitz
+spectrum (Hs^2/16 over (0, inf); its share in the band [0.3, 3] omega_p), SciPy's quadrature
+of the JONSWAP spectrum, the issue's recipe for the sea's components, and the plain-Python
+reference loop (runtime/reference_loop.py) for the compiled kernel.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.integrate import quad
+from test_bad_input import assert_one_line_error, run_cli
+
+import oscarm
+from oscarm.errors import InvalidValue
+from oscarm.experiment import Experiment, disturbance_fields
+from oscarm.runtime.excitation import BaseGeometry, Excitation, sea_components, sea_gains, spectral_density
+from oscarm.runtime.reference_loop import simulate_reference
+from oscarm.simulation import Simulator
+
+FIXTURES = Path(__file__).parent / "fixtures"
+HEAVE_PITCH = str(FIXTURES / "heave_pitch_2r.toml")
+A, F = 0.002, 2.7  # an anchor's amplitude (m) and frequency (Hz)
+UNDAMPED = {"Cb": 0.0}
+
+
+def _write_csv(path: Path, unit: str, rows) -> str:
+    lines = (f"{float(t)!r},{joint},{float(value)!r}\n" for t, joint, value in rows)
+    path.write_text(f"t [s],joint,value [{unit}]\n" + "".join(lines))
+    return str(path)
+
+
+def _stage_times(experiment: Experiment) -> np.ndarray:
+    return np.arange(2 * experiment.n_samples * experiment.substeps + 1) * (experiment.dt / 2)
+
+
+@pytest.mark.parametrize("mode, dt", [("sampled", 1e-3), ("sampled", 2.5e-4), ("continuous", 5e-4)])
+def test_an_anchor_sine_through_an_undamped_spring_is_the_kernels_sine_force(mode, dt):
+    """x_a = A sin(2 pi f t) pulls through K as the force K A sin(2 pi f t): the streamed run
+    equals the closed-form sine of Eq. 1 to rounding, with sub-steps (each reads its own stage
+    times) and in both modes."""
+    options = dict(horizon=0.6, mode=mode, dt=dt)
+    anchor = Simulator(Experiment(disturbance="anchor-sines", anchor_sines=[("x_b", A, F, 0.0)], **options), None,
+                       UNDAMPED)
+    Kb = anchor.description.params.values()["Kb"]
+    sine = Simulator(Experiment(disturbance="sine", disturbance_amplitude=Kb * A, disturbance_frequency=F, **options),
+                     None, UNDAMPED)
+    streamed, closed = anchor.run(), sine.run()
+    assert np.abs(closed.q[0] - Simulator(Experiment(**options), None, UNDAMPED).run().q[0]).max() > 1e-5  # it acts
+    for path in ("fast", "scalar", "reference"):
+        run = streamed if path == "fast" else anchor.run(path=path)
+        assert np.abs(run.q[0] - closed.q[0]).max() <= 1e-12, path
+        assert np.abs(run.e[0] - closed.e[0]).max() <= 1e-12, path
+
+
+@pytest.mark.parametrize("kind, unit", [("force", "N"), ("anchor", "m")])
+def test_a_csv_sampled_at_the_stage_times_reproduces_the_closed_form(tmp_path, kind, unit):
+    """Linear interpolation returns a CSV's own values at its times: a force (or an undamped
+    anchor) tabulated at the stage times i dt/2 gives the closed-form sine's run."""
+    experiment = Experiment(horizon=0.5, dt=5e-4)
+    t = _stage_times(experiment)
+    sim = Simulator(Experiment(horizon=0.5, dt=5e-4, disturbance="sine", disturbance_amplitude=1.6,
+                               disturbance_frequency=F), None, UNDAMPED)
+    Kb = sim.description.params.values()["Kb"]
+    values = 1.6 * np.sin(2 * math.pi * F * t) / (1.0 if kind == "force" else Kb)
+    path = _write_csv(tmp_path / "data.csv", unit, zip(t, ["x_b"] * len(t), values))
+    data = Simulator(Experiment(horizon=0.5, dt=5e-4, disturbance=kind, disturbance_file=path), None, UNDAMPED)
+    run, closed = data.run(), sim.run()
+    assert np.abs(run.q[0] - closed.q[0]).max() <= 1e-12
+    assert run.provenance["excitation"] == {"kind": kind, "file": path,
+                                            "sha256": hashlib.sha256(Path(path).read_bytes()).hexdigest()}
+
+
+def test_an_anchors_rate_is_its_segments_slope():
+    base = BaseGeometry(("x_b",), (False,), np.array([[0.0, 1.0, 0.0]]), np.array([0.0, -1.0, 0.0]), 9.81)
+    import oscarm.runtime.excitation as excitation
+
+    ex = Excitation.__new__(Excitation)
+    ex.kind, ex.base, ex.nb = "anchor", base, 1
+    ex.series = {"x_b": excitation.Series(t=np.array([0.0, 1.0, 3.0]), value=np.array([0.0, 2.0, 1.0]))}
+    channels = ex.at(np.array([0.0, 0.5, 1.0, 2.0, 3.0]))
+    np.testing.assert_array_equal(channels[:, 1], [0.0, 1.0, 2.0, 1.5, 1.0])  # anchor, linear
+    np.testing.assert_array_equal(channels[:, 2], [2.0, 2.0, -0.5, -0.5, -0.5])  # rate: the segment's slope
+    np.testing.assert_array_equal(channels[:, 0], 0.0)
+
+
+def test_the_pierson_moskowitz_sea_has_the_closed_form_variance():
+    """Sum a_i^2 / 2 is the spectrum's integral over the band: Hs^2/16 times the closed-form
+    share exp(-5/4 (1/3)^4) - exp(-5/4 (1/0.3)^4) of PM within [0.3, 3] omega_p."""
+    experiment = Experiment(disturbance="sea", sea_spectrum="pm", sea_Hs=2.0, sea_Tp=8.0, sea_seed=3)
+    c = sea_components(experiment, 9.81)
+    share = math.exp(-1.25 * (1 / 3) ** 4) - math.exp(-1.25 * (1 / 0.3) ** 4)
+    assert np.sum(c["amplitude"] ** 2) / 2 == pytest.approx(2.0**2 / 16 * share, rel=2e-3)
+    assert len(c["omega"]) == 200 and c["omega"][0] == pytest.approx(0.3 * 2 * math.pi / 8.0)
+    np.testing.assert_array_equal(c["phase"], np.random.default_rng(3).uniform(0, 2 * math.pi, 200))
+    np.testing.assert_allclose(c["k"], c["omega"] ** 2 / 9.81, rtol=1e-15)
+
+
+def test_the_jonswap_sea_matches_quadrature_of_its_spectrum():
+    experiment = Experiment(disturbance="sea", sea_spectrum="jonswap", sea_Hs=1.5, sea_Tp=6.0)
+    c = sea_components(experiment, 9.81)
+    wp = 2 * math.pi / 6.0
+
+    def S(w):
+        return float(spectral_density("jonswap", np.array([w]), 1.5, 6.0)[0])
+
+    band = quad(S, 0.3 * wp, wp, limit=200)[0] + quad(S, wp, 3 * wp, limit=200)[0]
+    assert np.sum(c["amplitude"] ** 2) / 2 == pytest.approx(band, rel=5e-3)
+    total = quad(S, 1e-3, wp, limit=200)[0] + quad(S, wp, 50 * wp, limit=200)[0]
+    assert total == pytest.approx(1.5**2 / 16, rel=0.02)  # DNV's normalisation of gamma: within 2 %
+    grid = np.linspace(0.5 * wp, 2 * wp, 20001)
+    assert grid[np.argmax(spectral_density("jonswap", grid, 1.5, 6.0))] == pytest.approx(wp, rel=1e-3)
+
+
+def test_the_sea_moves_heave_with_the_elevation_and_pitch_with_the_slope():
+    """On the heave-pitch base (gravity along -y, pitch about z): the heave anchor is the
+    elevation eta(t) and the pitch anchor the surface's tilt about z, +d eta/dx for waves
+    travelling along +x (a surface rising toward +x turns its normal toward -x: positive about
+    z), and 0 for waves along z."""
+    base = BaseGeometry(("heave", "pitch"), (False, True), np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]),
+                        np.array([0.0, -1.0, 0.0]), 9.81)
+    t = np.linspace(0, 20, 7)
+    experiment = Experiment(disturbance="sea", sea_Hs=1.0, sea_Tp=7.0, sea_seed=5)
+    c = sea_components(experiment, 9.81)
+    arg = np.outer(t, c["omega"]) + c["phase"]
+    eta = np.cos(arg) @ c["amplitude"]
+    # eta(x, t) = sum a cos(w t - k x + phi): d eta / dx = sum a k sin(w t + phi) at x = 0.
+    slope = np.sin(arg) @ (c["amplitude"] * c["k"])
+    channels = Excitation(experiment, base).at(t)
+    np.testing.assert_allclose(channels[:, 2], eta, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(channels[:, 3], slope, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(channels[:, 4], -np.sin(arg) @ (c["amplitude"] * c["omega"]), rtol=0, atol=1e-13)
+    across = Excitation(Experiment(disturbance="sea", sea_Hs=1.0, sea_Tp=7.0, sea_seed=5, sea_heading=math.pi / 2), base)
+    np.testing.assert_allclose(across.at(t)[:, 3], 0.0, atol=1e-14)
+    np.testing.assert_array_equal(channels[:, :2], 0.0)  # no force channel
+
+
+@pytest.mark.parametrize("axes, revolute, fragment", [
+    ([[1.0, 0.0, 0.0]], (False,), "a sea moves a prismatic base joint along gravity (heave); b's axis"),
+    ([[0.0, 1.0, 0.0]], (True,), "a sea tilts a revolute base joint about a horizontal axis (pitch, roll); b's axis"),
+])
+def test_a_base_joint_the_sea_cannot_move_is_refused_by_name(axes, revolute, fragment):
+    base = BaseGeometry(("b",), revolute, np.array(axes), np.array([0.0, -1.0, 0.0]), 9.81)
+    with pytest.raises(InvalidValue) as info:
+        sea_gains(base, 0.0)
+    assert fragment in str(info.value) and "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("disturbance", ["sea", "anchor-sines"])
+def test_the_compiled_loop_under_excitation_equals_the_reference_loop(disturbance):
+    """A passive heave-pitch base (two joints, damped) under a sea or anchor sines on both
+    joints, with sub-steps: the compiled kernel and the plain-Python loop (which evaluates the
+    excitation at each stage's own time) agree to 1e-12."""
+    fields = dict(sea_Hs=0.02, sea_Tp=2.0, sea_seed=1) if disturbance == "sea" else dict(
+        anchor_sines=[("heave", 0.003, 1.3, 0.2), ("pitch", 0.01, 0.8, -1.0)])
+    experiment = Experiment(horizon=0.4, dt=5e-4, mode="sampled", passive_base=True, disturbance=disturbance, **fields)
+    sim = Simulator(experiment, HEAVE_PITCH)
+    result = sim.run()
+    model = oscarm.compile_model(HEAVE_PITCH, parametric=True)
+    p = sim.description.params.vector()
+    q0, v0 = result.q[0, 0], result.v[0, 0]
+    s0 = np.concatenate([q0, v0, np.zeros(2), np.zeros(2)])
+    bases = [sim.joint_names.index(j) for j in ("heave", "pitch")]
+    states, obs = simulate_reference(sim.experiment, result.gains[0], model, p, p, s0, result.H0[0], result.x_eq[0], bases,
+                                     excitation=sim.loop.excitation(sim.experiment, p))
+    ours = np.concatenate([result.q[0], result.v[0]], axis=1)
+    assert np.abs(ours).max() > 0 and not result.metrics["diverged"][0]
+    assert np.max(np.abs(states[:, :ours.shape[1]] - ours)) <= 1e-12 * max(1, np.abs(ours).max())
+    still = Simulator(Experiment(horizon=0.4, dt=5e-4, passive_base=True), HEAVE_PITCH).run()
+    assert np.abs(result.base[0] - still.base[0]).max() > 1e-4  # the excitation moves the base
+
+
+def _csv_case(tmp_path, name, text):
+    path = tmp_path / f"{name}.csv"
+    path.write_text(text)
+    return str(path)
+
+
+@pytest.mark.parametrize("kind, text, fragment", [
+    ("force", "t [s],joint,value [N]\n0,x_b,1\n0.5,x_b,2\n0.4,x_b,3\n3,x_b,1\n",
+     "the times of x_b do not strictly increase (0.5 s, then 0.4 s)"),
+    ("force", "t [s],joint,value [N]\n0,x_b,1\n3,theta9,2\n", "line 3: 'theta9' is not a base joint (the base: x_b)"),
+    ("anchor", "t [s],joint,value [N]\n0,x_b,1\n3,x_b,2\n", "the value's unit is [N]; a anchor on prismatic joints in m"),
+    ("force", "t [s],joint,value [N]\n0,x_b,1\n1,x_b,2\n", "x_b's data cover [0, 1] s, the run [0, 2] s"),
+    ("force", "time,joint,value\n0,x_b,1\n", "the header must be t [s],joint,value [UNIT]"),
+    ("force", "t [s],joint,value [N]\n0,x_b,one\n3,x_b,2\n", "line 2: t and value must be numbers"),
+])
+def test_a_bad_csv_is_one_line_and_writes_nothing(tmp_path, capsys, kind, text, fragment):
+    path = _csv_case(tmp_path, "bad", text)
+    out = tmp_path / "out"
+    code, stdout, err = run_cli(["simulate", "--disturbance", f"{kind}:{path}", "--out", str(out)], capsys)
+    assert_one_line_error(code, stdout, err, fragment)
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("spec, fragment", [
+    ("sea:jonswap:0:6:1", "sea_Hs must be > 0"),
+    ("sea:jonswap:1:-6:1", "sea_Tp must be > 0"),
+    ("sea:bretschneider:1:6:1", "unknown sea spectrum 'bretschneider'; one of jonswap, pm"),
+    ("sea:pm:1:6", "--disturbance expects none, impulse, sine, force:PATH"),
+    ("anchor-sines:x_b:1:2", "--disturbance expects"),
+    ("anchor-sines:theta1:0.01:1:0", "anchor-sines names 'theta1', which is not a base joint"),
+    ("force", "the CSV's path is missing"),
+    ("whirlwind", "--disturbance expects none, impulse, sine"),
+])
+def test_bad_disturbance_specifications_are_one_line(capsys, spec, fragment):
+    assert_one_line_error(*run_cli(["simulate", "--disturbance", spec], capsys), fragment)
+
+
+def test_disturbance_fields_reset_the_other_kinds():
+    assert disturbance_fields("sea:pm:1.5:7:4:0.3") == {
+        "disturbance": "sea", "disturbance_file": None, "anchor_sines": (), "sea_spectrum": "pm", "sea_Hs": 1.5,
+        "sea_Tp": 7.0, "sea_seed": 4, "sea_heading": 0.3}
+    assert disturbance_fields("anchor-sines:heave:0.1:0.2:0;pitch:0.05:0.1:1.5")["anchor_sines"] == (
+        ("heave", 0.1, 0.2, 0.0), ("pitch", 0.05, 0.1, 1.5))
+    with pytest.raises(InvalidValue, match="disturbance_file is read by the force and anchor disturbances"):
+        Experiment(disturbance="sea", disturbance_file="x.csv")
