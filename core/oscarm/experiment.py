@@ -713,7 +713,11 @@ def load_experiment(path: str | Path) -> tuple[Experiment, dict]:
             raise InvalidValue(f"{path}: gains.{key} is an empty list")
         for x in values:
             checks.number(x, f"{path}: gains.{key}")
-    return experiment_from_mapping(data.get("experiment", {}), str(path)), gains
+    table = dict(data.get("experiment", {}))
+    file = table.get("disturbance_file")
+    if isinstance(file, str) and file and not Path(file).is_absolute():
+        table["disturbance_file"] = str(path.parent / file)  # next to the experiment file, as the xacro is
+    return experiment_from_mapping(table, str(path)), gains
 
 
 def parse_model_error(spec: str, names, kinds: Mapping[str, str]) -> dict[str, float]:
