@@ -105,13 +105,14 @@ def pseudo_inverse(experiment: Experiment, J: np.ndarray, M: np.ndarray) -> np.n
     return Minv_Jt @ np.linalg.inv(J @ Minv_Jt)
 
 
-def passive_base_efforts(experiment, model, p_ctrl, J, a, q, v, passive) -> np.ndarray:
+def passive_base_efforts(experiment, model, p_ctrl, J, a, q, v, passive, f_known=0.0) -> np.ndarray:
     """CCTC on a passive base (README, "A passive base"): tau with 0 on the ``passive`` coordinates.
 
     J* = J_a - J_p M_pp^-1 M_pa; qdd_a = J*+ (a + J_p M_pp^-1 h_p); tau_a = Mbar qdd_a + hbar_a,
     Mbar = M_aa - M_ap M_pp^-1 M_pa, hbar_a = h_a - M_ap M_pp^-1 h_p, h = nle + K q + D v (K q,
     D v on the arm's rows only as cancel_spring, cancel_damper say); the optional null-space
-    and base damping as :attr:`Experiment.null_space_gain`, :attr:`Experiment.base_damping_gain`.
+    and base damping as :attr:`Experiment.null_space_gain`, :attr:`Experiment.base_damping_gain`;
+    ``f_known`` the excitation's force the controller is told, subtracted where K q is.
     """
     nq = len(q)
     P = list(passive)
@@ -121,7 +122,7 @@ def passive_base_efforts(experiment, model, p_ctrl, J, a, q, v, passive) -> np.n
     arm_d = 1.0 if experiment.cancel_damper else 0.0
     keep_k = np.array([1.0 if i in passive else arm_k for i in range(nq)])
     keep_d = np.array([1.0 if i in passive else arm_d for i in range(nq)])
-    h = model.nle(q, v, p=p_ctrl) + keep_k * (model.K(p=p_ctrl) @ q) + keep_d * (model.D(p=p_ctrl) @ v)
+    h = model.nle(q, v, p=p_ctrl) + keep_k * (model.K(p=p_ctrl) @ q - f_known) + keep_d * (model.D(p=p_ctrl) @ v)
     Mpp, Mpa, Map, Maa = M[np.ix_(P, P)], M[np.ix_(P, A)], M[np.ix_(A, P)], M[np.ix_(A, A)]
     X, y = np.linalg.solve(Mpp, Mpa), np.linalg.solve(Mpp, h[P])
     J_star = J[:, A] - J[:, P] @ X
@@ -143,12 +144,13 @@ def passive_base_efforts(experiment, model, p_ctrl, J, a, q, v, passive) -> np.n
 
 
 def controller(experiment, model, p_ctrl, gains, q, v, eps, yf, t, H0, plane=(0, 1), *, passive,
-               task: Task | None = None):
+               task: Task | None = None, f_known=0.0):
     """Eq. 19 (or the ZN outer loop of Eq. 31): returns tau, the controller's e, dyf/dt.
 
     ``passive``: the coordinates without an actuator (empty: every coordinate is actuated, as on
     the paper's base); ``task``: how the task coordinates are measured (needed with rotational
-    axes; default: the model's position axes)."""
+    axes; default: the model's position axes); ``f_known``: the excitation's generalised force
+    the controller is told (``excitation_feedforward``)."""
     m = len(H0)
     task = task if task is not None else Task(model.manifest["task_axes"], None)
     (H, R), J, Jdot = task.coordinates(model, q, p_ctrl), model.J(q, p=p_ctrl), model.Jdot(q, v, p=p_ctrl)
@@ -166,7 +168,7 @@ def controller(experiment, model, p_ctrl, gains, q, v, eps, yf, t, H0, plane=(0,
         u = kc * (e + eps / Ti - Td * dyf)
     a = ddHd - Jdot @ v + u
     if passive:
-        tau = passive_base_efforts(experiment, model, p_ctrl, J, a, q, v, passive)
+        tau = passive_base_efforts(experiment, model, p_ctrl, J, a, q, v, passive, f_known)
     else:
         M = model.M(q, p=p_ctrl)
         Jp = pseudo_inverse(experiment, J, M)
@@ -174,7 +176,7 @@ def controller(experiment, model, p_ctrl, gains, q, v, eps, yf, t, H0, plane=(0,
         qdd = Jp @ a + (np.eye(len(q)) - exact @ J) @ (-experiment.null_space_gain * v)
         tau = M @ qdd + model.nle(q, v, p=p_ctrl)
         if experiment.cancel_spring:
-            tau = tau + model.K(p=p_ctrl) @ q
+            tau = tau + model.K(p=p_ctrl) @ q - f_known
         if experiment.cancel_damper:
             tau = tau + model.D(p=p_ctrl) @ v
     limit = np.asarray(experiment.torque_limit, dtype=float)
@@ -224,7 +226,7 @@ def simulate_reference(experiment: Experiment, gains: np.ndarray, model, p_plant
     rotational = split_task_axes(task_axes)[1]
     task = Task(task_axes, model.tip_placement(np.asarray(s0[:nq], float), p=p_plant)[:3, :3] if rotational else None)
 
-    def streamed(t):
+    def streamed(t, K=K, D=D):
         if excitation is None:
             return 0.0
         nb = len(bases)
@@ -238,6 +240,12 @@ def simulate_reference(experiment: Experiment, gains: np.ndarray, model, p_plant
     def accel(q, v, tau, t):
         return model.aba(q, v, tau - K @ q - D @ v + B * base_force(experiment, t) + streamed(t), p=p_plant)
 
+    K_ctrl, D_ctrl = model.K(p=p_ctrl), model.D(p=p_ctrl)
+
+    def known(t):
+        """What the controller is told of the excitation at t (its own K and D)."""
+        return streamed(t, K_ctrl, D_ctrl) if experiment.excitation_feedforward else 0.0
+
     dt, n_sub, T = experiment.dt, experiment.substeps, experiment.T
     s = np.array(s0, dtype=float)
     states, H, Hd, e, tau_log = [], [], [], [], []
@@ -250,7 +258,7 @@ def simulate_reference(experiment: Experiment, gains: np.ndarray, model, p_plant
             # With the delay, the controller acts on the previous sample's measurement.
             qm, vm = (s[2 * nq + 2 * m:3 * nq + 2 * m], s[3 * nq + 2 * m:]) if experiment.delay else (qm_now, vm_now)
         tau, e_ctrl, dyf = controller(experiment, model, p_ctrl, gains, qm, vm, eps, yf, t, H0, plane, passive=passive,
-                                      task=task)
+                                      task=task, f_known=known(t))
         states.append(s.copy())
         H_k, R_k = task.coordinates(model, q, p_plant)
         H.append(H_k)
@@ -274,7 +282,7 @@ def simulate_reference(experiment: Experiment, gains: np.ndarray, model, p_plant
             def rhs(z, time):
                 tz, ez, dz = controller(experiment, model, p_ctrl, gains, z[:nq], z[nq:2 * nq],
                                         z[2 * nq:2 * nq + m], z[2 * nq + m:], time, H0, plane, passive=passive,
-                                        task=task)
+                                        task=task, f_known=known(time))
                 return np.concatenate([z[nq:2 * nq], accel(z[:nq], z[nq:2 * nq], tz, time), ez, dz])
 
             for j in range(n_sub):

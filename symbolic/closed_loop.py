@@ -163,7 +163,7 @@ def passive_coordinates(description, experiment: Experiment) -> tuple[int, ...]:
     return bases if experiment.passive_base else tuple(b for b, a in zip(bases, actuated) if not a)
 
 
-def passive_base_law(ctrl, q, v, J, a, passive: tuple[int, ...], experiment: Experiment, c: dict):
+def passive_base_law(ctrl, q, v, J, a, passive: tuple[int, ...], experiment: Experiment, c: dict, f_known=0):
     """The efforts of CCTC on a passive base (README, "A passive base"): tau (nq), 0 on ``passive``.
 
     With passive coordinates p and actuated a, h = nle + K q + D v (the spring and damper terms
@@ -177,7 +177,9 @@ def passive_base_law(ctrl, q, v, J, a, passive: tuple[int, ...], experiment: Exp
     q_dd_a += N* z, z = (M_pa N*)+ M_pp K_B v_p, with N* = I - J*+ J* (J*+ the exact
     pseudo-inverse where the task's is damped least squares, so that J* N* = 0); the
     pseudo-inverse of M_pa N* is damped by 1e-12 |M_pa|^2 so that it is 0, not a division by
-    zero, where M_pa N* vanishes.
+    zero, where M_pa N* vanishes. ``f_known``: the streamed excitation's generalised force as
+    the controller is told it (``excitation_feedforward``), subtracted from h where the spring
+    is (the passive rows, and the arm's with ``cancel_spring``).
     """
     nq = q.size1()
     P, A = list(passive), [i for i in range(nq) if i not in passive]
@@ -185,7 +187,7 @@ def passive_base_law(ctrl, q, v, J, a, passive: tuple[int, ...], experiment: Exp
     Kq, Dv = ca.mtimes(ctrl.K(), q), ca.mtimes(ctrl.D(), v)
     keep_k = ca.DM([1.0 if (i in passive or experiment.cancel_spring) else 0.0 for i in range(nq)])
     keep_d = ca.DM([1.0 if (i in passive or experiment.cancel_damper) else 0.0 for i in range(nq)])
-    h = ctrl.nle(q, v) + keep_k * Kq + keep_d * Dv
+    h = ctrl.nle(q, v) + keep_k * (Kq - f_known) + keep_d * Dv
     Mpp, Mpa, Map, Maa = M[P, P], M[P, A], M[A, P], M[A, A]
     X, y = ca.solve(Mpp, Mpa), ca.solve(Mpp, h[P])
     Jp = J[:, P]
@@ -337,8 +339,12 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
             e[list(rotation)] = rotation_log(ca.mtimes(R_d, Rx.T))[components]
         return e
 
-    def controller(qm, vm, eps, yf, time):
-        """tau (nq), the controller's error e (m) and the filter derivative dyf (m)."""
+    feedforward = experiment.excitation_feedforward
+
+    def controller(qm, vm, eps, yf, time, stage="start"):
+        """tau (nq), the controller's error e (m) and the filter derivative dyf (m); ``stage``:
+        which of the sub-step's excitation values the controller is told (feed-forward)."""
+        f_known = streamed_force(stage, ctrl) if feedforward else 0
         (H, Rm), J, Jd = task(ctrl, qm), ctrl.J(qm), ctrl.Jdot(qm, vm)
         Hd, dHd, ddHd = reference(experiment.reference, time, H0, step_size, move_time, radius, period, plane)
         e = task_error(Hd, H, Rm)
@@ -355,7 +361,7 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
             u = kc * (e + eps / Ti - Td * dyf)
         a = ddHd - ca.mtimes(Jd, vm) + u
         if passive:
-            tau = passive_base_law(ctrl, qm, vm, J, a, passive, experiment, c)
+            tau = passive_base_law(ctrl, qm, vm, J, a, passive, experiment, c, f_known)
         else:
             # M is needed for the dynamically consistent J+; otherwise M qdd + nle is one pass of
             # the recursive Newton-Euler algorithm (same value, without the joint-space inertia).
@@ -368,8 +374,8 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
                 exact = Jp if experiment.pseudo_inverse != "dls" else pseudo_inverse("pinv", J, None, 0, 0)
                 qdd += -c["null_space_gain"] * (vm - ca.mtimes(exact, Jv))
             tau = ctrl.rnea(qm, vm, qdd) if M is None else ca.mtimes(M, qdd) + ctrl.nle(qm, vm)
-            if experiment.cancel_spring:
-                tau += ca.mtimes(ctrl.K(), qm)
+            if experiment.cancel_spring:  # the spring's whole pull, toward the anchor where it moves
+                tau += ca.mtimes(ctrl.K(), qm) - f_known
             if experiment.cancel_damper:
                 tau += ca.mtimes(ctrl.D(), vm)
         if experiment.structural_key()["saturated"]:
@@ -383,18 +389,18 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
         E[b, k] = 1.0
     X = layouts["exc"].slices()
 
-    def streamed_force(stage: str):
+    def streamed_force(stage: str, model):
         """The streamed excitation's generalised force at a sub-step's stage (start, middle,
         end): the force channels plus K x_a + D xdot_a, the spring and damper's pull toward the
-        moving anchor (they act on x - x_a, xdot - xdot_a)."""
+        moving anchor (they act on x - x_a, xdot - xdot_a), with ``model``'s K and D."""
         if not streamed:
             return 0
         values = exc[X[stage]]
         force, anchor, rate = (ca.mtimes(E, values[i * nb:(i + 1) * nb]) for i in range(len(EXCITATION_CHANNELS)))
-        return force + ca.mtimes(plant.K(), anchor) + ca.mtimes(plant.D(), rate)
+        return force + ca.mtimes(model.K(), anchor) + ca.mtimes(model.D(), rate)
 
     def accel(q, v, tau, time, stage):
-        force = tau - ca.mtimes(plant.K(), q) - ca.mtimes(plant.D(), v) + B * f_d(time) + streamed_force(stage)
+        force = tau - ca.mtimes(plant.K(), q) - ca.mtimes(plant.D(), v) + B * f_d(time) + streamed_force(stage, plant)
         return plant.aba(q, v, force)
 
     q, v = s[S["q"]], s[S["v"]]
@@ -412,7 +418,7 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
     def rhs(z, time, stage):
         """The continuous-mode state's derivative: the controller evaluated at z itself."""
         qz, vz = z[S["q"]], z[S["v"]]
-        tau_z, e_z, dyf_z = controller(qz, vz, z[S["eps"]], z[S["yf"]], time)
+        tau_z, e_z, dyf_z = controller(qz, vz, z[S["eps"]], z[S["yf"]], time, stage)
         return ca.vertcat(vz, accel(qz, vz, tau_z, time, stage), e_z, dyf_z)
 
     def rk4_continuous(z, t0):

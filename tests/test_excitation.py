@@ -209,7 +209,7 @@ def test_a_bad_csv_is_one_line_and_writes_nothing(tmp_path, capsys, kind, text, 
     ("anchor-sines:x_b:1:2", "--disturbance expects"),
     ("anchor-sines:theta1:0.01:1:0", "anchor-sines names 'theta1', which is not a base joint"),
     ("force", "the CSV's path is missing"),
-    ("whirlwind", "--disturbance expects none, impulse, sine"),
+    ("whirlwind", "unknown disturbance 'whirlwind'; --disturbance expects none, impulse, sine"),
 ])
 def test_bad_disturbance_specifications_are_one_line(capsys, spec, fragment):
     assert_one_line_error(*run_cli(["simulate", "--disturbance", spec], capsys), fragment)
@@ -223,3 +223,60 @@ def test_disturbance_fields_reset_the_other_kinds():
         ("heave", 0.1, 0.2, 0.0), ("pitch", 0.05, 0.1, 1.5))
     with pytest.raises(InvalidValue, match="disturbance_file is read by the force and anchor disturbances"):
         Experiment(disturbance="sea", disturbance_file="x.csv")
+
+
+KP, KD, KI = 40.0, 10.0, 3.0
+
+
+def _linear_error(step, t) -> np.ndarray:
+    """e(t) of e'' + Kd e' + Kp e + Ki eps = 0 from (eps, e, e') = (0, step, 0), exactly."""
+    from scipy.linalg import expm
+
+    A_ = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [-KI, -KP, -KD]])
+    return np.array([expm(A_ * tk)[1, 1] for tk in t])[:, None] * np.asarray(step)
+
+
+@pytest.mark.parametrize("feedforward", [True, False])
+def test_a_sea_the_controller_is_told_leaves_the_linear_error_dynamics(feedforward):
+    """Told the anchor's motion (excitation_feedforward), CCTC on the passive heave-pitch base
+    cancels the sea's pull in h_p: the task error obeys the linear closed form to 1e-9 of the
+    step, as without a sea; not told, the sea is a disturbance the error shows."""
+    from oscarm.experiment import Gains
+
+    experiment = Experiment(horizon=2.0, mode="continuous", passive_base=True, disturbance="sea", sea_Hs=0.02,
+                            sea_Tp=2.0, sea_seed=1, excitation_feedforward=feedforward)
+    sim = Simulator(experiment, HEAVE_PITCH)
+    result = sim.run(Gains.of(KP, KD, KI))
+    step = np.asarray(sim.experiment.step)
+    gap = np.max(np.abs(result.e[0] - _linear_error(step, result.t)) / np.abs(step))
+    assert np.abs(result.base[0]).max() > 1e-3  # the sea moves the base either way
+    if feedforward:
+        assert gap <= 1e-9
+    else:
+        assert gap > 0.05
+
+
+@pytest.mark.parametrize("params, options", [
+    (None, dict(mode="sampled", disturbance="anchor-sines", anchor_sines=[("x_b", A, F, 0.3)])),
+    (HEAVE_PITCH, dict(mode="continuous", passive_base=True, disturbance="anchor-sines",
+                       anchor_sines=[("heave", 0.003, 1.3, 0.2), ("pitch", 0.01, 0.8, -1.0)])),
+], ids=["actuated 2R sampled", "passive heave-pitch continuous"])
+def test_the_compiled_feedforward_equals_the_reference_loop(params, options):
+    experiment = Experiment(horizon=0.3, excitation_feedforward=True, **options)
+    sim = Simulator(experiment, params)
+    result = sim.run()
+    model = oscarm.compile_model(params, parametric=True)
+    p = sim.description.params.vector()
+    q0, v0 = result.q[0, 0], result.v[0, 0]
+    s0 = np.concatenate([q0, v0, np.zeros(2), np.zeros(2)])
+    bases = [sim.joint_names.index(j) for j in sim.loop.base_joints]
+    states, _ = simulate_reference(sim.experiment, result.gains[0], model, p, p, s0, result.H0[0], result.x_eq[0], bases,
+                                   excitation=sim.loop.excitation(sim.experiment, p))
+    ours = np.concatenate([result.q[0], result.v[0]], axis=1)
+    assert np.max(np.abs(states[:, :ours.shape[1]] - ours)) <= 1e-12 * max(1, np.abs(ours).max())
+
+
+def test_feedforward_without_a_streamed_excitation_is_refused():
+    with pytest.raises(InvalidValue, match="excitation_feedforward tells the controller a streamed excitation") as info:
+        Experiment(disturbance="sine", excitation_feedforward=True)
+    assert "\n" not in str(info.value)

@@ -100,7 +100,8 @@ def cmd_generate(args) -> int:
     else:
         given = [f"--{flag.replace('_', '-')}" for flag in (*EXPERIMENT_FLAGS, "config", "model_error", "step", "circle_axes")
                  if getattr(args, flag, None) is not None] + [f"--{flag.replace('_', '-')}" for flag in
-                                                               ("delay", "passive_base") if getattr(args, flag)]
+                                                               ("delay", "passive_base", "excitation_feedforward")
+                                                               if getattr(args, flag, False)]
         if given:
             raise InvalidValue(f"{given[0]} is an experiment option: add --closed-loop to generate that experiment's kernel")
         result = generate(description, parametric=args.parametric, force=args.force)
@@ -230,8 +231,8 @@ def _experiment(args, description):
                     what = "an integer" if kind is int else "a number"
                     raise InvalidValue(f"--{flag.replace('_', '-')} expects {what} (got {value!r})") from None
             fields[name] = value
-    for flag in ("delay", "passive_base"):
-        if getattr(args, flag):
+    for flag in ("delay", "passive_base", "excitation_feedforward"):
+        if getattr(args, flag, False):
             fields[flag] = True
     if args.T is not None and args.dt is None:
         fields["dt"] = fields["T"]
@@ -356,7 +357,8 @@ def cmd_simulate(args) -> int:
               f"horizon {experiment.horizon:g} s; Kp = {gains.Kp[0].tolist()}, Kd = {gains.Kd[0].tolist()}, "
               f"Ki = {gains.Ki[0].tolist()}")
         units = "m" if all(a not in ROTATION_AXES for a in result.task_axes) else "m|rad"
-        print(f"{'axis':<6}{f'RMS e [{units}]':>14}{'settling [s]':>14}{'overshoot [1]':>15}{f'steady-state [{units}]':>18}")
+        print(f"{'axis':<6}{f'RMS e [{units}]':>14}{'settling [s]':>14}{'overshoot [1]':>15}"
+              f"{f'  steady-state [{units}]':>18}")
         def fmt(x, f):
             width = "".join(ch for ch in f.split(".")[0] if ch.isdigit())
             return format("-", f">{width}") if x is None else format(x, f)
@@ -739,6 +741,9 @@ def build_parser() -> argparse.ArgumentParser:
     def passive_base_option(p):
         p.add_argument("--passive-base", dest="passive_base", action="store_true",
                        help="the base has no actuator: CCTC through the coupling Jacobian J* (README, A passive base)")
+        p.add_argument("--excitation-feedforward", dest="excitation_feedforward", action="store_true",
+                       help="tell the controller the streamed excitation (anchor motion, forces), as a deck's "
+                            "motion reference unit would")
 
     def experiment_options(p):
         p.add_argument("--config", metavar="FILE", help="experiment file (TOML: [experiment], [gains])")

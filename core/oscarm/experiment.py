@@ -139,6 +139,11 @@ class Experiment:
     sea_heading : float
         Direction the waves travel, rad, in the horizontal plane from its first axis (the world
         x axis when gravity is along z).
+    excitation_feedforward : bool
+        Tell the controller the streamed excitation (as a motion reference unit measuring the
+        deck would): its model's h then includes the anchor's pull K x_a + D xdot_a and the
+        forces, so CCTC cancels them (at the sample's time in sampled mode, at each RK4
+        stage's in continuous mode). Default False: the excitation is a disturbance.
     initial_base_offset, initial_base_velocity : float or tuple of float
         Initial base displacement from static equilibrium (m) and base velocity (m/s); rad and
         rad/s on a revolute base joint. One number acts on the excited base joint (the others
@@ -227,6 +232,7 @@ class Experiment:
     sea_Tp: float = 6.0
     sea_seed: int = 0
     sea_heading: float = 0.0
+    excitation_feedforward: bool = False
     initial_base_offset: float | tuple[float, ...] = 0.0
     initial_base_velocity: float | tuple[float, ...] = 0.0
     initial_joints: Mapping[str, float] = field(default_factory=dict)
@@ -370,6 +376,7 @@ class Experiment:
             "null_space": self.null_space_gain > 0,
             "passive_base": self.passive_base,
             "base_damping": self.base_damping_gain > 0,
+            "excitation_feedforward": self.excitation_feedforward,
             # (An unresolved "urdf" is taken as limited; resolved, it is the effort limits.)
             "saturated": self.torque_limit == "urdf" or bool(np.isfinite(np.asarray(self.torque_limit, dtype=float)).any()),
         }
@@ -403,7 +410,8 @@ class Experiment:
         for f in fields(self):
             value = getattr(self, f.name)
             if f.name in choice or f.name in ("cancel_spring", "cancel_damper", "delay", "passive_base",
-                                              "circle_axes", "disturbance_file", "anchor_sines") or (
+                                              "circle_axes", "disturbance_file", "anchor_sines",
+                                              "excitation_feedforward") or (
                     value is None and f.name == "step"):
                 continue
             if f.name == "torque_limit" and value == "urdf":
@@ -417,7 +425,7 @@ class Experiment:
             for x in values:
                 # An infinite torque limit means none; every other field must be finite.
                 checks.number(x, f"experiment field {f.name}", finite=f.name != "torque_limit")
-        for name in ("cancel_spring", "cancel_damper", "delay", "passive_base"):
+        for name in ("cancel_spring", "cancel_damper", "delay", "passive_base", "excitation_feedforward"):
             checks.boolean(getattr(self, name), f"experiment field {name}")
         checks.integer(self.noise_seed, "noise_seed", minimum=0)
         checks.integer(self.sea_seed, "sea_seed", minimum=0)
@@ -431,6 +439,9 @@ class Experiment:
             raise InvalidValue("disturbance 'anchor-sines' needs anchor_sines: (joint, amplitude, frequency, phase), ...")
         if self.anchor_sines and self.disturbance != "anchor-sines":
             raise InvalidValue(f"anchor_sines move the anchors with disturbance 'anchor-sines', not {self.disturbance!r}")
+        if self.excitation_feedforward and self.disturbance not in STREAMED_DISTURBANCES:
+            raise InvalidValue(f"excitation_feedforward tells the controller a streamed excitation "
+                               f"({', '.join(STREAMED_DISTURBANCES)}); the disturbance is {self.disturbance!r}")
         for name in ("sea_Hs", "sea_Tp"):
             if not getattr(self, name) > 0:
                 raise InvalidValue(f"{name} must be > 0 (got {getattr(self, name):g})")
@@ -627,6 +638,8 @@ def disturbance_fields(spec: str) -> dict:
     out: dict = {"disturbance": kind, "disturbance_file": None, "anchor_sines": ()}
     usage = ("--disturbance expects none, impulse, sine, force:PATH, anchor:PATH, "
              "anchor-sines:JOINT:AMP:FREQ:PHASE[;...] or sea:SPECTRUM:HS:TP:SEED[:HEADING]")
+    if kind not in DISTURBANCES:
+        raise InvalidValue(f"unknown disturbance {kind!r}; {usage}")
     if kind in ("none", "impulse", "sine"):
         if rest:
             raise InvalidValue(f"{usage} (got {spec!r}: {kind} takes no ':' part)")
