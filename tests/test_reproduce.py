@@ -8,6 +8,8 @@ import pytest
 
 from oscarm.cli import main
 from oscarm.experiment import Experiment
+from oscarm.ship_deck import BASE_DAMPING
+from oscarm.ship_deck import FIGURES as SHIP_DECK_FIGURES
 from oscarm.simulation import Simulator
 from oscarm.tuning.gm11 import predict_families
 from oscarm.tuning.sweeps import sweep
@@ -20,9 +22,21 @@ FIGURES = ["fig5_tracking_error_x.png", "fig6_tracking_error_y.png", "fig8a_modi
 
 @pytest.fixture(scope="module")
 def report(tmp_path_factory):
+    """The quick report with the extended section (a Panda on a ship's deck: its two kernels take
+    about three minutes to build, shared with tests/test_ship_deck.py)."""
     out = tmp_path_factory.mktemp("report")
-    assert main(["reproduce", "--quick", "--quiet", "--out", str(out)]) == 0
+    assert main(["reproduce", "--quick", "--extended", "--quiet", "--out", str(out)]) == 0
     return out
+
+
+def test_the_extended_section_follows_the_papers_part(report):
+    text = (report / "report.md").read_text()
+    assert "## Beyond the paper: a Panda on a ship's deck" in text
+    assert text.index("Beyond the paper") > text.index("## Fig. 10(c)")  # after the paper's part
+    summary = json.loads((report / "results.json").read_text())["ship_deck"]["summary"]
+    assert list(summary) == list(BASE_DAMPING) and not any(case["diverged"] for case in summary.values())
+    for case in summary.values():  # the tool holds its pose to a hundredth of the deck's heave
+        assert case["max_position_error"] < 0.01 * case["base_rms"]["heave"] and case["max_orientation_error"] < 1e-3
 
 
 def test_report_tables_equal_direct_api_calls(report):
@@ -106,7 +120,7 @@ def test_the_html_report_is_self_contained_with_every_table_and_figure(report):
     html = (report / "report.html").read_text()
     images, references, tables = _html_references(html)
     assert tables == (report / "report.md").read_text().count("\n|---") and tables >= 6
-    assert sorted(img["title"] for img in images) == sorted(FIGURES)
+    assert sorted(img["title"] for img in images) == sorted(FIGURES + list(SHIP_DECK_FIGURES))
     for img in images:
         prefix = "data:image/png;base64,"
         assert img["src"].startswith(prefix)

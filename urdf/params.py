@@ -24,6 +24,8 @@ from oscarm.errors import InvalidType, InvalidValue
 
 PACKAGE_DIR = Path(__file__).resolve().parent
 DEFAULT_PARAMS = PACKAGE_DIR / "params" / "default.toml"
+#: The extended study's model: a Panda (example-robot-data) on a passive heave-pitch-roll deck.
+SHIP_DECK_PARAMS = PACKAGE_DIR / "params" / "panda_on_deck.toml"
 
 #: Allowed range per parameter kind (the one table, in the neutral :mod:`oscarm.checks`).
 KIND_RANGES = checks.KIND_RANGES

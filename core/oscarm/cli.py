@@ -642,7 +642,7 @@ def cmd_reproduce(args) -> int:
     say = None if (args.quiet or args.json) else (lambda message: print(f"- {message}", file=sys.stderr, flush=True))
 
     experiment = load_experiment(args.config)[0] if args.config else None
-    results = reproduce(args.out, quick=args.quick, progress=say, experiment=experiment)
+    results = reproduce(args.out, quick=args.quick, progress=say, experiment=experiment, extended=args.extended)
     if args.json:
         print(json.dumps({"out": str(args.out), "provenance": results["provenance"],
                           "Gamma": {a: t["Gamma"] for a, t in results["tables"].items()},
@@ -879,6 +879,9 @@ def build_parser() -> argparse.ArgumentParser:
     rp = verbs.add_parser("reproduce", help="run the paper's study and write a report with tables and figures")
     rp.add_argument("--out", default="out", metavar="DIR", help="report folder; default out/")
     rp.add_argument("--quick", action="store_true", help="a reduced study (short horizons) for tests")
+    rp.add_argument("--extended", action="store_true",
+                    help="add a section beyond the paper: a Panda holding a 6-D pose on a ship's deck under a sea "
+                         "(needs example-robot-data)")
     rp.add_argument("--config", metavar="FILE", help="experiment file (TOML [experiment]) for the reference experiment")
     output_options(rp, "print a JSON summary")
     rp.set_defaults(run=cmd_reproduce)

@@ -105,7 +105,8 @@ def _markdown_table(rows: list[list], header: list[str]) -> str:
     return "\n".join(lines)
 
 
-def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, experiment: Experiment | None = None) -> dict:
+def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, experiment: Experiment | None = None,
+              extended: bool = False) -> dict:
     """Run the study and write ``report.md``, ``report.html``, ``results.json`` and figures.
 
     Parameters
@@ -118,6 +119,9 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
         Called with a short message as each stage starts.
     experiment : Experiment, optional
         The reference experiment (default: the Table 1 step over 2 s at 1 ms).
+    extended : bool
+        Add a section beyond the paper: a Panda on a ship's deck (:mod:`oscarm.ship_deck`; it
+        needs example-robot-data, which ``make test`` installs).
 
     Returns
     -------
@@ -310,6 +314,13 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
     md += ["## Fig. 10(c), simulated: base vibration after a 20 N, 10 ms push on the base", "",
            _markdown_table(rows, ["gains", "base RMS [mm]", "base peak [mm]"]), "",
            "![Fig. 10(c)](fig10c_base_vibration.png)", ""]
+    if extended:
+        from oscarm.ship_deck import run_ship_deck, ship_deck_figures, ship_deck_markdown
+
+        study = run_ship_deck(horizon=2.0 if quick else 10.0, progress=say)
+        figures.update(ship_deck_figures(study["runs"]))
+        md += ship_deck_markdown(study)
+        results["ship_deck"] = {"summary": study["summary"], "sea": study["sea"], "horizon": study["experiment"].horizon}
     results["provenance"]["seconds"] = round(time.perf_counter() - started, 2)
     md += ["## Provenance", "", "```", json.dumps(results["provenance"], indent=2), "```", ""]
     report = "\n".join(md)
