@@ -1,21 +1,24 @@
 """A Panda on a ship's deck: hold a 6-D tool pose under a seeded sea, without and with base
 damping through the null space (the extended study of `oscarm reproduce --extended`).
 
-    python examples/ship_deck.py [OUT_DIR] [HORIZON_S]
+    python examples/ship_deck.py [OUT_DIR] [HORIZON_S] [--quick]
 
 Needs example-robot-data (`make test` installs it). The first run builds two closed-loop kernels
-of the 11-coordinate model (about a minute each); later runs reuse them.
+of the 11-coordinate model (about 90 s each); later runs reuse them. ``--quick``: the case
+without base damping alone (one kernel).
 """
 
 import sys
 from pathlib import Path
 
 from oscarm.runtime.output import write_outputs
-from oscarm.ship_deck import run_ship_deck, ship_deck_figures
+from oscarm.ship_deck import BASE_DAMPING, run_ship_deck, ship_deck_figures
 
-out = Path(sys.argv[1]) if len(sys.argv) > 1 else Path("out-ship-deck")
-horizon = float(sys.argv[2]) if len(sys.argv) > 2 else 10.0
-study = run_ship_deck(horizon=horizon, progress=lambda message: print(f"- {message}", flush=True))
+args = [a for a in sys.argv[1:] if a != "--quick"]
+out = Path(args[0]) if args else Path("out-ship-deck")
+horizon = float(args[1]) if len(args) > 1 else 10.0
+cases = (next(iter(BASE_DAMPING)),) if "--quick" in sys.argv else None
+study = run_ship_deck(horizon=horizon, progress=lambda message: print(f"- {message}", flush=True), cases=cases)
 write_outputs(out, ship_deck_figures(study["runs"]))
 for label, s in study["summary"].items():
     if s["diverged"]:

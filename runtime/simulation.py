@@ -551,7 +551,7 @@ class ClosedLoop:
         ------
         OscarmError
             If the pose names the base joint, leaves a joint's limits, or is singular
-            (sigma_min(J) < 1e-3).
+            (sigma_min(J) < 1e-3; on a passive base, of J*), naming the rank.
         """
         experiment = experiment if experiment is not None else Experiment()
         p = self.default_parameters if p is None else np.asarray(p, dtype=float)
@@ -591,14 +591,26 @@ class ClosedLoop:
                                   f"[{self.lower[i]:g}, {self.upper[i]:g}]")
         arm = {n: float(q[i]) for i, n in enumerate(self.joint_names) if i not in self.bases}
         if sigma[-1] < POSE_SINGULAR:
-            raise OscarmError(f"the start pose is singular: sigma_min(J) = {sigma[-1]:.3g} < {POSE_SINGULAR:g} "
-                              f"(at {', '.join(f'{n} = {x:.4g}' for n, x in arm.items())})")
+            which = ("J* = J_a - J_p M_pp^-1 M_pa (the passive base's coupling Jacobian)" if self.passive_joints
+                     else "J")
+            rank = int(np.sum(sigma >= POSE_SINGULAR))
+            raise OscarmError(f"the start pose is singular: {which} has rank {rank} < {self.m} there, sigma_min = "
+                              f"{sigma[-1]:.3g} < {POSE_SINGULAR:g} (at {', '.join(f'{n} = {x:.4g}' for n, x in arm.items())})")
         return StartPose(arm, source, float(sigma[-1]), float(sigma[0]))
 
     def _singular_values(self, q: np.ndarray, p: np.ndarray) -> np.ndarray:
-        """Singular values of J (descending) at each row of q, shape (n, min(m, nq))."""
-        J = _reference_call(self.model, "J", q, np.repeat(np.atleast_2d(p), q.shape[0], axis=0))
-        return np.linalg.svd(J.reshape(q.shape[0], self.m, self.nq), compute_uv=False)
+        """Singular values (descending) at each row of q of the Jacobian the controller inverts: J,
+        or on a passive base the coupling Jacobian J*; shape (n, min(m, actuated coordinates))."""
+        P = np.repeat(np.atleast_2d(p), q.shape[0], axis=0)
+        J = _reference_call(self.model, "J", q, P).reshape(q.shape[0], self.m, self.nq)
+        passive = [self.joint_names.index(j) for j in self.passive_joints]
+        if passive:
+            # What the controller inverts on a passive base: J* = J_a - J_p M_pp^-1 M_pa.
+            active = [i for i in range(self.nq) if i not in passive]
+            M = _reference_call(self.model, "M", q, P).reshape(q.shape[0], self.nq, self.nq)
+            X = np.linalg.solve(M[:, passive][:, :, passive], M[:, passive][:, :, active])
+            J = J[:, :, active] - J[:, :, passive] @ X
+        return np.linalg.svd(J, compute_uv=False)
 
     def resolve(self, experiment: Experiment | None = None) -> Experiment:
         """The experiment with this model's defaults filled in (:meth:`Experiment.resolve`)."""

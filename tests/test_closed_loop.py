@@ -218,8 +218,8 @@ def test_compiled_loop_equals_casadi_generated_mapaccum(tmp_path):
     kernel_inputs = _kernel_inputs(result, experiment)
     s0 = np.concatenate([result.q[0, 0], result.v[0, 0], np.zeros(2), kernel_inputs["H0_ctrl"]])
     t = result.t[None, :]
-    out = sim_c(s0, t, np.zeros(6), result.gains[0], kernel_inputs["p"], kernel_inputs["p"], kernel_inputs["ref"],
-                kernel_inputs["cfg"], experiment.T)
+    out = sim_c(s0, t, np.zeros(6), np.zeros(0), result.gains[0], kernel_inputs["p"], kernel_inputs["p"],
+                kernel_inputs["ref"], kernel_inputs["cfg"], experiment.T)  # no streamed excitation: exc is empty
     obs = np.array(out[1]).T  # (N + 1, nobs)
     ours = np.concatenate([result.H[0], result.Hd[0], result.e[0], result.tau[0]], axis=1)
     ref = obs[:, :ours.shape[1]]

@@ -198,3 +198,27 @@ def test_null_space_damping_under_dls_leaves_the_tip_acceleration_on_an_actuated
         qdd = pinocchio.aba(pin, data, q, v, tau - K @ q - D @ v)
         tips.append(model.J(q, p=p) @ qdd)
     np.testing.assert_allclose(tips[1], tips[0], rtol=0, atol=1e-10)
+
+
+def test_a_start_pose_where_the_coupling_jacobian_loses_rank_is_refused_naming_it(capsys):
+    """At theta = (0.5, 0.1) the 2R's own J is regular and, with the base's column, so is the
+    actuated base's; but the passive base's J* = J_a - J_p M_pp^-1 M_pa is singular there (its
+    smallest singular value, from numeric Pinocchio's M and J, is below 1e-4)."""
+    import pinocchio
+
+    from test_bad_input import assert_one_line_error, run_cli
+
+    description = load_description(None)
+    model, q = description.pinocchio_model(), np.array([0.0, 0.5, 0.1])
+    data = model.createData()
+    M = pinocchio.crba(model, data, q)
+    M = np.triu(M) + np.triu(M, 1).T
+    frame = model.getFrameId(description.params.tip_frame)
+    J = pinocchio.computeFrameJacobian(model, data, q, frame, pinocchio.LOCAL_WORLD_ALIGNED)[list(description.task_rows)]
+    J_star = J[:, 1:] - np.outer(J[:, 0], M[0, 1:] / M[0, 0])
+    assert np.linalg.svd(J_star, compute_uv=False)[-1] < 1e-4 < np.linalg.svd(J[:, 1:], compute_uv=False)[-1]
+    args = ["simulate", "--q0", "theta1=0.5,theta2=0.1", "--horizon", "0.01"]
+    assert run_cli(args, capsys)[0] == 0  # the actuated base: fine
+    assert_one_line_error(*run_cli([*args, "--passive-base"], capsys),
+                          "the start pose is singular: J* = J_a - J_p M_pp^-1 M_pa (the passive base's coupling "
+                          "Jacobian) has rank 1 < 2 there")

@@ -22,8 +22,8 @@ FIGURES = ["fig5_tracking_error_x.png", "fig6_tracking_error_y.png", "fig8a_modi
 
 @pytest.fixture(scope="module")
 def report(tmp_path_factory):
-    """The quick report with the extended section (a Panda on a ship's deck: its two kernels take
-    about three minutes to build, shared with tests/test_ship_deck.py)."""
+    """The quick report with the extended section (a Panda on a ship's deck, the case without base
+    damping: its kernel takes about 90 s to build, shared with tests/test_ship_deck.py)."""
     out = tmp_path_factory.mktemp("report")
     assert main(["reproduce", "--quick", "--extended", "--quiet", "--out", str(out)]) == 0
     return out
@@ -34,7 +34,7 @@ def test_the_extended_section_follows_the_papers_part(report):
     assert "## Beyond the paper: a Panda on a ship's deck" in text
     assert text.index("Beyond the paper") > text.index("## Fig. 10(c)")  # after the paper's part
     summary = json.loads((report / "results.json").read_text())["ship_deck"]["summary"]
-    assert list(summary) == list(BASE_DAMPING) and not any(case["diverged"] for case in summary.values())
+    assert list(summary) == list(BASE_DAMPING)[:1] and not any(case["diverged"] for case in summary.values())
     for case in summary.values():  # the tool holds its pose to a hundredth of the deck's heave
         assert case["max_position_error"] < 0.01 * case["base_rms"]["heave"] and case["max_orientation_error"] < 1e-3
 

@@ -3,8 +3,9 @@ heave-pitch-roll deck holds a 6-D tool pose under a seeded sea.
 
 References: the deck's own motion (the pose error must be a small fraction of what the sea does
 to the deck), and the experiment's definition (a sea, told to the controller, on a passive base).
-The example builds the two 11-coordinate kernels (about 90 s each here) unless
-tests/test_reproduce.py's extended report has; `reproduce --extended` is tested there.
+The example (--quick: one case) builds an 11-coordinate kernel (about 90 s here) unless
+tests/test_reproduce.py's quick extended report has built it; `reproduce --extended` is tested
+there. The case with base damping (a second kernel) runs in the full study only.
 """
 
 from __future__ import annotations
@@ -29,11 +30,11 @@ def test_the_study_is_a_passive_deck_under_a_sea_told_to_the_controller():
 
 @pytest.mark.slow
 def test_the_example_holds_the_pose_while_the_sea_moves_the_deck(tmp_path):
-    proc = subprocess.run([sys.executable, str(EXAMPLE), str(tmp_path / "figures"), "2"], capture_output=True, text=True,
-                          timeout=600)
+    proc = subprocess.run([sys.executable, str(EXAMPLE), str(tmp_path / "figures"), "2", "--quick"], capture_output=True,
+                          text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
     lines = [line for line in proc.stdout.splitlines() if "max position error" in line]
-    assert len(lines) == 2, proc.stdout
+    assert len(lines) == 1, proc.stdout  # --quick: the case without base damping
     for line in lines:
         position = float(re.search(r"max position error ([0-9.]+) um", line).group(1)) * 1e-6
         orientation = float(re.search(r"max orientation error ([0-9.]+) mrad", line).group(1)) * 1e-3

@@ -315,9 +315,11 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
            _markdown_table(rows, ["gains", "base RMS [mm]", "base peak [mm]"]), "",
            "![Fig. 10(c)](fig10c_base_vibration.png)", ""]
     if extended:
-        from oscarm.ship_deck import run_ship_deck, ship_deck_figures, ship_deck_markdown
+        from oscarm.ship_deck import BASE_DAMPING, run_ship_deck, ship_deck_figures, ship_deck_markdown
 
-        study = run_ship_deck(horizon=2.0 if quick else 10.0, progress=say)
+        # Quick: 2 s of the first case alone (one 11-coordinate kernel to build, not two).
+        study = run_ship_deck(horizon=2.0 if quick else 10.0, progress=say,
+                              cases=(next(iter(BASE_DAMPING)),) if quick else None)
         figures.update(ship_deck_figures(study["runs"]))
         md += ship_deck_markdown(study)
         results["ship_deck"] = {"summary": study["summary"], "sea": study["sea"], "horizon": study["experiment"].horizon}

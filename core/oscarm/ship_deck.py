@@ -35,8 +35,10 @@ def ship_deck_experiment(horizon: float = 10.0, base_damping_gain: float = 0.0) 
                       base_damping_gain=base_damping_gain, excitation_feedforward=True, **SEA)
 
 
-def run_ship_deck(horizon: float = 10.0, params: str | Path = SHIP_DECK_PARAMS, progress=None) -> dict:
-    """Run both cases; returns ``{"runs": {label: SimulationResult}, "summary": {label: dict}}``.
+def run_ship_deck(horizon: float = 10.0, params: str | Path = SHIP_DECK_PARAMS, progress=None,
+                  cases: tuple[str, ...] | None = None) -> dict:
+    """Run the cases (default both of :data:`BASE_DAMPING`); returns
+    ``{"runs": {label: SimulationResult}, "summary": {label: dict}, ...}``.
 
     The summary holds, per case, the largest position error (m) and orientation error (rad)
     over the run, the deck's RMS motion per base joint (m, rad) and the arm's RMS effort per
@@ -46,7 +48,8 @@ def run_ship_deck(horizon: float = 10.0, params: str | Path = SHIP_DECK_PARAMS, 
     say = progress or (lambda message: None)
     runs, summary = {}, {}
     base = ship_deck_experiment(horizon)
-    for label, kb in BASE_DAMPING.items():
+    for label in cases or tuple(BASE_DAMPING):
+        kb = BASE_DAMPING[label]
         say(f"ship deck: {label}")
         sim = Simulator(replace(base, base_damping_gain=kb), params)
         result = sim.run(Gains.of(*GAINS, m=len(sim.task_axes)))
@@ -127,7 +130,7 @@ def ship_deck_figures(runs: dict) -> dict:
         plt = plot()
         arm = [j for j in first.joint_names if j not in joints]
         fig, ax = plt.subplots(figsize=(7, 3.2))
-        width = 0.8 / len(labels)
+        width = 0.8 / len(labels)  # one bar per case and joint
         for n, label in enumerate(labels):
             rms = [runs[label].summary()["effort_rms"][j] or 0.0 for j in arm]
             ax.bar(np.arange(len(arm)) + n * width, rms, width, label=label)
@@ -174,6 +177,8 @@ def ship_deck_markdown(study: dict) -> list[str]:
 
 def _comparison(summary: dict) -> list[str]:
     """What base damping changed, in numbers (nothing when a case diverged)."""
+    if len(summary) < 2:
+        return ["One case only (a quick report): no comparison of base damping."]
     without, with_damping = (summary[label] for label in BASE_DAMPING)
     if without["diverged"] or with_damping["diverged"]:
         return ["A case diverged: no comparison."]
