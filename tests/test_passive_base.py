@@ -205,7 +205,6 @@ def test_a_start_pose_where_the_coupling_jacobian_loses_rank_is_refused_naming_i
     actuated base's; but the passive base's J* = J_a - J_p M_pp^-1 M_pa is singular there (its
     smallest singular value, from numeric Pinocchio's M and J, is below 1e-4)."""
     import pinocchio
-
     from test_bad_input import assert_one_line_error, run_cli
 
     description = load_description(None)
