@@ -31,9 +31,11 @@ Kinds (``Experiment.disturbance``):
     eta(t) = sum a_i cos(omega_i t + phi_i) and its slope along the heading d is
     sum a_i k_i sin(omega_i t + phi_i). A prismatic base joint along gravity follows eta (the
     anchor's heave); a revolute base joint about a horizontal axis a follows the tilt of the
-    surface's normal about a, -a . (u x grad eta) (u: up, against gravity). Response amplitude
-    operators are 1: the anchor moves with the water (a simplification: a hull filters the
-    short waves out). Any other base joint is refused by name.
+    surface's normal about a, -a . (u x grad eta) (u: up, against gravity). Each component then
+    passes the joint's response amplitude operator, a gain and a phase lag from the parameter
+    file's ``[rao.<joint>]`` table (interpolated linearly in omega; it must cover the sea's
+    band); without one the anchor moves with the water (gain 1, phase 0: a simplification, a
+    hull filters the short waves out). Any other base joint is refused by name.
 """
 
 from __future__ import annotations
@@ -41,7 +43,7 @@ from __future__ import annotations
 import csv
 import hashlib
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -75,6 +77,9 @@ class BaseGeometry:
         Unit vector of gravity in the world frame.
     gravity : float
         Its magnitude, m/s^2 (the sea's dispersion relation).
+    rao : dict of str to dict
+        The parameter file's response amplitude operators by base joint (``omega`` rad/s,
+        ``gain``, ``phase`` rad); a joint without one follows the water (gain 1, phase 0).
     """
 
     joints: tuple[str, ...]
@@ -82,6 +87,7 @@ class BaseGeometry:
     axes: np.ndarray
     gravity_direction: np.ndarray
     gravity: float
+    rao: dict = field(default_factory=dict)
 
 
 def spectral_density(kind: str, omega: np.ndarray, Hs: float, Tp: float) -> np.ndarray:
@@ -142,6 +148,24 @@ def sea_gains(base: BaseGeometry, heading: float) -> tuple[np.ndarray, np.ndarra
             # The normal of the surface z = eta tilts by -(up x grad eta); its component about the axis.
             slope[b] = -float(np.asarray(axis) @ np.cross(up, direction))
     return heave, slope
+
+
+def response_operators(base: BaseGeometry, omega: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(gain, phase) of each base joint's anchor at the sea's component frequencies ``omega``:
+    its RAO table interpolated linearly, or 1 and 0 without one. Refuses a table that does not
+    cover the sea's band (its gain there would be a guess)."""
+    out = []
+    for joint in base.joints:
+        table = base.rao.get(joint)
+        if table is None:
+            out.append((np.ones_like(omega), np.zeros_like(omega)))
+            continue
+        w = np.asarray(table["omega"], dtype=float)
+        if omega[0] < w[0] or omega[-1] > w[-1]:
+            raise InvalidValue(f"the RAO of {joint} covers [{w[0]:g}, {w[-1]:g}] rad/s; the sea's components span "
+                               f"[{omega[0]:.4g}, {omega[-1]:.4g}] rad/s: extend the table ([rao.{joint}])")
+        out.append((np.interp(omega, w, table["gain"]), np.interp(omega, w, table["phase"])))
+    return out
 
 
 @dataclass(frozen=True)
@@ -258,9 +282,10 @@ class Excitation:
         else:
             self.heave, self.slope = sea_gains(base, experiment.sea_heading)
             self.sea = sea_components(experiment, base.gravity)
+            self.response = response_operators(base, self.sea["omega"])
             self.provenance.update(spectrum=experiment.sea_spectrum, Hs=experiment.sea_Hs, Tp=experiment.sea_Tp,
                                    seed=experiment.sea_seed, heading=experiment.sea_heading,
-                                   components=SEA_COMPONENTS, band=list(SEA_BAND))
+                                   components=SEA_COMPONENTS, band=list(SEA_BAND), rao=sorted(base.rao))
         self.experiment = experiment
 
     def at(self, t) -> np.ndarray:
@@ -292,11 +317,18 @@ class Excitation:
                 tc = t[start:start + _CHUNK, None]
                 arg = c["omega"] * tc + c["phase"]
                 cos, sin = np.cos(arg), np.sin(arg)
-                eta, eta_rate = cos @ c["amplitude"], -sin @ (c["amplitude"] * c["omega"])
-                slope, slope_rate = sin @ (c["amplitude"] * c["k"]), cos @ (c["amplitude"] * c["k"] * c["omega"])
                 rows = slice(start, start + len(tc))
-                out[rows, anchor] = np.outer(eta, self.heave) + np.outer(slope, self.slope)
-                out[rows, rate] = np.outer(eta_rate, self.heave) + np.outer(slope_rate, self.slope)
+                # Joint b's anchor: sum g a cos(w t + phi + psi) (heave) or g a k sin(...) (tilt),
+                # with its RAO's gain g and phase psi at each component: cos(x + psi) =
+                # cos x cos psi - sin x sin psi.
+                for b, (gain, phase) in enumerate(self.response):
+                    ga, gc, gs = gain * c["amplitude"], np.cos(phase), np.sin(phase)
+                    eta = cos @ (ga * gc) - sin @ (ga * gs)
+                    eta_rate = -(sin @ (ga * gc * c["omega"]) + cos @ (ga * gs * c["omega"]))
+                    slope = sin @ (ga * c["k"] * gc) + cos @ (ga * c["k"] * gs)
+                    slope_rate = cos @ (ga * c["k"] * c["omega"] * gc) - sin @ (ga * c["k"] * c["omega"] * gs)
+                    out[rows, anchor.start + b] = self.heave[b] * eta + self.slope[b] * slope
+                    out[rows, rate.start + b] = self.heave[b] * eta_rate + self.slope[b] * slope_rate
         return out[0] if scalar else out
 
 

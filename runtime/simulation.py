@@ -480,6 +480,8 @@ class ClosedLoop:
         self.base_axes = freeze_array(info["base_axes"], dtype=float)
         self.gravity_direction = freeze_array(info["gravity_direction"], dtype=float)
         self.gravity_parameter: str = info["gravity_parameter"]
+        #: The parameter file's response amplitude operators per base joint (none: 1).
+        self.rao = freeze(info["rao"])
         #: The coordinates without an actuator (their effort is 0): the passive base's, or none.
         self.passive_joints: tuple[str, ...] = tuple(info["passive_joints"])
         self._inputs = tuple(info["inputs"])
@@ -650,7 +652,8 @@ class ClosedLoop:
             values = dict(zip(self.parameter_names, self.default_parameters))
         base = BaseGeometry(joints=self.base_joints, revolute=tuple(self.joint_types[b].startswith("R") for b in self.bases),
                             axes=np.asarray(self.base_axes, dtype=float), gravity_direction=np.asarray(self.gravity_direction),
-                            gravity=float(values[self.gravity_parameter]))
+                            gravity=float(values[self.gravity_parameter]),
+                            rao={joint: {k: tuple(v) for k, v in table.items()} for joint, table in self.rao.items()})
         return Excitation(experiment, base)
 
     def _prepare(self, experiment: Experiment, p_plant: np.ndarray) -> dict:

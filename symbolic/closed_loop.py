@@ -619,6 +619,7 @@ def write_loop_sources(symbolic, experiment: Experiment, folder) -> dict:
             "base_axes": [[float(x) for x in axis] for axis in description.base_axes()],
             "gravity_direction": [float(x) for x in description.params.gravity_direction],
             "gravity_parameter": description.params.gravity_parameter,
+            "rao": {joint: {k: list(v) for k, v in table.items()} for joint, table in description.params.rao.items()},
             "passive_joints": [description.joint_names[i] for i in passive_coordinates(description, experiment)],
             # Position limits per coordinate (None: none) and the parameter file's start pose.
             "limits": {"lower": [finite(x) for x in pmodel.lowerPositionLimit],

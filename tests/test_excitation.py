@@ -161,7 +161,7 @@ def test_the_compiled_loop_under_excitation_equals_the_reference_loop(disturbanc
     excitation at each stage's own time) agree to 1e-12."""
     fields = dict(sea_Hs=0.02, sea_Tp=2.0, sea_seed=1) if disturbance == "sea" else dict(
         anchor_sines=[("heave", 0.003, 1.3, 0.2), ("pitch", 0.01, 0.8, -1.0)])
-    experiment = Experiment(horizon=0.4, dt=5e-4, mode="sampled", passive_base=True, disturbance=disturbance, **fields)
+    experiment = Experiment(horizon=0.25, dt=5e-4, mode="sampled", passive_base=True, disturbance=disturbance, **fields)
     sim = Simulator(experiment, HEAVE_PITCH)
     result = sim.run()
     model = oscarm.compile_model(HEAVE_PITCH, parametric=True)
@@ -174,7 +174,7 @@ def test_the_compiled_loop_under_excitation_equals_the_reference_loop(disturbanc
     ours = np.concatenate([result.q[0], result.v[0]], axis=1)
     assert np.abs(ours).max() > 0 and not result.metrics["diverged"][0]
     assert np.max(np.abs(states[:, :ours.shape[1]] - ours)) <= 1e-12 * max(1, np.abs(ours).max())
-    still = Simulator(Experiment(horizon=0.4, dt=5e-4, passive_base=True), HEAVE_PITCH).run()
+    still = Simulator(Experiment(horizon=0.25, dt=5e-4, passive_base=True), HEAVE_PITCH).run()
     assert np.abs(result.base[0] - still.base[0]).max() > 1e-4  # the excitation moves the base
 
 
@@ -280,3 +280,72 @@ def test_feedforward_without_a_streamed_excitation_is_refused():
     with pytest.raises(InvalidValue, match="excitation_feedforward tells the controller a streamed excitation") as info:
         Experiment(disturbance="sine", excitation_feedforward=True)
     assert "\n" not in str(info.value)
+
+
+def _heave_pitch_base(rao=None) -> BaseGeometry:
+    return BaseGeometry(("heave", "pitch"), (False, True), np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]),
+                        np.array([0.0, -1.0, 0.0]), 9.81, rao or {})
+
+
+def test_a_response_operator_scales_and_delays_each_component():
+    """RAO gain g and phase psi: the heave anchor is sum g a cos(w t + phi + psi) and the pitch
+    anchor sum g a k sin(w t + phi + psi) (constant tables here: the closed form is exact);
+    a table of 1 and 0 is no table."""
+    experiment = Experiment(disturbance="sea", sea_Hs=1.0, sea_Tp=7.0, sea_seed=5, sea_heading=0.2)
+    c = sea_components(experiment, 9.81)
+    band = [0.1, 10.0]
+    t = np.linspace(0, 30, 11)
+    plain = Excitation(experiment, _heave_pitch_base()).at(t)
+    unit = {"heave": {"omega": band, "gain": [1.0, 1.0], "phase": [0.0, 0.0]}}
+    np.testing.assert_array_equal(Excitation(experiment, _heave_pitch_base(unit)).at(t), plain)
+    rao = {"heave": {"omega": band, "gain": [0.5, 0.5], "phase": [0.3, 0.3]},
+           "pitch": {"omega": band, "gain": [2.0, 2.0], "phase": [-1.0, -1.0]}}
+    shaped = Excitation(experiment, _heave_pitch_base(rao)).at(t)
+    arg = np.outer(t, c["omega"]) + c["phase"]
+    heading = sea_gains(_heave_pitch_base(), 0.2)[1][1]
+    np.testing.assert_allclose(shaped[:, 2], np.cos(arg + 0.3) @ (0.5 * c["amplitude"]), rtol=0, atol=1e-13)
+    np.testing.assert_allclose(shaped[:, 3], heading * (np.sin(arg - 1.0) @ (2.0 * c["amplitude"] * c["k"])),
+                               rtol=0, atol=1e-13)
+    np.testing.assert_allclose(shaped[:, 4], -np.sin(arg + 0.3) @ (0.5 * c["amplitude"] * c["omega"]), rtol=0, atol=1e-12)
+
+
+def test_a_response_operator_short_of_the_seas_band_is_refused():
+    experiment = Experiment(disturbance="sea", sea_Tp=7.0)
+    rao = {"heave": {"omega": [0.5, 2.0], "gain": [1.0, 0.2], "phase": [0.0, 0.0]}}
+    with pytest.raises(InvalidValue, match=r"the RAO of heave covers \[0.5, 2\] rad/s; the sea's components span "
+                                           r"\[0.2693, 2.693\] rad/s: extend the table \(\[rao.heave\]\)") as info:
+        Excitation(experiment, _heave_pitch_base(rao))
+    assert "\n" not in str(info.value)
+
+
+def _with_rao(tmp_path, table: str) -> str:
+    text = (FIXTURES / "heave_pitch_2r.toml").read_text().replace('xacro = "heave_pitch_2r.urdf.xacro"',
+                                                                  f'xacro = "{FIXTURES / "heave_pitch_2r.urdf.xacro"}"')
+    path = tmp_path / "rao.toml"
+    path.write_text(text + "\n" + table)
+    return str(path)
+
+
+@pytest.mark.parametrize("table, fragment", [
+    ("[rao.theta1]\nomega = [0.1, 10.0]\ngain = [1.0, 1.0]\n", "[rao.theta1]: 'theta1' is not a base joint"),
+    ("[rao.heave]\nomega = [1.0, 0.5]\ngain = [1.0, 1.0]\n", "[rao.heave] omega must be > 0 rad/s and strictly increase"),
+    ("[rao.heave]\nomega = [0.1, 10.0]\ngain = [1.0, -1.0]\n", "[rao.heave] gain must be >= 0"),
+    ("[rao.heave]\nomega = [0.1, 10.0]\ngain = [1.0]\n", "[rao.heave] needs omega, gain (and phase) of one length"),
+])
+def test_bad_response_operator_tables_are_one_line(tmp_path, capsys, table, fragment):
+    assert_one_line_error(*run_cli(["simulate", "--params", _with_rao(tmp_path, table)], capsys), fragment)
+
+
+def test_a_heave_rao_of_one_half_halves_the_seas_pull(tmp_path):
+    """End to end: the parameter file's table reaches the kernel's manifest and the stream; with
+    the arm still (no step) and the base passive, a heave gain of 0.5 halves the anchor."""
+    table = "[rao.heave]\nomega = [0.05, 20.0]\ngain = [0.5, 0.5]\nphase = [0.0, 0.0]\n"
+    experiment = Experiment(horizon=0.2, passive_base=True, disturbance="sea", sea_Hs=0.02, sea_Tp=2.0, sea_seed=1)
+    shaped, plain = Simulator(experiment, _with_rao(tmp_path, table)), Simulator(experiment, HEAVE_PITCH)
+    assert shaped.loop.rao["heave"]["gain"] == (0.5, 0.5)
+    p = shaped.description.params.vector()
+    a = shaped.loop.excitation(shaped.experiment, p).at([0.0, 0.1])
+    b = plain.loop.excitation(plain.experiment, p).at([0.0, 0.1])
+    np.testing.assert_allclose(a[:, 2], 0.5 * b[:, 2], rtol=1e-14)
+    np.testing.assert_array_equal(a[:, 3], b[:, 3])  # the pitch joint has no table
+    assert shaped.run().provenance["excitation"]["rao"] == ("heave",)

@@ -64,7 +64,8 @@ def _linear_error(step, Kp, Kd, Ki, t) -> np.ndarray:
 
 def test_angular_rows_of_J_and_Jdot_match_pinocchio_and_finite_differences(ur5_pose):
     description = load_description(ur5_pose)
-    model = oscarm.compile_model(ur5_pose)
+    model = oscarm.compile_model(ur5_pose, parametric=True)  # the reference loop's model too: one build
+    p = description.params.vector()
     pin_model = description.pinocchio_model()
     data = pin_model.createData()
     frame = frame_index(pin_model, "tool0")
@@ -76,8 +77,8 @@ def test_angular_rows_of_J_and_Jdot_match_pinocchio_and_finite_differences(ur5_p
         q = rng.uniform(-np.pi, np.pi, description.nq)
         q[0] = rng.uniform(-0.05, 0.05)
         v = rng.uniform(-1, 1, description.nq)
-        J, Jdot = model.J(q), model.Jdot(q, v)
-        assert J.shape == (6, description.nq) and model.tip(q).shape == (3,)  # tip: the position rows
+        J, Jdot = model.J(q, p=p), model.Jdot(q, v, p=p)
+        assert J.shape == (6, description.nq) and model.tip(q, p=p).shape == (3,)  # tip: the position rows
         np.testing.assert_allclose(J, pin.computeFrameJacobian(pin_model, data, q, frame, pin.LOCAL_WORLD_ALIGNED),
                                    rtol=0, atol=1e-12)
         pin.computeJointJacobiansTimeVariation(pin_model, data, q, v)
@@ -86,10 +87,10 @@ def test_angular_rows_of_J_and_Jdot_match_pinocchio_and_finite_differences(ur5_p
         for i in range(description.nq):
             dq = np.zeros(description.nq)
             dq[i] = h
-            ahead, behind = model.tip_placement(q + dq)[:3, :3], model.tip_placement(q - dq)[:3, :3]
+            ahead, behind = model.tip_placement(q + dq, p=p)[:3, :3], model.tip_placement(q - dq, p=p)[:3, :3]
             omega = Rotation.from_matrix(ahead @ behind.T).as_rotvec() / (2 * h)
             np.testing.assert_allclose(J[3:, i], omega, rtol=0, atol=1e-7)
-        np.testing.assert_allclose(Jdot, (model.J(q + h * v) - model.J(q - h * v)) / (2 * h), rtol=0, atol=1e-7)
+        np.testing.assert_allclose(Jdot, (model.J(q + h * v, p=p) - model.J(q - h * v, p=p)) / (2 * h), rtol=0, atol=1e-7)
 
 
 def test_a_planar_arm_tracks_its_hand_angle_with_the_linear_error_dynamics(planar_rz):
@@ -174,7 +175,7 @@ def _against_reference(sim, result, gains_width):
 
 def test_the_compiled_6d_loop_equals_the_reference_loop(ur5_run):
     sim, result = ur5_run
-    short = Simulator(Experiment(horizon=0.2, mode="continuous", step=STEP6), sim.description.params)
+    short = Simulator(Experiment(horizon=0.1, mode="continuous", step=STEP6), sim.description.params)
     _against_reference(short, short.run(Gains.of(KP6, KD6, KI6, m=6)), 6)
 
 

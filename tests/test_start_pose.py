@@ -110,7 +110,7 @@ def test_cli_reports_the_pose_and_its_source(capsys, tmp_path):
 
 
 @pytest.mark.parametrize("q0, fragment", [
-    ("theta1=0,theta2=0", "the start pose is singular: sigma_min(J) = 0"),
+    ("theta1=0,theta2=0", "the start pose is singular: J has rank 1 < 2 there, sigma_min = 0"),
     ("elbow=1.0", "names 'elbow', which is not a joint"),
     ("x_b=0.01", "names the base joint 'x_b'"),
     ("theta2=4.0", "puts theta2 at 4, outside its limits"),

@@ -99,6 +99,12 @@ class ParameterSet:
         Unit vector of gravity in the world frame.
     springs, dampers : dict of str to str
         Joint name to the name of its stiffness (K) or damping (D) parameter.
+    rao : dict of str to dict
+        ``[rao.<base joint>]``: the response amplitude operator of that joint's anchor to a sea
+        (:mod:`oscarm.runtime.excitation`): ``omega`` (rad/s, strictly increasing), ``gain``
+        (m/m on a heave joint, rad/rad of the wave slope on a tilting one) and ``phase`` (rad,
+        default 0), interpolated linearly in omega. A base joint without one follows the water
+        (gain 1, phase 0).
     parameters : dict of str to Parameter
         Every parameter, in file order.
     initial : dict of str to float
@@ -125,6 +131,7 @@ class ParameterSet:
     urdf_friction: str = "refuse"
     base_actuated: tuple[bool, ...] = ()
     base_excited: str = ""
+    rao: dict[str, dict[str, tuple[float, ...]]] = field(default_factory=dict)
 
     def __post_init__(self):
         joints = tuple(self.base_joints)
@@ -196,7 +203,7 @@ def _table(data: dict, key: str, where: str) -> dict:
 
 
 #: The tables of a parameter file, and the fields of one ``[parameters.NAME]`` table.
-TABLES = ("model", "base", "springs", "dampers", "parameters", "initial")
+TABLES = ("model", "base", "springs", "dampers", "parameters", "initial", "rao")
 PARAMETER_FIELDS = ("value", "unit", "kind", "source", "note")
 
 
@@ -298,6 +305,7 @@ def parse_parameters(text: str, path: Path) -> ParameterSet:
 
     initial = {str(joint): checks.number(value, f"{where}: [initial] {joint}")
                for joint, value in _table(data, "initial", where).items()}
+    rao = _rao_tables(_table(data, "rao", where), base_joints, where)
     xacro = (path.parent / model["xacro"]).resolve()
     return ParameterSet(
         path=path,
@@ -315,7 +323,36 @@ def parse_parameters(text: str, path: Path) -> ParameterSet:
         parameters=parameters,
         initial=initial,
         urdf_friction=friction,
+        rao=rao,
     )
+
+
+def _rao_tables(tables: dict, base_joints, where: str) -> dict[str, dict[str, tuple[float, ...]]]:
+    """The checked ``[rao.<base joint>]`` tables (see :class:`ParameterSet`)."""
+    out = {}
+    for joint, table in tables.items():
+        if joint not in base_joints:
+            raise InvalidValue(f"{where}: [rao.{joint}]: {joint!r} is not a base joint (the base: {', '.join(base_joints)})")
+        if not isinstance(table, dict):
+            raise InvalidType(f"{where}: [rao.{joint}] must be a table of omega, gain and phase lists")
+        checks.refuse_unknown(table, ("omega", "gain", "phase"), "field", f"{where}: [rao.{joint}]")
+        lists = {}
+        for name in ("omega", "gain", "phase"):
+            raw = table.get(name, [0.0] * len(table.get("omega", [])) if name == "phase" else None)
+            if not isinstance(raw, list) or not raw:
+                raise InvalidType(f"{where}: [rao.{joint}] {name} must be a list of numbers")
+            lists[name] = tuple(checks.number(x, f"{where}: [rao.{joint}] {name}") for x in raw)
+        n = len(lists["omega"])
+        if n < 2 or any(len(v) != n for v in lists.values()):
+            raise InvalidValue(f"{where}: [rao.{joint}] needs omega, gain (and phase) of one length, 2 or more "
+                               f"(got {', '.join(f'{k} {len(v)}' for k, v in lists.items())})")
+        omega = lists["omega"]
+        if omega[0] <= 0 or any(b <= a for a, b in zip(omega, omega[1:])):
+            raise InvalidValue(f"{where}: [rao.{joint}] omega must be > 0 rad/s and strictly increase (got {list(omega)})")
+        if any(g < 0 for g in lists["gain"]):
+            raise InvalidValue(f"{where}: [rao.{joint}] gain must be >= 0 (got {list(lists['gain'])})")
+        out[joint] = lists
+    return out
 
 
 def load_parameters(

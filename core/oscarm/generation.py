@@ -159,6 +159,8 @@ def generate_closed_loop(description: ModelDescription, experiment: Experiment, 
     extra = {"variant": "closed-loop" if parametric else "closed-loop-baked", **baked,
              "closed_loop": experiment.structural_key(),
              "initial": dict(description.params.initial),
+             # The sea's response operators travel in the kernel's manifest (the code does not use them).
+             "rao": {joint: {k: list(v) for k, v in table.items()} for joint, table in description.params.rao.items()},
              "closed_loop_sha256": generator_sha256(("closed_loop.py", "paper_estimate.py", "soa.py", "codegen.py"),
                                                     LOOP_SHARED_SOURCES)}
     return _generate(description, "closed-loop", "loop" if parametric else "loop-baked", parametric, extra,
