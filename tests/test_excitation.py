@@ -154,6 +154,19 @@ def test_a_base_joint_the_sea_cannot_move_is_refused_by_name(axes, revolute, fra
     assert fragment in str(info.value) and "\n" not in str(info.value)
 
 
+def _reference_and_compiled(sim, result, params):
+    """The plain-Python loop's states from the run's start (the excitation evaluated at each RK4
+    stage's own time) and the compiled run's [q, v]."""
+    model = oscarm.compile_model(params, parametric=True)
+    p = sim.description.params.vector()
+    q0, v0 = result.q[0, 0], result.v[0, 0]
+    s0 = np.concatenate([q0, v0, np.zeros(2), np.zeros(2)])
+    bases = [sim.joint_names.index(j) for j in sim.loop.base_joints]
+    states, _ = simulate_reference(sim.experiment, result.gains[0], model, p, p, s0, result.H0[0], result.x_eq[0], bases,
+                                   excitation=sim.loop.excitation(sim.experiment, p))
+    return states, np.concatenate([result.q[0], result.v[0]], axis=1)
+
+
 @pytest.mark.parametrize("disturbance", ["sea", "anchor-sines"])
 def test_the_compiled_loop_under_excitation_equals_the_reference_loop(disturbance):
     """A passive heave-pitch base (two joints, damped) under a sea or anchor sines on both
@@ -164,14 +177,7 @@ def test_the_compiled_loop_under_excitation_equals_the_reference_loop(disturbanc
     experiment = Experiment(horizon=0.25, dt=5e-4, mode="sampled", passive_base=True, disturbance=disturbance, **fields)
     sim = Simulator(experiment, HEAVE_PITCH)
     result = sim.run()
-    model = oscarm.compile_model(HEAVE_PITCH, parametric=True)
-    p = sim.description.params.vector()
-    q0, v0 = result.q[0, 0], result.v[0, 0]
-    s0 = np.concatenate([q0, v0, np.zeros(2), np.zeros(2)])
-    bases = [sim.joint_names.index(j) for j in ("heave", "pitch")]
-    states, obs = simulate_reference(sim.experiment, result.gains[0], model, p, p, s0, result.H0[0], result.x_eq[0], bases,
-                                     excitation=sim.loop.excitation(sim.experiment, p))
-    ours = np.concatenate([result.q[0], result.v[0]], axis=1)
+    states, ours = _reference_and_compiled(sim, result, HEAVE_PITCH)
     assert np.abs(ours).max() > 0 and not result.metrics["diverged"][0]
     assert np.max(np.abs(states[:, :ours.shape[1]] - ours)) <= 1e-12 * max(1, np.abs(ours).max())
     still = Simulator(Experiment(horizon=0.25, dt=5e-4, passive_base=True), HEAVE_PITCH).run()
@@ -264,15 +270,7 @@ def test_a_sea_the_controller_is_told_leaves_the_linear_error_dynamics(feedforwa
 def test_the_compiled_feedforward_equals_the_reference_loop(params, options):
     experiment = Experiment(horizon=0.3, excitation_feedforward=True, **options)
     sim = Simulator(experiment, params)
-    result = sim.run()
-    model = oscarm.compile_model(params, parametric=True)
-    p = sim.description.params.vector()
-    q0, v0 = result.q[0, 0], result.v[0, 0]
-    s0 = np.concatenate([q0, v0, np.zeros(2), np.zeros(2)])
-    bases = [sim.joint_names.index(j) for j in sim.loop.base_joints]
-    states, _ = simulate_reference(sim.experiment, result.gains[0], model, p, p, s0, result.H0[0], result.x_eq[0], bases,
-                                   excitation=sim.loop.excitation(sim.experiment, p))
-    ours = np.concatenate([result.q[0], result.v[0]], axis=1)
+    states, ours = _reference_and_compiled(sim, sim.run(), params)
     assert np.max(np.abs(states[:, :ours.shape[1]] - ours)) <= 1e-12 * max(1, np.abs(ours).max())
 
 
