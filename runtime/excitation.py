@@ -10,7 +10,8 @@ t, t + dt/2 and t + dt. Three channels per base joint, in the base's order
 - ``anchor``, ``anchor_rate``: the spring's anchor x_a and its rate, m and m/s (rad, rad/s):
   the spring and damper act on x - x_a and xdot - xdot_a.
 
-The controller is not told the excitation: it is a disturbance, as a sea is to a real one.
+The controller is not told the excitation unless ``excitation_feedforward`` says so (a deck's
+motion reference unit): by default it is a disturbance, as a sea is to a real controller.
 
 Kinds (``Experiment.disturbance``):
 
@@ -32,7 +33,8 @@ Kinds (``Experiment.disturbance``):
     sum a_i k_i sin(omega_i t + phi_i). A prismatic base joint along gravity follows eta (the
     anchor's heave); a revolute base joint about a horizontal axis a follows the tilt of the
     surface's normal about a, -a . (u x grad eta) (u: up, against gravity). Each component then
-    passes the joint's response amplitude operator, a gain and a phase lag from the parameter
+    passes the joint's response amplitude operator, a gain g and a phase psi (the anchor
+    follows g a cos(omega t + phi + psi): a negative psi lags the water) from the parameter
     file's ``[rao.<joint>]`` table (interpolated linearly in omega; it must cover the sea's
     band); without one the anchor moves with the water (gain 1, phase 0: a simplification, a
     hull filters the short waves out). Any other base joint is refused by name.
@@ -332,7 +334,13 @@ class Excitation:
         return out[0] if scalar else out
 
 
+#: Rows after the last stage time: the step of the last sample (whose state is discarded) reads
+#: a whole sub-step's three stage values from there.
+SPARE_ROWS = 2
+
+
 def excitation_stream(excitation: Excitation, experiment: Experiment) -> np.ndarray:
-    """The channels at the RK4 stage times i dt/2, i = 0 .. 2 N T/dt: shape (2 N T/dt + 1, 3 nb)."""
+    """The channels at the RK4 stage times i dt/2, i = 0 .. 2 N T/dt, and :data:`SPARE_ROWS`
+    rows of zeros: shape (2 N T/dt + 3, 3 nb)."""
     n = 2 * experiment.n_samples * experiment.substeps + 1
-    return excitation.at(np.arange(n) * (experiment.dt / 2))
+    return np.vstack([excitation.at(np.arange(n) * (experiment.dt / 2)), np.zeros((SPARE_ROWS, 3 * excitation.nb))])

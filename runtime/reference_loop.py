@@ -105,14 +105,15 @@ def pseudo_inverse(experiment: Experiment, J: np.ndarray, M: np.ndarray) -> np.n
     return Minv_Jt @ np.linalg.inv(J @ Minv_Jt)
 
 
-def passive_base_efforts(experiment, model, p_ctrl, J, a, q, v, passive, f_known=0.0) -> np.ndarray:
+def passive_base_efforts(experiment, model, p_ctrl, J, a, q, v, passive, f_known=(0.0, 0.0)) -> np.ndarray:
     """CCTC on a passive base (README, "A passive base"): tau with 0 on the ``passive`` coordinates.
 
     J* = J_a - J_p M_pp^-1 M_pa; qdd_a = J*+ (a + J_p M_pp^-1 h_p); tau_a = Mbar qdd_a + hbar_a,
     Mbar = M_aa - M_ap M_pp^-1 M_pa, hbar_a = h_a - M_ap M_pp^-1 h_p, h = nle + K q + D v (K q,
     D v on the arm's rows only as cancel_spring, cancel_damper say); the optional null-space
     and base damping as :attr:`Experiment.null_space_gain`, :attr:`Experiment.base_damping_gain`;
-    ``f_known`` the excitation's force the controller is told, subtracted where K q is.
+    ``f_known`` the excitation's force the controller is told, (force + K x_a, D xdot_a),
+    subtracted with K q and D v.
     """
     nq = len(q)
     P = list(passive)
@@ -122,7 +123,8 @@ def passive_base_efforts(experiment, model, p_ctrl, J, a, q, v, passive, f_known
     arm_d = 1.0 if experiment.cancel_damper else 0.0
     keep_k = np.array([1.0 if i in passive else arm_k for i in range(nq)])
     keep_d = np.array([1.0 if i in passive else arm_d for i in range(nq)])
-    h = model.nle(q, v, p=p_ctrl) + keep_k * (model.K(p=p_ctrl) @ q - f_known) + keep_d * (model.D(p=p_ctrl) @ v)
+    h = (model.nle(q, v, p=p_ctrl) + keep_k * (model.K(p=p_ctrl) @ q - f_known[0])
+         + keep_d * (model.D(p=p_ctrl) @ v - f_known[1]))
     Mpp, Mpa, Map, Maa = M[np.ix_(P, P)], M[np.ix_(P, A)], M[np.ix_(A, P)], M[np.ix_(A, A)]
     X, y = np.linalg.solve(Mpp, Mpa), np.linalg.solve(Mpp, h[P])
     J_star = J[:, A] - J[:, P] @ X
@@ -144,7 +146,7 @@ def passive_base_efforts(experiment, model, p_ctrl, J, a, q, v, passive, f_known
 
 
 def controller(experiment, model, p_ctrl, gains, q, v, eps, yf, t, H0, plane=(0, 1), *, passive,
-               task: Task | None = None, f_known=0.0):
+               task: Task | None = None, f_known=(0.0, 0.0)):
     """Eq. 19 (or the ZN outer loop of Eq. 31): returns tau, the controller's e, dyf/dt.
 
     ``passive``: the coordinates without an actuator (empty: every coordinate is actuated, as on
@@ -176,9 +178,9 @@ def controller(experiment, model, p_ctrl, gains, q, v, eps, yf, t, H0, plane=(0,
         qdd = Jp @ a + (np.eye(len(q)) - exact @ J) @ (-experiment.null_space_gain * v)
         tau = M @ qdd + model.nle(q, v, p=p_ctrl)
         if experiment.cancel_spring:
-            tau = tau + model.K(p=p_ctrl) @ q - f_known
+            tau = tau + model.K(p=p_ctrl) @ q - f_known[0]
         if experiment.cancel_damper:
-            tau = tau + model.D(p=p_ctrl) @ v
+            tau = tau + model.D(p=p_ctrl) @ v - f_known[1]
     limit = np.asarray(experiment.torque_limit, dtype=float)
     return np.clip(tau, -limit, limit), e, dyf
 
@@ -227,24 +229,22 @@ def simulate_reference(experiment: Experiment, gains: np.ndarray, model, p_plant
     task = Task(task_axes, model.tip_placement(np.asarray(s0[:nq], float), p=p_plant)[:3, :3] if rotational else None)
 
     def streamed(t, K=K, D=D):
+        """The excitation's generalised force at t: (force + K x_a, D xdot_a)."""
         if excitation is None:
-            return 0.0
-        nb = len(bases)
+            return 0.0, 0.0
         force, anchor, rate = np.split(excitation.at(t), 3)
-        out = np.zeros(nq)
-        out[bases] = force
-        x_a, v_a = np.zeros(nq), np.zeros(nq)
-        x_a[bases], v_a[bases] = anchor[:nb], rate[:nb]
-        return out + K @ x_a + D @ v_a
+        out, x_a, v_a = np.zeros(nq), np.zeros(nq), np.zeros(nq)
+        out[bases], x_a[bases], v_a[bases] = force, anchor, rate
+        return out + K @ x_a, D @ v_a
 
     def accel(q, v, tau, t):
-        return model.aba(q, v, tau - K @ q - D @ v + B * base_force(experiment, t) + streamed(t), p=p_plant)
+        return model.aba(q, v, tau - K @ q - D @ v + B * base_force(experiment, t) + sum(streamed(t)), p=p_plant)
 
     K_ctrl, D_ctrl = model.K(p=p_ctrl), model.D(p=p_ctrl)
 
     def known(t):
         """What the controller is told of the excitation at t (its own K and D)."""
-        return streamed(t, K_ctrl, D_ctrl) if experiment.excitation_feedforward else 0.0
+        return streamed(t, K_ctrl, D_ctrl) if experiment.excitation_feedforward else (0.0, 0.0)
 
     dt, n_sub, T = experiment.dt, experiment.substeps, experiment.T
     s = np.array(s0, dtype=float)

@@ -47,7 +47,7 @@ from oscarm.manifest import (
     read_manifest,
 )
 from oscarm.records import FrozenDict, finite_or_none, freeze, freeze_array
-from oscarm.runtime.excitation import BaseGeometry, Excitation, excitation_stream
+from oscarm.runtime.excitation import SPARE_ROWS, BaseGeometry, Excitation, excitation_stream
 from oscarm.runtime.library import CompiledModel, open_library
 
 #: The most bytes of stored trajectories a run may ask for, whatever the machine: 4 GiB.
@@ -602,7 +602,8 @@ class ClosedLoop:
 
     def _singular_values(self, q: np.ndarray, p: np.ndarray) -> np.ndarray:
         """Singular values (descending) at each row of q of the Jacobian the controller inverts: J,
-        or on a passive base the coupling Jacobian J*; shape (n, min(m, actuated coordinates))."""
+        or on a passive base the coupling Jacobian J*; shape (n, m), 0 beyond the actuated
+        coordinates' count."""
         P = np.repeat(np.atleast_2d(p), q.shape[0], axis=0)
         J = _reference_call(self.model, "J", q, P).reshape(q.shape[0], self.m, self.nq)
         passive = [self.joint_names.index(j) for j in self.passive_joints]
@@ -612,7 +613,9 @@ class ClosedLoop:
             M = _reference_call(self.model, "M", q, P).reshape(q.shape[0], self.nq, self.nq)
             X = np.linalg.solve(M[:, passive][:, :, passive], M[:, passive][:, :, active])
             J = J[:, :, active] - J[:, :, passive] @ X
-        return np.linalg.svd(J, compute_uv=False)
+        sigma = np.linalg.svd(J, compute_uv=False)
+        # Fewer actuated coordinates than task axes: the missing singular values are 0 (rank < m).
+        return np.pad(sigma, ((0, 0), (0, max(0, self.m - sigma.shape[1]))))
 
     def resolve(self, experiment: Experiment | None = None) -> Experiment:
         """The experiment with this model's defaults filled in (:meth:`Experiment.resolve`)."""
@@ -876,7 +879,7 @@ class ClosedLoop:
         if experiment.noise_std > 0:
             size += samples * self.layouts["w"].size * 8
         if experiment.disturbance in STREAMED_DISTURBANCES:
-            size += (2 * experiment.n_samples * experiment.substeps + 1) * len(self.base_joints) * 3 * 8
+            size += (2 * experiment.n_samples * experiment.substeps + 1 + SPARE_ROWS) * len(self.base_joints) * 3 * 8
         return size
 
     def check_memory(self, n_designs: int, experiment: Experiment, store_trajectories: bool = True,
@@ -932,7 +935,7 @@ class ClosedLoop:
                 # The excitation at every RK4 stage time i dt/2 (oscarm.runtime.excitation): each
                 # sample advances 2 T/dt stage times, its sub-steps read 3 of them each.
                 if size:
-                    times = 2 * n_samples * experiment.substeps + 1
+                    times = 2 * n_samples * experiment.substeps + 1 + SPARE_ROWS
                     if a.shape != (times, size // 3):
                         raise OscarmError(f"the excitation stream must have shape ({times}, {size // 3}), got {a.shape}")
                     s_sample[j] = 2 * experiment.substeps * (size // 3)

@@ -163,7 +163,7 @@ def passive_coordinates(description, experiment: Experiment) -> tuple[int, ...]:
     return bases if experiment.passive_base else tuple(b for b, a in zip(bases, actuated) if not a)
 
 
-def passive_base_law(ctrl, q, v, J, a, passive: tuple[int, ...], experiment: Experiment, c: dict, f_known=0):
+def passive_base_law(ctrl, q, v, J, a, passive: tuple[int, ...], experiment: Experiment, c: dict, f_known=(0, 0)):
     """The efforts of CCTC on a passive base (README, "A passive base"): tau (nq), 0 on ``passive``.
 
     With passive coordinates p and actuated a, h = nle + K q + D v (the spring and damper terms
@@ -178,8 +178,8 @@ def passive_base_law(ctrl, q, v, J, a, passive: tuple[int, ...], experiment: Exp
     pseudo-inverse where the task's is damped least squares, so that J* N* = 0); the
     pseudo-inverse of M_pa N* is damped by 1e-12 |M_pa|^2 so that it is 0, not a division by
     zero, where M_pa N* vanishes. ``f_known``: the streamed excitation's generalised force as
-    the controller is told it (``excitation_feedforward``), subtracted from h where the spring
-    is (the passive rows, and the arm's with ``cancel_spring``).
+    the controller is told it (``excitation_feedforward``), (force + K x_a, D xdot_a),
+    subtracted from h with the spring's and the damper's terms.
     """
     nq = q.size1()
     P, A = list(passive), [i for i in range(nq) if i not in passive]
@@ -187,7 +187,7 @@ def passive_base_law(ctrl, q, v, J, a, passive: tuple[int, ...], experiment: Exp
     Kq, Dv = ca.mtimes(ctrl.K(), q), ca.mtimes(ctrl.D(), v)
     keep_k = ca.DM([1.0 if (i in passive or experiment.cancel_spring) else 0.0 for i in range(nq)])
     keep_d = ca.DM([1.0 if (i in passive or experiment.cancel_damper) else 0.0 for i in range(nq)])
-    h = ctrl.nle(q, v) + keep_k * (Kq - f_known) + keep_d * Dv
+    h = ctrl.nle(q, v) + keep_k * (Kq - f_known[0]) + keep_d * (Dv - f_known[1])
     Mpp, Mpa, Map, Maa = M[P, P], M[P, A], M[A, P], M[A, A]
     X, y = ca.solve(Mpp, Mpa), ca.solve(Mpp, h[P])
     Jp = J[:, P]
@@ -344,7 +344,7 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
     def controller(qm, vm, eps, yf, time, stage="start"):
         """tau (nq), the controller's error e (m) and the filter derivative dyf (m); ``stage``:
         which of the sub-step's excitation values the controller is told (feed-forward)."""
-        f_known = streamed_force(stage, ctrl) if feedforward else 0
+        f_known = streamed_force(stage, ctrl) if feedforward else (0, 0)
         (H, Rm), J, Jd = task(ctrl, qm), ctrl.J(qm), ctrl.Jdot(qm, vm)
         Hd, dHd, ddHd = reference(experiment.reference, time, H0, step_size, move_time, radius, period, plane)
         e = task_error(Hd, H, Rm)
@@ -375,9 +375,9 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
                 qdd += -c["null_space_gain"] * (vm - ca.mtimes(exact, Jv))
             tau = ctrl.rnea(qm, vm, qdd) if M is None else ca.mtimes(M, qdd) + ctrl.nle(qm, vm)
             if experiment.cancel_spring:  # the spring's whole pull, toward the anchor where it moves
-                tau += ca.mtimes(ctrl.K(), qm) - f_known
+                tau += ca.mtimes(ctrl.K(), qm) - f_known[0]
             if experiment.cancel_damper:
-                tau += ca.mtimes(ctrl.D(), vm)
+                tau += ca.mtimes(ctrl.D(), vm) - f_known[1]
         if experiment.structural_key()["saturated"]:
             limit = c["torque_limit"]  # one per actuator (inf where none)
             tau = ca.fmin(ca.fmax(tau, -limit), limit)
@@ -391,16 +391,18 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
 
     def streamed_force(stage: str, model):
         """The streamed excitation's generalised force at a sub-step's stage (start, middle,
-        end): the force channels plus K x_a + D xdot_a, the spring and damper's pull toward the
-        moving anchor (they act on x - x_a, xdot - xdot_a), with ``model``'s K and D."""
+        end), in two parts: the force channels plus K x_a, and D xdot_a (the spring's and the
+        damper's pull toward the moving anchor: they act on x - x_a, xdot - xdot_a), with
+        ``model``'s K and D."""
         if not streamed:
-            return 0
+            return 0, 0
         values = exc[X[stage]]
         force, anchor, rate = (ca.mtimes(E, values[i * nb:(i + 1) * nb]) for i in range(len(EXCITATION_CHANNELS)))
-        return force + ca.mtimes(model.K(), anchor) + ca.mtimes(model.D(), rate)
+        return force + ca.mtimes(model.K(), anchor), ca.mtimes(model.D(), rate)
 
     def accel(q, v, tau, time, stage):
-        force = tau - ca.mtimes(plant.K(), q) - ca.mtimes(plant.D(), v) + B * f_d(time) + streamed_force(stage, plant)
+        spring, damper = streamed_force(stage, plant)
+        force = tau - ca.mtimes(plant.K(), q) - ca.mtimes(plant.D(), v) + B * f_d(time) + spring + damper
         return plant.aba(q, v, force)
 
     q, v = s[S["q"]], s[S["v"]]

@@ -225,6 +225,11 @@ def test_disturbance_fields_reset_the_other_kinds():
     assert disturbance_fields("sea:pm:1.5:7:4:0.3") == {
         "disturbance": "sea", "disturbance_file": None, "anchor_sines": (), "sea_spectrum": "pm", "sea_Hs": 1.5,
         "sea_Tp": 7.0, "sea_seed": 4, "sea_heading": 0.3}
+    # A config's heading does not survive a flag that gives none: the default comes back.
+    assert disturbance_fields("sea:pm:1.5:7:4")["sea_heading"] == Experiment().sea_heading == 0.0
+    assert disturbance_fields("force:a.csv")["sea_Hs"] == Experiment().sea_Hs
+    with pytest.raises(InvalidValue, match="impulse takes no ':' part"):
+        disturbance_fields("impulse:")
     assert disturbance_fields("anchor-sines:heave:0.1:0.2:0;pitch:0.05:0.1:1.5")["anchor_sines"] == (
         ("heave", 0.1, 0.2, 0.0), ("pitch", 0.05, 0.1, 1.5))
     with pytest.raises(InvalidValue, match="disturbance_file is read by the force and anchor disturbances"):
@@ -347,3 +352,14 @@ def test_a_heave_rao_of_one_half_halves_the_seas_pull(tmp_path):
     np.testing.assert_allclose(a[:, 2], 0.5 * b[:, 2], rtol=1e-14)
     np.testing.assert_array_equal(a[:, 3], b[:, 3])  # the pitch joint has no table
     assert shaped.run().provenance["excitation"]["rao"] == ("heave",)
+
+
+def test_feedforward_the_controller_would_ignore_is_refused_before_a_build(tmp_path, monkeypatch):
+    """On an actuated base the told excitation is cancelled with the spring and damper: with
+    neither cancelled, and no passive base, it would change nothing, so it is refused."""
+    monkeypatch.setenv("OSCARM_GENERATED_DIR", str(tmp_path))
+    experiment = Experiment(disturbance="anchor-sines", anchor_sines=[("x_b", A, F, 0.0)], excitation_feedforward=True,
+                            cancel_spring=False, cancel_damper=False)
+    with pytest.raises(InvalidValue, match="with neither, the controller would ignore it") as info:
+        Simulator(experiment)
+    assert "\n" not in str(info.value) and not any(tmp_path.iterdir())

@@ -103,7 +103,8 @@ class ParameterSet:
         ``[rao.<base joint>]``: the response amplitude operator of that joint's anchor to a sea
         (:mod:`oscarm.runtime.excitation`): ``omega`` (rad/s, strictly increasing), ``gain``
         (m/m on a heave joint, rad/rad of the wave slope on a tilting one) and ``phase`` (rad,
-        default 0), interpolated linearly in omega. A base joint without one follows the water
+        default 0; the anchor follows g a cos(omega t + phi + phase), so a negative phase lags),
+        interpolated linearly in omega. A base joint without one follows the water
         (gain 1, phase 0).
     parameters : dict of str to Parameter
         Every parameter, in file order.

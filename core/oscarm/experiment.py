@@ -124,7 +124,7 @@ class Experiment:
         ``"force"`` and ``"anchor"`` read a CSV time series (``disturbance_file``) of forces
         on, or anchor motion of, base joints; ``"anchor-sines"`` moves anchors by
         ``anchor_sines``; ``"sea"`` moves them with a seeded sea state (``sea_*``). The
-        controller does not know them.
+        controller does not know them unless ``excitation_feedforward``.
     disturbance_file : str, optional
         The CSV of ``"force"`` and ``"anchor"``: header ``t [s],joint,value [UNIT]``.
     anchor_sines : tuple of (str, float, float, float)
@@ -634,14 +634,16 @@ def disturbance_fields(spec: str) -> dict:
     the other kinds are reset, so a flag replaces a config file's excitation whole.
     """
     spec = checks.string(spec, "--disturbance").strip()
-    kind, _, rest = spec.partition(":")
-    out: dict = {"disturbance": kind, "disturbance_file": None, "anchor_sines": ()}
+    kind, colon, rest = spec.partition(":")
+    defaults = {f.name: f.default for f in fields(Experiment)}
+    out: dict = {"disturbance": kind, "disturbance_file": None, "anchor_sines": (),
+                 **{name: defaults[name] for name in ("sea_spectrum", "sea_Hs", "sea_Tp", "sea_seed", "sea_heading")}}
     usage = ("--disturbance expects none, impulse, sine, force:PATH, anchor:PATH, "
              "anchor-sines:JOINT:AMP:FREQ:PHASE[;...] or sea:SPECTRUM:HS:TP:SEED[:HEADING]")
     if kind not in DISTURBANCES:
         raise InvalidValue(f"unknown disturbance {kind!r}; {usage}")
     if kind in ("none", "impulse", "sine"):
-        if rest:
+        if colon:
             raise InvalidValue(f"{usage} (got {spec!r}: {kind} takes no ':' part)")
         return out
     if kind in ("force", "anchor"):

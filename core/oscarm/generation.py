@@ -149,6 +149,10 @@ def generate_closed_loop(description: ModelDescription, experiment: Experiment, 
         if arm <= m:
             raise InvalidValue(f"base_damping_gain acts through the null space of J*, which this arm lacks ({arm} arm "
                                f"coordinates for {m} task axes: J* is square)")
+    if experiment.excitation_feedforward and not (experiment.cancel_spring or experiment.cancel_damper
+                                                  or passive_coordinates(description, experiment)):
+        raise InvalidValue("excitation_feedforward is cancelled with the spring and damper (cancel_spring, "
+                           "cancel_damper) or enters a passive base's h_p: with neither, the controller would ignore it")
     if variant == "auto":
         variant = loop_variant(description)
     if variant not in ("parametric", "baked"):

@@ -113,7 +113,8 @@ def ship_deck_figures(runs: dict) -> dict:
 
     def base(path):
         plt = plot()
-        fig, axes = plt.subplots(len(joints), 1, figsize=(7, 2.2 * len(joints)), sharex=True)
+        fig, axes = plt.subplots(len(joints), 1, figsize=(7, 2.2 * len(joints)), sharex=True, squeeze=False)
+        axes = axes[:, 0]
         for k, joint in enumerate(joints):
             unit = first.provenance["base_units"][joint]
             for label, style in zip(labels, ("-", "--")):
@@ -182,8 +183,12 @@ def _comparison(summary: dict) -> list[str]:
     without, with_damping = (summary[label] for label in BASE_DAMPING)
     if without["diverged"] or with_damping["diverged"]:
         return ["A case diverged: no comparison."]
-    change = ", ".join(f"{joint} {100 * (with_damping['base_rms'][joint] / value - 1):+.1f} %"
-                       for joint, value in without["base_rms"].items() if value)
-    return [f"Base damping changed the deck's RMS motion by {change}: the arm's self-motion (one elbow "
-            "direction and the finger) moves too little mass to fight a deck the sea drives through stiff "
-            "springs; the arm holds the pose, the deck goes where the sea takes it."]
+    ratios = {joint: with_damping["base_rms"][joint] / value - 1 for joint, value in without["base_rms"].items() if value}
+    change = ", ".join(f"{joint} {100 * r:+.1f} %" for joint, r in ratios.items())
+    if max(abs(r) for r in ratios.values()) < 0.05:
+        why = ("under 5 % on every joint: the arm's self-motion (one elbow direction and the finger) moves too "
+               "little mass to fight a deck the sea drives through stiff springs; the arm holds the pose, the deck "
+               "goes where the sea takes it")
+    else:
+        why = "see the deck's motion below"
+    return [f"Base damping changed the deck's RMS motion by {change}: {why}."]
