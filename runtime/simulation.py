@@ -649,14 +649,12 @@ class ClosedLoop:
         the kernel's)."""
         if experiment.disturbance not in STREAMED_DISTURBANCES:
             return None
-        values = dict(zip(self.parameter_names, np.asarray(p_plant, float))) if (
-            self.parametric and p_plant is not None) else dict(self.baked_parameters)
-        if not values:
-            values = dict(zip(self.parameter_names, self.default_parameters))
+        values = dict(self.baked_parameters)  # the file's values (a baked kernel's own)
+        if self.parametric and p_plant is not None:
+            values.update(zip(self.parameter_names, np.asarray(p_plant, float)))
         base = BaseGeometry(joints=self.base_joints, revolute=tuple(self.joint_types[b].startswith("R") for b in self.bases),
-                            axes=np.asarray(self.base_axes, dtype=float), gravity_direction=np.asarray(self.gravity_direction),
-                            gravity=float(values[self.gravity_parameter]),
-                            rao={joint: {k: tuple(v) for k, v in table.items()} for joint, table in self.rao.items()})
+                            axes=self.base_axes, gravity_direction=self.gravity_direction,
+                            gravity=float(values[self.gravity_parameter]), rao=dict(self.rao))
         return Excitation(experiment, base)
 
     def _prepare(self, experiment: Experiment, p_plant: np.ndarray) -> dict:

@@ -79,13 +79,12 @@ def test_a_csv_sampled_at_the_stage_times_reproduces_the_closed_form(tmp_path, k
                                             "sha256": hashlib.sha256(Path(path).read_bytes()).hexdigest()}
 
 
-def test_an_anchors_rate_is_its_segments_slope():
+def test_an_anchors_rate_is_its_segments_slope(tmp_path):
+    """Knots (0, 0), (1, 2), (3, 1): the anchor is the broken line through them, its rate each
+    segment's slope (2, then -0.5), taken from the segment that starts at a knot."""
+    path = _write_csv(tmp_path / "anchor.csv", "m", [(0.0, "x_b", 0.0), (1.0, "x_b", 2.0), (3.0, "x_b", 1.0)])
     base = BaseGeometry(("x_b",), (False,), np.array([[0.0, 1.0, 0.0]]), np.array([0.0, -1.0, 0.0]), 9.81)
-    import oscarm.runtime.excitation as excitation
-
-    ex = Excitation.__new__(Excitation)
-    ex.kind, ex.base, ex.nb = "anchor", base, 1
-    ex.series = {"x_b": excitation.Series(t=np.array([0.0, 1.0, 3.0]), value=np.array([0.0, 2.0, 1.0]))}
+    ex = Excitation(Experiment(horizon=3.0, disturbance="anchor", disturbance_file=path), base)
     channels = ex.at(np.array([0.0, 0.5, 1.0, 2.0, 3.0]))
     np.testing.assert_array_equal(channels[:, 1], [0.0, 1.0, 2.0, 1.5, 1.0])  # anchor, linear
     np.testing.assert_array_equal(channels[:, 2], [2.0, 2.0, -0.5, -0.5, -0.5])  # rate: the segment's slope

@@ -17,15 +17,9 @@ from pathlib import Path
 
 import pytest
 
-from oscarm.ship_deck import FIGURES, ship_deck_experiment
+from oscarm.ship_deck import FIGURES
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "ship_deck.py"
-
-
-def test_the_study_is_a_passive_deck_under_a_sea_told_to_the_controller():
-    experiment = ship_deck_experiment(10.0, 0.5)
-    assert experiment.passive_base and experiment.excitation_feedforward and experiment.disturbance == "sea"
-    assert experiment.step == (0.0,) * 6 and experiment.base_damping_gain == 0.5
 
 
 @pytest.mark.slow

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from oscarm.coordinates import ROTATION_AXES, split_task_axes
 from oscarm.experiment import Experiment, Gains
 from oscarm.simulation import Simulator
 from oscarm.urdf.params import SHIP_DECK_PARAMS
@@ -55,8 +56,7 @@ def run_ship_deck(horizon: float = 10.0, params: str | Path = SHIP_DECK_PARAMS, 
         result = sim.run(Gains.of(*GAINS, m=len(sim.task_axes)))
         runs[label] = result
         e = result.e[0]
-        position = [i for i, a in enumerate(result.task_axes) if not a.startswith("r")]
-        rotation = [i for i, a in enumerate(result.task_axes) if a.startswith("r")]
+        position, rotation = (list(rows) for rows in split_task_axes(result.task_axes))
         metrics = result.summary()
         summary[label] = {
             "diverged": metrics["diverged"], "diverged_reason": metrics["diverged_reason"],
@@ -98,7 +98,7 @@ def ship_deck_figures(runs: dict) -> dict:
         for label, style in zip(labels, ("-", "--")):
             r = runs[label]
             for a, axis in enumerate(r.task_axes):
-                rotational = axis.startswith("r")
+                rotational = axis in ROTATION_AXES
                 ax = axes[1] if rotational else axes[0]
                 ax.plot(t, r.e[0, :, a] * (1e3 if rotational else 1e6), style, lw=0.8, label=f"{axis}, {label}")
         axes[0].set_ylabel("position error [µm]")
