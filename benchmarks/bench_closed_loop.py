@@ -34,7 +34,7 @@ def ours(batch: int = 1000) -> dict:
     rng = np.random.default_rng(0)
     designs = Gains.of(rng.uniform(10, 50, (batch, 2)), rng.uniform(5, 40, (batch, 2)), 0.0)
     for mode in ("continuous", "sampled"):
-        sim = Simulator(Experiment(mode=mode))
+        sim = Simulator(Experiment(mode=mode), reference_path=True)
         one = Gains.of(40.0, 10.0, 0.0)
         assert sim.experiment.n_samples == N_STEPS and sim.experiment.T == DT  # what the ratios count
         prep = sim.loop._prepare(sim.experiment, sim.description.params.vector()[None, :])

@@ -113,16 +113,17 @@ built = time.perf_counter()
 def c_bytes(folder):
     return sum(f.stat().st_size for f in Path(folder).glob("*.c"))
 # A child's peak resident memory counts what it shared with this process when forked, so the
-# compiler's is measured by compiling the kernel again from a bare interpreter.
+# compiler's is measured by building the kernel's library again from a fresh interpreter (the
+# largest of its compiler processes, one per compilation unit).
 import shutil, subprocess, tempfile
-from oscarm.runtime.build import LIBRARY, SOURCE, compiler_identity
-compiler = compiler_identity()
+from oscarm.runtime.build import SOURCE
 with tempfile.TemporaryDirectory() as tmp:
     shutil.copy(Path(kernel.folder) / SOURCE, tmp)
-    cmd = [*compiler["compiler"], *compiler["flags"], "-o", LIBRARY, SOURCE, *compiler["libs"]]
-    peak = subprocess.run([sys.executable, "-S", "-c", "import json, resource, subprocess, sys; "
-                           "subprocess.run(json.loads(sys.argv[1]), check=True, cwd=sys.argv[2]); "
-                           "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)", json.dumps(cmd), tmp],
+    build = ("import sys; from pathlib import Path; from oscarm.runtime.build import compile_library; "
+             "compile_library(Path(sys.argv[1]))")
+    peak = subprocess.run([sys.executable, "-c", "import resource, subprocess, sys; "
+                           "subprocess.run([sys.executable, '-c', sys.argv[1], sys.argv[2]], check=True); "
+                           "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)", build, tmp],
                           check=True, capture_output=True, text=True).stdout
 print(json.dumps({
     "nq": description.nq, "variant": variant,

@@ -56,6 +56,7 @@ from oscarm.manifest import (
     read_manifest,
     sha256_file,
     source_hash,
+    source_units,
 )
 
 ENV_DIR = "OSCARM_GENERATED_DIR"
@@ -211,6 +212,11 @@ def _compiler_identity(cc: tuple[str, ...], march_flag: str) -> dict:
 def compile_library(folder: Path, compiler: dict | None = None) -> dict:
     """Compile ``folder/oscarm_model.c`` into ``folder/liboscarm_model.so``.
 
+    A source that declares several compilation units (:func:`oscarm.manifest.source_units`) is compiled as
+    that many object files at once (one compiler process each, so a kernel builds in about
+    the time of its largest unit on as many cores) and linked; the objects are removed. The
+    units do not depend on the machine, so the library's code does not either.
+
     Parameters
     ----------
     folder : Path
@@ -221,13 +227,37 @@ def compile_library(folder: Path, compiler: dict | None = None) -> dict:
     Returns
     -------
     dict
-        The build record the manifest keeps: the compiler identity and the seconds it took.
+        The build record the manifest keeps: the compiler identity, the compilation units
+        and the seconds it took.
     """
     compiler = compiler or compiler_identity()
+    cc, flags, libs = compiler["compiler"], compiler["flags"], compiler["libs"]
     started = time.perf_counter()
-    cmd = [*compiler["compiler"], *compiler["flags"], "-o", LIBRARY, SOURCE, *compiler["libs"]]
-    _run(cmd, "compiling the generated code", cwd=folder)
-    return {**compiler, "seconds": round(time.perf_counter() - started, 3)}
+    units = source_units(folder / SOURCE)
+    if units == 1:
+        _run([*cc, *flags, "-o", LIBRARY, SOURCE, *libs], "compiling the generated code", cwd=folder)
+    else:
+        objects = [f".unit{k}.o" for k in range(units)]
+        try:
+            jobs = [subprocess.Popen([*cc, *flags, f"-DOSCARM_UNIT={k}", "-c", "-o", obj, SOURCE], cwd=folder,
+                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                    for k, obj in enumerate(objects)]
+        except OSError as exc:
+            raise OscarmError(f"compiling the generated code: {exc}") from None
+        failed = []
+        for k, job in enumerate(jobs):  # every job is waited for, failed or not
+            output = job.communicate()[0]
+            if job.returncode != 0:
+                first = output.strip().splitlines()
+                failed.append(f"unit {k}: {first[0] if first else 'exit ' + str(job.returncode)}")
+        try:
+            if failed:
+                raise OscarmError(f"compiling the generated code failed: {failed[0]}")
+            _run([*cc, *flags, "-o", LIBRARY, *objects, *libs], "linking the generated code", cwd=folder)
+        finally:
+            for obj in objects:
+                (folder / obj).unlink(missing_ok=True)
+    return {**compiler, "units": units, "seconds": round(time.perf_counter() - started, 3)}
 
 
 def write_manifest(folder: Path, manifest: dict) -> dict:

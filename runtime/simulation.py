@@ -49,6 +49,7 @@ from oscarm.manifest import (
 from oscarm.records import FrozenDict, finite_or_none, freeze, freeze_array
 from oscarm.runtime.excitation import SPARE_ROWS, BaseGeometry, Excitation, excitation_stream
 from oscarm.runtime.library import CompiledModel, open_library
+from oscarm.stability import LoopStability, check_stability, loop_stability
 
 #: The most bytes of stored trajectories a run may ask for, whatever the machine: 4 GiB.
 TRAJECTORY_CAP = 4 * 1024**3
@@ -626,20 +627,49 @@ class ClosedLoop:
         """This kernel with a fixed experiment (and plant): what the tuning drivers take."""
         return BoundLoop(self, experiment, p_plant)
 
-    def gain_array(self, gains: Gains | None, experiment: Experiment, allow_unstable: bool = False) -> np.ndarray:
-        """The kernel's gain input, shape (n, 3 m), after the checks of Eq. 22."""
-        m = self.m
+    def stability(self, gains: Gains | None, experiment: Experiment) -> LoopStability:
+        """The nominal outer loop's stability per design and task axis: Jury's test of the
+        sampled loop, Routh's of the continuous one (:func:`oscarm.stability.loop_stability`).
+
+        Parameters
+        ----------
+        gains : Gains or None
+            The designs (None: the default gains; ignored by Ziegler-Nichols).
+        experiment : Experiment
+            Its controller, mode, T and delay decide the loop.
+
+        Returns
+        -------
+        oscarm.stability.LoopStability
+            ``stable`` and ``radius``, shape (n, m).
+        """
+        return loop_stability(self.resolve(experiment), self._gains(gains, self.resolve(experiment)), self.m)
+
+    def _gains(self, gains: Gains | None, experiment: Experiment) -> Gains | None:
         if experiment.controller == "zn":
-            g = np.array([experiment.zn_ku] * m + [experiment.zn_tu] * m + [experiment.zn_N] * m)[None, :]
-            return g if gains is None else np.repeat(g, gains.n, axis=0)
-        gains = gains if gains is not None else Gains.default(m)
+            return gains if isinstance(gains, Gains) else None
+        gains = gains if gains is not None else Gains.default(self.m)
         if not isinstance(gains, Gains):
             raise InvalidType(f"gains is a Gains (got {type(gains).__name__}): Gains.of(Kp, Kd, Ki)")
-        if gains.m != m:
-            raise InvalidValue(f"gains have {gains.m} axes; the task has {m} ({', '.join(self.task_axes)}): "
-                               f"Gains.of(Kp, Kd, Ki, m={m})")
-        gains.check(allow_unstable)
-        return np.ascontiguousarray(gains.as_array())
+        if gains.m != self.m:
+            raise InvalidValue(f"gains have {gains.m} axes; the task has {self.m} ({', '.join(self.task_axes)}): "
+                               f"Gains.of(Kp, Kd, Ki, m={self.m})")
+        return gains
+
+    def gain_array(self, gains: Gains | None, experiment: Experiment, allow_unstable: bool = False) -> np.ndarray:
+        """The kernel's gain input, shape (n, 3 m), after the checks of Eq. 22 and of the loop
+        as simulated (:meth:`stability`: Jury for a sampled one), unless ``allow_unstable``."""
+        m = self.m
+        gains = self._gains(gains, experiment)
+        if experiment.controller == "zn":
+            g = np.array([experiment.zn_ku] * m + [experiment.zn_tu] * m + [experiment.zn_N] * m)[None, :]
+            array = g if gains is None else np.repeat(g, gains.n, axis=0)
+        else:
+            gains.check(allow_unstable)
+            array = np.ascontiguousarray(gains.as_array())
+        if not allow_unstable:
+            check_stability(loop_stability(experiment, gains, m), experiment, self.task_axes)
+        return array
 
     def excitation(self, experiment: Experiment, p_plant: np.ndarray | None = None) -> Excitation | None:
         """The streamed excitation of ``experiment`` on this kernel's base (None for the kinds the
@@ -754,7 +784,8 @@ class ClosedLoop:
         path : {"fast", "scalar", "reference"}, default "fast"
             The compiled driver: the emitted step 8 designs per vector, the remainder one at a
             time (``"fast"``; bit-identical to ``"scalar"``, which runs every design one at a
-            time), or CasADi's generated step (``"reference"``).
+            time), or CasADi's generated step (``"reference"``, in a kernel generated with
+            ``reference_path=True`` only).
         progress : bool, default False
             Show a progress bar of simulated samples on stderr while the compiled loop runs
             (in a thread; results are identical).
@@ -781,8 +812,11 @@ class ClosedLoop:
         if not self.parametric and (p_plant is not None or p_ctrl is not None):
             raise OscarmError("this kernel is baked (its model's parameters enter non-affinely, or it was asked so): "
                               "its parameters are compiled in, so p_plant and p_ctrl are refused")
+        if path == "reference" and path not in self._drivers:
+            raise InvalidValue(f"{self.folder.name} was built without the reference path (CasADi's generated step): "
+                               "generate it with reference_path=True (`oscarm generate --closed-loop --reference-path`)")
         if path not in self._drivers:
-            raise OscarmError(f"unknown simulation path {path!r} (one of {', '.join(self._drivers)})")
+            raise InvalidValue(f"unknown simulation path {path!r} (one of fast, scalar, reference)")
         names, m = self.parameter_names, self.m
         gain_array = self.gain_array(gains, experiment, allow_unstable)
         n = gain_array.shape[0]
@@ -1064,16 +1098,20 @@ class BoundLoop:
         """``mass``, ``length``, ``stiffness``, ... per parameter (the kernel's)."""
         return self.loop.parameter_kinds
 
+    def stability(self, gains: Gains | None = None) -> LoopStability:
+        """:meth:`ClosedLoop.stability` with this experiment."""
+        return self.loop.stability(gains, self.experiment)
+
     def with_experiment(self, experiment: Experiment) -> "BoundLoop":
         """The same kernel and plant with another experiment of the same structure."""
         return BoundLoop(self.loop, experiment, self.p_plant)
 
     def run(self, gains: Gains | None = None, *, p_plant: np.ndarray | None = None, **options) -> SimulationResult:
+        """:meth:`ClosedLoop.run` with this experiment and plant (``p_plant`` per design overrides it)."""
         unknown = sorted(set(options) - _RUN_OPTIONS)
         if unknown:
             raise InvalidType(f"run() got an unknown keyword {unknown[0]!r}{nearest(unknown[0], _RUN_OPTIONS)} "
                               f"(it takes p_plant and {', '.join(sorted(_RUN_OPTIONS))})")
-        """:meth:`ClosedLoop.run` with this experiment and plant (``p_plant`` per design overrides it)."""
         if p_plant is None and self.loop.parametric:
             p_plant = self.p_plant
         return self.loop.run(gains, self.experiment, p_plant=p_plant, **options)

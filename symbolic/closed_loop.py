@@ -66,6 +66,7 @@ from oscarm.manifest import (
     Layout,
     base_bound_code,
     loop_layouts,
+    unit_part,
 )
 from oscarm.symbolic.codegen import render, write_sources
 from oscarm.symbolic.soa import emit_soa
@@ -513,9 +514,16 @@ START_FUNCTIONS = ("K", "g", "tip", "tip_placement", "J", "M")
 DRIVERS = {"reference": "oscarm_simulate", "fast": "oscarm_simulate_fast", "scalar": "oscarm_simulate_scalar"}
 
 
-def loop_drivers(step: ca.Function, substep: ca.Function,
-                 layouts: dict[str, Layout]) -> tuple[str, dict[str, dict[int, int]]]:
-    """C of the drivers (reference, fast, scalar) and the emitted step and sub-step.
+#: The compilation units of a closed-loop kernel's source (compiled in parallel,
+#: :func:`oscarm.runtime.build.compile_library`): unit 0 holds CasADi's code, the start-state
+#: functions, the reference driver and the one-lane step; unit 1 the SIMD_WIDTH-lane step and
+#: the drivers. Fixed, so the library's code does not depend on the building machine.
+LOOP_UNITS = 2
+
+
+def loop_drivers(step: ca.Function, substep: ca.Function, layouts: dict[str, Layout], *,
+                 reference_path: bool = False) -> tuple[str, dict[str, dict[int, int]]]:
+    """C of the drivers (fast, scalar and, if asked for, reference) and the emitted step and sub-step.
 
     Parameters
     ----------
@@ -523,12 +531,16 @@ def loop_drivers(step: ca.Function, substep: ca.Function,
         The loop's Functions (:func:`build_loop`).
     layouts : dict of str to Layout
         The kernel's layouts (:func:`oscarm.manifest.loop_layouts`).
+    reference_path : bool, default False
+        Include the reference driver, which runs CasADi's generated step (the caller has
+        CasADi generate it).
 
     Returns
     -------
     (str, dict)
-        The C, and the hoisted values per lane of each emitted Function by name
-        (``"step"``, ``"substep"``) and lane width.
+        The C, its parts guarded by compilation unit (:data:`LOOP_UNITS`), and the hoisted
+        values per lane of each emitted Function by name (``"step"``, ``"substep"``) and lane
+        width.
     """
     sizes = [layouts[name].size for name in LOOP_INPUTS]
     nq = layouts["state"]["q"].stop
@@ -545,10 +557,15 @@ def loop_drivers(step: ca.Function, substep: ca.Function,
         defines += [f"#define {prefix}_{block.upper()} {sl.start}" for block, sl in layouts[layout].slices().items()]
     m = layouts["obs"]["H"].stop
     nb = layouts["obs"]["base"].stop - layouts["obs"]["base"].start
-    code = render("loop.c", LAYOUTS="\n".join(defines), M=m, NQ=nq, NB=nb, NIN=len(LOOP_INPUTS),
-                  INNAMES=", ".join(LOOP_INPUTS), INSIZES=", ".join(map(str, sizes)))
+    # Every unit starts with the emitted code's math (a second copy is skipped when the file
+    # compiles whole) and the layouts, types and helpers of loop.c.
+    code = "#include <math.h>\n" + render("vector_math.h") + render(
+        "loop.c", LAYOUTS="\n".join(defines), M=m, NQ=nq, NB=nb, NIN=len(LOOP_INPUTS),
+        INNAMES=", ".join(LOOP_INPUTS), INSIZES=", ".join(map(str, sizes)), W=SIMD_WIDTH)
+    if reference_path:
+        code += unit_part(render("loop_reference.c"), 0)
     hoisted: dict[str, dict[int, int]] = {"step": {}, "substep": {}}
-    for width in (1, SIMD_WIDTH):
+    for unit, width in enumerate((1, SIMD_WIDTH)):
         emitted = emit_soa(step, f"oscarm_loop_soa{width}", width, INVARIANT_INPUTS)
         if substep.is_a("MXFunction"):  # the step itself (continuous mode, see build_loop)
             source, n_sub = render("loop_substep_is_step.c", W=width), emitted.n_invariant
@@ -556,12 +573,12 @@ def loop_drivers(step: ca.Function, substep: ca.Function,
             sub = emit_soa(substep, f"oscarm_loop_substep_soa{width}", width, INVARIANT_INPUTS)
             source, n_sub = sub.source, sub.n_invariant
         hoisted["step"][width], hoisted["substep"][width] = emitted.n_invariant, n_sub
-        code += emitted.source + source + render("loop_block.c", W=width, MAXIN=max(sizes),
-                                                 NINV=emitted.n_invariant, NINVSUB=n_sub)
-    return code + render("loop_drivers.c", W=SIMD_WIDTH), hoisted
+        block = render("loop_block.c", W=width, MAXIN=max(sizes), NINV=emitted.n_invariant, NINVSUB=n_sub)
+        code += unit_part(emitted.source + source + block + (render("loop_drivers.c", W=SIMD_WIDTH) if unit else ""), unit)
+    return code, hoisted
 
 
-def write_loop_sources(symbolic, experiment: Experiment, folder) -> dict:
+def write_loop_sources(symbolic, experiment: Experiment, folder, *, reference_path: bool = False) -> dict:
     """Write a closed-loop kernel's C and serialized Functions into ``folder``.
 
     Parameters
@@ -573,6 +590,10 @@ def write_loop_sources(symbolic, experiment: Experiment, folder) -> dict:
         Its structural fields (:meth:`Experiment.structural_key`) shape the code.
     folder : Path
         Where the sources go.
+    reference_path : bool, default False
+        Also have CasADi generate the step and sub-step, and the driver that runs them
+        (``path="reference"``): the emitted code's independent check, which roughly doubles a
+        real arm's source and its build.
 
     Returns
     -------
@@ -601,9 +622,10 @@ def write_loop_sources(symbolic, experiment: Experiment, folder) -> dict:
     description = symbolic.description
     experiment = experiment.resolve(description.params.task_axes, description.pinocchio_model().effortLimit)
     layouts = kernel_layouts(description, experiment, len(symbolic.parameter_names))
-    drivers, hoisted = loop_drivers(step, loop["substep"], layouts)
+    drivers, hoisted = loop_drivers(step, loop["substep"], layouts, reference_path=reference_path)
     functions = {**loop, **{name: symbolic.functions[name] for name in START_FUNCTIONS}}
-    table = write_sources(functions, folder, batch=START_FUNCTIONS, extra_c=drivers)
+    table = write_sources(functions, folder, batch=START_FUNCTIONS,
+                          casadi=[*START_FUNCTIONS, *(loop if reference_path else ())], extra_c=drivers, units=LOOP_UNITS)
     pmodel = description.pinocchio_model()
 
     def finite(x):  # JSON has no infinity: a missing limit is None
@@ -631,7 +653,7 @@ def write_loop_sources(symbolic, experiment: Experiment, folder) -> dict:
             "effort": [finite(x) if x > 0 else None for x in pmodel.effortLimit],
             "layouts": {name: layout.to_json() for name, layout in layouts.items()},
             "inputs": list(LOOP_INPUTS),
-            "drivers": dict(DRIVERS),
+            "drivers": {path: symbol for path, symbol in DRIVERS.items() if reference_path or path != "reference"},
             "simd_width": SIMD_WIDTH,
             "hoisted_per_lane": {str(width): n for width, n in hoisted["step"].items()},
             "step_instructions": int(step.n_instructions()),

@@ -27,7 +27,7 @@ import casadi as ca
 
 import oscarm.manifest
 from oscarm.errors import InternalError, OscarmError
-from oscarm.manifest import DIGEST_SYMBOL, FUNCTIONS, SOURCE, sha256_json
+from oscarm.manifest import DIGEST_SYMBOL, FUNCTIONS, SOURCE, UNITS_MACRO, sha256_json, unit_part
 from oscarm.symbolic import _bridge
 from oscarm.symbolic.soa import emit_soa
 from oscarm.urdf.description import ModelDescription
@@ -137,7 +137,7 @@ def _shape(sx: ca.SX) -> list[int]:
 
 
 def write_sources(functions: Mapping[str, ca.Function], folder: Path, *, batch: Iterable[str] | None = None,
-                  extra_c: str = "") -> dict:
+                  casadi: Iterable[str] | None = None, extra_c: str = "", units: int = 1) -> dict:
     """Write the C source and the serialized Functions into ``folder``; return the function table.
 
     Each function ``F`` becomes the C symbol ``oscarm_F`` whose outputs are the *row-major*
@@ -154,8 +154,15 @@ def write_sources(functions: Mapping[str, ca.Function], folder: Path, *, batch: 
         The functions callable from Python (:class:`oscarm.runtime.CompiledModel`): each gets
         an 8-lane emitted version and an entry in the batch drivers and the returned table.
         Default: all. The closed-loop step is driven by the loop drivers alone.
+    casadi : iterable of str, optional
+        The functions CasADi's own C is generated for (the reference path). Default: all; it
+        must include ``batch``. The closed-loop step's is built only when asked for.
     extra_c : str
-        C appended to the same file (the closed-loop drivers).
+        C appended to the same file (the closed-loop drivers), guarded by unit
+        (:func:`oscarm.manifest.unit_part`) where ``units > 1``.
+    units : int, default 1
+        The compilation units the file declares on its first line: everything written here is
+        in unit 0, ``extra_c`` spreads its parts over the others.
 
     Returns
     -------
@@ -163,6 +170,9 @@ def write_sources(functions: Mapping[str, ca.Function], folder: Path, *, batch: 
         The manifest's function table: name -> symbol, batch index, input and output shapes.
     """
     batch = list(functions) if batch is None else list(batch)
+    casadi = list(functions) if casadi is None else list(casadi)
+    if set(batch) - set(casadi):
+        raise InternalError(f"the batch functions {sorted(set(batch) - set(casadi))} need CasADi's code too")
     cg = ca.CodeGenerator(SOURCE, {"with_header": False, "verbose": False})
     table = {}
     row_majors = {}
@@ -175,7 +185,8 @@ def write_sources(functions: Mapping[str, ca.Function], folder: Path, *, batch: 
         # The compiled code calls the parameter vector plain "p"; its order is in the manifest.
         in_names = ["p" if n.startswith("p(") else n for n in fn.name_in()]
         row_major = ca.Function(SYMBOL_PREFIX + name, ins, flat, in_names, fn.name_out())
-        cg.add(row_major)
+        if name in casadi:
+            cg.add(row_major)
         row_majors[name] = row_major
         if name in batch:
             table[name] = {
@@ -203,9 +214,12 @@ def write_sources(functions: Mapping[str, ca.Function], folder: Path, *, batch: 
         INSZ=", ".join(f"oscarm_in_sizes_{n}" for n in batch),
         OUTSZ=", ".join(f"oscarm_out_sizes_{n}" for n in batch),
     )
-    with open(folder / SOURCE, "a") as fh:
-        fh.write("".join(soa))
-        fh.write(drivers)
+    own = (folder / SOURCE).read_text() + "".join(soa) + drivers
+    with open(folder / SOURCE, "w") as fh:
+        if units > 1:
+            fh.write(f"#define {UNITS_MACRO} {units}\n")
+            own = unit_part(own, 0)
+        fh.write(own)
         fh.write(extra_c)
     (folder / FUNCTIONS).write_text(json.dumps({n: f.serialize() for n, f in functions.items()}))
     return table
@@ -231,6 +245,7 @@ def append_manifest_digest(folder: Path, digest: str) -> None:
     if not _HEX64.match(digest):
         raise InternalError(f"a manifest digest must be 64 lower-case hex digits, not {digest!r}")
     with open(folder / SOURCE, "a") as fh:
-        fh.write(f"\n/* The digest of the manifest this library was generated for (oscarm.manifest.library_digest):\n"
-                 f"   the runtime refuses the folder when its manifest.json no longer matches it. */\n"
-                 f"CASADI_SYMBOL_EXPORT const char* {DIGEST_SYMBOL}(void) {{ return \"{digest}\"; }}\n")
+        fh.write(unit_part(
+            f"/* The digest of the manifest this library was generated for (oscarm.manifest.library_digest):\n"
+            f"   the runtime refuses the folder when its manifest.json no longer matches it. */\n"
+            f"CASADI_SYMBOL_EXPORT const char* {DIGEST_SYMBOL}(void) {{ return \"{digest}\"; }}", 0))

@@ -112,7 +112,7 @@ def test_batch_equals_one_design_at_a_time_bit_for_bit(path):
     experiment = Experiment(horizon=0.5, disturbance="impulse", disturbance_time=0.1)
     rng = np.random.default_rng(5)
     gains = Gains.of(rng.uniform(10, 50, (11, 2)), rng.uniform(5, 30, (11, 2)), rng.uniform(0, 5, (11, 2)))
-    sim = Simulator(experiment)
+    sim = Simulator(experiment, reference_path=path == "reference")
     batch = sim.run(gains, path=path)
     for i in range(gains.n):
         single = sim.run(Gains(gains.Kp[i:i + 1], gains.Kd[i:i + 1], gains.Ki[i:i + 1]), path=path)
@@ -154,7 +154,7 @@ def test_emitted_paths_equal_casadi_generated_reference_path(name):
 
     options = dict(CONFIGURATIONS, realism=dict(noise_std=1e-5, quantization=1e-4, delay=True),
                    **{"cctc-continuous-step": dict(mode="continuous")})[name]
-    sim = Simulator(Experiment(horizon=1.0, **options))
+    sim = Simulator(Experiment(horizon=1.0, **options), reference_path=True)
     rng = np.random.default_rng(9)
     gains = Gains.of(rng.uniform(10, 50, (10, 2)), rng.uniform(5, 30, (10, 2)), rng.uniform(0, 5, (10, 2)))
     reference = sim.run(gains, path="reference")
@@ -177,7 +177,7 @@ def test_paths_agree_on_the_error_absolutely_where_relative_rms_would_not():
     README states, absolute on e and on its RMS."""
     from oscarm.simulation import Simulator
 
-    sim = Simulator(Experiment(reference="circle", pseudo_inverse="dynamic", horizon=1.0))
+    sim = Simulator(Experiment(reference="circle", pseudo_inverse="dynamic", horizon=1.0), reference_path=True)
     rng = np.random.default_rng(11)
     gains = Gains.of(rng.uniform(10, 50, (9, 2)), rng.uniform(5, 30, (9, 2)), rng.uniform(0, 5, (9, 2)))
     reference = sim.run(gains, path="reference")
@@ -350,7 +350,7 @@ def test_why_a_design_diverged(path, tmp_path):
     text = text[:start] + '<limit lower="1.55" upper="1.60"' + text[start + len('<limit lower="${-pi}" upper="${pi}"'):]
     from oscarm.simulation import Simulator
 
-    result = Simulator(Experiment(), write_model(tmp_path, text)).run(path=path)
+    result = Simulator(Experiment(), write_model(tmp_path, text), reference_path=path == "reference").run(path=path)
     assert result.summary()["diverged_reason"] == "joint_limit:theta2"
     before = result.t < result.summary()["diverged_at"]
     theta2 = result.q[0, before, 2]
@@ -423,7 +423,7 @@ def test_progress_counts_every_sample_and_changes_nothing(path, monkeypatch):
             super().close()
 
     monkeypatch.setattr(tqdm, "tqdm", Recorder)
-    sim = Simulator(Experiment(horizon=3.0))
+    sim = Simulator(Experiment(horizon=3.0), reference_path=path == "reference")
     rng = np.random.default_rng(2)
     gains = Gains.of(rng.uniform(10, 50, (13, 2)), rng.uniform(5, 30, (13, 2)), 0.0)
     whole = sim.run(gains, store_trajectories=False, path=path)
@@ -466,7 +466,8 @@ def test_build_without_fused_multiply_add_hardware(tmp_path):
 
     if platform.machine() != "x86_64":
         pytest.skip("x86-64-v2 is an x86-64 target")
-    sim = Simulator(Experiment(mode="continuous", horizon=1.0, reference="circle", disturbance="sine"))
+    sim = Simulator(Experiment(mode="continuous", horizon=1.0, reference="circle", disturbance="sine"),
+                    reference_path=True)
     library = tmp_path / "portable.so"
     subprocess.run(["cc", "-O3", "-march=x86-64-v2", "-fPIC", "-shared", "-std=gnu11", "-fopenmp", "-o", str(library),
                     str(sim.loop.folder / "oscarm_model.c"), "-lm"], check=True)
@@ -483,3 +484,58 @@ def test_build_without_fused_multiply_add_hardware(tmp_path):
         np.testing.assert_array_equal(getattr(fast, key), getattr(scalar, key), err_msg=key)
         a, b = getattr(fast, key), getattr(reference, key)
         assert np.max(np.abs(a - b)) <= 1e-12 * max(1.0, np.abs(b).max()), key
+
+
+def test_the_two_compilation_units_give_the_library_of_the_whole_source(tmp_path):
+    """The kernel's source compiled whole, with the kernel's own compiler flags, runs every
+    design bit for bit as the library built from its two units in parallel (fast and scalar
+    paths, trajectories and metrics): splitting the build changes no code."""
+    import ctypes
+
+    from oscarm.runtime.build import compile_library
+    from oscarm.simulation import Simulator
+
+    sim = Simulator(Experiment(mode="sampled", dt=2.5e-4, horizon=0.5, disturbance="impulse", delay=True,
+                               noise_std=1e-6))
+    manifest = sim.loop.manifest
+    assert manifest["build"]["units"] == 2
+    assert (sim.loop.folder / "oscarm_model.c").read_text().startswith("#define OSCARM_UNITS 2\n")
+    whole = tmp_path / "whole"
+    whole.mkdir()
+    # The source with its first line commented out compiles as one unit.
+    source = (sim.loop.folder / "oscarm_model.c").read_text()
+    (whole / "oscarm_model.c").write_text("/* one unit */" + source[source.index("\n"):])
+    assert compile_library(whole)["units"] == 1
+    lib = ctypes.CDLL(str(whole / "liboscarm_model.so"))
+    rng = np.random.default_rng(5)
+    gains = Gains.of(rng.uniform(10, 50, (11, 2)), rng.uniform(5, 40, (11, 2)), rng.uniform(0, 5, (11, 2)))
+    split = {path: sim.run(gains, path=path) for path in ("fast", "scalar")}
+    for path, symbol in (("fast", "oscarm_simulate_fast"), ("scalar", "oscarm_simulate_scalar")):
+        driver = getattr(lib, symbol)
+        driver.restype = ctypes.c_int
+        sim.loop._drivers[path] = driver
+    for path, expected in split.items():
+        result = sim.run(gains, path=path)
+        for key in ("H", "e", "q", "v", "tau", "base"):
+            np.testing.assert_array_equal(getattr(result, key), getattr(expected, key), err_msg=f"{path} {key}")
+        for key, values in expected.metrics.items():
+            np.testing.assert_array_equal(result.metrics[key], values, err_msg=f"{path} {key}")
+
+
+def test_the_reference_path_is_built_only_when_asked_for():
+    """Without reference_path the kernel holds no CasADi code of the step (nor its driver), and
+    path="reference" says how to get it; with it, another folder that runs it."""
+    from oscarm.errors import InvalidValue
+    from oscarm.simulation import Simulator
+
+    experiment = Experiment(horizon=0.2)
+    lean, full = Simulator(experiment), Simulator(experiment, reference_path=True)
+    assert lean.loop.folder != full.loop.folder
+    lean_c, full_c = ((s.loop.folder / "oscarm_model.c").read_text() for s in (lean, full))
+    for symbol in ("int oscarm_step(", "int oscarm_substep(", "int oscarm_simulate("):
+        assert symbol not in lean_c and symbol in full_c, symbol
+    assert set(lean.loop.manifest["closed_loop"]["drivers"]) == {"fast", "scalar"}
+    with pytest.raises(InvalidValue, match=r"built without the reference path .*reference_path=True"):
+        lean.run(path="reference")
+    np.testing.assert_array_equal(lean.run().q, full.run().q)
+    assert np.abs(full.run(path="reference").q - full.run().q).max() <= 1e-12

@@ -49,7 +49,7 @@ def test_an_anchor_sine_through_an_undamped_spring_is_the_kernels_sine_force(mod
     times) and in both modes."""
     options = dict(horizon=0.6, mode=mode, dt=dt)
     anchor = Simulator(Experiment(disturbance="anchor-sines", anchor_sines=[("x_b", A, F, 0.0)], **options), None,
-                       UNDAMPED)
+                       UNDAMPED, reference_path=True)
     Kb = anchor.description.params.values()["Kb"]
     sine = Simulator(Experiment(disturbance="sine", disturbance_amplitude=Kb * A, disturbance_frequency=F, **options),
                      None, UNDAMPED)

@@ -184,6 +184,24 @@ def test_failing_compiler_leaves_nothing_half_written(tmp_path, monkeypatch):
     assert _leftovers(root) == []
 
 
+def test_a_unit_that_fails_to_compile_is_one_line_and_leaves_nothing(tmp_path, monkeypatch):
+    """A closed-loop kernel compiles as two units at once: the second one failing (the first
+    built) is the compiler's first line, named by unit, with no folder, object or library left."""
+    from oscarm.experiment import Experiment
+    from oscarm.generation import generate_closed_loop
+
+    root = tmp_path / "gen"
+    fake = tmp_path / "failing-unit-cc"
+    fake.write_text(f"#!/bin/sh\nfor a in \"$@\"; do case $a in -DOSCARM_UNIT=1) echo 'cc1: out of memory' >&2; exit 1;; "
+                    f"esac; done\nexec {shutil.which('cc')} \"$@\"\n")
+    fake.chmod(0o755)
+    monkeypatch.setenv("CC", str(fake))
+    with pytest.raises(OscarmError, match=r"compiling the generated code failed: unit 1: cc1: out of memory\Z"):
+        generate_closed_loop(load_description(), Experiment(), root=root)
+    assert [p.name for p in root.iterdir() if not p.name.startswith(".")] == []
+    assert _leftovers(root) == [] and list(root.rglob("*.o")) == [] and list(root.rglob("*.so")) == []
+
+
 def test_clean_empties_the_folder(tmp_path, monkeypatch, capsys):
     root = tmp_path / "gen"
     monkeypatch.setenv("OSCARM_GENERATED_DIR", str(root))

@@ -21,7 +21,7 @@ import oscarm
 PACKAGE = Path(oscarm.__file__).parent
 REPO = Path(__file__).resolve().parents[1]
 NEUTRAL = {"oscarm.errors", "oscarm.checks", "oscarm.manifest", "oscarm.experiment", "oscarm.records", "oscarm.machine",
-           "oscarm.coordinates"}
+           "oscarm.coordinates", "oscarm.stability"}
 BUILDING = {"oscarm", "oscarm.__main__", "oscarm.cli", "oscarm.generation", "oscarm.simulation", "oscarm.report",
             "oscarm.verify", "oscarm.ship_deck"}
 STAGES = ("urdf", "symbolic", "runtime", "tuning")

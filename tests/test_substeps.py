@@ -60,11 +60,11 @@ def test_a_new_dt_builds_nothing_and_matches_the_python_loop(name, parametric, g
     generated root; the Python reference loop to 1e-12 (as for dt = T); the fast and scalar
     paths equal bit for bit, CasADi's generated code (reference path) within 1e-12."""
     base = dict(horizon=0.2, T=4e-3, **STRUCTURES[name])  # 50 samples of 4 ms: RK4's error shows
-    sim = Simulator(Experiment(dt=4e-3, **base))
+    sim = Simulator(Experiment(dt=4e-3, **base), reference_path=True)
     before = _folders(generated_dir)
     for divisor in (2, 4):
         experiment = Experiment(dt=4e-3 / divisor, **base)
-        again = Simulator(experiment)
+        again = Simulator(experiment, reference_path=True)
         assert again.loop.folder == sim.loop.folder and again.loop.hash == sim.loop.hash
         assert _folders(generated_dir) == before
         result = again.run(GAINS)

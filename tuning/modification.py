@@ -167,7 +167,8 @@ def modification_process(start=(50.0, 60.0, 70.0), axes=("x", "y"), *, simulator
             candidates = np.unique(np.append(values, gains[gain][a]))
             batch = {g: np.repeat(gains[g][None, :], len(candidates), axis=0) for g in GAIN_NAMES}
             batch[gain][:, a] = candidates
-            stable = routh_stable(batch["Kp"][:, a], batch["Kd"][:, a], batch["Ki"][:, a])
+            stable = routh_stable(batch["Kp"][:, a], batch["Kd"][:, a], batch["Ki"][:, a]) & sim.stability(
+                Gains(*[np.ascontiguousarray(batch[g]) for g in GAIN_NAMES])).designs_stable
             result = evaluate({g: v[stable] for g, v in batch.items()})
             rms = np.where(result.metrics["diverged"], np.inf, result.metrics["rms"][:, a])
             if not np.isfinite(rms).any():

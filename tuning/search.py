@@ -90,7 +90,7 @@ def grid_sweep(Kp_values, Kd_values, Ki_values, axis: str = "x", *, simulator: B
                           indexing="ij")
     shape = P.shape
     gains, a = axis_gains(sim, axis, P.ravel(), D.ravel(), I.ravel())
-    stable = gains.routh_stable().all(axis=1)
+    stable = gains.routh_stable().all(axis=1) & sim.stability(gains).designs_stable
     rms = np.full(P.size, np.nan)
     settling = np.full(P.size, np.nan)
     diverged = np.zeros(P.size, bool)
@@ -159,7 +159,7 @@ def differential_evolution_gains(axis: str = "x", *, simulator: BoundLoop, bound
         x = np.atleast_2d(np.asarray(x).T) if np.ndim(x) == 2 else np.atleast_2d(x)
         g = np.exp(x)
         gains, a = axis_gains(sim, axis, g[:, 0], g[:, 1], g[:, 2])
-        ok = gains.routh_stable().all(axis=1)
+        ok = gains.routh_stable().all(axis=1) & sim.stability(gains).designs_stable
         out = np.full(len(g), np.inf)
         if ok.any():
             r = sim.run(Gains(gains.Kp[ok], gains.Kd[ok], gains.Ki[ok]), store_trajectories=False)

@@ -160,9 +160,10 @@ def run_chunk(plan: GridPlan | MonteCarloPlan, simulator: BoundLoop, start: int,
     Carlo the factor of every scaled parameter (``f_m1``, ...); every per-axis metric
     (``rms_x``, ...: m, s, 1, m), ``base_rms``, ``base_peak`` (m or rad; ``base_rms_<joint>``,
     ``base_peak_<joint>`` for a base of several joints), ``effort_rms_<joint>``
-    (N or N m), ``routh_stable``, ``diverged``, ``diverged_at`` (s) and ``diverged_reason``.
-    Metrics are NaN (and ``diverged_at`` NaN, ``diverged_reason`` "") where Eq. 22 is violated
-    (such designs are not run) or the design diverged.
+    (N or N m), ``routh_stable``, ``discrete_stable`` (the loop as simulated passes Jury's test
+    when sampled, Routh's when continuous: :mod:`oscarm.stability`), ``diverged``, ``diverged_at``
+    (s) and ``diverged_reason``. Metrics are NaN (and ``diverged_at`` NaN, ``diverged_reason``
+    "") where either test fails (such designs are not run) or the design diverged.
 
     Parameters
     ----------
@@ -204,7 +205,9 @@ def run_chunk(plan: GridPlan | MonteCarloPlan, simulator: BoundLoop, start: int,
         for k, name in enumerate(names):
             if scaled[k]:
                 columns[f"f_{name}"] = factors[:, k]
-    stable = routh_stable(gains.Kp, gains.Kd, gains.Ki).all(axis=1)
+    routh = routh_stable(gains.Kp, gains.Kd, gains.Ki).all(axis=1)
+    discrete = sim.stability(gains).designs_stable  # Jury's test of the sampled loop (Routh's when continuous)
+    stable = routh & discrete
     metrics = {f"{name}_{axis}": np.full(n, np.nan) for name in AXIS_METRICS for axis in axes}
     base_joints = tuple(sim.loop.base_joints)
     base_columns = {name: ([name] if len(base_joints) == 1 else [f"{name}_{j}" for j in base_joints])
@@ -233,7 +236,7 @@ def run_chunk(plan: GridPlan | MonteCarloPlan, simulator: BoundLoop, start: int,
         diverged_at[rows] = m["diverged_at"]
         reason[rows] = np.where(m["diverged"], m["diverged_reason"], "")
     columns.update(metrics)
-    columns.update({"routh_stable": stable, "diverged": diverged, "diverged_at": diverged_at,
+    columns.update({"routh_stable": routh, "discrete_stable": discrete, "diverged": diverged, "diverged_at": diverged_at,
                     "diverged_reason": reason.astype(str)})
     return columns
 
@@ -576,7 +579,8 @@ def grid(kp, kd, ki, *, simulator: BoundLoop, axes="all", out, workers: int | No
 
     The same gains on each of ``axes``, the other task axes at (40, 10, 0); design ``i`` is the
     C-order index of (Kp, Kd, Ki), Ki fastest (:class:`GridPlan`). Every design has a row; those
-    that violate the Routh condition of Eq. 22 are not run (``routh_stable`` false, metrics null).
+    that violate the Routh condition of Eq. 22, or whose sampled loop fails Jury's test, are not
+    run (``routh_stable`` or ``discrete_stable`` false, metrics null).
     ``oscarm grid`` is this function.
 
     Parameters

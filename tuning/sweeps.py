@@ -86,14 +86,16 @@ def sweep(axis: str = "x", *, simulator: BoundLoop, families=TABLE_FAMILIES, zet
     Returns
     -------
     GreyTable
-        With each design's gains and ``diverged`` flag; designs that violate Eq. 22 are
-        flagged as diverged without being simulated.
+        With each design's gains and ``diverged`` flag; designs that violate Eq. 22, or whose
+        sampled loop fails Jury's test (:mod:`oscarm.stability`), are flagged as diverged
+        without being simulated.
     """
     sim = simulator
     designs = family_designs(families)
     flat = [g for gs in designs.values() for g in gs]
     gains, a = axis_gains(sim, axis, [g["Kp"] for g in flat], [g["Kd"] for g in flat], [g["Ki"] for g in flat])
-    stable = gains.routh_stable().all(axis=1)
+    # Eq. 22, and the loop as simulated (Jury's test when sampled): an unstable design is not run.
+    stable = gains.routh_stable().all(axis=1) & sim.stability(gains).designs_stable
     x_j = np.full(len(flat), np.nan)
     diverged = ~stable
     if stable.any():

@@ -96,8 +96,10 @@ def cmd_generate(args) -> int:
         if args.parametric:
             raise InvalidValue("--parametric is for the dynamics; a closed-loop kernel is always parametric")
         experiment, _ = _experiment(args, description)
-        result = generate_closed_loop(description, experiment, force=args.force)
+        result = generate_closed_loop(description, experiment, reference_path=args.reference_path, force=args.force)
     else:
+        if args.reference_path:
+            raise InvalidValue("--reference-path is a closed-loop kernel's: add --closed-loop")
         given = [f"--{flag.replace('_', '-')}" for flag in (*EXPERIMENT_FLAGS, "config", "model_error", "step", "circle_axes")
                  if getattr(args, flag, None) is not None] + [f"--{flag.replace('_', '-')}" for flag in
                                                                ("delay", "passive_base", "excitation_feedforward")
@@ -787,6 +789,8 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--parametric", action="store_true", help="the parametric variant (parameters as input p)")
     gen.add_argument("--closed-loop", dest="closed_loop", action="store_true",
                      help="the closed-loop kernel of the experiment the other flags describe (as simulate takes them)")
+    gen.add_argument("--reference-path", dest="reference_path", action="store_true",
+                     help="with --closed-loop: also compile CasADi's generated step (the emitted code's independent check)")
     experiment_options(gen)
     gen.set_defaults(run=cmd_generate)
 

@@ -30,7 +30,7 @@ from pathlib import Path
 import oscarm.coordinates
 import oscarm.experiment
 import oscarm.manifest
-from oscarm.checks import model_name
+from oscarm.checks import boolean, model_name
 from oscarm.errors import InvalidValue, OscarmError
 from oscarm.experiment import Experiment, check_experiment
 from oscarm.manifest import FUNCTIONS, LIBRARY, MANIFEST_SCHEMA, SOURCE, library_digest
@@ -111,7 +111,8 @@ def loop_variant(description: ModelDescription) -> str:
 
 
 def generate_closed_loop(description: ModelDescription, experiment: Experiment, *, variant: str = "parametric",
-                         force: bool = False, root: str | Path | None = None) -> GeneratedModel:
+                         reference_path: bool = False, force: bool = False,
+                         root: str | Path | None = None) -> GeneratedModel:
     """Generate and compile the closed-loop kernel of an experiment's structure (cached).
 
     The kernel depends on the model's structure and on :meth:`Experiment.structural_key`;
@@ -129,6 +130,11 @@ def generate_closed_loop(description: ModelDescription, experiment: Experiment, 
     variant : {"parametric", "baked", "auto"}
         Parameters as run-time inputs, or compiled in (any model, the values and the
         controller's model error hashed); ``"auto"``: :func:`loop_variant`.
+    reference_path : bool, default False
+        Also compile CasADi's own generated step and the driver that runs it
+        (``ClosedLoop.run(..., path="reference")``): the independent check of the emitted
+        code, built only when asked for since it roughly doubles a real arm's build. A kernel
+        with it is another folder (the flag is hashed).
     force : bool, default False
         Rebuild even if a kernel with the same hash exists.
     root : str or Path, optional
@@ -139,6 +145,7 @@ def generate_closed_loop(description: ModelDescription, experiment: Experiment, 
     GeneratedModel
     """
     check_experiment(experiment)
+    boolean(reference_path, "reference_path")
     experiment.check_base(description.params.base_joints)  # before anything is built
     if experiment.base_damping_gain > 0:
         passive = passive_coordinates(description, experiment)
@@ -162,13 +169,15 @@ def generate_closed_loop(description: ModelDescription, experiment: Experiment, 
     baked = {} if parametric else {"model_error": dict(experiment.model_error)}
     extra = {"variant": "closed-loop" if parametric else "closed-loop-baked", **baked,
              "closed_loop": experiment.structural_key(),
+             "reference_path": reference_path,
              "initial": dict(description.params.initial),
              # The sea's response operators travel in the kernel's manifest (the code does not use them).
              "rao": {joint: {k: list(v) for k, v in table.items()} for joint, table in description.params.rao.items()},
              "closed_loop_sha256": generator_sha256(("closed_loop.py", "paper_estimate.py", "soa.py", "codegen.py"),
                                                     LOOP_SHARED_SOURCES)}
     return _generate(description, "closed-loop", "loop" if parametric else "loop-baked", parametric, extra,
-                     lambda symbolic, tmp: write_loop_sources(symbolic, experiment, tmp), force, root)
+                     lambda symbolic, tmp: write_loop_sources(symbolic, experiment, tmp, reference_path=reference_path),
+                     force, root)
 
 
 def _generate(description: ModelDescription, kind: str, label: str, parametric: bool, extra_inputs: dict, write,

@@ -47,6 +47,10 @@ SOURCE_FILES = (SOURCE, FUNCTIONS)
 #: The fields of a build record that decide what the compiled library is: who compiled it, with
 #: which flags, for which resolved target (the timing and the compiler's path do not).
 BUILD_KEY_FIELDS = ("compiler_version", "flags", "libs", "target_isa", "target_features")
+#: A generated source that compiles as several units in parallel says so on its first line
+#: (``#define OSCARM_UNITS <n>``); each part is guarded by ``OSCARM_UNIT`` (:func:`unit_part`).
+UNITS_MACRO = "OSCARM_UNITS"
+_UNITS_LINE = re.compile(rb"#define OSCARM_UNITS ([1-9][0-9]?)\s")
 #: The C function of every generated library that returns :func:`library_digest` of its manifest.
 DIGEST_SYMBOL = "oscarm_manifest_digest"
 #: Top-level manifest fields the library's digest leaves out: what is only known after the build
@@ -134,6 +138,19 @@ def build_key(build: dict) -> dict:
 def build_key_id(key: dict) -> str:
     """16 hex digits of the SHA-256 of a :func:`build_key`, as a folder name carries it."""
     return hashlib.sha256(canonical_json(key)).hexdigest()[:16]
+
+
+def unit_part(text: str, unit: int) -> str:
+    """C that unit ``unit`` of a source compiled as several compiles (``-DOSCARM_UNIT=<unit>``),
+    and that is always compiled when the source compiles whole (no ``OSCARM_UNIT``)."""
+    return f"#if !defined(OSCARM_UNIT) || OSCARM_UNIT == {unit}\n{text}\n#endif /* unit {unit} */\n"
+
+
+def source_units(source: Path) -> int:
+    """The compilation units a generated source declares on its first line (1 if it declares none)."""
+    with open(source, "rb") as fh:
+        match = _UNITS_LINE.match(fh.readline())
+    return int(match[1]) if match else 1
 
 
 def sha256_file(path: Path) -> str:

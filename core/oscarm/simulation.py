@@ -40,6 +40,9 @@ class Simulator(BoundLoop):
     variant : {"auto", "parametric", "baked"}
         The kernel: parametric (parameters at run time) when every parameter enters affinely,
         else baked (``"auto"``, :func:`oscarm.generation.loop_variant`), or as named.
+    reference_path : bool, default False
+        Also compile CasADi's generated step, for ``run(..., path="reference")``
+        (:func:`oscarm.generation.generate_closed_loop`).
     force : bool, default False
         Regenerate the kernel even if an up-to-date one exists.
 
@@ -53,10 +56,11 @@ class Simulator(BoundLoop):
     """
 
     def __init__(self, experiment: Experiment | None = None, params=None, overrides: Mapping[str, object] | None = None,
-                 *, variant: str = "auto", force: bool = False):
+                 *, variant: str = "auto", reference_path: bool = False, force: bool = False):
         experiment = experiment if experiment is not None else Experiment()
         self.description = description = load_description(params, overrides)
-        self.generated = generate_closed_loop(description, experiment, variant=variant, force=force)
+        self.generated = generate_closed_loop(description, experiment, variant=variant, reference_path=reference_path,
+                                              force=force)
         super().__init__(load_closed_loop(self.generated), experiment, description.params.vector())
 
     @property

@@ -112,3 +112,10 @@ CASADI_SYMBOL_EXPORT long long oscarm_batch_fast(int fid, long long n, const cas
   }
   return failed;
 }
+
+/* Exported for the tests, which check the inline sin and cos of vector_math.h against libm. */
+CASADI_SYMBOL_EXPORT void oscarm_sincos_array(long long n, const double* x, double* s, double* c) {
+  long long i;
+#pragma omp simd
+  for (i = 0; i < n; ++i) { s[i] = oscarm_sin(x[i]); c[i] = oscarm_cos(x[i]); }
+}

@@ -1,11 +1,25 @@
 /* ---- oscarm closed-loop drivers: the loop over samples and designs, with online metrics ----
    A template of oscarm.symbolic.closed_loop (its fields, upper-case names between at signs, are filled by the generator), pasted
-   after CasADi's step and sub-step and the emitted structure-of-arrays ones, in the same unit.
+   after CasADi's code and the emitted structure-of-arrays start-state functions, and ahead of
+   the emitted step and sub-step of each lane width.
    Per sample the drivers call the step (the sample's work and the first RK4 sub-step of dt),
-   then the sub-step substeps - 1 times: the count is a run-time input, not unrolled code. */
+   then the sub-step substeps - 1 times: the count is a run-time input, not unrolled code.
+   The file compiles whole, or as OSCARM_UNITS units in parallel (-DOSCARM_UNIT=0, 1, ...:
+   oscarm.runtime.build): this part is in every unit; each lane width's step and driver block in
+   one of them. */
 #include <math.h>
 #include <stdlib.h>
 #include <string.h>
+/* What CasADi's code defines, for the units that do not hold it (the same definitions). */
+#ifndef casadi_real
+#define casadi_real double
+#endif
+#ifndef casadi_int
+#define casadi_int long long int
+#endif
+#ifndef CASADI_SYMBOL_EXPORT
+#define CASADI_SYMBOL_EXPORT
+#endif
 /* Sizes and offsets of the state, observation and metrics vectors: oscarm.manifest's layouts,
    as the manifest records them. */
 @LAYOUTS@
@@ -39,7 +53,19 @@ typedef struct {
   int nthreads;
 } oscarm_loop_args;
 
+#if !defined(OSCARM_UNIT) || OSCARM_UNIT == 0
 CASADI_SYMBOL_EXPORT long long oscarm_loop_args_size(void) { return (long long)sizeof(oscarm_loop_args); }
+#endif
+
+/* One block of the fast and scalar drivers per lane width (loop_block.c): internal to the
+   library, and visible across its units when it is compiled in several. */
+#ifdef OSCARM_UNIT
+#define OSC_BLOCK __attribute__((visibility("hidden")))
+#else
+#define OSC_BLOCK static
+#endif
+OSC_BLOCK void osc_run_block1(const oscarm_loop_args* job, long long d0, long long lanes);
+OSC_BLOCK void osc_run_block@W@(const oscarm_loop_args* job, long long d0, long long lanes);
 
 /* The struct's fields as locals of a driver: its loops then read values no store can alias. */
 #define OSC_UNPACK(job) \
@@ -129,81 +155,4 @@ static void osc_fill_nan(double* traj, long long from, long long n_samples, int 
   int i;
   if (!traj) return;
   for (k = from < 0 ? 0 : from; k <= n_samples; ++k) for (i = 0; i < width; ++i) traj[k * width + i] = NAN;
-}
-
-/* The reference driver: CasADi's generated step and sub-step, one design at a time. */
-CASADI_SYMBOL_EXPORT int oscarm_simulate(const oscarm_loop_args* job) {
-  OSC_UNPACK(job);
-  const long long n_designs = job->n_designs;
-  const int nthreads = job->nthreads;
-  casadi_int sz_arg, sz_res, sz_iw, sz_w, sub_arg, sub_res, sub_iw, sub_w;
-  long long d;
-  oscarm_step_work(&sz_arg, &sz_res, &sz_iw, &sz_w);
-  oscarm_substep_work(&sub_arg, &sub_res, &sub_iw, &sub_w);
-  /* One workspace serves both functions: the larger of each size. */
-  if (sub_arg > sz_arg) sz_arg = sub_arg;
-  if (sub_res > sz_res) sz_res = sub_res;
-  if (sub_iw > sz_iw) sz_iw = sub_iw;
-  if (sub_w > sz_w) sz_w = sub_w;
-  if (sz_arg < 4 + OSC_NIN) sz_arg = 4 + OSC_NIN;
-#pragma omp parallel num_threads(nthreads > 0 ? nthreads : 1) if(n_designs > 1)
-  {
-    const casadi_real** arg = (const casadi_real**)calloc(sz_arg + 1, sizeof(*arg));
-    casadi_real** res = (casadi_real**)calloc(sz_res + 1, sizeof(*res));
-    casadi_int* iw = (casadi_int*)malloc((sz_iw + 1) * sizeof(*iw));
-    casadi_real* w = (casadi_real*)malloc((sz_w + 1) * sizeof(*w));
-#pragma omp for schedule(dynamic, 1)
-    for (d = 0; d < n_designs; ++d) {
-      casadi_real s[OSC_NS], s_next[OSC_NS], s_sub[OSC_NS], obs[OSC_NOBS], t, t_sub;
-      double* obs_d = obs_out ? obs_out + d * (n_samples + 1) * OSC_NOBS : 0;
-      double* state_d = state_out ? state_out + d * (n_samples + 1) * OSC_NS : 0;
-      osc_acc acc;
-      long long k, j_sub;
-      int i, j;
-      osc_acc_init(&acc);
-      for (i = 0; i < OSC_NS; ++i) s[i] = s0[d * s0_stride + i];
-      long long counted = 0;
-      for (k = 0; k <= n_samples; ++k) {
-        if ((k & 1023) == 1023) { OSC_PROGRESS(1024); counted += 1024; }
-        t = (double)k * T;
-        /* The arguments of both functions: s, t, the loop inputs, T and (the sub-step's) the
-           efforts held since the sample, the step's obs entries. Set anew every sample, since
-           the sub-steps point the state and time elsewhere. */
-        arg[0] = s; arg[1] = &t; res[0] = s_next; res[1] = obs;
-        for (j = 0; j < OSC_NIN; ++j) arg[2 + j] = in[j] + d * stride_design[j] + k * stride_sample[j];
-        arg[2 + OSC_NIN] = &T;
-        arg[3 + OSC_NIN] = obs + OSC_OBS_TAU;
-        if (oscarm_step(arg, res, iw, w, 0)) { acc.diverged = 1; acc.diverged_at = t; acc.reason = OSC_DIVERGED_NAN; break; }
-        if (state_d) memcpy(state_d + k * OSC_NS, s, sizeof(s));
-        if (obs_d) memcpy(obs_d + k * OSC_NOBS, obs, sizeof(obs));
-        if (osc_acc_sample(&acc, obs, 1, k, t, window_start)) break;
-        if (k == n_samples) break;
-        /* The sample's further sub-steps, from s_next into s_sub (CasADi's code may not write
-           over an input it reads), then back. */
-        arg[0] = s_next; arg[1] = &t_sub; res[0] = s_sub;
-        for (j_sub = 1; j_sub < substeps; ++j_sub) {
-          t_sub = t + (double)j_sub * dt;
-          /* The streamed excitation at this sub-step's stage times: OSC_EXC_SUB further on. */
-          arg[2 + OSC_IN_EXC] = in[OSC_IN_EXC] + d * stride_design[OSC_IN_EXC] + k * stride_sample[OSC_IN_EXC]
-                                + j_sub * OSC_EXC_SUB;
-          if (oscarm_substep(arg, res, iw, w, 0)) { acc.diverged = 1; acc.diverged_at = t + T; acc.reason = OSC_DIVERGED_NAN; break; }
-          memcpy(s_next, s_sub, sizeof(s_next));
-        }
-        if (acc.diverged) break;
-        for (i = 0; i < OSC_NS; ++i)
-          if (!isfinite(s_next[i])) { acc.diverged = 1; acc.diverged_at = t + T; acc.reason = OSC_DIVERGED_NAN; break; }
-        if (acc.diverged) break;
-        memcpy(s, s_next, sizeof(s));
-      }
-      if (acc.diverged) {
-        long long from = (long long)llround(acc.diverged_at / T);
-        osc_fill_nan(state_d, from, n_samples, OSC_NS);
-        osc_fill_nan(obs_d, from, n_samples, OSC_NOBS);
-      }
-      osc_acc_finish(&acc, metrics + d * OSC_NMET, n_samples, T);
-      OSC_PROGRESS((n_samples + 1) - counted);
-    }
-    free(arg); free(res); free(iw); free(w);
-  }
-  return 0;
 }

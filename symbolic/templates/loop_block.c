@@ -4,7 +4,7 @@
    spare lanes and discard them; oscarm_simulate_fast gives this code full blocks). The metrics
    are accumulated lane-parallel for every lane, diverged or not: a diverged design's metrics
    are discarded at the end, so no lane needs masking in the loop. */
-static void osc_run_block@W@(const oscarm_loop_args* job, long long d0, long long lanes) {
+OSC_BLOCK void osc_run_block@W@(const oscarm_loop_args* job, long long d0, long long lanes) {
   OSC_UNPACK(job);
   double s[OSC_NS * @W@], s_next[OSC_NS * @W@], s_sub[OSC_NS * @W@], obs[OSC_NOBS * @W@], tt[@W@], t_sub[@W@], TT[@W@];
   double inbuf[OSC_NIN][@MAXIN@ * @W@], invariant[@NINV@ * @W@ + 1], sub_invariant[@NINVSUB@ * @W@ + 1];

@@ -1,5 +1,9 @@
 /* oscarm: the math of the emitted (structure-of-arrays) code. A template of
-   oscarm.symbolic.codegen, pasted once into every generated oscarm_model.c after CasADi's code. */
+   oscarm.symbolic.codegen, pasted into every generated oscarm_model.c after CasADi's code, and
+   again at the start of each further compilation unit of a closed-loop kernel (the guard keeps
+   one copy when the file is compiled whole). */
+#ifndef OSCARM_VECTOR_MATH_H
+#define OSCARM_VECTOR_MATH_H
 /* From here on the compiler fuses no multiply-add by itself (CasADi's code above keeps the
    command line's contraction): the emitter writes each fused multiply-add explicitly
    (OSCARM_FMA), so the scalar and the vector code of one step round identically and a design's
@@ -82,9 +86,4 @@ OSCARM_INLINE double oscarm_sincos_pick(double x, int want_cos) {
 }
 OSCARM_INLINE double oscarm_sin(double x) { return oscarm_sincos_pick(x, 0); }
 OSCARM_INLINE double oscarm_cos(double x) { return oscarm_sincos_pick(x, 1); }
-/* Exported for the tests, which check the inline sin and cos against libm. */
-CASADI_SYMBOL_EXPORT void oscarm_sincos_array(long long n, const double* x, double* s, double* c) {
-  long long i;
-#pragma omp simd
-  for (i = 0; i < n; ++i) { s[i] = oscarm_sin(x[i]); c[i] = oscarm_cos(x[i]); }
-}
+#endif /* OSCARM_VECTOR_MATH_H */

@@ -1,0 +1,310 @@
+"""Stability of the nominal outer loop per task axis: Routh (continuous) and Jury (sampled) (neutral).
+
+Under exact CCTC every task axis is the double integrator e'' = -u, u the outer loop's command
+(Eqs. 19 and 21). Routh's condition on s^3 + Kd s^2 + Kp s + Ki (Eq. 22) decides the
+continuous-time loop, but a sampled controller holds u over each period T, and a design that
+Eq. 22 passes can diverge (Kd = 2500 at T = 1 ms: spectral radius 1.5). This module decides
+the loop that is simulated:
+
+* **sampled CCTC** (:func:`cctc_sampled_matrix`): with u_k = Kp e_k + Kd e'_k + Ki eps_k held
+  over [kT, (k + 1)T), exactly e_{k+1} = e_k + T e'_k - T^2/2 u_k, e'_{k+1} = e'_k - T u_k,
+  and the kernel's integral eps_{k+1} = eps_k + T e_k. States (e, e', eps), or (e, e') when
+  Ki = 0 (the integrator is then not fed back, and its pole at 1 is not the loop's). With the
+  one-sample delay (``Experiment.delay``) the controller acts on the previous sample's
+  measurement, so (e_{k-1}, e'_{k-1}) join the state. Exact for the linearised exact-CCTC loop;
+  for the nonlinear one (and for ACCTC) the nominal prediction, O(T) away.
+* **sampled Ziegler-Nichols** (:func:`zn_sampled_matrix`): Eq. 31's PID with the derivative on
+  the measurement through the first-order filter as the kernel discretises it,
+  yf_{k+1} = yf_k + (1 - exp(-T N / Td)) (H_k - yf_k); states (e, e', eps, d), d = Hd - yf.
+* **continuous** mode: Routh on the characteristic polynomial (Eq. 22 for CCTC; the filtered
+  fourth-order polynomial for Ziegler-Nichols, :func:`zn_continuous_matrix`).
+
+A sampled loop is stable iff its characteristic polynomial passes the strict Jury conditions
+(:func:`jury_stable`), equivalent to a spectral radius below 1; a continuous one iff the first
+column of its Routh array is positive (:func:`routh_hurwitz_stable`). The tests compare both
+with the eigenvalues of the matrices and with simulated divergence.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from oscarm.errors import InvalidValue
+from oscarm.experiment import Experiment, Gains, zn_settings
+
+
+def routh_hurwitz_stable(coefficients) -> bool:
+    """Whether every root of a real polynomial has a negative real part (Routh's criterion, strict).
+
+    Parameters
+    ----------
+    coefficients : array_like, shape (n + 1,)
+        Highest power first (numpy's order), the leading one non-zero.
+
+    Returns
+    -------
+    bool
+        True when the first column of the Routh array is non-zero and of one sign; a zero
+        there (a root on the imaginary axis, or a pair symmetric about it) counts as unstable.
+    """
+    a = np.asarray(coefficients, dtype=float)
+    if a[0] < 0:
+        a = -a
+    n = a.size - 1
+    if n == 0:
+        return True
+    rows = [a[0::2].copy(), np.pad(a[1::2], (0, (n + 2) // 2 - a[1::2].size))]
+    rows[0] = np.pad(rows[0], (0, rows[1].size - rows[0].size))
+    for _ in range(n - 1):
+        above, last = rows[-2], rows[-1]
+        if not last[0] > 0:
+            return False
+        nxt = np.zeros_like(last)
+        nxt[:-1] = (last[0] * above[1:] - above[0] * last[1:]) / last[0]
+        rows.append(nxt)
+    return bool(all(r[0] > 0 for r in rows))
+
+
+def jury_stable(coefficients) -> bool:
+    """Whether every root of a real polynomial lies strictly inside the unit circle (Jury's test).
+
+    Parameters
+    ----------
+    coefficients : array_like, shape (n + 1,)
+        Highest power first (numpy's order), the leading one non-zero.
+
+    Returns
+    -------
+    bool
+        The strict Jury conditions: P(1) > 0, (-1)^n P(-1) > 0, |a_0| < a_n, and in every
+        further row of the Jury table the first entry larger in magnitude than the last.
+    """
+    a = np.asarray(coefficients, dtype=float)
+    if a[0] < 0:
+        a = -a
+    n = a.size - 1
+    if n == 0:
+        return True
+    if not (np.polyval(a, 1.0) > 0 and (-1) ** n * np.polyval(a, -1.0) > 0):
+        return False
+    row = a[::-1]  # a_0 .. a_n
+    if not abs(row[0]) < abs(row[-1]):
+        return False
+    while row.size > 3:
+        # b_k = a_0 a_k - a_n a_{n-k}, k = 0 .. n-1 (the table's next row, reversed so that its
+        # first entry is the one compared with the last).
+        k = np.arange(row.size - 1)
+        row = row[0] * row[k] - row[-1] * row[row.size - 1 - k]
+        if not abs(row[0]) > abs(row[-1]):
+            return False
+        row = row[::-1]
+    return True
+
+
+def cctc_sampled_matrix(Kp: float, Kd: float, Ki: float, T: float, delay: bool = False) -> np.ndarray:
+    """The sampled CCTC loop of one axis, x_{k+1} = A x_k (see the module docstring).
+
+    Parameters
+    ----------
+    Kp, Kd, Ki : float
+        The axis's gains (1/s^2, 1/s, 1/s^3).
+    T : float
+        The sampling period, s.
+    delay : bool, default False
+        The controller acts on the previous sample's measurement.
+
+    Returns
+    -------
+    ndarray, shape (k, k)
+        k = 3 (e, e', eps), or 2 without the integrator (Ki = 0); 2 more with the delay
+        (e_{k-1}, e'_{k-1}).
+    """
+    integral = Ki != 0
+    n = 2 + integral
+    size = n + 2 * delay
+    A = np.zeros((size, size))
+    # u_k = gain . (the measured e, e') + Ki eps_k
+    measured = (n, n + 1) if delay else (0, 1)
+    u = np.zeros(size)
+    u[measured[0]], u[measured[1]] = Kp, Kd
+    if integral:
+        u[2] = Ki
+    A[0, 0], A[0, 1] = 1.0, T
+    A[0] -= T * T / 2 * u
+    A[1, 1] = 1.0
+    A[1] -= T * u
+    if integral:
+        A[2, 2] = 1.0
+        A[2, measured[0]] += T  # eps integrates the controller's (measured) error
+    if delay:
+        A[n, 0] = A[n + 1, 1] = 1.0
+    return A
+
+
+def _zn_parts(ku: float, tu: float, N: float):
+    kc, Ti, Td = zn_settings(ku, tu)
+    return kc, Ti, Td, N / Td
+
+
+def zn_sampled_matrix(ku: float, tu: float, N: float, T: float, delay: bool = False) -> np.ndarray:
+    """The sampled Ziegler-Nichols loop of one axis (Eq. 31 with the kernel's filter), x_{k+1} = A x_k.
+
+    u_k = kc ((1 + N) e_k + eps_k / Ti - N d_k), d = Hd - yf the filter's state as an error
+    (for a constant reference), d_{k+1} = d_k + beta (e_k - d_k) with beta = 1 - exp(-T N / Td).
+
+    Parameters
+    ----------
+    ku, tu, N : float
+        Ultimate gain (1/s^2), ultimate period (s) and derivative filter divisor.
+    T : float
+        The sampling period, s.
+    delay : bool, default False
+        The controller (and the filter) act on the previous sample's measurement.
+
+    Returns
+    -------
+    ndarray, shape (4, 4) or (6, 6)
+        States (e, e', eps, d), and (e_{k-1}, e'_{k-1}) with the delay.
+    """
+    kc, Ti, _, rate = _zn_parts(ku, tu, N)
+    beta = 1.0 - np.exp(-T * rate)
+    size = 4 + 2 * delay
+    A = np.zeros((size, size))
+    measured = 4 if delay else 0
+    u = np.zeros(size)
+    u[measured] += kc * (1.0 + N)
+    u[2] += kc / Ti
+    u[3] += -kc * N
+    A[0, 0], A[0, 1] = 1.0, T
+    A[0] -= T * T / 2 * u
+    A[1, 1] = 1.0
+    A[1] -= T * u
+    A[2, 2] = 1.0
+    A[2, measured] += T
+    A[3, 3] = 1.0 - beta
+    A[3, measured] += beta
+    if delay:
+        A[4, 0] = A[5, 1] = 1.0
+    return A
+
+
+def zn_continuous_matrix(ku: float, tu: float, N: float) -> np.ndarray:
+    """The continuous Ziegler-Nichols loop of one axis, x' = A x, states (e, e', eps, d).
+
+    e'' = -kc ((1 + N) e + eps / Ti - N d), eps' = e, d' = (N / Td)(e - d): the fourth-order
+    polynomial whose Routh test decides it.
+    """
+    kc, Ti, _, rate = _zn_parts(ku, tu, N)
+    return np.array([[0.0, 1.0, 0.0, 0.0],
+                     [-kc * (1.0 + N), 0.0, -kc / Ti, kc * N],
+                     [1.0, 0.0, 0.0, 0.0],
+                     [rate, 0.0, 0.0, -rate]])
+
+
+def cctc_continuous_polynomial(Kp: float, Kd: float, Ki: float) -> np.ndarray:
+    """Eq. 21's characteristic polynomial s^3 + Kd s^2 + Kp s + Ki (s^2 + Kd s + Kp when Ki = 0)."""
+    return np.array([1.0, Kd, Kp, Ki]) if Ki != 0 else np.array([1.0, Kd, Kp])
+
+
+@dataclass(frozen=True)
+class LoopStability:
+    """The nominal loop's stability per design and task axis (:func:`loop_stability`).
+
+    Attributes
+    ----------
+    stable : ndarray of bool, shape (n, m)
+        Jury (sampled) or Routh (continuous) passed.
+    radius : ndarray, shape (n, m)
+        The spectral radius of the sampled loop's matrix (stable iff < 1), or, in continuous
+        mode, the largest real part of its poles, 1/s (stable iff < 0).
+    test : str
+        ``"jury"`` or ``"routh"``.
+    """
+
+    stable: np.ndarray
+    radius: np.ndarray
+    test: str
+
+    @property
+    def designs_stable(self) -> np.ndarray:
+        """Shape (n,): every axis of the design stable."""
+        return self.stable.all(axis=1)
+
+    def first_unstable(self) -> tuple[int, int] | None:
+        """(design, axis) of the first unstable one, or None."""
+        bad = np.argwhere(~self.stable)
+        return (int(bad[0][0]), int(bad[0][1])) if bad.size else None
+
+
+def loop_stability(experiment: Experiment, gains: Gains | None, m: int) -> LoopStability:
+    """Decide the nominal outer loop of each design and task axis (the module docstring).
+
+    Parameters
+    ----------
+    experiment : Experiment
+        Its controller, mode, T and delay (ZN: its ``zn_ku``, ``zn_tu``, ``zn_N``).
+    gains : Gains or None
+        The CCTC designs (ignored by ZN, which is one design; None: ``Gains.default(m)``).
+    m : int
+        Task axes.
+
+    Returns
+    -------
+    LoopStability
+    """
+    sampled = experiment.mode == "sampled"
+    if experiment.controller == "zn":
+        ku, tu, N = experiment.zn_ku, experiment.zn_tu, experiment.zn_N
+        A = zn_sampled_matrix(ku, tu, N, experiment.T, experiment.delay) if sampled else zn_continuous_matrix(ku, tu, N)
+        stable, radius = _decide(A, sampled)
+        n = 1 if gains is None else gains.n
+        return LoopStability(np.full((n, m), stable), np.full((n, m), radius), "jury" if sampled else "routh")
+    gains = gains if gains is not None else Gains.default(m)
+    stable = np.zeros(gains.Kp.shape, dtype=bool)
+    radius = np.zeros(gains.Kp.shape)
+    for (i, a), kp in np.ndenumerate(gains.Kp):
+        kd, ki = gains.Kd[i, a], gains.Ki[i, a]
+        if sampled:
+            stable[i, a], radius[i, a] = _decide(cctc_sampled_matrix(kp, kd, ki, experiment.T, experiment.delay), True)
+        else:
+            poly = cctc_continuous_polynomial(kp, kd, ki)
+            stable[i, a], radius[i, a] = routh_hurwitz_stable(poly), float(np.roots(poly).real.max())
+    return LoopStability(stable, radius, "jury" if sampled else "routh")
+
+
+def check_stability(stability: LoopStability, experiment: Experiment, task_axes) -> None:
+    """Refuse, in one line, the first design whose loop :func:`loop_stability` finds unstable.
+
+    Raises
+    ------
+    InvalidValue
+        Naming the design, the axis and the spectral radius (the largest pole's real part in
+        continuous mode), and how to run it anyway.
+    """
+    bad = stability.first_unstable()
+    if bad is None:
+        return
+    i, a = bad
+    r = stability.radius[i, a]
+    who = ("the Ziegler-Nichols design" if experiment.controller == "zn" else f"design {i}") + f" axis {task_axes[a]}"
+    if stability.test == "jury":
+        what = (f"the loop sampled at T = {experiment.T * 1e3:g} ms{' with the one-sample delay' if experiment.delay else ''} "
+                f"is unstable (Jury): spectral radius {r:.6g} >= 1")
+    else:
+        what = f"the continuous loop is unstable (Routh): a pole at real part {r:.6g} 1/s >= 0"
+    raise InvalidValue(f"{who}: {what}; lower the gains or T (simulate runs it with --allow-unstable, "
+                       "the API with allow_unstable=True)")
+
+
+def _decide(A: np.ndarray, sampled: bool) -> tuple[bool, float]:
+    poly = np.poly(A)
+    poles = np.linalg.eigvals(A)
+    if sampled:
+        return jury_stable(poly), float(np.abs(poles).max())
+    return routh_hurwitz_stable(poly), float(poles.real.max())
+
+
+__all__ = ["LoopStability", "cctc_continuous_polynomial", "cctc_sampled_matrix", "check_stability", "jury_stable",
+           "loop_stability", "routh_hurwitz_stable", "zn_continuous_matrix", "zn_sampled_matrix"]

@@ -1,0 +1,154 @@
+"""The nominal loop's stability: Jury's and Routh's tests against eigenvalues, the sampled loop
+against the exact zero-order-hold discretisation and against the simulated kernel."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.signal import cont2discrete
+from test_bad_input import assert_one_line_error, run_cli
+
+from oscarm.errors import InvalidValue
+from oscarm.experiment import Experiment, Gains, routh_stable
+from oscarm.stability import (
+    cctc_continuous_polynomial,
+    cctc_sampled_matrix,
+    jury_stable,
+    loop_stability,
+    routh_hurwitz_stable,
+    zn_continuous_matrix,
+    zn_sampled_matrix,
+)
+
+
+@pytest.mark.parametrize("degree", range(1, 8))
+def test_jury_and_routh_decide_as_the_roots_do(degree):
+    """On 3,000 random polynomials per degree (random coefficients, and random real roots in
+    [-1.3, 1.3] so that both answers occur), away from the boundary by 1e-6."""
+    rng = np.random.default_rng(degree)
+    checked = {"jury": [0, 0], "routh": [0, 0]}
+    for _ in range(3000):
+        c = rng.normal(size=degree + 1) if rng.random() < 0.5 else np.poly(rng.uniform(-1.3, 1.3, degree))
+        roots = np.roots(c)
+        radius, real = np.abs(roots).max(), roots.real.max()
+        if abs(radius - 1) > 1e-6:
+            assert jury_stable(c) == (radius < 1), c
+            checked["jury"][int(radius < 1)] += 1
+        if abs(real) > 1e-6:
+            assert routh_hurwitz_stable(c) == (real < 0), c
+            checked["routh"][int(real < 0)] += 1
+    assert min(min(v) for v in checked.values()) >= 10  # both verdicts were exercised
+
+
+def test_routh_on_eq_21_is_eq_22():
+    rng = np.random.default_rng(3)
+    for _ in range(2000):
+        kp, kd = rng.uniform(0.1, 100, 2)
+        ki = 0.0 if rng.random() < 0.2 else rng.uniform(0, 2 * kp * kd)
+        assert routh_hurwitz_stable(cctc_continuous_polynomial(kp, kd, ki)) == bool(routh_stable(kp, kd, ki))
+
+
+@pytest.mark.parametrize("delay", [False, True])
+def test_the_sampled_cctc_matrix_is_the_zero_order_hold_discretisation(delay):
+    """scipy's exact ZOH of the double integrator e'' = -u, closed with u_k = Kp e + Kd e' + Ki eps
+    (of the previous sample with the delay) and eps_{k+1} = eps_k + T e (the measured e)."""
+    T, (kp, kd, ki) = 1e-3, (400.0, 30.0, 900.0)
+    Ad, Bd, *_ = cont2discrete((np.array([[0.0, 1.0], [0.0, 0.0]]), np.array([[0.0], [-1.0]]), np.eye(2),
+                                np.zeros((2, 1))), T, method="zoh")
+    if delay:  # x = (e, e', eps, e_prev, e'_prev)
+        A = np.zeros((5, 5))
+        A[:2, :2] = Ad
+        A[:2] += Bd @ np.array([[0, 0, ki, kp, kd]])
+        A[2, 2], A[2, 3] = 1.0, T
+        A[3, 0] = A[4, 1] = 1.0
+    else:  # x = (e, e', eps)
+        A = np.zeros((3, 3))
+        A[:2, :2] = Ad + Bd @ np.array([[kp, kd]])
+        A[:2, 2:] = Bd * ki
+        A[2, 2], A[2, 0] = 1.0, T
+    np.testing.assert_allclose(cctc_sampled_matrix(kp, kd, ki, T, delay), A, rtol=0, atol=1e-15)
+    # Without Ki the integrator is not fed back: its pole at 1 is not the loop's.
+    assert cctc_sampled_matrix(kp, kd, 0.0, T, delay).shape == ((4, 4) if delay else (2, 2))
+
+
+def test_the_zn_matrices_follow_eq_31_and_the_kernels_filter():
+    """Continuous: the ZOH of the continuous ZN loop over a tiny T tends to the sampled one (the
+    sampled matrix is I + T A_c + O(T^2)); both decide like their eigenvalues."""
+    ku, tu, N = 3.43, 2.88, 10.0
+    Ac = zn_continuous_matrix(ku, tu, N)
+    for T in (1e-4, 1e-5):
+        Ad = zn_sampled_matrix(ku, tu, N, T)
+        assert np.abs((Ad - np.eye(4)) / T - Ac).max() <= 5 * T * np.abs(Ac @ Ac).max()
+
+
+def test_kd_2500_at_1_ms_passes_routh_and_fails_jury():
+    """The issue's case: Eq. 22 passes; T Kd = 2.5 puts a pole of the sampled loop at -1.5."""
+    stability = loop_stability(Experiment(), Gains.of(40.0, 2500.0, 0.0), 2)
+    assert bool(routh_stable(40.0, 2500.0, 0.0))
+    assert not stability.stable.any()
+    np.testing.assert_allclose(stability.radius, 1.5, rtol=1e-4)
+    assert loop_stability(Experiment(mode="continuous"), Gains.of(40.0, 2500.0, 0.0), 2).stable.all()
+
+
+@pytest.mark.parametrize("kd, diverges", [(1500.0, False), (2500.0, True)])
+def test_the_spectral_radius_is_the_simulated_growth(kd, diverges):
+    """The 2R in sampled exact CCTC after a 1e-7 m step, undisturbed: Jury's verdict is the
+    kernel's, and where the unstable pole (at -1.5: it alternates sign) dominates and the
+    error is still small (1e-5 .. 3e-4 m), |e| grows per two samples by the radius squared, to 1 %."""
+    from oscarm.simulation import Simulator
+
+    sim = Simulator(Experiment(horizon=0.1, step=(1e-7, 0.0), disturbance="none"))
+    gains = Gains.of(40.0, kd, 0.0)
+    radius = sim.stability(gains).radius[0, 0]
+    assert (radius > 1) == diverges
+    if diverges:
+        with pytest.raises(InvalidValue, match=r"design 0 axis x: the loop sampled at T = 1 ms is unstable \(Jury\): "
+                                               r"spectral radius 1\.5"):
+            sim.run(gains)
+    run = sim.run(gains, allow_unstable=True)
+    assert bool(run.metrics["diverged"][0]) == diverges
+    e = np.abs(run.e[0, :, 0])
+    if diverges:
+        window = np.flatnonzero((e[:-2] > 1e-5) & (e[2:] < 3e-4))
+        assert window.size >= 6
+        np.testing.assert_allclose(e[window + 2] / e[window], radius**2, rtol=1e-2)
+    else:
+        assert e.max() <= 1.001 * e[0]  # overdamped (a slow pole near 1): it never grows
+
+
+def test_an_unstable_zn_setting_is_refused():
+    """zn_ku = 3.0 breaks the ZN loop (continuous Routh and sampled Jury agree); the default 3.43
+    passes both. Refused by name, it runs when allowed, and grows."""
+    from oscarm.simulation import Simulator
+
+    for mode in ("sampled", "continuous"):
+        assert not loop_stability(Experiment(controller="zn", zn_ku=3.0, mode=mode), None, 2).stable.any()
+        assert loop_stability(Experiment(controller="zn", mode=mode), None, 2).stable.all()
+    sim = Simulator(Experiment(controller="zn", zn_ku=3.0, horizon=20.0))
+    with pytest.raises(InvalidValue, match=r"\Athe Ziegler-Nichols design axis x: .*spectral radius 1\.0000"):
+        sim.run()
+    e = np.abs(sim.run(allow_unstable=True).e[0, :, 0])
+    assert e[-4000:].max() > e[-12000:-8000].max() > e[-16000:-12000].max()  # growing
+
+
+def test_simulate_refuses_a_jury_unstable_design_in_one_line_and_runs_it_when_allowed(capsys):
+    import json
+
+    flags = ["simulate", "--kp", "40", "--kd", "2500", "--ki", "0", "--horizon", "0.1"]
+    code, out, err = run_cli(flags, capsys)
+    assert_one_line_error(code, out, err, "design 0 axis x", "Jury", "spectral radius 1.5", "--allow-unstable")
+    code, out, err = run_cli([*flags, "--allow-unstable", "--json"], capsys)
+    assert code == 0, err
+    assert json.loads(out)["diverged"] is True
+
+
+def test_a_study_skips_and_flags_jury_unstable_designs(tmp_path):
+    from oscarm.simulation import Simulator
+    from oscarm.tuning.study import grid, read_study
+
+    sim = Simulator(Experiment(horizon=0.05))
+    grid([40.0], [10.0, 2500.0], [0.0], simulator=sim, out=tmp_path / "study")
+    table = read_study(tmp_path / "study").to_pydict()
+    assert table["routh_stable"] == [True, True]
+    assert table["discrete_stable"] == [True, False]
+    assert table["rms_x"][0] > 0 and table["rms_x"][1] is None
