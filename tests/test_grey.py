@@ -121,3 +121,68 @@ def test_diverged_design_is_flagged_and_left_out():
 def test_bad_input(families, kwargs, message):
     with pytest.raises(OscarmError, match=message):
         grey_relational_grades(families, **kwargs)
+
+
+# Several responses (form "range"), worked by hand: two families of two designs, responses
+# (rms, settling_time). rms spans [1, 3], settling [2, 4]; x* = (max - x) / span, Delta = 1 - x*,
+# Delta_min = 0, Delta_max = 1, gamma = 0.5 / (Delta + 0.5) (zeta = 0.5).
+#   A1 (1, 4): Delta (0, 1)   gamma (1, 1/3)   g = 2/3
+#   A2 (2, 2): Delta (.5, 0)  gamma (1/2, 1)   g = 3/4
+#   B1 (3, 4): Delta (1, 1)   gamma (1/3, 1/3) g = 1/3
+#   B2 (1, 2): Delta (0, 0)   gamma (1, 1)     g = 1
+WORKED = {"A": [{"rms": 1.0, "settling_time": 4.0}, {"rms": 2.0, "settling_time": 2.0}],
+          "B": [{"rms": 3.0, "settling_time": 4.0}, {"rms": 1.0, "settling_time": 2.0}]}
+
+
+def test_range_form_by_hand():
+    from oscarm.tuning.grey import multi_response_grades
+
+    table = multi_response_grades(WORKED, ("rms", "settling_time"))
+    grades = {f: [d.grade for d in ds] for f, ds in table.families.items()}
+    np.testing.assert_allclose(grades["A"], [2 / 3, 3 / 4], rtol=1e-15)
+    np.testing.assert_allclose(grades["B"], [1 / 3, 1.0], rtol=1e-15)
+    assert table.Gamma["A"] == pytest.approx(17 / 24, rel=1e-15) and table.Gamma["B"] == pytest.approx(2 / 3, rel=1e-15)
+    assert table.rank == {"A": 1, "B": 2} and (table.delta_min, table.delta_max) == (0.0, 1.0)
+    assert table.weights == (0.5, 0.5) and table.form == "range"
+    assert table.best().grade == 1.0 and table.best().family == "B"
+    np.testing.assert_allclose([table.families["A"][0].responses[r]["gamma"] for r in ("rms", "settling_time")],
+                               [1.0, 1 / 3], rtol=1e-15)
+    # Weights 3 : 1 (normalised to 0.75, 0.25): A = (0.75 + 0.25/3, 0.375 + 0.25), B = (1/3, 1).
+    weighted = multi_response_grades(WORKED, ("rms", "settling_time"), (3.0, 1.0))
+    np.testing.assert_allclose([d.grade for d in weighted.families["A"]], [0.75 + 0.25 / 3, 0.625], rtol=1e-15)
+    assert weighted.Gamma["A"] == pytest.approx((0.75 + 0.25 / 3 + 0.625) / 2, rel=1e-15)
+
+
+def test_range_form_equal_designs_and_diverged_ones():
+    from oscarm.tuning.grey import multi_response_grades
+
+    same = multi_response_grades({"A": [{"rms": 1.0}, {"rms": 1.0}], "B": [{"rms": 1.0}, {"rms": 1.0}]}, ("rms",))
+    assert all(d.grade == 1.0 for ds in same.families.values() for d in ds) and same.delta_max == 0.0
+    # A diverged design (NaN) takes no part in the ranges and has no grade.
+    bad = {"A": [*WORKED["A"], {"rms": float("nan"), "settling_time": 1.0}], "B": WORKED["B"]}
+    table = multi_response_grades(bad, ("rms", "settling_time"))
+    assert table.families["A"][2].diverged and math.isnan(table.families["A"][2].grade)
+    assert table.Gamma == multi_response_grades(WORKED, ("rms", "settling_time")).Gamma
+
+
+@pytest.mark.parametrize("args, message", [
+    ((("rms", "speed"),), "response"),
+    ((("rms", "rms"),), "named twice"),
+    ((("rms", "settling_time"), (1.0,)), "1 weights for 2 responses"),
+    ((("rms", "settling_time"), (1.0, -1.0)), ">= 0 and not all 0"),
+    ((("rms", "settling_time"), (0.0, 0.0)), ">= 0 and not all 0"),
+])
+def test_range_form_bad_input(args, message):
+    from oscarm.tuning.grey import multi_response_grades
+
+    with pytest.raises(OscarmError, match=message):
+        multi_response_grades(WORKED, *args)
+
+
+def test_several_responses_refuse_the_one_response_forms():
+    from oscarm.tuning.sweeps import grading
+
+    with pytest.raises(OscarmError, match="form 'paper' grades one response"):
+        grading(("rms", "overshoot"), None, "paper")
+    assert grading(("rms", "overshoot"), None, None)[2] == "range"
+    assert grading(None, None, None) == (("rms",), (1.0,), "paper")

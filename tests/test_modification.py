@@ -116,15 +116,20 @@ def test_tune_one_axis_with_zn_compares_every_axis(capsys):
 
 def test_tune_zn_reports_a_diverged_ziegler_nichols_run(tmp_path, capsys):
     """Was a crash in the text output (None formatted as a number): a ZN loop too weak to hold
-    the spring base (k_u = 0.3) diverges, and the table says when and why."""
+    the spring base (k_u = 0.3) diverges, and the table says when and why, and that Jury's test
+    of the nominal loop refuses it."""
     config = tmp_path / "zn.toml"
     config.write_text("[experiment]\nzn_ku = 0.3\n")
     code, out, err = run_cli(["tune", "--axis", "x", "--zn", "--config", str(config), "--json"], capsys)
     assert code == 0, err
-    zn = json.loads(out)["ziegler_nichols_comparison"]["ziegler_nichols"]["metrics"]
+    comparison = json.loads(out)["ziegler_nichols_comparison"]["ziegler_nichols"]
+    zn = comparison["metrics"]
     assert zn["diverged"] and zn["diverged_reason"] == "base_bound:x_b" and zn["x"]["rms"] is None
+    # The nominal loop's test foresaw it (the setting is run as given, and judged).
+    assert comparison["stability"]["stable"] is False and comparison["stability"]["radius"] > 1
     code, out, err = run_cli(["tune", "--axis", "x", "--zn", "--config", str(config)], capsys)
     assert code == 0, err
+    assert "  the Ziegler-Nichols loop is unstable (Jury: spectral radius" in out
     assert f"  ziegler_nichols diverged at t = {zn['diverged_at']:.3f} s (base_bound:x_b)" in out.splitlines()
     assert "  grey            x: RMS " in out
 

@@ -9,11 +9,12 @@ import pytest
 from test_bad_input import assert_one_line_error, run_cli
 from test_grey import TABLE_1, TABLE_1_GAMMA
 
+from oscarm.cli import main
 from oscarm.simulation import Simulator
 from oscarm.tuning.sweeps import PAPER_X_J, sweep
 
-SWEEP_KEYS = {"families", "Gamma", "rank", "delta_min", "delta_max", "provenance"}
-DESIGN_KEYS = {"gains", "x_j", "x_i", "delta", "gamma", "diverged"}
+SWEEP_KEYS = {"families", "Gamma", "rank", "delta_min", "delta_max", "responses", "weights", "provenance"}
+DESIGN_KEYS = {"gains", "x_j", "x_i", "delta", "gamma", "diverged", "grade", "responses"}
 
 
 @pytest.mark.parametrize("axis", ["x", "y"])
@@ -88,3 +89,53 @@ def test_gra_bad_input(tmp_path, capsys, content, args, fragment):
     out_dir = tmp_path / "out"
     assert_one_line_error(*run_cli(["gra", str(csv_path), *args, "--out", str(out_dir)], capsys), fragment)
     assert not out_dir.exists()
+
+
+def test_gra_grades_several_responses_from_the_csv(tmp_path, capsys):
+    """x_j stays the RMS column's name; the JSON carries the responses, the weights and each
+    design's grade (the worked table of tests/test_grey.py)."""
+    path = tmp_path / "m.csv"
+    path.write_text("family,gain,value,x_j,settling_time\nKp,Kp,10,1,4\nKp,Kp,20,2,2\nKd,Kd,10,3,4\nKd,Kd,20,1,2\n")
+    assert main(["gra", str(path), "--responses", "rms,settling_time", "--weights", "3,1", "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["responses"] == ["rms", "settling_time"] and data["weights"] == [0.75, 0.25]
+    assert data["provenance"]["form"] == "range"
+    assert [d["grade"] for d in data["families"]["Kp"]] == pytest.approx([0.75 + 0.25 / 3, 0.625], rel=1e-15)
+    assert main(["gra", str(path), "--responses", "rms,overshoot"]) == 2
+    assert "missing column(s) overshoot" in capsys.readouterr().err
+
+
+def test_sweep_grades_the_responses_of_the_runs_it_made(capsys):
+    """Each design's settling time (the horizon where it never settles), overshoot and mean
+    actuator effort are those of the same design run alone."""
+    from oscarm.experiment import Experiment, Gains
+    from oscarm.simulation import Simulator
+
+    responses = ["rms", "settling_time", "overshoot", "effort_rms"]
+    assert main(["sweep", "--responses", ",".join(responses), "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["responses"] == responses and data["weights"] == [0.25] * 4
+    sim = Simulator(Experiment())
+    for family, designs in data["families"].items():
+        for d in designs[::3]:
+            g = d["gains"]
+            run = sim.run(Gains.of([g["Kp"], 40.0], [g["Kd"], 10.0], [g["Ki"], 0.0]))
+            m = run.metrics
+            settling = m["settling_time"][0, 0]
+            expected = {"rms": m["rms"][0, 0], "settling_time": sim.experiment.horizon if np.isnan(settling) else settling,
+                        "overshoot": np.nan_to_num(m["overshoot"][0, 0]), "effort_rms": m["effort_rms"][0].mean()}
+            for r in responses:
+                assert d["responses"][r]["value"] == pytest.approx(expected[r], rel=1e-12), (family, r)
+            assert d["grade"] == pytest.approx(sum(0.25 * d["responses"][r]["gamma"] for r in responses), rel=1e-12)
+
+
+def test_tune_on_one_weighted_response_minimises_it(capsys):
+    """Weights (0, 1) on (rms, overshoot): the range-form grade then falls with the overshoot
+    alone, so every search keeps a candidate of least overshoot among those it ran."""
+    assert main(["tune", "--axis", "x", "--responses", "rms,overshoot", "--weights", "0,1", "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert "overshoot" in data["search"]["objective"]
+    tuned = [s for s in data["steps"] if s["tuned"]]
+    assert tuned and all(s["overshoot"] is not None for s in tuned)
+    overshoots = [s["overshoot"] for s in data["steps"] if s["axis"] == "x"]
+    assert all(b <= a + 1e-12 for a, b in zip(overshoots, overshoots[1:]))  # never worse than the current value

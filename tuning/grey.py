@@ -20,6 +20,17 @@ unit-free.
 A diverged design has no x_j: it gets x_i = 0, is flagged, and takes no part in Delta_min and
 Delta_max. In the paper's form its Delta is undefined and it is left out of its family's
 Gamma; in the Deng form Delta = 1 and it counts (as the worst possible design).
+
+**Several responses** (:func:`multi_response_grades`, form ``"range"``): grey relational
+analysis is usually applied over several responses of each design, and the paper's Section 5.2
+judges settling time and steady-state error beside the RMS. For design j and response r
+(:data:`RESPONSES`, smaller is better for each), over the whole table:
+x*_jr = (max_r - x_jr) / (max_r - min_r) (1 where max_r = min_r), Delta_jr = 1 - x*_jr,
+gamma_jr = (Delta_min + zeta Delta_max) / (Delta_jr + zeta Delta_max) with Delta_min, Delta_max
+over all j and r, and the design's grade g_j = sum_r w_r gamma_jr (weights normalised to sum
+1; every gamma_jr = 1 when Delta_max = 0). A family's Gamma is the mean g_j of its designs and
+ranks the gains as Eq. 29 does. A diverged design has no grade and is left out of the ranges
+and of its family's Gamma. With one response, a design's grade is its gamma.
 """
 
 from __future__ import annotations
@@ -34,7 +45,12 @@ import oscarm.checks as checks
 from oscarm.errors import InvalidType, InvalidValue
 from oscarm.records import FrozenDict, finite_or_none, freeze, jsonable
 
-FORMS = ("paper", "deng")
+FORMS = ("paper", "deng", "range")
+#: The responses a design can be graded on (each smaller is better): the swept axis's RMS error
+#: (Eq. 24, m), 2 % settling time (s; the horizon when it never settles), overshoot (a fraction
+#: of the step; 0 when none), steady-state error (m), the base's RMS vibration (m or rad) and the
+#: actuators' mean RMS effort (N or N m).
+RESPONSES = ("rms", "settling_time", "overshoot", "steady_state_error", "base_rms", "effort_rms")
 
 
 @dataclass(frozen=True)
@@ -48,15 +64,22 @@ class Design:
     delta: float
     gamma: float
     diverged: bool = False
+    #: Per response: its value, and (form "range") x*, Delta and gamma.
+    responses: Mapping[str, Mapping[str, float]] = FrozenDict()
+    #: The design's grade g_j (its gamma with one response); NaN where diverged.
+    grade: float = float("nan")
 
     def __post_init__(self):
         object.__setattr__(self, "gains", FrozenDict(self.gains))
+        object.__setattr__(self, "responses", freeze({r: dict(v) for r, v in self.responses.items()}))
 
     def as_dict(self) -> dict:
         """JSON-able: SI units, None where undefined."""
         clean = finite_or_none
         return {"gains": dict(self.gains), "x_j": clean(self.x_j), "x_i": clean(self.x_i),
-                "delta": clean(self.delta), "gamma": clean(self.gamma), "diverged": self.diverged}
+                "delta": clean(self.delta), "gamma": clean(self.gamma), "diverged": self.diverged,
+                "grade": clean(self.grade),
+                "responses": {r: {k: clean(v) for k, v in d.items()} for r, d in self.responses.items()}}
 
 
 @dataclass(frozen=True)
@@ -77,7 +100,11 @@ class GreyTable:
         Eq. 27, over the whole table.
     zeta : float
         Distinguishing coefficient of Eq. 28.
-    form : {"paper", "deng"}
+    form : {"paper", "deng", "range"}
+    responses : tuple of str
+        The responses graded (:data:`RESPONSES`); ``("rms",)`` for Tables 1-2.
+    weights : tuple of float
+        Their weights, normalised to sum 1.
     """
 
     families: Mapping[str, tuple[Design, ...]]
@@ -88,11 +115,21 @@ class GreyTable:
     zeta: float
     form: str
     provenance: Mapping = FrozenDict()
+    responses: tuple[str, ...] = ("rms",)
+    weights: tuple[float, ...] = (1.0,)
 
     def __post_init__(self):
         object.__setattr__(self, "families", FrozenDict((f, tuple(ds)) for f, ds in self.families.items()))
         for name in ("Gamma", "rank", "provenance"):
             object.__setattr__(self, name, freeze(dict(getattr(self, name))))
+        object.__setattr__(self, "responses", tuple(self.responses))
+        object.__setattr__(self, "weights", tuple(float(w) for w in self.weights))
+
+    def best(self) -> Design:
+        """The design of largest grade over the whole table (the first of equals, in family and
+        sweep order): what ``tune`` keeps from a set of candidates."""
+        designs = [d for ds in self.families.values() for d in ds if np.isfinite(d.grade)]
+        return max(designs, key=lambda d: d.grade)
 
     def as_dict(self) -> dict:
         """The JSON of ``oscarm sweep --json`` and ``oscarm gra --json``."""
@@ -102,6 +139,8 @@ class GreyTable:
             "rank": dict(self.rank),
             "delta_min": self.delta_min,
             "delta_max": self.delta_max,
+            "responses": list(self.responses),
+            "weights": list(self.weights),
             "provenance": {"zeta": self.zeta, "form": self.form, **jsonable(self.provenance)},
         }
 
@@ -140,10 +179,11 @@ def grey_relational_grades(
         For a family with fewer than two designs, zeta outside [0, 1], an unknown form, or a
         zero or negative x_j.
     """
-    zeta = checks.number(zeta, "zeta")
-    if not (0.0 <= zeta <= 1.0):
-        raise InvalidValue(f"zeta must be in [0, 1] (got {zeta})")
+    zeta = _zeta(zeta)
     checks.choice(form, FORMS, "form")
+    if form == "range":
+        return multi_response_grades({f: [{"rms": x} for x in v] for f, v in _mapping(families, "families").items()},
+                                     ("rms",), gains=gains, zeta=zeta, diverged=diverged)
     for what, mapping in (("families", families), ("gains", gains), ("diverged", diverged)):
         if mapping is not None and not isinstance(mapping, Mapping):
             raise InvalidType(f"{what} is a mapping of family names to sequences (got {type(mapping).__name__})")
@@ -194,9 +234,162 @@ def grey_relational_grades(
                 gammas.append(gamma)
             x_j = float(np.asarray(families[name], dtype=float)[k])
             g = dict(gains[name][k]) if gains and name in gains else {}
-            designs.append(Design(name, g, x_j, float(x_i), float(delta), float(gamma), bool(flag)))
+            designs.append(Design(name, g, x_j, float(x_i), float(delta), float(gamma), bool(flag),
+                                  {"rms": {"value": x_j}}, float(gamma)))
         table[name] = designs
         Gamma[name] = float(np.mean(gammas))  # Eq. 29
     order = sorted(Gamma, key=lambda f: -Gamma[f])
     rank = {f: order.index(f) + 1 for f in Gamma}
     return GreyTable(table, Gamma, rank, delta_min, delta_max, zeta, form)
+
+
+def _zeta(zeta) -> float:
+    zeta = checks.number(zeta, "zeta")
+    if not (0.0 <= zeta <= 1.0):
+        raise InvalidValue(f"zeta must be in [0, 1] (got {zeta})")
+    return zeta
+
+
+def _mapping(mapping, what: str):
+    if not isinstance(mapping, Mapping):
+        raise InvalidType(f"{what} is a mapping of family names to sequences (got {type(mapping).__name__})")
+    return mapping
+
+
+def response_weights(responses: Sequence[str],
+                     weights: Sequence[float] | None = None) -> tuple[tuple[str, ...], tuple[float, ...]]:
+    """Check response names (:data:`RESPONSES`, each once) and their weights; normalise the weights.
+
+    Parameters
+    ----------
+    responses : sequence of str
+    weights : sequence of float, optional
+        One per response, >= 0, not all 0 (default: equal).
+
+    Returns
+    -------
+    (tuple of str, tuple of float)
+        The responses and the weights, summing to 1.
+    """
+    if isinstance(responses, str) or not responses:
+        raise InvalidValue(f"responses is a non-empty sequence of names ({', '.join(RESPONSES)})")
+    responses = tuple(responses)
+    for r in responses:
+        checks.choice(r, RESPONSES, "response")
+    if len(set(responses)) != len(responses):
+        raise InvalidValue(f"a response is named twice ({', '.join(responses)})")
+    if weights is None:
+        return responses, tuple(1.0 / len(responses) for _ in responses)
+    w = [checks.number(x, "a response weight") for x in weights]
+    if len(w) != len(responses):
+        raise InvalidValue(f"{len(w)} weights for {len(responses)} responses ({', '.join(responses)})")
+    if any(x < 0 for x in w) or sum(w) <= 0:
+        raise InvalidValue(f"response weights must be >= 0 and not all 0 (got {', '.join(f'{x:g}' for x in w)})")
+    return responses, tuple(x / sum(w) for x in w)
+
+
+def multi_response_grades(
+    families: Mapping[str, Sequence[Mapping[str, float]]],
+    responses: Sequence[str],
+    weights: Sequence[float] | None = None,
+    *,
+    gains: Mapping[str, Sequence[Mapping]] | None = None,
+    zeta: float = 0.5,
+    diverged: Mapping[str, Sequence[bool]] | None = None,
+) -> GreyTable:
+    """Grade gain families over several responses (form ``"range"``, the module docstring).
+
+    Parameters
+    ----------
+    families : mapping of str to sequence of mapping
+        Per family, each design's response values by name (units of :data:`RESPONSES`), in
+        sweep order. A NaN in any of them marks a diverged design.
+    responses : sequence of str
+        The responses graded, from :data:`RESPONSES`.
+    weights : sequence of float, optional
+        One per response (normalised; default equal).
+    gains, zeta, diverged :
+        As :func:`grey_relational_grades`.
+
+    Returns
+    -------
+    GreyTable
+        Form ``"range"``; each design's ``grade`` g_j and per-response value, x*, Delta and
+        gamma; ``x_j`` the RMS where graded (else NaN), ``x_i``, ``delta``, ``gamma`` NaN.
+
+    Raises
+    ------
+    OscarmError
+        For a family with fewer than two designs, a missing or negative response value, bad
+        weights, or every design diverged.
+    """
+    zeta = _zeta(zeta)
+    responses, weights = response_weights(responses, weights)
+    for what, mapping in (("families", families), ("gains", gains), ("diverged", diverged)):
+        if mapping is not None:
+            _mapping(mapping, what)
+    if not families:
+        raise InvalidValue("no gain families to grade")
+    values: dict[str, np.ndarray] = {}
+    flags: dict[str, np.ndarray] = {}
+    for name, rows in families.items():
+        if isinstance(rows, (str, bytes)) or not isinstance(rows, (Sequence, np.ndarray)):
+            raise InvalidType(f"family {name!r}: a sequence of designs' responses (got {rows!r})")
+        if len(rows) < 2:
+            raise InvalidValue(f"family {name!r} has {len(rows)} design(s); grey relational analysis needs at least 2")
+        table = np.empty((len(rows), len(responses)))
+        for k, row in enumerate(rows):
+            if not isinstance(row, Mapping):
+                raise InvalidType(f"family {name!r}, design {k}: responses by name (got {row!r})")
+            for r, response in enumerate(responses):
+                if response not in row:
+                    raise InvalidValue(f"family {name!r}, design {k}: no {response} value")
+                v = row[response]
+                if isinstance(v, (bool, np.bool_)) or not isinstance(v, numbers.Real):
+                    raise InvalidType(f"family {name!r}, design {k}: {response} is a number (got {v!r})")
+                table[k, r] = float(v)
+        for what, mapping in (("gains", gains), ("diverged", diverged)):
+            if mapping and name in mapping and len(mapping[name]) != len(rows):
+                raise InvalidValue(f"family {name!r}: {len(mapping[name])} {what} entries for {len(rows)} designs")
+        flag = np.array([checks.boolean(f, f"family {name!r}: a diverged flag") for f in diverged[name]], dtype=bool) \
+            if diverged and name in diverged else np.zeros(len(rows), bool)
+        flag |= ~np.isfinite(table).all(axis=1)
+        if np.any(table[~flag] < 0):
+            raise InvalidValue(f"family {name!r}: response values must be >= 0 (each smaller is better)")
+        if flag.all():
+            raise InvalidValue(f"family {name!r}: every design diverged")
+        values[name], flags[name] = table, flag
+    kept = np.vstack([values[f][~flags[f]] for f in values])
+    high, low = kept.max(axis=0), kept.min(axis=0)
+    span = high - low
+
+    def normalised(x):
+        return np.where(span > 0, (high - x) / np.where(span > 0, span, 1.0), 1.0)
+
+    delta_min = float((1.0 - normalised(kept)).min())
+    delta_max = float((1.0 - normalised(kept)).max())
+    w = np.asarray(weights)
+    table_out: dict[str, list[Design]] = {}
+    Gamma: dict[str, float] = {}
+    for name, x in values.items():
+        x_star = normalised(np.where(flags[name][:, None], np.nan, x))  # a diverged design has no grade
+        delta = 1.0 - x_star
+        if delta_max == 0:
+            gamma = np.ones_like(delta)
+        else:
+            gamma = (delta_min + zeta * delta_max) / (delta + zeta * delta_max)
+        grade = np.where(flags[name], np.nan, gamma @ w)
+        designs = []
+        for k in range(x.shape[0]):
+            bad = bool(flags[name][k])
+            detail = {r: {"value": float(x[k, i]), "normalised": np.nan if bad else float(x_star[k, i]),
+                          "delta": np.nan if bad else float(delta[k, i]), "gamma": np.nan if bad else float(gamma[k, i])}
+                      for i, r in enumerate(responses)}
+            x_j = float(x[k, responses.index("rms")]) if "rms" in responses else float("nan")
+            g = dict(gains[name][k]) if gains and name in gains else {}
+            designs.append(Design(name, g, x_j, float("nan"), float("nan"), float("nan"), bad, detail, float(grade[k])))
+        table_out[name] = designs
+        Gamma[name] = float(np.nanmean(grade))
+    order = sorted(Gamma, key=lambda f: -Gamma[f])
+    rank = {f: order.index(f) + 1 for f in Gamma}
+    return GreyTable(table_out, Gamma, rank, delta_min, delta_max, zeta, "range", responses=responses, weights=weights)

@@ -3,9 +3,13 @@
 Fig. 7: tune the gain with the highest grey relational grade first, then the next, each by a
 one-dimensional search, the X axis first, then Y. Here each search evaluates a log-spaced range
 of values in one batched call of the compiled closed loop (metrics only), keeps the other gains
-fixed, skips values that violate Eq. 22, and takes the value of least RMS error (Eq. 24) among
-the designs that did not diverge; settling time and steady-state error are reported beside it,
-as Section 5.2 does. The grey ranking comes from the Tables 1-2 sweep on the same axis.
+fixed, skips values that violate Eq. 22 (or whose sampled loop fails Jury's test), and takes
+the value of least RMS error (Eq. 24) among the designs that did not diverge; settling time and
+steady-state error are reported beside it, as Section 5.2 does. The grey ranking comes from the
+Tables 1-2 sweep on the same axis. With several responses (``responses``: RMS, settling time,
+overshoot, ...), each search instead grades its candidates in the range form
+(:func:`oscarm.tuning.grey.multi_response_grades`) and keeps the one of largest grade g_j, and
+the ranking's sweep grades the same responses.
 
 The process returns the final gains of every task axis (an axis not tuned keeps the gains it
 was held at), so they can always be run and compared as one design.
@@ -109,7 +113,7 @@ def _metrics(result, i, a):
 
 def modification_process(start=(50.0, 60.0, 70.0), axes=("x", "y"), *, simulator: BoundLoop,
                          order: Mapping[str, list[str]] | None = None, gain_range=(0.1, 200.0),
-                         points: int = 41) -> Modification:
+                         points: int = 41, responses=None, weights=None) -> Modification:
     """Run Fig. 7's process from ``start`` = (Kp, Kd, Ki) on every axis.
 
     Parameters
@@ -127,12 +131,20 @@ def modification_process(start=(50.0, 60.0, 70.0), axes=("x", "y"), *, simulator
         Bounds of the log-spaced 1-D search, in the gain's units.
     points : int
         Values per search.
+    responses : sequence of str, optional
+        What a search minimises: the RMS error alone (default, the paper's process), or the
+        grade over several responses (:data:`oscarm.tuning.grey.RESPONSES`).
+    weights : sequence of float, optional
+        One per response (normalised; default equal).
 
     Returns
     -------
     Modification
     """
-    from oscarm.tuning.sweeps import sweep
+    from oscarm.tuning.grey import multi_response_grades
+    from oscarm.tuning.sweeps import design_responses, grading, sweep
+
+    responses, weights, _ = grading(responses, weights, None)
 
     sim = simulator
     task_axes = tuple(sim.task_axes)
@@ -148,7 +160,7 @@ def modification_process(start=(50.0, 60.0, 70.0), axes=("x", "y"), *, simulator
     if order is None:
         order = {}
         for axis in axes:
-            table = sweep(axis, simulator=sim)
+            table = sweep(axis, simulator=sim, responses=responses, weights=weights)
             order[axis] = sorted(table.rank, key=table.rank.get)
     values = np.geomspace(lo, hi, points)
     steps: list[Step] = []
@@ -173,12 +185,21 @@ def modification_process(start=(50.0, 60.0, 70.0), axes=("x", "y"), *, simulator
             rms = np.where(result.metrics["diverged"], np.inf, result.metrics["rms"][:, a])
             if not np.isfinite(rms).any():
                 raise InvalidValue(f"every value of {gain} on axis {axis} diverged")
-            best = int(np.argmin(rms))
+            if responses == ("rms",) or np.isfinite(rms).sum() < 2:
+                best = int(np.argmin(rms))
+            else:  # the candidates as one family, graded in the range form
+                rows = design_responses(sim, result, a, responses)
+                graded = multi_response_grades({gain: rows}, responses, weights,
+                                               gains={gain: [{gain: float(v)} for v in candidates[stable]]})
+                best = int(np.nanargmax([d.grade for d in graded.families[gain]]))
             gains[gain][a] = candidates[stable][best]
             steps.append(Step(axis, gain, {g: float(gains[g][a]) for g in GAIN_NAMES}, *_metrics(result, best, a)))
     final = {axis: {g: float(gains[g][task_axes.index(axis)]) for g in GAIN_NAMES} for axis in task_axes}
     return Modification(steps, {k: list(v) for k, v in order.items() if k in axes}, final, tuple(axes),
-                        {"range": [lo, hi], "points": points, "objective": "RMS error (Eq. 24)"})
+                        {"range": [lo, hi], "points": points,
+                         "objective": "RMS error (Eq. 24)" if responses == ("rms",) else
+                         "largest grey grade (range form) over " + ", ".join(
+                             f"{r} ({w:.3g})" for r, w in zip(responses, weights))})
 
 
 @dataclass(frozen=True)
@@ -197,6 +218,11 @@ class ZNComparison:
         Kp, Kd, Ki per axis of the grey-tuned run.
     horizon : float
         Simulated time, s.
+    zn_stability : mapping
+        The ZN loop's nominal stability (:mod:`oscarm.stability`): ``stable`` (Jury's test when
+        sampled, Routh's when continuous), ``test`` and ``radius`` (spectral radius, or the
+        largest pole's real part). A setting that fails it is still run, and its divergence
+        reported: the comparison is of the paper's given settings.
     """
 
     settings: Mapping[str, float]
@@ -205,14 +231,17 @@ class ZNComparison:
     grey_gains: Mapping
     grey_metrics: Mapping
     horizon: float
+    zn_stability: Mapping = None
 
     def __post_init__(self):
-        for name in ("settings", "zn_metrics", "grey_gains", "grey_metrics"):
-            object.__setattr__(self, name, freeze(jsonable(getattr(self, name))))
+        for name in ("settings", "zn_metrics", "grey_gains", "grey_metrics", "zn_stability"):
+            object.__setattr__(self, name, freeze(jsonable(getattr(self, name) or {})))
+
 
     def as_dict(self) -> dict:
         """JSON-able: ``{"ziegler_nichols": {settings, N, metrics}, "grey": {gains, metrics}, "horizon"}``."""
-        return {"ziegler_nichols": {"settings": jsonable(self.settings), "N": self.N, "metrics": jsonable(self.zn_metrics)},
+        return {"ziegler_nichols": {"settings": jsonable(self.settings), "N": self.N, "metrics": jsonable(self.zn_metrics),
+                                    "stability": jsonable(self.zn_stability)},
                 "grey": {"gains": jsonable(self.grey_gains), "metrics": jsonable(self.grey_metrics)},
                 "horizon": self.horizon}
 
@@ -245,8 +274,10 @@ def zn_comparison(tuned: Mapping[str, Mapping[str, float]], *, simulator: BoundL
     missing = [a for a in axes if a not in tuned]
     if missing:
         raise InvalidValue(f"tuned gains are missing for axis {', '.join(missing)}")
-    zn = zn_simulator.run()
+    verdict = zn_simulator.stability()
+    zn = zn_simulator.run(allow_unstable=True)  # the given settings, run and judged
     gains = Gains.of(*([tuned[a][g] for a in axes] for g in GAIN_NAMES), m=len(axes))
     grey = simulator.run(gains, allow_unstable=True)
     return ZNComparison(ziegler_nichols(zx.zn_ku, zx.zn_tu), zx.zn_N, zn.summary(), {a: dict(tuned[a]) for a in axes},
-                        grey.summary(), zx.horizon)
+                        grey.summary(), zx.horizon, {"stable": bool(verdict.stable.all()), "test": verdict.test,
+                                                     "radius": float(verdict.radius.max())})

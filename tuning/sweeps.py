@@ -25,7 +25,7 @@ import oscarm.checks as checks
 from oscarm.errors import InvalidValue
 from oscarm.experiment import DEFAULT_GAINS, Gains
 from oscarm.runtime.simulation import BoundLoop
-from oscarm.tuning.grey import GreyTable, grey_relational_grades
+from oscarm.tuning.grey import FORMS, GreyTable, grey_relational_grades, multi_response_grades, response_weights
 
 #: Tables 1-2: family -> (swept gain, values, held gains). The tables hold the gains they do
 #: not sweep at the default gains (Kp = 40, Kd = 10, Ki = 0), so nothing more is held here.
@@ -67,8 +67,58 @@ def family_designs(families: Mapping[str, tuple[str, Sequence[float], Mapping[st
     return out
 
 
+def grading(responses: Sequence[str] | None, weights: Sequence[float] | None, form: str | None):
+    """The responses, normalised weights and form of a grading: one response (``rms`` unless
+    named) takes ``form`` (default ``"paper"``, Tables 1-2); several take ``"range"`` (and refuse
+    the one-response forms)."""
+    responses, weights = response_weights(responses or ("rms",), weights)
+    if form is None:
+        form = "paper" if len(responses) == 1 else "range"
+    checks.choice(form, FORMS, "form")
+    if len(responses) > 1 and form != "range":
+        raise InvalidValue(f"form {form!r} grades one response (Eq. 26 compares x_i with x_j); several responses "
+                           f"({', '.join(responses)}) are graded in form 'range'")
+    if form != "range" and responses != ("rms",):
+        raise InvalidValue(f"form {form!r} grades the RMS error (Eqs. 24-26); grade {responses[0]} in form 'range'")
+    return responses, weights, form
+
+
+def design_responses(simulator: BoundLoop, result, axis_index: int, responses: Sequence[str]) -> list[dict]:
+    """Each design's responses (:data:`oscarm.tuning.grey.RESPONSES`) from a run's metrics.
+
+    The swept axis's RMS error, settling time (the horizon where it never settles), overshoot
+    (0 where none) and steady-state error; the base's RMS vibration (a one-joint base); the
+    mean RMS effort of the actuators (the coordinates that are not passive). NaN for every
+    response of a diverged design.
+    """
+    m = result.metrics
+    n = m["rms"].shape[0]
+    columns = {}
+    for r in responses:
+        if r in ("rms", "steady_state_error"):
+            v = m[r][:, axis_index]
+        elif r == "settling_time":
+            v = np.where(np.isnan(m[r][:, axis_index]), result.experiment.horizon, m[r][:, axis_index])
+        elif r == "overshoot":
+            v = np.nan_to_num(m[r][:, axis_index], nan=0.0)
+        elif r == "base_rms":
+            base = np.asarray(m["base_rms"])
+            if base.ndim != 1:
+                joints = ", ".join(simulator.loop.base_joints)
+                raise InvalidValue(f"base_rms grades a one-joint base; this one has {base.shape[1]} ({joints}): "
+                                   "grade its joints' motion through the other responses")
+            v = base
+        else:  # effort_rms, mean over the actuators
+            passive = set(simulator.loop.passive_joints)
+            actuated = [i for i, j in enumerate(simulator.joint_names) if j not in passive]
+            v = m["effort_rms"][:, actuated].mean(axis=1)
+        columns[r] = np.where(m["diverged"], np.nan, v)
+    return [{r: float(columns[r][k]) for r in responses} for k in range(n)]
+
+
 def sweep(axis: str = "x", *, simulator: BoundLoop, families=TABLE_FAMILIES, zeta: float = 0.5,
-          form: str = "paper") -> GreyTable:
+          form: str | None = None, responses: Sequence[str] | None = None,
+          weights: Sequence[float] | None = None) -> GreyTable:
     """Run the one-at-a-time families on one task axis and grade them (Eqs. 24-29).
 
     Parameters
@@ -80,8 +130,14 @@ def sweep(axis: str = "x", *, simulator: BoundLoop, families=TABLE_FAMILIES, zet
         :meth:`oscarm.runtime.ClosedLoop.bind` of a loaded kernel).
     families : mapping, optional
         Family -> (swept gain, values, held gains); default the paper's (:data:`TABLE_FAMILIES`).
-    zeta, form :
+    zeta : float, default 0.5
         See :func:`oscarm.tuning.grey.grey_relational_grades`.
+    form : {"paper", "deng", "range"}, optional
+        Default ``"paper"`` for the RMS alone (Tables 1-2), ``"range"`` for several responses.
+    responses : sequence of str, optional
+        What is graded (:data:`oscarm.tuning.grey.RESPONSES`; default ``("rms",)``).
+    weights : sequence of float, optional
+        One per response (normalised; default equal).
 
     Returns
     -------
@@ -90,24 +146,30 @@ def sweep(axis: str = "x", *, simulator: BoundLoop, families=TABLE_FAMILIES, zet
         sampled loop fails Jury's test (:mod:`oscarm.stability`), are flagged as diverged
         without being simulated.
     """
+    responses, weights, form = grading(responses, weights, form)
     sim = simulator
     designs = family_designs(families)
     flat = [g for gs in designs.values() for g in gs]
     gains, a = axis_gains(sim, axis, [g["Kp"] for g in flat], [g["Kd"] for g in flat], [g["Ki"] for g in flat])
     # Eq. 22, and the loop as simulated (Jury's test when sampled): an unstable design is not run.
     stable = gains.routh_stable().all(axis=1) & sim.stability(gains).designs_stable
-    x_j = np.full(len(flat), np.nan)
+    rows = [{r: float("nan") for r in responses} for _ in flat]
     diverged = ~stable
     if stable.any():
         result = sim.run(Gains(gains.Kp[stable], gains.Kd[stable], gains.Ki[stable]), store_trajectories=False)
-        x_j[stable] = result.metrics["rms"][:, a]
+        for k, row in zip(np.flatnonzero(stable), design_responses(sim, result, a, responses)):
+            rows[k] = row
         diverged[stable] = result.metrics["diverged"]
     values, flags, k = {}, {}, 0
     for name, gs in designs.items():
-        values[name] = list(x_j[k:k + len(gs)])
+        values[name] = rows[k:k + len(gs)]
         flags[name] = list(diverged[k:k + len(gs)])
         k += len(gs)
-    table = grey_relational_grades(values, designs, zeta=zeta, form=form, diverged=flags)
+    if form == "range":
+        table = multi_response_grades(values, responses, weights, gains=designs, zeta=zeta, diverged=flags)
+    else:
+        table = grey_relational_grades({f: [row["rms"] for row in v] for f, v in values.items()}, designs, zeta=zeta,
+                                       form=form, diverged=flags)
     return replace(table, provenance={
         "axis": axis, "experiment": {"reference": sim.experiment.reference, "step": list(sim.experiment.step),
                                      "horizon": sim.experiment.horizon, "T": sim.experiment.T,
@@ -118,30 +180,47 @@ def sweep(axis: str = "x", *, simulator: BoundLoop, families=TABLE_FAMILIES, zet
     })
 
 
-def read_measurements(path: str | Path) -> tuple[dict[str, list[float]], dict[str, list[dict]]]:
-    """Read a CSV of measurements: header ``family,gain,value,x_j``, one row per design.
+def read_measurements(path: str | Path, responses: Sequence[str] | None = None):
+    """Read a CSV of measurements: header ``family,gain,value,<response>...``, one row per design.
 
-    Returns (x_j by family, gains by family) in file order.
+    Parameters
+    ----------
+    path : str or Path
+    responses : sequence of str, optional
+        The response columns to read (:data:`oscarm.tuning.grey.RESPONSES`); default the RMS
+        alone, whose column may be called ``rms`` or ``x_j`` (Tables 1-2). Other columns are
+        ignored.
+
+    Returns
+    -------
+    (dict, dict)
+        Per family in file order: with the RMS alone, its x_j values (m); else each design's
+        responses by name. And the gains by family.
 
     Raises
     ------
     OscarmError
-        For a missing file or column, a non-numeric, zero, negative or NaN value.
+        For a missing file or column, a non-numeric, negative or NaN value, a zero RMS.
     """
     path = Path(path)
+    names = tuple(responses) if responses else ("rms",)
     # Excel's "CSV UTF-8" starts with a byte-order mark, which read_text drops.
     text = checks.read_text(path, "measurements file")
     reader = csv.DictReader(text.splitlines())
-    required = ["family", "gain", "value", "x_j"]
-    if reader.fieldnames is None or any(c not in reader.fieldnames for c in required):
-        missing = [c for c in required if reader.fieldnames is None or c not in reader.fieldnames]
-        raise InvalidValue(f"{path}: missing column(s) {', '.join(missing)} (header must be family,gain,value,x_j)")
-    x: dict[str, list[float]] = {}
+    fields = reader.fieldnames or []
+    # x_j stays the RMS column's name of Tables 1-2.
+    column = {r: ("x_j" if r == "rms" and "rms" not in fields else r) for r in names}
+    required = ["family", "gain", "value", *column.values()]
+    header = ",".join(["family", "gain", "value", *(c if c != "rms" else "x_j" for c in column.values())])
+    if any(c not in fields for c in required):
+        missing = [c for c in required if c not in fields]
+        raise InvalidValue(f"{path}: missing column(s) {', '.join(missing)} (header must be {header})")
+    x: dict[str, list] = {}
     gains: dict[str, list[dict]] = {}
     seen: dict[tuple[str, float], int] = {}
     for line, row in enumerate(reader, start=2):
         if None in row or any(row[c] is None for c in required):
-            raise InvalidValue(f"{path}:{line}: expected the 4 columns family,gain,value,x_j")
+            raise InvalidValue(f"{path}:{line}: expected the {len(required)} columns {header}")
         family, gain = row["family"].strip(), row["gain"].strip()
         if not family or not gain:
             raise InvalidValue(f"{path}:{line}: empty family or gain")
@@ -154,13 +233,18 @@ def read_measurements(path: str | Path) -> tuple[dict[str, list[float]], dict[st
         value = checks.number(row["value"], f"{path}:{line}: value", parse_strings=True)
         if value < 0 or (value == 0 and gain != "Ki"):  # Eq. 22: kp, kd > 0, ki >= 0
             raise InvalidValue(f"{path}:{line}: {gain} = {value:g}: {gain} must be {'>= 0' if gain == 'Ki' else '> 0'}")
-        x_j = checks.number(row["x_j"], f"{path}:{line}: x_j", parse_strings=True)
-        if x_j <= 0:
-            raise InvalidValue(f"{path}:{line}: x_j must be > 0 (an RMS error in metres), got {x_j:g}")
+        measured = {}
+        for r, c in column.items():
+            v = checks.number(row[c], f"{path}:{line}: {c}", parse_strings=True)
+            if r == "rms" and v <= 0:
+                raise InvalidValue(f"{path}:{line}: {c} must be > 0 (an RMS error in metres), got {v:g}")
+            if v < 0:
+                raise InvalidValue(f"{path}:{line}: {c} must be >= 0 (smaller is better), got {v:g}")
+            measured[r] = v
         if (family, value) in seen:
             raise InvalidValue(f"{path}:{line}: {family} = {value:g} repeats line {seen[family, value]}")
         seen[family, value] = line
-        x.setdefault(family, []).append(x_j)
+        x.setdefault(family, []).append(measured["rms"] if names == ("rms",) else measured)
         gains.setdefault(family, []).append({gain: value})
     if not x:
         raise InvalidValue(f"{path}: no rows")
@@ -168,7 +252,10 @@ def read_measurements(path: str | Path) -> tuple[dict[str, list[float]], dict[st
 
 
 def table_markdown(table: GreyTable, paper: Mapping[str, Sequence[float]] | None = None) -> str:
-    """The table as Markdown, the paper's x_j beside ours when given."""
+    """The table as Markdown, the paper's x_j beside ours when given (one response); in the
+    range form each response's value and gamma, and the design's grade."""
+    if table.form == "range":
+        return _range_markdown(table)
     head = ("| family | design | x_j [m] |" + (" paper x_j [m] | ours - paper [%] |" if paper else "")
             + " x_i | Delta | gamma | Gamma | rank |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
@@ -186,4 +273,23 @@ def table_markdown(table: GreyTable, paper: Mapping[str, Sequence[float]] | None
             lines.append(row)
     lines.append(f"\nDelta_min = {table.delta_min:.5f}, Delta_max = {table.delta_max:.5f} (Eq. 27), "
                  f"zeta = {table.zeta:g}, form = {table.form}")
+    return "\n".join(lines)
+
+
+def _range_markdown(table: GreyTable) -> str:
+    def fmt(v):
+        return "-" if v is None or not math.isfinite(v) else f"{v:.5g}"
+
+    head = ("| family | design | " + " | ".join(f"{r} | gamma {r}" for r in table.responses) + " | grade | Gamma | rank |")
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for family, designs in table.families.items():
+        for k, d in enumerate(designs):
+            gains = ", ".join(f"{g}={v:g}" for g, v in d.gains.items())
+            cells = " | ".join(f"{fmt(d.responses[r]['value'])} | {fmt(d.responses[r]['gamma'])}" for r in table.responses)
+            row = f"| {family if k == 0 else ''} | {gains} | {cells} | {'diverged' if d.diverged else fmt(d.grade)} |"
+            row += f" {table.Gamma[family]:.5f} | {table.rank[family]} |" if k == 0 else " | |"
+            lines.append(row)
+    weights = ", ".join(f"{r} {w:.3g}" for r, w in zip(table.responses, table.weights))
+    lines.append(f"\nrange form: Delta_min = {table.delta_min:.5f}, Delta_max = {table.delta_max:.5f}, "
+                 f"zeta = {table.zeta:g}, weights {weights}")
     return "\n".join(lines)

@@ -407,6 +407,17 @@ def _zeta(text) -> float:
         raise InvalidValue(f"--zeta expects a number in [0, 1] (got {text!r})") from None
 
 
+def _responses(args) -> tuple[tuple[str, ...] | None, tuple[float, ...] | None]:
+    """``--responses`` and ``--weights`` as names and numbers (None where not given)."""
+    responses = tuple(r.strip() for r in args.responses.split(",")) if args.responses else None
+    weights = None
+    if args.weights:
+        if not responses:
+            raise InvalidValue("--weights weighs --responses: name them")
+        weights = tuple(_vector(args.weights, "weights").tolist())
+    return responses, weights
+
+
 def _print_table(table, paper=None) -> None:
     from oscarm.tuning.sweeps import table_markdown
 
@@ -440,12 +451,15 @@ def cmd_sweep(args) -> int:
     experiment = _experiment_of_config(args)
     simulator = Simulator(experiment, _parameter_set(args))
     axes = _axes(args.axis, simulator.task_axes)
-    tables = {axis: sweep(axis, simulator=simulator, zeta=_zeta(args.zeta), form=args.form) for axis in axes}
+    responses, weights = _responses(args)
+    tables = {axis: sweep(axis, simulator=simulator, zeta=_zeta(args.zeta), form=args.form, responses=responses,
+                          weights=weights) for axis in axes}
     if args.json:
         data = tables[axes[0]].as_dict() if len(axes) == 1 else {axis: t.as_dict() for axis, t in tables.items()}
         print(json.dumps(data, allow_nan=False))
     elif not args.quiet:
-        paper_run = experiment == Experiment() and simulator.description.params.path == DEFAULT_PARAMS.resolve()
+        paper_run = (experiment == Experiment() and simulator.description.params.path == DEFAULT_PARAMS.resolve()
+                     and all(t.form != "range" for t in tables.values()))
         for axis, table in tables.items():
             paper = PAPER_X_J.get(axis) if paper_run else None
             print(f"grey relational analysis, {axis} axis (Eqs. 24-29); paper's Table {1 if axis == 'x' else 2} beside ours"
@@ -459,15 +473,24 @@ def cmd_gra(args) -> int:
     from dataclasses import replace
 
     from oscarm.runtime.output import write_json, write_outputs
-    from oscarm.tuning.grey import grey_relational_grades
-    from oscarm.tuning.sweeps import read_measurements, table_markdown
+    from oscarm.tuning.grey import grey_relational_grades, multi_response_grades
+    from oscarm.tuning.sweeps import grading, read_measurements, table_markdown
 
-    values, gains = read_measurements(args.file)
-    table = grey_relational_grades(values, gains, zeta=_zeta(args.zeta), form=args.form)
+    responses, weights = _responses(args)
+    responses, weights, form = grading(responses, weights, args.form)
+    values, gains = read_measurements(args.file, responses)
+    if form == "range":
+        table = multi_response_grades(values if len(responses) > 1 else {f: [{"rms": x} for x in v] for f, v in values.items()},
+                                      responses, weights, gains=gains, zeta=_zeta(args.zeta))
+    else:
+        table = grey_relational_grades(values, gains, zeta=_zeta(args.zeta), form=form)
     table = replace(table, provenance={"source": str(args.file)})
     prediction = None
     if args.predict:
         from oscarm.tuning.gm11 import predict_families
+
+        if table.responses != ("rms",):
+            raise InvalidValue("--predict forecasts the RMS error x_j (GM(1,1), Section 3.1): grade rms alone with it")
 
         prediction = predict_families(table)
     record = {**table.as_dict(), **({"prediction": prediction} if prediction is not None else {})}
@@ -477,11 +500,22 @@ def cmd_gra(args) -> int:
 
             with open(path, "w", newline="") as fh:
                 w = csv.writer(fh)
-                w.writerow(["family", "gain", "value", "x_j [m]", "x_i", "delta", "gamma", "Gamma", "rank"])
+                if table.form != "range":
+                    w.writerow(["family", "gain", "value", "x_j [m]", "x_i", "delta", "gamma", "Gamma", "rank"])
+                else:
+                    w.writerow(["family", "gain", "value", *(f"{r} {q}" for r in table.responses
+                                                             for q in ("value", "normalised", "delta", "gamma")),
+                                "grade", "Gamma", "rank"])
                 for family, designs in table.families.items():
                     for d in designs:
                         (gain, value), = d.gains.items()
-                        w.writerow([family, gain, value, d.x_j, d.x_i, d.delta, d.gamma, table.Gamma[family], table.rank[family]])
+                        if table.form != "range":
+                            w.writerow([family, gain, value, d.x_j, d.x_i, d.delta, d.gamma, table.Gamma[family],
+                                        table.rank[family]])
+                            continue
+                        detail = [d.responses[r][q] for r in table.responses
+                                  for q in ("value", "normalised", "delta", "gamma")]
+                        w.writerow([family, gain, value, *detail, d.grade, table.Gamma[family], table.rank[family]])
 
         write_outputs(args.out, {
             "grey.csv": write_csv,
@@ -517,7 +551,8 @@ def cmd_tune(args) -> int:
     pset = _parameter_set(args)
     sim = Simulator(experiment, pset)
     axes = _axes(args.axis, tuple(sim.task_axes))
-    result = modification_process(tuple(start), axes, simulator=sim)
+    responses, weights = _responses(args)
+    result = modification_process(tuple(start), axes, simulator=sim, responses=responses, weights=weights)
     comparison = None
     if args.zn:
         # The same model and experiment, over the comparison's horizon; ZN at the paper's k_u, t_u.
@@ -549,6 +584,11 @@ def cmd_tune(args) -> int:
         zx = comparison.as_dict()
         print(f"Ziegler-Nichols (k_u = {experiment.zn_ku:g}, t_u = {experiment.zn_tu:g}) "
               f"vs grey-tuned over {comparison.horizon:g} s:")
+        verdict = zx["ziegler_nichols"]["stability"]
+        if not verdict["stable"]:
+            what = "spectral radius" if verdict["test"] == "jury" else "largest pole real part"
+            print(f"  the Ziegler-Nichols loop is unstable ({'Jury' if verdict['test'] == 'jury' else 'Routh'}: "
+                  f"{what} {verdict['radius']:.6g}); run as given:")
         for name in ("ziegler_nichols", "grey"):
             metrics = zx[name]["metrics"]
             if metrics["diverged"]:
@@ -734,7 +774,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     def grey_options(p):
         p.add_argument("--zeta", default="0.5", metavar="Z", help="distinguishing coefficient of Eq. 28, in [0, 1]")
-        p.add_argument("--form", default="paper", metavar="paper|deng", help="Eq. 26 as printed, or the unit-free Deng form")
+        p.add_argument("--form", metavar="paper|deng|range",
+                       help="Eq. 26 as printed (default for the RMS alone), the unit-free Deng form, or the range form "
+                            "(default for several responses)")
+        response_options(p)
+
+    def response_options(p):
+        p.add_argument("--responses", metavar="R1,R2,...",
+                       help="what is graded, from rms, settling_time, overshoot, steady_state_error, base_rms, "
+                            "effort_rms; default rms")
+        p.add_argument("--weights", metavar="W1,W2,...", help="one per response, normalised; default equal")
 
     def start_pose_option(p):
         p.add_argument("--q0", metavar="NAME=VALUE,...",
@@ -844,6 +893,7 @@ def build_parser() -> argparse.ArgumentParser:
     start_pose_option(tu)
     passive_base_option(tu)
     tu.add_argument("--zn", action="store_true", help="also compare with Ziegler-Nichols (Eq. 31) over 20 s")
+    response_options(tu)
     tu.set_defaults(run=cmd_tune)
 
     def study_options(p):

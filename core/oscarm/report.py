@@ -153,6 +153,21 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
     order = {axis: sorted(t.rank, key=t.rank.get) for axis, t in tables.items()}  # the sweeps just run
     mod = modification_process((50.0, 60.0, 70.0), ("x", "y"), order=order, simulator=sim, points=21 if quick else 41)
     results["modification"] = mod.as_dict()
+    # Beside it, the process judging what Section 5.2 judges (README, "Several responses").
+    responses = ("rms", "settling_time", "overshoot", "steady_state_error")
+    multi = modification_process((50.0, 60.0, 70.0), ("x", "y"), simulator=sim, points=21 if quick else 41,
+                                 responses=responses)
+    results["modification_multi_response"] = multi.as_dict()
+    # Every gain triple the tables and the processes ran, against the test of the loop as simulated
+    # (Jury's when sampled): each as one design on every axis.
+    def triples(designs):
+        return Gains.of(*(np.array([[g[k]] for g in designs]) for k in ("Kp", "Kd", "Ki")))
+
+    stability = {"Tables 1-2": sim.stability(triples([d.gains for t in tables.values() for ds in t.families.values()
+                                                       for d in ds])),
+                 "Fig. 7 processes": sim.stability(triples([st.gains for m in (mod, multi) for st in m.steps]))}
+    results["stability"] = {name: {"test": st.test, "unstable": int((~st.stable).sum()),
+                                   "largest_radius": float(st.radius.max())} for name, st in stability.items()}
 
     say("Fig. 9: Ziegler-Nichols against the grey-tuned gains")
     zn_horizon = 5.0 if quick else ZN_HORIZON
@@ -268,6 +283,27 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
                                   "paper (Kp, Kd, Ki)"]),
            "", "![Fig. 8(a)](fig8a_modification_x.png)", "![Fig. 8(b)](fig8b_modification_y.png)",
            "![Fig. 8(c)](fig8c_tip_path.png)", ""]
+    rows = []
+    for label, process in (("RMS alone (the paper's)", mod), ("grade over " + ", ".join(responses), multi)):
+        for axis in ("x", "y"):
+            last = [st for st in process.steps if st.axis == axis][-1]
+            rows.append([label, axis, f"{last.gains['Kp']:.3g}", f"{last.gains['Kd']:.3g}", f"{last.gains['Ki']:.3g}",
+                         f"{last.rms:.5f}", "-" if last.settling_time is None else f"{last.settling_time:.3f}",
+                         "-" if last.overshoot is None else f"{last.overshoot:.3f}", f"{last.steady_state_error:.3g}"])
+    md += ["### The same process judged on several responses (beyond the paper)", "",
+           "Fig. 7 keeps the value of least RMS error, so Kp runs to the search's bound with a large overshoot; "
+           "Section 5.2 judges settling time and steady-state error too. Here each 1-D search keeps instead the "
+           "candidate of largest grey grade over the four responses, equally weighted, in the range form "
+           "(README, \"Several responses\"); the grey order of the gains comes from sweeps graded the same way.", "",
+           _markdown_table(rows, ["objective", "axis", "Kp", "Kd", "Ki", "RMS e [m]", "settling [s]", "overshoot [1]",
+                                  "steady-state [m]"]), ""]
+    checks = "; ".join(f"{name}: {st['unstable']} unstable ({'Jury' if st['test'] == 'jury' else 'Routh'}), largest "
+                       f"{'spectral radius' if st['test'] == 'jury' else 'pole real part'} {st['largest_radius']:.6f}"
+                       for name, st in results["stability"].items())
+    md += ["### Stability of the sampled loop", "",
+           f"Every gain triple run above, tested as the loop is simulated ({base.mode} mode, T = {base.T * 1e3:g} ms; "
+           f"README, \"Stability of the sampled loop\"): {checks}. Routh's Eq. 22 alone would pass sampled designs "
+           "that Jury's test refuses (Kd = 2500 at 1 ms diverges at 0.037 s).", ""]
     z = results["ziegler_nichols"]
     rows = []
     for name in ("ziegler_nichols", "grey"):

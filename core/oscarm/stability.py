@@ -35,111 +35,141 @@ from oscarm.errors import InvalidValue
 from oscarm.experiment import Experiment, Gains, zn_settings
 
 
-def routh_hurwitz_stable(coefficients) -> bool:
+def routh_hurwitz_stable(coefficients) -> bool | np.ndarray:
     """Whether every root of a real polynomial has a negative real part (Routh's criterion, strict).
 
     Parameters
     ----------
-    coefficients : array_like, shape (n + 1,)
-        Highest power first (numpy's order), the leading one non-zero.
+    coefficients : array_like, shape (..., n + 1)
+        Highest power first (numpy's order), the leading one non-zero; leading dimensions are a
+        batch of polynomials.
 
     Returns
     -------
-    bool
+    bool or ndarray of bool, shape (...)
         True when the first column of the Routh array is non-zero and of one sign; a zero
         there (a root on the imaginary axis, or a pair symmetric about it) counts as unstable.
     """
     a = np.asarray(coefficients, dtype=float)
-    if a[0] < 0:
-        a = -a
-    n = a.size - 1
-    if n == 0:
-        return True
-    rows = [a[0::2].copy(), np.pad(a[1::2], (0, (n + 2) // 2 - a[1::2].size))]
-    rows[0] = np.pad(rows[0], (0, rows[1].size - rows[0].size))
-    for _ in range(n - 1):
-        above, last = rows[-2], rows[-1]
-        if not last[0] > 0:
-            return False
-        nxt = np.zeros_like(last)
-        nxt[:-1] = (last[0] * above[1:] - above[0] * last[1:]) / last[0]
-        rows.append(nxt)
-    return bool(all(r[0] > 0 for r in rows))
+    a = np.where(a[..., :1] < 0, -a, a)
+    n = a.shape[-1] - 1
+    width = n // 2 + 1
+    above = np.zeros((*a.shape[:-1], width))
+    below = np.zeros_like(above)
+    above[..., :a[..., 0::2].shape[-1]] = a[..., 0::2]
+    below[..., :a[..., 1::2].shape[-1]] = a[..., 1::2]
+    ok = np.asarray(above[..., 0] > 0)
+    for _ in range(n):
+        ok &= below[..., 0] > 0
+        pivot = np.where(ok[..., None], below[..., :1], 1.0)
+        nxt = np.zeros_like(below)
+        nxt[..., :-1] = (below[..., :1] * above[..., 1:] - above[..., :1] * below[..., 1:]) / pivot
+        above, below = below, nxt
+    return bool(ok) if ok.ndim == 0 else ok
 
 
-def jury_stable(coefficients) -> bool:
+def jury_stable(coefficients) -> bool | np.ndarray:
     """Whether every root of a real polynomial lies strictly inside the unit circle (Jury's test).
 
     Parameters
     ----------
-    coefficients : array_like, shape (n + 1,)
-        Highest power first (numpy's order), the leading one non-zero.
+    coefficients : array_like, shape (..., n + 1)
+        Highest power first (numpy's order), the leading one non-zero; leading dimensions are a
+        batch of polynomials.
 
     Returns
     -------
-    bool
+    bool or ndarray of bool, shape (...)
         The strict Jury conditions: P(1) > 0, (-1)^n P(-1) > 0, |a_0| < a_n, and in every
         further row of the Jury table the first entry larger in magnitude than the last.
     """
     a = np.asarray(coefficients, dtype=float)
-    if a[0] < 0:
-        a = -a
-    n = a.size - 1
-    if n == 0:
-        return True
-    if not (np.polyval(a, 1.0) > 0 and (-1) ** n * np.polyval(a, -1.0) > 0):
-        return False
-    row = a[::-1]  # a_0 .. a_n
-    if not abs(row[0]) < abs(row[-1]):
-        return False
-    while row.size > 3:
-        # b_k = a_0 a_k - a_n a_{n-k}, k = 0 .. n-1 (the table's next row, reversed so that its
-        # first entry is the one compared with the last).
-        k = np.arange(row.size - 1)
-        row = row[0] * row[k] - row[-1] * row[row.size - 1 - k]
-        if not abs(row[0]) > abs(row[-1]):
-            return False
-        row = row[::-1]
-    return True
+    a = np.where(a[..., :1] < 0, -a, a)
+    n = a.shape[-1] - 1
+    powers = np.arange(n, -1, -1)
+    ok = np.asarray((a.sum(axis=-1) > 0) & ((-1.0) ** n * (a * (-1.0) ** powers).sum(axis=-1) > 0))
+    row = a[..., ::-1]  # a_0 .. a_n
+    ok &= np.abs(row[..., 0]) < np.abs(row[..., -1])
+    while row.shape[-1] > 3:
+        # b_k = a_0 a_k - a_n a_{n-k}, k = 0 .. n-1: the table's next row, reversed so that its
+        # first entry is the one compared with the last.
+        size = row.shape[-1]
+        k = np.arange(size - 1)
+        row = row[..., :1] * row[..., k] - row[..., -1:] * row[..., size - 1 - k]
+        ok &= np.abs(row[..., 0]) > np.abs(row[..., -1])
+        row = row[..., ::-1]
+    return bool(ok) if ok.ndim == 0 else ok
 
 
-def cctc_sampled_matrix(Kp: float, Kd: float, Ki: float, T: float, delay: bool = False) -> np.ndarray:
+def characteristic_polynomial(A) -> np.ndarray:
+    """det(z I - A)'s coefficients, highest power first, for a batch of square matrices.
+
+    Faddeev-LeVerrier: exact in exact arithmetic and a few matrix products for the small loop
+    matrices here (numpy's ``poly`` takes one matrix at a time).
+
+    Parameters
+    ----------
+    A : array_like, shape (..., n, n)
+
+    Returns
+    -------
+    ndarray, shape (..., n + 1)
+    """
+    A = np.asarray(A, dtype=float)
+    n = A.shape[-1]
+    c = np.zeros((*A.shape[:-2], n + 1))
+    c[..., 0] = 1.0
+    Mk = np.zeros_like(A)
+    eye = np.eye(n)
+    for k in range(1, n + 1):
+        Mk = A @ Mk + c[..., k - 1, None, None] * eye
+        c[..., k] = -np.trace(A @ Mk, axis1=-2, axis2=-1) / k
+    return c
+
+
+def cctc_sampled_matrix(Kp, Kd, Ki, T: float, delay: bool = False, integral: bool | None = None) -> np.ndarray:
     """The sampled CCTC loop of one axis, x_{k+1} = A x_k (see the module docstring).
 
     Parameters
     ----------
-    Kp, Kd, Ki : float
-        The axis's gains (1/s^2, 1/s, 1/s^3).
+    Kp, Kd, Ki : float or array_like
+        The axis's gains (1/s^2, 1/s, 1/s^3); arrays (broadcast together) give a batch.
     T : float
         The sampling period, s.
     delay : bool, default False
         The controller acts on the previous sample's measurement.
+    integral : bool, optional
+        Whether the integrator is fed back; default ``Ki != 0`` (which a batch must share).
 
     Returns
     -------
-    ndarray, shape (k, k)
+    ndarray, shape (..., k, k)
         k = 3 (e, e', eps), or 2 without the integrator (Ki = 0); 2 more with the delay
         (e_{k-1}, e'_{k-1}).
     """
-    integral = Ki != 0
+    Kp, Kd, Ki = np.broadcast_arrays(*(np.asarray(x, dtype=float) for x in (Kp, Kd, Ki)))
+    if integral is None:
+        if np.any(Ki != 0) and np.any(Ki == 0):
+            raise InvalidValue("a batch of sampled loops shares whether Ki = 0 (the integrator's state)")
+        integral = bool(np.any(Ki != 0))
     n = 2 + integral
     size = n + 2 * delay
-    A = np.zeros((size, size))
-    # u_k = gain . (the measured e, e') + Ki eps_k
     measured = (n, n + 1) if delay else (0, 1)
-    u = np.zeros(size)
-    u[measured[0]], u[measured[1]] = Kp, Kd
+    # u_k = (Kp, Kd) . (the measured e, e') + Ki eps_k, as a row over the state.
+    u = np.zeros((*Kp.shape, size))
+    u[..., measured[0]], u[..., measured[1]] = Kp, Kd
     if integral:
-        u[2] = Ki
-    A[0, 0], A[0, 1] = 1.0, T
-    A[0] -= T * T / 2 * u
-    A[1, 1] = 1.0
-    A[1] -= T * u
+        u[..., 2] = Ki
+    A = np.zeros((*Kp.shape, size, size))
+    A[..., 0, 0], A[..., 0, 1] = 1.0, T
+    A[..., 0, :] -= T * T / 2 * u
+    A[..., 1, 1] = 1.0
+    A[..., 1, :] -= T * u
     if integral:
-        A[2, 2] = 1.0
-        A[2, measured[0]] += T  # eps integrates the controller's (measured) error
+        A[..., 2, 2] = 1.0
+        A[..., 2, measured[0]] += T  # eps integrates the controller's (measured) error
     if delay:
-        A[n, 0] = A[n + 1, 1] = 1.0
+        A[..., n, 0] = A[..., n + 1, 1] = 1.0
     return A
 
 
@@ -203,9 +233,12 @@ def zn_continuous_matrix(ku: float, tu: float, N: float) -> np.ndarray:
                      [rate, 0.0, 0.0, -rate]])
 
 
-def cctc_continuous_polynomial(Kp: float, Kd: float, Ki: float) -> np.ndarray:
-    """Eq. 21's characteristic polynomial s^3 + Kd s^2 + Kp s + Ki (s^2 + Kd s + Kp when Ki = 0)."""
-    return np.array([1.0, Kd, Kp, Ki]) if Ki != 0 else np.array([1.0, Kd, Kp])
+def cctc_continuous_polynomial(Kp, Kd, Ki) -> np.ndarray:
+    """Eq. 21's characteristic polynomial s^3 + Kd s^2 + Kp s + Ki, shape (..., 4), or (..., 3)
+    for s^2 + Kd s + Kp when every Ki is 0 (the integrator is then not fed back)."""
+    Kp, Kd, Ki = np.broadcast_arrays(*(np.asarray(x, dtype=float) for x in (Kp, Kd, Ki)))
+    columns = [np.ones_like(Kp), Kd, Kp] + ([Ki] if np.any(Ki != 0) else [])
+    return np.stack(columns, axis=-1)
 
 
 @dataclass(frozen=True)
@@ -255,23 +288,32 @@ def loop_stability(experiment: Experiment, gains: Gains | None, m: int) -> LoopS
     LoopStability
     """
     sampled = experiment.mode == "sampled"
+    test = "jury" if sampled else "routh"
     if experiment.controller == "zn":
         ku, tu, N = experiment.zn_ku, experiment.zn_tu, experiment.zn_N
         A = zn_sampled_matrix(ku, tu, N, experiment.T, experiment.delay) if sampled else zn_continuous_matrix(ku, tu, N)
-        stable, radius = _decide(A, sampled)
+        stable, radius = _decide(A[None], sampled)
         n = 1 if gains is None else gains.n
-        return LoopStability(np.full((n, m), stable), np.full((n, m), radius), "jury" if sampled else "routh")
+        return LoopStability(np.full((n, m), stable[0]), np.full((n, m), radius[0]), test)
     gains = gains if gains is not None else Gains.default(m)
-    stable = np.zeros(gains.Kp.shape, dtype=bool)
-    radius = np.zeros(gains.Kp.shape)
-    for (i, a), kp in np.ndenumerate(gains.Kp):
-        kd, ki = gains.Kd[i, a], gains.Ki[i, a]
+    Kp, Kd, Ki = gains.Kp.ravel(), gains.Kd.ravel(), gains.Ki.ravel()
+    stable = np.zeros(Kp.size, dtype=bool)
+    radius = np.zeros(Kp.size)
+    for rows in (np.flatnonzero(Ki == 0), np.flatnonzero(Ki != 0)):  # the integrator's state, or none
+        if rows.size == 0:
+            continue
         if sampled:
-            stable[i, a], radius[i, a] = _decide(cctc_sampled_matrix(kp, kd, ki, experiment.T, experiment.delay), True)
+            A = cctc_sampled_matrix(Kp[rows], Kd[rows], Ki[rows], experiment.T, experiment.delay, bool(Ki[rows[0]] != 0))
+            stable[rows], radius[rows] = _decide(A, True)
         else:
-            poly = cctc_continuous_polynomial(kp, kd, ki)
-            stable[i, a], radius[i, a] = routh_hurwitz_stable(poly), float(np.roots(poly).real.max())
-    return LoopStability(stable, radius, "jury" if sampled else "routh")
+            poly = cctc_continuous_polynomial(Kp[rows], Kd[rows], Ki[rows])
+            stable[rows] = routh_hurwitz_stable(poly)
+            # The poles of s^3 + Kd s^2 + Kp s + Ki (s^2 + ...): a companion matrix's eigenvalues.
+            companion = np.zeros((rows.size, poly.shape[1] - 1, poly.shape[1] - 1))
+            companion[:, 0, :] = -poly[:, 1:]
+            companion[:, np.arange(1, poly.shape[1] - 1), np.arange(poly.shape[1] - 2)] = 1.0
+            radius[rows] = np.linalg.eigvals(companion).real.max(axis=-1)
+    return LoopStability(stable.reshape(gains.Kp.shape), radius.reshape(gains.Kp.shape), test)
 
 
 def check_stability(stability: LoopStability, experiment: Experiment, task_axes) -> None:
@@ -298,13 +340,17 @@ def check_stability(stability: LoopStability, experiment: Experiment, task_axes)
                        "the API with allow_unstable=True)")
 
 
-def _decide(A: np.ndarray, sampled: bool) -> tuple[bool, float]:
-    poly = np.poly(A)
-    poles = np.linalg.eigvals(A)
-    if sampled:
-        return jury_stable(poly), float(np.abs(poles).max())
-    return routh_hurwitz_stable(poly), float(poles.real.max())
+def _decide(A: np.ndarray, sampled: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Per matrix of a batch (..., k, k): the test's verdict on its characteristic polynomial,
+    and its spectral radius (sampled) or largest pole real part (continuous)."""
+    with np.errstate(all="ignore"):  # a diverging batch's Jury table may overflow: unstable anyway
+        poly = characteristic_polynomial(A)
+        poles = np.linalg.eigvals(A)
+        if sampled:
+            return jury_stable(poly), np.abs(poles).max(axis=-1)
+        return routh_hurwitz_stable(poly), poles.real.max(axis=-1)
 
 
-__all__ = ["LoopStability", "cctc_continuous_polynomial", "cctc_sampled_matrix", "check_stability", "jury_stable",
+__all__ = ["LoopStability", "cctc_continuous_polynomial", "cctc_sampled_matrix", "characteristic_polynomial",
+           "check_stability", "jury_stable",
            "loop_stability", "routh_hurwitz_stable", "zn_continuous_matrix", "zn_sampled_matrix"]
