@@ -515,9 +515,9 @@ DRIVERS = {"reference": "oscarm_simulate", "fast": "oscarm_simulate_fast", "scal
 
 
 #: The compilation units of a closed-loop kernel's source (compiled in parallel,
-#: :func:`oscarm.runtime.build.compile_library`): unit 0 holds CasADi's code, the start-state
-#: functions, the reference driver and the one-lane step; unit 1 the SIMD_WIDTH-lane step and
-#: the drivers. Fixed, so the library's code does not depend on the building machine.
+#: :func:`oscarm.runtime.build.compile_library`): unit 0 holds CasADi's code, the reference
+#: driver and the one-lane step; unit 1 the emitted start-state functions, the SIMD_WIDTH-lane
+#: step and the drivers. Fixed, so the library's code does not depend on the building machine.
 LOOP_UNITS = 2
 
 
@@ -559,7 +559,7 @@ def loop_drivers(step: ca.Function, substep: ca.Function, layouts: dict[str, Lay
     nb = layouts["obs"]["base"].stop - layouts["obs"]["base"].start
     # Every unit starts with the emitted code's math (a second copy is skipped when the file
     # compiles whole) and the layouts, types and helpers of loop.c.
-    code = "#include <math.h>\n" + render("vector_math.h") + render(
+    code = render("unit_prelude.h") + render("vector_math.h") + render(
         "loop.c", LAYOUTS="\n".join(defines), M=m, NQ=nq, NB=nb, NIN=len(LOOP_INPUTS),
         INNAMES=", ".join(LOOP_INPUTS), INSIZES=", ".join(map(str, sizes)), W=SIMD_WIDTH)
     if reference_path:

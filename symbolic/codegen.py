@@ -161,8 +161,9 @@ def write_sources(functions: Mapping[str, ca.Function], folder: Path, *, batch: 
         C appended to the same file (the closed-loop drivers), guarded by unit
         (:func:`oscarm.manifest.unit_part`) where ``units > 1``.
     units : int, default 1
-        The compilation units the file declares on its first line: everything written here is
-        in unit 0, ``extra_c`` spreads its parts over the others.
+        The compilation units the file declares on its first line: with 2 or more, CasADi's
+        code is unit 0, the emitted functions and the batch drivers unit 1, and ``extra_c``
+        spreads its own parts.
 
     Returns
     -------
@@ -196,7 +197,13 @@ def write_sources(functions: Mapping[str, ca.Function], folder: Path, *, batch: 
                 "outputs": [{"name": n, "shape": _shape(x)} for n, x in zip(fn.name_out(), outs)],
             }
     cg.generate(str(folder) + os.sep)
-    soa, sizes = [render("vector_math.h")], []
+    # The emitted code and the batch drivers need of CasADi's code only its types and the
+    # functions' names: declared here, they compile in a unit of their own.
+    declared = "".join(
+        f"CASADI_SYMBOL_EXPORT int {SYMBOL_PREFIX}{n}(const casadi_real** arg, casadi_real** res, casadi_int* iw, "
+        f"casadi_real* w, int mem);\nCASADI_SYMBOL_EXPORT int {SYMBOL_PREFIX}{n}_work(casadi_int *sz_arg, "
+        f"casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);\n" for n in batch)
+    soa, sizes = [render("unit_prelude.h"), declared, render("vector_math.h")], []
     for n in batch:
         soa.append(emit_soa(row_majors[n], f"{SYMBOL_PREFIX}{n}_soa8", 8).source)
         ins = [i["shape"][0] * i["shape"][1] for i in table[n]["inputs"]] or [0]
@@ -214,12 +221,13 @@ def write_sources(functions: Mapping[str, ca.Function], folder: Path, *, batch: 
         INSZ=", ".join(f"oscarm_in_sizes_{n}" for n in batch),
         OUTSZ=", ".join(f"oscarm_out_sizes_{n}" for n in batch),
     )
-    own = (folder / SOURCE).read_text() + "".join(soa) + drivers
+    casadi_code, emitted = (folder / SOURCE).read_text(), "".join(soa) + drivers
     with open(folder / SOURCE, "w") as fh:
-        if units > 1:
+        if units > 1:  # CasADi's code in unit 0, the emitted functions and the drivers in unit 1
             fh.write(f"#define {UNITS_MACRO} {units}\n")
-            own = unit_part(own, 0)
-        fh.write(own)
+            casadi_code, emitted = unit_part(casadi_code, 0), unit_part(emitted, 1)
+        fh.write(casadi_code)
+        fh.write(emitted)
         fh.write(extra_c)
     (folder / FUNCTIONS).write_text(json.dumps({n: f.serialize() for n, f in functions.items()}))
     return table

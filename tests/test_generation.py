@@ -178,7 +178,7 @@ def test_failing_compiler_leaves_nothing_half_written(tmp_path, monkeypatch):
                     "echo 'fakecc: internal error' >&2\nexit 1\n")
     fake.chmod(0o755)
     monkeypatch.setenv("CC", str(fake))
-    with pytest.raises(OscarmError, match="compiling the generated code failed: fakecc: internal error"):
+    with pytest.raises(OscarmError, match="compiling the generated code failed: unit 0: fakecc: internal error"):
         generate(load_description(), root=root)
     assert [p.name for p in root.iterdir() if not p.name.startswith(".")] == []
     assert _leftovers(root) == []
@@ -200,6 +200,34 @@ def test_a_unit_that_fails_to_compile_is_one_line_and_leaves_nothing(tmp_path, m
         generate_closed_loop(load_description(), Experiment(), root=root)
     assert [p.name for p in root.iterdir() if not p.name.startswith(".")] == []
     assert _leftovers(root) == [] and list(root.rglob("*.o")) == [] and list(root.rglob("*.so")) == []
+
+
+def test_the_dynamics_compiled_whole_are_the_library_of_its_two_units(tmp_path):
+    """CasADi's code and the emitted code compile as two units at once; the source compiled
+    whole, with the same flags, evaluates every function bit for bit alike on both batch paths."""
+    import ctypes
+
+    from oscarm.runtime.build import compile_library
+    from oscarm.runtime.library import CompiledModel
+
+    model = load(generate(load_description(), root=tmp_path / "gen"))
+    assert model.manifest["build"]["units"] == 2
+    whole = tmp_path / "whole"
+    whole.mkdir()
+    source = (model.folder / "oscarm_model.c").read_text()
+    assert source.startswith("#define OSCARM_UNITS 2\n")
+    (whole / "oscarm_model.c").write_text("/* one unit */" + source[source.index("\n"):])
+    assert compile_library(whole)["units"] == 1
+    alike = CompiledModel(model.folder, _manifest=model.manifest, _lib=ctypes.CDLL(str(whole / "liboscarm_model.so")))
+    rng = np.random.default_rng(4)
+    q, v = rng.uniform(-1, 1, (37, model.nq)), rng.uniform(-1, 1, (37, model.nq))
+    for path in ("fast", "reference"):
+        for name, inputs in (("M", (q,)), ("nle", (q, v)), ("Jdot", (q, v)), ("tip_placement", (q,))):
+            rows = model.manifest["functions"][name]["outputs"][0]["shape"]
+            a, b = (np.empty((37, rows[0] * rows[1])) for _ in range(2))
+            model.batch(name, *inputs, out=[a], path=path)
+            alike.batch(name, *inputs, out=[b], path=path)
+            np.testing.assert_array_equal(a, b, err_msg=f"{path} {name}")
 
 
 def test_clean_empties_the_folder(tmp_path, monkeypatch, capsys):

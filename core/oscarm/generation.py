@@ -88,7 +88,7 @@ def generate(description: ModelDescription, *, parametric: bool = False, force: 
     """
     def write(symbolic, tmp: Path) -> dict:
         return {"field_map": symbolic.field_map.describe() if symbolic.field_map else [],
-                "functions": write_sources(symbolic.functions, tmp)}
+                "functions": write_sources(symbolic.functions, tmp, units=2)}
 
     variant = "parametric" if parametric else "baked"
     return _generate(description, "dynamics", variant, parametric, {}, write, force, root)

@@ -10,16 +10,6 @@
 #include <math.h>
 #include <stdlib.h>
 #include <string.h>
-/* What CasADi's code defines, for the units that do not hold it (the same definitions). */
-#ifndef casadi_real
-#define casadi_real double
-#endif
-#ifndef casadi_int
-#define casadi_int long long int
-#endif
-#ifndef CASADI_SYMBOL_EXPORT
-#define CASADI_SYMBOL_EXPORT
-#endif
 /* Sizes and offsets of the state, observation and metrics vectors: oscarm.manifest's layouts,
    as the manifest records them. */
 @LAYOUTS@
