@@ -35,6 +35,12 @@ from oscarm.errors import InvalidValue
 from oscarm.experiment import Experiment, Gains, zn_settings
 
 
+def _leading_positive(coefficients) -> tuple[np.ndarray, int]:
+    """Polynomials (..., n + 1) as floats with a positive leading coefficient (the same roots), and n."""
+    a = np.asarray(coefficients, dtype=float)
+    return np.where(a[..., :1] < 0, -a, a), a.shape[-1] - 1
+
+
 def routh_hurwitz_stable(coefficients) -> bool | np.ndarray:
     """Whether every root of a real polynomial has a negative real part (Routh's criterion, strict).
 
@@ -50,9 +56,7 @@ def routh_hurwitz_stable(coefficients) -> bool | np.ndarray:
         True when the first column of the Routh array is non-zero and of one sign; a zero
         there (a root on the imaginary axis, or a pair symmetric about it) counts as unstable.
     """
-    a = np.asarray(coefficients, dtype=float)
-    a = np.where(a[..., :1] < 0, -a, a)
-    n = a.shape[-1] - 1
+    a, n = _leading_positive(coefficients)
     width = n // 2 + 1
     above = np.zeros((*a.shape[:-1], width))
     below = np.zeros_like(above)
@@ -71,21 +75,12 @@ def routh_hurwitz_stable(coefficients) -> bool | np.ndarray:
 def jury_stable(coefficients) -> bool | np.ndarray:
     """Whether every root of a real polynomial lies strictly inside the unit circle (Jury's test).
 
-    Parameters
-    ----------
-    coefficients : array_like, shape (..., n + 1)
-        Highest power first (numpy's order), the leading one non-zero; leading dimensions are a
-        batch of polynomials.
-
-    Returns
-    -------
-    bool or ndarray of bool, shape (...)
-        The strict Jury conditions: P(1) > 0, (-1)^n P(-1) > 0, |a_0| < a_n, and in every
-        further row of the Jury table the first entry larger in magnitude than the last.
+    ``coefficients``, shape (..., n + 1), as :func:`routh_hurwitz_stable` takes them (a batch
+    in the leading dimensions). Returns, per polynomial, whether the strict Jury conditions
+    hold: P(1) > 0, (-1)^n P(-1) > 0, |a_0| < a_n, and in every further row of the Jury table
+    the first entry larger in magnitude than the last.
     """
-    a = np.asarray(coefficients, dtype=float)
-    a = np.where(a[..., :1] < 0, -a, a)
-    n = a.shape[-1] - 1
+    a, n = _leading_positive(coefficients)
     powers = np.arange(n, -1, -1)
     ok = np.asarray((a.sum(axis=-1) > 0) & ((-1.0) ** n * (a * (-1.0) ** powers).sum(axis=-1) > 0))
     row = a[..., ::-1]  # a_0 .. a_n
