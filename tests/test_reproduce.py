@@ -18,6 +18,8 @@ FIGURES = ["fig5_tracking_error_x.png", "fig6_tracking_error_y.png", "fig8a_modi
            "fig8b_modification_y.png", "fig8c_tip_path.png", "fig12c_acctc_tip_path.png", "fig9a_zn_vs_grey_x.png",
            "fig9b_zn_vs_grey_y.png",
            "fig12a_acctc_x.png", "fig12b_acctc_y.png", "fig10c_base_vibration.png"]
+#: Fig. 7, drawn as a flowchart (no axes).
+FLOWCHART = "fig7_flowchart.png"
 
 
 @pytest.fixture(scope="module")
@@ -74,9 +76,28 @@ def test_the_passive_base_acctc_rows_equal_direct_calls(report):
 
 
 def test_every_figure_is_a_png(report):
-    for name in FIGURES:
+    for name in [*FIGURES, FLOWCHART]:
         assert (report / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
         assert f"({name})" in (report / "report.md").read_text()
+
+
+def test_the_flowchart_draws_the_process_the_run_used(report):
+    """Fig. 7's boxes come from the process definition modification_process takes its defaults
+    from (FIG7): the axes in its order, each axis's gains in the grey order its sweep found."""
+    import inspect
+
+    from oscarm.tuning.modification import FIG7, modification_process
+
+    defaults = {k: v.default for k, v in inspect.signature(modification_process).parameters.items()}
+    assert (defaults["start"], defaults["axes"], defaults["gain_range"]) == (FIG7.start, FIG7.axes, FIG7.gain_range)
+    results = json.loads((report / "results.json").read_text())
+    order = results["modification"]["order"]
+    boxes = results["flowchart"]
+    tuned = [b for b in boxes if ": tune " in b]
+    assert tuned == [b for b in tuned if b.startswith("axis ")] and len(tuned) == sum(len(o) for o in order.values())
+    expected = [f"axis {axis}, rank {k + 1}: tune {gain}" for axis in FIG7.axes for k, gain in enumerate(order[axis])]
+    assert [b.split(",", 2)[0] + "," + b.split(",", 2)[1] for b in tuned] == expected
+    assert boxes[0].startswith("start: (Kp, Kd, Ki) = (50, 60, 70)")
 
 
 def test_figures_have_the_expected_axes(report):
@@ -120,7 +141,7 @@ def test_the_html_report_is_self_contained_with_every_table_and_figure(report):
     html = (report / "report.html").read_text()
     images, references, tables = _html_references(html)
     assert tables == (report / "report.md").read_text().count("\n|---") and tables >= 6
-    assert sorted(img["title"] for img in images) == sorted(FIGURES + list(SHIP_DECK_FIGURES))
+    assert sorted(img["title"] for img in images) == sorted([*FIGURES, FLOWCHART, *SHIP_DECK_FIGURES])
     for img in images:
         prefix = "data:image/png;base64,"
         assert img["src"].startswith(prefix)

@@ -44,6 +44,48 @@ ZN_HORIZON = 20.0
 
 
 @dataclass(frozen=True)
+class ProcessPlan:
+    """Fig. 7's process as :func:`modification_process` runs it by default: the one place its
+    start, axis order and search are defined, which the report's flowchart also draws.
+
+    Attributes
+    ----------
+    start : (float, float, float)
+        Kp, Kd, Ki on every axis before tuning (the paper's 50, 60, 70).
+    axes : tuple of str
+        Axes in tuning order (X, then Y).
+    gain_range : (float, float)
+        Bounds of each 1-D search, in the gain's units.
+    points : int
+        Log-spaced values per search (the current value is a candidate too).
+    """
+
+    start: tuple[float, float, float] = (50.0, 60.0, 70.0)
+    axes: tuple[str, ...] = ("x", "y")
+    gain_range: tuple[float, float] = (0.1, 200.0)
+    points: int = 41
+
+    def boxes(self, order: Mapping[str, list[str]], objective: str = "least RMS error (Eq. 24)") -> list[tuple[str, str]]:
+        """The flowchart's boxes, top to bottom: (kind, text), kind ``"terminal"``, ``"process"``
+        or ``"decision"``; ``order`` is the grey order of the gains per axis (the sweep's ranks)."""
+        lo, hi = self.gain_range
+        out = [("terminal", f"start: (Kp, Kd, Ki) = ({', '.join(f'{g:g}' for g in self.start)}) on every axis"),
+               ("process", "sweep the Kp, Kd, Ki families on each axis (Tables 1-2); rank them by Gamma (Eq. 29)")]
+        for axis in self.axes:
+            for k, gain in enumerate(order[axis]):
+                out.append(("process", f"axis {axis}, rank {k + 1}: tune {gain}, {self.points} log-spaced values in "
+                                       f"[{lo:g}, {hi:g}] and the current one; skip unstable designs; keep the "
+                                       f"{objective}"))
+            out.append(("decision", f"axis {axis} done: " + ("next axis" if axis != self.axes[-1] else "all axes tuned")))
+        out.append(("terminal", "final gains per axis (Fig. 8; against Ziegler-Nichols in Fig. 9)"))
+        return out
+
+
+#: The paper's process (Fig. 7).
+FIG7 = ProcessPlan()
+
+
+@dataclass(frozen=True)
 class Step:
     """One step of the modification process: the gain tuned and the axis's metrics after it."""
 
@@ -111,9 +153,9 @@ def _metrics(result, i, a):
             finite_or_none(m["overshoot"][i, a]))
 
 
-def modification_process(start=(50.0, 60.0, 70.0), axes=("x", "y"), *, simulator: BoundLoop,
-                         order: Mapping[str, list[str]] | None = None, gain_range=(0.1, 200.0),
-                         points: int = 41, responses=None, weights=None) -> Modification:
+def modification_process(start=FIG7.start, axes=FIG7.axes, *, simulator: BoundLoop,
+                         order: Mapping[str, list[str]] | None = None, gain_range=FIG7.gain_range,
+                         points: int = FIG7.points, responses=None, weights=None) -> Modification:
     """Run Fig. 7's process from ``start`` = (Kp, Kd, Ki) on every axis.
 
     Parameters

@@ -26,7 +26,14 @@ from oscarm.machine import cpu_name
 from oscarm.runtime.output import check_output_folder, write_outputs
 from oscarm.simulation import Simulator, simulate
 from oscarm.tuning.gm11 import predict_families
-from oscarm.tuning.modification import PAPER_SEQUENCE_X, PAPER_SEQUENCE_Y, ZN_HORIZON, modification_process, zn_comparison
+from oscarm.tuning.modification import (
+    FIG7,
+    PAPER_SEQUENCE_X,
+    PAPER_SEQUENCE_Y,
+    ZN_HORIZON,
+    modification_process,
+    zn_comparison,
+)
 from oscarm.tuning.search import robustness
 from oscarm.tuning.sweeps import PAPER_X_J, sweep, table_markdown
 
@@ -46,6 +53,35 @@ def _save(plt, fig, ax, path: Path) -> tuple[str, str]:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return ax.get_xlabel(), ax.get_ylabel()
+
+
+def flowchart_figure(boxes: list[tuple[str, str]], path: Path) -> list[str]:
+    """Fig. 7 as a flowchart: ``boxes`` (kind, text) top to bottom, joined by arrows (the
+    process unrolled: one box per axis and gain, in the order run). Returns the texts drawn."""
+    import textwrap
+
+    plt = _plot()
+    height = 0.9 * len(boxes) + 0.4
+    fig, ax = plt.subplots(figsize=(7.5, height))
+    ax.set_xlim(0, 10)
+    ax.set_ylim(0, height)
+    ax.axis("off")
+    style = {"terminal": dict(boxstyle="round,pad=0.4", fc="#dde8f5"), "process": dict(boxstyle="square,pad=0.4", fc="white"),
+             "decision": dict(boxstyle="darrow,pad=0.3", fc="#f5ecd7")}
+    drawn, ys = [], []
+    for k, (kind, text) in enumerate(boxes):
+        y = height - 0.5 - 0.9 * k
+        wrapped = "\n".join(textwrap.wrap(text, 70))
+        ax.text(5, y, wrapped, ha="center", va="center", fontsize=7.5, bbox=dict(ec="black", **style[kind]))
+        drawn.append(text)
+        ys.append(y)
+        if k:
+            ax.annotate("", xy=(5, y + 0.3), xytext=(5, ys[k - 1] - 0.3), arrowprops=dict(arrowstyle="->"))
+    ax.set_title("Fig. 7: the parameter modification process (as oscarm runs it)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return drawn
 
 
 def _family_figure(table, axis: str, path: Path) -> None:
@@ -151,11 +187,13 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
 
     say("Fig. 7: the modification process, X then Y")
     order = {axis: sorted(t.rank, key=t.rank.get) for axis, t in tables.items()}  # the sweeps just run
-    mod = modification_process((50.0, 60.0, 70.0), ("x", "y"), order=order, simulator=sim, points=21 if quick else 41)
+    plan = replace(FIG7, points=21) if quick else FIG7
+    mod = modification_process(plan.start, plan.axes, order=order, simulator=sim, gain_range=plan.gain_range,
+                               points=plan.points)
     results["modification"] = mod.as_dict()
     # Beside it, the process judging what Section 5.2 judges (README, "Several responses").
     responses = ("rms", "settling_time", "overshoot", "steady_state_error")
-    multi = modification_process((50.0, 60.0, 70.0), ("x", "y"), simulator=sim, points=21 if quick else 41,
+    multi = modification_process(plan.start, plan.axes, simulator=sim, gain_range=plan.gain_range, points=plan.points,
                                  responses=responses)
     results["modification_multi_response"] = multi.as_dict()
     # Every gain triple the tables and the processes ran, against the test of the loop as simulated
@@ -234,6 +272,9 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
             axes_of[name] = {"xlabel": xlabel, "ylabel": ylabel}
         figures[name] = write
 
+    # Fig. 7 drawn from the process definition the run used, with the order its sweeps found.
+    results["flowchart"] = [text for _, text in plan.boxes(mod.order)]
+    figures["fig7_flowchart.png"] = lambda p: flowchart_figure(plan.boxes(mod.order), p)
     fig("fig5_tracking_error_x.png", lambda p: _family_figure(tables["x"], "x", p))
     fig("fig6_tracking_error_y.png", lambda p: _family_figure(tables["y"], "y", p))
     fig("fig8a_modification_x.png", lambda p: _response_figure(step_runs["x"], 0, p))
@@ -278,7 +319,7 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
         rows.append([s.axis, s.tuned or "start", f"{s.gains['Kp']:.3g}", f"{s.gains['Kd']:.3g}", f"{s.gains['Ki']:.3g}",
                      f"{s.rms:.5f}", "-" if s.settling_time is None else f"{s.settling_time:.3f}",
                      f"{s.steady_state_error:.3g}", str(paper[s.axis][i]) if i < len(paper[s.axis]) else ""])
-    md += ["## Fig. 7: the modification process", "",
+    md += ["## Fig. 7: the modification process", "", "![Fig. 7](fig7_flowchart.png)", "",
            _markdown_table(rows, ["axis", "tuned", "Kp", "Kd", "Ki", "RMS e [m]", "settling [s]", "steady-state [m]",
                                   "paper (Kp, Kd, Ki)"]),
            "", "![Fig. 8(a)](fig8a_modification_x.png)", "![Fig. 8(b)](fig8b_modification_y.png)",
