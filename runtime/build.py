@@ -238,18 +238,25 @@ def compile_library(folder: Path, compiler: dict | None = None) -> dict:
         _run([*cc, *flags, "-o", LIBRARY, SOURCE, *libs], "compiling the generated code", cwd=folder)
     else:
         objects = [f".unit{k}.o" for k in range(units)]
+        jobs, failed = [], []
         try:
-            jobs = [subprocess.Popen([*cc, *flags, f"-DOSCARM_UNIT={k}", "-c", "-o", obj, SOURCE], cwd=folder,
-                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-                    for k, obj in enumerate(objects)]
-        except OSError as exc:
-            raise OscarmError(f"compiling the generated code: {exc}") from None
-        failed = []
-        for k, job in enumerate(jobs):  # every job is waited for, failed or not
-            output = job.communicate()[0]
-            if job.returncode != 0:
-                first = output.strip().splitlines()
-                failed.append(f"unit {k}: {first[0] if first else 'exit ' + str(job.returncode)}")
+            for k, obj in enumerate(objects):
+                jobs.append(subprocess.Popen([*cc, *flags, f"-DOSCARM_UNIT={k}", "-c", "-o", obj, SOURCE], cwd=folder,
+                                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
+            for k, job in enumerate(jobs):  # every job is waited for, failed or not
+                output = job.communicate()[0]
+                if job.returncode != 0:
+                    first = output.strip().splitlines()
+                    failed.append(f"unit {k}: {first[0] if first else 'exit ' + str(job.returncode)}")
+        except BaseException as exc:  # a compiler that would not start, or an interrupt: none left running
+            for job in jobs:
+                job.kill()
+                job.wait()
+            for obj in objects:
+                (folder / obj).unlink(missing_ok=True)
+            if isinstance(exc, OSError):
+                raise OscarmError(f"compiling the generated code: {exc}") from None
+            raise
         try:
             if failed:
                 raise OscarmError(f"compiling the generated code failed: {failed[0]}")

@@ -40,11 +40,12 @@ outside the 2 % band. Every one of these layouts is defined once, in :mod:`oscar
 the step is sliced with them, the C drivers get their offsets from them, the manifest records
 them and the runtime reads them from there.
 
-:func:`write_loop_sources` writes the whole kernel's C into a folder: CasADi's step and
-sub-step (the reference path), the two emitted in structure-of-arrays layout for 8 lanes and
-for one (the fast and scalar paths), the drivers over samples and designs
-(``templates/loop*.c``), and the parametric ``g``, ``tip`` and ``K`` the runtime needs for the
-start state, so that the folder runs with nothing else present.
+:func:`write_loop_sources` writes the whole kernel's C into a folder: the step and sub-step
+emitted in structure-of-arrays layout for 8 lanes and for one (the fast and scalar paths), the
+drivers over samples and designs (``templates/loop*.c``), the start-state functions the runtime
+needs (:data:`START_FUNCTIONS`), so that the folder runs with nothing else present, and, when
+asked for, CasADi's own step and sub-step (the reference path); as two compilation units
+(:data:`LOOP_UNITS`).
 """
 
 from __future__ import annotations

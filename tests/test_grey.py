@@ -186,3 +186,14 @@ def test_several_responses_refuse_the_one_response_forms():
         grading(("rms", "overshoot"), None, "paper")
     assert grading(("rms", "overshoot"), None, None)[2] == "range"
     assert grading(None, None, None) == (("rms",), (1.0,), "paper")
+
+
+def test_one_response_other_than_the_rms_is_graded_in_the_range_form_and_zeta_0_refused():
+    from oscarm.tuning.grey import multi_response_grades
+    from oscarm.tuning.sweeps import grading
+
+    assert grading(("settling_time",), None, None)[2] == "range"
+    with pytest.raises(OscarmError, match="form 'paper' grades the RMS"):
+        grading(("settling_time",), None, "paper")
+    with pytest.raises(OscarmError, match="zeta must be > 0 in the range form"):
+        multi_response_grades(WORKED, ("rms",), zeta=0.0)

@@ -13,6 +13,7 @@ from oscarm.experiment import Experiment, Gains, routh_stable
 from oscarm.stability import (
     cctc_continuous_polynomial,
     cctc_sampled_matrix,
+    characteristic_polynomial,
     jury_stable,
     loop_stability,
     routh_hurwitz_stable,
@@ -152,3 +153,13 @@ def test_a_study_skips_and_flags_jury_unstable_designs(tmp_path):
     assert table["routh_stable"] == [True, True]
     assert table["discrete_stable"] == [True, False]
     assert table["rms_x"][0] > 0 and table["rms_x"][1] is None
+
+
+@pytest.mark.parametrize("kp, kd, ki, T", [(40.0, 10.0, 0.01, 2e-5), (40.0, 10.0, 1e-4, 1e-4), (40.0, 10.0, 0.1, 5e-6)])
+def test_poles_crowding_one_are_decided_exactly(kp, kd, ki, T):
+    """A small T^3 Ki puts P(1) below the float coefficients' rounding, where Jury's float table
+    calls a stable loop unstable; the exact rational rerun (the eigenvalues disagreed) decides."""
+    A = cctc_sampled_matrix(kp, kd, ki, T)
+    assert not jury_stable(characteristic_polynomial(A))  # the floating-point verdict alone
+    stability = loop_stability(Experiment(T=T, dt=T), Gains.of(kp, kd, ki), 2)
+    assert stability.stable.all() and (stability.radius < 1).all()

@@ -103,6 +103,11 @@ def test_gra_grades_several_responses_from_the_csv(tmp_path, capsys):
     assert [d["grade"] for d in data["families"]["Kp"]] == pytest.approx([0.75 + 0.25 / 3, 0.625], rel=1e-15)
     assert main(["gra", str(path), "--responses", "rms,overshoot"]) == 2
     assert "missing column(s) overshoot" in capsys.readouterr().err
+    # One response other than the RMS: the range form, graded on that column alone.
+    assert main(["gra", str(path), "--responses", "settling_time", "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["responses"] == ["settling_time"] and data["provenance"]["form"] == "range"
+    assert [d["grade"] for d in data["families"]["Kp"]] == pytest.approx([1 / 3, 1.0], rel=1e-15)
 
 
 def test_sweep_grades_the_responses_of_the_runs_it_made(capsys):

@@ -127,7 +127,7 @@ class GreyTable:
 
     def best(self) -> Design:
         """The design of largest grade over the whole table (the first of equals, in family and
-        sweep order): what ``tune`` keeps from a set of candidates."""
+        sweep order)."""
         designs = [d for ds in self.families.values() for d in ds if np.isfinite(d.grade)]
         return max(designs, key=lambda d: d.grade)
 
@@ -324,6 +324,9 @@ def multi_response_grades(
         weights, or every design diverged.
     """
     zeta = _zeta(zeta)
+    if zeta == 0:
+        raise InvalidValue("zeta must be > 0 in the range form: there Delta_min is 0, so zeta = 0 leaves gamma "
+                           "undefined at each response's best design")
     responses, weights = response_weights(responses, weights)
     for what, mapping in (("families", families), ("gains", gains), ("diverged", diverged)):
         if mapping is not None:

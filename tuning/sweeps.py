@@ -68,12 +68,12 @@ def family_designs(families: Mapping[str, tuple[str, Sequence[float], Mapping[st
 
 
 def grading(responses: Sequence[str] | None, weights: Sequence[float] | None, form: str | None):
-    """The responses, normalised weights and form of a grading: one response (``rms`` unless
-    named) takes ``form`` (default ``"paper"``, Tables 1-2); several take ``"range"`` (and refuse
-    the one-response forms)."""
+    """The responses, normalised weights and form of a grading: the RMS alone takes ``form``
+    (default ``"paper"``, Tables 1-2); any other response, or several, take ``"range"`` (and
+    refuse the forms of Eq. 26, which grade the RMS)."""
     responses, weights = response_weights(responses or ("rms",), weights)
     if form is None:
-        form = "paper" if len(responses) == 1 else "range"
+        form = "paper" if responses == ("rms",) else "range"
     checks.choice(form, FORMS, "form")
     if len(responses) > 1 and form != "range":
         raise InvalidValue(f"form {form!r} grades one response (Eq. 26 compares x_i with x_j); several responses "

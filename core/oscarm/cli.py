@@ -480,8 +480,8 @@ def cmd_gra(args) -> int:
     responses, weights, form = grading(responses, weights, args.form)
     values, gains = read_measurements(args.file, responses)
     if form == "range":
-        table = multi_response_grades(values if len(responses) > 1 else {f: [{"rms": x} for x in v] for f, v in values.items()},
-                                      responses, weights, gains=gains, zeta=_zeta(args.zeta))
+        rows = {f: [{"rms": x} for x in v] for f, v in values.items()} if responses == ("rms",) else values
+        table = multi_response_grades(rows, responses, weights, gains=gains, zeta=_zeta(args.zeta))
     else:
         table = grey_relational_grades(values, gains, zeta=_zeta(args.zeta), form=form)
     table = replace(table, provenance={"source": str(args.file)})
@@ -856,7 +856,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--kp", metavar="KX,KY", help="proportional gains per task axis [1/s^2]; default 40")
     sim.add_argument("--kd", metavar="KX,KY", help="derivative gains [1/s]; default 10")
     sim.add_argument("--ki", metavar="KX,KY", help="integral gains [1/s^3]; default 0")
-    sim.add_argument("--allow-unstable", action="store_true", help="run gains that violate Eq. 22")
+    sim.add_argument("--allow-unstable", action="store_true",
+                     help="run gains that violate Eq. 22 or whose loop as simulated is unstable (Jury, sampled)")
     sim.add_argument("--allow-large", action="store_true",
                      help="run beyond the bounds of one run: more than 64 RK4 sub-steps per sample (T / dt), or "
                           "--out trajectories of more than min(4 GiB, RAM / 4)")

@@ -337,13 +337,52 @@ def check_stability(stability: LoopStability, experiment: Experiment, task_axes)
 
 def _decide(A: np.ndarray, sampled: bool) -> tuple[np.ndarray, np.ndarray]:
     """Per matrix of a batch (..., k, k): the test's verdict on its characteristic polynomial,
-    and its spectral radius (sampled) or largest pole real part (continuous)."""
+    and its spectral radius (sampled) or largest pole real part (continuous).
+
+    In floating point the polynomial's coefficients of a loop whose poles crowd z = 1 (a small
+    T^3 Ki: P(1) = T^3 Ki lies below the coefficients' rounding) cannot be told from an
+    unstable one's; where the floating-point verdict disagrees with the eigenvalues', Jury's
+    test is run again in exact rational arithmetic on the same matrix, whose verdict stands."""
     with np.errstate(all="ignore"):  # a diverging batch's Jury table may overflow: unstable anyway
         poly = characteristic_polynomial(A)
         poles = np.linalg.eigvals(A)
-        if sampled:
-            return jury_stable(poly), np.abs(poles).max(axis=-1)
-        return routh_hurwitz_stable(poly), poles.real.max(axis=-1)
+        if not sampled:
+            return routh_hurwitz_stable(poly), poles.real.max(axis=-1)
+        stable, radius = np.asarray(jury_stable(poly)), np.abs(poles).max(axis=-1)
+    flat, matrices = stable.reshape(-1), A.reshape(-1, *A.shape[-2:])
+    for i in np.flatnonzero(flat != (radius.reshape(-1) < 1)):
+        flat[i] = _jury_exact(matrices[i])
+    return flat.reshape(stable.shape), radius
+
+
+def _jury_exact(A: np.ndarray) -> bool:
+    """Jury's strict conditions on det(zI - A), in exact rational arithmetic on A's float entries."""
+    from fractions import Fraction
+
+    n = A.shape[0]
+    a = [[Fraction(float(x)) for x in row] for row in A]
+    eye = [[Fraction(int(i == j)) for j in range(n)] for i in range(n)]
+
+    def mul(X, Y):
+        return [[sum(X[i][k] * Y[k][j] for k in range(n)) for j in range(n)] for i in range(n)]
+
+    c, M = [Fraction(1)], [[Fraction(0)] * n for _ in range(n)]
+    for k in range(1, n + 1):  # Faddeev-LeVerrier, as characteristic_polynomial
+        M = [[x + c[-1] * e for x, e in zip(r, er)] for r, er in zip(mul(a, M), eye)]
+        AM = mul(a, M)
+        c.append(-sum(AM[i][i] for i in range(n)) / k)
+    if not (sum(c) > 0 and (-1) ** n * sum(x * (-1) ** (n - i) for i, x in enumerate(c)) > 0):
+        return False
+    row = c[::-1]
+    if not abs(row[0]) < abs(row[-1]):
+        return False
+    while len(row) > 3:
+        size = len(row)
+        row = [row[0] * row[k] - row[-1] * row[size - 1 - k] for k in range(size - 1)]
+        if not abs(row[0]) > abs(row[-1]):
+            return False
+        row = row[::-1]
+    return True
 
 
 __all__ = ["LoopStability", "cctc_continuous_polynomial", "cctc_sampled_matrix", "characteristic_polynomial",

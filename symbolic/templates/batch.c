@@ -1,6 +1,7 @@
 /* ---- oscarm batch drivers: one compiled function evaluated over many states ----
    A template of oscarm.symbolic.codegen (its fields, upper-case names between at signs, are filled by the generator), pasted after
-   CasADi's code and the emitted structure-of-arrays functions, in the same unit. */
+   CasADi's code and the emitted structure-of-arrays functions; compiled as units, it is in the emitted functions' unit and
+   calls CasADi's through the declarations before them. */
 #include <stdlib.h>
 typedef int (*oscarm_eval_t)(const casadi_real**, casadi_real**, casadi_int*, casadi_real*, int);
 typedef int (*oscarm_work_t)(casadi_int*, casadi_int*, casadi_int*, casadi_int*);
