@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from oscarm.cli import main
@@ -190,3 +191,19 @@ def test_monte_carlo_rows_equal_direct_robustness_calls(report):
         assert rows[f"default gains (40, 10, 0), K_n = {kn:g}"] == json.loads(json.dumps(direct.as_dict()))
     md = (report / "report.md").read_text()
     assert "## ACCTC Monte Carlo" in md and f"{rows['grey-tuned gains, K_n = 20']['diverged']} of 50" in md
+
+
+def test_the_stability_section_counts_what_jury_refuses_among_the_designs_run(report):
+    """Every design the tables and the processes ran, tested again here; the report's counts and
+    lists are theirs (none is unstable at the paper's gains and 1 ms)."""
+    from oscarm.experiment import Gains
+    from oscarm.stability import loop_stability
+
+    results = json.loads((report / "results.json").read_text())
+    designs = [s["gains"] for process in ("modification", "modification_multi_response")
+               for s in results[process]["steps"]]
+    mine = loop_stability(Experiment(), Gains.of(*(np.array([[g[k]] for g in designs]) for k in ("Kp", "Kd", "Ki"))), 2)
+    record = results["stability"]["Fig. 7 processes"]
+    assert record["unstable"] == int((~mine.designs_stable).sum()) == len(record["unstable_designs"])
+    assert record["largest_radius"] == pytest.approx(mine.radius.max(), rel=1e-12)
+    assert "### Stability of the sampled loop" in (report / "report.md").read_text()

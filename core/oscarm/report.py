@@ -201,11 +201,14 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
     def triples(designs):
         return Gains.of(*(np.array([[g[k]] for g in designs]) for k in ("Kp", "Kd", "Ki")))
 
-    stability = {"Tables 1-2": sim.stability(triples([d.gains for t in tables.values() for ds in t.families.values()
-                                                       for d in ds])),
-                 "Fig. 7 processes": sim.stability(triples([st.gains for m in (mod, multi) for st in m.steps]))}
-    results["stability"] = {name: {"test": st.test, "unstable": int((~st.stable).sum()),
-                                   "largest_radius": float(st.radius.max())} for name, st in stability.items()}
+    ran = {"Tables 1-2": [dict(d.gains) for t in tables.values() for ds in t.families.values() for d in ds],
+           "Fig. 7 processes": [dict(st.gains) for m in (mod, multi) for st in m.steps]}
+    results["stability"] = {}
+    for name, designs in ran.items():
+        st = sim.stability(triples(designs))
+        results["stability"][name] = {
+            "test": st.test, "unstable": int((~st.designs_stable).sum()), "largest_radius": float(st.radius.max()),
+            "unstable_designs": [g for g, ok in zip(designs, st.designs_stable) if not ok]}
 
     say("Fig. 9: Ziegler-Nichols against the grey-tuned gains")
     zn_horizon = 5.0 if quick else ZN_HORIZON
@@ -340,6 +343,8 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
                                   "steady-state [m]"]), ""]
     checks = "; ".join(f"{name}: {st['unstable']} unstable ({'Jury' if st['test'] == 'jury' else 'Routh'}), largest "
                        f"{'spectral radius' if st['test'] == 'jury' else 'pole real part'} {st['largest_radius']:.6f}"
+                       + "".join(f" [unstable: Kp={g['Kp']:g}, Kd={g['Kd']:g}, Ki={g['Ki']:g}]"
+                                 for g in st["unstable_designs"])
                        for name, st in results["stability"].items())
     md += ["### Stability of the sampled loop", "",
            f"Every gain triple run above, tested as the loop is simulated ({base.mode} mode, T = {base.T * 1e3:g} ms; "
