@@ -643,7 +643,8 @@ class ClosedLoop:
         oscarm.stability.LoopStability
             ``stable`` and ``radius``, shape (n, m).
         """
-        return loop_stability(self.resolve(experiment), self._gains(gains, self.resolve(experiment)), self.m)
+        experiment = self.resolve(experiment)
+        return loop_stability(experiment, self._gains(gains, experiment), self.m)
 
     def _gains(self, gains: Gains | None, experiment: Experiment) -> Gains | None:
         if experiment.controller == "zn":
