@@ -247,8 +247,9 @@ def build_step(symbolic, experiment: Experiment, controller_functions: dict | No
     return build_loop(symbolic, experiment, controller_functions)["step"]
 
 
-def build_loop(symbolic, experiment: Experiment, controller_functions: dict | None = None) -> dict[str, ca.Function]:
-    """Build the closed-loop ``step`` and ``substep`` Functions (see the module docstring).
+def build_loop(symbolic, experiment: Experiment, controller_functions: dict | None = None) -> dict:
+    """Build the closed-loop ``step`` and ``substep`` Functions (see the module docstring), and
+    the staged kernel's parts.
 
     The number of sub-steps per sample, T / dt, is not compiled in: ``step`` holds the first
     RK4 sub-step, the drivers call ``substep`` for the others, so the code's size does not grow
@@ -267,8 +268,12 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
 
     Returns
     -------
-    dict of str to casadi.Function
-        ``"step"`` and ``"substep"``.
+    dict
+        ``"step"`` and ``"substep"`` (casadi.Function), and ``"stages"``: the staged kernel's
+        parts by name (casadi.Function; ``templates/loop_staged.c`` composes them): ``"rhs"``
+        (continuous mode: the state's derivative and the efforts at (s, t)), or ``"sample"``
+        (the efforts and the next state's controller part) and ``"accel"`` (the plant's
+        acceleration under held efforts), and ``"observe"`` (``obs`` given the efforts).
     """
     description = symbolic.description
     nq, m, npar = description.nq, len(description.task_rows), len(symbolic.parameter_names)
@@ -420,20 +425,22 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
         return qk + dt / 6 * (k1q + 2 * k2q + 2 * k3q + k4q), vk + dt / 6 * (k1v + 2 * k2v + 2 * k3v + k4v)
 
     def rhs(z, time, stage):
-        """The continuous-mode state's derivative: the controller evaluated at z itself."""
+        """The continuous-mode state's derivative, and the efforts: the controller evaluated at z itself."""
         qz, vz = z[S["q"]], z[S["v"]]
         tau_z, e_z, dyf_z = controller(qz, vz, z[S["eps"]], z[S["yf"]], time, stage)
-        return ca.vertcat(vz, accel(qz, vz, tau_z, time, stage), e_z, dyf_z)
+        return ca.vertcat(vz, accel(qz, vz, tau_z, time, stage), e_z, dyf_z), tau_z
 
     def rk4_continuous(z, t0):
         """One RK4 step of dt from t0 of the whole continuous-mode state."""
-        k1 = rhs(z, t0, "start")
-        k2 = rhs(z + dt / 2 * k1, t0 + dt / 2, "middle")
-        k3 = rhs(z + dt / 2 * k2, t0 + dt / 2, "middle")
-        k4 = rhs(z + dt * k3, t0 + dt, "end")
+        k1 = rhs(z, t0, "start")[0]
+        k2 = rhs(z + dt / 2 * k1, t0 + dt / 2, "middle")[0]
+        k3 = rhs(z + dt / 2 * k2, t0 + dt / 2, "middle")[0]
+        k4 = rhs(z + dt * k3, t0 + dt, "end")[0]
         return z + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
-    if experiment.mode == "sampled":
+    def sample(qk, vk):
+        """The sampled mode's once-per-sample work: the efforts held over [t, t + T), and the
+        next state with (q, v) = (qk, vk) (what RK4 moves them to, or placeholders)."""
         noisy = experiment.noise_std > 0
         W = layouts["w"].slices()
         qm_now = q + w[W["on_q"]] if noisy else q
@@ -446,7 +453,8 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
         else:
             qm, vm = qm_now, vm_now
         tau, e_ctrl, dyf = controller(qm, vm, eps, yf, t)
-        qk, vk = rk4_held(q, v, tau, t)
+        if qk is None:
+            qk, vk = rk4_held(q, v, tau, t)
         # The controller's integral and filter advance by the whole period here: the further
         # sub-steps (substep) move the plant alone, under the same held efforts.
         eps_next = eps + T * e_ctrl
@@ -458,8 +466,10 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
         else:
             yf_next = yf
         parts = {"q": qk, "v": vk, "eps": eps_next, "yf": yf_next, "q_prev": qm_now, "v_prev": vm_now}
-        s_next = ca.vertcat(*(parts[name] for name in layouts["state"].names))
-        tau_obs = tau
+        return tau, ca.vertcat(*(parts[name] for name in layouts["state"].names))
+
+    if experiment.mode == "sampled":
+        tau_obs, s_next = sample(None, None)
         q_sub, v_sub = rk4_held(q, v, tau_held, t)
         kept = {name: s[sl] for name, sl in S.items()}  # eps, yf and the delayed measurement stay
         s_sub = ca.vertcat(*(dict(kept, q=q_sub, v=v_sub)[name] for name in layouts["state"].names))
@@ -486,9 +496,24 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
     outside = ca.if_else(ca.logic_and(has_step, ca.fabs(e_true) > 0.02 * ca.fabs(step_size)), 1, 0)
     parts = {"H": H_true, "Hd": Hd, "e": e_true, "tau": tau_obs, "base": base_rel,
              "bad": bad, "progress": progress, "outside": outside}
-    obs = ca.vertcat(*(parts[name] for name in layouts["obs"].names))
     inputs, names = [s, t, w, exc, gains, p_plant, p_ctrl, ref, cfg, T], ["s", "t", *LOOP_INPUTS, "T"]
-    step = ca.Function("step", inputs, [s_next, obs], names, ["s_next", "obs"])
+    step = ca.Function("step", inputs, [s_next, ca.vertcat(*(parts[name] for name in layouts["obs"].names))],
+                       names, ["s_next", "obs"])
+    # The staged kernel's parts (STAGED_FUNCTIONS): the step's work once each, at the state s and
+    # time t given, the stage's excitation at exc's "start" slice; templates/loop_staged.c
+    # composes them into the step and sub-step. The observations take the efforts as an input.
+    observed = dict(parts, tau=tau_held)
+    stages = {"observe": ca.Function("observe", [*inputs, tau_held],
+                                     [ca.vertcat(*(observed[name] for name in layouts["obs"].names))],
+                                     [*names, "tau"], ["obs"])}
+    if experiment.mode == "sampled":
+        tau_s, s_ctrl = sample(q, v)
+        stages["sample"] = ca.Function("sample", inputs, [s_ctrl, tau_s], names, ["s_next", "tau"])
+        stages["accel"] = ca.Function("accel", [*inputs, tau_held], [accel(q, v, tau_held, t, "start")],
+                                      [*names, "tau"], ["vdot"])
+    else:
+        ds, tau_s = rhs(s, t, "start")
+        stages["rhs"] = ca.Function("rhs", inputs, [ds, tau_s], names, ["sdot", "tau"])
     if experiment.mode == "continuous":
         # Every sub-step is the step itself (the controller in each RK4 stage), its observations
         # unused: a call of step, not a second copy of its code (which doubled a kernel's C and
@@ -497,7 +522,7 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
         substep = ca.Function("substep", args, [step(*args[:-1])[0]], [*names, "tau"], ["s_next"])
     else:
         substep = ca.Function("substep", [*inputs, tau_held], [s_sub], [*names, "tau"], ["s_next"])
-    return {"step": step, "substep": substep}
+    return {"step": step, "substep": substep, "stages": stages}
 
 
 #: Lanes of the vectorised driver: 8 doubles fill an AVX-512 register.
@@ -523,7 +548,8 @@ LOOP_UNITS = 2
 
 
 def loop_drivers(step: ca.Function, substep: ca.Function, layouts: dict[str, Layout], *,
-                 reference_path: bool = False) -> tuple[str, dict[str, dict[int, int]]]:
+                 reference_path: bool = False, stages: dict[str, ca.Function] | None = None,
+                 ) -> tuple[str, dict[str, dict[int, int]]]:
     """C of the drivers (fast, scalar and, if asked for, reference) and the emitted step and sub-step.
 
     Parameters
@@ -535,6 +561,10 @@ def loop_drivers(step: ca.Function, substep: ca.Function, layouts: dict[str, Lay
     reference_path : bool, default False
         Include the reference driver, which runs CasADi's generated step (the caller has
         CasADi generate it).
+    stages : dict of str to casadi.Function, optional
+        The staged kernel's parts (:func:`build_loop`'s ``"stages"``): the step and sub-step are
+        then their RK4 composition (``templates/loop_staged.c``), not ``step`` and ``substep``
+        emitted whole (the expanded kernel, the default).
 
     Returns
     -------
@@ -566,17 +596,43 @@ def loop_drivers(step: ca.Function, substep: ca.Function, layouts: dict[str, Lay
     if reference_path:
         code += unit_part(render("loop_reference.c"), 0)
     hoisted: dict[str, dict[int, int]] = {"step": {}, "substep": {}}
+    continuous = substep.is_a("MXFunction")  # the sub-step is the step itself (see build_loop)
     for unit, width in enumerate((1, SIMD_WIDTH)):
-        emitted = emit_soa(step, f"oscarm_loop_soa{width}", width, INVARIANT_INPUTS)
-        if substep.is_a("MXFunction"):  # the step itself (continuous mode, see build_loop)
-            source, n_sub = render("loop_substep_is_step.c", W=width), emitted.n_invariant
+        if stages is None:
+            emitted = emit_soa(step, f"oscarm_loop_soa{width}", width, INVARIANT_INPUTS)
+            source, n_step = emitted.source, emitted.n_invariant
+            if continuous:
+                n_sub = n_step
+            else:
+                sub = emit_soa(substep, f"oscarm_loop_substep_soa{width}", width, INVARIANT_INPUTS)
+                source, n_sub = source + sub.source, sub.n_invariant
         else:
-            sub = emit_soa(substep, f"oscarm_loop_substep_soa{width}", width, INVARIANT_INPUTS)
-            source, n_sub = sub.source, sub.n_invariant
-        hoisted["step"][width], hoisted["substep"][width] = emitted.n_invariant, n_sub
-        block = render("loop_block.c", W=width, MAXIN=max(sizes), NINV=emitted.n_invariant, NINVSUB=n_sub)
-        code += unit_part(emitted.source + source + block + (render("loop_drivers.c", W=SIMD_WIDTH) if unit else ""), unit)
+            source, n_step, n_sub = _staged_step(stages, layouts, width, continuous)
+        if continuous:
+            source += render("loop_substep_is_step.c", W=width)
+        hoisted["step"][width], hoisted["substep"][width] = n_step, n_sub
+        block = render("loop_block.c", W=width, MAXIN=max(sizes), NINV=n_step, NINVSUB=n_sub)
+        code += unit_part(source + block + (render("loop_drivers.c", W=SIMD_WIDTH) if unit else ""), unit)
     return code, hoisted
+
+
+def _staged_step(stages: dict[str, ca.Function], layouts: dict[str, Layout], width: int,
+                 continuous: bool) -> tuple[str, int, int]:
+    """The staged kernel's step and sub-step at one lane width: the C, and the hoisted values
+    per lane of each (the step's parts side by side in its array, in the template's order)."""
+    order = ("rhs", "observe") if continuous else ("sample", "observe", "accel")
+    emitted = {name: emit_soa(stages[name], f"osc_stage_{name}{width}", width, INVARIANT_INPUTS) for name in order}
+    offsets, total = {}, 0
+    for name in order:
+        offsets[name], total = total, total + emitted[name].n_invariant
+    stage = layouts["exc"].size // 3  # one stage time's channels, start, middle, end (0: no stream)
+    state = layouts["state"].slices()
+    source = "".join(emitted[name].source for name in order) + render(
+        "loop_staged.c", W=width, SAMPLED=int(not continuous), IN_CFG=2 + LOOP_INPUTS.index("cfg"),
+        IN_EXC=2 + LOOP_INPUTS.index("exc"), DT=layouts["cfg"]["dt"].start,
+        EXC_MIDDLE=stage, EXC_END=2 * stage,
+        Q0=state["q"].start, V0=state["v"].start, C_OBSERVE=offsets["observe"], C_ACCEL=offsets.get("accel", 0))
+    return source, total, (total if continuous else emitted["accel"].n_invariant)
 
 
 def write_loop_sources(symbolic, experiment: Experiment, folder, *, reference_path: bool = False) -> dict:
@@ -619,11 +675,13 @@ def write_loop_sources(symbolic, experiment: Experiment, folder, *, reference_pa
         scaled = {name: values[name] * factor for name, factor in experiment.model_error.items()}
         controller_functions = derive(describe(symbolic.description.params.with_values(scaled))).functions
     loop = build_loop(symbolic, experiment, controller_functions)
+    stages = loop.pop("stages")
     step = loop["step"]
     description = symbolic.description
     experiment = experiment.resolve(description.params.task_axes, description.pinocchio_model().effortLimit)
     layouts = kernel_layouts(description, experiment, len(symbolic.parameter_names))
-    drivers, hoisted = loop_drivers(step, loop["substep"], layouts, reference_path=reference_path)
+    drivers, hoisted = loop_drivers(step, loop["substep"], layouts, reference_path=reference_path,
+                                    stages=stages if experiment.kernel == "staged" else None)
     functions = {**loop, **{name: symbolic.functions[name] for name in START_FUNCTIONS}}
     table = write_sources(functions, folder, batch=START_FUNCTIONS,
                           casadi=[*START_FUNCTIONS, *(loop if reference_path else ())], extra_c=drivers, units=LOOP_UNITS)

@@ -190,7 +190,7 @@ EXPERIMENT_FLAGS = {
     "estimate": ("estimate", str), "initial_base_offset": ("initial_base_offset", "per_base"),
     "initial_base_velocity": ("initial_base_velocity", "per_base"),
     "torque_limit": ("torque_limit", "limits"), "noise_std": ("noise_std", float), "noise_seed": ("noise_seed", int),
-    "quantization": ("quantization", float),
+    "quantization": ("quantization", float), "kernel": ("kernel", str),
 }
 
 
@@ -831,6 +831,9 @@ def build_parser() -> argparse.ArgumentParser:
         passive_base_option(p)
         p.add_argument("--base-damping-gain", dest="base_damping_gain", metavar="KB",
                        help="damp a passive base through the arm's null space [1/s]; default 0")
+        p.add_argument("--kernel", metavar="auto|expanded|staged",
+                       help="the closed-loop kernel's code: the whole step expanded, or each RK4 stage's work "
+                            "emitted once (builds several times faster); default auto (staged from nq = 5)")
 
     gen = verbs.add_parser("generate", help="generate and compile the model's code, or a closed-loop kernel (or reuse it)")
     model_options(gen)

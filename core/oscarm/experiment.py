@@ -37,6 +37,20 @@ STREAMED_DISTURBANCES = ("force", "anchor", "anchor-sines", "sea")
 DISTURBANCES = ("none", "impulse", "sine", *STREAMED_DISTURBANCES)
 SEA_SPECTRA = ("jonswap", "pm")
 PSEUDO_INVERSES = ("pinv", "dls", "dynamic")
+#: The closed-loop kernels: the whole step as one straight-line program, or its RK4 stage's work
+#: emitted once and called per stage (:mod:`oscarm.symbolic.closed_loop`); "auto" picks by
+#: :func:`auto_kernel`.
+KERNELS = ("auto", "expanded", "staged")
+#: The rule of ``kernel = "auto"``: the staged kernel from this many coordinates on (nq), the
+#: expanded one below (BENCHMARKS.md, "The staged kernel": at nq = 3 and 4 the expanded step is
+#: the faster and builds in seconds; from a real arm on, the staged one builds several times
+#: faster and runs as fast).
+STAGED_FROM_NQ = 5
+
+
+def auto_kernel(nq: int) -> str:
+    """The kernel ``kernel = "auto"`` builds for a model of nq coordinates (:data:`STAGED_FROM_NQ`)."""
+    return "staged" if nq >= STAGED_FROM_NQ else "expanded"
 #: The step of Tables 1-2 (metres, X and Y from the initial tip position): the least-squares
 #: fit of the exact-CCTC error RMS over 2 s at T = 1 ms to the x_j columns of Tables 1 and 2
 #: (see the tuning docs). With exact CCTC the error does not depend on the robot model.
@@ -207,6 +221,13 @@ class Experiment:
     base_bound : float or tuple of float
         |x_b - equilibrium| above this (m, or rad on a revolute base joint) flags a design as
         diverged (``base_bound:<joint>``): one number for every base joint, or one per joint.
+    kernel : {"auto", "expanded", "staged"}
+        The closed-loop kernel's code: ``"expanded"``, the whole step (a sample's controller and
+        plant over the four RK4 stages) as one straight-line program; ``"staged"``, each
+        stage's work emitted once and called from RK4, a quarter to an eighth of the code and
+        of its build time; ``"auto"`` (the default): :func:`auto_kernel` by the model's nq. The
+        two agree to rounding (tests/test_kernels.py); the kernel built is recorded in its
+        manifest and its hash.
     """
 
     controller: str = "cctc"
@@ -255,6 +276,7 @@ class Experiment:
     torque_limit: float | tuple[float, ...] | str = math.inf
     delay: bool = False
     base_bound: float | tuple[float, ...] = 0.25
+    kernel: str = "auto"
 
     def __post_init__(self):
         # Frozen in fact, not only by name: the mappings and the step cannot be edited later.
@@ -316,6 +338,8 @@ class Experiment:
         plane to the first two; ``torque_limit = "urdf"`` becomes ``effort`` (the URDF effort
         limit per actuator, model order; <= 0 or missing: none). Given values are checked
         against the model (a per-actuator limit needs one value per coordinate of ``effort``).
+        With ``effort`` given (one entry per coordinate), ``kernel = "auto"`` becomes
+        :func:`auto_kernel` of its length.
         """
         task_axes = tuple(task_axes)
         limit = self.torque_limit
@@ -343,9 +367,10 @@ class Experiment:
                                        "the tip's position (choose two of x, y, z)")
                 if axis not in task_axes:
                     raise InvalidValue(f"circle_axes names {axis!r}, which is not a task axis ({', '.join(task_axes)})")
-        if step == self.step and circle == self.circle_axes and limit == self.torque_limit:
+        kernel = auto_kernel(len(effort)) if self.kernel == "auto" and effort is not None else self.kernel
+        if step == self.step and circle == self.circle_axes and limit == self.torque_limit and kernel == self.kernel:
             return self
-        return replace(self, step=step, circle_axes=circle, torque_limit=limit)
+        return replace(self, step=step, circle_axes=circle, torque_limit=limit, kernel=kernel)
 
     def structural_key(self) -> dict:
         """The fields that shape the generated closed-loop code; the rest are run-time inputs.
@@ -379,6 +404,8 @@ class Experiment:
             "excitation_feedforward": self.excitation_feedforward,
             # (An unresolved "urdf" is taken as limited; resolved, it is the effort limits.)
             "saturated": self.torque_limit == "urdf" or bool(np.isfinite(np.asarray(self.torque_limit, dtype=float)).any()),
+            # Resolved against the model (Experiment.resolve), "auto" names the kernel it picks.
+            "kernel": self.kernel,
         }
 
     def check_base(self, base_joints) -> None:
@@ -404,6 +431,7 @@ class Experiment:
         """Raise OscarmError with a one-line message for any inconsistent field."""
         choice = {"controller": CONTROLLERS, "mode": MODES, "reference": REFERENCES,
                   "disturbance": DISTURBANCES, "pseudo_inverse": PSEUDO_INVERSES, "sea_spectrum": SEA_SPECTRA,
+                  "kernel": KERNELS,
                   "estimate": ("model", "paper-printed", "paper-corrected")}
         for name, options in choice.items():
             checks.choice(getattr(self, name), options, name.replace("_", " "))
