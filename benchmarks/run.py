@@ -21,13 +21,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_build  # noqa: E402
 import bench_closed_loop  # noqa: E402
 import bench_dynamics  # noqa: E402
+import bench_kernels  # noqa: E402
 import bench_real_arms  # noqa: E402
 import bench_study  # noqa: E402
 import bench_tuning  # noqa: E402
 
-SECTIONS = ("dynamics", "closed_loop", "tuning", "real_arms", "build", "study")
+SECTIONS = ("dynamics", "closed_loop", "tuning", "real_arms", "build", "kernels", "study")
 TITLES = {"dynamics": "Compiled dynamics", "closed_loop": "Closed loop", "tuning": "Tuning", "real_arms": "Real-arm scale",
-          "build": "Kernel build time", "study": "Studies on Dask"}
+          "build": "Kernel build time", "kernels": "The staged kernel", "study": "Studies on Dask"}
 
 
 def main() -> int:
@@ -38,7 +39,7 @@ def main() -> int:
     parser.add_argument("--json", metavar="FILE", help="also write the raw results as JSON")
     args = parser.parse_args()
     modules = {"dynamics": bench_dynamics, "closed_loop": bench_closed_loop, "tuning": bench_tuning,
-               "real_arms": bench_real_arms, "build": bench_build, "study": bench_study}
+               "real_arms": bench_real_arms, "build": bench_build, "kernels": bench_kernels, "study": bench_study}
     if "tuning" in args.only and "closed_loop" not in args.only:
         parser.error("tuning compares with the closed loop's Pinocchio figure: add closed_loop")
     results = {}

@@ -207,3 +207,28 @@ def test_the_stability_section_counts_what_jury_refuses_among_the_designs_run(re
     assert record["unstable"] == int((~mine.designs_stable).sum()) == len(record["unstable_designs"])
     assert record["largest_radius"] == pytest.approx(mine.radius.max(), rel=1e-12)
     assert "### Stability of the sampled loop" in (report / "report.md").read_text()
+
+
+def test_the_ranking_is_shown_in_m_in_mm_and_in_the_deng_form_beside_the_papers(report):
+    """Candour about Eq. 26: Delta carries x_j's unit. The report's three gradings equal direct
+    calls on its own x_j; with x_j in metres the run ranks as the paper prints (Kd > Kp > Ki), in
+    millimetres and in Deng's form the order flips to Ki > Kp > Kd; the printed Gamma are beside."""
+    from oscarm.tuning.grey import grey_relational_grades
+    from oscarm.tuning.sweeps import PAPER_GAMMA
+
+    results = json.loads((report / "results.json").read_text())
+    md = (report / "report.md").read_text()
+    assert "## How far the ranking holds" in md and "least-squares fit" in md
+    for axis in ("x", "y"):
+        x_j = {f: [d["x_j"] for d in ds] for f, ds in results["tables"][axis]["families"].items()}
+        scales = results["grey_scales"][axis]
+        direct = {"m": grey_relational_grades(x_j), "deng": grey_relational_grades(x_j, form="deng"),
+                  "mm": grey_relational_grades({f: [x * 1e3 for x in v] for f, v in x_j.items()})}
+        for name, table in direct.items():
+            assert scales[name]["Gamma"] == pytest.approx(dict(table.Gamma), abs=1e-15)
+            assert scales[name]["rank"] == dict(table.rank)
+        order = {name: sorted(s["rank"], key=s["rank"].get) for name, s in scales.items()}
+        assert order == {"m": ["Kd", "Kp", "Ki"], "mm": ["Ki", "Kp", "Kd"], "deng": ["Ki", "Kp", "Kd"]}
+        for family, gamma in PAPER_GAMMA[axis].items():
+            assert f"{gamma:.5f} (" in md
+    assert md.count("Caveat: exact CCTC (Eq. 19)") >= 2  # beside Fig. 10(c) and Fig. 12

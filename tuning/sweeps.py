@@ -41,6 +41,9 @@ PAPER_X_J = {
     "y": {"Kp": (0.01707, 0.01265, 0.01079, 0.00973), "Kd": (0.00973, 0.01211, 0.01442, 0.01647),
           "Ki": (0.00982, 0.00999, 0.01016, 0.01032)},
 }
+#: The grey relational grades Gamma of Tables 1 (X) and 2 (Y) as printed (Eq. 29; rank 1 for
+#: the largest: Kd > Kp > Ki on both axes).
+PAPER_GAMMA = {"x": {"Kp": 0.82725, "Kd": 0.85420, "Ki": 0.72134}, "y": {"Kp": 0.82483, "Kd": 0.85188, "Ki": 0.71803}}
 #: The gain families of the outer-loop PID (Eq. 18).
 GAIN_FAMILIES = ("Kp", "Kd", "Ki")
 

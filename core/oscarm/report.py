@@ -21,11 +21,12 @@ from pathlib import Path
 import numpy as np
 
 from oscarm.errors import InternalError
-from oscarm.experiment import DEFAULT_GAINS, Experiment, Gains
+from oscarm.experiment import DEFAULT_GAINS, TABLE_STEP, Experiment, Gains
 from oscarm.machine import cpu_name
 from oscarm.runtime.output import check_output_folder, write_outputs
 from oscarm.simulation import Simulator, simulate
 from oscarm.tuning.gm11 import predict_families
+from oscarm.tuning.grey import grey_relational_grades
 from oscarm.tuning.modification import (
     FIG7,
     PAPER_SEQUENCE_X,
@@ -35,7 +36,7 @@ from oscarm.tuning.modification import (
     zn_comparison,
 )
 from oscarm.tuning.search import robustness
-from oscarm.tuning.sweeps import PAPER_X_J, sweep, table_markdown
+from oscarm.tuning.sweeps import PAPER_GAMMA, PAPER_X_J, sweep, table_markdown
 
 
 def _plot():
@@ -134,6 +135,28 @@ def _path_figure(results: list[tuple[str, object]], path: Path) -> None:
     return _save(plt, fig, ax, path)
 
 
+#: Beside every figure whose base or joint motion the undamped self-motion shapes (README, "A
+#: property of Eq. 19").
+NULL_SPACE_CAVEAT = ("Caveat: exact CCTC (Eq. 19) cancels K x and D xdot and acts in the task space alone, so the "
+                     "self-motion (the null space of J: base and arm moving together while the tip holds) is "
+                     "undamped; the base motion shown depends on it, and rows with null-space damping "
+                     "(K_n = 20, beyond the paper) show how much.")
+
+
+def grey_scales(table) -> dict[str, dict[str, dict[str, float]]]:
+    """A table's families graded three ways: Eq. 26 with x_j in m (the paper's, Tables 1-2), the
+    same with x_j in mm, and Deng's unit-free form; ``{grading: {"Gamma": .., "rank": ..}}``."""
+    x_j = {family: [d.x_j for d in designs] for family, designs in table.families.items()}
+    gradings = {"m": grey_relational_grades(x_j, form="paper"),
+                "mm": grey_relational_grades({f: [x * 1e3 for x in v] for f, v in x_j.items()}, form="paper"),
+                "deng": grey_relational_grades(x_j, form="deng")}
+    return {name: {"Gamma": dict(g.Gamma), "rank": dict(g.rank)} for name, g in gradings.items()}
+
+
+def _ranking(rank: dict[str, int]) -> str:
+    return " > ".join(sorted(rank, key=rank.get))
+
+
 def _markdown_table(rows: list[list], header: list[str]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for row in rows:
@@ -182,6 +205,9 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
     say("Tables 1-2: grey relational analysis of the gain families")
     tables = {axis: sweep(axis, simulator=sim) for axis in ("x", "y")}
     results["tables"] = {axis: t.as_dict() for axis, t in tables.items()}
+    # Eq. 26's Delta = |x_i - x_j| has the unit of x_j: the same errors in mm, or graded by Deng's
+    # unit-free form, rank the families otherwise (the report's "How far the ranking holds").
+    results["grey_scales"] = {axis: grey_scales(t) for axis, t in tables.items()}
     # GM(1,1) of Section 3.1: each family's next x_j, from its four simulated ones.
     results["prediction"] = {axis: predict_families(t) for axis, t in tables.items()}
 
@@ -313,6 +339,30 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
                + "; ".join(f"{family} = {f['gain']:g}: {f['x_j'] * 1e3:.3f} mm (fit error {f['fit_error']:.1%})"
                            for family, f in results["prediction"][axis].items()) + ".", "",
                f"![Fig. {5 if axis == 'x' else 6}](fig{5 if axis == 'x' else 6}_tracking_error_{axis}.png)", ""]
+    horizon = f"{base.horizon:g} s" + (" (quick: the paper's horizon is 2 s)" if quick else "")
+    table_step = base.step or TABLE_STEP
+    md += ["## How far the ranking holds", "",
+           f"The step of Tables 1-2, ({table_step[0]:g}, {table_step[1]:g}) m, was not printed: it is the least-squares "
+           "fit of our exact-CCTC error RMS over 2 s at T = 1 ms to the printed x_j columns, one amplitude per axis. With exact "
+           "CCTC the error obeys e'' + Kd e' + Kp e + Ki eps = 0 whatever the robot, so x_j scales with the step: "
+           "the fit makes the level of x_j match by construction, and what the tables test is its shape across "
+           "the 12 designs (within 1 % of every printed value, 2 s horizon). Eq. 26 grades Delta = |x_i - x_j|, "
+           "which carries the unit of x_j: the same errors in millimetres, or graded by Deng's unit-free "
+           "Delta = |1 - x_i|, rank the families otherwise. Grades from this run's x_j "
+           f"({horizon}), beside the paper's printed Gamma:", ""]
+    rows = []
+    for axis, number in (("x", 1), ("y", 2)):
+        scales, printed = results["grey_scales"][axis], PAPER_GAMMA[axis]
+        paper_rank = {f: 1 + sorted(printed.values(), reverse=True).index(v) for f, v in printed.items()}
+        for family in printed:
+            rows.append([f"Table {number} ({axis})" if family == "Kp" else "", family,
+                         f"{printed[family]:.5f} ({paper_rank[family]})",
+                         *(f"{scales[k]['Gamma'][family]:.5f} ({scales[k]['rank'][family]})" for k in ("m", "mm", "deng"))])
+        rows.append(["", "ranking", _ranking(paper_rank), *(_ranking(scales[k]["rank"]) for k in ("m", "mm", "deng"))])
+    md += [_markdown_table(rows, ["table", "family", "paper Gamma (rank)", "ours, x_j in m (rank)",
+                                  "ours, x_j in mm (rank)", "ours, Deng form (rank)"]), "",
+           "The paper's ranking Kd > Kp > Ki, and the order Fig. 7 tunes in, is that of Eq. 26 with x_j in metres; "
+           "it is a property of the unit as much as of the gains.", ""]
     rows = []
     paper = {"x": PAPER_SEQUENCE_X, "y": PAPER_SEQUENCE_Y}
     counters = {}
@@ -367,7 +417,8 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
     md += ["## Fig. 12: ACCTC under model uncertainty (grey-tuned gains)", "",
            _markdown_table(rows, ["controller model", "RMS e x [m]", "RMS e y [m]", "diverged"]), "",
            "![Fig. 12(a)](fig12a_acctc_x.png)", "![Fig. 12(b)](fig12b_acctc_y.png)",
-           "![Fig. 12(c)](fig12c_acctc_tip_path.png)", ""]
+           "![Fig. 12(c)](fig12c_acctc_tip_path.png)", "", NULL_SPACE_CAVEAT + " (The Monte Carlo below runs ACCTC "
+           "with and without it.)", ""]
 
     def rms_or_diverged(value):
         return "diverged" if value is None else f"{value:.5f}"
@@ -395,7 +446,7 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
             for name, s in results["vibration"].items()]
     md += ["## Fig. 10(c), simulated: base vibration after a 20 N, 10 ms push on the base", "",
            _markdown_table(rows, ["gains", "base RMS [mm]", "base peak [mm]"]), "",
-           "![Fig. 10(c)](fig10c_base_vibration.png)", ""]
+           "![Fig. 10(c)](fig10c_base_vibration.png)", "", NULL_SPACE_CAVEAT, ""]
     if extended:
         from oscarm.ship_deck import BASE_DAMPING, run_ship_deck, ship_deck_figures, ship_deck_markdown
 
