@@ -23,7 +23,7 @@ REPO = Path(__file__).resolve().parents[1]
 NEUTRAL = {"oscarm.errors", "oscarm.checks", "oscarm.manifest", "oscarm.experiment", "oscarm.records", "oscarm.machine",
            "oscarm.coordinates", "oscarm.stability"}
 BUILDING = {"oscarm", "oscarm.__main__", "oscarm.cli", "oscarm.generation", "oscarm.simulation", "oscarm.report",
-            "oscarm.verify", "oscarm.ship_deck"}
+            "oscarm.verify", "oscarm.ship_deck", "oscarm.rig"}
 STAGES = ("urdf", "symbolic", "runtime", "tuning")
 #: Which layers a layer may import.
 ALLOWED = {

@@ -19,6 +19,10 @@ FIGURES = ["fig5_tracking_error_x.png", "fig6_tracking_error_y.png", "fig8a_modi
            "fig8b_modification_y.png", "fig8c_tip_path.png", "fig12c_acctc_tip_path.png", "fig9a_zn_vs_grey_x.png",
            "fig9b_zn_vs_grey_y.png",
            "fig12a_acctc_x.png", "fig12b_acctc_y.png", "fig10c_base_vibration.png"]
+#: The paper's experiments on the emulated rig (oscarm.rig).
+RIG_FIGURES = ["fig10a_rig_x.png", "fig10b_rig_y.png", "fig10c_rig_base.png", "fig11a_rig_x.png", "fig11b_rig_y.png",
+               "fig11c_rig_base.png", "fig13a_rig_acctc_x.png", "fig13b_rig_acctc_y.png"]
+FIGURES += RIG_FIGURES
 #: Fig. 7, drawn as a flowchart (no axes).
 FLOWCHART = "fig7_flowchart.png"
 
@@ -113,6 +117,27 @@ def test_figures_have_the_expected_axes(report):
     for name in ("fig8c_tip_path.png", "fig12c_acctc_tip_path.png"):
         assert axes[name] == {"xlabel": "tip x [m]", "ylabel": "tip y [m]"}
     assert axes["fig10c_base_vibration.png"] == {"xlabel": "time [s]", "ylabel": "base from equilibrium [mm]"}
+    for name in RIG_FIGURES:
+        what = "base from equilibrium [mm]" if "base" in name else f"tip {'y' if '_y' in name else 'x'} [m]"
+        assert axes[name] == {"xlabel": "time [s]", "ylabel": what}, name
+
+
+def test_the_rig_section_is_labelled_simulated_and_equals_a_direct_run(report):
+    """Figs. 10, 11, 13 on the emulated rig: every assumption printed with its reason, every
+    caption says simulated, and the numbers are those of oscarm.rig.run_rig (seeded)."""
+    from oscarm.rig import load_rig, run_rig
+
+    results = json.loads((report / "results.json").read_text())
+    md = (report / "report.md").read_text()
+    section = md[md.index("## The paper's experiments, simulated on an emulated rig"):]
+    rig = load_rig()
+    for name, reason in rig.assumptions.items():
+        assert results["rig"]["assumptions"][name]["reason"] == reason and reason in section
+    for name in RIG_FIGURES:
+        caption = section[section.index(f"({name})"):].split("\n", 3)[2]
+        assert "emulated rig" in caption and caption.endswith("simulated.*"), name
+    direct = run_rig(quick=True)["summary"]
+    assert json.loads(json.dumps(direct, default=str)) == results["rig"]["summary"]
 
 
 def _html_references(html: str) -> tuple[list[dict], list[str], int]:

@@ -160,8 +160,10 @@ def modification_process(start=FIG7.start, axes=FIG7.axes, *, simulator: BoundLo
 
     Parameters
     ----------
-    start : (float, float, float)
-        Initial Kp, Kd, Ki, the same on every axis (the paper starts from (50, 60, 70)).
+    start : (float, float, float), or mapping of str to (float, float, float)
+        Initial Kp, Kd, Ki, the same on every axis (the paper starts from (50, 60, 70)), or one
+        triple per task axis by name (every axis of the simulator: an axis not tuned keeps its
+        own, e.g. the X gains while Y is tuned).
     axes : sequence of str
         Axes in tuning order (X first, then Y).
     simulator : BoundLoop
@@ -197,7 +199,14 @@ def modification_process(start=FIG7.start, axes=FIG7.axes, *, simulator: BoundLo
     if not (0 < lo < hi) or points < 2:
         raise InvalidValue("the search range must be 0 < low < high with at least 2 points")
     m = len(task_axes)
-    gains = {g: np.full(m, float(v)) for g, v in zip(GAIN_NAMES, start)}
+    if isinstance(start, Mapping):
+        missing = [a for a in task_axes if a not in start]
+        if missing or set(start) - set(task_axes):
+            raise InvalidValue(f"start needs one (Kp, Kd, Ki) per task axis ({', '.join(task_axes)}), got "
+                               f"{', '.join(start) or 'none'}")
+        gains = {g: np.array([float(start[a][k]) for a in task_axes]) for k, g in enumerate(GAIN_NAMES)}
+    else:
+        gains = {g: np.full(m, float(v)) for g, v in zip(GAIN_NAMES, start)}
     Gains.of(gains["Kp"], gains["Kd"], gains["Ki"], m).check()
     if order is None:
         order = {}

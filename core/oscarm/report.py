@@ -23,6 +23,7 @@ import numpy as np
 from oscarm.errors import InternalError
 from oscarm.experiment import DEFAULT_GAINS, TABLE_STEP, Experiment, Gains
 from oscarm.machine import cpu_name
+from oscarm.rig import run_rig
 from oscarm.runtime.output import check_output_folder, write_outputs
 from oscarm.simulation import Simulator, simulate
 from oscarm.tuning.gm11 import predict_families
@@ -141,6 +142,53 @@ NULL_SPACE_CAVEAT = ("Caveat: exact CCTC (Eq. 19) cancels K x and D xdot and act
                      "self-motion (the null space of J: base and arm moving together while the tip holds) is "
                      "undamped; the base motion shown depends on it, and rows with null-space damping "
                      "(K_n = 20, beyond the paper) show how much.")
+
+
+#: The emulated rig's figures (:mod:`oscarm.rig`): file, runs, task axis, what is drawn, caption.
+RIG_FIGURES = [
+    ("fig10a_rig_x.png", "fig10a", 0, "H", "Fig. 10(a), emulated rig: X tip response through the paper's printed X "
+                                           "sequence (Y at the start gains)"),
+    ("fig10b_rig_y.png", "fig10b", 1, "H", "Fig. 10(b), emulated rig: Y tip response through our Fig. 7 process run on "
+                                           "the rig (the paper prints no Y sequence; X at the printed final gains)"),
+    ("fig10c_rig_base.png", "fig10a", 0, "base", "Fig. 10(c), emulated rig: base vibration through the printed X sequence "
+                                                 "(a 20 N push at 1 s)"),
+    ("fig11a_rig_x.png", "fig11", 0, "H", "Fig. 11(a), emulated rig: X, grey PID (printed X, our Y) against Ziegler-Nichols"),
+    ("fig11b_rig_y.png", "fig11", 1, "H", "Fig. 11(b), emulated rig: Y, grey PID against Ziegler-Nichols"),
+    ("fig11c_rig_base.png", "fig11", 0, "base", "Fig. 11(c), emulated rig: base vibration, grey PID against Ziegler-Nichols"),
+    ("fig13a_rig_acctc_x.png", "fig13", 0, "H", "Fig. 13, emulated rig: X, grey PID with ACCTC (the rig file's model error)"),
+    ("fig13b_rig_acctc_y.png", "fig13", 1, "H", "Fig. 13, emulated rig: Y, grey PID with ACCTC"),
+]
+
+
+def rig_markdown(rig: dict) -> list[str]:
+    """The report's section on the emulated rig (results["rig"]): assumptions, tables, figures."""
+    rows = [[name, f"`{entry['value']}`", entry["reason"]] for name, entry in rig["assumptions"].items()]
+    md = ["## The paper's experiments, simulated on an emulated rig (Figs. 10, 11, 13)", "",
+          "The paper's Figs. 10, 11 and 13 are measurements on its rig, which it describes in words only. These are "
+          f"simulations of an emulated rig: the default model under the assumptions of `{rig['file']}` (oscarm.rig), "
+          "every one listed here with its reason. They are not the paper's data.", "",
+          _markdown_table(rows, ["value", "set to", "assumption"]), ""]
+
+    def table(fig: str, what: str) -> list[str]:
+        rows = []
+        for name, s in rig["summary"][fig].items():
+            cells = [s[a]["rms"] for a in ("x", "y")]
+            rows.append([name, *("diverged" if c is None else f"{c:.5f}" for c in cells),
+                         *("-" if s[a]["settling_time"] is None else f"{s[a]['settling_time']:.3f}" for a in ("x", "y")),
+                         "diverged" if s["base_rms"] is None else f"{s['base_rms'] * 1e3:.3f}"])
+        return [f"**{what}**", "", _markdown_table(rows, ["gains / controller", "RMS e x [m]", "RMS e y [m]",
+                                                          "settling x [s]", "settling y [s]", "base RMS [mm]"]), ""]
+
+    final = rig["final"]
+    md += table("fig10a", "Fig. 10(a, c): the paper's printed X sequence, run as printed")
+    md += table("fig10b", "Fig. 10(b): Y tuned by our Fig. 7 process on the emulated rig (not printed in the paper)")
+    md += [f"Grey PID on the rig: X (Kp, Kd, Ki) = ({final['x']['Kp']:g}, {final['x']['Kd']:g}, {final['x']['Ki']:g}) "
+           f"(printed), Y = ({final['y']['Kp']:.3g}, {final['y']['Kd']:.3g}, {final['y']['Ki']:.3g}) (ours).", ""]
+    md += table("fig11", "Fig. 11: grey PID against Ziegler-Nichols (Eq. 31) on the emulated rig")
+    md += table("fig13", "Fig. 13: grey PID with ACCTC (Eq. 20) on the emulated rig")
+    for name, _, _, _, caption in RIG_FIGURES:
+        md += [f"![{caption}]({name})", "", f"*{caption}; simulated.*", ""]
+    return md + [NULL_SPACE_CAVEAT, ""]
 
 
 def grey_scales(table) -> dict[str, dict[str, dict[str, float]]]:
@@ -279,6 +327,13 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
     }
     results["vibration"] = {name: r.summary() for name, r in vibration.items()}
 
+    say("Figs. 10, 11, 13: the paper's experiments on the emulated rig")
+    rig = run_rig(quick=quick, progress=say)
+    results["rig"] = {"assumptions": {name: {"value": value, "reason": rig["rig"].assumptions[name]}
+                                      for name, value in rig["rig"].values().items()},
+                      "file": rig["rig"].path.name, "summary": rig["summary"], "modification": rig["modification"],
+                      "final": rig["final"]}
+
     say("figures")
     step_runs = {}
     for a, axis in enumerate(("x", "y")):
@@ -317,6 +372,9 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
     fig("fig12a_acctc_x.png", lambda p: _response_figure(list(acctc.items()), 0, p))
     fig("fig12b_acctc_y.png", lambda p: _response_figure(list(acctc.items()), 1, p))
     fig("fig10c_base_vibration.png", lambda p: _response_figure(list(vibration.items()), 0, p, what="base"))
+    rig_runs = {name: list(by_label.items()) for name, by_label in rig["runs"].items()}
+    for name, runs, axis, what in RIG_FIGURES:
+        fig(name, lambda p, runs=runs, axis=axis, what=what: _response_figure(rig_runs[runs], axis, p, what=what))
 
     results["provenance"] = {
         "oscarm": __version__, "casadi": casadi.__version__, "pinocchio": pinocchio.__version__,
@@ -447,6 +505,7 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
     md += ["## Fig. 10(c), simulated: base vibration after a 20 N, 10 ms push on the base", "",
            _markdown_table(rows, ["gains", "base RMS [mm]", "base peak [mm]"]), "",
            "![Fig. 10(c)](fig10c_base_vibration.png)", "", NULL_SPACE_CAVEAT, ""]
+    md += rig_markdown(results["rig"])
     if extended:
         from oscarm.ship_deck import BASE_DAMPING, run_ship_deck, ship_deck_figures, ship_deck_markdown
 
