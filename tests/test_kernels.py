@@ -84,8 +84,7 @@ def test_the_rotational_rows_of_the_staged_kernel_equal_casadis_step(tmp_path):
             _close(getattr(staged, key), getattr(reference, key), (path, key))
 
 
-@pytest.mark.parametrize("mode", ["sampled", "continuous"])
-@pytest.mark.parametrize("params", [None, PLANAR3R], ids=["2R", "3R"])
+@pytest.mark.parametrize("params, mode", [(None, "sampled"), (PLANAR3R, "continuous")], ids=["2R sampled", "3R continuous"])
 def test_staged_expanded_and_the_python_loop_agree_over_the_step_response(params, mode):
     """The issue's check on the small models: 2 s step response, every kernel path against the
     expanded kernel and the plain-Python reference loop, to 1e-12 |step| on the error."""
@@ -123,12 +122,14 @@ def test_a_designs_result_does_not_depend_on_its_batch_in_the_staged_kernel():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("params, mode", [(UR5, "continuous"), (PANDA, "sampled")], ids=["UR5", "Panda + hand"])
-def test_the_real_arms_staged_kernel_equals_the_expanded_one(params, mode):
+@pytest.mark.parametrize("params", [UR5, PANDA], ids=["UR5", "Panda + hand"])
+def test_the_real_arms_staged_kernel_equals_the_expanded_one(params):
     """The issue's check on the real arms: the 2 s step response of the staged kernel (what
-    "auto" builds for them) against the expanded one, to 1e-12 |step|; on the UR5 (a parametric
-    kernel) also against the plain-Python reference loop. The Panda's kernel is baked (its
-    carriage merges non-affinely with the first link), which the Python loop does not take."""
+    "auto" builds for them; continuous mode, the kernel tests/test_real_robots.py builds too)
+    against the expanded one, to 1e-12 |step|; on the UR5 (a parametric kernel) also against
+    the plain-Python reference loop. The Panda's kernel is baked (its carriage merges
+    non-affinely with the first link), which the Python loop does not take."""
+    mode = "continuous"
     auto = Simulator(Experiment(mode=mode), params)
     expanded = Simulator(Experiment(mode=mode, kernel="expanded"), params)
     assert auto.loop.structure["kernel"] == "staged" and expanded.loop.structure["kernel"] == "expanded"

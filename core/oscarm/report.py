@@ -373,7 +373,7 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
     fig("fig12b_acctc_y.png", lambda p: _response_figure(list(acctc.items()), 1, p))
     fig("fig10c_base_vibration.png", lambda p: _response_figure(list(vibration.items()), 0, p, what="base"))
     rig_runs = {name: list(by_label.items()) for name, by_label in rig["runs"].items()}
-    for name, runs, axis, what in RIG_FIGURES:
+    for name, runs, axis, what, _ in RIG_FIGURES:
         fig(name, lambda p, runs=runs, axis=axis, what=what: _response_figure(rig_runs[runs], axis, p, what=what))
 
     results["provenance"] = {
