@@ -210,7 +210,8 @@ def test_the_kernel_carries_its_start_state_dynamics_and_layouts(simulator):
     expected = loop_layouts(3, 2, "cctc", True, len(loop.parameter_names))
     assert {k: v.to_json() for k, v in expected.items()} == manifest["closed_loop"]["layouts"]
     assert dict(loop.layouts) == expected
-    assert manifest["closed_loop"]["structure"] == EXPERIMENT.structural_key()
+    # Its structure is the experiment's, the kernel "auto" resolved to for this model (nq = 3).
+    assert manifest["closed_loop"]["structure"] == dict(EXPERIMENT.structural_key(), kernel="expanded")
     # The kernel's own tip equals the dynamics folder's.
     dynamics = load(__import__("oscarm").generate(simulator.description, parametric=True))
     q = np.array([0.01, 0.4, 1.1])

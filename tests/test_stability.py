@@ -155,6 +155,27 @@ def test_a_study_skips_and_flags_jury_unstable_designs(tmp_path):
     assert table["rms_x"][0] > 0 and table["rms_x"][1] is None
 
 
+def test_a_sweep_flags_jury_unstable_designs_in_its_grey_table(capsys):
+    """Kd = 2500 at 1 ms passes Eq. 22 and fails Jury's test: the sweep does not run it, its grey
+    table says so per design (discrete_stable, in the JSON of `oscarm sweep` too) and prints
+    "unstable" where the others have numbers."""
+    import json
+
+    from oscarm.simulation import Simulator
+    from oscarm.tuning.sweeps import sweep, table_markdown
+
+    table = sweep("x", simulator=Simulator(Experiment(horizon=0.05)),
+                  families={"Kd": ("Kd", (10.0, 20.0, 2500.0), {}), "Kp": ("Kp", (10.0, 20.0), {})})
+    designs = table.families["Kd"]
+    assert [d.discrete_stable for d in designs] == [True, True, False]
+    assert [d.diverged for d in designs] == [False, False, True] and np.isnan(designs[2].x_j)
+    assert [d.as_dict()["discrete_stable"] for d in table.families["Kp"]] == [True, True]
+    assert "| unstable |" in table_markdown(table)
+    code, out, err = run_cli(["sweep", "--json"], capsys)
+    assert code == 0, err
+    assert all(d["discrete_stable"] is True for ds in json.loads(out)["families"].values() for d in ds)
+
+
 @pytest.mark.parametrize("kp, kd, ki, T", [(40.0, 10.0, 0.01, 2e-5), (40.0, 10.0, 1e-4, 1e-4), (40.0, 10.0, 0.1, 5e-6)])
 def test_poles_crowding_one_are_decided_exactly(kp, kd, ki, T):
     """A small T^3 Ki puts P(1) below the float coefficients' rounding, where Jury's float table

@@ -14,7 +14,7 @@ from oscarm.simulation import Simulator
 from oscarm.tuning.sweeps import PAPER_X_J, sweep
 
 SWEEP_KEYS = {"families", "Gamma", "rank", "delta_min", "delta_max", "responses", "weights", "provenance"}
-DESIGN_KEYS = {"gains", "x_j", "x_i", "delta", "gamma", "diverged", "grade", "responses"}
+DESIGN_KEYS = {"gains", "x_j", "x_i", "delta", "gamma", "diverged", "grade", "responses", "discrete_stable"}
 
 
 @pytest.mark.parametrize("axis", ["x", "y"])

@@ -68,6 +68,10 @@ class Design:
     responses: Mapping[str, Mapping[str, float]] = FrozenDict()
     #: The design's grade g_j (its gamma with one response); NaN where diverged.
     grade: float = float("nan")
+    #: Whether its loop as simulated passes the stability test (Eq. 22, and Jury's when sampled:
+    #: :mod:`oscarm.stability`); a design that fails is not run and counts as diverged. None
+    #: where nothing tested it (grades of given measurements, ``oscarm gra``).
+    discrete_stable: bool | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "gains", FrozenDict(self.gains))
@@ -78,7 +82,7 @@ class Design:
         clean = finite_or_none
         return {"gains": dict(self.gains), "x_j": clean(self.x_j), "x_i": clean(self.x_i),
                 "delta": clean(self.delta), "gamma": clean(self.gamma), "diverged": self.diverged,
-                "grade": clean(self.grade),
+                "grade": clean(self.grade), "discrete_stable": self.discrete_stable,
                 "responses": {r: {k: clean(v) for k, v in d.items()} for r, d in self.responses.items()}}
 
 

@@ -147,7 +147,7 @@ def sweep(axis: str = "x", *, simulator: BoundLoop, families=TABLE_FAMILIES, zet
     GreyTable
         With each design's gains and ``diverged`` flag; designs that violate Eq. 22, or whose
         sampled loop fails Jury's test (:mod:`oscarm.stability`), are flagged as diverged
-        without being simulated.
+        without being simulated, and ``discrete_stable = False``.
     """
     responses, weights, form = grading(responses, weights, form)
     sim = simulator
@@ -173,6 +173,9 @@ def sweep(axis: str = "x", *, simulator: BoundLoop, families=TABLE_FAMILIES, zet
     else:
         table = grey_relational_grades({f: [row["rms"] for row in v] for f, v in values.items()}, designs, zeta=zeta,
                                        form=form, diverged=flags)
+    tested = iter(stable.tolist())
+    table = replace(table, families={f: tuple(replace(d, discrete_stable=next(tested)) for d in ds)
+                                     for f, ds in table.families.items()})
     return replace(table, provenance={
         "axis": axis, "experiment": {"reference": sim.experiment.reference, "step": list(sim.experiment.step),
                                      "horizon": sim.experiment.horizon, "T": sim.experiment.T,
@@ -265,8 +268,10 @@ def table_markdown(table: GreyTable, paper: Mapping[str, Sequence[float]] | None
     for family, designs in table.families.items():
         for k, d in enumerate(designs):
             gains = ", ".join(f"{g}={v:g}" for g, v in d.gains.items())
-            def fmt(v):
-                return "diverged" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.5f}"
+            def fmt(v, d=d):
+                if v is None or (isinstance(v, float) and not math.isfinite(v)):
+                    return "unstable" if d.discrete_stable is False else "diverged"
+                return f"{v:.5f}"
             row = f"| {family if k == 0 else ''} | {gains} | {fmt(d.x_j)} |"
             if paper:
                 diff = 100 * (d.x_j - paper[family][k]) / paper[family][k] if math.isfinite(d.x_j) else float("nan")
@@ -289,7 +294,8 @@ def _range_markdown(table: GreyTable) -> str:
         for k, d in enumerate(designs):
             gains = ", ".join(f"{g}={v:g}" for g, v in d.gains.items())
             cells = " | ".join(f"{fmt(d.responses[r]['value'])} | {fmt(d.responses[r]['gamma'])}" for r in table.responses)
-            row = f"| {family if k == 0 else ''} | {gains} | {cells} | {'diverged' if d.diverged else fmt(d.grade)} |"
+            bad = "unstable" if d.discrete_stable is False else "diverged"
+            row = f"| {family if k == 0 else ''} | {gains} | {cells} | {bad if d.diverged else fmt(d.grade)} |"
             row += f" {table.Gamma[family]:.5f} | {table.rank[family]} |" if k == 0 else " | |"
             lines.append(row)
     weights = ", ".join(f"{r} {w:.3g}" for r, w in zip(table.responses, table.weights))

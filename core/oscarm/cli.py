@@ -537,6 +537,7 @@ def cmd_tune(args) -> int:
 
     from oscarm.simulation import Simulator
     from oscarm.tuning.modification import (
+        FIG7,
         PAPER_SEQUENCE_X,
         PAPER_SEQUENCE_Y,
         ZN_HORIZON,
@@ -544,7 +545,8 @@ def cmd_tune(args) -> int:
         zn_comparison,
     )
 
-    start = _vector(args.start, "start")
+    # The process's start comes from the one definition the flowchart draws (FIG7).
+    start = _vector(args.start, "start") if args.start is not None else np.array(FIG7.start)
     if start.size != 3:
         raise InvalidValue(f"--start needs 3 values KP,KD,KI (got {start.size})")
     experiment = _experiment_of_config(args)
@@ -889,8 +891,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     tu = verbs.add_parser("tune", help="the Fig. 7 modification process: tune gains in grey-rank order")
     model_options(tu)
-    tu.add_argument("--start", default="50,60,70", metavar="KP,KD,KI",
-                    help="initial gains on every axis; default the paper's 50,60,70")
+    tu.add_argument("--start", metavar="KP,KD,KI",
+                    help="initial gains on every axis; default Fig. 7's start, the paper's 50,60,70")
     tu.add_argument("--axis", default="all", metavar="NAME[,NAME...]|all",
                     help="axes to tune, in order (both: all of two); default all")
     tu.add_argument("--config", metavar="FILE", help="experiment file (TOML [experiment])")
