@@ -181,6 +181,12 @@ def rig_markdown(rig: dict) -> list[str]:
 
     final = rig["final"]
     md += table("fig10a", "Fig. 10(a, c): the paper's printed X sequence, run as printed")
+    zeta = ", ".join(f"{kd / (2 * kp ** 0.5):.2g}" for kp, kd, _ in rig["assumptions"]["sequence_x"]["value"])
+    md += ["Under exact CCTC the X error obeys e'' + Kd e' + Kp e + Ki eps = 0 (Eq. 21), so the printed sequence's "
+           f"Kd = 1 leaves it lightly damped: Kd / (2 sqrt(Kp)), the damping ratio without Ki, is {zeta} along the "
+           "sequence, and the emulated rig rings for seconds where the paper reports its best tracking. The printed "
+           "gains are unlikely to be Eq. 18's in these units (the paper does not say which units its rig's gains "
+           "take); we run them as printed and say so.", ""]
     md += table("fig10b", "Fig. 10(b): Y tuned by our Fig. 7 process on the emulated rig (not printed in the paper)")
     md += [f"Grey PID on the rig: X (Kp, Kd, Ki) = ({final['x']['Kp']:g}, {final['x']['Kd']:g}, {final['x']['Ki']:g}) "
            f"(printed), Y = ({final['y']['Kp']:.3g}, {final['y']['Kd']:.3g}, {final['y']['Ki']:.3g}) (ours).", ""]
