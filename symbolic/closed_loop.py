@@ -272,8 +272,9 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
         ``"step"`` and ``"substep"`` (casadi.Function), and ``"stages"``: the staged kernel's
         parts by name (casadi.Function; ``templates/loop_staged.c`` composes them): ``"rhs"``
         (continuous mode: the state's derivative and the efforts at (s, t)), or ``"sample"``
-        (the efforts and the next state's controller part) and ``"accel"`` (the plant's
-        acceleration under held efforts), and ``"observe"`` (``obs`` given the efforts).
+        (the efforts, the next state's controller part and the plant's acceleration at the
+        sample's state under them) and ``"accel"`` (the plant's acceleration under held
+        efforts), and ``"observe"`` (``obs`` given the efforts).
     """
     description = symbolic.description
     nq, m, npar = description.nq, len(description.task_rows), len(symbolic.parameter_names)
@@ -508,7 +509,10 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
                                      [*names, "tau"], ["obs"])}
     if experiment.mode == "sampled":
         tau_s, s_ctrl = sample(q, v)
-        stages["sample"] = ca.Function("sample", inputs, [s_ctrl, tau_s], names, ["s_next", "tau"])
+        # The plant's first stage is at the sampled state itself: computed here, it shares the
+        # controller's kinematics (its sines and cosines at least) as in the expanded step.
+        stages["sample"] = ca.Function("sample", inputs, [s_ctrl, tau_s, accel(q, v, tau_s, t, "start")], names,
+                                       ["s_next", "tau", "vdot"])
         stages["accel"] = ca.Function("accel", [*inputs, tau_held], [accel(q, v, tau_held, t, "start")],
                                       [*names, "tau"], ["vdot"])
     else:

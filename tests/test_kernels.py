@@ -4,9 +4,10 @@ The staged kernel emits one RK4 stage's work once and calls it per stage
 (symbolic/templates/loop_staged.c); the expanded kernel emits the whole step. References:
 CasADi's own generated step (the reference path, which is the expanded step's code), the
 expanded kernel itself, and the plain-Python reference loop (runtime/reference_loop.py). The
-tolerance is the issue's, 1e-12 of the signal's scale, absolute: the two kernels round
-differently only where the expanded step's common subexpressions merged values across its
-parts (a product then used once more is not fused into a multiply-add).
+tolerance is the issue's, 1e-12 of the signal's scale, absolute: the two kernels compute the
+same operations, and round differently only where the expanded step's common subexpressions
+merged values across the parts the staged kernel emits apart (a product then used once more is
+not fused into a multiply-add; measured: the states bit for bit, the observed tip within an ulp).
 """
 
 from __future__ import annotations

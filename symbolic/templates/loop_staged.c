@@ -2,8 +2,8 @@
    kernel's RK4 (Experiment.kernel = "staged"). The expanded kernel emits the whole step (a
    sample's work and an RK4 sub-step: four stages' controller and plant) as one straight-line
    program; this one emits each stage's work once (osc_stage_*: the state's derivative in
-   continuous mode; the sample's controller and the plant's acceleration in sampled mode, and
-   the observations) and calls it from the RK4 below, so its code is a quarter to an eighth of
+   continuous mode; the sample's controller with the plant's first stage, and the plant's
+   acceleration, in sampled mode; and the observations) and calls it from the RK4 below, so its code is a quarter to an eighth of
    the expanded one's. The RK4 arithmetic is the expanded step's, operation for operation
    (h = dt / 2, stage states z = s + h k by fused multiply-adds, s + dt / 6 (k1 + 2 k2 + 2 k3 + k4)).
    A stage reads its excitation at exc's "start" slice: the middle and end stages get exc
@@ -21,9 +21,11 @@ static void osc_rk4_times@W@(const double* const* in, double* t_mid, double* t_e
 
 #if @SAMPLED@
 /* RK4 of the plant alone over dt from in[0] at in[1] with the efforts tau held: (q, v) of
-   s_out (its other entries untouched). c: the acceleration's hoisted values. */
-static void osc_rk4_held@W@(const double* const* in, const double* tau, double* restrict s_out, const double* restrict c) {
-  double z[OSC_NS * @W@], k1[OSC_NQ * @W@], k2[OSC_NQ * @W@], k3[OSC_NQ * @W@], k4[OSC_NQ * @W@];
+   s_out (its other entries untouched). c: the acceleration's hoisted values; first: the first
+   stage's acceleration if the caller has it (the step's sample computes it), else NULL. */
+static void osc_rk4_held@W@(const double* const* in, const double* tau, const double* first, double* restrict s_out,
+                            const double* restrict c) {
+  double z[OSC_NS * @W@], k1_own[OSC_NQ * @W@], k2[OSC_NQ * @W@], k3[OSC_NQ * @W@], k4[OSC_NQ * @W@];
   double v2[OSC_NQ * @W@], v3[OSC_NQ * @W@], t_mid[@W@], t_end[@W@], h[@W@], h6[@W@], dt[@W@];
   const double* a[4 + OSC_NIN];
   double* o[1];
@@ -38,8 +40,12 @@ static void osc_rk4_held@W@(const double* const* in, const double* tau, double* 
   for (j = 0; j < 3 + OSC_NIN; ++j) a[j] = in[j];
   a[3 + OSC_NIN] = tau;
   memcpy(z, s, sizeof(z));
-  o[0] = k1;
-  osc_stage_accel@W@(a, o, c);
+  const double* k1 = first;
+  if (!k1) {
+    o[0] = k1_own;
+    osc_stage_accel@W@(a, o, c);
+    k1 = k1_own;
+  }
   for (i = 0; i < OSC_NQ; ++i) {
 #pragma omp simd
     OSC_LANES(zq[i * @W@ + l] = OSCARM_FMA(h[l], sv[i * @W@ + l], sq[i * @W@ + l]);
@@ -77,17 +83,17 @@ static void oscarm_loop_soa@W@_invariant(const double* const* in, double* restri
   osc_stage_accel@W@_invariant(in, c + @C_ACCEL@ * @W@);
 }
 static void oscarm_loop_soa@W@(const double* const* in, double* const* out, const double* restrict c) {
-  double tau[OSC_NQ * @W@];
+  double tau[OSC_NQ * @W@], k1[OSC_NQ * @W@];
   const double* a[4 + OSC_NIN];
-  double* o[2];
+  double* o[3];
   int j;
   for (j = 0; j < 3 + OSC_NIN; ++j) a[j] = in[j];
   a[3 + OSC_NIN] = tau;
-  o[0] = out[0]; o[1] = tau;
+  o[0] = out[0]; o[1] = tau; o[2] = k1;
   osc_stage_sample@W@(in, o, c);
   o[0] = out[1];
   osc_stage_observe@W@(a, o, c + @C_OBSERVE@ * @W@);
-  osc_rk4_held@W@(in, tau, out[0], c + @C_ACCEL@ * @W@);
+  osc_rk4_held@W@(in, tau, k1, out[0], c + @C_ACCEL@ * @W@);
 }
 
 /* A further sub-step: the plant alone under the held efforts (the sub-step's last input); the
@@ -97,7 +103,7 @@ static void oscarm_loop_substep_soa@W@_invariant(const double* const* in, double
 }
 static void oscarm_loop_substep_soa@W@(const double* const* in, double* const* out, const double* restrict c) {
   memcpy(out[0], in[0], sizeof(double) * OSC_NS * @W@);
-  osc_rk4_held@W@(in, in[3 + OSC_NIN], out[0], c);
+  osc_rk4_held@W@(in, in[3 + OSC_NIN], NULL, out[0], c);
 }
 #else
 /* The step: RK4 of the whole state, the controller in every stage, and the observations at
