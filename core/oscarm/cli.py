@@ -835,7 +835,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="damp a passive base through the arm's null space [1/s]; default 0")
         p.add_argument("--kernel", metavar="auto|expanded|staged",
                        help="the closed-loop kernel's code: the whole step expanded, or each RK4 stage's work "
-                            "emitted once (builds several times faster); default auto (staged from nq = 5)")
+                            "emitted once (builds 1.7-3x faster); default auto (staged from nq = 4)")
 
     gen = verbs.add_parser("generate", help="generate and compile the model's code, or a closed-loop kernel (or reuse it)")
     model_options(gen)

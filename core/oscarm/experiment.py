@@ -42,10 +42,10 @@ PSEUDO_INVERSES = ("pinv", "dls", "dynamic")
 #: :func:`auto_kernel`.
 KERNELS = ("auto", "expanded", "staged")
 #: The rule of ``kernel = "auto"``: the staged kernel from this many coordinates on (nq), the
-#: expanded one below (BENCHMARKS.md, "The staged kernel": at nq = 3 and 4 the expanded step is
-#: the faster and builds in seconds; from a real arm on, the staged one builds several times
-#: faster and runs as fast).
-STAGED_FROM_NQ = 5
+#: expanded one below (BENCHMARKS.md, "The staged kernel"): the paper's 2R (nq = 3) keeps the
+#: expanded step, its results as they always were and its small step a few per cent faster;
+#: from nq = 4 on the staged kernel compiles 1.7-3x faster and runs within noise of it.
+STAGED_FROM_NQ = 4
 
 
 def auto_kernel(nq: int) -> str:
