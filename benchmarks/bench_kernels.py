@@ -15,14 +15,24 @@ checked against our trajectory to 1e-9).
 
 from __future__ import annotations
 
-import os
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 from bench_closed_loop import machine_instructions
-from bench_real_arms import BATCH, N_STEPS, REPEATS, THREADS, _best, _stiffness_damping, cpp_pinocchio, models
+from bench_real_arms import (
+    BATCH,
+    N_STEPS,
+    REPEATS,
+    THREADS,
+    _best,
+    _stiffness_damping,
+    cpp_pinocchio,
+    generated_root,
+    model_table,
+    models,
+)
 
 KERNELS = ("expanded", "staged")
 
@@ -38,11 +48,10 @@ def _step_instructions(library: Path, kernel: str, lanes: int) -> int | None:
     return own + 4 * stage + observe + rk4
 
 
-def _kernel(params, kernel: str, root: Path) -> dict:
+def _kernel(params, kernel: str) -> dict:
     from oscarm.experiment import Experiment, Gains
     from oscarm.simulation import Simulator
 
-    os.environ["OSCARM_GENERATED_DIR"] = str(root)
     started = time.perf_counter()
     sim = Simulator(Experiment(mode="continuous", kernel=kernel), params=params)
     generated = time.perf_counter() - started
@@ -70,42 +79,33 @@ def run() -> dict:
     from oscarm.experiment import Gains
 
     results = {}
-    previous = os.environ.get("OSCARM_GENERATED_DIR")
-    try:
-        with tempfile.TemporaryDirectory() as tmp:
-            folder = Path(tmp) / "models"
-            folder.mkdir()
-            for i, (label, params) in enumerate(models(folder)):
-                row = {kernel: _kernel(params, kernel, Path(tmp) / f"{i}-{kernel}") for kernel in KERNELS}
-                staged = row["staged"]
-                sim, prep = staged["sim"], staged["prep"]
-                first = sim.run(Gains.of(staged["Kp"][:1], staged["Kd"][:1], 0.0))
-                s0 = prep["s0"][0]
-                Hd = prep["H0"][0] + prep["inputs"]["ref"][sim.loop.layouts["ref"].slices()["step"]]
-                K, D = _stiffness_damping(sim.description)
-                cpp = cpp_pinocchio(sim.description, s0, Hd, K, D, staged["Kp"], staged["Kd"], first.q[0])
-                expanded_first = row["expanded"]["sim"].run(Gains.of(staged["Kp"][:1], staged["Kd"][:1], 0.0))
-                entry = {kernel: {k: v for k, v in r.items() if k not in ("sim", "Kp", "Kd", "prep")}
-                         for kernel, r in row.items()}
-                entry.update(nq=sim.description.nq, cpp_one_steps_per_s=N_STEPS / cpp["one_trajectory_s"],
-                             cpp_batch_steps_per_s=BATCH * N_STEPS / cpp["batch_s"],
-                             kernels_max_abs_difference=float(np.abs(first.q - expanded_first.q).max()))
-                results[label] = entry
-    finally:
-        if previous is None:
-            os.environ.pop("OSCARM_GENERATED_DIR", None)
-        else:
-            os.environ["OSCARM_GENERATED_DIR"] = previous
+    with tempfile.TemporaryDirectory() as tmp, generated_root() as set_root:
+        folder = Path(tmp) / "models"
+        folder.mkdir()
+        for i, (label, params) in enumerate(models(folder)):
+            row = {}
+            for kernel in KERNELS:
+                set_root(Path(tmp) / f"{i}-{kernel}")
+                row[kernel] = _kernel(params, kernel)
+            staged = row["staged"]
+            sim, prep = staged["sim"], staged["prep"]
+            first = sim.run(Gains.of(staged["Kp"][:1], staged["Kd"][:1], 0.0))
+            s0 = prep["s0"][0]
+            Hd = prep["H0"][0] + prep["inputs"]["ref"][sim.loop.layouts["ref"].slices()["step"]]
+            K, D = _stiffness_damping(sim.description)
+            cpp = cpp_pinocchio(sim.description, s0, Hd, K, D, staged["Kp"], staged["Kd"], first.q[0])
+            expanded_first = row["expanded"]["sim"].run(Gains.of(staged["Kp"][:1], staged["Kd"][:1], 0.0))
+            entry = {kernel: {k: v for k, v in r.items() if k not in ("sim", "Kp", "Kd", "prep")}
+                     for kernel, r in row.items()}
+            entry.update(nq=sim.description.nq, cpp_one_steps_per_s=N_STEPS / cpp["one_trajectory_s"],
+                         cpp_batch_steps_per_s=BATCH * N_STEPS / cpp["batch_s"],
+                         kernels_max_abs_difference=float(np.abs(first.q - expanded_first.q).max()))
+            results[label] = entry
     return results
 
 
 def markdown(r: dict) -> str:
-    labels = list(r)
-    head = "| | " + " | ".join(f"{label} (nq = {r[label]['nq']})" for label in labels) + " |"
-    rule = "|---|" + "---:|" * len(labels)
-
-    def row(name, fmt):
-        return f"| {name} | " + " | ".join(fmt(r[label]) for label in labels) + " |"
+    head, rule, row = model_table(r, lambda e: e["nq"])
 
     def ratio(e, key):
         return e["staged"][key] / e["expanded"][key]

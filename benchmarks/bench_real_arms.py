@@ -33,6 +33,7 @@ Per model:
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -329,38 +330,53 @@ def closed_loop(params: Path | None) -> dict:
     }
 
 
+@contextlib.contextmanager
+def generated_root():
+    """Set ``OSCARM_GENERATED_DIR`` as the benchmark goes (``set(path)``), restored at the end."""
+    previous = os.environ.get("OSCARM_GENERATED_DIR")
+
+    def set_root(path: Path) -> None:
+        os.environ["OSCARM_GENERATED_DIR"] = str(path)
+
+    try:
+        yield set_root
+    finally:
+        if previous is None:
+            os.environ.pop("OSCARM_GENERATED_DIR", None)
+        else:
+            os.environ["OSCARM_GENERATED_DIR"] = previous
+
+
+def model_table(r: dict, nq):
+    """The header, rule and row maker of a table with one column per model of ``r``."""
+    labels = list(r)
+    head = "| | " + " | ".join(f"{label} (nq = {nq(r[label])})" for label in labels) + " |"
+
+    def row(name, fmt):
+        return f"| {name} | " + " | ".join(fmt(r[label]) for label in labels) + " |"
+
+    return head, "|---|" + "---:|" * len(labels), row
+
+
 def run() -> dict:
     results = {}
-    with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory() as tmp, generated_root() as set_root:
         folder, root = Path(tmp) / "models", Path(tmp) / "generated"
         folder.mkdir()
         peer_executable()
-        previous = os.environ.get("OSCARM_GENERATED_DIR")
-        os.environ["OSCARM_GENERATED_DIR"] = str(root)
-        try:
-            for i, (label, params) in enumerate(models(folder)):
-                # Timed from an empty folder, then reused by the speed measurements.
-                os.environ["OSCARM_GENERATED_DIR"] = str(root / str(i))
-                entry = {"generation": generation(params, root / str(i))}
-                entry.update(closed_loop(params))
-                entry.update(lean_call(params, entry.pop("q0")))
-                results[label] = entry
-                print(f"real arms: {label} done", file=sys.stderr, flush=True)
-        finally:
-            if previous is None:
-                os.environ.pop("OSCARM_GENERATED_DIR", None)
-            else:
-                os.environ["OSCARM_GENERATED_DIR"] = previous
+        for i, (label, params) in enumerate(models(folder)):
+            # Timed from an empty folder, then reused by the speed measurements.
+            set_root(root / str(i))
+            entry = {"generation": generation(params, root / str(i))}
+            entry.update(closed_loop(params))
+            entry.update(lean_call(params, entry.pop("q0")))
+            results[label] = entry
+            print(f"real arms: {label} done", file=sys.stderr, flush=True)
     return results
 
 
 def markdown(r: dict) -> str:
-    labels = list(r)
-    head = "| | " + " | ".join(f"{label} (nq = {r[label]['generation']['nq']})" for label in labels) + " |"
-    rule = "|---|" + "---:|" * len(labels)
-
-    def row(name, fmt):
-        return f"| {name} | " + " | ".join(fmt(r[label]) for label in labels) + " |"
+    head, rule, row = model_table(r, lambda e: e["generation"]["nq"])
 
     g = lambda e: e["generation"]  # noqa: E731
     lines = ["**Generation** (fresh process, empty generated folder)", "", head, rule,

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import math
 import os
-import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Mapping
@@ -216,10 +215,7 @@ def parse_parameters(text: str, path: Path) -> ParameterSet:
     table or key is refused with the nearest valid name.
     """
     where = str(path)
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise InvalidValue(f"{where}: invalid TOML: {exc}") from None
+    data = checks.parse_toml(text, where)
 
     checks.refuse_unknown(data, TABLES, "table", where)
     model = _table(data, "model", where)

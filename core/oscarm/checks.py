@@ -16,6 +16,7 @@ import math
 import numbers
 import os
 import re
+import tomllib
 from pathlib import Path
 from typing import Iterable, Sequence
 
@@ -168,3 +169,11 @@ def in_kind_range(value: float, kind: str, what: str) -> float:
         if value < lower or (value == lower and not inclusive):
             raise InvalidValue(f"{what}: a {kind} must be {'>=' if inclusive else '>'} {lower:g} (got {value:g})")
     return value
+
+
+def parse_toml(text: str, where: str) -> dict:
+    """The tables of a TOML document; :class:`InvalidValue` naming ``where`` for invalid TOML."""
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise InvalidValue(f"{where}: invalid TOML: {exc}") from None

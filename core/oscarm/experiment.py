@@ -16,7 +16,6 @@ Units are SI throughout: metres, radians, seconds, newtons.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Mapping
@@ -739,11 +738,7 @@ def load_experiment(path: str | Path) -> tuple[Experiment, dict]:
         The experiment and the raw ``[gains]`` table (``Kp``, ``Kd``, ``Ki``: per-axis lists).
     """
     path = Path(path)
-    text = checks.read_text(path, "experiment file")
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise InvalidValue(f"{path}: invalid TOML: {exc}") from None
+    data = checks.parse_toml(checks.read_text(path, "experiment file"), str(path))
     checks.refuse_unknown(data, ("experiment", "gains"), "table", str(path))
     for table in ("experiment", "gains"):
         if not isinstance(data.get(table, {}), Mapping):

@@ -19,7 +19,6 @@ runs them with ACCTC (Eq. 20) under the file's model error.
 
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Mapping
@@ -66,7 +65,7 @@ class EmulatedRig:
 
     def values(self) -> dict[str, object]:
         """Every value the file sets, by field name (the experiment's fields and the rig's)."""
-        data = tomllib.loads(self.path.read_text())
+        data = checks.parse_toml(checks.read_text(self.path, "rig file"), str(self.path))
         return {**data["experiment"], **{name: data["rig"][name] for name in _RIG_FIELDS}}
 
 
@@ -86,11 +85,7 @@ def load_rig(path: str | Path = RIG_FILE) -> EmulatedRig:
         without a reason in ``[assumptions]`` or a reason for no value.
     """
     path = Path(path)
-    text = checks.read_text(path, "rig file")
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise InvalidValue(f"{path}: invalid TOML: {exc}") from None
+    data = checks.parse_toml(checks.read_text(path, "rig file"), str(path))
     checks.refuse_unknown(data, ("experiment", "rig", "assumptions"), "table", str(path))
     rig = data.get("rig", {})
     checks.refuse_unknown(rig, _RIG_FIELDS, "field in [rig]", str(path))
