@@ -689,8 +689,9 @@ class ClosedLoop:
         return Excitation(experiment, base)
 
     def _prepare(self, experiment: Experiment, p_plant: np.ndarray) -> dict:
-        """Initial state, reference and configuration for each plant parameter set (cached)."""
-        key = (experiment, p_plant.tobytes())
+        """Initial state, reference and configuration for each plant parameter set (cached; a
+        CSV excitation is read again when its file has changed since)."""
+        key = (experiment, p_plant.tobytes(), _file_state(experiment.disturbance_file))
         cached = self._prepared  # read once: another thread may replace it
         if cached and cached[0] == key:
             return cached[1]
@@ -1116,6 +1117,17 @@ class BoundLoop:
         if p_plant is None and self.loop.parametric:
             p_plant = self.p_plant
         return self.loop.run(gains, self.experiment, p_plant=p_plant, **options)
+
+
+def _file_state(path) -> tuple | None:
+    """What tells an edited file from the one read before: size, modification time, inode."""
+    if not path:
+        return None
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None  # reading it will say what is wrong
+    return st.st_size, st.st_mtime_ns, st.st_ino
 
 
 def load_closed_loop(folder) -> ClosedLoop:

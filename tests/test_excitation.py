@@ -79,6 +79,21 @@ def test_a_csv_sampled_at_the_stage_times_reproduces_the_closed_form(tmp_path, k
                                             "sha256": hashlib.sha256(Path(path).read_bytes()).hexdigest()}
 
 
+def test_an_edited_csv_is_read_again_by_the_same_simulator(tmp_path):
+    """The prepared inputs are cached per experiment; a CSV edited between two runs of one
+    Simulator is read again (results and provenance of the new data, as a fresh Simulator gives)."""
+    experiment = Experiment(horizon=0.2, disturbance="force", disturbance_file=str(tmp_path / "push.csv"))
+    _write_csv(tmp_path / "push.csv", "N", [(0.0, "x_b", 0.0), (0.1, "x_b", 5.0), (0.3, "x_b", 0.0)])
+    sim = Simulator(experiment)
+    first = sim.run()
+    _write_csv(tmp_path / "push.csv", "N", [(0.0, "x_b", 0.0), (0.1, "x_b", -8.0), (0.25, "x_b", 1.0), (0.3, "x_b", 0.0)])
+    second, fresh = sim.run(), Simulator(experiment).run()
+    np.testing.assert_array_equal(second.q, fresh.q)
+    assert second.provenance["excitation"]["sha256"] == fresh.provenance["excitation"]["sha256"]
+    assert second.provenance["excitation"]["sha256"] != first.provenance["excitation"]["sha256"]
+    assert np.abs(second.q - first.q).max() > 1e-6
+
+
 def test_an_anchors_rate_is_its_segments_slope(tmp_path):
     """Knots (0, 0), (1, 2), (3, 1): the anchor is the broken line through them, its rate each
     segment's slope (2, then -0.5), taken from the segment that starts at a knot."""
