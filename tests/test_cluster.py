@@ -80,11 +80,15 @@ def dask_cluster(tmp: Path, n_workers: int = 2, env: dict | None = None):
             time.sleep(0.1)
         address = json.loads(file.read_text())["address"]
         for i in range(n_workers):
+            # Each worker in a folder of its own, as on another machine: the client's relative
+            # paths do not reach its files.
+            home = tmp / f"worker{i}-home"
+            home.mkdir(exist_ok=True)
             worker_env = {**os.environ, "OSCARM_GENERATED_DIR": str(tmp / f"worker{i}"), **(env or {})}
             with open(tmp / f"worker{i}.log", "w") as log:
                 procs.append(subprocess.Popen([DASK, "worker", address, "--nthreads", "1", "--no-dashboard",
                                                "--host", "127.0.0.1", "--name", f"w{i}"], env=worker_env, stdout=log,
-                                              stderr=subprocess.STDOUT, start_new_session=True))
+                                              stderr=subprocess.STDOUT, start_new_session=True, cwd=home))
         with Client(address, timeout="20s") as client:
             client.wait_for_workers(n_workers, timeout=30)
         yield address, procs[1:]
@@ -125,6 +129,23 @@ def test_a_remote_cluster_without_a_shared_folder_gives_the_local_rows_bit_for_b
         manifest = read_manifest(folder)
         assert FOLDER_NAME.match(folder.name)["built"] and folder.name.endswith(build_key_id(manifest["build_key"]))
         assert manifest["source_hash"] == source_hash and manifest["build_key"] == sim.loop.manifest["build_key"]
+
+
+@pytest.mark.slow
+def test_a_csv_excitation_reaches_workers_that_cannot_see_the_clients_files(tmp_path, monkeypatch):
+    """The base pushed by a CSV the client names by a relative path: remote workers (each in a
+    folder of its own) get its bytes with the chunks; their rows equal the local ones bit for bit,
+    and differ from the same study without the push."""
+    monkeypatch.chdir(tmp_path)
+    Path("push.csv").write_text("t [s],joint,value [N]\n0.0,x_b,0.0\n0.1,x_b,6.0\n0.2,x_b,-3.0\n0.5,x_b,0.0\n")
+    pushed = Simulator(Experiment(horizon=0.5, disturbance="force", disturbance_file="push.csv"))
+    study = dict(samples=40, spread=0.2, seed=5, chunk=20)
+    local = montecarlo(**study, simulator=pushed, out=tmp_path / "local")
+    with dask_cluster(tmp_path) as (address, _):
+        remote = montecarlo(**study, simulator=pushed, out=tmp_path / "remote", scheduler=address, timeout=20)
+    _assert_identical(_columns(remote.out), _columns(local.out))
+    calm = montecarlo(**study, simulator=Simulator(Experiment(horizon=0.5)), out=tmp_path / "calm")
+    assert np.nanmax(np.abs(_columns(calm.out)["base_rms"] - _columns(local.out)["base_rms"])) > 1e-3
 
 
 @pytest.mark.slow

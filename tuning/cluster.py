@@ -21,14 +21,20 @@ results whatever the study's size, and only the client writes them.
 
 from __future__ import annotations
 
+import hashlib
 import math
+import os
 import re
+import tempfile
 import time
 from contextlib import contextmanager
+from dataclasses import replace
+from pathlib import Path
 from typing import Callable, Iterator
 
 import numpy as np
 
+from oscarm.checks import read_bytes
 from oscarm.errors import FileProblem, InvalidValue, OscarmError
 
 #: A Dask scheduler's address as --scheduler takes it.
@@ -75,6 +81,8 @@ def dask_client(workers: int | None, scheduler: str | None, timeout: float) -> I
 
 #: Each worker process's loaded kernels, by source_hash (a kernel is built and loaded once per process).
 _WORKER_KERNELS: dict = {}
+#: The files clients sent to this worker process, by SHA-256 of their content.
+_WORKER_FILES: dict = {}
 
 
 def _worker_name() -> str:
@@ -115,8 +123,27 @@ def worker_threads() -> int:
     return max(1, state.nthreads // max(1, len(state.executing)))
 
 
-def _worker_chunk(run_chunk: Callable, source, experiment, p_plant, plan, start: int, stop: int) -> dict:
+def worker_file(name: str, data: bytes) -> Path:
+    """A file the client sent (a CSV excitation), written once per content into this process's
+    temporary folder: a worker needs no copy of the client's files nor a shared filesystem."""
+    digest = hashlib.sha256(data).hexdigest()
+    path = _WORKER_FILES.get(digest)
+    if path is None:
+        folder = Path(tempfile.gettempdir()) / f"oscarm-worker-{os.getpid()}" / digest[:16]
+        folder.mkdir(parents=True, exist_ok=True)
+        path = folder / Path(name).name
+        partial = path.with_name(path.name + ".partial")
+        partial.write_bytes(data)
+        os.replace(partial, path)
+        _WORKER_FILES[digest] = path
+    return path
+
+
+def _worker_chunk(run_chunk: Callable, source, experiment, p_plant, plan, start: int, stop: int,
+                  data_file: tuple[str, bytes] | None = None) -> dict:
     loop = worker_kernel(source)
+    if data_file is not None:
+        experiment = replace(experiment, disturbance_file=str(worker_file(*data_file)))
     return run_chunk(plan, loop.bind(experiment, p_plant), start, stop, nthreads=worker_threads())
 
 
@@ -155,8 +182,14 @@ def chunks_on_dask(run_chunk: Callable, plan, simulator, todo: list[int], chunk:
 
     source = pack_source(simulator.loop.folder)
     experiment, p_plant = simulator.experiment, np.asarray(simulator.p_plant)
+    # A CSV excitation travels with the chunks, as the kernel's sources do (workers may not see
+    # the client's files): its bytes, read once here, checked when a worker reads them.
+    data_file = None
+    if experiment.disturbance_file:
+        data_file = (Path(experiment.disturbance_file).name, read_bytes(experiment.disturbance_file, "excitation file"))
     with dask_client(workers, scheduler, timeout) as client:
         shared = client.scatter(source, broadcast=True)
+        shared_file = client.scatter(data_file, broadcast=True) if data_file is not None else None
         pending, first_design = iter(todo), {}
         running = as_completed()
         threads = {"count": 1, "read": -math.inf}
@@ -176,7 +209,7 @@ def chunks_on_dask(run_chunk: Callable, plan, simulator, todo: list[int], chunk:
                 if start is None:
                     return
                 future = client.submit(_worker_chunk, run_chunk, shared, experiment, p_plant, plan, start,
-                                       min(start + chunk, plan.designs), pure=False)
+                                       min(start + chunk, plan.designs), shared_file, pure=False)
                 first_design[future.key] = start
                 running.add(future)
 
@@ -194,4 +227,4 @@ def chunks_on_dask(run_chunk: Callable, plan, simulator, todo: list[int], chunk:
 
 
 __all__ = ["IN_FLIGHT_PER_THREAD", "SCHEDULER_ADDRESS", "check_scheduler", "chunks_on_dask", "dask_client",
-           "worker_kernel", "worker_threads"]
+           "worker_file", "worker_kernel", "worker_threads"]

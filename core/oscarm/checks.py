@@ -118,6 +118,15 @@ def model_name(raw: object, what: str = "model name") -> str:
     return name
 
 
+def read_bytes(path: str | Path, what: str) -> bytes:
+    """A file's bytes; :class:`~oscarm.errors.MissingFile` or :class:`~oscarm.errors.FileProblem`
+    naming ``what`` where it cannot be read."""
+    try:
+        return Path(path).read_bytes()
+    except OSError as exc:
+        raise file_problem(exc, f"cannot read {what}") from None
+
+
 def read_text(path: str | Path, what: str) -> str:
     """The text of a UTF-8 file (a leading byte-order mark, as Excel writes, is dropped).
 
@@ -125,10 +134,7 @@ def read_text(path: str | Path, what: str) -> str:
     that cannot be read and :class:`InvalidValue` for one that is not UTF-8, naming ``what``.
     """
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise file_problem(exc, f"cannot read {what}") from None
+    data = read_bytes(path, what)
     try:
         return data.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
