@@ -306,8 +306,9 @@ def task_start(model: CompiledModel, task_axes, q0: np.ndarray, p: np.ndarray, R
     return H0, R0
 
 
-def static_equilibrium(model: CompiledModel, q: np.ndarray, p: np.ndarray, bases) -> np.ndarray:
-    """Base coordinates where the springs hold the weight: K q + g(q) = 0 along the base joints.
+def static_equilibrium(model: CompiledModel, q: np.ndarray, p: np.ndarray, bases, load: np.ndarray | None = None,
+                       ) -> np.ndarray:
+    """Base coordinates where the springs hold the weight: K q + g(q) = load along the base joints.
 
     Newton's method on the base coordinates alone, the arm joints fixed, with the stiffness of
     the potential K_bb + dg_b/dq_b (the weight's part by forward differences); refused in one
@@ -324,6 +325,10 @@ def static_equilibrium(model: CompiledModel, q: np.ndarray, p: np.ndarray, bases
         Parameter set per configuration.
     bases : int or sequence of int
         The base coordinates.
+    load : ndarray, shape (nb,), optional
+        A generalised force on the base joints besides the weight (N, N m): a streamed
+        excitation's at t = 0, its forces plus its springs' pull toward their displaced
+        anchors K x_a (:meth:`ClosedLoop._prepare`). Default none.
 
     Returns
     -------
@@ -341,9 +346,11 @@ def static_equilibrium(model: CompiledModel, q: np.ndarray, p: np.ndarray, bases
     def gravity(q):
         return model.g(q, p=p) if model.parametric else model.g(q)
 
+    extra = np.zeros(len(bases)) if load is None else np.asarray(load, dtype=float)
+
     def residual_of(q):
         g = gravity(q)
-        return np.einsum("nij,nj->ni", K, q)[:, bases] + g[:, bases], g
+        return np.einsum("nij,nj->ni", K, q)[:, bases] + g[:, bases] - extra, g
 
     def stiffness_at(q, g):
         """The potential's stiffness K_bb + dg_b/dq_b, the weight's part by forward differences
@@ -704,8 +711,20 @@ class ClosedLoop:
             q0[self.joint_names.index(joint)] = value
         rows = p_plant.shape[0]
         q0 = np.repeat(q0[None, :], rows, axis=0)
-        x_eq = static_equilibrium(model, q0, p_plant, bases)  # (rows, nb)
-        q0[:, bases] = x_eq + self.base_vector(experiment.initial_base_offset)
+        x_eq = static_equilibrium(model, q0, p_plant, bases)  # (rows, nb): what base motion is measured from
+        excitation = self.excitation(experiment, p_plant[0])
+        # The base starts at rest where its springs hold it at t = 0: under a streamed
+        # excitation's forces and toward its anchors' positions then (a sea's anchors start
+        # displaced), so that the run begins without a jolt the data do not hold.
+        start = x_eq
+        if excitation:
+            channels = excitation.at(0.0)
+            nb = len(bases)
+            K0 = _reference_call(model, "K", p_plant[:1])[0][np.ix_(bases, bases)]
+            load = channels[:nb] + K0 @ channels[nb:2 * nb]
+            if np.any(load != 0):
+                start = static_equilibrium(model, q0, p_plant, bases, load)
+        q0[:, bases] = start + self.base_vector(experiment.initial_base_offset)
         for k, base in enumerate(bases):
             lo, hi = self.lower[base], self.upper[base]
             outside = ~((np.isnan(lo) | (q0[:, base] >= lo)) & (np.isnan(hi) | (q0[:, base] <= hi)))
@@ -740,7 +759,6 @@ class ClosedLoop:
             w = experiment.noise_std * rng.standard_normal((N + 1, self.layouts["w"].size))
         else:
             w = np.zeros((1, self.layouts["w"].size))
-        excitation = self.excitation(experiment, p_plant[0])
         exc = excitation_stream(excitation, experiment) if excitation else np.zeros((1, 0))
         one = rows == 1
         prepared = {

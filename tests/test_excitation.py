@@ -377,3 +377,26 @@ def test_feedforward_the_controller_would_ignore_is_refused_before_a_build(tmp_p
     with pytest.raises(InvalidValue, match="with neither, the controller would ignore it") as info:
         Simulator(experiment)
     assert "\n" not in str(info.value) and not any(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("kind", ["anchor", "force"])
+def test_the_base_starts_where_its_spring_holds_it_at_t_0(tmp_path, kind):
+    """An anchor 4 mm up (or a 5 N push) from t = 0 on: the slider starts at rest at the
+    equilibrium the spring holds then, x_eq + x_a(0) (x_eq + f(0) / Kb), not at x_eq with a jolt;
+    the base's displacement is still reported from x_eq."""
+    value, unit = (0.004, "m") if kind == "anchor" else (5.0, "N")
+    path = _write_csv(tmp_path / "start.csv", unit, [(0.0, "x_b", value), (1.0, "x_b", value)])
+    sim = Simulator(Experiment(horizon=0.2, disturbance=kind, disturbance_file=path))
+    result = sim.run()
+    base = result.joint_names.index("x_b")
+    Kb = sim.description.params.values()["Kb"]
+    shift = value if kind == "anchor" else value / Kb
+    assert abs(result.q[0, 0, base] - result.x_eq[0] - shift) <= 1e-12
+    assert result.v[0, 0, base] == 0.0
+    assert abs(result.base[0, 0] - shift) <= 1e-12
+    # K (x - x_a) + g = f there, to Newton's tolerance (the weight read from the compiled g).
+    model = sim.loop.model
+    q0, p = result.q[0, 0], sim.p_plant
+    K, g = model.K(p=p), model.g(q0, p=p)
+    anchor, force = (value, 0.0) if kind == "anchor" else (0.0, value)
+    assert abs(K[base, base] * (q0[base] - anchor) + g[base] - force) <= 1e-9 * abs(g[base])

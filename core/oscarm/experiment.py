@@ -165,7 +165,10 @@ class Experiment:
         Start angles (rad) or positions (m) of arm joints by name. Empty (the default): the
         parameter file's ``[initial]`` table, then an automatic regular pose for the joints
         neither names (:meth:`oscarm.runtime.ClosedLoop.start_pose`). The base always starts at
-        static equilibrium. Stored read-only (a :class:`~oscarm.records.FrozenDict`), as is
+        rest at static equilibrium (plus ``initial_base_offset``): K x + g(x) = 0, or under a
+        streamed excitation K (x - x_a(0)) + g(x) = f(0), held by its springs toward the
+        anchors' start positions and under its forces at t = 0 (base motion is still measured
+        from the equilibrium without them). Stored read-only (a :class:`~oscarm.records.FrozenDict`), as is
         ``model_error``.
     pseudo_inverse : {"pinv", "dls", "dynamic"}
         ``"pinv"``: J+ = J^T (J J^T)^-1 (Eq. 13). ``"dls"``: damped least squares
