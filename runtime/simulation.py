@@ -325,7 +325,7 @@ def static_equilibrium(model: CompiledModel, q: np.ndarray, p: np.ndarray, bases
         Parameter set per configuration.
     bases : int or sequence of int
         The base coordinates.
-    load : ndarray, shape (nb,), optional
+    load : ndarray, shape (nb,) or (n, nb), optional
         A generalised force on the base joints besides the weight (N, N m): a streamed
         excitation's at t = 0, its forces plus its springs' pull toward their displaced
         anchors K x_a (:meth:`ClosedLoop._prepare`). Default none.
@@ -720,9 +720,9 @@ class ClosedLoop:
         if excitation:
             channels = excitation.at(0.0)
             nb = len(bases)
-            K0 = _reference_call(model, "K", p_plant[:1])[0][np.ix_(bases, bases)]
-            load = channels[:nb] + K0 @ channels[nb:2 * nb]
-            if np.any(load != 0):
+            if np.any(channels[:2 * nb] != 0):
+                K_bb = _reference_call(model, "K", p_plant)[:, bases][:, :, bases]  # each row its own springs
+                load = channels[:nb] + np.einsum("nij,j->ni", K_bb, channels[nb:2 * nb])
                 start = static_equilibrium(model, q0, p_plant, bases, load)
         q0[:, bases] = start + self.base_vector(experiment.initial_base_offset)
         for k, base in enumerate(bases):
@@ -734,7 +734,7 @@ class ClosedLoop:
                 row = int(np.argmax(outside))
                 unit = "rad" if self.joint_types[base].startswith("R") else "m"
                 raise InvalidValue(f"the base joint {self.joint_names[base]} would start at {q0[row, base]:.4g} {unit} "
-                                   f"(static equilibrium {x_eq[row, k]:.4g} {unit} + initial_base_offset), outside its "
+                                   f"(static equilibrium {start[row, k]:.4g} {unit} + initial_base_offset), outside its "
                                    f"URDF limits [{lo:g}, {hi:g}] {unit}: stiffen the spring, lighten the load or widen "
                                    "the limits")
         v0 = np.zeros((rows, nq))

@@ -400,3 +400,10 @@ def test_the_base_starts_where_its_spring_holds_it_at_t_0(tmp_path, kind):
     K, g = model.K(p=p), model.g(q0, p=p)
     anchor, force = (value, 0.0) if kind == "anchor" else (0.0, value)
     assert abs(K[base, base] * (q0[base] - anchor) + g[base] - force) <= 1e-9 * abs(g[base])
+    # A batch of plants, each its own spring: each row starts at its own equilibrium.
+    rows = np.repeat(sim.p_plant[None, :], 2, axis=0)
+    rows[1, sim.parameter_names.index("Kb")] *= 1.5
+    batch = sim.run(p_plant=rows)
+    for r, stiffness in enumerate(rows[:, sim.parameter_names.index("Kb")]):
+        expected = value if kind == "anchor" else value / stiffness
+        assert abs(batch.q[r, 0, base] - batch.x_eq[r] - expected) <= 1e-12, r

@@ -105,6 +105,8 @@ def test_staged_expanded_and_the_python_loop_agree_over_the_step_response(params
                                      base)
     for kernel, paths in runs.items():
         for path, result in paths.items():
+            # The same operations in the same order: the states bit for bit (README, "Two kernels").
+            np.testing.assert_array_equal(result.q, expanded.q, err_msg=f"{kernel} {path}")
             assert np.abs(result.e - expanded.e).max() <= 1e-12 * step, (kernel, path)
             assert np.abs(result.e[0] - obs["e"]).max() <= 1e-12 * step, (kernel, path)
             nq = len(q0)
@@ -140,7 +142,7 @@ def test_the_real_arms_staged_kernel_equals_the_expanded_one(params):
     step = float(np.abs(ours.experiment.step).max())
     assert not ours.metrics["diverged"][0]
     assert np.abs(ours.e - theirs.e).max() <= 1e-12 * step
-    assert np.abs(ours.q - theirs.q).max() <= 1e-12 * max(1.0, np.abs(theirs.q).max())
+    np.testing.assert_array_equal(ours.q, theirs.q)  # the same operations in the same order
     if not auto.loop.parametric:
         return
     model = oscarm.compile_model(params, parametric=True)

@@ -256,4 +256,6 @@ def test_the_ranking_is_shown_in_m_in_mm_and_in_the_deng_form_beside_the_papers(
         assert order == {"m": ["Kd", "Kp", "Ki"], "mm": ["Ki", "Kp", "Kd"], "deng": ["Ki", "Kp", "Kd"]}
         for family, gamma in PAPER_GAMMA[axis].items():
             assert f"{gamma:.5f} (" in md
-    assert md.count("Caveat: exact CCTC (Eq. 19)") >= 2  # beside Fig. 10(c) and Fig. 12
+    for figure in ("fig10c_base_vibration.png", "fig12c_acctc_tip_path.png", "fig13b_rig_acctc_y.png"):
+        after = md[md.index(f"({figure})"):]
+        assert after.split("## ", 1)[0].count("Caveat: exact CCTC (Eq. 19)") == 1, figure  # in its own section

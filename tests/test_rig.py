@@ -78,10 +78,13 @@ def test_the_grey_gains_hold_x_as_printed_and_tune_y_on_the_rig(study):
     # Each step of the 1-D searches keeps the smallest RMS: the Y error does not grow.
     rms = [s["rms"] for s in steps]
     assert all(b <= a for a, b in zip(rms, rms[1:]))
-    grey, zn = study["summary"]["fig11"]["grey PID"], study["summary"]["fig11"]["Ziegler-Nichols"]
+    grey = study["summary"]["fig11"]["grey PID"]
     start = next(iter(study["summary"]["fig10b"].values()))
     assert not grey["diverged"] and grey["y"]["rms"] <= start["y"]["rms"]
-    assert zn["x"]["rms"] is None or zn["x"]["rms"] > 0
+    # Fig. 11's Ziegler-Nichols run is Eq. 31 on the rig: the ZN controller with the rig's realism.
+    zn = Simulator(replace(load_rig().experiment, controller="zn")).run(allow_unstable=True)
+    np.testing.assert_array_equal(study["runs"]["fig11"]["Ziegler-Nichols"].e, zn.e)
+    assert study["runs"]["fig11"]["Ziegler-Nichols"].experiment.noise_std > 0
 
 
 def test_the_rig_is_seeded_bit_for_bit(study):

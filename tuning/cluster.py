@@ -26,6 +26,7 @@ import math
 import os
 import re
 import tempfile
+import threading
 import time
 from contextlib import contextmanager
 from dataclasses import replace
@@ -83,6 +84,7 @@ def dask_client(workers: int | None, scheduler: str | None, timeout: float) -> I
 _WORKER_KERNELS: dict = {}
 #: The files clients sent to this worker process, by SHA-256 of their content.
 _WORKER_FILES: dict = {}
+_WORKER_FILES_LOCK = threading.Lock()
 
 
 def _worker_name() -> str:
@@ -127,15 +129,17 @@ def worker_file(name: str, data: bytes) -> Path:
     """A file the client sent (a CSV excitation), written once per content into this process's
     temporary folder: a worker needs no copy of the client's files nor a shared filesystem."""
     digest = hashlib.sha256(data).hexdigest()
-    path = _WORKER_FILES.get(digest)
-    if path is None:
-        folder = Path(tempfile.gettempdir()) / f"oscarm-worker-{os.getpid()}" / digest[:16]
-        folder.mkdir(parents=True, exist_ok=True)
-        path = folder / Path(name).name
-        partial = path.with_name(path.name + ".partial")
-        partial.write_bytes(data)
-        os.replace(partial, path)
-        _WORKER_FILES[digest] = path
+    with _WORKER_FILES_LOCK:  # a worker of several threads runs several chunks at once
+        path = _WORKER_FILES.get(digest)
+        if path is None or not path.is_file():
+            folder = Path(tempfile.gettempdir()) / f"oscarm-worker-{os.getpid()}" / digest[:16]
+            folder.mkdir(parents=True, exist_ok=True)
+            path = folder / Path(name).name
+            fd, partial = tempfile.mkstemp(dir=folder, prefix=".partial-")
+            with os.fdopen(fd, "wb") as out:
+                out.write(data)
+            os.replace(partial, path)
+            _WORKER_FILES[digest] = path
     return path
 
 
@@ -189,7 +193,8 @@ def chunks_on_dask(run_chunk: Callable, plan, simulator, todo: list[int], chunk:
         data_file = (Path(experiment.disturbance_file).name, read_bytes(experiment.disturbance_file, "excitation file"))
     with dask_client(workers, scheduler, timeout) as client:
         shared = client.scatter(source, broadcast=True)
-        shared_file = client.scatter(data_file, broadcast=True) if data_file is not None else None
+        # (A list of one: scattering the tuple itself would scatter its items one by one.)
+        shared_file = client.scatter([data_file], broadcast=True)[0] if data_file is not None else None
         pending, first_design = iter(todo), {}
         running = as_completed()
         threads = {"count": 1, "read": -math.inf}

@@ -151,7 +151,7 @@ RIG_FIGURES = [
     ("fig10b_rig_y.png", "fig10b", 1, "H", "Fig. 10(b), emulated rig: Y tip response through our Fig. 7 process run on "
                                            "the rig (the paper prints no Y sequence; X at the printed final gains)"),
     ("fig10c_rig_base.png", "fig10a", 0, "base", "Fig. 10(c), emulated rig: base vibration through the printed X sequence "
-                                                 "(a 20 N push at 1 s)"),
+                                                 "(the rig file's push on the base)"),
     ("fig11a_rig_x.png", "fig11", 0, "H", "Fig. 11(a), emulated rig: X, grey PID (printed X, our Y) against Ziegler-Nichols"),
     ("fig11b_rig_y.png", "fig11", 1, "H", "Fig. 11(b), emulated rig: Y, grey PID against Ziegler-Nichols"),
     ("fig11c_rig_base.png", "fig11", 0, "base", "Fig. 11(c), emulated rig: base vibration, grey PID against Ziegler-Nichols"),
@@ -183,8 +183,8 @@ def rig_markdown(rig: dict) -> list[str]:
     md += table("fig10a", "Fig. 10(a, c): the paper's printed X sequence, run as printed")
     zeta = ", ".join(f"{kd / (2 * kp ** 0.5):.2g}" for kp, kd, _ in rig["assumptions"]["sequence_x"]["value"])
     md += ["Under exact CCTC the X error obeys e'' + Kd e' + Kp e + Ki eps = 0 (Eq. 21), so the printed sequence's "
-           f"Kd = 1 leaves it lightly damped: Kd / (2 sqrt(Kp)), the damping ratio without Ki, is {zeta} along the "
-           "sequence, and the emulated rig rings for seconds where the paper reports its best tracking. The printed "
+           f"Kd = 1 leaves it lightly damped: Kd / (2 sqrt(Kp)), the damping ratio of the ideal loop without Ki, is "
+           f"{zeta} along the sequence (the RMS errors above show what the emulated rig makes of it; Fig. 10(a)). The printed "
            "gains are unlikely to be Eq. 18's in these units (the paper does not say which units its rig's gains "
            "take); we run them as printed and say so.", ""]
     md += table("fig10b", "Fig. 10(b): Y tuned by our Fig. 7 process on the emulated rig (not printed in the paper)")
@@ -194,7 +194,14 @@ def rig_markdown(rig: dict) -> list[str]:
     md += table("fig13", "Fig. 13: grey PID with ACCTC (Eq. 20) on the emulated rig")
     for name, _, _, _, caption in RIG_FIGURES:
         md += [f"![{caption}]({name})", "", f"*{caption}; simulated.*", ""]
-    return md + [NULL_SPACE_CAVEAT, ""]
+    return md + [RIG_NULL_SPACE_CAVEAT, ""]
+
+
+#: The caveat beside the rig's figures, which have no null-space damped rows.
+RIG_NULL_SPACE_CAVEAT = ("Caveat: exact CCTC (Eq. 19) cancels K x and D xdot and acts in the task space alone, so the "
+                         "self-motion (the null space of J: base and arm moving together while the tip holds) is "
+                         "undamped on the emulated rig too; the base motion of Figs. 10(c) and 11(c) depends on it (the "
+                         "paper's Fig. 10(c) above shows the effect of null-space damping).")
 
 
 def grey_scales(table) -> dict[str, dict[str, dict[str, float]]]:
@@ -404,9 +411,8 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
                            for family, f in results["prediction"][axis].items()) + ".", "",
                f"![Fig. {5 if axis == 'x' else 6}](fig{5 if axis == 'x' else 6}_tracking_error_{axis}.png)", ""]
     horizon = f"{base.horizon:g} s" + (" (quick: the paper's horizon is 2 s)" if quick else "")
-    table_step = base.step or TABLE_STEP
     md += ["## How far the ranking holds", "",
-           f"The step of Tables 1-2, ({table_step[0]:g}, {table_step[1]:g}) m, was not printed: it is the least-squares "
+           f"The step of Tables 1-2, ({TABLE_STEP[0]:g}, {TABLE_STEP[1]:g}) m, was not printed: it is the least-squares "
            "fit of our exact-CCTC error RMS over 2 s at T = 1 ms to the printed x_j columns, one amplitude per axis. With exact "
            "CCTC the error obeys e'' + Kd e' + Kp e + Ki eps = 0 whatever the robot, so x_j scales with the step: "
            "the fit makes the level of x_j match by construction, and what the tables test is its shape across "
