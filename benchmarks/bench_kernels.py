@@ -77,6 +77,7 @@ def _kernel(params, kernel: str) -> dict:
 
 def run() -> dict:
     from oscarm.experiment import Gains
+    from oscarm.machine import cpu_ghz
 
     results = {}
     with tempfile.TemporaryDirectory() as tmp, generated_root() as set_root:
@@ -97,7 +98,7 @@ def run() -> dict:
             expanded_first = row["expanded"]["sim"].run(Gains.of(staged["Kp"][:1], staged["Kd"][:1], 0.0))
             entry = {kernel: {k: v for k, v in r.items() if k not in ("sim", "Kp", "Kd", "prep")}
                      for kernel, r in row.items()}
-            entry.update(nq=sim.description.nq, cpp_one_steps_per_s=N_STEPS / cpp["one_trajectory_s"],
+            entry.update(nq=sim.description.nq, clock_GHz=cpu_ghz(), cpp_one_steps_per_s=N_STEPS / cpp["one_trajectory_s"],
                          cpp_batch_steps_per_s=BATCH * N_STEPS / cpp["batch_s"],
                          kernels_max_abs_difference=float(np.abs(first.q - expanded_first.q).max()))
             results[label] = entry
@@ -106,6 +107,10 @@ def run() -> dict:
 
 def markdown(r: dict) -> str:
     head, rule, row = model_table(r, lambda e: e["nq"])
+
+    def bound(e, kernel):
+        """Steps/s one core can do at most: the clock times 4 instructions a cycle over the step's."""
+        return e["clock_GHz"] * 1e9 * 4 / e[kernel]["instructions"][1]
 
     def ratio(e, key):
         return e["staged"][key] / e["expanded"][key]
@@ -119,9 +124,14 @@ def markdown(r: dict) -> str:
                  lambda e: f"{e['expanded']['generate_s']:.1f} / {e['staged']['generate_s']:.1f}"),
              row("step machine instructions, 1 lane, expanded / staged",
                  lambda e: f"{e['expanded']['instructions'][1]:,} / {e['staged']['instructions'][1]:,}"),
-             row("one trajectory, expanded, steps/s", lambda e: f"{e['expanded']['one_steps_per_s'] / 1e3:.0f} k"),
-             row("one trajectory, staged, steps/s (staged / expanded)",
-                 lambda e: f"{e['staged']['one_steps_per_s'] / 1e3:.0f} k ({ratio(e, 'one_steps_per_s'):.2f})"),
+             row("one-lane bound at 4 instructions a cycle, expanded / staged, steps/s",
+                 lambda e: " / ".join(f"{bound(e, k) / 1e3:.0f} k" for k in KERNELS)),
+             row("one trajectory, expanded, steps/s (of its bound)",
+                 lambda e: f"{e['expanded']['one_steps_per_s'] / 1e3:.0f} k "
+                           f"({e['expanded']['one_steps_per_s'] / bound(e, 'expanded'):.0%})"),
+             row("one trajectory, staged, steps/s (staged / expanded; of its bound)",
+                 lambda e: f"{e['staged']['one_steps_per_s'] / 1e3:.0f} k ({ratio(e, 'one_steps_per_s'):.2f}; "
+                           f"{e['staged']['one_steps_per_s'] / bound(e, 'staged'):.0%})"),
              row("one trajectory, C++ Pinocchio, steps/s (staged / peer)",
                  lambda e: f"{e['cpp_one_steps_per_s'] / 1e3:.0f} k "
                            f"({e['staged']['one_steps_per_s'] / e['cpp_one_steps_per_s']:.1f}x)"),
