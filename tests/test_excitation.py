@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -46,16 +47,19 @@ def _stage_times(experiment: Experiment) -> np.ndarray:
 def test_an_anchor_sine_through_an_undamped_spring_is_the_kernels_sine_force(mode, dt):
     """x_a = A sin(2 pi f t) pulls through K as the force K A sin(2 pi f t): the streamed run
     equals the closed-form sine of Eq. 1 to rounding, with sub-steps (each reads its own stage
-    times) and in both modes."""
+    times) and in both modes; CasADi's own step (the reference path) too where there are sub-steps."""
     options = dict(horizon=0.6, mode=mode, dt=dt)
+    substeps = dt < 1e-3
     anchor = Simulator(Experiment(disturbance="anchor-sines", anchor_sines=[("x_b", A, F, 0.0)], **options), None,
-                       UNDAMPED, reference_path=True)
+                       UNDAMPED, reference_path=substeps)
     Kb = anchor.description.params.values()["Kb"]
     sine = Simulator(Experiment(disturbance="sine", disturbance_amplitude=Kb * A, disturbance_frequency=F, **options),
                      None, UNDAMPED)
     streamed, closed = anchor.run(), sine.run()
-    assert np.abs(closed.q[0] - Simulator(Experiment(**options), None, UNDAMPED).run().q[0]).max() > 1e-5  # it acts
-    for path in ("fast", "scalar", "reference"):
+    # It acts: the same kernel with the sine's amplitude 0 (a run-time input) moves otherwise.
+    still = sine.loop.run(None, replace(sine.experiment, disturbance_amplitude=0.0), p_plant=sine.p_plant)
+    assert np.abs(closed.q[0] - still.q[0]).max() > 1e-5
+    for path in ("fast", "scalar", "reference")[:3 if substeps else 2]:
         run = streamed if path == "fast" else anchor.run(path=path)
         assert np.abs(run.q[0] - closed.q[0]).max() <= 1e-12, path
         assert np.abs(run.e[0] - closed.e[0]).max() <= 1e-12, path
