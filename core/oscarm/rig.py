@@ -54,6 +54,9 @@ class EmulatedRig:
         Each value's reason, by field name.
     path : Path
         The file read.
+    file_values : mapping of str to object
+        Every value the file set when it was read, by field name (the experiment's and the
+        rig's), as TOML gave them: what the report prints beside the reasons.
     """
 
     experiment: Experiment
@@ -62,11 +65,11 @@ class EmulatedRig:
     model_error: Mapping[str, float]
     assumptions: Mapping[str, str]
     path: Path
+    file_values: Mapping[str, object] = FrozenDict()
 
     def values(self) -> dict[str, object]:
-        """Every value the file sets, by field name (the experiment's fields and the rig's)."""
-        data = checks.parse_toml(checks.read_text(self.path, "rig file"), str(self.path))
-        return {**data["experiment"], **{name: data["rig"][name] for name in _RIG_FIELDS}}
+        """Every value the file set when it was read, by field name (:attr:`file_values`)."""
+        return dict(self.file_values)
 
 
 def _triple(value, what: str) -> tuple[float, float, float]:
@@ -107,7 +110,8 @@ def load_rig(path: str | Path = RIG_FILE) -> EmulatedRig:
     return EmulatedRig(experiment, _triple(rig["start"], f"{path}: [rig] start"),
                        tuple(_triple(g, f"{path}: [rig] sequence_x") for g in rig["sequence_x"]),
                        FrozenDict({k: checks.number(v, f"{path}: model_error.{k}") for k, v in errors.items()}),
-                       FrozenDict({k: checks.string(v, f"{path}: assumptions.{k}") for k, v in reasons.items()}), path)
+                       FrozenDict({k: checks.string(v, f"{path}: assumptions.{k}") for k, v in reasons.items()}), path,
+                       FrozenDict({**data.get("experiment", {}), **{name: rig[name] for name in _RIG_FIELDS}}))
 
 
 def _gains(x: tuple[float, float, float], y: tuple[float, float, float]) -> Gains:
