@@ -439,9 +439,10 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
         k4 = rhs(z + dt * k3, t0 + dt, "end")[0]
         return z + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
-    def sample(qk, vk):
+    def sample(advance: bool):
         """The sampled mode's once-per-sample work: the efforts held over [t, t + T), and the
-        next state with (q, v) = (qk, vk) (what RK4 moves them to, or placeholders)."""
+        next state, its (q, v) moved by RK4 under them (``advance``) or left as they are (the
+        staged kernel's C moves them)."""
         noisy = experiment.noise_std > 0
         W = layouts["w"].slices()
         qm_now = q + w[W["on_q"]] if noisy else q
@@ -454,8 +455,7 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
         else:
             qm, vm = qm_now, vm_now
         tau, e_ctrl, dyf = controller(qm, vm, eps, yf, t)
-        if qk is None:
-            qk, vk = rk4_held(q, v, tau, t)
+        qk, vk = rk4_held(q, v, tau, t) if advance else (q, v)
         # The controller's integral and filter advance by the whole period here: the further
         # sub-steps (substep) move the plant alone, under the same held efforts.
         eps_next = eps + T * e_ctrl
@@ -470,7 +470,7 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
         return tau, ca.vertcat(*(parts[name] for name in layouts["state"].names))
 
     if experiment.mode == "sampled":
-        tau_obs, s_next = sample(None, None)
+        tau_obs, s_next = sample(advance=True)
         q_sub, v_sub = rk4_held(q, v, tau_held, t)
         kept = {name: s[sl] for name, sl in S.items()}  # eps, yf and the delayed measurement stay
         s_sub = ca.vertcat(*(dict(kept, q=q_sub, v=v_sub)[name] for name in layouts["state"].names))
@@ -500,7 +500,7 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
     inputs, names = [s, t, w, exc, gains, p_plant, p_ctrl, ref, cfg, T], ["s", "t", *LOOP_INPUTS, "T"]
     step = ca.Function("step", inputs, [s_next, ca.vertcat(*(parts[name] for name in layouts["obs"].names))],
                        names, ["s_next", "obs"])
-    # The staged kernel's parts (STAGED_FUNCTIONS): the step's work once each, at the state s and
+    # The staged kernel's parts: the step's work once each, at the state s and
     # time t given, the stage's excitation at exc's "start" slice; templates/loop_staged.c
     # composes them into the step and sub-step. The observations take the efforts as an input.
     observed = dict(parts, tau=tau_held)
@@ -508,7 +508,7 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
                                      [ca.vertcat(*(observed[name] for name in layouts["obs"].names))],
                                      [*names, "tau"], ["obs"])}
     if experiment.mode == "sampled":
-        tau_s, s_ctrl = sample(q, v)
+        tau_s, s_ctrl = sample(advance=False)
         # The plant's first stage is at the sampled state itself: computed here, it shares the
         # controller's kinematics (its sines and cosines at least) as in the expanded step.
         stages["sample"] = ca.Function("sample", inputs, [s_ctrl, tau_s, accel(q, v, tau_s, t, "start")], names,

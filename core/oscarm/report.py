@@ -138,9 +138,9 @@ def _path_figure(results: list[tuple[str, object]], path: Path) -> None:
 
 #: Beside every figure whose base or joint motion the undamped self-motion shapes (README, "A
 #: property of Eq. 19").
-NULL_SPACE_CAVEAT = ("Caveat: exact CCTC (Eq. 19) cancels K x and D xdot and acts in the task space alone, so the "
-                     "self-motion (the null space of J: base and arm moving together while the tip holds) is "
-                     "undamped; the base motion shown depends on it, and rows with null-space damping "
+_SELF_MOTION = ("Caveat: exact CCTC (Eq. 19) cancels K x and D xdot and acts in the task space alone, so the "
+                "self-motion (the null space of J: base and arm moving together while the tip holds) is undamped")
+NULL_SPACE_CAVEAT = (_SELF_MOTION + "; the base motion shown depends on it, and rows with null-space damping "
                      "(K_n = 20, beyond the paper) show how much.")
 
 
@@ -198,10 +198,8 @@ def rig_markdown(rig: dict) -> list[str]:
 
 
 #: The caveat beside the rig's figures, which have no null-space damped rows.
-RIG_NULL_SPACE_CAVEAT = ("Caveat: exact CCTC (Eq. 19) cancels K x and D xdot and acts in the task space alone, so the "
-                         "self-motion (the null space of J: base and arm moving together while the tip holds) is "
-                         "undamped on the emulated rig too; the base motion of Figs. 10(c) and 11(c) depends on it (the "
-                         "paper's Fig. 10(c) above shows the effect of null-space damping).")
+RIG_NULL_SPACE_CAVEAT = (_SELF_MOTION + " on the emulated rig too; the base motion of Figs. 10(c) and 11(c) depends "
+                         "on it (the paper's Fig. 10(c) above shows the effect of null-space damping).")
 
 
 def grey_scales(table) -> dict[str, dict[str, dict[str, float]]]:
