@@ -308,6 +308,19 @@ namespace oscarm
       model, data, tip_id, pinocchio::LOCAL_WORLD_ALIGNED, dJ6);
     emit("Jdot6", {q, v}, {"q", "v"}, {to_casadi(dJ6)}, {"Jdot6"});
 
+    // Jdot v without Jdot: the tip's classical acceleration (linear; angular) at zero joint
+    // acceleration, one forward pass of velocities and bias accelerations, so the closed loop
+    // does not form the 6 x nv matrix only to multiply it by v.
+    VectorSX a0(nv);
+    for (Eigen::Index i = 0; i < nv; ++i)
+      a0[i] = SX(0);
+    pinocchio::forwardKinematics(model, data, q_e, v_e, a0);
+    const auto bias =
+      pinocchio::getFrameClassicalAcceleration(model, data, tip_id, pinocchio::LOCAL_WORLD_ALIGNED);
+    VectorSX Jdotv6(6);
+    Jdotv6 << bias.linear(), bias.angular();
+    emit("Jdotv6", {q, v}, {"q", "v"}, {to_casadi(Jdotv6)}, {"Jdotv6"});
+
     pinocchio::framesForwardKinematics(model, data, q_e);
     const SE3 & oMf = data.oMf[tip_id];
     emit("tip_placement", {q}, {"q"}, {to_casadi(MatrixSX(oMf.toHomogeneousMatrix()))},

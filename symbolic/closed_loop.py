@@ -70,6 +70,7 @@ from oscarm.manifest import (
     unit_part,
 )
 from oscarm.symbolic.codegen import render, write_sources
+from oscarm.symbolic.derive import spd_solve
 from oscarm.symbolic.soa import emit_soa
 
 
@@ -133,7 +134,7 @@ def pseudo_inverse(kind: str, J, M, damping, threshold):
     m = J.size1()
     JJt = ca.mtimes(J, J.T)
     if kind == "pinv":
-        return ca.mtimes(J.T, ca.inv(JJt))
+        return ca.mtimes(J.T, spd_solve(JJt, ca.DM.eye(m)))
     if kind == "dls":
         # sigma as Experiment.pseudo_inverse defines it: the smallest singular value of J from
         # the smallest eigenvalue of J J^T for one or two task rows (closed form); for more, the
@@ -146,10 +147,10 @@ def pseudo_inverse(kind: str, J, M, damping, threshold):
         sigma = ca.sqrt(ca.fmax(lam_min, 0))
         ratio = sigma / ca.fmax(threshold, 1e-300)
         lam2 = ca.if_else(sigma < threshold, damping**2 * (1 - ratio**2), 0)
-        return ca.mtimes(J.T, ca.inv(JJt + lam2 * ca.SX.eye(m)))
+        return ca.mtimes(J.T, spd_solve(JJt + lam2 * ca.SX.eye(m), ca.DM.eye(m)))
     if kind == "dynamic":
-        Minv_Jt = ca.solve(M, J.T)
-        return ca.mtimes(Minv_Jt, ca.inv(ca.mtimes(J, Minv_Jt)))
+        Minv_Jt = spd_solve(M, J.T)
+        return ca.mtimes(Minv_Jt, spd_solve(ca.mtimes(J, Minv_Jt), ca.DM.eye(m)))
     raise OscarmError(f"unknown pseudo-inverse {kind!r}")
 
 
@@ -191,7 +192,7 @@ def passive_base_law(ctrl, q, v, J, a, passive: tuple[int, ...], experiment: Exp
     keep_d = ca.DM([1.0 if (i in passive or experiment.cancel_damper) else 0.0 for i in range(nq)])
     h = ctrl.nle(q, v) + keep_k * (Kq - f_known[0]) + keep_d * (Dv - f_known[1])
     Mpp, Mpa, Map, Maa = M[P, P], M[P, A], M[A, P], M[A, A]
-    X, y = ca.solve(Mpp, Mpa), ca.solve(Mpp, h[P])
+    X, y = spd_solve(Mpp, Mpa), spd_solve(Mpp, h[P])
     Jp = J[:, P]
     J_star = J[:, A] - ca.mtimes(Jp, X)
     M_bar, h_bar = Maa - ca.mtimes(Map, X), h[A] - ca.mtimes(Map, y)
@@ -207,7 +208,7 @@ def passive_base_law(ctrl, q, v, J, a, passive: tuple[int, ...], experiment: Exp
     if experiment.base_damping_gain > 0:
         R = ca.mtimes(Mpa, N_star)
         delta = 1e-12 * ca.sumsqr(Mpa) + 1e-300
-        z = ca.mtimes(R.T, ca.solve(ca.mtimes(R, R.T) + delta * ca.SX.eye(len(P)),
+        z = ca.mtimes(R.T, spd_solve(ca.mtimes(R, R.T) + delta * ca.SX.eye(len(P)),
                                     ca.mtimes(Mpp, c["base_damping_gain"] * v_p)))
         qdd_a += ca.mtimes(N_star, z)
     tau = ca.SX.zeros(nq)
@@ -353,7 +354,10 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
         """tau (nq), the controller's error e (m) and the filter derivative dyf (m); ``stage``:
         which of the sub-step's excitation values the controller is told (feed-forward)."""
         f_known = streamed_force(stage, ctrl) if feedforward else (0, 0)
-        (H, Rm), J, Jd = task(ctrl, qm), ctrl.J(qm), ctrl.Jdot(qm, vm)
+        (H, Rm), J = task(ctrl, qm), ctrl.J(qm)
+        # Jdot v as the tip's bias acceleration, without forming Jdot (a controller model given
+        # as printed terms may have Jdot alone).
+        Jdv = ctrl.Jdotv(qm, vm) if ctrl.has("Jdotv") else ca.mtimes(ctrl.Jdot(qm, vm), vm)
         Hd, dHd, ddHd = reference(experiment.reference, time, H0, step_size, move_time, radius, period, plane)
         e = task_error(Hd, H, Rm)
         Jv = ca.mtimes(J, vm)
@@ -367,7 +371,7 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
             kc, Ti, Td = zn_settings(ku, tu)
             dyf = (H - yf) * N / Td
             u = kc * (e + eps / Ti - Td * dyf)
-        a = ddHd - ca.mtimes(Jd, vm) + u
+        a = ddHd - Jdv + u
         if passive:
             tau = passive_base_law(ctrl, qm, vm, J, a, passive, experiment, c, f_known)
         else:

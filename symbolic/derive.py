@@ -37,6 +37,7 @@ SIGNATURES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "D": ((), ("D",)),
     "J": (("q",), ("J",)),
     "Jdot": (("q", "v"), ("Jdot",)),
+    "Jdotv": (("q", "v"), ("Jdotv",)),
     "tip": (("q",), ("tip",)),
     "tip_placement": (("q",), ("tip_placement",)),
     "rnea": (("q", "v", "a"), ("tau",)),
@@ -49,6 +50,27 @@ SIGNATURES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
 }
 
 _AFFINE_RTOL = 1e-12
+
+
+def spd_solve(A, B):
+    """X with A X = B for a symmetric positive-definite A.
+
+    CasADi's LDL^T factorisation on symbols (no pivoting, no square roots), which a
+    positive-definite A allows: about a third of the operations of ``casadi.solve``'s QR
+    (9 x 9 with one right-hand side: 492 instructions against 1,800).
+
+    Parameters
+    ----------
+    A : casadi.SX, shape (n, n)
+        Symmetric positive definite, e.g. a joint-space inertia M or J M^-1 J^T.
+    B : casadi.SX or casadi.DM, shape (n, k)
+
+    Returns
+    -------
+    casadi.SX, shape (n, k)
+    """
+    D, LT, p = ca.ldl(A)
+    return ca.ldl_solve(B, D, LT, p)
 
 
 def field_labels(description: ModelDescription) -> list[str]:
@@ -285,12 +307,13 @@ def derive(description: ModelDescription, *, parametric: bool = False) -> Symbol
     C = call("C", q, v)
     J = call("J6", q)[rows, :]
     Jdot = call("Jdot6", q, v)[rows, :]
+    Jdotv = call("Jdotv6", q, v)[rows]
     placement = call("tip_placement", q)
     tip = placement[position_rows, 3]
     T = call("kinetic_energy", q, v)
     V_gravity = call("potential_energy", q)
     # With mimic joints the articulated-body recursion does not apply: M qdd = tau - nle, solved.
-    aba = ca.solve(M, tau - nle) if structure.mimic else call("aba", q, v, tau)
+    aba = spd_solve(M, tau - nle) if structure.mimic else call("aba", q, v, tau)
     V_spring = 0.5 * ca.mtimes([q.T, K, q])
 
     exprs = {
@@ -302,6 +325,7 @@ def derive(description: ModelDescription, *, parametric: bool = False) -> Symbol
         "D": ([], [D]),
         "J": ([q], [J]),
         "Jdot": ([q, v], [Jdot]),
+        "Jdotv": ([q, v], [Jdotv]),
         "tip": ([q], [tip]),
         "tip_placement": ([q], [placement]),
         "rnea": ([q, v, a], [call("rnea", q, v, a)]),

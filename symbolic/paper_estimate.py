@@ -22,7 +22,7 @@ REQUIRED_PARAMETERS = ("a1", "a2", "m1", "m2", "Mb", "Kb", "Cb", "g")
 
 
 def paper_functions(symbolic, corrected: bool) -> dict[str, ca.Function]:
-    """M, nle, K, D, J, Jdot and tip of the printed (or corrected) model, taking (.., p)."""
+    """M, nle, K, D, J, Jdot, Jdot v and tip of the printed (or corrected) model, taking (.., p)."""
     names = symbolic.parameter_names
     joints = symbolic.description.joint_names
     if not set(REQUIRED_PARAMETERS) <= set(names) or sorted(joints) != sorted(PAPER_ORDER):
@@ -82,5 +82,6 @@ def paper_functions(symbolic, corrected: bool) -> dict[str, ca.Function]:
         "D": ca.Function("D", [p], [D], [pn], ["D"]),
         "J": ca.Function("J", [q, p], [J], ["q", pn], ["J"]),
         "Jdot": ca.Function("Jdot", [q, v, p], [Jdot], ["q", "v", pn], ["Jdot"]),
+        "Jdotv": ca.Function("Jdotv", [q, v, p], [ca.mtimes(Jdot, v)], ["q", "v", pn], ["Jdotv"]),
         "tip": ca.Function("tip", [q, p], [tip], ["q", pn], ["tip"]),
     }

@@ -41,6 +41,10 @@ def pinocchio_terms(case, q, v, a):
     pin.computeJointJacobiansTimeVariation(model, data, q, v)
     dJ6 = pin.getFrameJacobianTimeVariation(model, data, tip, pin.LOCAL_WORLD_ALIGNED)
     out["Jdot"] = dJ6[rows, :]
+    # Jdot v as Pinocchio's classical tip acceleration at zero joint acceleration.
+    pin.forwardKinematics(model, data, q, v, np.zeros(model.nv))
+    bias = pin.getFrameClassicalAcceleration(model, data, tip, pin.LOCAL_WORLD_ALIGNED)
+    out["Jdotv"] = np.concatenate([bias.linear, bias.angular])[rows]
     pin.framesForwardKinematics(model, data, q)
     out["tip_placement"] = data.oMf[tip].homogeneous.copy()
     out["tip"] = data.oMf[tip].translation[rows].copy()
@@ -60,11 +64,13 @@ def test_compiled_matches_pinocchio(case):
         "aba": c.aba(case.q, case.v, case.a),
         "J": c.J(case.q),
         "Jdot": c.Jdot(case.q, case.v),
+        "Jdotv": c.Jdotv(case.q, case.v),
         "tip_placement": c.tip_placement(case.q),
         "tip": c.tip(case.q),
     }
     for name, values in compiled.items():
         assert_close(values, np.array([r[name] for r in refs]), TOL_PINOCCHIO, f"{case.name} {name}")
+    assert_close(compiled["Jdotv"], np.einsum("kij,kj->ki", compiled["Jdot"], case.v), TOL_PINOCCHIO, "Jdotv = Jdot v")
 
 
 def test_terms_function_matches_single_terms(case):
@@ -145,7 +151,7 @@ def test_parametric_equals_baked(case):
     parametric = oscarm.compile_model(parametric=True)
     p = case.description.params.vector()
     baked = case.compiled
-    for name in ("M", "nle", "g", "C", "J", "Jdot", "tip", "rnea", "aba"):
+    for name in ("M", "nle", "g", "C", "J", "Jdot", "Jdotv", "tip", "rnea", "aba"):
         args = {"M": (case.q,), "g": (case.q,), "J": (case.q,), "tip": (case.q,),
                 "rnea": (case.q, case.v, case.a), "aba": (case.q, case.v, case.a)}.get(name, (case.q, case.v))
         assert_close(parametric.evaluate(name, *args, p=p), baked.evaluate(name, *args), 1e-13, f"{case.name} {name}")
@@ -162,7 +168,7 @@ def test_parametric_compiled_matches_its_virtual_machine(case):
     serialized = json.loads((parametric.folder / "functions.json").read_text())
     names = ",".join(parametric.parameter_names)
     sources = {"q": case.q, "v": case.v, "a": case.a, "tau": case.a}
-    for name in ("M", "nle", "C", "J", "Jdot", "aba"):
+    for name in ("M", "nle", "C", "J", "Jdot", "Jdotv", "aba"):
         fn = ca.Function.deserialize(serialized[name])
         assert fn.name_in()[-1] == f"p({names})"
         args = [sources[n] for n in fn.name_in()[:-1]]

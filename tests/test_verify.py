@@ -26,7 +26,7 @@ def test_verify_passes_on_every_fixture(params, capsys):
     assert set(data) == {"model", "checks", "skipped", "passed"} and data["passed"] is True
     assert all(set(c) == CHECK_KEYS for c in data["checks"])
     functions = {c["function"] for c in data["checks"] if c["check"].startswith("against Pinocchio")}
-    assert functions == {"M", "nle", "g", "C", "K", "D", "J", "Jdot", "tip", "tip_placement", "rnea", "aba", "energy",
+    assert functions == {"M", "nle", "g", "C", "K", "D", "J", "Jdot", "Jdotv", "tip", "tip_placement", "rnea", "aba", "energy",
                          "terms"}
     variants = {c["variant"] for c in data["checks"]}
     if params == "skewed_arm.toml":  # rod inertias m l^2/12: not affine in the parameters

@@ -31,6 +31,10 @@ SUPPORTED_URDF_JOINTS = ("revolute", "continuous", "prismatic", "fixed")
 #: The finite stand-in for a continuous joint's missing limits while Pinocchio parses the URDF
 #: (urdfdom reads no infinity); the model's limits are set to infinity afterwards.
 _UNBOUNDED = 1e300
+#: A placement's rotation entry at most this far from 0 is the floating-point residue of a
+#: right-angle rpy (cos(pi/2) is 6.1e-17 in double; products of it 2.2e-16), not data: read as
+#: 0, so the derived code skips the products by it (the Panda's ABA: a quarter fewer operations).
+ROTATION_RESIDUE = 4 * np.finfo(float).eps
 #: Pinocchio joint models the bridge supports (see symbolic/bridge.cpp).
 BRIDGE_JOINTS = {
     "JointModelRX": "RX",
@@ -427,6 +431,12 @@ class ModelDescription:
                 i = model.joints[model.getJointId(name)].idx_q
                 lower[i], upper[i] = -np.inf, np.inf
         model.lowerPositionLimit, model.upperPositionLimit = lower, upper
+        for j in range(1, model.njoints):
+            model.jointPlacements[j] = _without_residue(pin, model.jointPlacements[j])
+        for f in range(model.nframes):
+            frame = model.frames[f]
+            frame.placement = _without_residue(pin, frame.placement)
+            model.frames[f] = frame
         return model
 
     def base_axes(self) -> np.ndarray:
@@ -537,6 +547,13 @@ class ModelDescription:
         out += list(tip.rotation.flatten(order="F")) + list(tip.translation)
         out += list(model.gravity.linear)
         return np.array(out, dtype=float)
+
+
+def _without_residue(pin, placement):
+    """``placement`` with its rotation's entries within :data:`ROTATION_RESIDUE` of 0 set to 0."""
+    R = placement.rotation.copy()
+    R[np.abs(R) <= ROTATION_RESIDUE] = 0.0
+    return pin.SE3(R, placement.translation.copy())
 
 
 def describe(params: ParameterSet) -> ModelDescription:

@@ -150,7 +150,7 @@ class _Reference:
             V = pin.computePotentialEnergy(model, data, x)
             accel = pin.aba(model, data, x, v, tau)
         S = 0.5 * q @ self.K @ q
-        return {"M": M, "nle": nle, "g": g, "C": C, "K": self.K, "D": self.D, "J": J, "Jdot": Jdot,
+        return {"M": M, "nle": nle, "g": g, "C": C, "K": self.K, "D": self.D, "J": J, "Jdot": Jdot, "Jdotv": Jdot @ v,
                 "tip": placement[[r for r in self.rows if r < 3], 3], "tip_placement": placement,
                 "rnea": pin.rnea(model, data, x, v, a), "aba": accel, "energy": np.array([T, V, S, T + V + S])}
 
@@ -170,7 +170,7 @@ def random_states(description, n: int, seed: int):
 
 
 def _arguments(name: str, q, v, a, tau):
-    return {"M": (q,), "nle": (q, v), "g": (q,), "C": (q, v), "K": (), "D": (), "J": (q,), "Jdot": (q, v),
+    return {"M": (q,), "nle": (q, v), "g": (q,), "C": (q, v), "K": (), "D": (), "J": (q,), "Jdot": (q, v), "Jdotv": (q, v),
             "tip": (q,), "tip_placement": (q,), "rnea": (q, v, a), "aba": (q, v, tau), "energy": (q, v),
             "terms": (q, v)}[name]
 
