@@ -4,7 +4,8 @@ No timing: operation counts of the CasADi expressions, after the common-subexpre
 elimination the emitted C gets (``casadi.cse``), for the models of ``bench_real_arms``:
 
 - **per algorithm**: the instructions of each dynamics function the step calls (``tip``,
-  ``J``, ``Jdot``, ``rnea``, ``aba``, ``M``, ``nle``), alone; these are Pinocchio's own
+  ``J``, ``Jdotv``, ``rnea``, ``aba``, ``M``, ``nle``; ``Jdot``, which it no longer calls, for
+  comparison), alone; these are Pinocchio's own
   recursive algorithms evaluated on CasADi symbols, so their counts are Pinocchio's operation
   counts for this model, less what CasADi folds (products by constant zeros and ones);
 - **the step**: continuous-mode exact CCTC (the controller in each of the four RK4 stages) and
@@ -30,8 +31,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_real_arms import models  # noqa: E402
 
-#: The functions a closed-loop step calls (exact CCTC, J+ of Eq. 13).
-PARTS = ("tip", "J", "Jdot", "rnea", "aba", "M", "nle")
+#: The functions a closed-loop step calls (exact CCTC, J+ of Eq. 13), and Jdot, which it did
+#: before Jdotv (Jdot v as the tip's bias acceleration).
+PARTS = ("tip", "J", "Jdot", "Jdotv", "rnea", "aba", "M", "nle")
 KINDS = {"mul": (ca.OP_MUL,), "add/sub": (ca.OP_ADD, ca.OP_SUB, ca.OP_NEG), "div": (ca.OP_DIV,),
          "sin/cos": (ca.OP_SIN, ca.OP_COS), "sqrt": (ca.OP_SQRT,)}
 #: Instructions that move values rather than compute them.
@@ -63,12 +65,12 @@ def model_counts(params: Path | None) -> dict:
     for mode in ("continuous", "sampled"):
         steps[mode] = counts(build_loop(symbolic, Experiment(mode=mode))["step"])
     # What the step would cost if nothing were shared between its calls: per RK4 stage the
-    # controller (tip, J, Jdot, and rnea, or M and nle where a model has no rnea) and the plant
+    # controller (tip, J, Jdotv, and rnea, or M and nle where a model has no rnea) and the plant
     # (aba, or M and nle: a model with mimic joints solves M qdd = tau - nle, the solve not
     # counted), plus the true tip for the observation.
     total = {name: c["total"] for name, c in parts.items()}
     inverse = total["rnea"] if "rnea" in total else total["M"] + total["nle"]
-    controller = total["tip"] + total["J"] + total["Jdot"] + inverse
+    controller = total["tip"] + total["J"] + total["Jdotv"] + inverse
     plant = total["aba"] if "aba" in total else total["M"] + total["nle"]
     alone = {"continuous": 4 * (controller + plant) + total["tip"],
              "sampled": controller + 4 * plant + total["tip"]}

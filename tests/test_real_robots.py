@@ -106,3 +106,24 @@ def test_panda_with_its_hand_honours_the_mimic_finger(capsys):
     planar = json.loads(run_cli(["simulate", "--mode", "continuous", "--json"], capsys)[1])
     assert simulated["variant"] == "baked" and not simulated["diverged"]
     assert simulated["x"]["rms"] == pytest.approx(planar["x"]["rms"], rel=1e-6)
+
+
+def test_right_angle_residue_is_read_as_zero_and_nothing_else_moves():
+    """The Panda's rpy = +-pi/2 joints leave entries of 2.2e-16 in their rotations: oscarm's
+    model has exact zeros there and is otherwise Pinocchio's reading of the same URDF; the
+    UR5's 4.9e-12 (its URDF prints pi/2 to 11 digits: data, not residue) stay."""
+    from oscarm.urdf import load_description
+    from oscarm.urdf.description import ROTATION_RESIDUE
+
+    for params, expected_zeroed in ((PANDA, 12), (UR5, 0)):
+        description = load_description(params)
+        ours, raw = description.pinocchio_model(mimic=False), pin.buildModelFromXML(description.urdf_xml, mimic=False)
+        zeroed = 0
+        placements = [(ours.jointPlacements[j], raw.jointPlacements[j], True) for j in range(1, ours.njoints)]
+        placements += [(ours.frames[f].placement, raw.frames[f].placement, False) for f in range(ours.nframes)]
+        for mine, theirs, joint in placements:
+            np.testing.assert_array_equal(mine.translation, theirs.translation)
+            changed = mine.rotation != theirs.rotation
+            assert np.all(np.abs(theirs.rotation[changed]) <= ROTATION_RESIDUE) and np.all(mine.rotation[changed] == 0)
+            zeroed += int(changed.sum()) if joint else 0
+        assert zeroed == expected_zeroed, params
