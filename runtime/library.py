@@ -98,6 +98,8 @@ class Signature:
     index: int
     inputs: tuple[tuple[str, tuple[int, int]], ...]
     outputs: tuple[tuple[str, tuple[int, int]], ...]
+    #: Whether the folder has the function's 8-lane emitted code (the fast batch path).
+    fast: bool = True
 
     @property
     def output_names(self) -> tuple[str, ...]:
@@ -263,6 +265,7 @@ class CompiledModel:
                 index=spec["index"],
                 inputs=tuple((i["name"], tuple(i["shape"])) for i in spec["inputs"]),
                 outputs=tuple((o["name"], tuple(o["shape"])) for o in spec["outputs"]),
+                fast=bool(spec.get("fast", True)),
             )
         self._batch = {"reference": self._lib.oscarm_batch, "fast": self._lib.oscarm_batch_fast}
         for fn in self._batch.values():
@@ -390,12 +393,14 @@ class CompiledModel:
         return dict(zip(sig.output_names, outs))
 
     def batch(self, name: str, *inputs: np.ndarray, out: Sequence[np.ndarray], nthreads: int | None = None,
-              path: str = "fast") -> Sequence[np.ndarray]:
+              path: str | None = None) -> Sequence[np.ndarray]:
         """Evaluate ``name`` for N states in C, writing into ``out`` (the lean batch style).
 
-        ``path="fast"`` (default) evaluates 8 states per AVX-512 vector with code emitted by
+        ``path="fast"`` evaluates 8 states per AVX-512 vector with code emitted by
         :mod:`oscarm.symbolic.soa`; ``path="reference"`` runs CasADi's generated code one state
-        at a time. They agree to rounding (about 1e-15 relative; tested to 1e-13).
+        at a time. They agree to rounding (about 1e-15 relative; tested to 1e-13). A
+        closed-loop kernel's start-state functions have the reference path alone
+        (:attr:`Signature.fast`).
 
         The number of arrays and each one's type, layout and size are checked (the C code
         reads and writes exactly what the signature says); their values are not.
@@ -414,8 +419,9 @@ class CompiledModel:
         nthreads : int, optional
             Threads to use, 1 to :func:`oscarm.checks.max_threads` (default:
             :attr:`nthreads`, all cores).
-        path : {"fast", "reference"}, default "fast"
-            The compiled code path (see above).
+        path : {"fast", "reference"}, optional
+            The compiled code path (see above); default "fast" where the function has it, else
+            "reference".
 
         Returns
         -------
@@ -436,8 +442,13 @@ class CompiledModel:
         if len(inputs) != len(sig.inputs) or len(out) != len(sig.outputs):
             raise InvalidValue(f"{name}: expected {len(sig.inputs)} inputs and {len(sig.outputs)} outputs, got "
                                f"{len(inputs)} and {len(out)}")
+        if path is None:
+            path = "fast" if sig.fast else "reference"
         if path not in self._batch:
             raise InvalidValue(f"unknown batch path {path!r} (fast or reference)")
+        if path == "fast" and not sig.fast:
+            raise InvalidValue(f"{name}: this folder has no fast batch path for it (a closed-loop kernel's "
+                               f"start-state functions run CasADi's code: path='reference')")
         threads = thread_count(self.nthreads if nthreads is None else nthreads)
         n = None
         in_ptr = (ctypes.c_void_p * len(inputs))()

@@ -286,8 +286,6 @@ def task_start(model: CompiledModel, task_axes, q0: np.ndarray, p: np.ndarray, R
     position, rotation = split_task_axes(task_axes)
 
     def call(name):
-        if q0.shape[0] > 1:  # the batch in C; one state through CasADi's own code, bit-identical to single calls
-            return getattr(model, name)(q0, p=p) if model.parametric else getattr(model, name)(q0)
         return _reference_call(model, name, q0, p)
 
     H0 = np.zeros((q0.shape[0], len(task_axes)))

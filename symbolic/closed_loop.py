@@ -549,9 +549,9 @@ DRIVERS = {"reference": "oscarm_simulate", "fast": "oscarm_simulate_fast", "scal
 
 
 #: The compilation units of a closed-loop kernel's source (compiled in parallel,
-#: :func:`oscarm.runtime.build.compile_library`): unit 0 holds CasADi's code, the reference
-#: driver and the one-lane step; unit 1 the emitted start-state functions, the SIMD_WIDTH-lane
-#: step and the drivers. Fixed, so the library's code does not depend on the building machine.
+#: :func:`oscarm.runtime.build.compile_library`): unit 0 holds CasADi's code (the start-state
+#: functions have no emitted version), the reference driver and the one-lane step; unit 1 the
+#: SIMD_WIDTH-lane step and the drivers. Fixed, so the library's code does not depend on the building machine.
 LOOP_UNITS = 2
 
 
@@ -691,8 +691,8 @@ def write_loop_sources(symbolic, experiment: Experiment, folder, *, reference_pa
     drivers, hoisted = loop_drivers(step, loop["substep"], layouts, reference_path=reference_path,
                                     stages=stages if experiment.kernel == "staged" else None)
     functions = {**loop, **{name: symbolic.functions[name] for name in START_FUNCTIONS}}
-    table = write_sources(functions, folder, batch=START_FUNCTIONS,
-                          casadi=[*START_FUNCTIONS, *(loop if reference_path else ())], extra_c=drivers, units=LOOP_UNITS)
+    table = write_sources(functions, folder, batch=START_FUNCTIONS, casadi=[*START_FUNCTIONS, *(loop if reference_path else ())],
+                          emitted=(), extra_c=drivers, units=LOOP_UNITS)
     pmodel = description.pinocchio_model()
 
     def finite(x):  # JSON has no infinity: a missing limit is None

@@ -137,7 +137,8 @@ def _shape(sx: ca.SX) -> list[int]:
 
 
 def write_sources(functions: Mapping[str, ca.Function], folder: Path, *, batch: Iterable[str] | None = None,
-                  casadi: Iterable[str] | None = None, extra_c: str = "", units: int = 1) -> dict:
+                  casadi: Iterable[str] | None = None, emitted: Iterable[str] | None = None, extra_c: str = "",
+                  units: int = 1) -> dict:
     """Write the C source and the serialized Functions into ``folder``; return the function table.
 
     Each function ``F`` becomes the C symbol ``oscarm_F`` whose outputs are the *row-major*
@@ -157,6 +158,11 @@ def write_sources(functions: Mapping[str, ca.Function], folder: Path, *, batch: 
     casadi : iterable of str, optional
         The functions CasADi's own C is generated for (the reference path). Default: all; it
         must include ``batch``. The closed-loop step's is built only when asked for.
+    emitted : iterable of str, optional
+        The batch functions that get the 8-lane emitted version (the fast batch path). Default:
+        all of ``batch``; the others' batches run CasADi's code one state at a time (a
+        closed-loop kernel's start-state functions, called once per run: their vector code
+        would be a fifth of a real arm's build).
     extra_c : str
         C appended to the same file (the closed-loop drivers), guarded by unit
         (:func:`oscarm.manifest.unit_part`) where ``units > 1``.
@@ -172,8 +178,11 @@ def write_sources(functions: Mapping[str, ca.Function], folder: Path, *, batch: 
     """
     batch = list(functions) if batch is None else list(batch)
     casadi = list(functions) if casadi is None else list(casadi)
+    emitted = list(batch) if emitted is None else list(emitted)
     if set(batch) - set(casadi):
         raise InternalError(f"the batch functions {sorted(set(batch) - set(casadi))} need CasADi's code too")
+    if set(emitted) - set(batch):
+        raise InternalError(f"the emitted functions {sorted(set(emitted) - set(batch))} are not batch functions")
     cg = ca.CodeGenerator(SOURCE, {"with_header": False, "verbose": False})
     table = {}
     row_majors = {}
@@ -193,6 +202,7 @@ def write_sources(functions: Mapping[str, ca.Function], folder: Path, *, batch: 
             table[name] = {
                 "symbol": SYMBOL_PREFIX + name,
                 "index": batch.index(name),
+                "fast": name in emitted,
                 "inputs": [{"name": n, "shape": _shape(x)} for n, x in zip(in_names, ins)],
                 "outputs": [{"name": n, "shape": _shape(x)} for n, x in zip(fn.name_out(), outs)],
             }
@@ -205,7 +215,8 @@ def write_sources(functions: Mapping[str, ca.Function], folder: Path, *, batch: 
         f"casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);\n" for n in batch)
     soa, sizes = [render("unit_prelude.h"), declared, render("vector_math.h")], []
     for n in batch:
-        soa.append(emit_soa(row_majors[n], f"{SYMBOL_PREFIX}{n}_soa8", 8).source)
+        if n in emitted:
+            soa.append(emit_soa(row_majors[n], f"{SYMBOL_PREFIX}{n}_soa8", 8).source)
         ins = [i["shape"][0] * i["shape"][1] for i in table[n]["inputs"]] or [0]
         outs = [o["shape"][0] * o["shape"][1] for o in table[n]["outputs"]] or [0]
         sizes.append(f"static const int oscarm_in_sizes_{n}[] = {{{', '.join(map(str, ins))}}};")
@@ -214,7 +225,7 @@ def write_sources(functions: Mapping[str, ca.Function], folder: Path, *, batch: 
         "batch.c",
         EVAL=", ".join(SYMBOL_PREFIX + n for n in batch),
         WORK=", ".join(f"{SYMBOL_PREFIX}{n}_work" for n in batch),
-        SOA=", ".join(f"{SYMBOL_PREFIX}{n}_soa8" for n in batch),
+        SOA=", ".join(f"{SYMBOL_PREFIX}{n}_soa8" if n in emitted else "0" for n in batch),
         NIN=", ".join(str(len(table[n]["inputs"])) for n in batch),
         NOUT=", ".join(str(len(table[n]["outputs"])) for n in batch),
         SIZES="\n".join(sizes),

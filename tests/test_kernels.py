@@ -179,3 +179,37 @@ def test_generate_records_the_kernel(capsys):
     manifest = json.loads((Path(json.loads(out)["folder"]) / "manifest.json").read_text())
     assert manifest["closed_loop"]["structure"]["kernel"] == "staged"
     assert manifest["inputs"]["closed_loop"]["kernel"] == "staged"
+
+
+def test_a_kernels_start_state_functions_run_casadis_code_alone():
+    """A kernel folder's start-state functions (K, g, tip, J, M, ...) have no emitted vector
+    code (a fifth of a real arm's build, for a call per run): a batch runs CasADi's code, bit
+    for bit the single calls, equal to the dynamics folder's fast path to 1e-13; asking for
+    the fast path is refused in one line, and the C driver refuses it too."""
+    import ctypes
+
+    sim = Simulator(Experiment(horizon=0.01, kernel="staged"), PLANAR3R)
+    model = sim.loop.model
+    assert all(not sig.fast for sig in model.signatures.values())
+    dynamics = oscarm.compile_model(PLANAR3R, parametric=True)
+    p = sim.description.params.vector()
+    Q = np.random.default_rng(2).uniform(-1, 1, (11, sim.description.nq))
+    for name in ("g", "M", "J", "tip"):
+        batch = getattr(model, name)(Q, p=p)
+        for k in range(len(Q)):
+            np.testing.assert_array_equal(batch[k], getattr(model, name)(Q[k], p=p))
+        fast = getattr(dynamics, name)(Q, p=p)
+        assert np.abs(batch - fast).max() <= 1e-13 * max(1.0, np.abs(fast).max()), name
+    out = [np.empty((len(Q), 4, 4))]
+    with pytest.raises(InvalidValue, match="M: this folder has no fast batch path") as info:
+        model.batch("M", Q, np.ascontiguousarray(p), out=out, path="fast")
+    assert "\n" not in str(info.value)
+    # The C driver itself, called past the Python check: 1 (failed), nothing written.
+    lib = model._lib
+    sig = model.signatures["M"]
+    out[0][:] = 7.0
+    ins = (ctypes.c_void_p * 2)(Q.ctypes.data, p.ctypes.data)
+    strides = (ctypes.c_longlong * 2)(Q.shape[1], 0)
+    outs = (ctypes.c_void_p * 1)(out[0].ctypes.data)
+    assert lib.oscarm_batch_fast(sig.index, len(Q), ins, strides, outs, (ctypes.c_longlong * 1)(16), 1) == 1
+    assert np.all(out[0] == 7.0)

@@ -60,7 +60,8 @@ CASADI_SYMBOL_EXPORT long long oscarm_batch(int fid, long long n, const casadi_r
 }
 
 /* As oscarm_batch, but states are gathered 8 at a time into structure-of-arrays buffers and
-   evaluated by the emitted vector code (a short last block repeats its last state). */
+   evaluated by the emitted vector code (a short last block repeats its last state). Returns 1
+   for a function without emitted code (its table entry is null; the runtime does not ask). */
 CASADI_SYMBOL_EXPORT long long oscarm_batch_fast(int fid, long long n, const casadi_real* const* in,
     const long long* in_stride, casadi_real* const* out, const long long* out_stride, int nthreads) {
   const int n_in = fid >= 0 && fid < OSCARM_N_BATCH ? oscarm_n_in[fid] : 0;
@@ -70,7 +71,8 @@ CASADI_SYMBOL_EXPORT long long oscarm_batch_fast(int fid, long long n, const cas
   long long n_blocks = (n + 7) / 8;
   long long failed = 0;
   int total_in = 0, total_out = 0, k;
-  if (fid < 0 || fid >= OSCARM_N_BATCH || n_in > OSCARM_MAX_ARGS || n_out > OSCARM_MAX_ARGS) return 1;
+  if (fid < 0 || fid >= OSCARM_N_BATCH || !oscarm_soa_table[fid] || n_in > OSCARM_MAX_ARGS
+      || n_out > OSCARM_MAX_ARGS) return 1;
   isz = oscarm_in_sizes[fid];
   osz = oscarm_out_sizes[fid];
   for (k = 0; k < n_in; ++k) total_in += isz[k];
