@@ -207,7 +207,7 @@ class CompiledModel:
 
     Every term of :data:`oscarm.symbolic.SIGNATURES` is a method of the same name taking numpy
     arrays: ``M(q)``, ``nle(q, v)``, ``g(q)``, ``C(q, v)``, ``K()``, ``D()``, ``J(q)``,
-    ``Jdot(q, v)``, ``tip(q)``, ``tip_placement(q)``, ``rnea(q, v, a)``, ``aba(q, v, tau)``,
+    ``Jdot(q, v)``, ``Jdotv(q, v)``, ``tip(q)``, ``tip_placement(q)``, ``rnea(q, v, a)``, ``aba(q, v, tau)``,
     ``energy(q, v)`` and ``terms(q, v)``. Units are SI: q in m and rad (model order, see
     :attr:`joint_names`), v in m/s and rad/s, tau in N and N m.
 

@@ -264,8 +264,9 @@ def build_loop(symbolic, experiment: Experiment, controller_functions: dict | No
     experiment : Experiment
         Its structural fields shape the code; numeric fields are run-time inputs.
     controller_functions : dict of str to casadi.Function, optional
-        The controller's model (M, nle, K, D, J, Jdot, tip taking ``p``), e.g. the paper's
-        printed terms; defaults to ``symbolic.functions``.
+        The controller's model (M, nle, K, D, J, Jdot, tip taking ``p``, and Jdotv if it has
+        one: else Jdot v is formed), e.g. the paper's printed terms; defaults to
+        ``symbolic.functions``.
 
     Returns
     -------

@@ -26,6 +26,7 @@ from typing import Iterable, Mapping
 import casadi as ca
 
 import oscarm.manifest
+import oscarm.urdf.description as description_module
 from oscarm.errors import InternalError, OscarmError
 from oscarm.manifest import DIGEST_SYMBOL, FUNCTIONS, SOURCE, UNITS_MACRO, sha256_json, unit_part
 from oscarm.symbolic import _bridge
@@ -94,7 +95,10 @@ def hash_inputs(description: ModelDescription, parametric: bool) -> dict:
         "bridge_version": _bridge.BRIDGE_VERSION,
         "casadi_version": ca.__version__,
         "pinocchio_version": pinocchio.__version__,
-        "oscarm_codegen_sha256": generator_sha256(("codegen.py", "derive.py", "soa.py"), (Path(oscarm.manifest.__file__),)),
+        # The model description module too: it decides what Pinocchio reads (continuous joints'
+        # limits, the rotation residue read as 0), so what the code computes.
+        "oscarm_codegen_sha256": generator_sha256(("codegen.py", "derive.py", "soa.py"),
+                                                  (Path(oscarm.manifest.__file__), Path(description_module.__file__))),
     }
     if not parametric:
         inputs["urdf_sha256"] = hashlib.sha256(_without_comments(description.urdf_xml).encode()).hexdigest()
@@ -153,8 +157,9 @@ def write_sources(functions: Mapping[str, ca.Function], folder: Path, *, batch: 
         Where ``oscarm_model.c`` and ``functions.json`` are written.
     batch : iterable of str, optional
         The functions callable from Python (:class:`oscarm.runtime.CompiledModel`): each gets
-        an 8-lane emitted version and an entry in the batch drivers and the returned table.
-        Default: all. The closed-loop step is driven by the loop drivers alone.
+        an entry in the batch drivers and the returned table (and the 8-lane emitted version
+        where ``emitted`` has it). Default: all. The closed-loop step is driven by the loop
+        drivers alone.
     casadi : iterable of str, optional
         The functions CasADi's own C is generated for (the reference path). Default: all; it
         must include ``batch``. The closed-loop step's is built only when asked for.
@@ -232,13 +237,13 @@ def write_sources(functions: Mapping[str, ca.Function], folder: Path, *, batch: 
         INSZ=", ".join(f"oscarm_in_sizes_{n}" for n in batch),
         OUTSZ=", ".join(f"oscarm_out_sizes_{n}" for n in batch),
     )
-    casadi_code, emitted = (folder / SOURCE).read_text(), "".join(soa) + drivers
+    casadi_code, emitted_code = (folder / SOURCE).read_text(), "".join(soa) + drivers
     with open(folder / SOURCE, "w") as fh:
         if units > 1:  # CasADi's code in unit 0, the emitted functions and the drivers in unit 1
             fh.write(f"#define {UNITS_MACRO} {units}\n")
-            casadi_code, emitted = unit_part(casadi_code, 0), unit_part(emitted, 1)
+            casadi_code, emitted_code = unit_part(casadi_code, 0), unit_part(emitted_code, 1)
         fh.write(casadi_code)
-        fh.write(emitted)
+        fh.write(emitted_code)
         fh.write(extra_c)
     (folder / FUNCTIONS).write_text(json.dumps({n: f.serialize() for n, f in functions.items()}))
     return table

@@ -55,21 +55,26 @@ _AFFINE_RTOL = 1e-12
 def spd_solve(A, B):
     """X with A X = B for a symmetric positive-definite A.
 
-    CasADi's LDL^T factorisation on symbols (no pivoting, no square roots), which a
-    positive-definite A allows: about a third of the operations of ``casadi.solve``'s QR
-    (9 x 9 with one right-hand side: 492 instructions against 1,800).
+    CasADi's LDL^T factorisation on symbols (no numerical pivoting, no square roots; the
+    ordering is the sparsity pattern's), which a positive-definite A allows: about a third of
+    the operations of ``casadi.solve``'s QR (9 x 9 with one right-hand side: 492 instructions
+    against 1,800). Only A's upper triangle is read. A singular A (J J^T at a singular pose)
+    gives infinities or NaN, as the inverse did before: the closed loop flags the run as
+    diverged.
 
     Parameters
     ----------
     A : casadi.SX, shape (n, n)
-        Symmetric positive definite, e.g. a joint-space inertia M or J M^-1 J^T.
+        Symmetric positive (semi-)definite, e.g. a joint-space inertia M or J M^-1 J^T.
     B : casadi.SX or casadi.DM, shape (n, k)
 
     Returns
     -------
     casadi.SX, shape (n, k)
     """
-    D, LT, p = ca.ldl(A)
+    # Dense: a structurally zero entry (a task row no joint moves) would leave the pattern
+    # asymmetric, which the factorisation refuses.
+    D, LT, p = ca.ldl(ca.densify(A))
     return ca.ldl_solve(B, D, LT, p)
 
 

@@ -91,6 +91,8 @@ def test_angular_rows_of_J_and_Jdot_match_pinocchio_and_finite_differences(ur5_p
             omega = Rotation.from_matrix(ahead @ behind.T).as_rotvec() / (2 * h)
             np.testing.assert_allclose(J[3:, i], omega, rtol=0, atol=1e-7)
         np.testing.assert_allclose(Jdot, (model.J(q + h * v, p=p) - model.J(q - h * v, p=p)) / (2 * h), rtol=0, atol=1e-7)
+        # Jdot v without Jdot (the closed loop's), the angular rows included.
+        np.testing.assert_allclose(model.Jdotv(q, v, p=p), Jdot @ v, rtol=0, atol=1e-12)
 
 
 def test_a_planar_arm_tracks_its_hand_angle_with_the_linear_error_dynamics(planar_rz):

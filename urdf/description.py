@@ -31,9 +31,11 @@ SUPPORTED_URDF_JOINTS = ("revolute", "continuous", "prismatic", "fixed")
 #: The finite stand-in for a continuous joint's missing limits while Pinocchio parses the URDF
 #: (urdfdom reads no infinity); the model's limits are set to infinity afterwards.
 _UNBOUNDED = 1e300
-#: A placement's rotation entry at most this far from 0 is the floating-point residue of a
-#: right-angle rpy (cos(pi/2) is 6.1e-17 in double; products of it 2.2e-16), not data: read as
-#: 0, so the derived code skips the products by it (the Panda's ABA: a quarter fewer operations).
+#: A placement's rotation entry at most this far from 0 (4 ulp of 1) is the floating-point
+#: residue of a right-angle rpy (the Panda's rpy-to-matrix conversion leaves 2.2e-16 where the
+#: rotation has exact zeros), not data: read as 0, so the derived code skips the products by it
+#: (the Panda's ABA: a quarter fewer operations). A right angle printed to 14 digits or fewer
+#: leaves 3e-15 or more and stays as written (the UR5's, to 11 digits: 4.9e-12).
 ROTATION_RESIDUE = 4 * np.finfo(float).eps
 #: Pinocchio joint models the bridge supports (see symbolic/bridge.cpp).
 BRIDGE_JOINTS = {
