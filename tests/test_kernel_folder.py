@@ -284,7 +284,6 @@ def test_cli_generates_a_kernel_apart(capsys):
 
 @pytest.mark.parametrize("args, fragment", [
     (["--mode", "continuous"], "--mode is an experiment option: add --closed-loop"),
-    (["--closed-loop", "--parametric"], "a closed-loop kernel is always parametric"),
     (["--closed-loop", "--mode", "fast"], "unknown mode 'fast'"),
     (["--closed-loop", "--horizon", "inf"], "horizon is infinite"),
     (["--closed-loop", "--T", "1e-320"], "samples of"),

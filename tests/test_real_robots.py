@@ -127,3 +127,20 @@ def test_right_angle_residue_is_read_as_zero_and_nothing_else_moves():
             assert np.all(np.abs(theirs.rotation[changed]) <= ROTATION_RESIDUE) and np.all(mine.rotation[changed] == 0)
             zeroed += int(changed.sum()) if joint else 0
         assert zeroed == expected_zeroed, params
+
+
+def test_generate_closed_loop_builds_the_kernel_simulate_builds(capsys):
+    """The Panda's parameters do not all enter affinely (its carriage merges with the first
+    link): `generate --closed-loop` builds the baked kernel simulate runs (the same folder),
+    and with --parametric refuses in one line naming why."""
+    from test_bad_input import assert_one_line_error
+
+    from oscarm.experiment import Experiment
+    from oscarm.simulation import Simulator
+
+    code, out, err = run_cli(["generate", "--closed-loop", "--mode", "continuous", "--params", PANDA, "--json"], capsys)
+    assert code == 0, err
+    sim = Simulator(Experiment(mode="continuous"), PANDA)
+    assert not sim.loop.parametric and Path(json.loads(out)["folder"]) == sim.loop.folder
+    assert_one_line_error(*run_cli(["generate", "--closed-loop", "--parametric", "--mode", "continuous", "--params", PANDA],
+                                   capsys), "not affine")

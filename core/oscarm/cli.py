@@ -93,10 +93,10 @@ def cmd_generate(args) -> int:
 
     description = _description(args)
     if args.closed_loop:
-        if args.parametric:
-            raise InvalidValue("--parametric is for the dynamics; a closed-loop kernel is always parametric")
         experiment, _ = _experiment(args, description)
-        result = generate_closed_loop(description, experiment, reference_path=args.reference_path, force=args.force)
+        # The variant simulate builds (the same folder), unless --parametric insists.
+        result = generate_closed_loop(description, experiment, variant="parametric" if args.parametric else "auto",
+                                      reference_path=args.reference_path, force=args.force)
     else:
         if args.reference_path:
             raise InvalidValue("--reference-path is a closed-loop kernel's: add --closed-loop")
@@ -840,7 +840,10 @@ def build_parser() -> argparse.ArgumentParser:
     gen = verbs.add_parser("generate", help="generate and compile the model's code, or a closed-loop kernel (or reuse it)")
     model_options(gen)
     gen.add_argument("--force", action="store_true", help="rebuild even if up to date (mends a corrupt folder)")
-    gen.add_argument("--parametric", action="store_true", help="the parametric variant (parameters as input p)")
+    gen.add_argument("--parametric", action="store_true",
+                     help="the parametric variant (parameters as input p); with --closed-loop the parametric kernel, "
+                          "refused for a model whose parameters do not all enter affinely (default there: the "
+                          "variant simulate builds, parametric where it can be, else baked)")
     gen.add_argument("--closed-loop", dest="closed_loop", action="store_true",
                      help="the closed-loop kernel of the experiment the other flags describe (as simulate takes them)")
     gen.add_argument("--reference-path", dest="reference_path", action="store_true",
