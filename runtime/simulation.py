@@ -49,7 +49,7 @@ from oscarm.manifest import (
 from oscarm.records import FrozenDict, finite_or_none, freeze, freeze_array
 from oscarm.runtime.excitation import SPARE_ROWS, BaseGeometry, Excitation, excitation_stream
 from oscarm.runtime.library import CompiledModel, open_library
-from oscarm.stability import LoopStability, check_stability, loop_stability
+from oscarm.stability import LoopStability, check_stability, loop_stability, rk4_stable_dt
 
 #: The most bytes of stored trajectories a run may ask for, whatever the machine: 4 GiB.
 TRAJECTORY_CAP = 4 * 1024**3
@@ -605,6 +605,23 @@ class ClosedLoop:
             raise OscarmError(f"the start pose is singular: {which} has rank {rank} < {self.m} there, sigma_min = "
                               f"{sigma[-1]:.3g} < {POSE_SINGULAR:g} (at {', '.join(f'{n} = {x:.4g}' for n, x in arm.items())})")
         return StartPose(arm, source, float(sigma[-1]), float(sigma[0]))
+
+    def rk4_dt_bound(self, q: np.ndarray, p: np.ndarray | None = None) -> float:
+        """The largest RK4 step (s) the plant's springs and dampers allow at pose ``q``
+        (:func:`oscarm.stability.rk4_stable_dt`, with the plant's M, K and D; inf without them).
+
+        Parameters
+        ----------
+        q : ndarray, shape (nq,)
+            The pose, model order (m, rad).
+        p : ndarray, shape (n_parameters,), optional
+            The plant's parameters (default: :attr:`default_parameters`).
+        """
+        p = self.default_parameters if p is None else np.asarray(p, dtype=float)
+        q = np.asarray(q, dtype=float)
+        M = _reference_call(self.model, "M", q[None, :], p).reshape(self.nq, self.nq)
+        K, D = (_reference_call(self.model, name, p).reshape(self.nq, self.nq) for name in ("K", "D"))
+        return rk4_stable_dt(M, K, D)
 
     def _singular_values(self, q: np.ndarray, p: np.ndarray) -> np.ndarray:
         """Singular values (descending) at each row of q of the Jacobian the controller inverts: J,

@@ -543,8 +543,9 @@ INVARIANT_INPUTS = tuple(range(2 + STREAMED_INPUTS, 3 + len(LOOP_INPUTS)))
 #: The dynamics a kernel folder carries besides its step, parametric like it: what the runtime
 #: needs to put the plant at static equilibrium (K, g), the reference at the tip (tip, and
 #: tip_placement for the start orientation R0 of rotational task axes) and to
-#: choose a regular start pose (J, and M for the coupling Jacobian J* of a passive base).
-START_FUNCTIONS = ("K", "g", "tip", "tip_placement", "J", "M")
+#: choose a regular start pose (J, and M for the coupling Jacobian J* of a passive base), and
+#: D, which with M and K bounds the RK4 step the plant allows (oscarm.stability.rk4_stable_dt).
+START_FUNCTIONS = ("K", "D", "g", "tip", "tip_placement", "J", "M")
 #: The C entry points of the three paths, by path name.
 DRIVERS = {"reference": "oscarm_simulate", "fast": "oscarm_simulate_fast", "scalar": "oscarm_simulate_scalar"}
 

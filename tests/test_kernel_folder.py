@@ -204,7 +204,7 @@ def test_stored_trajectories_are_bounded_up_front(simulator, monkeypatch):
 
 def test_the_kernel_carries_its_start_state_dynamics_and_layouts(simulator):
     loop = simulator.loop
-    assert set(loop.model.signatures) == {"K", "g", "tip", "tip_placement", "J", "M"}
+    assert set(loop.model.signatures) == {"K", "D", "g", "tip", "tip_placement", "J", "M"}
     assert loop.model.parametric
     manifest = loop.manifest
     expected = loop_layouts(3, 2, "cctc", True, len(loop.parameter_names))

@@ -182,7 +182,7 @@ def test_generate_records_the_kernel(capsys):
 
 
 def test_a_kernels_start_state_functions_run_casadis_code_alone():
-    """A kernel folder's start-state functions (K, g, tip, tip_placement, J, M) have no emitted vector
+    """A kernel folder's start-state functions (K, D, g, tip, tip_placement, J, M) have no emitted vector
     code (a fifth of a real arm's build, for a call per run): a batch runs CasADi's code, bit
     for bit the single calls, equal to the dynamics folder's fast path to 1e-13; asking for
     the fast path is refused in one line, and the C driver refuses it too."""

@@ -184,3 +184,53 @@ def test_poles_crowding_one_are_decided_exactly(kp, kd, ki, T):
     assert not jury_stable(characteristic_polynomial(A))  # the floating-point verdict alone
     stability = loop_stability(Experiment(T=T, dt=T), Gains.of(kp, kd, ki), 2)
     assert stability.stable.all() and (stability.radius < 1).all()
+
+
+def _rk4_growth(M, K, D, dt, steps=4000):
+    """max |state| after ``steps`` RK4 steps of M q'' + D q' + K q = 0 from a unit state."""
+    n = len(M)
+    A = np.block([[np.zeros((n, n)), np.eye(n)], [-np.linalg.solve(M, K), -np.linalg.solve(M, D)]])
+    x = np.ones(2 * n)
+    for _ in range(steps):
+        k1 = A @ x
+        k2 = A @ (x + dt / 2 * k1)
+        k3 = A @ (x + dt / 2 * k2)
+        k4 = A @ (x + dt * k3)
+        x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return float(np.abs(x).max())
+
+
+def test_rk4_stable_dt_against_closed_forms_and_rk4_itself():
+    """A damper alone: RK4's real-axis limit 2.7853 / (d / m); a spring alone: its imaginary-axis
+    limit 2 sqrt(2) / omega; no spring or damper: no limit; a coupled 2-DOF plant with both:
+    RK4 itself stays bounded 1 % below the bound and grows 1 % above it."""
+    from oscarm.stability import rk4_stable_dt
+
+    assert rk4_stable_dt([[1.4e-4]], [[0.0]], [[2.0]]) == pytest.approx(2.785293563 / (2.0 / 1.4e-4), rel=1e-6)
+    assert rk4_stable_dt([[2.0]], [[800.0]], [[0.0]]) == pytest.approx(2 * np.sqrt(2) / 20.0, rel=1e-6)
+    assert rk4_stable_dt(np.eye(2), np.zeros((2, 2)), np.zeros((2, 2))) == np.inf
+    M = np.array([[3.0, 0.2], [0.2, 0.05]])
+    K = np.diag([800.0, 0.0])
+    D = np.diag([2.0, 3.0])
+    bound = rk4_stable_dt(M, K, D)
+    assert _rk4_growth(M, K, D, 0.99 * bound) < 10.0
+    assert _rk4_growth(M, K, D, 1.01 * bound) > 1e3
+
+
+def test_a_run_diverging_for_rk4_says_which_dt_the_plant_allows(tmp_path, capsys):
+    """200 N m s/rad of damping on the 2R's elbow: RK4 at dt = T = 1 ms diverges, and the CLI
+    says the dt the plant allows; at that dt the same run tracks, without the warning."""
+    from test_bad_input import write_model
+
+    def damped_elbow(text):
+        text = text.replace('x_b = "Cb"\n', 'x_b = "Cb"\ntheta2 = "C2"\n', 1)
+        return text + '\n[parameters.C2]\nvalue = 200.0\nunit = "N*m*s/rad"\nkind = "damping"\nsource = "assumption"\n'
+
+    params = write_model(tmp_path, params_edit=damped_elbow)
+    code, out, err = run_cli(["simulate", "--params", str(params), "--json"], capsys)
+    import json
+
+    assert code == 0 and json.loads(out)["diverged"]
+    assert err.count("\n") == 1 and "oscarm: warning: dt = 0.001 s is beyond the 0.000115 s RK4 allows" in err
+    code, out, err = run_cli(["simulate", "--params", str(params), "--json", "--dt", "0.0001"], capsys)
+    assert code == 0 and not json.loads(out)["diverged"] and "RK4" not in err

@@ -88,6 +88,26 @@ def _description(args):
     return load_description(_parameter_set(args))
 
 
+def _warn_if_rk4_unstable(sim, result, experiment) -> None:
+    """After a diverged run: say so where dt is beyond what the plant's springs and dampers let
+    RK4 take (at the start pose), the likely cause whatever the gains."""
+    q = np.empty(sim.loop.nq)
+    names = sim.loop.joint_names
+    for name, value in result.provenance["q0"].items():
+        q[names.index(name)] = value
+    q[list(sim.loop.bases)] = np.ravel(result.x_eq[0])
+    bound = sim.loop.rk4_dt_bound(q, sim.p_plant)
+    if experiment.dt > bound:
+        import warnings
+
+        from oscarm.errors import OscarmWarning
+
+        warnings.warn(OscarmWarning(
+            f"dt = {experiment.dt:.3g} s is beyond the {bound:.3g} s RK4 allows for this plant's fastest spring or "
+            f"damper mode (M, K, D at the start pose): try --dt {bound * 0.9:.2g} (sub-steps of each sample), "
+            f"or less joint damping"))
+
+
 def cmd_generate(args) -> int:
     from oscarm.generation import generate, generate_closed_loop
 
@@ -378,6 +398,9 @@ def cmd_simulate(args) -> int:
             print(f"base from equilibrium: RMS {fmt(rms, '.4g')} {unit}, peak {fmt(peak, '.4g')} {unit}")
         if summary["diverged"]:
             print(f"DIVERGED at t = {summary['diverged_at']:.4g} s ({summary['diverged_reason']})")
+    if summary["diverged"]:
+        _warn_if_rk4_unstable(sim, result, experiment)
+    if not args.json and not args.quiet:
         if args.out:
             print(f"wrote trajectory.csv, metrics.json, response.png{', animation.gif' if args.animate else ''} to {args.out}")
     return 0

@@ -388,3 +388,46 @@ def _jury_exact(A: np.ndarray) -> bool:
 __all__ = ["LoopStability", "cctc_continuous_polynomial", "cctc_sampled_matrix", "characteristic_polynomial",
            "check_stability", "jury_stable",
            "loop_stability", "routh_hurwitz_stable", "zn_continuous_matrix", "zn_sampled_matrix"]
+
+
+#: RK4's stability function R(z) = 1 + z + z^2/2 + z^3/6 + z^4/24: an explicit step of h
+#: multiplies a mode e^(lambda t) by R(lambda h).
+_RK4 = np.array([1 / 24, 1 / 6, 1 / 2, 1.0, 1.0])
+
+
+def rk4_stable_dt(M, K, D) -> float:
+    """The largest RK4 step for which the free linear plant M q'' + D q' + K q = 0 is stable.
+
+    A closed loop cannot be more stable than its integrator: a spring or damper that makes a
+    mode fast (a URDF's joint damping on a light wrist link: 2 N m s/rad on 1.4e-4 kg m^2 is
+    14,000 1/s) makes RK4 diverge at any dt above this, however the gains are tuned (in
+    sampled mode the held efforts do not cancel it). Every eigenvalue lambda of the plant's
+    state matrix [[0, I], [-M^-1 K, -M^-1 D]] needs |R(lambda h)| <= 1; the largest such h
+    per eigenvalue by bisection on the ray (RK4's region meets each ray of the left
+    half-plane in one segment from 0), the least over the eigenvalues.
+
+    Parameters
+    ----------
+    M : ndarray, shape (nq, nq)
+        Joint-space inertia at the pose (kg, kg m^2).
+    K, D : ndarray, shape (nq, nq)
+        Stiffness (N/m, N m/rad) and damping (N s/m, N m s/rad).
+
+    Returns
+    -------
+    float
+        Seconds; inf where no mode is faster than zero (no springs or dampers).
+    """
+    M, K, D = (np.asarray(x, dtype=float) for x in (M, K, D))
+    n = M.shape[0]
+    A = np.block([[np.zeros((n, n)), np.eye(n)], [-np.linalg.solve(M, K), -np.linalg.solve(M, D)]])
+    lam = np.linalg.eigvals(A)
+    lam = lam[np.abs(lam) > 1e-9 * max(1.0, float(np.abs(lam).max()))]
+    bound = np.inf
+    for z in lam:
+        lo, hi = 0.0, 4.0 / abs(z)  # RK4's region lies within |z h| < 3
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if abs(np.polyval(_RK4, z * mid)) <= 1.0 + 1e-12 else (lo, mid)
+        bound = min(bound, lo)
+    return float(bound)
