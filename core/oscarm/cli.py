@@ -824,8 +824,8 @@ def build_parser() -> argparse.ArgumentParser:
     def experiment_options(p):
         p.add_argument("--config", metavar="FILE", help="experiment file (TOML: [experiment], [gains])")
         p.add_argument("--step", metavar="DX,DY",
-                       help="step from the initial tip position, one per task axis [m; rad on rx, ry, rz]; default "
-                            "the Table 1 step (0 rad on rotational axes)")
+                       help="step from the initial tip position, one per task axis, or one for every axis [m; rad on "
+                            "rx, ry, rz]; default the Table 1 step (0 rad on rotational axes)")
         p.add_argument("--horizon", metavar="SECONDS", help="simulated time [s]; default 2")
         p.add_argument("--T", metavar="SECONDS", help="sampling period [s]; default 0.001")
         p.add_argument("--dt", metavar="SECONDS", help="RK4 step [s], dividing T; default T")
