@@ -606,18 +606,27 @@ class ClosedLoop:
                               f"{sigma[-1]:.3g} < {POSE_SINGULAR:g} (at {', '.join(f'{n} = {x:.4g}' for n, x in arm.items())})")
         return StartPose(arm, source, float(sigma[-1]), float(sigma[0]))
 
-    def rk4_dt_bound(self, q: np.ndarray, p: np.ndarray | None = None) -> float:
+    def rk4_dt_bound(self, q: np.ndarray | None = None, p: np.ndarray | None = None,
+                     experiment: Experiment | None = None) -> float:
         """The largest RK4 step (s) the plant's springs and dampers allow at pose ``q``
         (:func:`oscarm.stability.rk4_stable_dt`, with the plant's M, K and D; inf without them).
 
         Parameters
         ----------
-        q : ndarray, shape (nq,)
-            The pose, model order (m, rad).
+        q : ndarray, shape (nq,), optional
+            The pose, model order (m, rad). Default: ``experiment``'s start pose
+            (:meth:`start_pose`) with the base at its static equilibrium.
         p : ndarray, shape (n_parameters,), optional
             The plant's parameters (default: :attr:`default_parameters`).
+        experiment : Experiment, optional
+            Whose start pose (default: the default experiment's).
         """
         p = self.default_parameters if p is None else np.asarray(p, dtype=float)
+        if q is None:
+            q = np.zeros(self.nq)
+            for name, value in self.start_pose(experiment, p).q0.items():
+                q[self.joint_names.index(name)] = value
+            q[list(self.bases)] = np.ravel(static_equilibrium(self.model, q[None, :], p[None, :], self.bases)[0])
         q = np.asarray(q, dtype=float)
         M = _reference_call(self.model, "M", q[None, :], p).reshape(self.nq, self.nq)
         K, D = (_reference_call(self.model, name, p).reshape(self.nq, self.nq) for name in ("K", "D"))

@@ -234,3 +234,13 @@ def test_a_run_diverging_for_rk4_says_which_dt_the_plant_allows(tmp_path, capsys
     assert err.count("\n") == 1 and "oscarm: warning: dt = 0.001 s is beyond the 0.000115 s RK4 allows" in err
     code, out, err = run_cli(["simulate", "--params", str(params), "--json", "--dt", "0.0001"], capsys)
     assert code == 0 and not json.loads(out)["diverged"] and "RK4" not in err
+    # A sampled sweep is told before it runs (its designs all diverge here: Jury passes them, the
+    # loop is not what is unstable), and then stops in one line.
+    code, out, err = run_cli(["sweep", "--params", str(params)], capsys)
+    assert code == 2 and err.splitlines()[0].startswith("oscarm: warning: dt = 0.001 s is beyond the 0.000115 s")
+    assert err.splitlines()[1] == "oscarm: error: family 'Kp': every design diverged"
+    # The bound at the start pose, by default, is the one at the pose given.
+    from oscarm.simulation import Simulator
+
+    sim = Simulator(params=str(params))
+    assert sim.loop.rk4_dt_bound(experiment=sim.experiment) == pytest.approx(1.15e-4, rel=0.01)

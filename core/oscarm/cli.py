@@ -88,15 +88,11 @@ def _description(args):
     return load_description(_parameter_set(args))
 
 
-def _warn_if_rk4_unstable(sim, result, experiment) -> None:
-    """After a diverged run: say so where dt is beyond what the plant's springs and dampers let
-    RK4 take (at the start pose), the likely cause whatever the gains."""
-    q = np.empty(sim.loop.nq)
-    names = sim.loop.joint_names
-    for name, value in result.provenance["q0"].items():
-        q[names.index(name)] = value
-    q[list(sim.loop.bases)] = np.ravel(result.x_eq[0])
-    bound = sim.loop.rk4_dt_bound(q, sim.p_plant)
+def _warn_if_rk4_unstable(sim, experiment) -> None:
+    """Say so where dt is beyond what the plant's springs and dampers let RK4 take (at the start
+    pose): after a diverged simulate run, and before a sampled sweep, whose held efforts cancel
+    none of those modes; the likely cause of divergence whatever the gains."""
+    bound = sim.loop.rk4_dt_bound(p=sim.p_plant, experiment=experiment)
     if experiment.dt > bound:
         import warnings
 
@@ -399,7 +395,7 @@ def cmd_simulate(args) -> int:
         if summary["diverged"]:
             print(f"DIVERGED at t = {summary['diverged_at']:.4g} s ({summary['diverged_reason']})")
     if summary["diverged"]:
-        _warn_if_rk4_unstable(sim, result, experiment)
+        _warn_if_rk4_unstable(sim, sim.experiment)
     if not args.json and not args.quiet:
         if args.out:
             print(f"wrote trajectory.csv, metrics.json, response.png{', animation.gif' if args.animate else ''} to {args.out}")
@@ -475,6 +471,8 @@ def cmd_sweep(args) -> int:
     simulator = Simulator(experiment, _parameter_set(args))
     axes = _axes(args.axis, simulator.task_axes)
     responses, weights = _responses(args)
+    if simulator.experiment.mode == "sampled":  # held efforts cancel none of the plant's fast modes
+        _warn_if_rk4_unstable(simulator, simulator.experiment)
     tables = {axis: sweep(axis, simulator=simulator, zeta=_zeta(args.zeta), form=args.form, responses=responses,
                           weights=weights) for axis in axes}
     if args.json:
