@@ -614,19 +614,16 @@ class ClosedLoop:
         Parameters
         ----------
         q : ndarray, shape (nq,), optional
-            The pose, model order (m, rad). Default: ``experiment``'s start pose
-            (:meth:`start_pose`) with the base at its static equilibrium.
+            The pose, model order (m, rad). Default: where ``experiment``'s run starts (the
+            start pose, the base at rest where its springs hold it).
         p : ndarray, shape (n_parameters,), optional
             The plant's parameters (default: :attr:`default_parameters`).
         experiment : Experiment, optional
-            Whose start pose (default: the default experiment's).
+            Whose start (default: the default experiment's).
         """
         p = self.default_parameters if p is None else np.asarray(p, dtype=float)
-        if q is None:
-            q = np.zeros(self.nq)
-            for name, value in self.start_pose(experiment, p).q0.items():
-                q[self.joint_names.index(name)] = value
-            q[list(self.bases)] = np.ravel(static_equilibrium(self.model, q[None, :], p[None, :], self.bases)[0])
+        if q is None:  # the run's own start state (cached for the run that follows)
+            q = self._prepare(self.resolve(experiment), p[None, :])["s0"][0, self.layouts["state"]["q"]]
         q = np.asarray(q, dtype=float)
         M = _reference_call(self.model, "M", q[None, :], p).reshape(self.nq, self.nq)
         K, D = (_reference_call(self.model, name, p).reshape(self.nq, self.nq) for name in ("K", "D"))

@@ -10,6 +10,7 @@ import json
 import os
 import re
 import sys
+import warnings
 from typing import Sequence
 
 # The compiled kernels bring their own threads (OpenMP). Threads that busy-wait between calls
@@ -24,7 +25,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "passive")
 import numpy as np  # noqa: E402
 
 from oscarm.coordinates import ROTATION_AXES, axis_unit
-from oscarm.errors import InternalError, InvalidValue, OscarmError
+from oscarm.errors import InternalError, InvalidValue, OscarmError, OscarmWarning
 
 #: Options that take a comma-separated vector, which may start with '-' (``--q -0.5,1,0``).
 VECTOR_OPTIONS = ("--q", "--v", "--kp", "--kd", "--ki", "--step", "--start")
@@ -94,10 +95,6 @@ def _warn_if_rk4_unstable(sim, experiment) -> None:
     none of those modes; the likely cause of divergence whatever the gains."""
     bound = sim.loop.rk4_dt_bound(p=sim.p_plant, experiment=experiment)
     if experiment.dt > bound:
-        import warnings
-
-        from oscarm.errors import OscarmWarning
-
         warnings.warn(OscarmWarning(
             f"dt = {experiment.dt:.3g} s is beyond the {bound:.3g} s RK4 allows for this plant's fastest spring or "
             f"damper mode (M, K, D at the start pose): try --dt {bound * 0.9:.2g} (sub-steps of each sample), "
@@ -997,10 +994,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = parser.parse_args(_join_vector_options(argv))
     except SystemExit as exc:  # usage errors (already printed as one line) and --help
         return int(exc.code or 0)
-    import warnings
-
-    from oscarm.errors import OscarmWarning
-
     previous = warnings.showwarning
 
     def showwarning(message, category, *where, **kwargs):
