@@ -26,6 +26,7 @@ from __future__ import annotations
 import ctypes
 import os
 import threading
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Mapping
@@ -34,7 +35,7 @@ import numpy as np
 
 from oscarm.checks import boolean, in_kind_range, nearest, thread_count
 from oscarm.coordinates import ROTATION_AXES, split_task_axes
-from oscarm.errors import InternalError, InvalidType, InvalidValue, OscarmError
+from oscarm.errors import InternalError, InvalidType, InvalidValue, OscarmError, OscarmWarning
 from oscarm.experiment import MAX_SUBSTEPS, STREAMED_DISTURBANCES, Experiment, Gains, check_experiment
 from oscarm.manifest import (
     DIVERGED_JOINT,
@@ -77,6 +78,9 @@ def trajectory_bound() -> int:
 #: ``allow_large=True``: a sweep that asks for them by mistake should fail at once, not
 #: exhaust the machine's memory.
 MAX_TRAJECTORY_BYTES = trajectory_bound()
+#: After a run with diverged designs, the RK4 bound (:meth:`ClosedLoop.rk4_dt_bound`) is read for
+#: at most this many distinct plants among them (one joint-space inertia each).
+RK4_HINT_PLANTS = 8
 #: Most Newton steps of the static equilibrium (one is exact for a prismatic base along gravity).
 EQUILIBRIUM_ITERATIONS = 50
 #: The automatic start pose: each joint's range shrunk by this fraction at either end (a range
@@ -889,6 +893,9 @@ class ClosedLoop:
             inputs["p_ctrl"] = p_ctrl if p_ctrl.shape[0] > 1 else p_ctrl[0]
         N = experiment.n_samples
         metrics_raw, obs, states = self._call(s0, inputs, experiment, store_trajectories, nthreads, path, progress)
+        metrics = self._metrics(metrics_raw, experiment)
+        if metrics["diverged"].any():
+            self._warn_if_rk4_limited(experiment, s0, p_plant, metrics["diverged"])
         trajectories = {}
         if store_trajectories:
             # Read-only at the source: the result's arrays are views that cannot be made writable.
@@ -905,7 +912,7 @@ class ClosedLoop:
             joint_names=self.joint_names,
             task_axes=self.task_axes,
             t=np.arange(N + 1) * experiment.T,
-            metrics=self._metrics(metrics_raw, experiment),
+            metrics=metrics,
             x_eq=np.broadcast_to(prep["x_eq"], (n, *prep["x_eq"].shape[1:])).copy(),
             H0=np.broadcast_to(prep["H0"], (n, m)).copy(),
             provenance={"kernel": str(self.folder), "kernel_hash": self.hash, "model": self.manifest["model"],
@@ -919,6 +926,26 @@ class ClosedLoop:
                                        for j, b in zip(self.base_joints, self.bases)}},
             **trajectories,
         )
+
+    def _warn_if_rk4_limited(self, experiment: Experiment, s0: np.ndarray, p_plant: np.ndarray,
+                             diverged: np.ndarray) -> None:
+        """Warn where designs diverged and dt is beyond the RK4 step the plant's springs and
+        dampers allow at their start state (:meth:`rk4_dt_bound`): a cause no gain can remove,
+        since the controller's held efforts (or, continuous, its law) cancel none of those modes
+        unless it cancels the spring and the damper. The text does not depend on the batch, so
+        Python's warning filter says it once per plant, whatever the verb (simulate, sweep, tune,
+        grid, montecarlo)."""
+        rows = np.flatnonzero(diverged)
+        _, first = np.unique(p_plant[rows % p_plant.shape[0]], axis=0, return_index=True)
+        q = self.layouts["state"]["q"]
+        # A few distinct plants suffice: one M per plant, not per design (a Monte Carlo batch).
+        bound = min(self.rk4_dt_bound(q=s0[rows[i], q], p=p_plant[rows[i] % p_plant.shape[0]])
+                    for i in np.sort(first)[:RK4_HINT_PLANTS])
+        if experiment.dt > bound:
+            warnings.warn(OscarmWarning(
+                f"dt = {experiment.dt:.3g} s is beyond the {bound:.3g} s RK4 allows for this plant's fastest spring or "
+                f"damper mode (M, K, D at the start pose), a likely cause of the divergence: try dt = {bound * 0.9:.2g} s "
+                f"(--dt, Experiment.dt: sub-steps of each sample), or less joint damping"), stacklevel=3)
 
     def _check_parameters(self, p: np.ndarray, what: str) -> None:
         """Refuse a parameter row out of its kind's range (a negative mass, ...), as the parameter

@@ -8,7 +8,7 @@ import pytest
 from scipy.signal import cont2discrete
 from test_bad_input import assert_one_line_error, run_cli
 
-from oscarm.errors import InvalidValue
+from oscarm.errors import InvalidValue, OscarmWarning
 from oscarm.experiment import Experiment, Gains, routh_stable
 from oscarm.stability import (
     cctc_continuous_polynomial,
@@ -244,3 +244,23 @@ def test_a_run_diverging_for_rk4_says_which_dt_the_plant_allows(tmp_path, capsys
 
     sim = Simulator(params=str(params))
     assert sim.loop.rk4_dt_bound(experiment=sim.experiment) == pytest.approx(1.15e-4, rel=0.01)
+    # The run itself says it, so every verb and the API do: here from Python, and from tune.
+    with pytest.warns(OscarmWarning, match=r"dt = 0.001 s is beyond the 0.000115 s RK4 allows"):
+        assert sim.run(Gains.of(40, 10, 0, m=2)).metrics["diverged"].all()
+    code, out, err = run_cli(["tune", "--params", str(params), "--axis", "x"], capsys)
+    assert "oscarm: warning: dt = 0.001 s is beyond the 0.000115 s RK4 allows" in err
+
+
+def test_a_run_diverging_for_its_gains_gets_no_rk4_hint():
+    """Gains that violate Routh's condition (Ki > Kp Kd) diverge at a dt RK4 handles for the plant:
+    no word about dt then (the hint would send the user the wrong way)."""
+    import warnings
+
+    from oscarm.simulation import Simulator
+
+    sim = Simulator()
+    assert sim.experiment.dt < sim.loop.rk4_dt_bound(experiment=sim.experiment)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", OscarmWarning)
+        result = sim.run(Gains.of(40, 10, 4000, m=2), allow_unstable=True)
+    assert result.metrics["diverged"].all()

@@ -89,18 +89,6 @@ def _description(args):
     return load_description(_parameter_set(args))
 
 
-def _warn_if_rk4_unstable(sim, experiment) -> None:
-    """Say so where dt is beyond what the plant's springs and dampers let RK4 take (at the start
-    pose): after a diverged simulate run, and before a sampled sweep, whose held efforts cancel
-    none of those modes; the likely cause of divergence whatever the gains."""
-    bound = sim.loop.rk4_dt_bound(p=sim.p_plant, experiment=experiment)
-    if experiment.dt > bound:
-        warnings.warn(OscarmWarning(
-            f"dt = {experiment.dt:.3g} s is beyond the {bound:.3g} s RK4 allows for this plant's fastest spring or "
-            f"damper mode (M, K, D at the start pose): try --dt {bound * 0.9:.2g} (sub-steps of each sample), "
-            f"or less joint damping"))
-
-
 def cmd_generate(args) -> int:
     from oscarm.generation import generate, generate_closed_loop
 
@@ -391,8 +379,6 @@ def cmd_simulate(args) -> int:
             print(f"base from equilibrium: RMS {fmt(rms, '.4g')} {unit}, peak {fmt(peak, '.4g')} {unit}")
         if summary["diverged"]:
             print(f"DIVERGED at t = {summary['diverged_at']:.4g} s ({summary['diverged_reason']})")
-    if summary["diverged"]:
-        _warn_if_rk4_unstable(sim, sim.experiment)
     if not args.json and not args.quiet:
         if args.out:
             print(f"wrote trajectory.csv, metrics.json, response.png{', animation.gif' if args.animate else ''} to {args.out}")
@@ -468,8 +454,6 @@ def cmd_sweep(args) -> int:
     simulator = Simulator(experiment, _parameter_set(args))
     axes = _axes(args.axis, simulator.task_axes)
     responses, weights = _responses(args)
-    if simulator.experiment.mode == "sampled":  # held efforts cancel none of the plant's fast modes
-        _warn_if_rk4_unstable(simulator, simulator.experiment)
     tables = {axis: sweep(axis, simulator=simulator, zeta=_zeta(args.zeta), form=args.form, responses=responses,
                           weights=weights) for axis in axes}
     if args.json:
