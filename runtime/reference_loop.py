@@ -1,6 +1,6 @@
 """The closed loop written plainly in Python: the readable reference for the compiled kernel.
 
-Each RK4 stage calls the compiled dynamics (:class:`~oscarm.runtime.CompiledModel`, parametric
+Each RK4 stage calls the compiled dynamics (:class:`~oscarm.runtime.CompiledModel`, either
 variant) and computes Eq. 19 with numpy. It is slow (tens of microseconds a step) and exists to
 be read and to check the generated loop against (tests/test_closed_loop.py). It covers the
 controllers, modes, references, disturbances (the streamed ones too), pseudo-inverses,
@@ -201,7 +201,9 @@ def simulate_reference(experiment: Experiment, gains: np.ndarray, model, p_plant
                        noise: np.ndarray | None = None, *, passive=None, excited: int | None = None, excitation=None):
     """Run one design; returns (states (N+1, ns), obs dict of arrays over the N+1 samples).
 
-    ``model`` is the parametric CompiledModel; ``gains`` the kernel's gain vector; ``s0`` the
+    ``model`` is the model's CompiledModel, parametric (``p_plant`` and ``p_ctrl`` its parameter
+    vectors) or baked (both None: the parameters are compiled in); ``gains`` the kernel's gain
+    vector; ``s0`` the
     initial [q, v, eps, yf] (and, with ``experiment.delay``, the measurement held from before
     the start, [q_prev, v_prev]); ``noise``, shape (N+1, 2 nq), the sensor noise on [q, v] at
     each sample, needed when ``experiment.noise_std > 0``; ``base`` the base coordinate (or

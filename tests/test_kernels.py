@@ -129,9 +129,9 @@ def test_a_designs_result_does_not_depend_on_its_batch_in_the_staged_kernel():
 def test_the_real_arms_staged_kernel_equals_the_expanded_one(params):
     """The issue's check on the real arms: the 2 s step response of the staged kernel (what
     "auto" builds for them; continuous mode, the kernel tests/test_real_robots.py builds too)
-    against the expanded one, to 1e-12 |step|; on the UR5 (a parametric kernel) also against
-    the plain-Python reference loop. The Panda's kernel is baked (its carriage merges
-    non-affinely with the first link), which the Python loop does not take."""
+    against the expanded one and the plain-Python reference loop, to 1e-12 |step| (the loop on
+    the model's dynamics folder: parametric for the UR5, baked for the Panda, whose carriage
+    merges non-affinely with its first link)."""
     mode = "continuous"
     auto = Simulator(Experiment(mode=mode), params)
     expanded = Simulator(Experiment(mode=mode, kernel="expanded"), params)
@@ -143,15 +143,16 @@ def test_the_real_arms_staged_kernel_equals_the_expanded_one(params):
     assert not ours.metrics["diverged"][0]
     assert np.abs(ours.e - theirs.e).max() <= 1e-12 * step
     np.testing.assert_array_equal(ours.q, theirs.q)  # the same operations in the same order
-    if not auto.loop.parametric:
-        return
-    model = oscarm.compile_model(params, parametric=True)
-    p = auto.description.params.vector()
+    model = oscarm.compile_model(params, parametric=auto.loop.parametric)
+    p = auto.description.params.vector() if auto.loop.parametric else None  # baked: compiled in
+    assert model.parametric == (params == UR5)
     q0, v0 = ours.q[0, 0], ours.v[0, 0]
     s0 = np.concatenate([q0, v0, np.zeros(2), model.tip(q0, p=p)])
     base = auto.joint_names.index(auto.description.params.base_joint)
-    _, obs = simulate_reference(auto.experiment, ours.gains[0], model, p, p, s0, ours.H0[0], ours.x_eq[0], base)
+    states, obs = simulate_reference(auto.experiment, ours.gains[0], model, p, p, s0, ours.H0[0], ours.x_eq[0], base)
     assert np.abs(ours.e[0] - obs["e"]).max() <= 1e-12 * step
+    nq = len(q0)
+    assert np.abs(ours.q[0] - states[:, :nq]).max() <= 1e-12 * max(1.0, np.abs(states[:, :nq]).max())
 
 
 def test_auto_picks_by_nq_and_the_kernel_is_in_the_structure():
