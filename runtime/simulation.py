@@ -930,11 +930,14 @@ class ClosedLoop:
     def _warn_if_rk4_limited(self, experiment: Experiment, s0: np.ndarray, p_plant: np.ndarray,
                              diverged: np.ndarray) -> None:
         """Warn where designs diverged and dt is beyond the RK4 step the plant's springs and
-        dampers allow at their start state (:meth:`rk4_dt_bound`): a cause no gain can remove,
-        since the controller's held efforts (or, continuous, its law) cancel none of those modes
-        unless it cancels the spring and the damper. The text does not depend on the batch, so
-        Python's warning filter says it once per plant, whatever the verb (simulate, sweep, tune,
-        grid, montecarlo)."""
+        dampers allow at their start state (:meth:`rk4_dt_bound`), naming a step to rerun at.
+
+        A possible cause, not a certain one: a controller that cancels the damper
+        (``cancel_damper``) at every RK4 step (continuous mode, or one sub-step a sample) keeps
+        such a mode from compounding, and a run can diverge for other reasons (a redundant arm's
+        self-motion). The rerun tells. The text does not depend on the batch, so Python's warning
+        filter says it once per plant, whatever the verb (simulate, sweep, tune, grid,
+        montecarlo)."""
         rows = np.flatnonzero(diverged)
         _, first = np.unique(p_plant[rows % p_plant.shape[0]], axis=0, return_index=True)
         q = self.layouts["state"]["q"]
@@ -942,10 +945,14 @@ class ClosedLoop:
         bound = min(self.rk4_dt_bound(q=s0[rows[i], q], p=p_plant[rows[i] % p_plant.shape[0]])
                     for i in np.sort(first)[:RK4_HINT_PLANTS])
         if experiment.dt > bound:
+            # A step the experiment accepts: T an integer multiple of it, 10 % inside the bound.
+            k = int(np.ceil(experiment.T / (0.9 * bound)))
+            large = f" and allow_large=True (--allow-large: over {MAX_SUBSTEPS} sub-steps)" if k > MAX_SUBSTEPS else ""
             warnings.warn(OscarmWarning(
                 f"dt = {experiment.dt:.3g} s is beyond the {bound:.3g} s RK4 allows for this plant's fastest spring or "
-                f"damper mode (M, K, D at the start pose), a likely cause of the divergence: try dt = {bound * 0.9:.2g} s "
-                f"(--dt, Experiment.dt: sub-steps of each sample), or less joint damping"), stacklevel=3)
+                f"damper mode (M, K, D at the start pose), a possible cause of the divergence: rerun with "
+                f"dt = T/{k} = {experiment.T / k:.12g} s (--dt, Experiment.dt){large} to tell, or with less joint "
+                "damping"), stacklevel=3)
 
     def _check_parameters(self, p: np.ndarray, what: str) -> None:
         """Refuse a parameter row out of its kind's range (a negative mass, ...), as the parameter

@@ -232,7 +232,12 @@ def test_a_run_diverging_for_rk4_says_which_dt_the_plant_allows(tmp_path, capsys
 
     assert code == 0 and json.loads(out)["diverged"]
     assert err.count("\n") == 1 and "oscarm: warning: dt = 0.001 s is beyond the 0.000115 s RK4 allows" in err
-    code, out, err = run_cli(["simulate", "--params", str(params), "--json", "--dt", "0.0001"], capsys)
+    # The step it names is one the experiment accepts (T a multiple of it), and the run tracks there.
+    import re
+
+    k, suggested = re.search(r"rerun with dt = T/(\d+) = (\S+) s", err).groups()
+    assert int(k) == 10 and float(suggested) * 10 == pytest.approx(1e-3, rel=1e-12)
+    code, out, err = run_cli(["simulate", "--params", str(params), "--json", "--dt", suggested], capsys)
     assert code == 0 and not json.loads(out)["diverged"] and "RK4" not in err
     # A sampled sweep is told before it runs (its designs all diverge here: Jury passes them, the
     # loop is not what is unstable), and then stops in one line.
