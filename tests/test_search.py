@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from oscarm.errors import InvalidType, InvalidValue
 from oscarm.experiment import Experiment, Gains
 from oscarm.simulation import Simulator
 from oscarm.tuning.search import differential_evolution_gains, grid_sweep, robustness
@@ -62,3 +63,18 @@ def test_robustness_is_seeded_and_exact_without_spread(sim):
     assert set(a.as_dict()) == {"x", "y", "diverged", "samples", "spread", "seed"}
     # The scaled parameters come from the kernel's manifest: every mass, length and stiffness.
     assert set(a.scaled) == {"a1", "a2", "m1", "m2", "Mb", "Kb"}
+    # The same design as a Gains of one row (what montecarlo and run take) is the same study.
+    assert robustness(Gains.of(40.0, 10.0, 0.0), simulator=sim, spread=0.05, samples=40, seed=3) == a
+
+
+@pytest.mark.parametrize("gains, error, words", [
+    (Gains.of([[40.0, 40.0], [30.0, 30.0]], [[10.0, 10.0], [12.0, 12.0]], 0.0), InvalidValue, "got 2 design"),
+    ({"x": {"Kp": 40.0, "Kd": 10.0, "Ki": 0.0}}, InvalidValue, "no Kp for task axis 'y'"),
+    ({"x": {"Kp": 40.0, "Kd": 10.0, "Ki": 0.0}, "y": {"Kp": 40.0, "Kd": 10.0}}, InvalidValue, "no Ki for task axis 'y'"),
+    ({"x": {"Kp": 4, "Kd": 1, "Ki": 0}, "y": {"Kp": 4, "Kd": 1, "Ki": 0}, "q": {}}, InvalidValue, "'q', which is not"),
+    ([40.0, 10.0, 0.0], InvalidType, "a Gains or a mapping"),
+])
+def test_robustness_refuses_gains_it_cannot_read_in_one_line(sim, gains, error, words):
+    with pytest.raises(error, match=words) as info:
+        robustness(gains, simulator=sim, samples=2)
+    assert "\n" not in str(info.value)

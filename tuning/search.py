@@ -20,7 +20,7 @@ from typing import Mapping
 
 import numpy as np
 
-from oscarm.errors import InvalidValue
+from oscarm.errors import InvalidType, InvalidValue
 from oscarm.experiment import Gains
 from oscarm.records import FrozenDict, freeze, freeze_array, jsonable
 from oscarm.runtime.simulation import BoundLoop
@@ -207,15 +207,33 @@ class RobustnessResult:
                 "seed": self.seed}
 
 
-def robustness(gains: Mapping[str, Mapping[str, float]], *, simulator: BoundLoop, spread: float = 0.1,
+def _one_design(gains, axes: tuple[str, ...]) -> Gains:
+    """One design's gains: a :class:`Gains` of one row, or Kp, Kd, Ki per task axis."""
+    if isinstance(gains, Gains):
+        if gains.Kp.shape != (1, len(axes)):
+            raise InvalidValue(f"gains must be one design over the {len(axes)} task axes ({', '.join(axes)}); "
+                               f"got {gains.Kp.shape[0]} design(s) of {gains.Kp.shape[1]} axes")
+        return gains
+    if not isinstance(gains, Mapping):
+        raise InvalidType(f"gains must be a Gains or a mapping of task axis to {{Kp, Kd, Ki}} (got {type(gains).__name__})")
+    missing = [(a, g) for a in axes for g in GAIN_FAMILIES if not isinstance(gains.get(a), Mapping) or g not in gains[a]]
+    if missing:
+        raise InvalidValue(f"gains has no {missing[0][1]} for task axis {missing[0][0]!r} (axes: {', '.join(axes)})")
+    unknown = sorted(set(gains) - set(axes))
+    if unknown:
+        raise InvalidValue(f"gains names {unknown[0]!r}, which is not a task axis ({', '.join(axes)})")
+    return Gains.of(*([gains[a][g] for a in axes] for g in GAIN_FAMILIES), m=len(axes))
+
+
+def robustness(gains: Gains | Mapping[str, Mapping[str, float]], *, simulator: BoundLoop, spread: float = 0.1,
                samples: int = 200, seed: int = 0) -> RobustnessResult:
     """Seeded Monte Carlo of ACCTC: each sample scales every mass, length and stiffness of the
     controller's model by a factor drawn from U(1 - spread, 1 + spread), the plant exact.
 
     Parameters
     ----------
-    gains : mapping of str to mapping
-        Kp, Kd, Ki per task axis.
+    gains : Gains or mapping of str to mapping
+        One design: a :class:`~oscarm.experiment.Gains` of one row, or Kp, Kd, Ki per task axis.
     simulator : BoundLoop
         The kernel, experiment (its ``model_error`` is replaced by the draws) and plant.
     spread : float
@@ -248,7 +266,7 @@ def robustness(gains: Mapping[str, Mapping[str, float]], *, simulator: BoundLoop
     # The stream of oscarm.tuning.study's Monte Carlo: sample i from default_rng([seed, i]).
     factors[:, scaled] = montecarlo_factors(seed, spread, int(scaled.sum()), 0, samples)
     axes = tuple(sim.task_axes)
-    G = Gains.of(*([gains[a][g] for a in axes] for g in GAIN_FAMILIES), m=len(axes))
+    G = _one_design(gains, axes)
     p = np.asarray(sim.p_plant)
     # The controller's model is a run-time input of the kernel: all samples run as one batch.
     base = sim.with_experiment(replace(sim.experiment, model_error={}))
