@@ -222,3 +222,23 @@ def test_circles_are_drawn_by_position_axes():
     with pytest.raises(InvalidValue, match="two position task axes"):
         Experiment(reference="circle").resolve(("x", "rz"))
     assert Experiment().resolve(axes).step == (0.0, 0.0145, 0.0329)  # 0 rad about rz by default
+
+
+def test_a_rotational_axis_is_graded_in_radians_and_an_unmoved_one_is_flagged(planar_rz, tmp_path, capsys):
+    """sweep and tune on rz: the grey table's x_j and tune's rows say rad; an axis with no step
+    (rz's default is 0 rad) is graded on what the other axes couple into it, and both say so."""
+    config = tmp_path / "short.toml"
+    config.write_text("[experiment]\nhorizon = 0.5\n")
+    code, out, err = run_cli(["sweep", "--params", planar_rz, "--config", str(config), "--axis", "rz"], capsys)
+    assert code == 0, err
+    assert "| family | design | x_j [rad] |" in out
+    assert "oscarm: warning: task axis 'rz' does not move (its step is 0 rad" in err
+    moved = tmp_path / "moved.toml"
+    moved.write_text("[experiment]\nhorizon = 0.5\nstep = [0.01, 0.02, 0.3]\n")
+    code, out, err = run_cli(["sweep", "--params", planar_rz, "--config", str(moved), "--axis", "rz"], capsys)
+    assert code == 0 and "does not move" not in err and "x_j [rad]" in out
+    code, out, err = run_cli(["tune", "--params", planar_rz, "--config", str(moved), "--axis", "x,rz"], capsys)
+    assert code == 0, err
+    rows = [line.split() for line in out.splitlines() if line.split()[:1] in (["x"], ["rz"])]
+    assert rows and all(row[-1] == ("rad" if row[0] == "rz" else "m") for row in rows)
+    assert "paper (Kp, Kd, Ki)" not in out  # the paper's sequence is the 2R's

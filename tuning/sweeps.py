@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import csv
 import math
+import warnings
 from dataclasses import replace
 from pathlib import Path
 from typing import Mapping, Sequence
@@ -22,7 +23,8 @@ from typing import Mapping, Sequence
 import numpy as np
 
 import oscarm.checks as checks
-from oscarm.errors import InvalidValue
+from oscarm.coordinates import axis_unit
+from oscarm.errors import InvalidValue, OscarmWarning
 from oscarm.experiment import DEFAULT_GAINS, Gains
 from oscarm.runtime.simulation import BoundLoop
 from oscarm.tuning.grey import FORMS, GreyTable, grey_relational_grades, multi_response_grades, response_weights
@@ -154,6 +156,13 @@ def sweep(axis: str = "x", *, simulator: BoundLoop, families=TABLE_FAMILIES, zet
     designs = family_designs(families)
     flat = [g for gs in designs.values() for g in gs]
     gains, a = axis_gains(sim, axis, [g["Kp"] for g in flat], [g["Kd"] for g in flat], [g["Ki"] for g in flat])
+    experiment = sim.loop.resolve(sim.experiment)
+    moves = axis in experiment.circle_axes if experiment.reference == "circle" else experiment.step[a] != 0
+    if not moves:
+        warnings.warn(OscarmWarning(
+            f"task axis {axis!r} does not move (its step is 0 {axis_unit(axis)}, or a circle leaves it): its error is "
+            "only what the other axes' moves and the base couple into it, so its grades rank that residue, not its "
+            "tracking; give it a step (--step, Experiment.step) to tune it, or leave it out (--axis)"), stacklevel=2)
     # Eq. 22, and the loop as simulated (Jury's test when sampled): an unstable design is not run.
     stable = gains.routh_stable().all(axis=1) & sim.stability(gains).designs_stable
     rows = [{r: float("nan") for r in responses} for _ in flat]
@@ -262,7 +271,9 @@ def table_markdown(table: GreyTable, paper: Mapping[str, Sequence[float]] | None
     range form each response's value and gamma, and the design's grade."""
     if table.form == "range":
         return _range_markdown(table)
-    head = ("| family | design | x_j [m] |" + (" paper x_j [m] | ours - paper [%] |" if paper else "")
+    # x_j's unit is its axis's (a table graded from measurements names none: metres, as Tables 1-2).
+    unit = axis_unit(table.provenance["axis"]) if "axis" in table.provenance else "m"
+    head = (f"| family | design | x_j [{unit}] |" + (f" paper x_j [{unit}] | ours - paper [%] |" if paper else "")
             + " x_i | Delta | gamma | Gamma | rank |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for family, designs in table.families.items():

@@ -546,6 +546,7 @@ def cmd_tune(args) -> int:
         modification_process,
         zn_comparison,
     )
+    from oscarm.urdf import DEFAULT_PARAMS
 
     # The process's start comes from the one definition the flowchart draws (FIG7).
     start = _vector(args.start, "start") if args.start is not None else np.array(FIG7.start)
@@ -571,11 +572,13 @@ def cmd_tune(args) -> int:
         return 0
     if args.quiet:
         return 0
-    paper = {"x": PAPER_SEQUENCE_X, "y": PAPER_SEQUENCE_Y}
+    # The paper's printed sequence beside ours on the paper's own model only.
+    paper = ({"x": PAPER_SEQUENCE_X, "y": PAPER_SEQUENCE_Y} if sim.description.params.path == DEFAULT_PARAMS.resolve()
+             else {})
     print(f"Fig. 7 modification process from Kp, Kd, Ki = {tuple(start.tolist())}; order by grey rank: "
           + "; ".join(f"{a}: {' > '.join(o)}" for a, o in result.order.items()))
-    print(f"{'axis':<5}{'tuned':<7}{'Kp':>9}{'Kd':>9}{'Ki':>9}{'RMS e [m]':>12}{'settling [s]':>14}{'steady [m]':>12}"
-          "   paper (Kp, Kd, Ki)")
+    print(f"{'axis':<5}{'tuned':<7}{'Kp':>9}{'Kd':>9}{'Ki':>9}{'RMS e':>12}{'settling [s]':>14}{'steady':>12}  unit"
+          + ("   paper (Kp, Kd, Ki)" if paper else ""))
     counters = {}
     for s in result.steps:
         i = counters.get(s.axis, 0)
@@ -583,7 +586,8 @@ def cmd_tune(args) -> int:
         ref = paper.get(s.axis, [])
         settle = "-" if s.settling_time is None else f"{s.settling_time:.3f}"
         print(f"{s.axis:<5}{s.tuned or 'start':<7}{s.gains['Kp']:9.3g}{s.gains['Kd']:9.3g}{s.gains['Ki']:9.3g}"
-              f"{s.rms:12.5f}{settle:>14}{s.steady_state_error:12.3g}   {ref[i] if i < len(ref) else ''}")
+              f"{s.rms:12.5g}{settle:>14}{s.steady_state_error:12.3g}  {axis_unit(s.axis):<4}"
+              f"   {ref[i] if i < len(ref) else ''}".rstrip())
     if comparison:
         zx = comparison.as_dict()
         print(f"Ziegler-Nichols (k_u = {experiment.zn_ku:g}, t_u = {experiment.zn_tu:g}) "
