@@ -254,6 +254,29 @@ def test_disturbance_fields_reset_the_other_kinds():
         Experiment(disturbance="sea", disturbance_file="x.csv")
 
 
+def test_a_config_file_takes_the_flags_disturbance_specification(tmp_path, capsys):
+    """``disturbance = "sea:..."`` in [experiment] is the flag's value: the same fields as
+    written out; a CSV's path is read next to the file; a field given twice or a malformed
+    specification is one line naming the file."""
+    from oscarm.experiment import load_experiment
+
+    def config(text):
+        path = tmp_path / "exp.toml"
+        path.write_text("[experiment]\n" + text)
+        return path
+
+    spelled = Experiment(disturbance="sea", sea_spectrum="jonswap", sea_Hs=0.1, sea_Tp=4.0, sea_seed=7, sea_heading=0.5)
+    assert load_experiment(config('disturbance = "sea:jonswap:0.1:4:7:0.5"'))[0] == spelled
+    assert load_experiment(config('disturbance = "force:push.csv"'))[0].disturbance_file == str(tmp_path / "push.csv")
+    sines = load_experiment(config('disturbance = "anchor-sines:x_b:0.01:1:0"'))[0]
+    assert sines.disturbance == "anchor-sines" and sines.anchor_sines == (("x_b", 0.01, 1.0, 0.0),)
+    twice = config('disturbance = "sea:pm:1:6:1"\nsea_Hs = 2.0')
+    assert_one_line_error(*run_cli(["simulate", "--config", str(twice)], capsys),
+                          "exp.toml", "disturbance = 'sea:pm:1:6:1' sets sea_Hs already")
+    bad = config('disturbance = "sea:pm:1:6"')
+    assert_one_line_error(*run_cli(["simulate", "--config", str(bad)], capsys), "exp.toml", "disturbance expects")
+
+
 KP, KD, KI = 40.0, 10.0, 3.0
 
 

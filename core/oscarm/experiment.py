@@ -711,10 +711,37 @@ def check_experiment(value) -> "Experiment":
     return value
 
 
+def _expanded_disturbance(data: Mapping, where: str) -> dict:
+    """``data`` with a ``disturbance`` given as the CLI's specification (``sea:jonswap:0.1:4:7``,
+    ``force:PATH``, ...) replaced by the fields it stands for; a field given beside it as well
+    is refused (two values of one thing)."""
+    data = dict(data)
+    spec = data.get("disturbance")
+    if not (isinstance(spec, str) and ":" in spec):
+        return data
+    try:
+        expanded = disturbance_fields(spec)
+    except OscarmError as exc:
+        raise InvalidValue(f"{where}: {str(exc).replace('--disturbance', 'disturbance')}") from None
+    given = _SET_BY_SPEC[expanded["disturbance"]]
+    both = [key for key in given if key in data]
+    if both:
+        raise InvalidValue(f"{where}: disturbance = {spec!r} sets {both[0]} already; give it once")
+    return {**data, "disturbance": expanded["disturbance"], **{key: expanded[key] for key in given}}
+
+
+#: The fields each specification of :func:`disturbance_fields` gives a value (the others keep
+#: what a mapping beside it says).
+_SET_BY_SPEC = {"force": ("disturbance_file",), "anchor": ("disturbance_file",), "anchor-sines": ("anchor_sines",),
+                "sea": ("sea_spectrum", "sea_Hs", "sea_Tp", "sea_seed", "sea_heading")}
+
+
 def experiment_from_mapping(data: Mapping, where: str = "experiment") -> Experiment:
-    """Build an Experiment from a mapping (a TOML table); unknown keys are errors."""
+    """Build an Experiment from a mapping (a TOML table); unknown keys are errors. A
+    ``disturbance`` may be the CLI's specification (:func:`disturbance_fields`)."""
     known = tuple(f.name for f in fields(Experiment))
     checks.refuse_unknown(data, known, "experiment field", where)
+    data = _expanded_disturbance(data, where)
     kwargs = {}
     for key, value in data.items():
         if key in _TUPLE_FIELDS and value is not None and not isinstance(value, (list, tuple)):
@@ -754,7 +781,7 @@ def load_experiment(path: str | Path) -> tuple[Experiment, dict]:
             raise InvalidValue(f"{path}: gains.{key} is an empty list")
         for x in values:
             checks.number(x, f"{path}: gains.{key}")
-    table = dict(data.get("experiment", {}))
+    table = _expanded_disturbance(data.get("experiment", {}), str(path))
     file = table.get("disturbance_file")
     if isinstance(file, str) and file and not Path(file).is_absolute():
         table["disturbance_file"] = str(path.parent / file)  # next to the experiment file, as the xacro is
