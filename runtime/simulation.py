@@ -476,6 +476,10 @@ class ClosedLoop:
         #: Whether the parameters are run-time inputs (else compiled in: ``p_plant``, ``p_ctrl``
         #: are refused and the model error is the kernel's).
         self.parametric: bool = bool(manifest["parametric"])
+        #: Why a baked kernel is baked (the model's fields not affine in its parameters, or it
+        #: was asked so), as its build recorded it; None for a parametric one.
+        self.baked_because: str | None = None if self.parametric else str(
+            manifest.get("baked_because") or "its parameters are compiled in")
         self.baked_parameters = FrozenDict((n, p["value"]) for n, p in manifest["inputs"]["parameters"].items())
         self.layouts = FrozenDict((k, Layout.from_json(v)) for k, v in info["layouts"].items())
         self.nq, self.m = len(self.joint_names), len(self.task_axes)
@@ -854,9 +858,8 @@ class ClosedLoop:
         if nthreads is not None:
             nthreads = thread_count(nthreads)
         check_substeps(experiment, allow_large)
-        if not self.parametric and (p_plant is not None or p_ctrl is not None):
-            raise OscarmError("this kernel is baked (its model's parameters enter non-affinely, or it was asked so): "
-                              "its parameters are compiled in, so p_plant and p_ctrl are refused")
+        if p_plant is not None or p_ctrl is not None:
+            self.require_parametric("p_plant and p_ctrl are refused: they set the parameters at run time")
         if path == "reference" and path not in self._drivers:
             raise InvalidValue(f"{self.folder.name} was built without the reference path (CasADi's generated step): "
                                "generate it with reference_path=True (`oscarm generate --closed-loop --reference-path`)")
@@ -953,6 +956,18 @@ class ClosedLoop:
                 f"damper mode (M, K, D at the start pose), a possible cause of the divergence: rerun with "
                 f"dt = T/{k} = {experiment.T / k:.12g} s (--dt, Experiment.dt){large} to tell, or with less joint "
                 "damping"), stacklevel=3)
+
+    def require_parametric(self, what: str) -> None:
+        """Refuse, in one line naming why the kernel is baked, what needs the parameters as a
+        run-time input (``what``: e.g. "montecarlo draws the controller's model per design").
+
+        Raises
+        ------
+        InvalidValue
+            For a baked kernel.
+        """
+        if not self.parametric:
+            raise InvalidValue(f"{what}, which needs a parametric kernel; this one is baked: {self.baked_because}")
 
     def _check_parameters(self, p: np.ndarray, what: str) -> None:
         """Refuse a parameter row out of its kind's range (a negative mass, ...), as the parameter

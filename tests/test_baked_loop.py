@@ -61,5 +61,28 @@ def test_what_a_baked_kernel_refuses(tmp_path):
         baked.loop.run(GAINS, baked.experiment, p_plant=np.ones(9))
     with pytest.raises(OscarmError, match=r"compiles in the model error none; the experiment asks for \{'m2': 1.2\}"):
         baked.loop.run(GAINS, Experiment(horizon=0.2, model_error={"m2": 1.2}))
-    with pytest.raises(OscarmError, match="robustness .* needs a parametric kernel"):
+    with pytest.raises(OscarmError, match="robustness .* needs a parametric kernel; this one is baked: variant = "
+                                          "'baked' was asked for"):
         robustness({"x": {"Kp": 40, "Kd": 10, "Ki": 0}, "y": {"Kp": 40, "Kd": 10, "Ki": 0}}, simulator=baked)
+
+
+def test_a_baked_kernel_says_which_fields_made_it_baked(tmp_path, capsys):
+    """Picked by "auto", the refusal names the model's fields that are not affine in its
+    parameters, as derive_field_map finds them, in one line, from the API and the CLI."""
+    from test_bad_input import assert_one_line_error
+
+    from oscarm.symbolic.derive import derive_field_map
+    from oscarm.tuning.study import montecarlo
+    from oscarm.urdf import load_description
+
+    with pytest.raises(OscarmError) as derived:
+        derive_field_map(load_description(SKEWED))
+    fields = str(derived.value).split(" are not affine")[0].split("model field(s) ")[1]
+    skewed = Simulator(Experiment(horizon=0.2), SKEWED)
+    with pytest.raises(OscarmError, match="this one is baked: .*model field") as info:
+        montecarlo(4, 0.1, 0, simulator=skewed, out=tmp_path / "mc")
+    assert fields in str(info.value) and "\n" not in str(info.value)
+    assert_one_line_error(*run_cli(["montecarlo", "--params", SKEWED, "--samples", "4", "--spread", "0.1", "--out",
+                                    str(tmp_path / "cli")], capsys),
+                          "needs a parametric kernel; this one is baked", fields)
+    assert not (tmp_path / "mc").exists() and not (tmp_path / "cli").exists()

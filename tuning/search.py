@@ -252,9 +252,7 @@ def robustness(gains: Gains | Mapping[str, Mapping[str, float]], *, simulator: B
     from dataclasses import replace
 
     sim = simulator
-    if not sim.loop.parametric:
-        raise InvalidValue("robustness draws the controller's model per sample, which needs a parametric kernel; this "
-                          "one is baked (the model's parameters enter non-affinely)")
+    sim.loop.require_parametric("robustness draws the controller's model per sample")
     if not (0 <= spread < 1):
         raise InvalidValue(f"spread must be in [0, 1) (got {spread!r})")
     if samples < 1:

@@ -186,9 +186,7 @@ def run_chunk(plan: GridPlan | MonteCarloPlan, simulator: BoundLoop, start: int,
     columns: dict[str, np.ndarray] = {"design": np.arange(start, stop, dtype=np.int64)}
     p_ctrl = None
     if isinstance(plan, MonteCarloPlan):
-        if not sim.loop.parametric:
-            raise InvalidValue("a Monte Carlo draws the controller's model per design, which needs a parametric kernel; "
-                               "this one is baked (the model's parameters enter non-affinely)")
+        sim.loop.require_parametric("a Monte Carlo draws the controller's model per design")
         gains = Gains(*(np.repeat(getattr(plan.gains, g), n, axis=0) for g in GAIN_FAMILIES))
         names = tuple(sim.parameter_names)
         scaled = np.array([n_ in plan.scaled for n_ in names])
@@ -656,9 +654,7 @@ def montecarlo(samples: int, spread: float, seed: int, *, simulator: BoundLoop, 
     -------
     StudyResult
     """
-    if not _simulator(simulator).loop.parametric:
-        raise InvalidValue("montecarlo draws the controller's model per design, which needs a parametric kernel; this "
-                           "one is baked (the model's parameters enter non-affinely)")
+    _simulator(simulator).loop.require_parametric("montecarlo draws the controller's model per design")
     m = len(simulator.task_axes)
     gains = Gains.default(m) if gains is None else gains
     if not isinstance(gains, Gains):

@@ -101,13 +101,19 @@ def loop_variant(description: ModelDescription) -> str:
     and Monte Carlo of model error); the baked one compiles them in, and serves any model,
     a rod's inertia m l^2/12 included.
     """
+    return "parametric" if baked_reason(description) is None else "baked"
+
+
+def baked_reason(description: ModelDescription) -> str | None:
+    """Why the model has no parametric variant: the fields not affine in its parameters, as
+    :func:`oscarm.symbolic.derive.derive_field_map` names them (None where every field is)."""
     try:
         derive_field_map(description)
     except OscarmError as exc:
         if "not affine" in str(exc):
-            return "baked"
+            return str(exc).split("; the parametric variant")[0]
         raise
-    return "parametric"
+    return None
 
 
 def generate_closed_loop(description: ModelDescription, experiment: Experiment, *, variant: str = "parametric",
@@ -160,10 +166,12 @@ def generate_closed_loop(description: ModelDescription, experiment: Experiment, 
                                                   or passive_coordinates(description, experiment)):
         raise InvalidValue("excitation_feedforward is cancelled with the spring and damper (cancel_spring, "
                            "cancel_damper) or enters a passive base's h_p: with neither, the controller would ignore it")
-    if variant == "auto":
-        variant = loop_variant(description)
-    if variant not in ("parametric", "baked"):
+    if variant not in ("parametric", "baked", "auto"):
         raise OscarmError(f"unknown kernel variant {variant!r} (parametric, baked or auto)")
+    # Said by what a baked kernel refuses (ClosedLoop.require_parametric): why it is baked.
+    because = {"baked": "variant = 'baked' was asked for", "parametric": None}.get(variant) or baked_reason(description)
+    if variant == "auto":
+        variant = "parametric" if because is None else "baked"
     parametric = variant == "parametric"
     experiment = experiment.resolve(description.params.task_axes, description.pinocchio_model().effortLimit)
     baked = {} if parametric else {"model_error": dict(experiment.model_error)}
@@ -176,7 +184,8 @@ def generate_closed_loop(description: ModelDescription, experiment: Experiment, 
              "closed_loop_sha256": generator_sha256(("closed_loop.py", "paper_estimate.py", "soa.py", "codegen.py"),
                                                     LOOP_SHARED_SOURCES)}
     return _generate(description, "closed-loop", "loop" if parametric else "loop-baked", parametric, extra,
-                     lambda symbolic, tmp: write_loop_sources(symbolic, experiment, tmp, reference_path=reference_path),
+                     lambda symbolic, tmp: {**write_loop_sources(symbolic, experiment, tmp, reference_path=reference_path),
+                                            **({} if parametric else {"baked_because": because})},
                      force, root)
 
 
