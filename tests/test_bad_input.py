@@ -112,6 +112,15 @@ def test_missing_base_joint(tmp_path, capsys):
     assert_one_line_error(*run_cli(["generate", "--params", str(params)], capsys), "no base joint 'slider'")
 
 
+@pytest.mark.parametrize("edit, words", [
+    (lambda s: s.replace('tip_frame = "tip"', 'tip_frame = "lnk2"'), "no tip frame (link) 'lnk2' (did you mean 'link2'?)"),
+    (lambda s: s.replace('base_joint = "x_b"', 'base_joint = "x_bb"'), "no base joint 'x_bb' (did you mean 'x_b'?)"),
+])
+def test_a_misspelt_frame_or_joint_names_the_nearest(tmp_path, capsys, edit, words):
+    params = write_model(tmp_path, params_edit=edit)
+    assert_one_line_error(*run_cli(["generate", "--params", str(params)], capsys), words)
+
+
 @pytest.mark.parametrize("joint_type", ["floating", "planar"])
 def test_unsupported_joint_type(tmp_path, capsys, joint_type):
     text = XACRO.read_text().replace('<joint name="theta2" type="revolute">', f'<joint name="theta2" type="{joint_type}">')

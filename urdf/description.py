@@ -20,6 +20,7 @@ from xml.etree import ElementTree
 
 import numpy as np
 
+from oscarm.checks import nearest
 from oscarm.errors import InvalidValue, OscarmError, OscarmWarning, file_problem
 from oscarm.urdf.packages import resolving_packages
 from oscarm.urdf.params import AXES, ParameterSet, load_parameters
@@ -309,16 +310,19 @@ def check_urdf(urdf_xml: str, params: ParameterSet):
     for name in params.base_joints:
         base = joints.get(name)
         if base is None:
-            raise InvalidValue(f"{where}: no base joint {name!r}")
+            raise InvalidValue(f"{where}: no base joint {name!r}{nearest(name, joints)}")
         if base.type not in ("prismatic", "revolute"):
             raise InvalidValue(f"{where}: base joint {name!r} is {base.type}, not prismatic or revolute")
-    if params.tip_frame not in {link.name for link in robot.robot.links}:
-        raise InvalidValue(f"{where}: no tip frame (link) {params.tip_frame!r}")
+    links = [link.name for link in robot.robot.links]
+    if params.tip_frame not in links:
+        raise InvalidValue(f"{where}: no tip frame (link) {params.tip_frame!r}{nearest(params.tip_frame, links)}")
     check_base_on_chain(robot, params, where)
     for table, mapping in (("springs", params.springs), ("dampers", params.dampers)):
         for joint in mapping:
             if joint not in joints or joints[joint].type == "fixed":
-                raise InvalidValue(f"{params.path}: [{table}] names {joint!r}, which is not a moving joint")
+                moving = [n for n, j in joints.items() if j.type != "fixed"]
+                raise InvalidValue(f"{params.path}: [{table}] names {joint!r}, which is not a moving joint"
+                                   f"{nearest(joint, moving)}")
     return robot
 
 
