@@ -188,6 +188,15 @@ def write_json(path: Path, data) -> None:
     path.write_text(json.dumps(data, indent=2, allow_nan=False))
 
 
+def check_animated(joint_names, parameter_names) -> None:
+    """Refuse, in one line, a model :func:`animate` cannot draw (it draws the paper's 2R arm on
+    its prismatic base), before a run is spent on it."""
+    if not {"a1", "a2"} <= set(parameter_names) or sorted(joint_names) != sorted(PAPER_ORDER):
+        raise OscarmError(f"the animation draws the paper's 2R arm on its prismatic base (joints {', '.join(PAPER_ORDER)}; "
+                          f"lengths a1, a2); this model has joints {', '.join(joint_names)}: its motion is in "
+                          "trajectory.csv and response.png")
+
+
 def animate(result: SimulationResult, path: Path, design: int = 0, fps: int = 25, seconds: float | None = None) -> None:
     """A GIF of the arm on its oscillating base (through Pillow), one frame every 1/fps s.
 
@@ -202,8 +211,7 @@ def animate(result: SimulationResult, path: Path, design: int = 0, fps: int = 25
     from matplotlib.animation import FuncAnimation, PillowWriter
 
     params = result.provenance["parameters"]
-    if not {"a1", "a2"} <= set(params) or sorted(result.joint_names) != sorted(PAPER_ORDER):
-        raise OscarmError(f"the animation draws the 2R arm on a prismatic base (a1, a2; {', '.join(PAPER_ORDER)})")
+    check_animated(result.joint_names, params)
     a1, a2 = params["a1"], params["a2"]
     horizon = result.t[-1] if seconds is None else min(seconds, result.t[-1])
     frames = np.searchsorted(result.t, np.arange(0.0, horizon + 1e-12, 1.0 / fps))

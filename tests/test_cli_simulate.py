@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -153,6 +154,24 @@ def test_simulate_animate_writes_a_gif(tmp_path, capsys):
 
 def test_animate_needs_out(capsys):
     assert_one_line_error(*run_cli(["simulate", "--animate"], capsys), "--animate needs --out")
+
+
+def test_animate_refuses_a_model_it_cannot_draw_before_building_anything(tmp_path, capsys, monkeypatch):
+    """The 3R fixture: refused in one line naming its joints, with no kernel generated and no
+    output folder written."""
+    import oscarm.generation
+    import oscarm.simulation
+
+    def no_build(*args, **kwargs):
+        raise AssertionError("a kernel was generated")
+
+    monkeypatch.setattr(oscarm.generation, "generate_closed_loop", no_build)
+    monkeypatch.setattr(oscarm.simulation, "generate_closed_loop", no_build)
+    out = tmp_path / "run"
+    params = str(Path(__file__).parent / "fixtures" / "planar3r.toml")
+    assert_one_line_error(*run_cli(["simulate", "--params", params, "--out", str(out), "--animate"], capsys),
+                          "the animation draws the paper's 2R arm", "this model has joints")
+    assert not out.exists()
 
 
 def test_bench_outside_a_checkout(capsys, monkeypatch, tmp_path):

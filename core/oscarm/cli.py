@@ -304,6 +304,10 @@ def cmd_simulate(args) -> int:
     if args.animate and not args.out:
         raise InvalidValue("--animate needs --out DIR (the GIF is written there)")
     description = _description(args)
+    if args.animate:  # before the kernel is built
+        from oscarm.runtime.output import check_animated
+
+        check_animated(description.joint_names, description.params.names)
     m = len(description.task_rows)
     experiment, gains_table = _experiment(args, description)
 
