@@ -222,3 +222,25 @@ def test_each_plant_row_has_its_own_spring_equilibrium():
     v = params.values()
     weight = (v["Mb"] + v["m1"] + v["m2"]) * v["g"]
     np.testing.assert_allclose(result.x_eq, [-weight / v["Kb"], -weight / (2 * v["Kb"])], rtol=1e-12)
+
+
+def test_each_joint_of_a_base_of_several_is_graded_by_name(capsys):
+    """base_rms:<joint> is that joint's RMS motion, the run's own metric per design; plain
+    base_rms on a base of two joints, or a joint that is not the base's, is one line naming
+    what to write."""
+    from test_bad_input import assert_one_line_error, run_cli
+
+    from oscarm.tuning.sweeps import design_responses, sweep
+
+    sim = Simulator(Experiment(horizon=0.3, initial_base_offset=(0.004, 0.01)), HEAVE_PITCH)
+    gains = Gains.of([[20.0, 20.0], [60.0, 60.0]], [[8.0, 8.0], [14.0, 14.0]], 0.0)
+    result = sim.run(gains, store_trajectories=False)
+    rows = design_responses(sim, result, 0, ["base_rms:pitch", "base_rms:heave"])
+    for k, row in enumerate(rows):
+        assert row == {"base_rms:pitch": result.metrics["base_rms"][k, 1], "base_rms:heave": result.metrics["base_rms"][k, 0]}
+    table = sweep("x", simulator=sim, responses=["rms", "base_rms:heave", "base_rms:pitch"])
+    assert table.responses == ("rms", "base_rms:heave", "base_rms:pitch") and set(table.rank.values()) == {1, 2, 3}
+    with pytest.raises(InvalidValue, match="grade each joint with base_rms:heave, base_rms:pitch"):
+        design_responses(sim, result, 0, ["base_rms"])
+    assert_one_line_error(*run_cli(["sweep", "--params", str(HEAVE_PITCH), "--responses", "rms,base_rms:pich"], capsys),
+                          "response 'base_rms:pich': 'pich' is not a base joint (heave, pitch) (did you mean 'pitch'?)")

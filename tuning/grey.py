@@ -49,8 +49,11 @@ FORMS = ("paper", "deng", "range")
 #: The responses a design can be graded on (each smaller is better): the swept axis's RMS error
 #: (Eq. 24, m), 2 % settling time (s; the horizon when it never settles), overshoot (a fraction
 #: of the step; 0 when none), steady-state error (m), the base's RMS vibration (m or rad) and the
-#: actuators' mean RMS effort (N or N m).
+#: actuators' mean RMS effort (N or N m). On a base of several joints, ``base_rms:<joint>`` is
+#: one joint's RMS motion (m or rad; :data:`BASE_JOINT_RESPONSE`).
 RESPONSES = ("rms", "settling_time", "overshoot", "steady_state_error", "base_rms", "effort_rms")
+#: The prefix of a response naming one base joint: ``base_rms:heave``.
+BASE_JOINT_RESPONSE = "base_rms:"
 
 
 @dataclass(frozen=True)
@@ -279,7 +282,8 @@ def response_weights(responses: Sequence[str],
         raise InvalidValue(f"responses is a non-empty sequence of names ({', '.join(RESPONSES)})")
     responses = tuple(responses)
     for r in responses:
-        checks.choice(r, RESPONSES, "response")
+        if not (isinstance(r, str) and r.startswith(BASE_JOINT_RESPONSE) and len(r) > len(BASE_JOINT_RESPONSE)):
+            checks.choice(r, RESPONSES, "response")  # a joint's name is checked against the kernel's base
     if len(set(responses)) != len(responses):
         raise InvalidValue(f"a response is named twice ({', '.join(responses)})")
     if weights is None:

@@ -27,7 +27,14 @@ from oscarm.coordinates import axis_unit
 from oscarm.errors import InvalidValue, OscarmWarning
 from oscarm.experiment import DEFAULT_GAINS, Gains
 from oscarm.runtime.simulation import BoundLoop
-from oscarm.tuning.grey import FORMS, GreyTable, grey_relational_grades, multi_response_grades, response_weights
+from oscarm.tuning.grey import (
+    BASE_JOINT_RESPONSE,
+    FORMS,
+    GreyTable,
+    grey_relational_grades,
+    multi_response_grades,
+    response_weights,
+)
 
 #: Tables 1-2: family -> (swept gain, values, held gains). The tables hold the gains they do
 #: not sweep at the default gains (Kp = 40, Kd = 10, Ki = 0), so nothing more is held here.
@@ -92,8 +99,8 @@ def design_responses(simulator: BoundLoop, result, axis_index: int, responses: S
     """Each design's responses (:data:`oscarm.tuning.grey.RESPONSES`) from a run's metrics.
 
     The swept axis's RMS error, settling time (the horizon where it never settles), overshoot
-    (0 where none) and steady-state error; the base's RMS vibration (a one-joint base); the
-    mean RMS effort of the actuators (the coordinates that are not passive). NaN for every
+    (0 where none) and steady-state error; the base's RMS vibration (a one-joint base; one
+    joint's with ``base_rms:<joint>``); the mean RMS effort of the actuators (the coordinates that are not passive). NaN for every
     response of a diverged design.
     """
     m = result.metrics
@@ -106,13 +113,16 @@ def design_responses(simulator: BoundLoop, result, axis_index: int, responses: S
             v = np.where(np.isnan(m[r][:, axis_index]), result.experiment.horizon, m[r][:, axis_index])
         elif r == "overshoot":
             v = np.nan_to_num(m[r][:, axis_index], nan=0.0)
-        elif r == "base_rms":
-            base = np.asarray(m["base_rms"])
-            if base.ndim != 1:
-                joints = ", ".join(simulator.loop.base_joints)
-                raise InvalidValue(f"base_rms grades a one-joint base; this one has {base.shape[1]} ({joints}): "
-                                   "grade its joints' motion through the other responses")
-            v = base
+        elif r == "base_rms" or r.startswith(BASE_JOINT_RESPONSE):
+            base, joints = np.asarray(m["base_rms"]), tuple(simulator.loop.base_joints)
+            if r == "base_rms" and base.ndim != 1:
+                raise InvalidValue(f"base_rms grades a one-joint base; this one has {base.shape[1]} ({', '.join(joints)}): "
+                                   f"grade each joint with {', '.join(BASE_JOINT_RESPONSE + j for j in joints)}")
+            joint = r[len(BASE_JOINT_RESPONSE):] if r != "base_rms" else joints[0]
+            if joint not in joints:
+                raise InvalidValue(f"response {r!r}: {joint!r} is not a base joint ({', '.join(joints)})"
+                                   f"{checks.nearest(joint, joints)}")
+            v = base if base.ndim == 1 else base[:, joints.index(joint)]
         else:  # effort_rms, mean over the actuators
             passive = set(simulator.loop.passive_joints)
             actuated = [i for i, j in enumerate(simulator.joint_names) if j not in passive]

@@ -793,8 +793,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     def response_options(p):
         p.add_argument("--responses", metavar="R1,R2,...",
-                       help="what is graded, from rms, settling_time, overshoot, steady_state_error, base_rms, "
-                            "effort_rms; default rms")
+                       help="what is graded, from rms, settling_time, overshoot, steady_state_error, base_rms "
+                            "(base_rms:JOINT for one joint of a base of several), effort_rms; default rms")
         p.add_argument("--weights", metavar="W1,W2,...", help="one per response, normalised; default equal")
 
     def start_pose_option(p):
