@@ -898,7 +898,7 @@ class ClosedLoop:
         metrics_raw, obs, states = self._call(s0, inputs, experiment, store_trajectories, nthreads, path, progress)
         metrics = self._metrics(metrics_raw, experiment)
         if metrics["diverged"].any():
-            self._warn_if_rk4_limited(experiment, s0, p_plant, metrics["diverged"])
+            self._explain_divergence(experiment, s0, p_plant, metrics)
         trajectories = {}
         if store_trajectories:
             # Read-only at the source: the result's arrays are views that cannot be made writable.
@@ -930,17 +930,30 @@ class ClosedLoop:
             **trajectories,
         )
 
+    def _explain_divergence(self, experiment: Experiment, s0: np.ndarray, p_plant: np.ndarray, metrics: dict) -> None:
+        """Warn of the causes of divergence a run can recognise, naming the setting that removes
+        each: a dt beyond the RK4 step the plant's springs and dampers allow, and a redundant
+        arm's undamped self-motion (Eq. 19 leaves the null space to itself) running into a joint
+        limit. Possible causes, not certain ones: the rerun tells. The texts do not depend on
+        the batch, so Python's warning filter says each once per plant, whatever the verb
+        (simulate, sweep, tune, grid, montecarlo)."""
+        diverged = metrics["diverged"]
+        actuated = self.nq - len(self.passive_joints)
+        at_limit = [str(r) for r in metrics["diverged_reason"][diverged] if str(r).startswith("joint_limit:")]
+        if at_limit and experiment.null_space_gain == 0 and actuated > self.m:
+            warnings.warn(OscarmWarning(
+                f"{at_limit[0].split(':', 1)[1]} left its limits on a redundant arm ({actuated} actuated coordinates for "
+                f"{self.m} task axes) with null_space_gain = 0: Eq. 19 leaves the self-motion undamped, and it drifts "
+                "until a joint limit; damp it with null_space_gain > 0 (--null-space-gain, e.g. 10)"), stacklevel=3)
+        self._warn_if_rk4_limited(experiment, s0, p_plant, diverged)
+
     def _warn_if_rk4_limited(self, experiment: Experiment, s0: np.ndarray, p_plant: np.ndarray,
                              diverged: np.ndarray) -> None:
-        """Warn where designs diverged and dt is beyond the RK4 step the plant's springs and
-        dampers allow at their start state (:meth:`rk4_dt_bound`), naming a step to rerun at.
-
-        A possible cause, not a certain one: a controller that cancels the damper
-        (``cancel_damper``) at every RK4 step (continuous mode, or one sub-step a sample) keeps
-        such a mode from compounding, and a run can diverge for other reasons (a redundant arm's
-        self-motion). The rerun tells. The text does not depend on the batch, so Python's warning
-        filter says it once per plant, whatever the verb (simulate, sweep, tune, grid,
-        montecarlo)."""
+        """The RK4 part of :meth:`_explain_divergence`: where dt is beyond the step the plant's
+        springs and dampers allow at the diverged designs' start state (:meth:`rk4_dt_bound`),
+        a step to rerun at. A controller that cancels the damper (``cancel_damper``) at every
+        RK4 step (continuous mode, or one sub-step a sample) keeps such a mode from compounding,
+        so this is a possible cause only."""
         rows = np.flatnonzero(diverged)
         _, first = np.unique(p_plant[rows % p_plant.shape[0]], axis=0, return_index=True)
         q = self.layouts["state"]["q"]

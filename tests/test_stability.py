@@ -269,3 +269,33 @@ def test_a_run_diverging_for_its_gains_gets_no_rk4_hint():
         warnings.simplefilter("error", OscarmWarning)
         result = sim.run(Gains.of(40, 10, 4000, m=2), allow_unstable=True)
     assert result.metrics["diverged"].all()
+
+
+def test_a_redundant_arm_drifting_into_a_joint_limit_is_told_to_damp_its_self_motion(tmp_path):
+    """The planar 3R on its actuated slider (four coordinates for x, y) with theta3 held to +-0.02 rad: with
+    null_space_gain = 0 the self-motion Eq. 19 leaves undamped drifts into that limit (at
+    ~1.7 s) and the run says which setting damps it; with the gain it names, the same run
+    holds theta3 well inside the limit and says nothing."""
+    import shutil
+    import warnings
+    from pathlib import Path
+
+    from oscarm.simulation import Simulator
+
+    fixtures = Path(__file__).parent / "fixtures"
+    for name in ("planar3r.toml", "planar3r.urdf.xacro"):
+        shutil.copy(fixtures / name, tmp_path / name)
+    xacro = tmp_path / "planar3r.urdf.xacro"
+    text = xacro.read_text()
+    theta3 = text.index('<joint name="theta3"')
+    xacro.write_text(text[:theta3] + text[theta3:].replace('lower="-3.2" upper="3.2"', 'lower="-0.02" upper="0.02"', 1))
+    params = tmp_path / "planar3r.toml"
+    with pytest.warns(OscarmWarning, match=r"theta3 left its limits on a redundant arm \(4 actuated coordinates for 2 "
+                                           r"task axes\) with null_space_gain = 0.*--null-space-gain, e.g. 10"):
+        drifting = Simulator(Experiment(), params).run(Gains.of(40.0, 10.0, 0.0, m=2))
+    assert drifting.metrics["diverged_reason"][0] == "joint_limit:theta3"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", OscarmWarning)
+        damped = Simulator(Experiment(null_space_gain=10.0), params).run(Gains.of(40.0, 10.0, 0.0, m=2))
+    assert not damped.metrics["diverged"][0]
+    assert np.abs(damped.q[0, :, damped.joint_names.index("theta3")]).max() < 0.5 * 0.02
