@@ -189,20 +189,46 @@ def write_json(path: Path, data) -> None:
 
 
 def check_animated(joint_names, parameter_names) -> None:
-    """Refuse, in one line, a model :func:`animate` cannot draw (it draws the paper's 2R arm on
-    its prismatic base), before a run is spent on it."""
+    """Refuse, in one line, a model :func:`animate` cannot draw without its ``chain`` (it then
+    draws the paper's 2R arm on its prismatic base by Eq. 30)."""
     if not {"a1", "a2"} <= set(parameter_names) or sorted(joint_names) != sorted(PAPER_ORDER):
-        raise OscarmError(f"the animation draws the paper's 2R arm on its prismatic base (joints {', '.join(PAPER_ORDER)}; "
-                          f"lengths a1, a2); this model has joints {', '.join(joint_names)}: its motion is in "
-                          "trajectory.csv and response.png")
+        raise OscarmError(f"animate without chain= draws the paper's 2R arm on its prismatic base (joints "
+                          f"{', '.join(PAPER_ORDER)}; lengths a1, a2); this model has joints {', '.join(joint_names)}: "
+                          "pass chain=description.chain_points(result.q[design, animation_frames(result)])")
 
 
-def animate(result: SimulationResult, path: Path, design: int = 0, fps: int = 25, seconds: float | None = None) -> None:
+def animation_frames(result: SimulationResult, fps: int = 25, seconds: float | None = None) -> np.ndarray:
+    """The samples :func:`animate` draws: one every 1/fps s up to ``seconds`` (default the
+    whole run); indices into ``result.t``."""
+    horizon = result.t[-1] if seconds is None else min(seconds, result.t[-1])
+    return np.searchsorted(result.t, np.arange(0.0, horizon + 1e-12, 1.0 / fps))
+
+
+def animate(result: SimulationResult, path: Path, design: int = 0, fps: int = 25, seconds: float | None = None,
+            chain: tuple[np.ndarray, tuple[tuple[int, int], ...]] | None = None) -> None:
     """A GIF of the arm on its oscillating base (through Pillow), one frame every 1/fps s.
 
-    The joints are placed by Eq. 30's geometry, so this draws the default model (a planar 2R arm
-    with lengths a1, a2 on the base joint x_b); the base is a block on its spring, the reference
-    a cross, the tip's path a line.
+    Without ``chain``, the joints are placed by Eq. 30's geometry, so this draws the default
+    model (a planar 2R arm with lengths a1, a2 on the base joint x_b); the base is a block on its
+    spring, the reference a cross, the tip's path a line. With ``chain`` (any model), the arm is
+    drawn from the given points in two views, the world x-z and x-y planes.
+
+    Parameters
+    ----------
+    result : SimulationResult
+        With trajectories.
+    path : Path
+        The GIF to write.
+    design : int, default 0
+        Which design of the batch.
+    fps : int, default 25
+        Frames per second of simulated time.
+    seconds : float, optional
+        Draw up to this time (default: the whole run).
+    chain : (ndarray, tuple of (int, int)), optional
+        The points at each frame, shape (frames, n, 3) in m, world frame, for the samples
+        :func:`animation_frames` names (``ModelDescription.chain_points`` of those poses), and
+        the segments joining them.
     """
     import matplotlib
 
@@ -210,11 +236,13 @@ def animate(result: SimulationResult, path: Path, design: int = 0, fps: int = 25
     import matplotlib.pyplot as plt
     from matplotlib.animation import FuncAnimation, PillowWriter
 
+    frames = animation_frames(result, fps, seconds)
+    if chain is not None:
+        _animate_chain(result, path, design, fps, frames, *chain)
+        return
     params = result.provenance["parameters"]
     check_animated(result.joint_names, params)
     a1, a2 = params["a1"], params["a2"]
-    horizon = result.t[-1] if seconds is None else min(seconds, result.t[-1])
-    frames = np.searchsorted(result.t, np.arange(0.0, horizon + 1e-12, 1.0 / fps))
     i1, i2, base = (result.joint_names.index(name) for name in PAPER_ORDER)
     fig, ax = plt.subplots(figsize=(4.5, 4.5))
     reach = a1 + a2
@@ -247,5 +275,62 @@ def animate(result: SimulationResult, path: Path, design: int = 0, fps: int = 25
 
     fig.tight_layout()
     animation = FuncAnimation(fig, draw, frames=frames, blit=True)
+    animation.save(str(path), writer=PillowWriter(fps=fps))
+    plt.close(fig)
+
+
+def _animate_chain(result: SimulationResult, path: Path, design: int, fps: int, frames: np.ndarray, points: np.ndarray,
+                   edges) -> None:
+    """:func:`animate` for any arm: its segments, the tip's path and the reference, in the world
+    x-z and x-y planes."""
+    import matplotlib.pyplot as plt
+    from matplotlib.animation import FuncAnimation, PillowWriter
+    from matplotlib.collections import LineCollection
+
+    points = np.asarray(points, dtype=float)
+    if points.ndim != 3 or points.shape[0] != len(frames) or points.shape[2] != 3:
+        raise OscarmError(f"chain points must have shape ({len(frames)}, n, 3): one set per frame (got {points.shape})")
+    edges = np.asarray(edges, dtype=int)
+    tips = points[:, -1]
+    # The reference where the task has both of a view's position axes (NaN elsewhere: not drawn).
+    target = np.full((len(frames), 3), np.nan)
+    for k, axis in enumerate(result.task_axes):
+        if axis in ("x", "y", "z"):
+            target[:, "xyz".index(axis)] = result.Hd[design, frames, k]
+    views = (("x", "z", 0, 2), ("x", "y", 0, 1))
+    fig, axes = plt.subplots(1, 2, figsize=(8.0, 4.2))
+    artists = []
+    low, high = points.min(axis=(0, 1)), points.max(axis=(0, 1))
+    centre, half = (low + high) / 2, max(float((high - low).max()) / 2, 0.05) * 1.15
+    for ax, (a, b, i, j) in zip(axes, views):
+        ax.set_xlim(centre[i] - half, centre[i] + half)
+        ax.set_ylim(centre[j] - half, centre[j] + half)
+        ax.set_aspect("equal")
+        ax.grid(True, alpha=0.3)
+        ax.set_xlabel(f"{a} [m]")
+        ax.set_ylabel(f"{b} [m]")
+        links = LineCollection([], lw=3, color="tab:blue")
+        ax.add_collection(links)
+        joints, = ax.plot([], [], "o", ms=4, color="tab:blue")
+        trace, = ax.plot([], [], "-", lw=1, color="tab:orange")
+        cross, = ax.plot([], [], "x", ms=10, color="tab:red")
+        artists.append((links, joints, trace, cross, i, j))
+    label = axes[0].text(0.02, 0.95, "", transform=axes[0].transAxes)
+
+    def draw(f):
+        out = []
+        for links, joints, trace, cross, i, j in artists:
+            xy = points[f][:, [i, j]]
+            links.set_segments(xy[edges])
+            joints.set_data(xy[:, 0], xy[:, 1])
+            trace.set_data(tips[: f + 1, i], tips[: f + 1, j])
+            cross.set_data([target[f, i]], [target[f, j]])
+            out += [links, joints, trace, cross]
+        label.set_text(f"t = {result.t[frames[f]]:.2f} s")
+        return (*out, label)
+
+    fig.suptitle(f"design {design}: the arm, its tip's path (orange), the reference (red)")
+    fig.tight_layout()
+    animation = FuncAnimation(fig, draw, frames=len(frames), blit=True)
     animation.save(str(path), writer=PillowWriter(fps=fps))
     plt.close(fig)

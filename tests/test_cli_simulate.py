@@ -156,22 +156,26 @@ def test_animate_needs_out(capsys):
     assert_one_line_error(*run_cli(["simulate", "--animate"], capsys), "--animate needs --out")
 
 
-def test_animate_refuses_a_model_it_cannot_draw_before_building_anything(tmp_path, capsys, monkeypatch):
-    """The 3R fixture: refused in one line naming its joints, with no kernel generated and no
-    output folder written."""
-    import oscarm.generation
-    import oscarm.simulation
+def test_animate_draws_any_arm_from_its_own_kinematics(tmp_path, capsys):
+    """The 3R fixture: a GIF of one frame per 1/25 s, drawn from ModelDescription.chain_points,
+    whose tip (numeric Pinocchio on the URDF) is the compiled kernel's tip H at every frame."""
+    from PIL import Image
 
-    def no_build(*args, **kwargs):
-        raise AssertionError("a kernel was generated")
+    from oscarm.runtime.output import animation_frames
+    from oscarm.urdf import load_description
 
-    monkeypatch.setattr(oscarm.generation, "generate_closed_loop", no_build)
-    monkeypatch.setattr(oscarm.simulation, "generate_closed_loop", no_build)
     out = tmp_path / "run"
     params = str(Path(__file__).parent / "fixtures" / "planar3r.toml")
-    assert_one_line_error(*run_cli(["simulate", "--params", params, "--out", str(out), "--animate"], capsys),
-                          "the animation draws the paper's 2R arm", "this model has joints")
-    assert not out.exists()
+    code, _, err = run_cli(["simulate", "--params", params, "--horizon", "0.4", "--out", str(out), "--animate", "--quiet"],
+                           capsys)
+    assert code == 0, err
+    with Image.open(out / "animation.gif") as gif:
+        assert gif.n_frames == 11  # 0, 0.04, ..., 0.4 s
+    result = simulate(Experiment(horizon=0.4), params=params)
+    frames = animation_frames(result)
+    points, edges = load_description(params).chain_points(result.q[0, frames])
+    np.testing.assert_allclose(points[:, -1, :2], result.H[0, frames], rtol=0, atol=1e-12)
+    assert edges[-1][1] == points.shape[1] - 1 and len(edges) == points.shape[1] - 1
 
 
 def test_bench_outside_a_checkout(capsys, monkeypatch, tmp_path):

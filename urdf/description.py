@@ -445,6 +445,44 @@ class ModelDescription:
             model.frames[f] = frame
         return model
 
+    def chain_points(self, Q) -> tuple[np.ndarray, tuple[tuple[int, int], ...]]:
+        """Where the arm is, for drawing it: the world positions of the root, of every joint's
+        origin and of the tip frame at each pose, and the segments joining them (each joint to
+        its parent, the tip to its joint), so a tree (a hand's fingers) draws as one.
+
+        Parameters
+        ----------
+        Q : array_like, shape (k, nq)
+            Poses, model order (:attr:`joint_names`; m, rad).
+
+        Returns
+        -------
+        points : ndarray, shape (k, njoints + 1, 3)
+            m, world frame: index 0 the root (Pinocchio's universe), then the joints in
+            Pinocchio's order, the tip last.
+        edges : tuple of (int, int)
+            Pairs of indices into the points' second axis.
+        """
+        import pinocchio as pin
+
+        model = self.pinocchio_model()
+        Q = np.atleast_2d(np.asarray(Q, dtype=float))
+        if Q.shape[1] != model.nq:
+            raise InvalidValue(f"chain_points needs poses of {model.nq} coordinates ({', '.join(self.joint_names)}); "
+                               f"got {Q.shape[1]}")
+        data = model.createData()
+        tip = frame_index(model, self.params.tip_frame)
+        frame = model.frames[tip]
+        tip_joint = int(frame.parentJoint)
+        points = np.empty((len(Q), model.njoints + 1, 3))
+        for k, q in enumerate(Q):
+            pin.forwardKinematics(model, data, q)
+            pin.updateFramePlacement(model, data, tip)
+            points[k, :-1] = [data.oMi[j].translation for j in range(model.njoints)]
+            points[k, -1] = data.oMf[tip].translation
+        edges = tuple((int(model.parents[j]), j) for j in range(1, model.njoints)) + ((tip_joint, model.njoints),)
+        return points, edges
+
     def base_axes(self) -> np.ndarray:
         """Each base joint's axis in the world frame at the neutral pose, shape (nb, 3): the
         direction it slides along (prismatic) or turns about (revolute), a unit vector."""

@@ -304,10 +304,6 @@ def cmd_simulate(args) -> int:
     if args.animate and not args.out:
         raise InvalidValue("--animate needs --out DIR (the GIF is written there)")
     description = _description(args)
-    if args.animate:  # before the kernel is built
-        from oscarm.runtime.output import check_animated
-
-        check_animated(description.joint_names, description.params.names)
     m = len(description.task_rows)
     experiment, gains_table = _experiment(args, description)
 
@@ -353,9 +349,13 @@ def cmd_simulate(args) -> int:
             "response.png": lambda path: plot_response(result, path, title=title),
         }
         if args.animate:
-            from oscarm.runtime.output import animate
+            from oscarm.coordinates import PAPER_ORDER
+            from oscarm.runtime.output import animate, animation_frames
 
-            files["animation.gif"] = lambda path: animate(result, path)
+            # The paper's 2R as Eq. 30 draws it; any other arm from its own kinematics.
+            paper_arm = sorted(result.joint_names) == sorted(PAPER_ORDER) and {"a1", "a2"} <= set(description.params.names)
+            chain = None if paper_arm else description.chain_points(result.q[0, animation_frames(result)])
+            files["animation.gif"] = lambda path: animate(result, path, chain=chain)
         write_outputs(args.out, files)
     if args.json:
         print(json.dumps(public, allow_nan=False))
