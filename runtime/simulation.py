@@ -26,7 +26,6 @@ from __future__ import annotations
 import ctypes
 import os
 import threading
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Mapping
@@ -35,7 +34,7 @@ import numpy as np
 
 from oscarm.checks import boolean, in_kind_range, nearest, thread_count
 from oscarm.coordinates import ROTATION_AXES, split_task_axes
-from oscarm.errors import InternalError, InvalidType, InvalidValue, OscarmError, OscarmWarning
+from oscarm.errors import InternalError, InvalidType, InvalidValue, OscarmError, warn
 from oscarm.experiment import MAX_SUBSTEPS, STREAMED_DISTURBANCES, Experiment, Gains, check_experiment
 from oscarm.manifest import (
     DIVERGED_JOINT,
@@ -931,29 +930,33 @@ class ClosedLoop:
         )
 
     def _explain_divergence(self, experiment: Experiment, s0: np.ndarray, p_plant: np.ndarray, metrics: dict) -> None:
-        """Warn of the causes of divergence a run can recognise, naming the setting that removes
-        each: a dt beyond the RK4 step the plant's springs and dampers allow, and a redundant
-        arm's undamped self-motion (Eq. 19 leaves the null space to itself) running into a joint
-        limit. Possible causes, not certain ones: the rerun tells. The texts do not depend on
-        the batch, so Python's warning filter says each once per plant, whatever the verb
-        (simulate, sweep, tune, grid, montecarlo)."""
+        """Warn of the causes of divergence a run can recognise, each a possible cause named with
+        the experiment field that would remove it, for a rerun to confirm: a dt beyond the RK4
+        step the plant's springs and dampers allow (:meth:`_warn_if_rk4_limited`), and a
+        redundant arm's self-motion, which Eq. 19 leaves undamped, reaching an arm joint's limit.
+        Attributed to the caller's line (:func:`oscarm.errors.warn`), so Python's filter says
+        each once per place and cause, whatever the verb (simulate, sweep, tune, grid,
+        montecarlo)."""
         diverged = metrics["diverged"]
-        actuated = self.nq - len(self.passive_joints)
-        at_limit = [str(r) for r in metrics["diverged_reason"][diverged] if str(r).startswith("joint_limit:")]
-        if at_limit and experiment.null_space_gain == 0 and actuated > self.m:
-            warnings.warn(OscarmWarning(
-                f"{at_limit[0].split(':', 1)[1]} left its limits on a redundant arm ({actuated} actuated coordinates for "
-                f"{self.m} task axes) with null_space_gain = 0: Eq. 19 leaves the self-motion undamped, and it drifts "
-                "until a joint limit; damp it with null_space_gain > 0 (--null-space-gain, e.g. 10)"), stacklevel=3)
+        base = set(self.base_joints)
+        arm = [j for j in self.joint_names if j not in base]
+        at_limit = [str(r).partition(":")[2] for r in metrics["diverged_reason"][diverged]
+                    if str(r).startswith("joint_limit:") and str(r).partition(":")[2] not in base]
+        if at_limit and experiment.null_space_gain == 0 and len(arm) > self.m:
+            warn(f"{at_limit[0]} left its limits on a redundant arm ({len(arm)} arm joints for {self.m} task axes) with "
+                 "null_space_gain = 0, whose self-motion Eq. 19 leaves undamped, a possible cause: rerun with "
+                 "null_space_gain = 10, say (--null-space-gain on simulate, null_space_gain in an experiment file's "
+                 "[experiment]), to tell")
         self._warn_if_rk4_limited(experiment, s0, p_plant, diverged)
 
     def _warn_if_rk4_limited(self, experiment: Experiment, s0: np.ndarray, p_plant: np.ndarray,
                              diverged: np.ndarray) -> None:
         """The RK4 part of :meth:`_explain_divergence`: where dt is beyond the step the plant's
         springs and dampers allow at the diverged designs' start state (:meth:`rk4_dt_bound`),
-        a step to rerun at. A controller that cancels the damper (``cancel_damper``) at every
-        RK4 step (continuous mode, or one sub-step a sample) keeps such a mode from compounding,
-        so this is a possible cause only."""
+        a step to rerun at. A possible cause only: a controller that cancels the damper in every
+        RK4 stage (continuous mode, ``cancel_damper``) removes the mode from the closed loop, and
+        held efforts (sampled mode) cancel it at the sample, which holds it on some plants (an
+        xArm7 at 1 ms) and not on others (the 2R with a damped elbow)."""
         rows = np.flatnonzero(diverged)
         _, first = np.unique(p_plant[rows % p_plant.shape[0]], axis=0, return_index=True)
         q = self.layouts["state"]["q"]
@@ -963,12 +966,12 @@ class ClosedLoop:
         if experiment.dt > bound:
             # A step the experiment accepts: T an integer multiple of it, 10 % inside the bound.
             k = int(np.ceil(experiment.T / (0.9 * bound)))
-            large = f" and allow_large=True (--allow-large: over {MAX_SUBSTEPS} sub-steps)" if k > MAX_SUBSTEPS else ""
-            warnings.warn(OscarmWarning(
-                f"dt = {experiment.dt:.3g} s is beyond the {bound:.3g} s RK4 allows for this plant's fastest spring or "
-                f"damper mode (M, K, D at the start pose), a possible cause of the divergence: rerun with "
-                f"dt = T/{k} = {experiment.T / k:.12g} s (--dt, Experiment.dt){large} to tell, or with less joint "
-                "damping"), stacklevel=3)
+            large = (f", with allow_large past {MAX_SUBSTEPS} sub-steps a sample (simulate --allow-large; sweeps and "
+                     "tuning take no more), or a shorter T" if k > MAX_SUBSTEPS else "")
+            warn(f"dt = {experiment.dt:.3g} s is beyond the {bound:.3g} s RK4 allows for this plant's fastest spring or "
+                 f"damper mode (M, K, D at the start pose), a possible cause of the divergence: rerun with "
+                 f"dt = T/{k} = {experiment.T / k:.12g} s (--dt on simulate, dt in an experiment file's [experiment])"
+                 f"{large} to tell, or with less joint damping")
 
     def require_parametric(self, what: str) -> None:
         """Refuse, in one line naming why the kernel is baked, what needs the parameters as a

@@ -239,7 +239,7 @@ def test_a_run_diverging_for_rk4_says_which_dt_the_plant_allows(tmp_path, capsys
     assert int(k) == 10 and float(suggested) * 10 == pytest.approx(1e-3, rel=1e-12)
     code, out, err = run_cli(["simulate", "--params", str(params), "--json", "--dt", suggested], capsys)
     assert code == 0 and not json.loads(out)["diverged"] and "RK4" not in err
-    # A sampled sweep is told before it runs (its designs all diverge here: Jury passes them, the
+    # A sampled sweep is told by its first run (its designs all diverge here: Jury passes them, the
     # loop is not what is unstable), and then stops in one line.
     code, out, err = run_cli(["sweep", "--params", str(params)], capsys)
     assert code == 2 and err.splitlines()[0].startswith("oscarm: warning: dt = 0.001 s is beyond the 0.000115 s")
@@ -272,7 +272,7 @@ def test_a_run_diverging_for_its_gains_gets_no_rk4_hint():
 
 
 def test_a_redundant_arm_drifting_into_a_joint_limit_is_told_to_damp_its_self_motion(tmp_path):
-    """The planar 3R on its actuated slider (four coordinates for x, y) with theta3 held to +-0.02 rad: with
+    """The planar 3R (three arm joints for x, y) with theta3 held to +-0.02 rad: with
     null_space_gain = 0 the self-motion Eq. 19 leaves undamped drifts into that limit (at
     ~1.7 s) and the run says which setting damps it; with the gain it names, the same run
     holds theta3 well inside the limit and says nothing."""
@@ -290,9 +290,10 @@ def test_a_redundant_arm_drifting_into_a_joint_limit_is_told_to_damp_its_self_mo
     theta3 = text.index('<joint name="theta3"')
     xacro.write_text(text[:theta3] + text[theta3:].replace('lower="-3.2" upper="3.2"', 'lower="-0.02" upper="0.02"', 1))
     params = tmp_path / "planar3r.toml"
-    with pytest.warns(OscarmWarning, match=r"theta3 left its limits on a redundant arm \(4 actuated coordinates for 2 "
-                                           r"task axes\) with null_space_gain = 0.*--null-space-gain, e.g. 10"):
+    with pytest.warns(OscarmWarning, match=r"theta3 left its limits on a redundant arm \(3 arm joints for 2 task axes\) "
+                                           r"with null_space_gain = 0.*rerun with null_space_gain = 10") as caught:
         drifting = Simulator(Experiment(), params).run(Gains.of(40.0, 10.0, 0.0, m=2))
+    assert {w.filename for w in caught} == {__file__}  # the user's line, not the library's
     assert drifting.metrics["diverged_reason"][0] == "joint_limit:theta3"
     with warnings.catch_warnings():
         warnings.simplefilter("error", OscarmWarning)

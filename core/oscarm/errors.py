@@ -62,3 +62,15 @@ class OscarmWarning(UserWarning):
     """Input oscarm accepts but reinterprets, said in one line (e.g. a joint whose URDF limits are
     lower = upper, read as no limit). The command line prints ``oscarm: warning: <message>`` on
     stderr unless ``--quiet``."""
+
+
+def warn(message: str) -> None:
+    """Issue an :class:`OscarmWarning` attributed to the first caller outside oscarm (the user's
+    line, not the library's), so that Python's filter says it once per place that asked."""
+    import sys
+    import warnings
+
+    frame, level = sys._getframe(1), 2
+    while frame is not None and (frame.f_globals.get("__name__") or "").partition(".")[0] == "oscarm":
+        frame, level = frame.f_back, level + 1
+    warnings.warn(OscarmWarning(message), stacklevel=level)
