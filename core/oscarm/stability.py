@@ -400,9 +400,10 @@ def rk4_stable_dt(M, K, D) -> float:
 
     A closed loop cannot be more stable than its integrator: a spring or damper that makes a
     mode fast (a URDF's joint damping on a light wrist link: 2 N m s/rad on 1.4e-4 kg m^2 is
-    14,000 1/s) makes RK4 diverge at any dt above this unless the controller cancels the
-    mode at every step (``cancel_damper`` in continuous mode, or one sub-step a sample; held
-    efforts over several sub-steps do not). Every eigenvalue lambda of the plant's
+    14,000 1/s) makes RK4 diverge at any dt above this unless the controller cancels the mode
+    in every RK4 stage (``cancel_damper`` in continuous mode); an effort held over a sample
+    cancels it as it was at the sample, which holds it on some plants and not on others. Every
+    eigenvalue lambda of the plant's
     state matrix [[0, I], [-M^-1 K, -M^-1 D]] needs |R(lambda h)| <= 1; the largest such h
     per eigenvalue by bisection on the ray (RK4's region meets each ray of the left
     half-plane in one segment from 0), the least over the eigenvalues.
