@@ -67,8 +67,9 @@ def test_what_a_baked_kernel_refuses(tmp_path):
 
 
 def test_a_baked_kernel_says_which_fields_made_it_baked(tmp_path, capsys):
-    """Picked by "auto", the refusal names the model's fields that are not affine in its
-    parameters, as derive_field_map finds them, in one line, from the API and the CLI."""
+    """A baked kernel of a model not affine in its parameters names the fields that are not,
+    as derive_field_map finds them, in one line, from the API and the CLI, however the kernel
+    was asked for ("baked" or "auto": one folder)."""
     from test_bad_input import assert_one_line_error
 
     from oscarm.symbolic.derive import derive_field_map
@@ -78,7 +79,11 @@ def test_a_baked_kernel_says_which_fields_made_it_baked(tmp_path, capsys):
     with pytest.raises(OscarmError) as derived:
         derive_field_map(load_description(SKEWED))
     fields = str(derived.value).split(" are not affine")[0].split("model field(s) ")[1]
-    skewed = Simulator(Experiment(horizon=0.2), SKEWED)
+    # Asked for by name first (a structure no other test builds: this builds the folder), then
+    # "auto", which shares it: both say the model's reason.
+    experiment = Experiment(horizon=0.2, mode="continuous", disturbance="sine")
+    skewed = Simulator(experiment, SKEWED, variant="baked")
+    assert skewed.loop.manifest["build"] and skewed.loop.folder == Simulator(experiment, SKEWED).loop.folder
     with pytest.raises(OscarmError, match="this one is baked: .*model field") as info:
         montecarlo(4, 0.1, 0, simulator=skewed, out=tmp_path / "mc")
     assert fields in str(info.value) and "\n" not in str(info.value)

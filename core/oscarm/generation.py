@@ -168,10 +168,13 @@ def generate_closed_loop(description: ModelDescription, experiment: Experiment, 
                            "cancel_damper) or enters a passive base's h_p: with neither, the controller would ignore it")
     if variant not in ("parametric", "baked", "auto"):
         raise OscarmError(f"unknown kernel variant {variant!r} (parametric, baked or auto)")
-    # Said by what a baked kernel refuses (ClosedLoop.require_parametric): why it is baked.
-    because = {"baked": "variant = 'baked' was asked for", "parametric": None}.get(variant) or baked_reason(description)
+    # Said by what a baked kernel refuses (ClosedLoop.require_parametric): why it is baked, from
+    # the model alone, since a baked folder serves "baked" and "auto" requests alike.
+    because = None if variant == "parametric" else baked_reason(description)
     if variant == "auto":
         variant = "parametric" if because is None else "baked"
+    if because is None:
+        because = "variant = 'baked' was asked for (the model is affine in its parameters: its parametric variant takes them)"
     parametric = variant == "parametric"
     experiment = experiment.resolve(description.params.task_axes, description.pinocchio_model().effortLimit)
     baked = {} if parametric else {"model_error": dict(experiment.model_error)}
