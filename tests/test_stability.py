@@ -217,16 +217,19 @@ def test_rk4_stable_dt_against_closed_forms_and_rk4_itself():
     assert _rk4_growth(M, K, D, 1.01 * bound) > 1e3
 
 
+def _damped_elbow(text):
+    """The default parameter file with 200 N m s/rad of damping on the 2R's elbow (a mode RK4
+    at 1 ms cannot take: bound 0.115 ms)."""
+    text = text.replace('x_b = "Cb"\n', 'x_b = "Cb"\ntheta2 = "C2"\n', 1)
+    return text + '\n[parameters.C2]\nvalue = 200.0\nunit = "N*m*s/rad"\nkind = "damping"\nsource = "assumption"\n'
+
+
 def test_a_run_diverging_for_rk4_says_which_dt_the_plant_allows(tmp_path, capsys):
     """200 N m s/rad of damping on the 2R's elbow: RK4 at dt = T = 1 ms diverges, and the CLI
     says the dt the plant allows; at that dt the same run tracks, without the warning."""
     from test_bad_input import write_model
 
-    def damped_elbow(text):
-        text = text.replace('x_b = "Cb"\n', 'x_b = "Cb"\ntheta2 = "C2"\n', 1)
-        return text + '\n[parameters.C2]\nvalue = 200.0\nunit = "N*m*s/rad"\nkind = "damping"\nsource = "assumption"\n'
-
-    params = write_model(tmp_path, params_edit=damped_elbow)
+    params = write_model(tmp_path, params_edit=_damped_elbow)
     code, out, err = run_cli(["simulate", "--params", str(params), "--json"], capsys)
     import json
 
@@ -254,6 +257,23 @@ def test_a_run_diverging_for_rk4_says_which_dt_the_plant_allows(tmp_path, capsys
         assert sim.run(Gains.of(40, 10, 0, m=2)).metrics["diverged"].all()
     code, out, err = run_cli(["tune", "--params", str(params), "--axis", "x"], capsys)
     assert "oscarm: warning: dt = 0.001 s is beyond the 0.000115 s RK4 allows" in err
+
+
+@pytest.mark.slow
+def test_a_hint_from_dask_workers_is_said_once_by_the_client(tmp_path, capsys):
+    """A grid on two Dask worker processes, one design a chunk, every design diverging for RK4:
+    the client says the hint once, as its own one-line warning, and not at all with --quiet."""
+    from test_bad_input import write_model
+
+    params = write_model(tmp_path, params_edit=_damped_elbow)
+    argv = ["grid", "--params", str(params), "--kp", "20:40:2", "--kd", "5:10:2", "--ki", "0:1:2", "--axis", "x",
+            "--workers", "2", "--chunk", "1"]
+    code, out, err = run_cli([*argv, "--out", str(tmp_path / "said")], capsys)
+    assert code == 0, err
+    said = [line for line in err.splitlines() if "RK4 allows" in line]
+    assert len(said) == 1 and said[0].startswith("oscarm: warning: dt = 0.001 s is beyond the 0.000115 s"), err
+    code, out, err = run_cli([*argv, "--out", str(tmp_path / "quiet"), "--quiet"], capsys)
+    assert code == 0 and "RK4" not in err
 
 
 def test_a_run_diverging_for_its_gains_gets_no_rk4_hint():

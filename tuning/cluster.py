@@ -28,6 +28,7 @@ import re
 import tempfile
 import threading
 import time
+import warnings
 from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
@@ -36,7 +37,7 @@ from typing import Callable, Iterator
 import numpy as np
 
 from oscarm.checks import read_bytes
-from oscarm.errors import FileProblem, InvalidValue, OscarmError
+from oscarm.errors import FileProblem, InvalidValue, OscarmError, OscarmWarning, warn
 
 #: A Dask scheduler's address as --scheduler takes it.
 SCHEDULER_ADDRESS = re.compile(r"tcp://(?P<host>[A-Za-z0-9_.\-]+|\[[0-9A-Fa-f:]+\]):(?P<port>[0-9]{1,5})\Z")
@@ -144,11 +145,18 @@ def worker_file(name: str, data: bytes) -> Path:
 
 
 def _worker_chunk(run_chunk: Callable, source, experiment, p_plant, plan, start: int, stop: int,
-                  data_file: tuple[str, bytes] | None = None) -> dict:
+                  data_file: tuple[str, bytes] | None = None) -> tuple[dict, list[str]]:
+    """A chunk's columns, and the texts of the OscarmWarnings its runs gave (a divergence hint),
+    for the client to say: a worker's own stderr is not the user's (nor is it --quiet)."""
     loop = worker_kernel(source)
     if data_file is not None:
         experiment = replace(experiment, disturbance_file=str(worker_file(*data_file)))
-    return run_chunk(plan, loop.bind(experiment, p_plant), start, stop, nthreads=worker_threads())
+    # Python's warning state is per process: a worker running chunks on several threads may
+    # file one chunk's hint under another's, which changes who says it, not what the rows hold.
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", OscarmWarning)
+        columns = run_chunk(plan, loop.bind(experiment, p_plant), start, stop, nthreads=worker_threads())
+    return columns, list(dict.fromkeys(str(w.message) for w in caught if issubclass(w.category, OscarmWarning)))
 
 
 def chunks_on_dask(run_chunk: Callable, plan, simulator, todo: list[int], chunk: int, workers: int | None,
@@ -222,11 +230,13 @@ def chunks_on_dask(run_chunk: Callable, plan, simulator, todo: list[int], chunk:
         for future in running:
             start = first_design.pop(future.key)
             try:
-                columns = future.result()
+                columns, said = future.result()
             except Exception as exc:  # a chunk that raises: its range and the error, in one line
                 kind = "" if isinstance(exc, OscarmError) else f"{type(exc).__name__}: "
                 raise OscarmError(f"designs {start}..{min(start + chunk, plan.designs) - 1} failed: "
                                   f"{kind}{' '.join(str(exc).split())}") from None
+            for message in said:  # once per text: this line is the place Python's filter keys on
+                warn(message)
             fill()
             yield start, columns
 
