@@ -233,6 +233,11 @@ def test_a_rotational_axis_is_graded_in_radians_and_an_unmoved_one_is_flagged(pl
     assert code == 0, err
     assert "| family | design | x_j [rad] |" in out
     assert "oscarm: warning: task axis 'rz' does not move (its step is 0 rad" in err
+    # Under a disturbance the residue is the rejection being graded: no warning.
+    pushed = tmp_path / "pushed.toml"
+    pushed.write_text('[experiment]\nhorizon = 0.5\ndisturbance = "impulse"\n')
+    code, out, err = run_cli(["sweep", "--params", planar_rz, "--config", str(pushed), "--axis", "rz"], capsys)
+    assert code == 0 and "does not move" not in err, err
     moved = tmp_path / "moved.toml"
     moved.write_text("[experiment]\nhorizon = 0.5\nstep = [0.01, 0.02, 0.3]\n")
     code, out, err = run_cli(["sweep", "--params", planar_rz, "--config", str(moved), "--axis", "rz"], capsys)

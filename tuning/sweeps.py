@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import csv
 import math
-import warnings
 from dataclasses import replace
 from pathlib import Path
 from typing import Mapping, Sequence
@@ -24,7 +23,7 @@ import numpy as np
 
 import oscarm.checks as checks
 from oscarm.coordinates import axis_unit
-from oscarm.errors import InvalidValue, OscarmWarning
+from oscarm.errors import InvalidValue, warn
 from oscarm.experiment import DEFAULT_GAINS, Gains
 from oscarm.runtime.simulation import BoundLoop
 from oscarm.tuning.grey import (
@@ -168,11 +167,15 @@ def sweep(axis: str = "x", *, simulator: BoundLoop, families=TABLE_FAMILIES, zet
     gains, a = axis_gains(sim, axis, [g["Kp"] for g in flat], [g["Kd"] for g in flat], [g["Ki"] for g in flat])
     experiment = sim.loop.resolve(sim.experiment)
     moves = axis in experiment.circle_axes if experiment.reference == "circle" else experiment.step[a] != 0
-    if not moves:
-        warnings.warn(OscarmWarning(
-            f"task axis {axis!r} does not move (its step is 0 {axis_unit(axis)}, or a circle leaves it): its error is "
-            "only what the other axes' moves and the base couple into it, so its grades rank that residue, not its "
-            "tracking; give it a step (--step, Experiment.step) to tune it, or leave it out (--axis)"), stacklevel=2)
+    # Without a move, a disturbance or a displaced base, the axis's error is only the others' coupling
+    # (with one of them, it is the rejection being graded).
+    disturbed = (experiment.disturbance != "none" or np.any(experiment.initial_base_offset)
+                 or np.any(experiment.initial_base_velocity))
+    if not moves and not disturbed:
+        warn(f"task axis {axis!r} does not move (its step is 0 {axis_unit(axis)}, or a circle leaves it) and nothing "
+             "disturbs the run: its error is only what the other axes' moves couple into it, so its grades rank that "
+             "residue, not its tracking; give it a step (step in an experiment file's [experiment], Experiment.step) "
+             "to tune it, or leave it out (--axis)")
     # Eq. 22, and the loop as simulated (Jury's test when sampled): an unstable design is not run.
     stable = gains.routh_stable().all(axis=1) & sim.stability(gains).designs_stable
     rows = [{r: float("nan") for r in responses} for _ in flat]
