@@ -270,6 +270,9 @@ def test_a_config_file_takes_the_flags_disturbance_specification(tmp_path, capsy
     assert load_experiment(config('disturbance = "force:push.csv"'))[0].disturbance_file == str(tmp_path / "push.csv")
     sines = load_experiment(config('disturbance = "anchor-sines:x_b:0.01:1:0"'))[0]
     assert sines.disturbance == "anchor-sines" and sines.anchor_sines == (("x_b", 0.01, 1.0, 0.0),)
+    # A specification without a heading leaves the table's heading standing.
+    headed = load_experiment(config('disturbance = "sea:jonswap:0.1:4:7"\nsea_heading = 0.5'))[0]
+    assert headed == spelled
     twice = config('disturbance = "sea:pm:1:6:1"\nsea_Hs = 2.0')
     assert_one_line_error(*run_cli(["simulate", "--config", str(twice)], capsys),
                           "exp.toml", "disturbance = 'sea:pm:1:6:1' sets sea_Hs already")

@@ -724,6 +724,8 @@ def _expanded_disturbance(data: Mapping, where: str) -> dict:
     except OscarmError as exc:
         raise InvalidValue(f"{where}: {str(exc).replace('--disturbance', 'disturbance')}") from None
     given = _SET_BY_SPEC[expanded["disturbance"]]
+    if expanded["disturbance"] == "sea" and spec.count(":") == 4:  # no heading in it: the table's stands
+        given = tuple(key for key in given if key != "sea_heading")
     both = [key for key in given if key in data]
     if both:
         raise InvalidValue(f"{where}: disturbance = {spec!r} sets {both[0]} already; give it once")
