@@ -144,3 +144,12 @@ def test_tune_on_one_weighted_response_minimises_it(capsys):
     assert tuned and all(s["overshoot"] is not None for s in tuned)
     overshoots = [s["overshoot"] for s in data["steps"] if s["axis"] == "x"]
     assert all(b <= a + 1e-12 for a, b in zip(overshoots, overshoots[1:]))  # never worse than the current value
+
+
+def test_the_papers_printed_sequence_stands_beside_the_papers_run_only(capsys):
+    """tune's text shows the paper's (Kp, Kd, Ki) beside the built-in model with its own values
+    and the default experiment, not beside a changed parameter (the sweep's rule too)."""
+    code, out, err = run_cli(["tune", "--axis", "x"], capsys)
+    assert code == 0 and "paper (Kp, Kd, Ki)" in out and "(50, 15, 70)" in out, err
+    code, out, err = run_cli(["tune", "--axis", "x", "--set", "m2=3.0"], capsys)
+    assert code == 0 and "paper (Kp, Kd, Ki)" not in out and "(50, 15, 70)" not in out, err

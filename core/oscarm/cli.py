@@ -289,6 +289,17 @@ def _experiment_of_config(args):
     return replace(experiment, initial_joints={**experiment.initial_joints, **q0}) if q0 else experiment
 
 
+def _paper_run(experiment, description) -> bool:
+    """Whether a run is the paper's own (the built-in model with its values, the default
+    experiment), so that the paper's printed numbers may stand beside ours."""
+    from oscarm.experiment import Experiment
+    from oscarm.urdf import DEFAULT_PARAMS, load_parameters
+
+    params = description.params
+    return (experiment == Experiment() and params.path == DEFAULT_PARAMS.resolve()
+            and params.values() == load_parameters(DEFAULT_PARAMS).values())
+
+
 def _q0_source(args, experiment, source: str) -> str:
     """Where the start pose came from, as the CLI reports it: flag, config, params or auto."""
     if source != "experiment":
@@ -449,10 +460,8 @@ def _axes(text: str, task_axes: tuple[str, ...]) -> tuple[str, ...]:
 
 
 def cmd_sweep(args) -> int:
-    from oscarm.experiment import Experiment
     from oscarm.simulation import Simulator
     from oscarm.tuning.sweeps import PAPER_X_J, sweep
-    from oscarm.urdf import DEFAULT_PARAMS
 
     experiment = _experiment_of_config(args)
     simulator = Simulator(experiment, _parameter_set(args))
@@ -464,8 +473,7 @@ def cmd_sweep(args) -> int:
         data = tables[axes[0]].as_dict() if len(axes) == 1 else {axis: t.as_dict() for axis, t in tables.items()}
         print(json.dumps(data, allow_nan=False))
     elif not args.quiet:
-        paper_run = (experiment == Experiment() and simulator.description.params.path == DEFAULT_PARAMS.resolve()
-                     and all(t.form != "range" for t in tables.values()))
+        paper_run = _paper_run(experiment, simulator.description) and all(t.form != "range" for t in tables.values())
         for axis, table in tables.items():
             paper = PAPER_X_J.get(axis) if paper_run else None
             print(f"grey relational analysis, {axis} axis (Eqs. 24-29); paper's Table {1 if axis == 'x' else 2} beside ours"
@@ -550,7 +558,6 @@ def cmd_tune(args) -> int:
         modification_process,
         zn_comparison,
     )
-    from oscarm.urdf import DEFAULT_PARAMS
 
     # The process's start comes from the one definition the flowchart draws (FIG7).
     start = _vector(args.start, "start") if args.start is not None else np.array(FIG7.start)
@@ -577,8 +584,7 @@ def cmd_tune(args) -> int:
     if args.quiet:
         return 0
     # The paper's printed sequence beside ours on the paper's own model only.
-    paper = ({"x": PAPER_SEQUENCE_X, "y": PAPER_SEQUENCE_Y} if sim.description.params.path == DEFAULT_PARAMS.resolve()
-             else {})
+    paper = {"x": PAPER_SEQUENCE_X, "y": PAPER_SEQUENCE_Y} if _paper_run(experiment, sim.description) else {}
     print(f"Fig. 7 modification process from Kp, Kd, Ki = {tuple(start.tolist())}; order by grey rank: "
           + "; ".join(f"{a}: {' > '.join(o)}" for a, o in result.order.items()))
     print(f"{'axis':<5}{'tuned':<7}{'Kp':>9}{'Kd':>9}{'Ki':>9}{'RMS e':>12}{'settling [s]':>14}{'steady':>12}  unit"
