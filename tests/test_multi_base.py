@@ -224,7 +224,7 @@ def test_each_plant_row_has_its_own_spring_equilibrium():
     np.testing.assert_allclose(result.x_eq, [-weight / v["Kb"], -weight / (2 * v["Kb"])], rtol=1e-12)
 
 
-def test_each_joint_of_a_base_of_several_is_graded_by_name(capsys):
+def test_each_joint_of_a_base_of_several_is_graded_by_name(capsys, monkeypatch):
     """base_rms:<joint> is that joint's RMS motion, the run's own metric per design; plain
     base_rms on a base of two joints, or a joint that is not the base's, is one line naming
     what to write."""
@@ -242,5 +242,12 @@ def test_each_joint_of_a_base_of_several_is_graded_by_name(capsys):
     assert table.responses == ("rms", "base_rms:heave", "base_rms:pitch") and set(table.rank.values()) == {1, 2, 3}
     with pytest.raises(InvalidValue, match="grade each joint with base_rms:heave, base_rms:pitch"):
         design_responses(sim, result, 0, ["base_rms"])
+    # Refused before any design runs.
+    import oscarm.runtime.simulation
+
+    def no_run(*args, **kwargs):
+        raise AssertionError("a design ran")
+
+    monkeypatch.setattr(oscarm.runtime.simulation.ClosedLoop, "run", no_run)
     assert_one_line_error(*run_cli(["sweep", "--params", str(HEAVE_PITCH), "--responses", "rms,base_rms:pich"], capsys),
                           "response 'base_rms:pich': 'pich' is not a base joint (heave, pitch) (did you mean 'pitch'?)")

@@ -73,6 +73,8 @@ def test_robustness_is_seeded_and_exact_without_spread(sim):
     ({"x": {"Kp": 40.0, "Kd": 10.0, "Ki": 0.0}, "y": {"Kp": 40.0, "Kd": 10.0}}, InvalidValue, "no Ki for task axis 'y'"),
     ({"x": {"Kp": 4, "Kd": 1, "Ki": 0}, "y": {"Kp": 4, "Kd": 1, "Ki": 0}, "q": {}}, InvalidValue, "'q', which is not"),
     ([40.0, 10.0, 0.0], InvalidType, "a Gains or a mapping"),
+    ({"x": {"Kp": 4, "Kd": 1, "Ki": 0, "Kq": 2}, "y": {"Kp": 4, "Kd": 1, "Ki": 0}}, InvalidValue,
+     "'Kq' for task axis 'x', which is not a gain"),
 ])
 def test_robustness_refuses_gains_it_cannot_read_in_one_line(sim, gains, error, words):
     with pytest.raises(error, match=words) as info:

@@ -20,6 +20,7 @@ from typing import Mapping
 
 import numpy as np
 
+from oscarm.checks import nearest
 from oscarm.errors import InvalidType, InvalidValue
 from oscarm.experiment import Gains
 from oscarm.records import FrozenDict, freeze, freeze_array, jsonable
@@ -219,6 +220,10 @@ def _one_design(gains, axes: tuple[str, ...]) -> Gains:
     missing = [(a, g) for a in axes for g in GAIN_FAMILIES if not isinstance(gains.get(a), Mapping) or g not in gains[a]]
     if missing:
         raise InvalidValue(f"gains has no {missing[0][1]} for task axis {missing[0][0]!r} (axes: {', '.join(axes)})")
+    extra = [(a, g) for a in axes for g in gains[a] if g not in GAIN_FAMILIES]
+    if extra:
+        raise InvalidValue(f"gains names {extra[0][1]!r} for task axis {extra[0][0]!r}, which is not a gain "
+                           f"({', '.join(GAIN_FAMILIES)}){nearest(str(extra[0][1]), GAIN_FAMILIES)}")
     unknown = sorted(set(gains) - set(axes))
     if unknown:
         raise InvalidValue(f"gains names {unknown[0]!r}, which is not a task axis ({', '.join(axes)})")

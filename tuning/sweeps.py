@@ -94,6 +94,20 @@ def grading(responses: Sequence[str] | None, weights: Sequence[float] | None, fo
     return responses, weights, form
 
 
+def check_base_responses(simulator: BoundLoop, responses: Sequence[str]) -> None:
+    """Refuse, in one line and before any run, a base response this kernel's base cannot give:
+    ``base_rms`` on a base of several joints, ``base_rms:<joint>`` of a joint not the base's."""
+    joints = tuple(simulator.loop.base_joints)
+    for r in responses:
+        if r == "base_rms" and len(joints) > 1:
+            raise InvalidValue(f"base_rms grades a one-joint base; this one has {len(joints)} ({', '.join(joints)}): "
+                               f"grade each joint with {', '.join(BASE_JOINT_RESPONSE + j for j in joints)}")
+        joint = r[len(BASE_JOINT_RESPONSE):] if r.startswith(BASE_JOINT_RESPONSE) else None
+        if joint is not None and joint not in joints:
+            raise InvalidValue(f"response {r!r}: {joint!r} is not a base joint ({', '.join(joints)})"
+                               f"{checks.nearest(joint, joints)}")
+
+
 def design_responses(simulator: BoundLoop, result, axis_index: int, responses: Sequence[str]) -> list[dict]:
     """Each design's responses (:data:`oscarm.tuning.grey.RESPONSES`) from a run's metrics.
 
@@ -113,14 +127,9 @@ def design_responses(simulator: BoundLoop, result, axis_index: int, responses: S
         elif r == "overshoot":
             v = np.nan_to_num(m[r][:, axis_index], nan=0.0)
         elif r == "base_rms" or r.startswith(BASE_JOINT_RESPONSE):
+            check_base_responses(simulator, (r,))
             base, joints = np.asarray(m["base_rms"]), tuple(simulator.loop.base_joints)
-            if r == "base_rms" and base.ndim != 1:
-                raise InvalidValue(f"base_rms grades a one-joint base; this one has {base.shape[1]} ({', '.join(joints)}): "
-                                   f"grade each joint with {', '.join(BASE_JOINT_RESPONSE + j for j in joints)}")
             joint = r[len(BASE_JOINT_RESPONSE):] if r != "base_rms" else joints[0]
-            if joint not in joints:
-                raise InvalidValue(f"response {r!r}: {joint!r} is not a base joint ({', '.join(joints)})"
-                                   f"{checks.nearest(joint, joints)}")
             v = base if base.ndim == 1 else base[:, joints.index(joint)]
         else:  # effort_rms, mean over the actuators
             passive = set(simulator.loop.passive_joints)
@@ -162,6 +171,7 @@ def sweep(axis: str = "x", *, simulator: BoundLoop, families=TABLE_FAMILIES, zet
     """
     responses, weights, form = grading(responses, weights, form)
     sim = simulator
+    check_base_responses(sim, responses)  # before any design runs
     designs = family_designs(families)
     flat = [g for gs in designs.values() for g in gs]
     gains, a = axis_gains(sim, axis, [g["Kp"] for g in flat], [g["Kd"] for g in flat], [g["Ki"] for g in flat])
