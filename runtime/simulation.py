@@ -384,25 +384,66 @@ def static_equilibrium(model: CompiledModel, q: np.ndarray, p: np.ndarray, bases
     return q[:, bases[0]] if one else q[:, bases]
 
 
-def _run_with_progress(call, total: int) -> int:
-    """Run the C call in a thread (ctypes releases the GIL) and show the samples it counts.
+#: Runs of more design-samples than this run the C call in a thread, so that an interrupt
+#: (Ctrl-C, a notebook's stop) stops it within 1024 samples instead of after the whole batch
+#: (about 25 ms of the 2R's batch; shorter runs are over before a thread would pay).
+INTERRUPTIBLE_SAMPLES = 100_000
+#: What the counter is set to when a run is interrupted: the drivers stop when it is negative.
+_STOP = -(1 << 62)
 
-    The counter belongs to this call, so simulations running in parallel threads each show
-    their own.
+
+def _run_interruptible(call, total: int, show: bool) -> int:
+    """Run the C call in a thread (ctypes releases the GIL), showing the samples it counts if
+    ``show``, and stop it on an interrupt: the counter made negative, the call waited for (its
+    buffers stay alive until it has returned), then ``KeyboardInterrupt`` saying how far it got.
+
+    The counter belongs to this call, so simulations running in parallel threads each show and
+    stop their own.
     """
-    from tqdm import tqdm
+    from contextlib import nullcontext
 
     counter = ctypes.c_longlong(0)
     box = {}
-    thread = threading.Thread(target=lambda: box.setdefault("rc", call(ctypes.addressof(counter))))
-    thread.start()
-    with tqdm(total=total, unit="sample", unit_scale=True, desc="simulating", leave=False) as bar:
-        while thread.is_alive():
-            thread.join(0.1)
-            bar.n = min(total, counter.value)
+    # Completion is an Event of our own, not Thread.join: a join that an interrupt breaks into
+    # can leave the thread marked as ended while it runs (CPython before 3.13), and its buffers
+    # must outlive the call.
+    finished = threading.Event()
+
+    def run():
+        try:
+            box["rc"] = call(ctypes.addressof(counter))
+        finally:
+            finished.set()
+
+    thread = threading.Thread(target=run, daemon=True)
+    if show:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, unit="sample", unit_scale=True, desc="simulating", leave=False)
+    else:
+        bar = nullcontext()
+    with bar:
+        thread.start()
+        try:
+            while not finished.wait(0.1):
+                if show:
+                    bar.n = min(total, counter.value)
+                    bar.refresh()
+        except BaseException as exc:  # whatever stops the wait stops the call first
+            done = counter.value
+            counter.value = _STOP
+            while not finished.is_set():
+                try:
+                    finished.wait()
+                except KeyboardInterrupt:  # a second Ctrl-C: the call is stopping already
+                    continue
+            done += counter.value - _STOP
+            if isinstance(exc, KeyboardInterrupt):
+                raise KeyboardInterrupt(f"simulation interrupted after {done} of {total} design-samples") from None
+            raise
+        if show:
+            bar.n = counter.value
             bar.refresh()
-        bar.n = counter.value
-        bar.refresh()
     return box["rc"]
 
 
@@ -1109,7 +1150,8 @@ class ClosedLoop:
             job.progress = counter
             return driver(ctypes.byref(job))
 
-        rc = _run_with_progress(call, n * (n_samples + 1)) if progress else call()
+        total = n * (n_samples + 1)
+        rc = _run_interruptible(call, total, progress) if progress or total > INTERRUPTIBLE_SAMPLES else call()
         if rc:
             raise OscarmError("the compiled closed loop failed")
         return metrics, obs, states

@@ -196,3 +196,42 @@ def test_clean_removes_only_what_oscarm_wrote(tmp_path):
         removed = clean(tmp_path)
     assert sorted(p.name for p in removed if p.name != ".locks") == sorted([build.name, leftover.name])
     assert sorted(p.name for p in tmp_path.iterdir()) == ["docs", "notes-baked-0123456789abcdef", "thesis.txt"]
+
+
+@pytest.mark.parametrize("progress", [False, True], ids=["quiet", "progress bar"])
+def test_an_interrupted_batch_stops_within_it_and_leaves_the_loop_sound(progress):
+    """Ctrl-C (a notebook's stop) 0.2 s into a batch of 40,000 designs (80 M design-samples,
+    seconds of work): KeyboardInterrupt says how far it got, short of the whole batch (the
+    drivers read the stop every 1024 samples), and only once the compiled call has returned,
+    so the next run on the same loop gives a fresh loop's numbers (it crashed when the call
+    outlived its buffers)."""
+    import threading
+
+    from oscarm.experiment import Experiment, Gains
+    from oscarm.simulation import Simulator
+
+    sim = Simulator(Experiment(horizon=2.0))
+    rng = np.random.default_rng(0)
+    batch = Gains.of(rng.uniform(20, 60, (40_000, 2)), rng.uniform(8, 20, (40_000, 2)), 0.0)
+    armed = threading.Event()
+
+    def interrupt(signum, frame):
+        if armed.is_set():  # only inside the run below: a late signal must not stop pytest
+            raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGINT, interrupt)
+    timer = threading.Timer(0.2, lambda: os.kill(os.getpid(), signal.SIGINT))
+    try:
+        armed.set()
+        timer.start()
+        with pytest.raises(KeyboardInterrupt, match=r"simulation interrupted after \d+ of 80040000") as info:
+            sim.run(batch, store_trajectories=False, progress=progress)
+    finally:
+        armed.clear()
+        timer.cancel()
+        timer.join()  # sent or never: a pending handler runs (and ignores it) before the restore
+        signal.signal(signal.SIGINT, previous)
+    done = int(str(info.value).split("after ")[1].split(" of")[0])
+    assert 0 < done < 80_040_000
+    one = Gains.of(40.0, 10.0, 0.0, m=2)
+    np.testing.assert_array_equal(sim.run(one).e, Simulator(Experiment(horizon=2.0)).run(one).e)

@@ -39,7 +39,8 @@ typedef struct {
   double* state_out;              /* NULL, or (n_designs, n_samples + 1, OSC_NS) states */
   double* metrics;                /* (n_designs, OSC_NMET) */
   long long window_start;         /* first sample of the steady-state window */
-  long long* progress;            /* NULL, or a counter the driver adds the samples it simulated to */
+  long long* progress;            /* NULL, or a counter the driver adds the samples it simulated to;
+                                     the caller makes it negative to stop the call early */
   int nthreads;
 } oscarm_loop_args;
 
@@ -74,6 +75,9 @@ OSC_BLOCK void osc_run_block@W@(const oscarm_loop_args* job, long long d0, long 
 /* Samples simulated so far by this call, over all designs, into the caller's counter (NULL:
    none), which another thread may read while the call runs (a progress display). */
 #define OSC_PROGRESS(count) do { if (progress) __atomic_fetch_add(progress, (long long)(count), __ATOMIC_RELAXED); } while (0)
+/* Whether the caller asked the call to stop (a counter made negative: an interrupt). Read every
+   1024 samples and before each block: what was computed is then discarded by the caller. */
+#define OSC_STOPPED() (progress && __atomic_load_n(progress, __ATOMIC_RELAXED) < 0)
 
 /* Online metrics of one design; obs[i * stride] is observation entry i. */
 typedef struct {

@@ -6,6 +6,7 @@
    are discarded at the end, so no lane needs masking in the loop. */
 OSC_BLOCK void osc_run_block@W@(const oscarm_loop_args* job, long long d0, long long lanes) {
   OSC_UNPACK(job);
+  if (OSC_STOPPED()) return; /* the batch was interrupted: its results are discarded */
   double s[OSC_NS * @W@], s_next[OSC_NS * @W@], s_sub[OSC_NS * @W@], obs[OSC_NOBS * @W@], tt[@W@], t_sub[@W@], TT[@W@];
   double inbuf[OSC_NIN][@MAXIN@ * @W@], invariant[@NINV@ * @W@ + 1], sub_invariant[@NINVSUB@ * @W@ + 1];
   double sum_e2[OSC_M][@W@], sum_tail[OSC_M][@W@], max_progress[OSC_M][@W@], last_out[OSC_M][@W@];
@@ -48,7 +49,11 @@ OSC_BLOCK void osc_run_block@W@(const oscarm_loop_args* job, long long d0, long 
   long long counted = 0;
   for (k = 0; k <= n_samples && alive > 0; ++k) {
     double t = (double)k * T;
-    if ((k & 1023) == 1023) { OSC_PROGRESS(1024 * lanes); counted += 1024; }
+    if ((k & 1023) == 1023) {
+      OSC_PROGRESS(1024 * lanes);
+      counted += 1024;
+      if (OSC_STOPPED()) break;
+    }
     for (l = 0; l < @W@; ++l) tt[l] = t;
     int refresh = 0;
     for (j = 0; j < OSC_NIN; ++j)

@@ -35,7 +35,11 @@ CASADI_SYMBOL_EXPORT int oscarm_simulate(const oscarm_loop_args* job) {
       for (i = 0; i < OSC_NS; ++i) s[i] = s0[d * s0_stride + i];
       long long counted = 0;
       for (k = 0; k <= n_samples; ++k) {
-        if ((k & 1023) == 1023) { OSC_PROGRESS(1024); counted += 1024; }
+        if ((k & 1023) == 1023) {
+          OSC_PROGRESS(1024);
+          counted += 1024;
+          if (OSC_STOPPED()) break;
+        }
         t = (double)k * T;
         /* The arguments of both functions: s, t, the loop inputs, T and (the sub-step's) the
            efforts held since the sample, the step's obs entries. Set anew every sample, since
