@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import ctypes
 import os
+import platform
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -392,6 +393,16 @@ INTERRUPTIBLE_SAMPLES = 100_000
 _STOP = -(1 << 62)
 
 
+def _oscarm_version() -> str:
+    """The installed oscarm's version (its distribution's metadata)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("oscarm")
+    except PackageNotFoundError:  # run from a source tree that is not installed
+        return "unknown"
+
+
 def _run_interruptible(call, total: int, show: bool) -> int:
     """Run the C call in a thread (ctypes releases the GIL), showing the samples it counts if
     ``show``, and stop it on an interrupt: the counter made negative, the call waited for (its
@@ -516,6 +527,13 @@ class ClosedLoop:
         #: Whether the parameters are run-time inputs (else compiled in: ``p_plant``, ``p_ctrl``
         #: are refused and the model error is the kernel's).
         self.parametric: bool = bool(manifest["parametric"])
+        inputs = manifest.get("inputs", {})
+        #: What made the results: this oscarm, numpy and Python running it, and the CasADi and
+        #: Pinocchio that derived the kernel (its manifest's), written into every result's provenance.
+        self.versions: dict = {"oscarm": _oscarm_version(), "numpy": np.__version__, "python": platform.python_version(),
+                               "casadi": inputs.get("casadi_version"), "pinocchio": inputs.get("pinocchio_version")}
+        #: How the kernel's library was built: compiler, its version, flags, target (the build key).
+        self.build_record: dict = {k: manifest["build"].get(k) for k in ("compiler_version", "flags", "target_isa")}
         #: Why a baked kernel is baked (the model's fields not affine in its parameters, or it
         #: was asked so), as its build recorded it; None for a parametric one.
         self.baked_because: str | None = None if self.parametric else str(
@@ -966,7 +984,8 @@ class ClosedLoop:
                         "base_joints": list(self.base_joints), "passive_joints": list(self.passive_joints),
                         "excitation": prep["excitation"],
                         "base_units": {j: "rad" if self.joint_types[b].startswith("R") else "m"
-                                       for j, b in zip(self.base_joints, self.bases)}},
+                                       for j, b in zip(self.base_joints, self.bases)},
+                        "versions": self.versions, "build": self.build_record},
             **trajectories,
         )
 

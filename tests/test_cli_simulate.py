@@ -183,3 +183,25 @@ def test_bench_outside_a_checkout(capsys, monkeypatch, tmp_path):
 
     monkeypatch.setattr(_bridge, "SOURCE_DIR", str(tmp_path))
     assert_one_line_error(*run_cli(["bench"], capsys), "no benchmarks at")
+
+
+def test_a_results_provenance_names_the_versions_and_the_build(tmp_path, capsys):
+    """metrics.json (and SimulationResult.provenance) carries what made the numbers: oscarm,
+    numpy and Python running them, the CasADi and Pinocchio that derived the kernel, and the
+    compiler and flags that built it, beside the kernel's hash."""
+    import platform
+    from importlib.metadata import version
+
+    import casadi
+    import pinocchio
+
+    out = tmp_path / "run"
+    code, _, err = run_cli(["simulate", "--horizon", "0.2", "--out", str(out), "--quiet"], capsys)
+    assert code == 0, err
+    provenance = json.loads((out / "metrics.json").read_text())["provenance"]
+    assert provenance["versions"] == {"oscarm": version("oscarm"), "numpy": np.__version__,
+                                      "python": platform.python_version(), "casadi": casadi.__version__,
+                                      "pinocchio": pinocchio.__version__}
+    manifest = json.loads((Path(provenance["kernel"]) / "manifest.json").read_text())
+    assert provenance["build"] == {k: manifest["build"][k] for k in ("compiler_version", "flags", "target_isa")}
+    assert provenance["kernel_hash"] == manifest["hash"]
