@@ -1021,8 +1021,11 @@ class ClosedLoop:
         _, first = np.unique(p_plant[rows % p_plant.shape[0]], axis=0, return_index=True)
         q = self.layouts["state"]["q"]
         # A few distinct plants suffice: one M per plant, not per design (a Monte Carlo batch).
-        bound = min(self.rk4_dt_bound(q=s0[rows[i], q], p=p_plant[rows[i] % p_plant.shape[0]])
-                    for i in np.sort(first)[:RK4_HINT_PLANTS])
+        try:
+            bound = min(self.rk4_dt_bound(q=s0[rows[i], q], p=p_plant[rows[i] % p_plant.shape[0]])
+                        for i in np.sort(first)[:RK4_HINT_PLANTS])
+        except np.linalg.LinAlgError:  # M singular at that pose: no bound to speak of; the result stands
+            return
         if experiment.dt > bound:
             # A step the experiment accepts: T an integer multiple of it, 10 % inside the bound.
             k = int(np.ceil(experiment.T / (0.9 * bound)))

@@ -10,7 +10,8 @@ from pathlib import Path
 import pytest
 
 from oscarm.cli import main
-from oscarm.urdf import DEFAULT_PARAMS
+from oscarm.errors import InvalidValue
+from oscarm.urdf import DEFAULT_PARAMS, load_description
 
 XACRO = DEFAULT_PARAMS.parent.parent / "arm2r_on_spring_base.urdf.xacro"
 
@@ -110,6 +111,19 @@ def test_missing_tip_frame(tmp_path, capsys):
 def test_missing_base_joint(tmp_path, capsys):
     params = write_model(tmp_path, params_edit=lambda s: s.replace('base_joint = "x_b"', 'base_joint = "slider"'))
     assert_one_line_error(*run_cli(["generate", "--params", str(params)], capsys), "no base joint 'slider'")
+
+
+def test_a_joint_that_moves_no_inertia_is_refused_by_name(tmp_path, capsys):
+    """The 2R with its forearm's point mass on the elbow's axis: the elbow carries no inertia
+    (M's entry for theta2 is 0 at every pose, its acceleration undefined), refused in one line
+    when the model is read."""
+    text = XACRO.read_text()
+    forearm = '<xacro:point_mass mass="$(arg m2)" x="${a2}"/>'
+    assert forearm in text
+    params = write_model(tmp_path, text.replace(forearm, '<xacro:point_mass mass="$(arg m2)" x="0"/>'))
+    assert_one_line_error(*run_cli(["generate", "--params", str(params)], capsys), "joint 'theta2' moves no inertia")
+    with pytest.raises(InvalidValue, match="joint 'theta2' moves no inertia"):
+        load_description(params)  # the model's reading refuses it: no verb builds anything for it
 
 
 @pytest.mark.parametrize("edit, words", [

@@ -326,6 +326,29 @@ def check_urdf(urdf_xml: str, params: ParameterSet):
     return robot
 
 
+def check_moved_inertia(description) -> None:
+    """Refuse a moving joint whose links carry no inertia for it (zero mass and zero inertia,
+    or mass only on its axis): M's diagonal entry is 0 at every pose, so its acceleration is
+    undefined and every dynamics call would divide by zero. Checked with Pinocchio's CRBA at the
+    neutral pose and at a seeded pose within the limits (a zero at one pose alone is that
+    pose's singularity, not the model's)."""
+    import pinocchio as pin
+
+    model = description._model
+    data = model.createData()
+    lower = np.where(np.isfinite(model.lowerPositionLimit), model.lowerPositionLimit, -np.pi)
+    upper = np.where(np.isfinite(model.upperPositionLimit), model.upperPositionLimit, np.pi)
+    poses = (pin.neutral(model), np.random.default_rng(0).uniform(lower, upper))
+    diagonals = np.array([np.diag(pin.crba(model, data, q)).copy() for q in poses])
+    scale = max(1.0, float(np.abs(diagonals).max()))
+    joint_of = {model.joints[j].idx_v: j for j in range(1, model.njoints)}  # every joint here has one coordinate
+    for i in np.flatnonzero((diagonals <= 1e-12 * scale).all(axis=0)):
+        joint = joint_of[int(i)]
+        raise InvalidValue(f"{description.params.xacro}: joint {model.names[joint]!r} moves no inertia (the links it carries "
+                           "have no mass off its axis and no inertia about it, so its acceleration is undefined): give "
+                           "them a mass or an inertia, or make the joint fixed")
+
+
 def check_base_on_chain(robot, params, where: str) -> None:
     """Refuse base joints that are not the first moving joints of the chain from the root to the tip.
 
@@ -615,6 +638,7 @@ def describe(params: ParameterSet) -> ModelDescription:
         warnings.warn(OscarmWarning(f"{params.xacro}: URDF friction left out of the model (urdf_friction = "
                                     f'"ignore") on {joints}'), stacklevel=2)
     check_task_axes(description)
+    check_moved_inertia(description)
     for joint in params.initial:
         if joint not in description.joint_names:
             raise InvalidValue(f"{params.path}: [initial] names {joint!r}, which is not a joint "
