@@ -27,7 +27,7 @@ import ctypes
 import os
 import platform
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Mapping
 
@@ -47,7 +47,7 @@ from oscarm.manifest import (
     Layout,
     read_manifest,
 )
-from oscarm.records import FrozenDict, finite_or_none, freeze, freeze_array
+from oscarm.records import FrozenDict, finite_or_none, freeze, freeze_array, same
 from oscarm.runtime.excitation import SPARE_ROWS, BaseGeometry, Excitation, excitation_stream
 from oscarm.runtime.library import CompiledModel, open_library
 from oscarm.stability import LoopStability, check_stability, loop_stability, rk4_stable_dt
@@ -119,6 +119,11 @@ class StartPose:
         object.__setattr__(self, "q0", FrozenDict(self.q0))
 
 
+def _rebuild_result(values: dict) -> "SimulationResult":
+    """A :class:`SimulationResult` from its fields (unpickling)."""
+    return SimulationResult(**values)
+
+
 def check_substeps(experiment: Experiment, allow_large: bool = False) -> None:
     """Refuse, in one line, more than :data:`~oscarm.experiment.MAX_SUBSTEPS` RK4 sub-steps per sample.
 
@@ -178,12 +183,15 @@ class LoopArgs(ctypes.Structure):
     ]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class SimulationResult:
     """A batch of closed-loop runs (cf. python-control's time-response data). Immutable.
 
     Trajectory arrays have a leading axis of designs and a time axis of N + 1 samples
-    (t = 0, T, ..., N T); they are None when only metrics were kept. Every array is read-only.
+    (t = 0, T, ..., N T); they are None when only metrics were kept. Every array is read-only,
+    also after a round trip through :mod:`pickle` (how a result is saved whole; ``oscarm
+    simulate --out`` writes CSV and JSON). Two results are ``==`` when they hold the same data,
+    array for array (a rerun's: every result is bit-identical wherever it runs).
 
     Attributes
     ----------
@@ -241,6 +249,17 @@ class SimulationResult:
                 object.__setattr__(self, name, freeze_array(value))
         object.__setattr__(self, "metrics", freeze(dict(self.metrics)))
         object.__setattr__(self, "provenance", freeze(dict(self.provenance)))
+
+    def __reduce__(self):
+        # Through the constructor, so that an unpickled result's arrays are read-only again.
+        return _rebuild_result, ({f.name: getattr(self, f.name) for f in fields(self)},)
+
+    def __eq__(self, other) -> bool:
+        if not isinstance(other, SimulationResult):
+            return NotImplemented
+        return all(same(getattr(self, f.name), getattr(other, f.name)) for f in fields(self))
+
+    __hash__ = None  # equal by value, and holds arrays
 
     @property
     def n(self) -> int:

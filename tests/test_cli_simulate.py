@@ -205,3 +205,22 @@ def test_a_results_provenance_names_the_versions_and_the_build(tmp_path, capsys)
     manifest = json.loads((Path(provenance["kernel"]) / "manifest.json").read_text())
     assert provenance["build"] == {k: manifest["build"][k] for k in ("compiler_version", "flags", "target_isa")}
     assert provenance["kernel_hash"] == manifest["hash"]
+
+
+def test_a_result_pickles_read_only_and_compares_by_value():
+    """A rerun equals the first run (NaN for NaN where a design diverged); a pickled result comes
+    back equal and still read-only; another design's result is unequal."""
+    import pickle
+
+    from oscarm.simulation import Simulator
+
+    sim = Simulator(Experiment())
+    designs = Gains.of([[40.0, 40.0], [4000.0, 40.0]], [[10.0, 10.0], [1.0, 10.0]], 0.0)
+    first = sim.run(designs, allow_unstable=True)
+    assert first.metrics["diverged"].tolist() == [False, True]  # NaN rows in the comparison
+    assert first == sim.run(designs, allow_unstable=True)
+    back = pickle.loads(pickle.dumps(first))
+    assert back == first and not back.e.flags.writeable and not back.metrics["rms"].flags.writeable
+    with pytest.raises(ValueError, match="read-only"):
+        back.q[0, 0, 0] = 1.0
+    assert sim.run(Gains.of(41.0, 10.0, 0.0, m=2)) != first

@@ -81,6 +81,21 @@ def freeze(value: Any) -> Any:
     return value
 
 
+def same(a: Any, b: Any) -> bool:
+    """Whether two values hold the same data: arrays element for element (NaN equal to NaN, as a
+    rerun's diverged designs are), mappings key for key, sequences item for item."""
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        a, b = np.asarray(a), np.asarray(b)
+        if a.shape != b.shape or a.dtype.kind != b.dtype.kind:
+            return False
+        return bool(np.array_equal(a, b, equal_nan=a.dtype.kind in "fc"))
+    if isinstance(a, Mapping) and isinstance(b, Mapping):
+        return a.keys() == b.keys() and all(same(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(same(x, y) for x, y in zip(a, b))
+    return bool(a == b)
+
+
 def finite_or_none(x) -> float | None:
     """``float(x)``, or None for None, NaN and infinities (JSON has no NaN)."""
     if x is None:
