@@ -117,8 +117,8 @@ def find_compiler() -> list[str]:
     cc = os.environ.get("CC", "cc").split()
     if not cc or shutil.which(cc[0]) is None:
         raise OscarmError(
-            f"no C compiler found ({cc[0] if cc else 'CC is empty'!r} is not on PATH); "
-            "install gcc or set CC"
+            f"no C compiler found ({cc[0] if cc else 'CC is empty'!r} is not on PATH); install gcc or set CC "
+            "(a kernel folder built elsewhere runs without one: oscarm.runtime.load_closed_loop(folder))"
         )
     return [shutil.which(cc[0]), *cc[1:]]
 

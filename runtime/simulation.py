@@ -119,6 +119,15 @@ class StartPose:
         object.__setattr__(self, "q0", FrozenDict(self.q0))
 
 
+def _check_finite(p: np.ndarray, what: str, names) -> None:
+    """Refuse a parameter array with a NaN or an infinity, naming the first (row and parameter)."""
+    bad = np.argwhere(~np.isfinite(p))
+    if bad.size:
+        row, column = (int(x) for x in bad[0])
+        at = f"[{row}, {names[column]}]" if p.shape[0] > 1 else f"[{names[column]}]"
+        raise InvalidValue(f"{what}{at} is {float(p[row, column])}: parameters must be finite")
+
+
 def _rebuild_result(values: dict) -> "SimulationResult":
     """A :class:`SimulationResult` from its fields (unpickling)."""
     return SimulationResult(**values)
@@ -779,7 +788,7 @@ class ClosedLoop:
             g = np.array([experiment.zn_ku] * m + [experiment.zn_tu] * m + [experiment.zn_N] * m)[None, :]
             array = g if gains is None else np.repeat(g, gains.n, axis=0)
         else:
-            gains.check(allow_unstable)
+            gains.check(allow_unstable, self.task_axes)
             array = np.ascontiguousarray(gains.as_array())
         if not allow_unstable:
             check_stability(loop_stability(experiment, gains, m), experiment, self.task_axes)
@@ -948,8 +957,7 @@ class ClosedLoop:
         p_plant = self.default_parameters[None, :] if p_plant is None else _parameter_rows(p_plant, "p_plant")
         if p_plant.ndim != 2 or p_plant.shape[1] != len(names):
             raise OscarmError(f"p_plant needs {len(names)} columns ({', '.join(names)})")
-        if not np.all(np.isfinite(p_plant)):
-            raise OscarmError("p_plant has non-finite entries")
+        _check_finite(p_plant, "p_plant", names)
         self._check_parameters(p_plant, "p_plant")
         if p_plant.shape[0] not in (1, n):
             if n == 1:
@@ -967,8 +975,7 @@ class ClosedLoop:
             p_ctrl = np.ascontiguousarray(_parameter_rows(p_ctrl, "p_ctrl"))
             if p_ctrl.ndim != 2 or p_ctrl.shape[1] != len(names) or p_ctrl.shape[0] not in (1, n):
                 raise OscarmError(f"p_ctrl must have shape (1 or {n}, {len(names)})")
-            if not np.all(np.isfinite(p_ctrl)):
-                raise OscarmError("p_ctrl has non-finite entries")
+            _check_finite(p_ctrl, "p_ctrl", names)
             self._check_parameters(p_ctrl, "p_ctrl")
             inputs["p_ctrl"] = p_ctrl if p_ctrl.shape[0] > 1 else p_ctrl[0]
         N = experiment.n_samples

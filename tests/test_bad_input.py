@@ -76,6 +76,9 @@ def test_bad_value_in_the_file(tmp_path, capsys):
     assert_one_line_error(*run_cli(["generate", "--params", str(params)], capsys), "'m1'", "not a number")
     params = write_model(tmp_path, params_edit=lambda s: s + "\n[parameters.junk]\nvalue = 1\n")
     assert_one_line_error(*run_cli(["generate", "--params", str(params)], capsys), "'junk'", "lacks unit, kind, source")
+    # A misspelt field is named (with the field meant), not the one it hides reported missing.
+    params = write_model(tmp_path, params_edit=lambda s: s.replace("value = 0.50\n", "valeu = 0.50\n", 1))
+    assert_one_line_error(*run_cli(["generate", "--params", str(params)], capsys), "'valeu'", "did you mean 'value'?")
 
 
 def test_invalid_toml(tmp_path, capsys):

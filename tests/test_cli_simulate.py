@@ -88,7 +88,7 @@ def test_simulate_writes_csv_png_and_json(tmp_path, capsys):
         (["--kp", "0,40"], ("Kp must be > 0",)),
         (["--kd", "-1"], ("Kd must be > 0",)),
         (["--ki", "-1"], ("Ki must be >= 0",)),
-        (["--ki", "500"], ("violates the Routh condition (Eq. 22)", "--allow-unstable")),
+        (["--ki", "500"], ("design 0 axis x: Ki = 500", "violates the Routh condition (Eq. 22)", "--allow-unstable")),
         (["--dt", "0.002"], ("dt (0.002 s) must not exceed the sampling period T (0.001 s)",)),
         (["--reference", "square"], ("unknown reference 'square'",)),
         (["--disturbance", "quake"], ("unknown disturbance 'quake'",)),

@@ -136,6 +136,11 @@ def test_run_time_parameters_are_range_checked_like_the_files():
     q[sim.loop.parameter_names.index("m2")] = -1.0
     with pytest.raises(InvalidValue, match=r"p_ctrl\[m2\]: a mass must be > 0"):
         sim.loop.run(GAINS, sim.experiment, p_ctrl=q, store_trajectories=False)
+    # A NaN is named by its row and parameter too.
+    rows = np.repeat(sim.loop.default_parameters[None, :], 3, axis=0)
+    rows[2, sim.loop.parameter_names.index("Kb")] = np.nan
+    with pytest.raises(InvalidValue, match=r"p_plant\[2, Kb\] is nan: parameters must be finite"):
+        sim.loop.run(GAINS, sim.experiment, p_plant=rows, store_trajectories=False)
 
 
 @pytest.mark.parametrize("nthreads, error", [(0, InvalidValue), (100000, InvalidValue), (1.5, InvalidType),

@@ -387,18 +387,18 @@ def _prepare_folder(out: Path, record: Mapping, resume: bool, force: bool) -> No
         except (OSError, ValueError):
             raise InvalidValue(f"study folder {out} has no readable {STUDY_FILE}: not a study to resume") from None
         if recorded.get("study") != record["study"]:
-            raise InvalidValue(f"study folder {out} holds another study ({STUDY_FILE} differs): --resume continues "
-                               "the same one; use another folder or --force")
+            raise InvalidValue(f"study folder {out} holds another study ({STUDY_FILE} differs): --resume "
+                               "(resume=True) continues the same one; use another folder or --force (force=True)")
         before = recorded.get("provenance", {})
         if before.get("kernel") != record["provenance"]["kernel"]:
             raise InvalidValue(f"study folder {out} was computed by kernel {before.get('kernel')}, this run's is "
                                f"{record['provenance']['kernel']} (another oscarm, compiler or OSCARM_MARCH): its rows "
-                               "would mix two builds; use another folder or --force")
+                               "would mix two builds; use another folder or --force (force=True)")
         for p in out.glob(".*.tmp"):  # a killed run's (no run holds the folder: we have its lock)
             p.unlink()
     else:
-        raise InvalidValue(f"study folder {out} is not empty: --resume to complete the study in it, --force to "
-                           "replace it")
+        raise InvalidValue(f"study folder {out} is not empty: --resume (resume=True) to complete the study in it, "
+                           "--force (force=True) to replace it")
 
 
 def _write_record(out: Path, record: Mapping) -> None:
@@ -462,7 +462,7 @@ def run_study(plan: GridPlan | MonteCarloPlan, *, simulator: BoundLoop, out, stu
     for flag, value in (("resume", resume), ("force", force), ("progress", progress)):
         checks.boolean(value, flag)
     if resume and force:
-        raise InvalidValue("--resume and --force are alternatives: give one")
+        raise InvalidValue("--resume and --force (resume=True, force=True) are alternatives: give one")
     study = {**study, "chunk": chunk}  # the parts' boundaries: a resume with another chunk would overlap them
     inputs = simulator.loop.manifest["inputs"]
     provenance = {"oscarm": version("oscarm"), "kernel": simulator.loop.hash, "model": simulator.loop.manifest["model"],

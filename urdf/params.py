@@ -248,10 +248,11 @@ def parse_parameters(text: str, path: Path) -> ParameterSet:
         what = f"{where}: parameter {name!r}"
         if not isinstance(entry, dict):
             raise InvalidType(f"{what} must be a table with value, unit, kind, source")
+        # An unknown field first: a misspelt one ("valeu") is why the right one seems missing.
+        checks.refuse_unknown(entry, PARAMETER_FIELDS, f"field of parameter {name!r}", where)
         missing = [k for k in PARAMETER_FIELDS[:4] if k not in entry]
         if missing:
             raise InvalidValue(f"{what} lacks {', '.join(missing)}")
-        checks.refuse_unknown(entry, PARAMETER_FIELDS, f"field of parameter {name!r}", where)
         kind = checks.choice(entry["kind"], tuple(KIND_RANGES), "kind", what)
         source = checks.choice(entry["source"], ("paper", "assumption"), "source", what)
         unit = checks.string(entry["unit"], f"{what}: unit")

@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import Mapping
+from typing import Mapping, Sequence
 
 import numpy as np
 
@@ -435,6 +435,9 @@ class Experiment:
                   "disturbance": DISTURBANCES, "pseudo_inverse": PSEUDO_INVERSES, "sea_spectrum": SEA_SPECTRA,
                   "kernel": KERNELS,
                   "estimate": ("model", "paper-printed", "paper-corrected")}
+        if isinstance(self.disturbance, str) and ":" in self.disturbance:
+            raise InvalidValue(f"disturbance {self.disturbance!r} is a specification (the CLI's and experiment "
+                               f"files'): here it is Experiment(**disturbance_fields({self.disturbance!r}))")
         for name, options in choice.items():
             checks.choice(getattr(self, name), options, name.replace("_", " "))
         for f in fields(self):
@@ -612,8 +615,9 @@ class Gains:
         """:func:`routh_stable` (Eq. 22) per design and axis, shape (n, m)."""
         return routh_stable(self.Kp, self.Kd, self.Ki)
 
-    def check(self, allow_unstable: bool = False) -> None:
-        """Refuse non-positive gains, and gains that violate Eq. 22 unless allowed."""
+    def check(self, allow_unstable: bool = False, axes: Sequence[str] | None = None) -> None:
+        """Refuse non-positive gains, and gains that violate Eq. 22 unless allowed; ``axes``
+        names the task axes in the message (else their index)."""
         for name, a in (("Kp", self.Kp), ("Kd", self.Kd), ("Ki", self.Ki)):
             if not np.all(np.isfinite(a)):
                 raise InvalidValue(f"{name} must be finite on every axis (got {a[~np.isfinite(a)][0]:g})")
@@ -624,8 +628,9 @@ class Gains:
             raise InvalidValue(f"Ki must be >= 0 on every axis (got {self.Ki[self.Ki < 0][0]:g})")
         if not allow_unstable and not np.all(self.routh_stable()):
             i, a = np.argwhere(~self.routh_stable())[0]
+            axis = axes[a] if axes is not None else a
             raise InvalidValue(
-                f"design {i} axis {a}: Ki = {self.Ki[i, a]:g} >= Kd Kp = {self.Kd[i, a] * self.Kp[i, a]:g} "
+                f"design {i} axis {axis}: Ki = {self.Ki[i, a]:g} >= Kd Kp = {self.Kd[i, a] * self.Kp[i, a]:g} "
                 "violates the Routh condition (Eq. 22): raise Kd or Kp, or lower Ki (simulate runs it with "
                 "--allow-unstable, the API with allow_unstable=True)"
             )

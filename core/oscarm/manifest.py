@@ -67,19 +67,19 @@ REBUILD_HINT = ("rebuild it with `oscarm generate --force` (dynamics; add --para
 #: a folder built from another machine's sources (a cluster worker's,
 #: :func:`oscarm.runtime.build.build_source`), ``<model>-<label>-<source_hash>-<build key id>``.
 FOLDER_NAME = re.compile(r".+?-(?P<label>loop-baked|loop|parametric|baked)-[0-9a-f]{16}(?P<built>-[0-9a-f]{16})?\Z")
-#: What rebuilds each kind of folder. A kernel is rebuilt by the experiment options it was made
-#: for (they set its hash); `oscarm generate --closed-loop` builds only the parametric kernel, so
-#: a baked one (a model not affine in its parameters) is rebuilt by the simulation that needs it.
+#: What rebuilds each kind of folder, from the command line and from Python. A kernel is rebuilt
+#: by the experiment options it was made for (they set its hash); `oscarm generate --closed-loop`
+#: builds the variant a simulation would (baked where the model is not affine in its parameters).
+_LOOP_HINT = ("rebuild it with `oscarm generate --closed-loop --force` and the --params and experiment options "
+              "(--config, --mode, --delay, ...) it was generated for (`Simulator(..., force=True)` from Python), or "
+              "delete the folder: the next simulation rebuilds it")
 _HINTS = {
-    "baked": "rebuild it with `oscarm generate --force` and the --params/--set it was generated from, "
-             "or delete the folder",
-    "parametric": "rebuild it with `oscarm generate --parametric --force` and the --params it was generated from, "
-                  "or delete the folder",
-    "loop": "rebuild it with `oscarm generate --closed-loop --force` and the --params and experiment options "
-            "(--config, --mode, --delay, ...) it was generated for, or delete the folder: the next simulation "
-            "rebuilds it",
-    "loop-baked": "delete the folder: the next simulation of that experiment rebuilds it (`oscarm generate "
-                  "--closed-loop` builds only the parametric kernel)",
+    "baked": "rebuild it with `oscarm generate --force` and the --params/--set it was generated from "
+             "(`oscarm.generate(..., force=True)` from Python), or delete the folder",
+    "parametric": "rebuild it with `oscarm generate --parametric --force` and the --params it was generated from "
+                  "(`oscarm.generate(..., parametric=True, force=True)` from Python), or delete the folder",
+    "loop": _LOOP_HINT,
+    "loop-baked": _LOOP_HINT,
 }
 
 
