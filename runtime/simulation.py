@@ -615,7 +615,8 @@ class ClosedLoop:
                               "generate one for it (oscarm generate --closed-loop, or oscarm.simulation.Simulator)")
         for joint in experiment.initial_joints:
             if joint not in self.joint_names:
-                raise OscarmError(f"initial_joints names {joint!r}, which is not a joint ({', '.join(self.joint_names)})")
+                raise InvalidValue(f"initial_joints names {joint!r}, which is not a joint"
+                                   f"{nearest(joint, self.joint_names)} ({', '.join(self.joint_names)})")
         experiment.check_base(self.base_joints)
         if not self.parametric:
             baked = {k: v for k, v in (self.manifest["closed_loop"]["model_error"] or {}).items() if v != 1.0}

@@ -120,6 +120,17 @@ def test_bad_start_poses_are_refused_in_one_line(q0, fragment, capsys):
     assert_one_line_error(*run_cli(["simulate", "--q0", q0], capsys), fragment)
 
 
+def test_a_misspelt_start_joint_from_python_is_a_value_error_naming_the_nearest():
+    from oscarm.errors import InvalidValue
+    from oscarm.simulation import Simulator
+
+    sim = Simulator(Experiment(horizon=0.01))
+    with pytest.raises(InvalidValue, match=r"initial_joints names 'theta22', which is not a joint \(did you mean "
+                                           r"'theta2'\?\)") as info:
+        sim.loop.run(experiment=Experiment(horizon=0.01, initial_joints={"theta22": 0.5}))
+    assert isinstance(info.value, ValueError)
+
+
 def test_sweep_and_tune_take_the_start_pose(capsys):
     code, out, err = run_cli(["sweep", "--json", "--q0", "theta1=0,theta2=0"], capsys)
     assert code == 2 and "singular" in err
