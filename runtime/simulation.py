@@ -199,8 +199,10 @@ class SimulationResult:
     Trajectory arrays have a leading axis of designs and a time axis of N + 1 samples
     (t = 0, T, ..., N T); they are None when only metrics were kept. Every array is read-only,
     also after a round trip through :mod:`pickle` (how a result is saved whole; ``oscarm
-    simulate --out`` writes CSV and JSON). Two results are ``==`` when they hold the same data,
-    array for array (a rerun's: every result is bit-identical wherever it runs).
+    simulate --out`` writes CSV and JSON). Two results are ``==`` when they hold the same data
+    (experiment, gains, metrics and trajectories, array for array, NaN equal to NaN), whatever
+    their provenance: a rerun, on the scalar or the fast path, here or on another machine of the
+    same build key, is equal.
 
     Attributes
     ----------
@@ -264,9 +266,11 @@ class SimulationResult:
         return _rebuild_result, ({f.name: getattr(self, f.name) for f in fields(self)},)
 
     def __eq__(self, other) -> bool:
+        # The data, not the provenance (which names the folder, the path taken and the versions
+        # the same numbers came from).
         if not isinstance(other, SimulationResult):
             return NotImplemented
-        return all(same(getattr(self, f.name), getattr(other, f.name)) for f in fields(self))
+        return all(same(getattr(self, f.name), getattr(other, f.name)) for f in fields(self) if f.name != "provenance")
 
     __hash__ = None  # equal by value, and holds arrays
 
@@ -414,9 +418,10 @@ def static_equilibrium(model: CompiledModel, q: np.ndarray, p: np.ndarray, bases
 
 
 #: Runs of more design-samples than this run the C call in a thread, so that an interrupt
-#: (Ctrl-C, a notebook's stop) stops it within 1024 samples instead of after the whole batch
-#: (about 25 ms of the 2R's batch; shorter runs are over before a thread would pay).
-INTERRUPTIBLE_SAMPLES = 100_000
+#: (Ctrl-C, a notebook's stop) stops it within 1024 samples of a design instead of after the
+#: whole batch (about 50 ms of the 2R's batch, 3 s of one Panda trajectory; a shorter run is over
+#: soon enough, and a thread and an OpenMP team per run cost it up to a couple of milliseconds).
+INTERRUPTIBLE_SAMPLES = 1_000_000
 #: What the counter is set to when a run is interrupted: the drivers stop when it is negative.
 _STOP = -(1 << 62)
 
@@ -434,7 +439,8 @@ def _oscarm_version() -> str:
 def _run_interruptible(call, total: int, show: bool) -> int:
     """Run the C call in a thread (ctypes releases the GIL), showing the samples it counts if
     ``show``, and stop it on an interrupt: the counter made negative, the call waited for (its
-    buffers stay alive until it has returned), then ``KeyboardInterrupt`` saying how far it got.
+    buffers stay alive until it has returned, whatever else arrives meanwhile), then
+    ``KeyboardInterrupt`` saying how far it got.
 
     The counter belongs to this call, so simulations running in parallel threads each show and
     stop their own.
@@ -444,8 +450,7 @@ def _run_interruptible(call, total: int, show: bool) -> int:
     counter = ctypes.c_longlong(0)
     box = {}
     # Completion is an Event of our own, not Thread.join: a join that an interrupt breaks into
-    # can leave the thread marked as ended while it runs (CPython before 3.13), and its buffers
-    # must outlive the call.
+    # can leave the thread marked as ended while it runs (CPython before 3.13).
     finished = threading.Event()
 
     def run():
@@ -462,21 +467,14 @@ def _run_interruptible(call, total: int, show: bool) -> int:
     else:
         bar = nullcontext()
     with bar:
-        thread.start()
         try:
+            thread.start()
             while not finished.wait(0.1):
                 if show:
                     bar.n = min(total, counter.value)
                     bar.refresh()
         except BaseException as exc:  # whatever stops the wait stops the call first
-            done = counter.value
-            counter.value = _STOP
-            while not finished.is_set():
-                try:
-                    finished.wait()
-                except KeyboardInterrupt:  # a second Ctrl-C: the call is stopping already
-                    continue
-            done += counter.value - _STOP
+            done = _stop_and_wait(counter, finished, started=thread.ident is not None)
             if isinstance(exc, KeyboardInterrupt):
                 raise KeyboardInterrupt(f"simulation interrupted after {done} of {total} design-samples") from None
             raise
@@ -484,6 +482,20 @@ def _run_interruptible(call, total: int, show: bool) -> int:
             bar.n = counter.value
             bar.refresh()
     return box["rc"]
+
+
+def _stop_and_wait(counter: ctypes.c_longlong, finished: threading.Event, started: bool) -> int:
+    """Ask the running call to stop and wait until it has returned, through any further
+    interrupt (a second Ctrl-C is answered by this stop, which takes at most 1024 samples of a
+    design); returns the design-samples it had simulated."""
+    done = counter.value
+    counter.value = _STOP
+    while started and not finished.is_set():
+        try:
+            finished.wait()
+        except BaseException:  # noqa: S112 - the call must return before its buffers go
+            continue
+    return done + max(0, counter.value - _STOP)
 
 
 class ClosedLoop:

@@ -224,3 +224,6 @@ def test_a_result_pickles_read_only_and_compares_by_value():
     with pytest.raises(ValueError, match="read-only"):
         back.q[0, 0, 0] = 1.0
     assert sim.run(Gains.of(41.0, 10.0, 0.0, m=2)) != first
+    # The same numbers by another path are the same data (the provenance says which path).
+    scalar = sim.run(designs, allow_unstable=True, path="scalar")
+    assert scalar == first and scalar.provenance["path"] != first.provenance["path"]

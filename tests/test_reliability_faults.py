@@ -198,19 +198,23 @@ def test_clean_removes_only_what_oscarm_wrote(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["docs", "notes-baked-0123456789abcdef", "thesis.txt"]
 
 
-@pytest.mark.parametrize("progress", [False, True], ids=["quiet", "progress bar"])
-def test_an_interrupted_batch_stops_within_it_and_leaves_the_loop_sound(progress):
-    """Ctrl-C (a notebook's stop) 0.2 s into a batch of 40,000 designs (80 M design-samples,
-    seconds of work): KeyboardInterrupt says how far it got, short of the whole batch (the
-    drivers read the stop every 1024 samples), and only once the compiled call has returned,
-    so the next run on the same loop gives a fresh loop's numbers (it crashed when the call
-    outlived its buffers)."""
+@pytest.mark.parametrize("progress, path, horizon", [(False, "fast", 2.0), (True, "fast", 2.0),
+                                                     (False, "reference", 0.5)],
+                         ids=["quiet", "progress bar", "reference path, under 1024 samples"])
+def test_an_interrupted_batch_stops_within_it_and_leaves_the_loop_sound(progress, path, horizon):
+    """Ctrl-C (a notebook's stop) 0.2 s into a batch of 40,000 designs (tens of millions of
+    design-samples, seconds of work): KeyboardInterrupt says how far it got, short of the whole
+    batch (every driver reads the stop every 1024 samples and before each design), and only once
+    the compiled call has returned, so the next run on the same loop gives a fresh loop's
+    numbers (it crashed when the call outlived its buffers)."""
     import threading
 
     from oscarm.experiment import Experiment, Gains
     from oscarm.simulation import Simulator
 
-    sim = Simulator(Experiment(horizon=2.0))
+    experiment = Experiment(horizon=horizon)
+    sim = Simulator(experiment, reference_path=path == "reference")
+    total = 40_000 * (experiment.n_samples + 1)
     rng = np.random.default_rng(0)
     batch = Gains.of(rng.uniform(20, 60, (40_000, 2)), rng.uniform(8, 20, (40_000, 2)), 0.0)
     armed = threading.Event()
@@ -224,14 +228,15 @@ def test_an_interrupted_batch_stops_within_it_and_leaves_the_loop_sound(progress
     try:
         armed.set()
         timer.start()
-        with pytest.raises(KeyboardInterrupt, match=r"simulation interrupted after \d+ of 80040000") as info:
-            sim.run(batch, store_trajectories=False, progress=progress)
+        with pytest.raises(KeyboardInterrupt, match=rf"simulation interrupted after \d+ of {total} ") as info:
+            sim.run(batch, store_trajectories=False, progress=progress, path=path)
     finally:
         armed.clear()
         timer.cancel()
         timer.join()  # sent or never: a pending handler runs (and ignores it) before the restore
         signal.signal(signal.SIGINT, previous)
     done = int(str(info.value).split("after ")[1].split(" of")[0])
-    assert 0 < done < 80_040_000
+    assert 0 < done < total
     one = Gains.of(40.0, 10.0, 0.0, m=2)
-    np.testing.assert_array_equal(sim.run(one).e, Simulator(Experiment(horizon=2.0)).run(one).e)
+    fresh = Simulator(experiment, reference_path=path == "reference")
+    np.testing.assert_array_equal(sim.run(one, path=path).e, fresh.run(one, path=path).e)

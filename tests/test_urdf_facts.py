@@ -281,3 +281,22 @@ def test_a_chain_of_mimic_joints_is_refused(tmp_path, capsys):
     params = write_model(tmp_path, text)
     assert_one_line_error(*run_cli(["generate", "--params", str(params)], capsys),
                           "joint 'theta3' mimics 'theta2', itself a mimic joint")
+
+
+def test_a_massless_link_on_a_mimic_joint_is_read_as_moved_with_its_leader(tmp_path):
+    """The inertia check is on the model's coordinates (S^T M S): a massless link3 on the mimic
+    theta3 leaves theta2 with link2's inertia, so the model is read (M regular); with link2's
+    mass on theta2's axis too, theta2 moves nothing and is refused by name."""
+    massless_link3 = MIMIC.format(leader="theta2", dynamics="").replace(
+        '<mass value="0.2"/>\n    <inertia ixx="0.001" ixy="0" ixz="0" iyy="0.001" iyz="0" izz="0.001"/>',
+        '<mass value="0"/>\n    <inertia ixx="0" ixy="0" ixz="0" iyy="0" iyz="0" izz="0"/>')
+    assert massless_link3 != MIMIC.format(leader="theta2", dynamics="")
+    description = load_description(write_model(tmp_path, massless_link3))
+    M = oscarm.compile_model(description.params).M(np.array([0.0, 0.3, 0.4]))
+    assert np.linalg.eigvalsh(M).min() > 0
+    on_axis = massless_link3.replace('<link name="link2"><inertial><origin xyz="$(arg a2) 0 0"/>',
+                                     '<link name="link2"><inertial><origin xyz="0 0 0"/>')
+    assert on_axis != massless_link3
+    (tmp_path / "on_axis").mkdir()
+    with pytest.raises(OscarmError, match="joint 'theta2' moves no inertia"):
+        load_description(write_model(tmp_path / "on_axis", on_axis))

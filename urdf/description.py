@@ -326,27 +326,37 @@ def check_urdf(urdf_xml: str, params: ParameterSet):
     return robot
 
 
+#: Below this (kg on a prismatic coordinate, kg m^2 on a revolute one) a coordinate moves no
+#: inertia: a real joint's is many orders above it (a finger's 1e-9 kg m^2), a massless subtree's
+#: is 0 to rounding.
+NO_INERTIA = 1e-15
+
+
 def check_moved_inertia(description) -> None:
-    """Refuse a moving joint whose links carry no inertia for it (zero mass and zero inertia,
-    or mass only on its axis): M's diagonal entry is 0 at every pose, so its acceleration is
-    undefined and every dynamics call would divide by zero. Checked with Pinocchio's CRBA at the
-    neutral pose and at a seeded pose within the limits (a zero at one pose alone is that
-    pose's singularity, not the model's)."""
+    """Refuse a coordinate that moves no inertia (its links massless off its axis and without
+    inertia about it): its entry of the joint-space inertia is 0 at every pose, its acceleration
+    undefined, and every dynamics call would divide by zero. Checked on the model's coordinates
+    (a mimic joint moves with the one it follows: S^T M S, :meth:`Structure.mimic_map`) with
+    Pinocchio's CRBA at the neutral pose and at a seeded pose within the limits (a zero at one
+    pose alone is that pose's singularity, not the model's)."""
     import pinocchio as pin
 
     model = description._model
+    if model.nv == 0:
+        return
     data = model.createData()
+    S, c = description.structure.mimic_map()
     lower = np.where(np.isfinite(model.lowerPositionLimit), model.lowerPositionLimit, -np.pi)
     upper = np.where(np.isfinite(model.upperPositionLimit), model.upperPositionLimit, np.pi)
-    poses = (pin.neutral(model), np.random.default_rng(0).uniform(lower, upper))
-    diagonals = np.array([np.diag(pin.crba(model, data, q)).copy() for q in poses])
-    scale = max(1.0, float(np.abs(diagonals).max()))
-    joint_of = {model.joints[j].idx_v: j for j in range(1, model.njoints)}  # every joint here has one coordinate
-    for i in np.flatnonzero((diagonals <= 1e-12 * scale).all(axis=0)):
-        joint = joint_of[int(i)]
-        raise InvalidValue(f"{description.params.xacro}: joint {model.names[joint]!r} moves no inertia (the links it carries "
-                           "have no mass off its axis and no inertia about it, so its acceleration is undefined): give "
-                           "them a mass or an inertia, or make the joint fixed")
+    diagonals = []
+    for q in (pin.neutral(model), np.random.default_rng(0).uniform(lower, upper)):
+        q = S @ (np.linalg.pinv(S) @ q) + c  # a pose the mimic joints keep
+        M = pin.crba(model, data, q)
+        diagonals.append(np.diag(S.T @ (0.5 * (M + M.T)) @ S))
+    for i in np.flatnonzero((np.array(diagonals) <= NO_INERTIA).all(axis=0)):
+        raise InvalidValue(f"{description.params.xacro}: joint {description.joint_names[i]!r} moves no inertia (the links "
+                           "it carries have no mass off its axis and no inertia about it, so its acceleration is "
+                           "undefined): give them a mass or an inertia, or make the joint fixed")
 
 
 def check_base_on_chain(robot, params, where: str) -> None:

@@ -46,13 +46,13 @@ OSC_BLOCK void osc_run_block@W@(const oscarm_loop_args* job, long long d0, long 
      sub-step's only when it runs: with dt = T it never does). */
   oscarm_loop_soa@W@_invariant(args, invariant);
   if (substeps > 1) oscarm_loop_substep_soa@W@_invariant(sub_args, sub_invariant);
-  long long counted = 0;
+  long long counted = 0, stopped_at = -1;
   for (k = 0; k <= n_samples && alive > 0; ++k) {
     double t = (double)k * T;
     if ((k & 1023) == 1023) {
       OSC_PROGRESS(1024 * lanes);
       counted += 1024;
-      if (OSC_STOPPED()) break;
+      if (OSC_STOPPED()) { stopped_at = k; break; }
     }
     for (l = 0; l < @W@; ++l) tt[l] = t;
     int refresh = 0;
@@ -149,6 +149,7 @@ OSC_BLOCK void osc_run_block@W@(const oscarm_loop_args* job, long long d0, long 
     acc.n_tail = n_tail;
     osc_acc_finish(&acc, metrics + d * OSC_NMET, n_samples, T);
   }
-  /* The samples not yet counted: all of them, less the multiples of 1024 counted in the loop. */
-  OSC_PROGRESS(lanes * ((n_samples + 1) - counted));
+  /* The samples not yet counted: all of them (or, stopped, those that ran), less the multiples of
+     1024 counted in the loop. */
+  OSC_PROGRESS(lanes * ((stopped_at >= 0 ? stopped_at : n_samples + 1) - counted));
 }

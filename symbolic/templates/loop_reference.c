@@ -31,14 +31,15 @@ CASADI_SYMBOL_EXPORT int oscarm_simulate(const oscarm_loop_args* job) {
       osc_acc acc;
       long long k, j_sub;
       int i, j;
+      if (OSC_STOPPED()) continue; /* the batch was interrupted: its results are discarded */
       osc_acc_init(&acc);
       for (i = 0; i < OSC_NS; ++i) s[i] = s0[d * s0_stride + i];
-      long long counted = 0;
+      long long counted = 0, stopped_at = -1;
       for (k = 0; k <= n_samples; ++k) {
         if ((k & 1023) == 1023) {
           OSC_PROGRESS(1024);
           counted += 1024;
-          if (OSC_STOPPED()) break;
+          if (OSC_STOPPED()) { stopped_at = k; break; }
         }
         t = (double)k * T;
         /* The arguments of both functions: s, t, the loop inputs, T and (the sub-step's) the
@@ -76,7 +77,8 @@ CASADI_SYMBOL_EXPORT int oscarm_simulate(const oscarm_loop_args* job) {
         osc_fill_nan(obs_d, from, n_samples, OSC_NOBS);
       }
       osc_acc_finish(&acc, metrics + d * OSC_NMET, n_samples, T);
-      OSC_PROGRESS((n_samples + 1) - counted);
+      /* The samples not yet counted: the rest of the design's, or, stopped, those it ran. */
+      OSC_PROGRESS((stopped_at >= 0 ? stopped_at : n_samples + 1) - counted);
     }
     free(arg); free(res); free(iw); free(w);
   }
