@@ -31,14 +31,13 @@ import shutil
 import subprocess
 import tempfile
 import time
-import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterator
 
 from oscarm.checks import MODEL_NAME, model_name
-from oscarm.errors import FileProblem, InternalError, InvalidValue, OscarmError, OscarmWarning, file_problem
+from oscarm.errors import FileProblem, InternalError, InvalidValue, OscarmError, file_problem, warn
 from oscarm.machine import features_from_macros, missing_features
 from oscarm.manifest import (
     FOLDER_NAME,
@@ -670,12 +669,12 @@ def clean(root: str | Path | None = None) -> list[Path]:
         except OSError:
             pass  # a lock still held (or just taken): the folder stays
     if busy:
-        warnings.warn(OscarmWarning(f"clean kept {len(busy)} folder(s) a build is writing now: {', '.join(busy)}; "
-                                    "run it again when the build ends"), stacklevel=2)
+        warn(f"clean kept {len(busy)} folder(s) a build is writing now: {', '.join(busy)}; run it again when the "
+             "build ends")
     if foreign:
         shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
-        warnings.warn(OscarmWarning(f"clean left {len(foreign)} entr{'y' if len(foreign) == 1 else 'ies'} of {root} "
-                                    f"alone that oscarm did not write: {shown}"), stacklevel=2)
+        warn(f"clean left {len(foreign)} entr{'y' if len(foreign) == 1 else 'ies'} of {root} alone that oscarm did "
+             f"not write: {shown}")
     return removed
 
 

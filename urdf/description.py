@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import io
 import logging
-import warnings
 import xml.parsers.expat
 from dataclasses import dataclass
 from functools import cached_property
@@ -21,7 +20,7 @@ from xml.etree import ElementTree
 import numpy as np
 
 from oscarm.checks import nearest
-from oscarm.errors import InvalidValue, OscarmError, OscarmWarning, file_problem
+from oscarm.errors import InvalidValue, OscarmError, file_problem, warn
 from oscarm.urdf.packages import resolving_packages
 from oscarm.urdf.params import AXES, ParameterSet, load_parameters
 
@@ -641,12 +640,10 @@ def describe(params: ParameterSet) -> ModelDescription:
     description.robot  # noqa: B018 - runs the structural checks now, not at first use
     description.structure  # noqa: B018
     for joint in description.placeholder_limits:
-        warnings.warn(OscarmWarning(f"{params.xacro}: joint {joint!r} has limits lower = upper, read as no limit"),
-                      stacklevel=2)
+        warn(f"{params.xacro}: joint {joint!r} has limits lower = upper, read as no limit")
     if description.ignored_friction:
         joints = ", ".join(description.ignored_friction)
-        warnings.warn(OscarmWarning(f"{params.xacro}: URDF friction left out of the model (urdf_friction = "
-                                    f'"ignore") on {joints}'), stacklevel=2)
+        warn(f'{params.xacro}: URDF friction left out of the model (urdf_friction = "ignore") on {joints}')
     check_task_axes(description)
     check_moved_inertia(description)
     for joint in params.initial:
