@@ -188,10 +188,15 @@ def write_json(path: Path, data) -> None:
     path.write_text(json.dumps(data, indent=2, allow_nan=False))
 
 
+def is_paper_arm(joint_names, parameter_names) -> bool:
+    """Whether a model is the paper's 2R arm on its prismatic base (its joints, lengths a1, a2),
+    which :func:`animate` draws by Eq. 30 without a ``chain``."""
+    return {"a1", "a2"} <= set(parameter_names) and sorted(joint_names) == sorted(PAPER_ORDER)
+
+
 def check_animated(joint_names, parameter_names) -> None:
-    """Refuse, in one line, a model :func:`animate` cannot draw without its ``chain`` (it then
-    draws the paper's 2R arm on its prismatic base by Eq. 30)."""
-    if not {"a1", "a2"} <= set(parameter_names) or sorted(joint_names) != sorted(PAPER_ORDER):
+    """Refuse, in one line, a model :func:`animate` cannot draw without its ``chain``."""
+    if not is_paper_arm(joint_names, parameter_names):
         raise OscarmError(f"animate without chain= draws the paper's 2R arm on its prismatic base (joints "
                           f"{', '.join(PAPER_ORDER)}; lengths a1, a2); this model has joints {', '.join(joint_names)}: "
                           "pass chain=description.chain_points(result.q[design, animation_frames(result)])")
@@ -234,7 +239,6 @@ def animate(result: SimulationResult, path: Path, design: int = 0, fps: int = 25
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.animation import FuncAnimation, PillowWriter
 
     frames = animation_frames(result, fps, seconds)
     if chain is not None:
@@ -273,10 +277,7 @@ def animate(result: SimulationResult, path: Path, design: int = 0, fps: int = 25
         label.set_text(f"t = {result.t[k]:.2f} s")
         return arm, block, spring, target, trace, label
 
-    fig.tight_layout()
-    animation = FuncAnimation(fig, draw, frames=frames, blit=True)
-    animation.save(str(path), writer=PillowWriter(fps=fps))
-    plt.close(fig)
+    _save_animation(fig, draw, frames, path, fps)
 
 
 def _animate_chain(result: SimulationResult, path: Path, design: int, fps: int, frames: np.ndarray, points: np.ndarray,
@@ -284,7 +285,6 @@ def _animate_chain(result: SimulationResult, path: Path, design: int, fps: int, 
     """:func:`animate` for any arm: its segments, the tip's path and the reference, in the world
     x-z and x-y planes."""
     import matplotlib.pyplot as plt
-    from matplotlib.animation import FuncAnimation, PillowWriter
     from matplotlib.collections import LineCollection
 
     points = np.asarray(points, dtype=float)
@@ -330,7 +330,14 @@ def _animate_chain(result: SimulationResult, path: Path, design: int, fps: int, 
         return (*out, label)
 
     fig.suptitle(f"design {design}: the arm, its tip's path (orange), the reference (red)")
+    _save_animation(fig, draw, range(len(frames)), path, fps)
+
+
+def _save_animation(fig, draw, frames, path: Path, fps: int) -> None:
+    """Write ``draw`` over ``frames`` as a GIF at ``path`` (Pillow), and close the figure."""
+    import matplotlib.pyplot as plt
+    from matplotlib.animation import FuncAnimation, PillowWriter
+
     fig.tight_layout()
-    animation = FuncAnimation(fig, draw, frames=len(frames), blit=True)
-    animation.save(str(path), writer=PillowWriter(fps=fps))
+    FuncAnimation(fig, draw, frames=frames, blit=True).save(str(path), writer=PillowWriter(fps=fps))
     plt.close(fig)

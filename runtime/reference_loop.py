@@ -203,8 +203,7 @@ def simulate_reference(experiment: Experiment, gains: np.ndarray, model, p_plant
 
     ``model`` is the model's CompiledModel, parametric (``p_plant`` and ``p_ctrl`` its parameter
     vectors) or baked (both None: the parameters are compiled in); ``gains`` the kernel's gain
-    vector; ``s0`` the
-    initial [q, v, eps, yf] (and, with ``experiment.delay``, the measurement held from before
+    vector; ``s0`` the initial [q, v, eps, yf] (and, with ``experiment.delay``, the measurement held from before
     the start, [q_prev, v_prev]); ``noise``, shape (N+1, 2 nq), the sensor noise on [q, v] at
     each sample, needed when ``experiment.noise_std > 0``; ``base`` the base coordinate (or
     coordinates) and ``x_eq`` its equilibrium; ``passive`` the coordinates without an actuator

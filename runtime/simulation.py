@@ -1039,8 +1039,8 @@ class ClosedLoop:
         diverged = metrics["diverged"]
         base = set(self.base_joints)
         arm = [j for j in self.joint_names if j not in base]
-        at_limit = [str(r).partition(":")[2] for r in metrics["diverged_reason"][diverged]
-                    if str(r).startswith("joint_limit:") and str(r).partition(":")[2] not in base]
+        at_limit = [joint for kind, _, joint in (str(r).partition(":") for r in metrics["diverged_reason"][diverged])
+                    if kind == "joint_limit" and joint not in base]
         if at_limit and experiment.null_space_gain == 0 and len(arm) > self.m:
             warn(f"{at_limit[0]} left its limits on a redundant arm ({len(arm)} arm joints for {self.m} task axes) with "
                  "null_space_gain = 0, whose self-motion Eq. 19 leaves undamped, a possible cause: rerun with "

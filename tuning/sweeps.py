@@ -113,9 +113,10 @@ def design_responses(simulator: BoundLoop, result, axis_index: int, responses: S
 
     The swept axis's RMS error, settling time (the horizon where it never settles), overshoot
     (0 where none) and steady-state error; the base's RMS vibration (a one-joint base; one
-    joint's with ``base_rms:<joint>``); the mean RMS effort of the actuators (the coordinates that are not passive). NaN for every
-    response of a diverged design.
+    joint's with ``base_rms:<joint>``); the mean RMS effort of the actuators (the coordinates
+    that are not passive). NaN for every response of a diverged design.
     """
+    check_base_responses(simulator, responses)
     m = result.metrics
     n = m["rms"].shape[0]
     columns = {}
@@ -127,7 +128,6 @@ def design_responses(simulator: BoundLoop, result, axis_index: int, responses: S
         elif r == "overshoot":
             v = np.nan_to_num(m[r][:, axis_index], nan=0.0)
         elif r == "base_rms" or r.startswith(BASE_JOINT_RESPONSE):
-            check_base_responses(simulator, (r,))
             base, joints = np.asarray(m["base_rms"]), tuple(simulator.loop.base_joints)
             joint = r[len(BASE_JOINT_RESPONSE):] if r != "base_rms" else joints[0]
             v = base if base.ndim == 1 else base[:, joints.index(joint)]

@@ -360,12 +360,11 @@ def cmd_simulate(args) -> int:
             "response.png": lambda path: plot_response(result, path, title=title),
         }
         if args.animate:
-            from oscarm.coordinates import PAPER_ORDER
-            from oscarm.runtime.output import animate, animation_frames
+            from oscarm.runtime.output import animate, animation_frames, is_paper_arm
 
             # The paper's 2R as Eq. 30 draws it; any other arm from its own kinematics.
-            paper_arm = sorted(result.joint_names) == sorted(PAPER_ORDER) and {"a1", "a2"} <= set(description.params.names)
-            chain = None if paper_arm else description.chain_points(result.q[0, animation_frames(result)])
+            chain = (None if is_paper_arm(result.joint_names, description.params.names)
+                     else description.chain_points(result.q[0, animation_frames(result)]))
             files["animation.gif"] = lambda path: animate(result, path, chain=chain)
         write_outputs(args.out, files)
     if args.json:
@@ -394,7 +393,6 @@ def cmd_simulate(args) -> int:
             print(f"base from equilibrium: RMS {fmt(rms, '.4g')} {unit}, peak {fmt(peak, '.4g')} {unit}")
         if summary["diverged"]:
             print(f"DIVERGED at t = {summary['diverged_at']:.4g} s ({summary['diverged_reason']})")
-    if not args.json and not args.quiet:
         if args.out:
             print(f"wrote trajectory.csv, metrics.json, response.png{', animation.gif' if args.animate else ''} to {args.out}")
     return 0

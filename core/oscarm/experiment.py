@@ -716,6 +716,12 @@ def check_experiment(value) -> "Experiment":
     return value
 
 
+#: The fields each specification of :func:`disturbance_fields` gives a value (the others keep
+#: what a mapping beside it says).
+_SET_BY_SPEC = {"force": ("disturbance_file",), "anchor": ("disturbance_file",), "anchor-sines": ("anchor_sines",),
+                "sea": ("sea_spectrum", "sea_Hs", "sea_Tp", "sea_seed", "sea_heading")}
+
+
 def _expanded_disturbance(data: Mapping, where: str) -> dict:
     """``data`` with a ``disturbance`` given as the CLI's specification (``sea:jonswap:0.1:4:7``,
     ``force:PATH``, ...) replaced by the fields it stands for; a field given beside it as well
@@ -735,12 +741,6 @@ def _expanded_disturbance(data: Mapping, where: str) -> dict:
     if both:
         raise InvalidValue(f"{where}: disturbance = {spec!r} sets {both[0]} already; give it once")
     return {**data, "disturbance": expanded["disturbance"], **{key: expanded[key] for key in given}}
-
-
-#: The fields each specification of :func:`disturbance_fields` gives a value (the others keep
-#: what a mapping beside it says).
-_SET_BY_SPEC = {"force": ("disturbance_file",), "anchor": ("disturbance_file",), "anchor-sines": ("anchor_sines",),
-                "sea": ("sea_spectrum", "sea_Hs", "sea_Tp", "sea_seed", "sea_heading")}
 
 
 def experiment_from_mapping(data: Mapping, where: str = "experiment") -> Experiment:

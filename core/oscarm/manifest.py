@@ -71,18 +71,17 @@ FOLDER_NAME = re.compile(r".+?-(?P<label>loop-baked|loop|parametric|baked)-[0-9a
 #: by the experiment options it was made for (they set its hash); `oscarm generate --closed-loop`
 #: builds the variant a simulation would (baked where the model is not affine in its parameters).
 _LOOP_HINT = ("rebuild it with `oscarm generate --closed-loop --force` and the --params and experiment options "
-              "(--config, --mode, --delay, --reference-path, ...) it was generated for (`Simulator(..., force=True)` "
-              "from Python), or delete the folder: the next simulation rebuilds it")
+              "(--config, --mode, --delay, --reference-path, ...) it was generated for ({python} from Python), or "
+              "delete the folder: the next simulation rebuilds it")
 _HINTS = {
     "baked": "rebuild it with `oscarm generate --force` and the --params/--set it was generated from "
              "(`oscarm.generate(..., force=True)` from Python), or delete the folder",
     "parametric": "rebuild it with `oscarm generate --parametric --force` and the --params it was generated from "
                   "(`oscarm.generate(..., parametric=True, force=True)` from Python), or delete the folder",
-    "loop": _LOOP_HINT,
+    "loop": _LOOP_HINT.format(python="`Simulator(..., force=True)`"),
     # A baked kernel of a model affine in its parameters was asked for by name, which only Python can.
-    "loop-baked": _LOOP_HINT.replace("(`Simulator(..., force=True)` from Python)",
-                                     "(`Simulator(..., variant='baked', force=True)` from Python, the one way for "
-                                     "a model affine in its parameters)"),
+    "loop-baked": _LOOP_HINT.format(python="`Simulator(..., variant='baked', force=True)`, the one way for a model "
+                                           "affine in its parameters,"),
 }
 
 

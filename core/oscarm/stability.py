@@ -385,9 +385,6 @@ def _jury_exact(A: np.ndarray) -> bool:
     return True
 
 
-__all__ = ["LoopStability", "cctc_continuous_polynomial", "cctc_sampled_matrix", "characteristic_polynomial",
-           "check_stability", "jury_stable",
-           "loop_stability", "routh_hurwitz_stable", "zn_continuous_matrix", "zn_sampled_matrix"]
 
 
 #: RK4's stability function R(z) = 1 + z + z^2/2 + z^3/6 + z^4/24: an explicit step of h
@@ -402,11 +399,11 @@ def rk4_stable_dt(M, K, D) -> float:
     mode fast (a URDF's joint damping on a light wrist link: 2 N m s/rad on 1.4e-4 kg m^2 is
     14,000 1/s) makes RK4 diverge at any dt above this unless the controller cancels the mode
     in every RK4 stage (``cancel_damper`` in continuous mode); an effort held over a sample
-    cancels it as it was at the sample, which holds it on some plants and not on others. Every
-    eigenvalue lambda of the plant's
-    state matrix [[0, I], [-M^-1 K, -M^-1 D]] needs |R(lambda h)| <= 1; the largest such h
-    per eigenvalue by bisection on the ray (RK4's region meets each ray of the left
-    half-plane in one segment from 0), the least over the eigenvalues.
+    cancels it as it was at the sample, which holds it on some plants and not on others.
+
+    Every eigenvalue lambda of the plant's state matrix [[0, I], [-M^-1 K, -M^-1 D]] needs
+    |R(lambda h)| <= 1; the largest such h per eigenvalue by bisection on the ray (RK4's region
+    meets each ray of the left half-plane in one segment from 0), the least over the eigenvalues.
 
     Parameters
     ----------
@@ -433,3 +430,8 @@ def rk4_stable_dt(M, K, D) -> float:
             lo, hi = (mid, hi) if abs(np.polyval(_RK4, z * mid)) <= 1.0 + 1e-12 else (lo, mid)
         bound = min(bound, lo)
     return float(bound)
+
+
+__all__ = ["LoopStability", "cctc_continuous_polynomial", "cctc_sampled_matrix", "characteristic_polynomial",
+           "check_stability", "jury_stable", "loop_stability", "rk4_stable_dt", "routh_hurwitz_stable",
+           "zn_continuous_matrix", "zn_sampled_matrix"]
