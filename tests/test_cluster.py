@@ -82,12 +82,16 @@ def dask_cluster(tmp: Path, n_workers: int = 2, env: dict | None = None):
         for i in range(n_workers):
             # Each worker in a folder of its own, as on another machine: the client's relative
             # paths do not reach its files.
-            home = tmp / f"worker{i}-home"
+            home, tmpdir = tmp / f"worker{i}-home", tmp / f"worker{i}-tmp"
             home.mkdir(exist_ok=True)
-            worker_env = {**os.environ, "OSCARM_GENERATED_DIR": str(tmp / f"worker{i}"), **(env or {})}
+            tmpdir.mkdir(exist_ok=True)
+            worker_env = {**os.environ, "OSCARM_GENERATED_DIR": str(tmp / f"worker{i}"), "TMPDIR": str(tmpdir),
+                          **(env or {})}
             with open(tmp / f"worker{i}.log", "w") as log:
                 procs.append(subprocess.Popen([DASK, "worker", address, "--nthreads", "1", "--no-dashboard",
-                                               "--host", "127.0.0.1", "--name", f"w{i}"], env=worker_env, stdout=log,
+                                               "--host", "127.0.0.1", "--name", f"w{i}",
+                                               "--local-directory", str(tmp / f"worker{i}-scratch")], env=worker_env,
+                                              stdout=log,
                                               stderr=subprocess.STDOUT, start_new_session=True, cwd=home))
         with Client(address, timeout="20s") as client:
             client.wait_for_workers(n_workers, timeout=30)
@@ -144,6 +148,11 @@ def test_a_csv_excitation_reaches_workers_that_cannot_see_the_clients_files(tmp_
     with dask_cluster(tmp_path) as (address, _):
         remote = montecarlo(**study, simulator=pushed, out=tmp_path / "remote", scheduler=address, timeout=20)
     _assert_identical(_columns(remote.out), _columns(local.out))
+    # The bytes went into the Dask worker's own directory (which Dask removes with the worker),
+    # none into the machine's temporary folder.
+    received = [path for i in range(2) for path in (tmp_path / f"worker{i}-scratch").rglob("push.csv")]
+    assert received and all(path.read_bytes() == Path("push.csv").read_bytes() for path in received)
+    assert not [path for i in range(2) for path in (tmp_path / f"worker{i}-tmp").rglob("*") if path.is_file()]
     calm = montecarlo(**study, simulator=Simulator(Experiment(horizon=0.5)), out=tmp_path / "calm")
     assert np.nanmax(np.abs(_columns(calm.out)["base_rms"] - _columns(local.out)["base_rms"])) > 1e-3
 

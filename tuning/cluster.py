@@ -86,6 +86,7 @@ _WORKER_KERNELS: dict = {}
 #: The files clients sent to this worker process, by SHA-256 of their content.
 _WORKER_FILES: dict = {}
 _WORKER_FILES_LOCK = threading.Lock()
+_SCRATCH: tempfile.TemporaryDirectory | None = None
 
 
 def _worker_name() -> str:
@@ -126,14 +127,29 @@ def worker_threads() -> int:
     return max(1, state.nthreads // max(1, len(state.executing)))
 
 
+def _scratch_folder() -> Path:
+    """The Dask worker's local directory, which Dask removes with the worker (and purges after
+    a killed one); outside a worker, a temporary folder removed when this process exits."""
+    global _SCRATCH
+    from distributed import get_worker
+
+    try:
+        return Path(get_worker().local_directory)
+    except ValueError:
+        if _SCRATCH is None:
+            _SCRATCH = tempfile.TemporaryDirectory(prefix="oscarm-files-")
+        return Path(_SCRATCH.name)
+
+
 def worker_file(name: str, data: bytes) -> Path:
-    """A file the client sent (a CSV excitation), written once per content into this process's
-    temporary folder: a worker needs no copy of the client's files nor a shared filesystem."""
+    """A file the client sent (a CSV excitation), written once per content into the worker's
+    scratch folder: a worker needs no copy of the client's files nor a shared filesystem, and
+    leaves no file behind once it closes."""
     digest = hashlib.sha256(data).hexdigest()
     with _WORKER_FILES_LOCK:  # a worker of several threads runs several chunks at once
         path = _WORKER_FILES.get(digest)
         if path is None or not path.is_file():
-            folder = Path(tempfile.gettempdir()) / f"oscarm-worker-{os.getpid()}" / digest[:16]
+            folder = _scratch_folder() / "oscarm-files" / digest[:16]
             folder.mkdir(parents=True, exist_ok=True)
             path = folder / Path(name).name
             fd, partial = tempfile.mkstemp(dir=folder, prefix=".partial-")
