@@ -668,11 +668,16 @@ def disturbance_fields(spec: str) -> dict:
     ``sea:SPECTRUM:HS:TP:SEED[:HEADING]`` (jonswap or pm, m, s, an integer, rad). The fields of
     the other kinds are reset, so a flag replaces a config file's excitation whole.
     """
+    defaults = {f.name: f.default for f in fields(Experiment)}
+    reset = {name: defaults[name] for name in ("disturbance_file", "anchor_sines", "sea_spectrum", "sea_Hs",
+                                               "sea_Tp", "sea_seed", "sea_heading")}
+    return {**reset, **_given_by_spec(spec)}
+
+
+def _given_by_spec(spec: str) -> dict:
+    """The fields a ``--disturbance`` specification gives a value, ``disturbance`` among them."""
     spec = checks.string(spec, "--disturbance").strip()
     kind, colon, rest = spec.partition(":")
-    defaults = {f.name: f.default for f in fields(Experiment)}
-    out: dict = {"disturbance": kind, "disturbance_file": None, "anchor_sines": (),
-                 **{name: defaults[name] for name in ("sea_spectrum", "sea_Hs", "sea_Tp", "sea_seed", "sea_heading")}}
     usage = ("--disturbance expects none, impulse, sine, force:PATH, anchor:PATH, "
              "anchor-sines:JOINT:AMP:FREQ:PHASE[;...] or sea:SPECTRUM:HS:TP:SEED[:HEADING]")
     if kind not in DISTURBANCES:
@@ -680,25 +685,25 @@ def disturbance_fields(spec: str) -> dict:
     if kind in ("none", "impulse", "sine"):
         if colon:
             raise InvalidValue(f"{usage} (got {spec!r}: {kind} takes no ':' part)")
-        return out
+        return {"disturbance": kind}
     if kind in ("force", "anchor"):
         if not rest:
             raise InvalidValue(f"{usage} (got {spec!r}: the CSV's path is missing)")
-        return dict(out, disturbance_file=rest)
+        return {"disturbance": kind, "disturbance_file": rest}
     try:
         if kind == "anchor-sines":
             sines = []
             for item in rest.split(";"):
                 joint, amplitude, frequency, phase = item.split(":")
                 sines.append((joint.strip(), float(amplitude), float(frequency), float(phase)))
-            return dict(out, anchor_sines=tuple(sines))
+            return {"disturbance": kind, "anchor_sines": tuple(sines)}
         if kind == "sea":
             parts = rest.split(":")
             if len(parts) not in (4, 5):
                 raise ValueError
             spectrum, hs, tp, seed, *heading = parts
-            return dict(out, sea_spectrum=spectrum.strip(), sea_Hs=float(hs), sea_Tp=float(tp), sea_seed=int(seed),
-                        **({"sea_heading": float(heading[0])} if heading else {}))
+            return {"disturbance": kind, "sea_spectrum": spectrum.strip(), "sea_Hs": float(hs), "sea_Tp": float(tp),
+                    "sea_seed": int(seed), **({"sea_heading": float(heading[0])} if heading else {})}
     except ValueError:
         raise InvalidValue(f"{usage} (got {spec!r})") from None
     raise InvalidValue(f"{usage} (got {spec!r})")
@@ -716,12 +721,6 @@ def check_experiment(value) -> "Experiment":
     return value
 
 
-#: The fields each specification of :func:`disturbance_fields` gives a value (the others keep
-#: what a mapping beside it says).
-_SET_BY_SPEC = {"force": ("disturbance_file",), "anchor": ("disturbance_file",), "anchor-sines": ("anchor_sines",),
-                "sea": ("sea_spectrum", "sea_Hs", "sea_Tp", "sea_seed", "sea_heading")}
-
-
 def _expanded_disturbance(data: Mapping, where: str) -> dict:
     """``data`` with a ``disturbance`` given as the CLI's specification (``sea:jonswap:0.1:4:7``,
     ``force:PATH``, ...) replaced by the fields it stands for; a field given beside it as well
@@ -731,16 +730,13 @@ def _expanded_disturbance(data: Mapping, where: str) -> dict:
     if not (isinstance(spec, str) and ":" in spec):
         return data
     try:
-        expanded = disturbance_fields(spec)
+        given = _given_by_spec(spec)
     except OscarmError as exc:
         raise InvalidValue(f"{where}: {str(exc).replace('--disturbance', 'disturbance')}") from None
-    given = _SET_BY_SPEC[expanded["disturbance"]]
-    if expanded["disturbance"] == "sea" and spec.count(":") == 4:  # no heading in it: the table's stands
-        given = tuple(key for key in given if key != "sea_heading")
-    both = [key for key in given if key in data]
+    both = [key for key in given if key != "disturbance" and key in data]
     if both:
         raise InvalidValue(f"{where}: disturbance = {spec!r} sets {both[0]} already; give it once")
-    return {**data, "disturbance": expanded["disturbance"], **{key: expanded[key] for key in given}}
+    return {**data, **given}
 
 
 def experiment_from_mapping(data: Mapping, where: str = "experiment") -> Experiment:
