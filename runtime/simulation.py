@@ -24,9 +24,12 @@ limits): ``diverged`` and ``diverged_at`` (s). A diverged design never stops the
 from __future__ import annotations
 
 import ctypes
+import json
 import os
 import platform
+import tempfile
 import threading
+import zipfile
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Mapping
@@ -35,8 +38,15 @@ import numpy as np
 
 from oscarm.checks import boolean, in_kind_range, nearest, thread_count
 from oscarm.coordinates import ROTATION_AXES, split_task_axes
-from oscarm.errors import InternalError, InvalidType, InvalidValue, OscarmError, warn
-from oscarm.experiment import MAX_SUBSTEPS, STREAMED_DISTURBANCES, Experiment, Gains, check_experiment
+from oscarm.errors import FileProblem, InternalError, InvalidType, InvalidValue, OscarmError, file_problem, warn
+from oscarm.experiment import (
+    MAX_SUBSTEPS,
+    STREAMED_DISTURBANCES,
+    Experiment,
+    Gains,
+    check_experiment,
+    experiment_from_mapping,
+)
 from oscarm.manifest import (
     DIVERGED_JOINT,
     DIVERGED_NAN,
@@ -126,6 +136,21 @@ def _check_finite(p: np.ndarray, what: str, names) -> None:
         row, column = (int(x) for x in bad[0])
         at = f"[{row}, {names[column]}]" if p.shape[0] > 1 else f"[{names[column]}]"
         raise InvalidValue(f"{what}{at} is {float(p[row, column])}: parameters must be finite")
+
+
+#: What :meth:`SimulationResult.save` writes, for :meth:`SimulationResult.load` to check.
+RESULT_FORMAT = "oscarm simulation result 1"
+#: The result's array attributes, as stored by :meth:`SimulationResult.save`.
+RESULT_ARRAYS = ("gains", "t", "x_eq", "H0", "H", "Hd", "e", "q", "v", "tau", "base")
+
+
+def _json_default(value):
+    """JSON for what a provenance may hold besides JSON's own types (numpy scalars and arrays)."""
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    raise TypeError(f"{type(value).__name__} is not JSON-able")
 
 
 def _rebuild_result(values: dict) -> "SimulationResult":
@@ -254,7 +279,7 @@ class SimulationResult:
     provenance: Mapping = FrozenDict()
 
     def __post_init__(self):
-        for name in ("gains", "t", "x_eq", "H0", "H", "Hd", "e", "q", "v", "tau", "base"):
+        for name in RESULT_ARRAYS:
             value = getattr(self, name)
             if value is not None:
                 object.__setattr__(self, name, freeze_array(value))
@@ -278,6 +303,77 @@ class SimulationResult:
     def n(self) -> int:
         """Number of designs."""
         return self.gains.shape[0]
+
+    def save(self, path: str | Path) -> Path:
+        """Write the result whole to one ``.npz`` file (numpy's format, no pickle), all or nothing.
+
+        Every array is stored as it is, bit for bit; the experiment, names and provenance as
+        JSON beside them. :meth:`load` reads it back ``==`` to this result, in any Python with
+        numpy (``numpy.load(path)`` alone gives the arrays, under their attribute names and
+        ``metrics/<name>``).
+
+        Parameters
+        ----------
+        path : str or Path
+            The file; ``.npz`` is appended when missing. An existing file is replaced only once
+            the new one is complete.
+
+        Returns
+        -------
+        Path
+            The file written.
+        """
+        path = Path(path)
+        path = path if path.suffix == ".npz" else path.with_name(path.name + ".npz")
+        arrays = {name: getattr(self, name) for name in RESULT_ARRAYS if getattr(self, name) is not None}
+        arrays.update({f"metrics/{name}": value for name, value in self.metrics.items()})
+        meta = {"format": RESULT_FORMAT, "experiment": {f.name: getattr(self.experiment, f.name)
+                                                        for f in fields(self.experiment)},
+                "joint_names": list(self.joint_names), "task_axes": list(self.task_axes),
+                "provenance": self.provenance}
+        arrays["meta"] = np.array(json.dumps(meta, default=_json_default))
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd, partial = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.partial-")
+            try:
+                with os.fdopen(fd, "wb") as out:
+                    np.savez(out, **arrays)
+                os.replace(partial, path)
+            except BaseException:
+                Path(partial).unlink(missing_ok=True)
+                raise
+        except OSError as exc:
+            raise file_problem(exc, "saving a simulation result") from None
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> "SimulationResult":
+        """A result written by :meth:`save`: equal to the one saved, read-only like it.
+
+        Raises
+        ------
+        MissingFile, FileProblem
+            If ``path`` cannot be read, or is not a result :meth:`save` wrote (one line naming
+            what is wrong with it).
+        """
+        path = Path(path)
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                stored = {name: data[name] for name in data.files}
+        except OSError as exc:
+            raise file_problem(exc, "loading a simulation result") from None
+        except (ValueError, EOFError, zipfile.BadZipFile) as exc:  # not an .npz, or cut short
+            raise FileProblem(f"{path}: not a simulation result .npz, or a damaged one ({exc})") from None
+        try:
+            meta = json.loads(str(stored.pop("meta")))
+            if meta.get("format") != RESULT_FORMAT:
+                raise ValueError(f"format {meta.get('format')!r}, not {RESULT_FORMAT!r}")
+            metrics = {name.partition("/")[2]: stored.pop(name) for name in list(stored) if name.startswith("metrics/")}
+            return cls(experiment=experiment_from_mapping(meta["experiment"], f"{path}'s experiment"),
+                       joint_names=tuple(meta["joint_names"]), task_axes=tuple(meta["task_axes"]),
+                       metrics=metrics, provenance=meta["provenance"], **stored)
+        except (KeyError, TypeError, ValueError, OscarmError) as exc:
+            raise FileProblem(f"{path}: not a simulation result oscarm can read ({exc})") from None
 
     def summary(self, i: int = 0) -> dict:
         """Metrics of design ``i`` as JSON-able data: SI units, None for undefined values."""

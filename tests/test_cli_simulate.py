@@ -10,7 +10,9 @@ import numpy as np
 import pytest
 from test_bad_input import assert_one_line_error, run_cli
 
+from oscarm.errors import FileProblem, MissingFile
 from oscarm.experiment import TABLE_STEP, Experiment, Gains
+from oscarm.runtime import SimulationResult
 from oscarm.simulation import simulate
 
 KEYS = {"x", "y", "base_rms", "base_peak", "diverged", "diverged_at", "diverged_reason", "variant", "q0", "q0_source",
@@ -67,7 +69,7 @@ def test_simulate_writes_csv_png_and_json(tmp_path, capsys):
     out_dir = tmp_path / "run"
     code, out, _ = run_cli(["simulate", "--out", str(out_dir), "--horizon", "0.5", "--disturbance", "sine"], capsys)
     assert code == 0
-    assert sorted(p.name for p in out_dir.iterdir()) == ["metrics.json", "response.png", "trajectory.csv"]
+    assert sorted(p.name for p in out_dir.iterdir()) == ["metrics.json", "response.png", "result.npz", "trajectory.csv"]
     with open(out_dir / "trajectory.csv") as fh:
         rows = list(csv.reader(fh))
     header = rows[0]
@@ -80,6 +82,10 @@ def test_simulate_writes_csv_png_and_json(tmp_path, capsys):
     assert (out_dir / "response.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     record = json.loads((out_dir / "metrics.json").read_text())
     assert record["metrics"]["x"] == api.summary()["x"]
+    # The whole result beside them: the API's run, and the CSV's columns bit for bit.
+    saved = SimulationResult.load(out_dir / "result.npz")
+    assert saved == api
+    np.testing.assert_array_equal(data[:, header.index("q_theta1 [rad]")], saved.q[0, :, saved.joint_names.index("theta1")])
 
 
 @pytest.mark.parametrize(
@@ -227,3 +233,57 @@ def test_a_result_pickles_read_only_and_compares_by_value():
     # The same numbers by another path are the same data (the provenance says which path).
     scalar = sim.run(designs, allow_unstable=True, path="scalar")
     assert scalar == first and scalar.provenance["path"] != first.provenance["path"]
+
+
+def test_a_saved_result_loads_back_equal_bit_for_bit(tmp_path):
+    """save/load: every array bit for bit (a diverged design's NaNs and its reason included), the
+    experiment, names and provenance as they were, read-only; a metrics-only result too; numpy
+    alone reads the arrays."""
+    from oscarm.simulation import Simulator
+
+    sim = Simulator(Experiment(horizon=1.0, disturbance="sine", model_error={"m2": 1.1}))
+    designs = Gains.of([[40.0, 40.0], [4000.0, 40.0]], [[10.0, 10.0], [1.0, 10.0]], 0.0)
+    result = sim.run(designs, allow_unstable=True)
+    assert result.metrics["diverged"].tolist() == [False, True]
+    path = result.save(tmp_path / "sub" / "run")
+    assert path == tmp_path / "sub" / "run.npz" and [p.name for p in path.parent.iterdir()] == ["run.npz"]
+    back = SimulationResult.load(path)
+    assert back == result and back.experiment == result.experiment and back.provenance == result.provenance
+    for name in ("q", "v", "tau", "e", "H", "Hd", "base", "gains", "t", "x_eq", "H0"):
+        assert getattr(back, name).tobytes() == getattr(result, name).tobytes(), name
+    assert back.metrics["diverged_reason"].tolist() == result.metrics["diverged_reason"].tolist()
+    assert not back.q.flags.writeable and not back.metrics["rms"].flags.writeable
+    with np.load(path, allow_pickle=False) as raw:
+        np.testing.assert_array_equal(raw["metrics/rms"], result.metrics["rms"])
+    lean = sim.run(designs, allow_unstable=True, store_trajectories=False)
+    again = SimulationResult.load(lean.save(tmp_path / "lean.npz"))
+    assert again == lean and again.q is None
+
+
+def test_a_result_file_that_is_not_one_is_refused_in_one_line(tmp_path, monkeypatch):
+    """A missing, foreign, damaged or cut-short file is one line naming it; a save that fails
+    half way leaves neither the file nor a partial one, and an older file stays as it was."""
+    result = simulate(Experiment(horizon=0.05))
+    with pytest.raises(MissingFile, match="loading a simulation result: .*nowhere.npz"):
+        SimulationResult.load(tmp_path / "nowhere.npz")
+    (tmp_path / "text.npz").write_text("t,x\n0,1\n")
+    np.savez(tmp_path / "foreign.npz", a=np.zeros(3))
+    good = result.save(tmp_path / "good.npz")
+    (tmp_path / "cut.npz").write_bytes(good.read_bytes()[:2000])
+    for name, fragment in [("text.npz", "not a simulation result .npz, or a damaged one"),
+                           ("foreign.npz", "not a simulation result oscarm can read"),
+                           ("cut.npz", "damaged")]:
+        with pytest.raises(FileProblem, match=fragment) as info:
+            SimulationResult.load(tmp_path / name)
+        assert "\n" not in str(info.value) and name in str(info.value)
+
+    def broken(out, **arrays):
+        out.write(b"PK half")
+        raise OSError(28, "No space left on device")
+
+    before = good.read_bytes()
+    monkeypatch.setattr(np, "savez", broken)
+    with pytest.raises(FileProblem, match="saving a simulation result.*No space left"):
+        result.save(good)
+    assert good.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cut.npz", "foreign.npz", "good.npz", "text.npz"]

@@ -358,6 +358,7 @@ def cmd_simulate(args) -> int:
             "trajectory.csv": lambda path: write_csv(path, columns, data),
             "metrics.json": lambda path: write_json(path, record),
             "response.png": lambda path: plot_response(result, path, title=title),
+            "result.npz": result.save,  # the whole result, for SimulationResult.load
         }
         if args.animate:
             from oscarm.runtime.output import animate, animation_frames, is_paper_arm
@@ -394,7 +395,7 @@ def cmd_simulate(args) -> int:
         if summary["diverged"]:
             print(f"DIVERGED at t = {summary['diverged_at']:.4g} s ({summary['diverged_reason']})")
         if args.out:
-            print(f"wrote trajectory.csv, metrics.json, response.png{', animation.gif' if args.animate else ''} to {args.out}")
+            print(f"wrote {', '.join(files)} to {args.out}")
     return 0
 
 
@@ -883,7 +884,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--allow-large", action="store_true",
                      help="run beyond the bounds of one run: more than 64 RK4 sub-steps per sample (T / dt), or "
                           "--out trajectories of more than min(4 GiB, RAM / 4)")
-    sim.add_argument("--out", metavar="DIR", help="write trajectory.csv, metrics.json and response.png here")
+    sim.add_argument("--out", metavar="DIR", help="write trajectory.csv, metrics.json, response.png and result.npz "
+                     "(SimulationResult.load) here")
     sim.add_argument("--animate", action="store_true", help="also write animation.gif of the arm on its base (needs --out)")
     sim.set_defaults(run=cmd_simulate)
 
