@@ -405,19 +405,19 @@ def check_source(source: KernelSource) -> None:
         raise InvalidValue(f"a kernel source is a KernelSource (got {type(source).__name__})")
     mine, code = version("oscarm"), oscarm_code_hash()
     if (source.oscarm, source.code) != (mine, code):
-        raise OscarmError(f"the kernel source comes from oscarm {source.oscarm} (code {source.code or '?'}), this is "
+        raise FileProblem(f"the kernel source comes from oscarm {source.oscarm} (code {source.code or '?'}), this is "
                           f"oscarm {mine} (code {code}): install the client's version")
     m = source.manifest
     what = f"the kernel source of {Path(source.folder).name}"
     if not isinstance(m, dict) or m.get("schema") != MANIFEST_SCHEMA or m.get("manifest_sha256") != manifest_sha256(m):
-        raise OscarmError(f"{what} is corrupt: its manifest is not sealed by this oscarm")
+        raise FileProblem(f"{what} is corrupt: its manifest is not sealed by this oscarm")
     files = m.get("files") if isinstance(m.get("files"), dict) else {}
     for name in SOURCE_FILES:
         data = source.files.get(name) if isinstance(source.files, dict) else None
         if not isinstance(data, bytes) or hashlib.sha256(data).hexdigest() != files.get(name):
-            raise OscarmError(f"{what} is corrupt: {name} does not match its checksum")
+            raise FileProblem(f"{what} is corrupt: {name} does not match its checksum")
     if m.get("source_hash") != source_hash(m) or library_digest(m).encode() not in source.files[SOURCE]:
-        raise OscarmError(f"{what} is corrupt: its source_hash or digest does not match its manifest")
+        raise FileProblem(f"{what} is corrupt: its source_hash or digest does not match its manifest")
 
 
 def build_source(source: KernelSource, root: str | Path | None = None) -> GeneratedModel:

@@ -32,7 +32,7 @@ from typing import Sequence
 import numpy as np
 
 from oscarm.checks import KIND_RANGES, in_kind_range, nearest, thread_count
-from oscarm.errors import InternalError, InvalidType, InvalidValue, OscarmError
+from oscarm.errors import FileProblem, InternalError, InvalidType, InvalidValue, OscarmError
 from oscarm.machine import ISA_MACROS, cpu_flags, cpu_name, missing_features
 from oscarm.manifest import DIGEST_SYMBOL, LIBRARY, library_digest, read_manifest, rebuild_hint
 
@@ -68,7 +68,7 @@ def open_library(folder: Path, manifest: dict) -> ctypes.CDLL:
     missing = missing_features(build.get("target_features", ()))
     if missing:
         offered = sorted(cpu_flags() & set(ISA_MACROS.values()))
-        raise OscarmError(
+        raise FileProblem(
             f"{folder.name} was built for {build.get('target_isa', 'another CPU')}, which needs the CPU features "
             f"{', '.join(build.get('target_features', ()))}; this CPU ({cpu_name()}) offers {', '.join(offered)} and "
             f"lacks {', '.join(missing)}: rebuild it here with oscarm.runtime.build.compile_folder(folder)"
@@ -76,15 +76,15 @@ def open_library(folder: Path, manifest: dict) -> ctypes.CDLL:
     try:
         lib = ctypes.CDLL(str(folder / LIBRARY))
     except OSError as exc:
-        raise OscarmError(f"{folder} is corrupt: {LIBRARY} does not load ({exc}); {rebuild_hint(folder)}") from None
+        raise FileProblem(f"{folder} is corrupt: {LIBRARY} does not load ({exc}); {rebuild_hint(folder)}") from None
     try:
         answer = getattr(lib, DIGEST_SYMBOL)
     except AttributeError:
-        raise OscarmError(f"{folder} is corrupt or from another oscarm: {LIBRARY} has no {DIGEST_SYMBOL}; "
+        raise FileProblem(f"{folder} is corrupt or from another oscarm: {LIBRARY} has no {DIGEST_SYMBOL}; "
                           f"{rebuild_hint(folder)}") from None
     answer.restype, answer.argtypes = ctypes.c_char_p, ()
     if answer() != library_digest(manifest).encode():
-        raise OscarmError(f"{folder} is corrupt or was edited: its manifest.json is not the one {LIBRARY} was "
+        raise FileProblem(f"{folder} is corrupt or was edited: its manifest.json is not the one {LIBRARY} was "
                           f"generated for; {rebuild_hint(folder)}")
     return lib
 

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from oscarm.coordinates import PAPER_ORDER, axis_unit
-from oscarm.errors import FileProblem, OscarmError, file_problem
+from oscarm.errors import FileProblem, InvalidValue, file_problem
 from oscarm.runtime.simulation import SimulationResult
 
 
@@ -197,7 +197,7 @@ def is_paper_arm(joint_names, parameter_names) -> bool:
 def check_animated(joint_names, parameter_names) -> None:
     """Refuse, in one line, a model :func:`animate` cannot draw without its ``chain``."""
     if not is_paper_arm(joint_names, parameter_names):
-        raise OscarmError(f"animate without chain= draws the paper's 2R arm on its prismatic base (joints "
+        raise InvalidValue(f"animate without chain= draws the paper's 2R arm on its prismatic base (joints "
                           f"{', '.join(PAPER_ORDER)}; lengths a1, a2); this model has joints {', '.join(joint_names)}: "
                           "pass chain=description.chain_points(result.q[design, animation_frames(result)])")
 
@@ -289,7 +289,7 @@ def _animate_chain(result: SimulationResult, path: Path, design: int, fps: int, 
 
     points = np.asarray(points, dtype=float)
     if points.ndim != 3 or points.shape[0] != len(frames) or points.shape[2] != 3:
-        raise OscarmError(f"chain points must have shape ({len(frames)}, n, 3): one set per frame (got {points.shape})")
+        raise InvalidValue(f"chain points must have shape ({len(frames)}, n, 3): one set per frame (got {points.shape})")
     edges = np.asarray(edges, dtype=int)
     tips = points[:, -1]
     # The reference where the task has both of a view's position axes (NaN elsewhere: not drawn).

@@ -16,7 +16,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from oscarm.coordinates import ROTATION_AXES, split_task_axes
-from oscarm.errors import OscarmError
+from oscarm.errors import InvalidValue
 from oscarm.experiment import Experiment, zn_settings
 
 
@@ -62,7 +62,7 @@ class Task:
     def __init__(self, task_axes, R0: np.ndarray | None):
         self.position, self.rotation = split_task_axes(task_axes)
         if self.rotation and R0 is None:
-            raise OscarmError("rotational task axes are measured from the start orientation R0: pass it")
+            raise InvalidValue("rotational task axes are measured from the start orientation R0: pass it")
         self.components = [ROTATION_AXES.index(task_axes[i]) for i in self.rotation]
         self.R0, self.m = R0, len(task_axes)
 
@@ -214,9 +214,9 @@ def simulate_reference(experiment: Experiment, gains: np.ndarray, model, p_plant
     """
     realism = experiment.quantization or experiment.noise_std or experiment.delay
     if realism and experiment.mode != "sampled":
-        raise OscarmError("measurement realism needs mode = 'sampled'")
+        raise InvalidValue("measurement realism needs mode = 'sampled'")
     if experiment.noise_std > 0 and (noise is None or noise.shape != (experiment.n_samples + 1, 2 * model.nq)):
-        raise OscarmError("noise_std > 0 needs the noise draws, shape (n_samples + 1, 2 nq)")
+        raise InvalidValue("noise_std > 0 needs the noise draws, shape (n_samples + 1, 2 nq)")
     nq, m = model.nq, len(H0)
     task_axes = tuple(model.manifest["task_axes"])
     experiment = experiment.resolve(task_axes)

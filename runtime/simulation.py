@@ -471,7 +471,7 @@ def static_equilibrium(model: CompiledModel, q: np.ndarray, p: np.ndarray, bases
     K = _reference_call(model, "K", p)  # one stiffness matrix per parameter row (a baked model: one)
     K_bb = K[:, bases][:, :, bases]
     if np.any(np.diagonal(K_bb, axis1=1, axis2=2) <= 0):
-        raise OscarmError("a base joint has no spring (its stiffness is 0): it has no static equilibrium")
+        raise InvalidValue("a base joint has no spring (its stiffness is 0): it has no static equilibrium")
 
     def gravity(q):
         return model.g(q, p=p) if model.parametric else model.g(q)
@@ -507,7 +507,7 @@ def static_equilibrium(model: CompiledModel, q: np.ndarray, p: np.ndarray, bases
     if not np.all(residual <= 1e-9 * np.maximum(1.0, np.abs(g[:, bases]))) or not np.isfinite(q[:, bases]).all() \
             or not stable:
         spring = ", ".join(f"{x:g}" for x in np.diagonal(K_bb[0]))
-        raise OscarmError(f"the base's spring(s) (stiffness {spring}) cannot hold the arm's weight: no stable static "
+        raise InvalidValue(f"the base's spring(s) (stiffness {spring}) cannot hold the arm's weight: no stable static "
                           f"equilibrium of the base found (residual {np.nanmax(residual):.3g}); stiffen the spring or "
                           "lighten the arm")
     return q[:, bases[0]] if one else q[:, bases]
@@ -626,18 +626,18 @@ class ClosedLoop:
         self.folder = Path(folder)
         manifest = read_manifest(self.folder, verify_files=[LIBRARY])
         if manifest.get("kind") != "closed-loop" or "closed_loop" not in manifest:
-            raise OscarmError(f"{self.folder} is not a closed-loop kernel (it holds {manifest.get('kind', 'something else')})")
+            raise InvalidValue(f"{self.folder} is not a closed-loop kernel (it holds {manifest.get('kind', 'something else')})")
         try:
             self._read(manifest)
         except (KeyError, ValueError, TypeError) as exc:
-            raise OscarmError(f"{self.folder} is corrupt: its manifest does not describe a kernel ({exc!r}); "
+            raise FileProblem(f"{self.folder} is corrupt: its manifest does not describe a kernel ({exc!r}); "
                               f"{REBUILD_HINT}") from None
         lib = open_library(self.folder, manifest)
         self.model = CompiledModel(self.folder, _manifest=manifest, _lib=lib)
         size = lib.oscarm_loop_args_size
         size.restype, size.argtypes = ctypes.c_longlong, ()
         if size() != ctypes.sizeof(LoopArgs):
-            raise OscarmError(f"{self.folder}: its drivers take a {size()}-byte argument struct, this oscarm a "
+            raise FileProblem(f"{self.folder}: its drivers take a {size()}-byte argument struct, this oscarm a "
                               f"{ctypes.sizeof(LoopArgs)}-byte one (built by another version); {REBUILD_HINT}")
         self._drivers = {}
         for path, symbol in manifest["closed_loop"]["drivers"].items():
@@ -719,7 +719,7 @@ class ClosedLoop:
         if key != dict(self.structure):
             diff = ", ".join(f"{k} = {key.get(k)!r} (kernel: {self.structure.get(k)!r})"
                              for k in dict.fromkeys([*key, *self.structure]) if key.get(k) != self.structure.get(k))
-            raise OscarmError(f"this kernel was generated for another experiment structure: {diff}; "
+            raise InvalidValue(f"this kernel was generated for another experiment structure: {diff}; "
                               "generate one for it (oscarm generate --closed-loop, or oscarm.simulation.Simulator)")
         for joint in experiment.initial_joints:
             if joint not in self.joint_names:
@@ -730,12 +730,12 @@ class ClosedLoop:
             baked = {k: v for k, v in (self.manifest["closed_loop"]["model_error"] or {}).items() if v != 1.0}
             given = {k: v for k, v in experiment.model_error.items() if v != 1.0}
             if given != baked:
-                raise OscarmError(f"this baked kernel compiles in the model error {baked or 'none'}; the experiment asks "
+                raise InvalidValue(f"this baked kernel compiles in the model error {baked or 'none'}; the experiment asks "
                                   f"for {given or 'none'}: generate a kernel for it")
             return
         for name in experiment.model_error:
             if name not in self.parameter_names:
-                raise OscarmError(f"model error names {name!r}, which is not a parameter ({', '.join(self.parameter_names)})")
+                raise InvalidValue(f"model error names {name!r}, which is not a parameter ({', '.join(self.parameter_names)})")
 
     def start_pose(self, experiment: Experiment | None = None, p: np.ndarray | None = None) -> StartPose:
         """The start pose of an experiment: named joints, then an automatic regular pose.
@@ -773,11 +773,11 @@ class ClosedLoop:
                 source = where
         for base_name in self.base_joints:
             if base_name in named:
-                raise OscarmError(f"the start pose names the base joint {base_name!r}, which starts at static "
+                raise InvalidValue(f"the start pose names the base joint {base_name!r}, which starts at static "
                                   "equilibrium (use initial_base_offset)")
         for joint in named:
             if joint not in self.joint_names:
-                raise OscarmError(f"the start pose names {joint!r}, which is not a joint ({', '.join(self.joint_names)})")
+                raise InvalidValue(f"the start pose names {joint!r}, which is not a joint ({', '.join(self.joint_names)})")
         bounded = np.isfinite(self.lower) & np.isfinite(self.upper)
         span = np.array([np.pi if kind.startswith("R") else 0.5 for kind in self.joint_types])
         lo = np.where(bounded, self.lower, -span)
@@ -798,14 +798,14 @@ class ClosedLoop:
             q, sigma = draws[best], sigmas[best]
         for i, name in enumerate(self.joint_names):
             if i not in self.bases and bounded[i] and not (self.lower[i] <= q[i] <= self.upper[i]):
-                raise OscarmError(f"the start pose puts {name} at {q[i]:g}, outside its limits "
+                raise InvalidValue(f"the start pose puts {name} at {q[i]:g}, outside its limits "
                                   f"[{self.lower[i]:g}, {self.upper[i]:g}]")
         arm = {n: float(q[i]) for i, n in enumerate(self.joint_names) if i not in self.bases}
         if sigma[-1] < POSE_SINGULAR:
             which = ("J* = J_a - J_p M_pp^-1 M_pa (the passive base's coupling Jacobian)" if self.passive_joints
                      else "J")
             rank = int(np.sum(sigma >= POSE_SINGULAR))
-            raise OscarmError(f"the start pose is singular: {which} has rank {rank} < {self.m} there, sigma_min = "
+            raise InvalidValue(f"the start pose is singular: {which} has rank {rank} < {self.m} there, sigma_min = "
                               f"{sigma[-1]:.3g} < {POSE_SINGULAR:g} (at {', '.join(f'{n} = {x:.4g}' for n, x in arm.items())})")
         return StartPose(arm, source, float(sigma[-1]), float(sigma[0]))
 
@@ -1065,7 +1065,7 @@ class ClosedLoop:
         n = gain_array.shape[0]
         p_plant = self.default_parameters[None, :] if p_plant is None else _parameter_rows(p_plant, "p_plant")
         if p_plant.ndim != 2 or p_plant.shape[1] != len(names):
-            raise OscarmError(f"p_plant needs {len(names)} columns ({', '.join(names)})")
+            raise InvalidValue(f"p_plant needs {len(names)} columns ({', '.join(names)})")
         _check_finite(p_plant, "p_plant", names)
         self._check_parameters(p_plant, "p_plant")
         if p_plant.shape[0] not in (1, n):
@@ -1073,17 +1073,17 @@ class ClosedLoop:
                 n = p_plant.shape[0]
                 gain_array = np.repeat(gain_array, n, axis=0)
             else:
-                raise OscarmError(f"p_plant has {p_plant.shape[0]} rows for {n} designs")
+                raise InvalidValue(f"p_plant has {p_plant.shape[0]} rows for {n} designs")
         self.check_memory(n, experiment, store_trajectories, allow_large)  # before any work
         prep = self._prepare(experiment, np.ascontiguousarray(p_plant))
         s0 = prep["s0"] if prep["rows"] == n else np.repeat(prep["s0"], n, axis=0)
         inputs = dict(prep["inputs"], gains=gain_array)
         if p_ctrl is not None:
             if experiment.controller == "zn":
-                raise OscarmError("p_ctrl per design is for the CCTC/ACCTC controller")
+                raise InvalidValue("p_ctrl per design is for the CCTC/ACCTC controller")
             p_ctrl = np.ascontiguousarray(_parameter_rows(p_ctrl, "p_ctrl"))
             if p_ctrl.ndim != 2 or p_ctrl.shape[1] != len(names) or p_ctrl.shape[0] not in (1, n):
-                raise OscarmError(f"p_ctrl must have shape (1 or {n}, {len(names)})")
+                raise InvalidValue(f"p_ctrl must have shape (1 or {n}, {len(names)})")
             _check_finite(p_ctrl, "p_ctrl", names)
             self._check_parameters(p_ctrl, "p_ctrl")
             inputs["p_ctrl"] = p_ctrl if p_ctrl.shape[0] > 1 else p_ctrl[0]
@@ -1266,25 +1266,25 @@ class ClosedLoop:
             a = np.ascontiguousarray(inputs[name], dtype=float)
             size = self.layouts[name].size
             if name != "exc" and a.shape[-1] != size:
-                raise OscarmError(f"closed loop input {name} must have {size} columns, got {a.shape}")
+                raise InvalidValue(f"closed loop input {name} must have {size} columns, got {a.shape}")
             if name == "exc":
                 # The excitation at every RK4 stage time i dt/2 (oscarm.runtime.excitation): each
                 # sample advances 2 T/dt stage times, its sub-steps read 3 of them each.
                 if size:
                     times = 2 * n_samples * experiment.substeps + 1 + SPARE_ROWS
                     if a.shape != (times, size // 3):
-                        raise OscarmError(f"the excitation stream must have shape ({times}, {size // 3}), got {a.shape}")
+                        raise InvalidValue(f"the excitation stream must have shape ({times}, {size // 3}), got {a.shape}")
                     s_sample[j] = 2 * experiment.substeps * (size // 3)
                 keep.append(a)
                 ptrs[j] = a.ctypes.data
                 continue
             if a.ndim == 2 and name == "w":
                 if a.shape[0] not in (1, n_samples + 1):
-                    raise OscarmError("measurement noise must have one row per sample")
+                    raise InvalidValue("measurement noise must have one row per sample")
                 s_sample[j] = size if a.shape[0] > 1 else 0
             elif a.ndim == 2:
                 if a.shape[0] != n:
-                    raise OscarmError(f"closed loop input {name} has {a.shape[0]} rows for {n} designs")
+                    raise InvalidValue(f"closed loop input {name} has {a.shape[0]} rows for {n} designs")
                 s_design[j] = size
             keep.append(a)
             ptrs[j] = a.ctypes.data
@@ -1381,7 +1381,7 @@ class BoundLoop:
             p_plant = None  # compiled in
         self.p_plant = loop.default_parameters if p_plant is None else freeze_array(p_plant, dtype=float)
         if self.p_plant.shape != (len(loop.parameter_names),):
-            raise OscarmError(f"p_plant needs {len(loop.parameter_names)} values ({', '.join(loop.parameter_names)})")
+            raise InvalidValue(f"p_plant needs {len(loop.parameter_names)} values ({', '.join(loop.parameter_names)})")
 
     @property
     def task_axes(self) -> tuple[str, ...]:

@@ -54,7 +54,7 @@ import casadi as ca
 import numpy as np
 
 from oscarm.coordinates import split_task_axes
-from oscarm.errors import OscarmError
+from oscarm.errors import InvalidValue, OscarmError
 from oscarm.experiment import Experiment, zn_settings
 from oscarm.manifest import (
     CFG,
@@ -89,7 +89,7 @@ def reference(kind: str, t, H0, step, move_time, radius, period, plane: tuple[in
     if kind == "circle":
         a, b = plane
         if m < 2 or a == b:
-            raise OscarmError("the circle reference needs two task axes")
+            raise InvalidValue("the circle reference needs two task axes")
         w = 2 * np.pi / period
         c, sn = ca.cos(w * t), ca.sin(w * t)
 
@@ -98,7 +98,7 @@ def reference(kind: str, t, H0, step, move_time, radius, period, plane: tuple[in
 
         centre = H0 - rows(radius, 0)
         return (centre + radius * rows(c, sn), radius * w * rows(-sn, c), -radius * w**2 * rows(c, sn))
-    raise OscarmError(f"unknown reference {kind!r}")
+    raise InvalidValue(f"unknown reference {kind!r}")
 
 
 def skew(w):
@@ -151,7 +151,7 @@ def pseudo_inverse(kind: str, J, M, damping, threshold):
     if kind == "dynamic":
         Minv_Jt = spd_solve(M, J.T)
         return ca.mtimes(Minv_Jt, spd_solve(ca.mtimes(J, Minv_Jt), ca.DM.eye(m)))
-    raise OscarmError(f"unknown pseudo-inverse {kind!r}")
+    raise InvalidValue(f"unknown pseudo-inverse {kind!r}")
 
 
 def base_coordinates(description) -> tuple[int, ...]:
@@ -671,7 +671,7 @@ def write_loop_sources(symbolic, experiment: Experiment, folder, *, reference_pa
     controller_functions = None
     if experiment.estimate != "model":
         if not symbolic.parametric:
-            raise OscarmError("the paper's printed model is an estimate for the parametric kernel of the default model")
+            raise InvalidValue("the paper's printed model is an estimate for the parametric kernel of the default model")
         from oscarm.symbolic.paper_estimate import paper_functions
 
         controller_functions = paper_functions(symbolic, corrected=experiment.estimate == "paper-corrected")

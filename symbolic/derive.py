@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from oscarm.errors import OscarmError
+from oscarm.errors import InvalidValue, OscarmError
 from oscarm.symbolic import _bridge
 from oscarm.urdf.description import ModelDescription, expand_xacro
 
@@ -141,7 +141,7 @@ def derive_field_map(description: ModelDescription) -> FieldMap:
         params = pset.with_values(dict(zip(names, values)))
         probe = ModelDescription(params, expand_xacro(params))
         if probe.structure != structure:
-            raise OscarmError(f"{pset.xacro}: the joint tree changes with the parameter values")
+            raise InvalidValue(f"{pset.xacro}: the joint tree changes with the parameter values")
         return probe.fields()
 
     A = np.zeros((f0.size, p0.size))

@@ -24,7 +24,7 @@ import pytest
 
 pytest.importorskip("distributed")
 
-from oscarm.errors import OscarmError  # noqa: E402
+from oscarm.errors import FileProblem, OscarmError  # noqa: E402
 from oscarm.experiment import Experiment  # noqa: E402
 from oscarm.manifest import FOLDER_NAME, build_key_id, manifest_sha256, read_manifest  # noqa: E402
 from oscarm.runtime.build import build_source, check_source, pack_source  # noqa: E402
@@ -252,10 +252,10 @@ def test_a_kernel_source_from_another_version_or_altered_is_refused(sim, tmp_pat
     with pytest.raises(OscarmError, match=r"\(code 0000000000000000\), this is oscarm"):  # the same version, other code
         check_source(replace(source, code="0" * 16))
     altered = {**source.files, "oscarm_model.c": source.files["oscarm_model.c"].replace(b"double", b"float ", 1)}
-    with pytest.raises(OscarmError, match="oscarm_model.c does not match its checksum"):
+    with pytest.raises(FileProblem, match="oscarm_model.c does not match its checksum"):
         build_source(replace(source, files=altered), tmp_path)
     edited = dict(source.manifest, hash="0" * 16)
-    with pytest.raises(OscarmError, match="not sealed"):
+    with pytest.raises(FileProblem, match="not sealed"):
         build_source(replace(source, manifest=edited), tmp_path)
     resealed = dict(source.manifest, source_hash="0" * 16)
     resealed["manifest_sha256"] = manifest_sha256(resealed)  # sealed again by hand: the source_hash still disagrees

@@ -11,7 +11,7 @@ import pinocchio as pin
 import pytest
 
 import oscarm
-from oscarm import OscarmError
+from oscarm import FileProblem, OscarmError
 from oscarm.cli import main
 from oscarm.generation import generate
 from oscarm.runtime import load
@@ -144,7 +144,7 @@ def test_corrupt_folder_is_an_error_until_forced(tmp_path, victim, capsys):
     root = tmp_path / "gen"
     built = generate(load_description(), root=root)
     _corrupt(built.folder, victim)
-    with pytest.raises(OscarmError, match="corrupt.*--force"):
+    with pytest.raises(FileProblem, match="corrupt.*--force"):
         generate(load_description(), root=root)
     with pytest.raises(OscarmError, match="corrupt"):
         load(built.folder)
@@ -158,7 +158,7 @@ def test_missing_manifest_is_corrupt(tmp_path):
     root = tmp_path / "gen"
     built = generate(load_description(), root=root)
     (built.folder / "manifest.json").unlink()
-    with pytest.raises(OscarmError, match="no manifest.json"):
+    with pytest.raises(FileProblem, match="no manifest.json"):
         generate(load_description(), root=root)
 
 

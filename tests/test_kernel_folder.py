@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 from test_bad_input import assert_one_line_error, run_cli
 
-from oscarm import OscarmError
+from oscarm import FileProblem, InvalidValue, OscarmError
 from oscarm.cli import main
 from oscarm.experiment import Experiment, Gains
 from oscarm.manifest import LIBRARY, MANIFEST, loop_layouts
@@ -116,7 +116,7 @@ def test_a_folder_without_its_library_is_built_from_its_sources_alone(simulator,
     folder = tmp_path / simulator.loop.folder.name
     shutil.copytree(simulator.loop.folder, folder)
     (folder / LIBRARY).unlink()
-    with pytest.raises(OscarmError, match=f"{LIBRARY} is missing"):
+    with pytest.raises(FileProblem, match=f"{LIBRARY} is missing"):
         load_closed_loop(folder)
     script = """
     from oscarm.runtime.build import compile_folder
@@ -165,7 +165,7 @@ def test_a_cpu_without_the_build_features_is_refused_in_one_line(simulator, tmp_
 
 
 def test_another_structure_is_refused_by_name(simulator):
-    with pytest.raises(OscarmError, match=r"mode = 'continuous' \(kernel: 'sampled'\)"):
+    with pytest.raises(InvalidValue, match=r"mode = 'continuous' \(kernel: 'sampled'\)"):
         simulator.loop.run(GAINS, replace(EXPERIMENT, mode="continuous", delay=False, noise_std=0.0, quantization=0.0))
     with pytest.raises(OscarmError, match=r"another experiment structure: .*delay = False \(kernel: True\)"):
         simulator.loop.run(GAINS)  # the default Experiment has no delay
@@ -180,7 +180,7 @@ def test_an_old_argument_struct_is_refused(simulator, monkeypatch):
         _fields_ = simulation.LoopArgs._fields_[:-1]
 
     monkeypatch.setattr(simulation, "LoopArgs", Shorter)
-    with pytest.raises(OscarmError, match="argument struct"):
+    with pytest.raises(FileProblem, match="argument struct"):
         load_closed_loop(simulator.loop.folder)
 
 
@@ -188,7 +188,7 @@ def test_a_dynamics_folder_is_not_a_kernel():
     import oscarm
 
     model = oscarm.compile_model()
-    with pytest.raises(OscarmError, match="is not a closed-loop kernel"):
+    with pytest.raises(InvalidValue, match="is not a closed-loop kernel"):
         load_closed_loop(model.folder)
 
 

@@ -201,16 +201,27 @@ def test_clean_removes_only_what_oscarm_wrote(tmp_path):
 @pytest.mark.parametrize("progress, path, horizon", [(False, "fast", 2.0), (True, "fast", 2.0),
                                                      (False, "reference", 0.5)],
                          ids=["quiet", "progress bar", "reference path, under 1024 samples"])
-def test_an_interrupted_batch_stops_within_it_and_leaves_the_loop_sound(progress, path, horizon):
-    """Ctrl-C (a notebook's stop) 0.2 s into a batch of 40,000 designs (tens of millions of
-    design-samples, seconds of work): KeyboardInterrupt says how far it got, short of the whole
-    batch (every driver reads the stop every 1024 samples and before each design), and only once
-    the compiled call has returned, so the next run on the same loop gives a fresh loop's
-    numbers (it crashed when the call outlived its buffers)."""
+def test_an_interrupted_batch_stops_within_it_and_leaves_the_loop_sound(progress, path, horizon, monkeypatch):
+    """Ctrl-C (a notebook's stop) 0.2 s into the compiled call of a batch of 40,000 designs (tens
+    of millions of design-samples, seconds of work): KeyboardInterrupt says how far it got, short
+    of the whole batch (every driver reads the stop every 1024 samples and before each design),
+    and only once the compiled call has returned, so the next run on the same loop gives a fresh
+    loop's numbers (it crashed when the call outlived its buffers)."""
     import threading
 
+    import oscarm.runtime.simulation as simulation
     from oscarm.experiment import Experiment, Gains
     from oscarm.simulation import Simulator
+
+    # Timed from the call's start, not the run's: a loaded machine's Python set-up of 40,000
+    # designs may take longer than 0.2 s, and an interrupt there is Python's own.
+    calling, run_interruptible = threading.Event(), simulation._run_interruptible
+
+    def marked(*args, **kwargs):
+        calling.set()
+        return run_interruptible(*args, **kwargs)
+
+    monkeypatch.setattr(simulation, "_run_interruptible", marked)
 
     experiment = Experiment(horizon=horizon)
     sim = Simulator(experiment, reference_path=path == "reference")
@@ -224,7 +235,12 @@ def test_an_interrupted_batch_stops_within_it_and_leaves_the_loop_sound(progress
             raise KeyboardInterrupt
 
     previous = signal.signal(signal.SIGINT, interrupt)
-    timer = threading.Timer(0.2, lambda: os.kill(os.getpid(), signal.SIGINT))
+    def ctrl_c():
+        calling.wait(60)
+        time.sleep(0.2)
+        os.kill(os.getpid(), signal.SIGINT)
+
+    timer = threading.Thread(target=ctrl_c)
     try:
         armed.set()
         timer.start()
@@ -232,8 +248,8 @@ def test_an_interrupted_batch_stops_within_it_and_leaves_the_loop_sound(progress
             sim.run(batch, store_trajectories=False, progress=progress, path=path)
     finally:
         armed.clear()
-        timer.cancel()
-        timer.join()  # sent or never: a pending handler runs (and ignores it) before the restore
+        calling.set()
+        timer.join()  # sent: a pending handler runs (and ignores it) before the restore
         signal.signal(signal.SIGINT, previous)
     done = int(str(info.value).split("after ")[1].split(" of")[0])
     assert 0 < done < total

@@ -14,7 +14,8 @@ InvalidValue      ValueError             a value out of range, of the wrong shap
 InvalidType       TypeError              a value of the wrong type (a string for a number, ...)
 MissingFile       FileNotFoundError      a file or folder that does not exist
 FileProblem       OSError                a file that cannot be read or written (permissions, a
-                                         folder where a file should be, a full disk)
+                                         folder where a file should be, a full disk), or a
+                                         generated folder or saved result that is corrupt
 InternalError     RuntimeError           a state oscarm should never reach: a bug to report
 ================  =====================  ==========================================================
 """

@@ -167,7 +167,7 @@ def generate_closed_loop(description: ModelDescription, experiment: Experiment, 
         raise InvalidValue("excitation_feedforward is cancelled with the spring and damper (cancel_spring, "
                            "cancel_damper) or enters a passive base's h_p: with neither, the controller would ignore it")
     if variant not in ("parametric", "baked", "auto"):
-        raise OscarmError(f"unknown kernel variant {variant!r} (parametric, baked or auto)")
+        raise InvalidValue(f"unknown kernel variant {variant!r} (parametric, baked or auto)")
     # Said by what a baked kernel refuses (ClosedLoop.require_parametric): why it is baked, from
     # the model alone, since a baked folder serves "baked" and "auto" requests alike.
     because = None if variant == "parametric" else baked_reason(description)

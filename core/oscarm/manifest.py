@@ -29,7 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable
 
-from oscarm.errors import MissingFile, OscarmError
+from oscarm.errors import FileProblem, InternalError, InvalidValue, MissingFile
 
 MANIFEST = "manifest.json"
 #: Version of the manifest's format; a folder of another schema is rebuilt, never guessed at.
@@ -206,40 +206,40 @@ def read_manifest(folder: str | Path, *, verify_files: Iterable[str] | None = No
     try:
         manifest = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
-        raise OscarmError(f"{folder} is corrupt: it has no {MANIFEST}; {hint}") from None
+        raise FileProblem(f"{folder} is corrupt: it has no {MANIFEST}; {hint}") from None
     except (OSError, ValueError) as exc:
-        raise OscarmError(f"{folder} is corrupt: {MANIFEST} does not parse ({exc}); {hint}") from None
+        raise FileProblem(f"{folder} is corrupt: {MANIFEST} does not parse ({exc}); {hint}") from None
     if not isinstance(manifest, dict) or manifest.get("schema") != MANIFEST_SCHEMA:
-        raise OscarmError(f"{folder} is corrupt or from another oscarm: {MANIFEST} has an unknown schema; {hint}")
+        raise FileProblem(f"{folder} is corrupt or from another oscarm: {MANIFEST} has an unknown schema; {hint}")
     if manifest.get("manifest_sha256") != manifest_sha256(manifest):
-        raise OscarmError(f"{folder} is corrupt or was edited: {MANIFEST} does not match its manifest_sha256; {hint}")
+        raise FileProblem(f"{folder} is corrupt or was edited: {MANIFEST} does not match its manifest_sha256; {hint}")
     for key in ("hash", "files", "functions", "joint_names", "parametric", "build", "source_hash", "build_key"):
         if key not in manifest:
-            raise OscarmError(f"{folder} is corrupt: {MANIFEST} lacks {key!r}; {hint}")
+            raise FileProblem(f"{folder} is corrupt: {MANIFEST} lacks {key!r}; {hint}")
     files = manifest["files"]
     unlisted = [n for n in REQUIRED_FILES if not isinstance(files, dict) or not isinstance(files.get(n), str)]
     if unlisted:
-        raise OscarmError(f"{folder} is corrupt or was edited: {MANIFEST} lists no checksum of {unlisted[0]}; {hint}")
+        raise FileProblem(f"{folder} is corrupt or was edited: {MANIFEST} lists no checksum of {unlisted[0]}; {hint}")
     # Files of the folder itself: a listed path elsewhere ("../x") would have it hash any file.
     foreign = [n for n in files if not isinstance(n, str) or Path(n).name != n or n.startswith(".")]
     if foreign:
-        raise OscarmError(f"{folder} is corrupt or was edited: {MANIFEST} lists {foreign[0]!r}, not a file of the "
+        raise FileProblem(f"{folder} is corrupt or was edited: {MANIFEST} lists {foreign[0]!r}, not a file of the "
                           f"folder; {hint}")
     if not isinstance(manifest["build"], dict):
-        raise OscarmError(f"{folder} is corrupt or was edited: {MANIFEST} has no build record; {hint}")
+        raise FileProblem(f"{folder} is corrupt or was edited: {MANIFEST} has no build record; {hint}")
     if manifest["source_hash"] != source_hash(manifest) or manifest["build_key"] != build_key(manifest["build"]):
-        raise OscarmError(f"{folder} is corrupt or was edited: its source_hash or build_key does not match the rest "
+        raise FileProblem(f"{folder} is corrupt or was edited: its source_hash or build_key does not match the rest "
                           f"of {MANIFEST}; {hint}")
     # The folder's own name: <model>-<label>-<hash>, or, built from another machine's sources,
     # <model>-<label>-<source_hash>-<build key id>.
     built = f"{manifest['source_hash']}-{build_key_id(manifest['build_key'])}"
     if not isinstance(manifest["hash"], str) or not folder.name.endswith((f"-{manifest['hash']}", f"-{built}")):
-        raise OscarmError(f"{folder} is corrupt: its manifest belongs to another build; {hint}")
+        raise FileProblem(f"{folder} is corrupt: its manifest belongs to another build; {hint}")
     digest = library_digest(manifest).encode()
     for name in (files if verify_files is None else list(verify_files)):
         file = folder / name
         if files.get(name) is None or not file.is_file():
-            raise OscarmError(f"{folder} is corrupt: {name} is missing; {hint}")
+            raise FileProblem(f"{folder} is corrupt: {name} is missing; {hint}")
         if name in (SOURCE, LIBRARY):
             # Read whole: the same bytes are hashed and searched for the compiled-in digest.
             data = file.read_bytes()
@@ -247,9 +247,9 @@ def read_manifest(folder: str | Path, *, verify_files: Iterable[str] | None = No
         else:
             data, actual = b"", sha256_file(file)
         if actual != files[name]:
-            raise OscarmError(f"{folder} is corrupt: {name} does not match its checksum; {hint}")
+            raise FileProblem(f"{folder} is corrupt: {name} does not match its checksum; {hint}")
         if name in (SOURCE, LIBRARY) and digest not in data:
-            raise OscarmError(f"{folder} is corrupt or was edited: {name} was built from another manifest; {hint}")
+            raise FileProblem(f"{folder} is corrupt or was edited: {name} was built from another manifest; {hint}")
     return manifest
 
 
@@ -270,7 +270,7 @@ class Layout:
         """A layout from (name, size) pairs; sizes of 0 are left out."""
         names = [name for name, _ in blocks]
         if len(set(names)) != len(names):
-            raise OscarmError(f"layout block names repeat: {names}")
+            raise InternalError(f"layout block names repeat: {names}")
         return cls(tuple((str(name), int(size)) for name, size in blocks if size > 0))
 
     @property
@@ -295,7 +295,7 @@ class Layout:
         try:
             return self.slices()[name]
         except KeyError:
-            raise OscarmError(f"no block {name!r} in layout ({', '.join(self.names)})") from None
+            raise InvalidValue(f"no block {name!r} in layout ({', '.join(self.names)})") from None
 
     def to_json(self) -> list[list]:
         """``[[name, size], ...]``, as the manifest stores it."""
@@ -307,7 +307,7 @@ class Layout:
         try:
             return cls(tuple((str(name), int(size)) for name, size in data))
         except (TypeError, ValueError):
-            raise OscarmError(f"a layout in the manifest does not parse ({data!r}); {REBUILD_HINT}") from None
+            raise FileProblem(f"a layout in the manifest does not parse ({data!r}); {REBUILD_HINT}") from None
 
 
 #: The closed-loop step's inputs after the state s and the time t, in the order of the C
