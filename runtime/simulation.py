@@ -60,7 +60,7 @@ from oscarm.manifest import (
 from oscarm.records import FrozenDict, finite_or_none, freeze, freeze_array, same
 from oscarm.runtime.excitation import SPARE_ROWS, BaseGeometry, Excitation, excitation_stream
 from oscarm.runtime.library import CompiledModel, open_library
-from oscarm.stability import LoopStability, check_stability, loop_stability, rk4_stable_dt
+from oscarm.stability import LoopStability, check_stability, loop_stability, rk4_limiting_coordinate, rk4_stable_dt
 
 #: The most bytes of stored trajectories a run may ask for, whatever the machine: 4 GiB.
 TRAJECTORY_CAP = 4 * 1024**3
@@ -814,6 +814,11 @@ class ClosedLoop:
         """The largest RK4 step (s) the plant's springs and dampers allow at pose ``q``
         (:func:`oscarm.stability.rk4_stable_dt`, with the plant's M, K and D; inf without them).
 
+        In continuous mode the controller acts in every RK4 stage, so the springs and dampers
+        of actuated coordinates it cancels (``cancel_spring``, ``cancel_damper``) are not the
+        plant's there; in sampled mode the held effort cancels them only as they were at the
+        sample, and they count.
+
         Parameters
         ----------
         q : ndarray, shape (nq,), optional
@@ -822,15 +827,27 @@ class ClosedLoop:
         p : ndarray, shape (n_parameters,), optional
             The plant's parameters (default: :attr:`default_parameters`).
         experiment : Experiment, optional
-            Whose start (default: the default experiment's).
+            Whose start and mode (default: the default experiment's).
         """
+        return rk4_stable_dt(*self._rk4_plant(q, p, experiment))
+
+    def _rk4_plant(self, q, p, experiment) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(M, K, D) of :meth:`rk4_dt_bound`: the plant's at ``q``, less what the controller
+        cancels in every RK4 stage."""
+        experiment = self.resolve(experiment)
         p = self.default_parameters if p is None else np.asarray(p, dtype=float)
         if q is None:  # the run's own start state (cached for the run that follows)
-            q = self._prepare(self.resolve(experiment), p[None, :])["s0"][0, self.layouts["state"]["q"]]
+            q = self._prepare(experiment, p[None, :])["s0"][0, self.layouts["state"]["q"]]
         q = np.asarray(q, dtype=float)
         M = _reference_call(self.model, "M", q[None, :], p).reshape(self.nq, self.nq)
-        K, D = (_reference_call(self.model, name, p).reshape(self.nq, self.nq) for name in ("K", "D"))
-        return rk4_stable_dt(M, K, D)
+        K, D = (_reference_call(self.model, name, p).reshape(self.nq, self.nq).copy() for name in ("K", "D"))
+        if experiment.mode == "continuous":
+            actuated = [i for i, j in enumerate(self.joint_names) if j not in self.passive_joints]
+            if experiment.cancel_spring:
+                K[actuated] = 0.0
+            if experiment.cancel_damper:
+                D[actuated] = 0.0
+        return M, K, D
 
     def _singular_values(self, q: np.ndarray, p: np.ndarray) -> np.ndarray:
         """Singular values (descending) at each row of q of the Jacobian the controller inverts: J,
@@ -1148,28 +1165,33 @@ class ClosedLoop:
                              diverged: np.ndarray) -> None:
         """The RK4 part of :meth:`_explain_divergence`: where dt is beyond the step the plant's
         springs and dampers allow at the diverged designs' start state (:meth:`rk4_dt_bound`),
-        a step to rerun at. A possible cause only: a controller that cancels the damper in every
-        RK4 stage (continuous mode, ``cancel_damper``) removes the mode from the closed loop, and
-        held efforts (sampled mode) cancel it at the sample, which holds it on some plants (an
-        xArm7 at 1 ms) and not on others (the 2R with a damped elbow)."""
+        a step to rerun at, and the joint that moves most in the limiting mode. A possible cause
+        only: in continuous mode the dampers and springs the controller cancels in every RK4
+        stage are left out of the bound; held efforts (sampled mode) cancel them at the sample,
+        which holds on some plants (an xArm7 at 1 ms) and not on others (the 2R with a damped
+        elbow), so there they count."""
         rows = np.flatnonzero(diverged)
         _, first = np.unique(p_plant[rows % p_plant.shape[0]], axis=0, return_index=True)
         q = self.layouts["state"]["q"]
         # A few distinct plants suffice: one M per plant, not per design (a Monte Carlo batch).
+        plants = [self._rk4_plant(s0[rows[i], q], p_plant[rows[i] % p_plant.shape[0]], experiment)
+                  for i in np.sort(first)[:RK4_HINT_PLANTS]]
         try:
-            bound = min(self.rk4_dt_bound(q=s0[rows[i], q], p=p_plant[rows[i] % p_plant.shape[0]])
-                        for i in np.sort(first)[:RK4_HINT_PLANTS])
+            bounds = [rk4_stable_dt(*plant) for plant in plants]
         except np.linalg.LinAlgError:  # M singular at that pose: no bound to speak of; the result stands
             return
+        bound = min(bounds)
         if experiment.dt > bound:
+            joint = self.joint_names[rk4_limiting_coordinate(*plants[int(np.argmin(bounds))])]
             # A step the experiment accepts: T an integer multiple of it, 10 % inside the bound.
             k = int(np.ceil(experiment.T / (0.9 * bound)))
             large = (f", with allow_large past {MAX_SUBSTEPS} sub-steps a sample (simulate --allow-large; sweeps and "
                      "tuning take no more), or a shorter T" if k > MAX_SUBSTEPS else "")
             warn(f"dt = {experiment.dt:.3g} s is beyond the {bound:.3g} s RK4 allows for this plant's fastest spring or "
-                 f"damper mode (M, K, D at the start pose), a possible cause of the divergence: rerun with "
-                 f"dt = T/{k} = {experiment.T / k:.12g} s (--dt on simulate, dt in an experiment file's [experiment])"
-                 f"{large} to tell, or with less joint damping")
+                 f"damper mode, mostly {joint}'s (M, K, D at the start pose), a possible cause of the divergence: rerun "
+                 f"with dt = T/{k} = {experiment.T / k:.12g} s (--dt on simulate, dt in an experiment file's "
+                 f"[experiment]){large} to tell, or with less damping on {joint} (a [dampers] entry for it replaces "
+                 "the URDF's)")
 
     def require_parametric(self, what: str) -> None:
         """Refuse, in one line naming why the kernel is baked, what needs the parameters as a

@@ -3,6 +3,9 @@ against the exact zero-order-hold discretisation and against the simulated kerne
 
 from __future__ import annotations
 
+import warnings
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy.signal import cont2discrete
@@ -89,6 +92,44 @@ def test_kd_2500_at_1_ms_passes_routh_and_fails_jury():
     assert not stability.stable.any()
     np.testing.assert_allclose(stability.radius, 1.5, rtol=1e-4)
     assert loop_stability(Experiment(mode="continuous"), Gains.of(40.0, 2500.0, 0.0), 2).stable.all()
+
+
+def test_kd_5000_at_1_ms_passes_routh_and_fails_rk4_in_continuous_mode():
+    """The continuous loop is simulated by RK4 steps of dt: the fast pole of s^2 + 5000 s + 40
+    (closed form -2500 - sqrt(2500^2 - 40)) times dt = 1 ms is -5.0, past RK4's -2.785, and one
+    step multiplies its mode by R(-5.0) = 13.7 (R(z) = 1 + z + z^2/2 + z^3/6 + z^4/24 written
+    out here); at dt = 0.5 ms it is -2.5 and R = 0.65, and the slow pole's R (just below 1) is
+    the largest."""
+    poles = -2500.0 + np.array([-1.0, 1.0]) * np.sqrt(2500.0**2 - 40.0)
+    for dt, stable in ((1e-3, False), (5e-4, True)):
+        z = poles * dt
+        R = np.abs(1 + z + z**2 / 2 + z**3 / 6 + z**4 / 24).max()
+        verdict = loop_stability(Experiment(mode="continuous", dt=dt), Gains.of(40.0, 5000.0, 0.0), 2)
+        assert bool(routh_stable(40.0, 5000.0, 0.0)) and verdict.stable.all() == stable and verdict.stable.any() == stable
+        np.testing.assert_allclose(verdict.rk4_growth, R, rtol=1e-9)
+    assert loop_stability(Experiment(), Gains.of(40.0, 5000.0, 0.0), 2).rk4_growth is None  # sampled: Jury's
+
+
+def test_the_rk4_growth_is_the_simulated_growth_in_continuous_mode():
+    """The 2R in continuous exact CCTC, Kd = 5000 at dt = 1 ms: refused by name before the run;
+    run anyway, |e| grows by the predicted factor per step while the fast mode dominates and the
+    error is small, and the run diverges; at dt = 0.5 ms the same gains track."""
+    from oscarm.simulation import Simulator
+
+    gains = Gains.of(40.0, 5000.0, 0.0)
+    sim = Simulator(Experiment(mode="continuous", horizon=0.05, step=(1e-9, 0.0)))
+    growth = sim.stability(gains).rk4_growth[0, 0]
+    with pytest.raises(InvalidValue, match=r"design 0 axis x: the continuous loop's fastest pole is beyond RK4's step "
+                                           r"at dt = 1 ms: one step multiplies its mode by 13\.7.* \(Routh passes\)"):
+        sim.run(gains)
+    run = sim.run(gains, allow_unstable=True)
+    assert run.metrics["diverged"][0]
+    e = np.abs(run.e[0, :, 0])
+    window = np.flatnonzero((e[:-1] > 1e-7) & (e[1:] < 1e-3))
+    assert window.size >= 2
+    np.testing.assert_allclose(e[window + 1] / e[window], growth, rtol=1e-2)
+    halved = Simulator(Experiment(mode="continuous", horizon=0.05, step=(1e-9, 0.0), dt=5e-4)).run(gains)
+    assert not halved.metrics["diverged"][0]
 
 
 @pytest.mark.parametrize("kd, diverges", [(1500.0, False), (2500.0, True)])
@@ -215,6 +256,13 @@ def test_rk4_stable_dt_against_closed_forms_and_rk4_itself():
     bound = rk4_stable_dt(M, K, D)
     assert _rk4_growth(M, K, D, 0.99 * bound) < 10.0
     assert _rk4_growth(M, K, D, 1.01 * bound) > 1e3
+    # The joint to soften: the one the limiting mode moves (the light second one's damper here,
+    # the heavy first one's spring once that is stiff enough to be faster).
+    from oscarm.stability import rk4_limiting_coordinate
+
+    assert rk4_limiting_coordinate(M, K, D) == 1
+    assert rk4_limiting_coordinate(np.diag([3.0, 0.05]), np.diag([8e8, 0.0]), D) == 0
+    assert rk4_limiting_coordinate(np.eye(2), np.zeros((2, 2)), np.zeros((2, 2))) is None
 
 
 def _damped_elbow(text):
@@ -235,6 +283,7 @@ def test_a_run_diverging_for_rk4_says_which_dt_the_plant_allows(tmp_path, capsys
 
     assert code == 0 and json.loads(out)["diverged"]
     assert err.count("\n") == 1 and "oscarm: warning: dt = 0.001 s is beyond the 0.000115 s RK4 allows" in err
+    assert "mostly theta2's" in err and "less damping on theta2 (a [dampers] entry for it replaces the URDF's)" in err
     # The step it names is one the experiment accepts (T a multiple of it), and the run tracks there.
     import re
 
@@ -257,6 +306,17 @@ def test_a_run_diverging_for_rk4_says_which_dt_the_plant_allows(tmp_path, capsys
         assert sim.run(Gains.of(40, 10, 0, m=2)).metrics["diverged"].all()
     code, out, err = run_cli(["tune", "--params", str(params), "--axis", "x"], capsys)
     assert "oscarm: warning: dt = 0.001 s is beyond the 0.000115 s RK4 allows" in err
+    # In continuous mode the controller cancels the elbow's damper in every RK4 stage: the bound
+    # leaves it out, and the run at 1 ms tracks without a word; left to the plant, it counts.
+    continuous = Experiment(mode="continuous", horizon=0.5)
+    assert sim.loop.rk4_dt_bound(experiment=continuous) == np.inf
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", OscarmWarning)
+        assert not Simulator(continuous, params=str(params)).run().metrics["diverged"].any()
+    left = replace(continuous, cancel_damper=False)
+    assert sim.loop.rk4_dt_bound(experiment=left) == pytest.approx(1.15e-4, rel=0.01)
+    with pytest.warns(OscarmWarning, match=r"dt = 0.001 s is beyond the 0.000115 s RK4 allows .* mostly theta2's"):
+        assert Simulator(left, params=str(params)).run().metrics["diverged"].all()
 
 
 @pytest.mark.slow

@@ -65,14 +65,27 @@ def test_urdf_damping_enters_D(tmp_path):
         np.testing.assert_array_equal(D, np.diag([2.0, 0.3, 0.0]))  # Cb = 2 on the base, the URDF's 0.3 on theta1
 
 
-@pytest.mark.parametrize("dynamics, dampers, fragment", [
-    ('<dynamics damping="0.0" friction="0.2"/>', "", "joint 'theta1' has URDF friction 0.2: oscarm models viscous damping only"),
-    ('<dynamics damping="0.3"/>', '\ntheta1 = "Cb"', "joint 'theta1' has URDF damping 0.3 and a [dampers] entry"),
-])
-def test_friction_and_double_damping_are_refused(dynamics, dampers, fragment, tmp_path, capsys):
-    text = XACRO.read_text().replace(THETA2_LIMIT, THETA2_LIMIT + f"\n    {dynamics}", 1)
-    params = write_model(tmp_path, text, lambda s: s.replace('x_b = "Cb"', 'x_b = "Cb"' + dampers))
-    assert_one_line_error(*run_cli(["generate", "--params", str(params)], capsys), fragment)
+def test_a_dampers_entry_replaces_the_urdf_damping_of_its_joint(tmp_path):
+    """A URDF's damping one cannot edit (a wrist's, which limits RK4's step) is lowered or removed
+    by naming the joint in [dampers]: the parameter's value stands, the URDF's is not added."""
+    text = XACRO.read_text().replace(THETA2_LIMIT, THETA2_LIMIT + '\n    <dynamics damping="0.3"/>', 1)
+
+    def replaced(s):
+        return s.replace('x_b = "Cb"', 'x_b = "Cb"\ntheta1 = "D1"') + (
+            '\n[parameters.D1]\nvalue = 0.05\nunit = "N*m*s/rad"\nkind = "damping"\nsource = "assumption"\n')
+
+    params = write_model(tmp_path, text, replaced)
+    assert load_description(params).joint_damping == {}
+    for parametric in (False, True):
+        D = oscarm.compile_model(params, parametric=parametric).D()
+        np.testing.assert_array_equal(D, np.diag([2.0, 0.05, 0.0]))
+
+
+def test_urdf_friction_is_refused_by_name(tmp_path, capsys):
+    text = XACRO.read_text().replace(THETA2_LIMIT, THETA2_LIMIT + '\n    <dynamics damping="0.0" friction="0.2"/>', 1)
+    params = write_model(tmp_path, text)
+    assert_one_line_error(*run_cli(["generate", "--params", str(params)], capsys),
+                          "joint 'theta1' has URDF friction 0.2: oscarm models viscous damping only")
 
 
 @pytest.mark.filterwarnings("ignore::oscarm.errors.OscarmWarning")

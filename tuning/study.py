@@ -161,7 +161,7 @@ def run_chunk(plan: GridPlan | MonteCarloPlan, simulator: BoundLoop, start: int,
     (``rms_x``, ...: m, s, 1, m), ``base_rms``, ``base_peak`` (m or rad; ``base_rms_<joint>``,
     ``base_peak_<joint>`` for a base of several joints), ``effort_rms_<joint>``
     (N or N m), ``routh_stable``, ``discrete_stable`` (the loop as simulated passes Jury's test
-    when sampled, Routh's when continuous: :mod:`oscarm.stability`), ``diverged``, ``diverged_at``
+    when sampled, Routh's and RK4's at dt when continuous: :mod:`oscarm.stability`), ``diverged``, ``diverged_at``
     (s) and ``diverged_reason``. Metrics are NaN (and ``diverged_at`` NaN, ``diverged_reason``
     "") where either test fails (such designs are not run) or the design diverged.
 

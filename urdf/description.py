@@ -300,10 +300,6 @@ def check_urdf(urdf_xml: str, params: ParameterSet):
             raise InvalidValue(f"{where}: joint {joint.name!r} has URDF friction {friction:g}: oscarm models viscous "
                               'damping only (set urdf_friction = "ignore" in [model] to leave it out, or model it '
                               "as damping)")
-        damping = _number_of(getattr(joint.dynamics, "damping", None))
-        if damping and joint.name in params.dampers:
-            raise InvalidValue(f"{where}: joint {joint.name!r} has URDF damping {damping:g} and a [dampers] entry in "
-                              f"{params.path}: give one")
     for link in robot.robot.links:
         check_inertial(link, where)
     for name in params.base_joints:
@@ -421,9 +417,12 @@ class ModelDescription:
 
     @cached_property
     def joint_damping(self) -> dict[str, float]:
-        """URDF ``<dynamics damping>`` by joint, N s/m or N m s/rad (the nonzero ones): added to D."""
+        """URDF ``<dynamics damping>`` by joint, N s/m or N m s/rad (the nonzero ones): added to D.
+
+        A joint the parameter file's ``[dampers]`` names is left out: its parameter replaces the
+        URDF's value (to lower or remove a URDF's damping one cannot edit, or to vary it)."""
         return {j.name: _number_of(j.dynamics.damping) for j in self.robot.robot.joints
-                if j.dynamics is not None and _number_of(j.dynamics.damping)}
+                if j.dynamics is not None and _number_of(j.dynamics.damping) and j.name not in self.params.dampers}
 
     @cached_property
     def ignored_friction(self) -> dict[str, float]:

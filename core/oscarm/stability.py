@@ -17,7 +17,11 @@ the loop that is simulated:
   the measurement through the first-order filter as the kernel discretises it,
   yf_{k+1} = yf_k + (1 - exp(-T N / Td)) (H_k - yf_k); states (e, e', eps, d), d = Hd - yf.
 * **continuous** mode: Routh on the characteristic polynomial (Eq. 22 for CCTC; the filtered
-  fourth-order polynomial for Ziegler-Nichols, :func:`zn_continuous_matrix`).
+  fourth-order polynomial for Ziegler-Nichols, :func:`zn_continuous_matrix`), and RK4 at the
+  experiment's dt on its poles: the continuous loop is simulated by RK4 steps of dt, which
+  multiply a pole lambda's mode by R(lambda dt) each, so a pole beyond RK4's region diverges
+  in the simulation although Routh passes (Kd = 5000 at dt = 1 ms: lambda dt = -5, past RK4's
+  -2.785 on the real axis).
 
 A sampled loop is stable iff its characteristic polynomial passes the strict Jury conditions
 (:func:`jury_stable`), equivalent to a spectral radius below 1; a continuous one iff the first
@@ -249,11 +253,15 @@ class LoopStability:
         mode, the largest real part of its poles, 1/s (stable iff < 0).
     test : str
         ``"jury"`` or ``"routh"``.
+    rk4_growth : ndarray, shape (n, m), optional
+        Continuous mode: the largest |R(lambda dt)| over the poles, what one RK4 step multiplies
+        the loop's fastest-growing mode by (stable iff < 1 as well as Routh); None when sampled.
     """
 
     stable: np.ndarray
     radius: np.ndarray
     test: str
+    rk4_growth: np.ndarray | None = None
 
     @property
     def designs_stable(self) -> np.ndarray:
@@ -289,11 +297,16 @@ def loop_stability(experiment: Experiment, gains: Gains | None, m: int) -> LoopS
         A = zn_sampled_matrix(ku, tu, N, experiment.T, experiment.delay) if sampled else zn_continuous_matrix(ku, tu, N)
         stable, radius = _decide(A[None], sampled)
         n = 1 if gains is None else gains.n
-        return LoopStability(np.full((n, m), stable[0]), np.full((n, m), radius[0]), test)
+        if sampled:
+            return LoopStability(np.full((n, m), stable[0]), np.full((n, m), radius[0]), test)
+        growth = rk4_growth(np.linalg.eigvals(A)[None], experiment.dt)
+        return LoopStability(np.full((n, m), stable[0] & (growth[0] < 1.0)), np.full((n, m), radius[0]), test,
+                             np.full((n, m), growth[0]))
     gains = gains if gains is not None else Gains.default(m)
     Kp, Kd, Ki = gains.Kp.ravel(), gains.Kd.ravel(), gains.Ki.ravel()
     stable = np.zeros(Kp.size, dtype=bool)
     radius = np.zeros(Kp.size)
+    growth = None if sampled else np.zeros(Kp.size)
     for rows in (np.flatnonzero(Ki == 0), np.flatnonzero(Ki != 0)):  # the integrator's state, or none
         if rows.size == 0:
             continue
@@ -307,8 +320,13 @@ def loop_stability(experiment: Experiment, gains: Gains | None, m: int) -> LoopS
             companion = np.zeros((rows.size, poly.shape[1] - 1, poly.shape[1] - 1))
             companion[:, 0, :] = -poly[:, 1:]
             companion[:, np.arange(1, poly.shape[1] - 1), np.arange(poly.shape[1] - 2)] = 1.0
-            radius[rows] = np.linalg.eigvals(companion).real.max(axis=-1)
-    return LoopStability(stable.reshape(gains.Kp.shape), radius.reshape(gains.Kp.shape), test)
+            poles = np.linalg.eigvals(companion)
+            radius[rows] = poles.real.max(axis=-1)
+            growth[rows] = rk4_growth(poles, experiment.dt)
+            stable[rows] &= growth[rows] < 1.0
+    shape = gains.Kp.shape
+    return LoopStability(stable.reshape(shape), radius.reshape(shape), test,
+                         None if growth is None else growth.reshape(shape))
 
 
 def check_stability(stability: LoopStability, experiment: Experiment, task_axes) -> None:
@@ -329,8 +347,11 @@ def check_stability(stability: LoopStability, experiment: Experiment, task_axes)
     if stability.test == "jury":
         what = (f"the loop sampled at T = {experiment.T * 1e3:g} ms{' with the one-sample delay' if experiment.delay else ''} "
                 f"is unstable (Jury): spectral radius {r:.6g} >= 1")
-    else:
+    elif r >= 0:
         what = f"the continuous loop is unstable (Routh): a pole at real part {r:.6g} 1/s >= 0"
+    else:
+        what = (f"the continuous loop's fastest pole is beyond RK4's step at dt = {experiment.dt * 1e3:g} ms: one step "
+                f"multiplies its mode by {stability.rk4_growth[i, a]:.6g} >= 1 (Routh passes); lower the gains or dt")
     raise InvalidValue(f"{who}: {what}; lower the gains or T (simulate runs it with --allow-unstable, "
                        "the API with allow_unstable=True)")
 
@@ -392,6 +413,43 @@ def _jury_exact(A: np.ndarray) -> bool:
 _RK4 = np.array([1 / 24, 1 / 6, 1 / 2, 1.0, 1.0])
 
 
+def rk4_growth(poles, dt: float) -> np.ndarray:
+    """The largest |R(lambda dt)| over the last axis of ``poles`` (1/s): what one RK4 step of
+    ``dt`` (s) multiplies the fastest-growing of those modes by; < 1 is stable."""
+    return np.abs(np.polyval(_RK4, np.asarray(poles) * dt)).max(axis=-1)
+
+
+def _plant_modes(M, K, D) -> tuple[np.ndarray, np.ndarray]:
+    """Eigenvalues and eigenvectors of the plant's state matrix [[0, I], [-M^-1 K, -M^-1 D]]."""
+    M, K, D = (np.asarray(x, dtype=float) for x in (M, K, D))
+    n = M.shape[0]
+    A = np.block([[np.zeros((n, n)), np.eye(n)], [-np.linalg.solve(M, K), -np.linalg.solve(M, D)]])
+    return np.linalg.eig(A)
+
+
+def _rk4_ray_bound(z: complex) -> float:
+    """The largest h with |R(z h)| <= 1, by bisection on the ray (RK4's region meets each ray of
+    the left half-plane in one segment from 0)."""
+    lo, hi = 0.0, 4.0 / abs(z)  # RK4's region lies within |z h| < 3
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if abs(np.polyval(_RK4, z * mid)) <= 1.0 + 1e-12 else (lo, mid)
+    return lo
+
+
+def rk4_limiting_coordinate(M, K, D) -> int | None:
+    """The coordinate (index into q) that moves most in the plant mode setting
+    :func:`rk4_stable_dt`'s bound (its eigenvector's largest velocity component), or None
+    where no mode is faster than zero: the joint whose spring or damper to soften."""
+    lam, vectors = _plant_modes(M, K, D)
+    keep = np.flatnonzero(np.abs(lam) > 1e-9 * max(1.0, float(np.abs(lam).max())))
+    if keep.size == 0:
+        return None
+    fastest = keep[int(np.argmin([_rk4_ray_bound(lam[i]) for i in keep]))]
+    n = len(lam) // 2
+    return int(np.argmax(np.abs(vectors[n:, fastest])))
+
+
 def rk4_stable_dt(M, K, D) -> float:
     """The largest RK4 step for which the free linear plant M q'' + D q' + K q = 0 is stable.
 
@@ -417,21 +475,12 @@ def rk4_stable_dt(M, K, D) -> float:
     float
         Seconds; inf where no mode is faster than zero (no springs or dampers).
     """
-    M, K, D = (np.asarray(x, dtype=float) for x in (M, K, D))
-    n = M.shape[0]
-    A = np.block([[np.zeros((n, n)), np.eye(n)], [-np.linalg.solve(M, K), -np.linalg.solve(M, D)]])
-    lam = np.linalg.eigvals(A)
+    lam, _ = _plant_modes(M, K, D)
     lam = lam[np.abs(lam) > 1e-9 * max(1.0, float(np.abs(lam).max()))]
-    bound = np.inf
-    for z in lam:
-        lo, hi = 0.0, 4.0 / abs(z)  # RK4's region lies within |z h| < 3
-        for _ in range(60):
-            mid = 0.5 * (lo + hi)
-            lo, hi = (mid, hi) if abs(np.polyval(_RK4, z * mid)) <= 1.0 + 1e-12 else (lo, mid)
-        bound = min(bound, lo)
-    return float(bound)
+    return float(min((_rk4_ray_bound(z) for z in lam), default=np.inf))
 
 
 __all__ = ["LoopStability", "cctc_continuous_polynomial", "cctc_sampled_matrix", "characteristic_polynomial",
-           "check_stability", "jury_stable", "loop_stability", "rk4_stable_dt", "routh_hurwitz_stable",
+           "check_stability", "jury_stable", "loop_stability", "rk4_growth", "rk4_limiting_coordinate", "rk4_stable_dt",
+           "routh_hurwitz_stable",
            "zn_continuous_matrix", "zn_sampled_matrix"]
