@@ -21,6 +21,7 @@ from oscarm.urdf import load_description, load_parameters
 
 FIXTURES = Path(__file__).parent / "fixtures"
 HEAVE_PITCH = FIXTURES / "heave_pitch_2r.toml"
+PACKAGE_PARAMS = Path(__file__).parent.parent / "urdf" / "params"
 
 
 def test_a_two_joint_base_is_read_from_the_base_table():
@@ -29,6 +30,26 @@ def test_a_two_joint_base_is_read_from_the_base_table():
     assert params.base_actuated == (False, False) and params.base_excited == "heave"
     default = load_parameters()
     assert default.base_joints == ("x_b",) and default.base_actuated == (True,) and default.base_excited == "x_b"
+
+
+def test_a_base_named_on_the_command_line_keeps_the_files_actuation():
+    """--base-joint on a deck whose [base] is passive: a joint the file names keeps its flag (and
+    its excitation); one it leaves out becomes an arm joint, actuated, which is warned by name."""
+    from oscarm.errors import OscarmWarning
+
+    deck = load_parameters(PACKAGE_PARAMS / "panda_on_deck.toml")
+    assert deck.base_actuated == (False, False, False) and deck.base_excited == "heave"
+    with pytest.warns(OscarmWarning, match=r"leaves out roll, passive in .*panda_on_deck.toml's \[base\]: it becomes an "
+                                           r"actuated arm joint"):
+        kept = deck.with_base_joints(["pitch", "heave"])
+    assert kept.base_joints == ("pitch", "heave") and kept.base_actuated == (False, False) and kept.base_excited == "heave"
+    default = load_parameters(PACKAGE_PARAMS / "default.toml")
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", OscarmWarning)  # nothing passive is left out: no word
+        moved = default.with_base_joints(["theta1"])
+    assert moved.base_actuated == (True,) and moved.base_excited == "theta1"
 
 
 @pytest.mark.slow

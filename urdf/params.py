@@ -19,7 +19,7 @@ import numpy as np
 
 import oscarm.checks as checks
 from oscarm.coordinates import TASK_AXES
-from oscarm.errors import InvalidType, InvalidValue
+from oscarm.errors import InvalidType, InvalidValue, warn
 
 PACKAGE_DIR = Path(__file__).resolve().parent
 DEFAULT_PARAMS = PACKAGE_DIR / "params" / "default.toml"
@@ -156,9 +156,21 @@ class ParameterSet:
         return self.base_joints[0]
 
     def with_base_joints(self, joints) -> "ParameterSet":
-        """A copy whose base is ``joints`` (all actuated, the first excited): ``--base-joint A,B``."""
+        """A copy whose base is ``joints``: ``--base-joint A,B``. A joint the file's ``[base]``
+        has keeps its ``actuated`` flag, a new one is actuated; the file's excited joint stays
+        excited if kept, else the first is. A passive joint of the file's base left out of
+        ``joints`` becomes an actuated arm joint, which is said (an ``OscarmWarning``)."""
         joints = tuple(joints)
-        return replace(self, base_joints=joints, base_actuated=(True,) * len(joints), base_excited=joints[0])
+        actuated = dict(zip(self.base_joints, self.base_actuated))
+        dropped = [j for j in self.base_joints if j not in joints and not actuated[j]]
+        if dropped:
+            warn(f"the base named ({', '.join(joints)}) leaves out {', '.join(dropped)}, passive in {self.path}'s "
+                 f"[base]: {'it becomes an actuated arm joint' if len(dropped) == 1 else 'they become actuated arm joints'}"
+                 f" (name {'it' if len(dropped) == 1 else 'them'} in the base to keep {'it' if len(dropped) == 1 else 'them'}"
+                 " passive)")
+        excited = self.base_excited if self.base_excited in joints else joints[0]
+        return replace(self, base_joints=joints, base_actuated=tuple(actuated.get(j, True) for j in joints),
+                       base_excited=excited)
 
     @property
     def names(self) -> tuple[str, ...]:

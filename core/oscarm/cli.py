@@ -781,7 +781,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--set", action="append", metavar="NAME=VALUE", help="override a parameter (repeatable)")
         p.add_argument("--urdf", metavar="FILE", help="your own URDF/xacro in place of the parameter file's")
         p.add_argument("--base-joint", dest="base_joint", metavar="NAME[,NAME...]",
-                       help="the oscillatory base's joint(s), prismatic or revolute, all actuated")
+                       help="the oscillatory base's joint(s), prismatic or revolute (actuated unless the file's [base] says not)")
         p.add_argument("--tip-frame", dest="tip_frame", metavar="NAME", help="name of the end-effector frame (link)")
         output_options(p)
 
