@@ -4,7 +4,7 @@ damping through the null space (the extended study of `oscarm reproduce --extend
     python examples/ship_deck.py [OUT_DIR] [HORIZON_S] [--quick]
 
 Needs example-robot-data (`make test` installs it). The first run builds two closed-loop kernels
-of the 11-coordinate model (about 90 s each); later runs reuse them. ``--quick``: the case
+of the 11-coordinate model (about 10 s each on 2 cores); later runs reuse them. ``--quick``: the case
 without base damping alone (one kernel).
 """
 

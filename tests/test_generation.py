@@ -285,3 +285,20 @@ def test_default_parameters_reflect_the_request():
     assert first.default_parameters[names.index("m2")] == 0.33
     q = np.array([0.0, 0.4, 0.9])
     np.testing.assert_allclose(again.M(q), _pinocchio_M(load_description(None, {"m2": 0.44}), q), rtol=0, atol=1e-12)
+
+
+def test_a_checkout_builds_into_its_own_generated_folder(monkeypatch):
+    """Without OSCARM_GENERATED_DIR a checkout's builds go to its own generated/ (git keeps the
+    folder by its README), not to the user cache that every checkout and wheel shares, whose
+    `oscarm clean` would remove the others' builds."""
+    import subprocess
+
+    from oscarm.runtime.build import generated_root
+
+    repo = Path(__file__).resolve().parent.parent
+    tracked = subprocess.run(["git", "-C", str(repo), "ls-files", "generated"], capture_output=True, text=True)
+    if tracked.returncode != 0:
+        pytest.skip("not a git checkout")
+    assert tracked.stdout.split() == ["generated/README.md"]
+    monkeypatch.delenv("OSCARM_GENERATED_DIR")
+    assert generated_root() == repo / "generated"
