@@ -470,8 +470,11 @@ def static_equilibrium(model: CompiledModel, q: np.ndarray, p: np.ndarray, bases
     q = np.array(q, dtype=float)
     K = _reference_call(model, "K", p)  # one stiffness matrix per parameter row (a baked model: one)
     K_bb = K[:, bases][:, :, bases]
-    if np.any(np.diagonal(K_bb, axis1=1, axis2=2) <= 0):
-        raise InvalidValue("a base joint has no spring (its stiffness is 0): it has no static equilibrium")
+    springless = np.flatnonzero(np.any(np.diagonal(K_bb, axis1=1, axis2=2) <= 0, axis=0))
+    if springless.size:
+        joint = model.joint_names[bases[springless[0]]]
+        raise InvalidValue(f"base joint {joint} has no spring (its stiffness is 0): it has no static equilibrium; "
+                           f"give it a stiffness > 0 in [springs]")
 
     def gravity(q):
         return model.g(q, p=p) if model.parametric else model.g(q)
@@ -777,7 +780,8 @@ class ClosedLoop:
                                   "equilibrium (use initial_base_offset)")
         for joint in named:
             if joint not in self.joint_names:
-                raise InvalidValue(f"the start pose names {joint!r}, which is not a joint ({', '.join(self.joint_names)})")
+                raise InvalidValue(f"the start pose names {joint!r}, which is not a joint{nearest(joint, self.joint_names)} "
+                                   f"({', '.join(self.joint_names)})")
         bounded = np.isfinite(self.lower) & np.isfinite(self.upper)
         span = np.array([np.pi if kind.startswith("R") else 0.5 for kind in self.joint_types])
         lo = np.where(bounded, self.lower, -span)

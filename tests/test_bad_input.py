@@ -152,6 +152,17 @@ def test_spring_on_unknown_joint(tmp_path, capsys):
     assert_one_line_error(*run_cli(["generate", "--params", str(params)], capsys), "[springs] names 'slider'")
 
 
+def test_a_misspelt_initial_joint_in_the_parameter_file_is_named_with_the_nearest(tmp_path, capsys):
+    params = write_model(tmp_path, params_edit=lambda s: s.replace("theta1 = 0.785", "theta_1 = 0.785", 1))
+    assert_one_line_error(*run_cli(["simulate", "--params", str(params)], capsys),
+                          "params.toml: [initial] names 'theta_1', which is not a joint (did you mean 'theta1'?)")
+
+
+def test_a_base_without_a_spring_is_named(capsys):
+    assert_one_line_error(*run_cli(["simulate", "--set", "Kb=0"], capsys),
+                          "base joint x_b has no spring (its stiffness is 0)", "give it a stiffness > 0 in [springs]")
+
+
 @pytest.mark.parametrize(
     "args, fragments",
     [

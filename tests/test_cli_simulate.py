@@ -16,7 +16,7 @@ from oscarm.runtime import SimulationResult
 from oscarm.simulation import simulate
 
 KEYS = {"x", "y", "base_rms", "base_peak", "diverged", "diverged_at", "diverged_reason", "variant", "q0", "q0_source",
-        "passive_base_joints"}
+        "passive_base_joints", "effort_rms"}
 AXIS_KEYS = {"rms", "settling_time", "overshoot", "steady_state_error"}
 
 
@@ -29,6 +29,7 @@ def test_simulate_json_equals_the_api(capsys):
     for axis in ("x", "y"):
         assert data[axis] == api[axis]
     assert data["base_rms"] == api["base_rms"] and data["diverged"] is False and data["diverged_at"] is None
+    assert data["effort_rms"] == api["effort_rms"] and set(data["effort_rms"]) == {"x_b", "theta1", "theta2"}
 
 
 def test_simulate_realism_flags_equal_the_api(capsys):

@@ -169,6 +169,16 @@ def test_a_multi_joint_base_study_and_the_cli(tmp_path, capsys):
     table = read_study(montecarlo(6, 0.1, 0, simulator=sim, out=tmp_path / "mc").out)
     assert {"base_rms_heave", "base_rms_pitch", "base_peak_heave", "base_peak_pitch"} <= set(table.column_names)
     assert "base_rms" not in table.column_names
+    # Each column's unit in the parts' metadata, by its joint's or axis' kind; the versions and build beside.
+    import pyarrow.parquet as pq
+
+    metadata = json.loads(pq.read_schema(next((tmp_path / "mc").glob("part-*.parquet"))).metadata[b"oscarm"])
+    units = metadata["units"]
+    assert (units["base_rms_heave"], units["base_rms_pitch"], units["effort_rms_heave"], units["effort_rms_pitch"]) == \
+        ("m", "rad", "N", "N m")
+    assert (units["rms_x"], units["Kp_x"], units["Ki_y"], units["settling_time_y"]) == ("m", "1/s^2", "1/s^3", "s")
+    assert {c for c in table.column_names if c.startswith(("rms_", "base_", "effort_"))} <= set(units)
+    assert metadata["provenance"]["build"] == sim.loop.build_record and metadata["provenance"]["python"]
     code, out, err = run_cli(["simulate", "--params", str(HEAVE_PITCH), "--horizon", "0.2",
                               "--initial-base-offset", "0.004,0.01", "--json"], capsys)
     assert code == 0, err

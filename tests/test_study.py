@@ -116,6 +116,7 @@ def test_the_grid_verb_writes_every_row_as_run_chunk_computes_it(sim, tmp_path, 
             np.testing.assert_array_equal(rows[name], column, err_msg=name)  # NaN stored as null, read back as NaN
     best = int(np.nanargmin(expected["rms_x"]))
     assert summary["best"]["design"] == best and summary["best"]["rms"] == expected["rms_x"][best]
+    assert summary["best"]["rms_unit"] == "m"
 
 
 def test_resume_computes_only_the_missing_parts_and_force_only_removes_the_studys_files(tmp_path, capsys):
@@ -141,7 +142,8 @@ def test_resume_computes_only_the_missing_parts_and_force_only_removes_the_study
     for name in before:
         np.testing.assert_array_equal(after[name], before[name], err_msg=name)
     rechunked = [a if a != "7" else "5" for a in GRID]  # other part boundaries would overlap these
-    assert_one_line_error(*run_cli([*rechunked, "--out", str(out), "--resume"], capsys), "holds another study")
+    assert_one_line_error(*run_cli([*rechunked, "--out", str(out), "--resume"], capsys),
+                          "holds another study (_study.json differs: chunk = 7 there, 5 here)")
     other = [a if a != "0:400:3" else "0:300:3" for a in GRID]
     assert_one_line_error(*run_cli([*other, "--out", str(out), "--resume"], capsys), "holds another study")
     (out / "mine.txt").write_text("not the study's")
@@ -243,3 +245,17 @@ def test_bad_api_study_input_is_refused_before_the_folder_is_touched(sim, tmp_pa
     with pytest.raises(InvalidValue, match="gains has 3 values per gain, the model 2 task axes"):
         montecarlo(10, 0.1, 0, simulator=sim, gains=Gains.of(40.0, 10.0, 0.0, m=3), out=out)
     assert not out.exists()
+
+
+def test_a_rotational_axis_column_is_in_rad():
+    """The Parquet units follow each column's axis or joint: rad for rx and a revolute joint's
+    angle, N m for its effort; m and N for a prismatic one's."""
+    from types import SimpleNamespace
+
+    from oscarm.tuning.study import column_units
+
+    loop = SimpleNamespace(task_axes=("x", "rx"), joint_names=("slider", "j1"), joint_types=("PZ", "RX"),
+                           base_joints=("slider",))
+    units = column_units(loop)
+    assert (units["rms_rx"], units["steady_state_error_rx"], units["rms_x"]) == ("rad", "rad", "m")
+    assert (units["base_rms"], units["effort_rms_j1"], units["effort_rms_slider"]) == ("m", "N m", "N")

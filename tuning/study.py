@@ -19,6 +19,7 @@ from __future__ import annotations
 import fcntl
 import json
 import os
+import platform
 import sys
 import time
 from contextlib import contextmanager
@@ -30,6 +31,7 @@ from typing import Mapping
 import numpy as np
 
 import oscarm.checks as checks
+from oscarm.coordinates import axis_unit
 from oscarm.errors import FileProblem, InvalidType, InvalidValue, file_problem
 from oscarm.experiment import DEFAULT_GAINS, Gains, routh_stable
 from oscarm.records import config_value, jsonable
@@ -247,9 +249,31 @@ def concatenate(chunks: list[Mapping[str, np.ndarray]]) -> dict[str, np.ndarray]
 
 #: The study's description beside its parts.
 STUDY_FILE = "_study.json"
-#: Units of the columns, by column-name prefix (recorded in every part's schema metadata).
-UNITS = {"Kp": "1/s^2", "Kd": "1/s", "Ki": "1/s^3", "f": "1", "rms": "m", "settling_time": "s", "overshoot": "1",
-         "steady_state_error": "m", "base_rms": "m or rad", "base_peak": "m or rad", "effort_rms": "N or N m", "diverged_at": "s"}
+#: The gains' units (columns ``Kp_<axis>``, ...); every column's: :func:`column_units`.
+GAIN_UNITS = {"Kp": "1/s^2", "Kd": "1/s", "Ki": "1/s^3"}
+
+
+def column_units(loop) -> dict[str, str]:
+    """The unit of every column a study of ``loop`` (a ClosedLoop) writes that has one, by
+    column name: ``rms_rx`` in rad, ``rms_x`` in m, ``base_rms_pitch`` in rad, ``effort_rms_x_b``
+    in N, ``Kp_x`` in 1/s^2, ... (Parquet's ``oscarm`` metadata)."""
+    units = {"diverged_at": "s", "f_<parameter>": "1"}  # a Monte Carlo's factors, one column per scaled parameter
+    for axis in loop.task_axes:
+        units.update({f"{g}_{axis}": GAIN_UNITS[g] for g in GAIN_FAMILIES})
+        units.update({f"rms_{axis}": axis_unit(axis), f"settling_time_{axis}": "s", f"overshoot_{axis}": "1",
+                      f"steady_state_error_{axis}": axis_unit(axis)})
+
+    def unit_of(joint: str, rotational: str, linear: str) -> str:
+        return rotational if loop.joint_types[loop.joint_names.index(joint)].startswith("R") else linear
+
+    bases = tuple(loop.base_joints)
+    for name in ("base_rms", "base_peak"):
+        if len(bases) == 1:
+            units[name] = unit_of(bases[0], "rad", "m")
+        else:
+            units.update({f"{name}_{joint}": unit_of(joint, "rad", "m") for joint in bases})
+    units.update({f"effort_rms_{joint}": unit_of(joint, "N m", "N") for joint in loop.joint_names})
+    return units
 
 
 def part_name(start: int) -> str:
@@ -268,7 +292,9 @@ class StudyResult:
     designs, chunks, diverged : int
         Rows, parts, and the rows that diverged.
     best : mapping or None
-        A grid's design of least mean RMS over its axes (its ``design``, gains and ``rms``, m).
+        A grid's design of least mean RMS over its axes: its ``design``, gains, ``rms`` and
+        ``rms_unit`` (m, rad, or "m and rad mixed" for a grid over position and rotational axes,
+        whose mean weighs a metre like a radian).
     seconds : float
         Wall time of this run (the chunks it computed).
     provenance : mapping
@@ -387,7 +413,8 @@ def _prepare_folder(out: Path, record: Mapping, resume: bool, force: bool) -> No
         except (OSError, ValueError):
             raise InvalidValue(f"study folder {out} has no readable {STUDY_FILE}: not a study to resume") from None
         if recorded.get("study") != record["study"]:
-            raise InvalidValue(f"study folder {out} holds another study ({STUDY_FILE} differs): --resume "
+            raise InvalidValue(f"study folder {out} holds another study ({STUDY_FILE} differs: "
+                               f"{_first_difference(recorded.get('study'), record['study'])}): --resume "
                                "(resume=True) continues the same one; use another folder or --force (force=True)")
         before = recorded.get("provenance", {})
         if before.get("kernel") != record["provenance"]["kernel"]:
@@ -399,6 +426,15 @@ def _prepare_folder(out: Path, record: Mapping, resume: bool, force: bool) -> No
     else:
         raise InvalidValue(f"study folder {out} is not empty: --resume (resume=True) to complete the study in it, "
                            "--force (force=True) to replace it")
+
+
+def _first_difference(before, now, path: str = "") -> str:
+    """The first entry where two JSON records differ, as ``key = old, here new``."""
+    if isinstance(before, Mapping) and isinstance(now, Mapping):
+        for key in [*before, *(k for k in now if k not in before)]:
+            if before.get(key) != now.get(key):
+                return _first_difference(before.get(key), now.get(key), f"{path}.{key}" if path else str(key))
+    return f"{path or 'the record'} = {json.dumps(before)} there, {json.dumps(now)} here"
 
 
 def _write_record(out: Path, record: Mapping) -> None:
@@ -467,7 +503,8 @@ def run_study(plan: GridPlan | MonteCarloPlan, *, simulator: BoundLoop, out, stu
     inputs = simulator.loop.manifest["inputs"]
     provenance = {"oscarm": version("oscarm"), "kernel": simulator.loop.hash, "model": simulator.loop.manifest["model"],
                   "casadi": inputs.get("casadi_version"), "pinocchio": inputs.get("pinocchio_version"),
-                  "numpy": np.__version__, "chunk": chunk}
+                  "numpy": np.__version__, "python": platform.python_version(), "build": simulator.loop.build_record,
+                  "chunk": chunk}
     record = {"study": json.loads(json.dumps(study, sort_keys=True, default=str)), "provenance": provenance}
     out = Path(out)
     with _study_lock(out):
@@ -479,10 +516,7 @@ def run_study(plan: GridPlan | MonteCarloPlan, *, simulator: BoundLoop, out, stu
 def _run_chunks(plan, simulator: BoundLoop, out: Path, record: Mapping, chunk: int, progress: bool,
                 workers: int | None, scheduler: str | None, timeout: float) -> StudyResult:
     """The missing parts of a prepared, locked study folder, then the study's summary."""
-    base_units = {"rad" if simulator.loop.joint_types[b].startswith("R") else "m" for b in simulator.loop.bases}
-    unit = " or ".join(sorted(base_units))  # m for the paper's base, rad for a pitch, both for a heave-pitch one
-    metadata = {"units": {**UNITS, "base_rms": unit, "base_peak": unit},
-                "provenance": {**record["provenance"], "study": record["study"]}}
+    metadata = {"units": column_units(simulator.loop), "provenance": {**record["provenance"], "study": record["study"]}}
     starts = list(range(0, plan.designs, chunk))
     todo = [s for s in starts if not (out / part_name(s)).is_file()]
     started = time.perf_counter()
@@ -545,7 +579,8 @@ class _Summary:
         if self._best is None:
             return None
         rms, design, gains = self._best
-        return {"design": design, **gains, "rms": rms}
+        units = sorted({axis_unit(a) for a in self.plan.axes})
+        return {"design": design, **gains, "rms": rms, "rms_unit": " and ".join(units) + (" mixed" if len(units) > 1 else "")}
 
 
 def _read_part(path: Path, columns: list[str]) -> dict[str, np.ndarray]:
@@ -669,6 +704,6 @@ def montecarlo(samples: int, spread: float, seed: int, *, simulator: BoundLoop, 
                      progress=progress, workers=workers, scheduler=scheduler, timeout=timeout)
 
 
-__all__ = ["AXIS_METRICS", "STUDY_FILE", "UNCERTAIN_KINDS", "UNITS", "GridPlan", "MonteCarloPlan", "StudyResult",
+__all__ = ["AXIS_METRICS", "STUDY_FILE", "UNCERTAIN_KINDS", "GAIN_UNITS", "GridPlan", "MonteCarloPlan", "StudyResult",
            "concatenate", "gain_values", "grid", "montecarlo", "montecarlo_factors", "part_name", "read_study",
            "run_chunk", "run_study"]

@@ -647,8 +647,8 @@ def describe(params: ParameterSet) -> ModelDescription:
     check_moved_inertia(description)
     for joint in params.initial:
         if joint not in description.joint_names:
-            raise InvalidValue(f"{params.path}: [initial] names {joint!r}, which is not a joint "
-                              f"({', '.join(description.joint_names)})")
+            raise InvalidValue(f"{params.path}: [initial] names {joint!r}, which is not a joint"
+                               f"{nearest(joint, description.joint_names)} ({', '.join(description.joint_names)})")
         if joint in params.base_joints:
             raise InvalidValue(f"{params.path}: [initial] names the base joint {joint!r}, which always starts at "
                               "static equilibrium (use initial_base_offset)")

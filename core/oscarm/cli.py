@@ -347,6 +347,7 @@ def cmd_simulate(args) -> int:
     public["q0"] = dict(result.provenance["q0"])
     public["q0_source"] = _q0_source(args, experiment, result.provenance["q0_source"])
     public["passive_base_joints"] = list(sim.loop.passive_joints)
+    public["effort_rms"] = summary["effort_rms"]
     if args.out:
         columns, data = trajectory_table(result, description.structure.coordinate_types)
         title = (f"{experiment.label} ({experiment.mode}), Kp={gains.Kp[0].tolist()}, "
