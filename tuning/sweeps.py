@@ -294,9 +294,10 @@ def table_markdown(table: GreyTable, paper: Mapping[str, Sequence[float]] | None
     range form each response's value and gamma, and the design's grade."""
     if table.form == "range":
         return _range_markdown(table)
-    # x_j's unit is its axis's (a table graded from measurements names none: metres, as Tables 1-2).
-    unit = axis_unit(table.provenance["axis"]) if "axis" in table.provenance else "m"
-    head = (f"| family | design | x_j [{unit}] |" + (f" paper x_j [{unit}] | ours - paper [%] |" if paper else "")
+    # x_j's unit is its axis's; a table graded from a measurements file has the file's, which it
+    # does not name (metres for Tables 1-2, radians for a rotational axis' sweep).
+    unit = f" [{axis_unit(table.provenance['axis'])}]" if "axis" in table.provenance else ""
+    head = (f"| family | design | x_j{unit} |" + (f" paper x_j{unit} | ours - paper [%] |" if paper else "")
             + " x_i | Delta | gamma | Gamma | rank |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for family, designs in table.families.items():
@@ -315,6 +316,10 @@ def table_markdown(table: GreyTable, paper: Mapping[str, Sequence[float]] | None
             lines.append(row)
     lines.append(f"\nDelta_min = {table.delta_min:.5f}, Delta_max = {table.delta_max:.5f} (Eq. 27), "
                  f"zeta = {table.zeta:g}, form = {table.form}")
+    if table.form == "paper":
+        lines.append("(form paper: Eq. 26 as printed, |x_i - x_j| with x_j in its unit; a design's gamma is not its "
+                     "quality, and with x_j in m the best design has the least; Gamma ranks the gains. "
+                     "--form deng or range grades the designs themselves)")
     return "\n".join(lines)
 
 

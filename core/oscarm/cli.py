@@ -515,7 +515,7 @@ def cmd_gra(args) -> int:
             with open(path, "w", newline="") as fh:
                 w = csv.writer(fh)
                 if table.form != "range":
-                    w.writerow(["family", "gain", "value", "x_j [m]", "x_i", "delta", "gamma", "Gamma", "rank"])
+                    w.writerow(["family", "gain", "value", "x_j", "x_i", "delta", "gamma", "Gamma", "rank"])  # x_j in the file's unit
                 else:
                     w.writerow(["family", "gain", "value", *(f"{r} {q}" for r in table.responses
                                                              for q in ("value", "normalised", "delta", "gamma")),
