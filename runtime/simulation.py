@@ -1161,7 +1161,7 @@ class ClosedLoop:
         if at_limit and experiment.null_space_gain == 0 and len(arm) > self.m:
             warn(f"{at_limit[0]} left its limits on a redundant arm ({len(arm)} arm joints for {self.m} task axes) with "
                  "null_space_gain = 0, whose self-motion Eq. 19 leaves undamped, a possible cause: rerun with "
-                 "null_space_gain = 10, say (--null-space-gain on simulate, null_space_gain in an experiment file's "
+                 "null_space_gain = 10, say (--null-space-gain, or null_space_gain in an experiment file's "
                  "[experiment]), to tell")
         self._warn_if_rk4_limited(experiment, s0, p_plant, diverged)
 
@@ -1193,7 +1193,7 @@ class ClosedLoop:
                      "tuning take no more), or a shorter T" if k > MAX_SUBSTEPS else "")
             warn(f"dt = {experiment.dt:.3g} s is beyond the {bound:.3g} s RK4 allows for this plant's fastest spring or "
                  f"damper mode, mostly {joint}'s (M, K, D at the start pose), a possible cause of the divergence: rerun "
-                 f"with dt = T/{k} = {experiment.T / k:.12g} s (--dt on simulate, dt in an experiment file's "
+                 f"with dt = T/{k} = {experiment.T / k:.12g} s (--dt, or dt in an experiment file's "
                  f"[experiment]){large} to tell, or with less damping on {joint} (a [dampers] entry for it replaces "
                  "the URDF's)")
 

@@ -295,7 +295,8 @@ def test_a_run_diverging_for_rk4_says_which_dt_the_plant_allows(tmp_path, capsys
     # loop is not what is unstable), and then stops in one line.
     code, out, err = run_cli(["sweep", "--params", str(params)], capsys)
     assert code == 2 and err.splitlines()[0].startswith("oscarm: warning: dt = 0.001 s is beyond the 0.000115 s")
-    assert err.splitlines()[1] == "oscarm: error: family 'Kp': every design diverged"
+    assert err.splitlines()[1] == ("oscarm: error: family 'Kp' on x: every design diverged, the first at t = 0.133 s "
+                                   "(base_bound:x_b)")
     # The bound at the start pose, by default, is the one at the pose given.
     from oscarm.simulation import Simulator
 

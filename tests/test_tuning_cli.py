@@ -153,3 +153,35 @@ def test_the_papers_printed_sequence_stands_beside_the_papers_run_only(capsys):
     assert code == 0 and "paper (Kp, Kd, Ki)" in out and "(50, 15, 70)" in out, err
     code, out, err = run_cli(["tune", "--axis", "x", "--set", "m2=3.0"], capsys)
     assert code == 0 and "paper (Kp, Kd, Ki)" not in out and "(50, 15, 70)" not in out, err
+
+
+def test_sweep_takes_simulates_experiment_flags(capsys):
+    """sweep --horizon 1 --null-space-gain 0 --mode continuous grades what the same experiment,
+    given as an Experiment, grades."""
+    from oscarm.experiment import Experiment
+
+    assert main(["sweep", "--horizon", "1", "--mode", "continuous", "--json"]) == 0
+    flags = json.loads(capsys.readouterr().out)
+    api = sweep("x", simulator=Simulator(Experiment(horizon=1.0, mode="continuous")))
+    assert flags["Gamma"] == pytest.approx(api.Gamma, rel=1e-12)
+    assert flags["provenance"]["experiment"]["horizon"] == 1.0 and flags["provenance"]["experiment"]["mode"] == "continuous"
+
+
+@pytest.mark.parametrize("argv, fragment", [
+    (["sweep", "--controller", "zn"], "sweep varies the CCTC gains Kp, Kd, Ki; controller = 'zn' takes its gains"),
+    (["tune", "--controller", "zn"], "sweep varies the CCTC gains Kp, Kd, Ki; controller = 'zn'"),
+    (["grid", "--controller", "zn", "--kp", "1:2:2", "--kd", "1:2:2", "--ki", "0:1:2", "--out", "g"],
+     "grid varies the CCTC gains"),
+    (["simulate", "--controller", "zn", "--kp", "100,100"], "--kp, --kd and --ki set the CCTC gains; the Ziegler-Nichols"),
+])
+def test_gain_studies_of_the_zn_controller_are_refused(argv, fragment, tmp_path, monkeypatch, capsys):
+    """The ZN controller's gains come from zn_ku, zn_tu, zn_N: a gain study of it would run every
+    design alike (it printed a table of equal RMS errors and 'tuned' them)."""
+    monkeypatch.chdir(tmp_path)
+    assert_one_line_error(*run_cli(argv, capsys), fragment)
+    assert not (tmp_path / "g").exists()
+
+
+def test_simulate_prints_the_zn_settings_for_the_zn_controller(capsys):
+    code, out, _ = run_cli(["simulate", "--controller", "zn", "--horizon", "0.2"], capsys)
+    assert code == 0 and "zn_ku = 3.43, zn_tu = 2.88 s, zn_N = 10" in out and "Kp =" not in out

@@ -37,7 +37,7 @@ from oscarm.experiment import DEFAULT_GAINS, Gains, routh_stable
 from oscarm.records import config_value, jsonable
 from oscarm.runtime.simulation import BoundLoop
 from oscarm.tuning.cluster import check_scheduler, chunks_on_dask
-from oscarm.tuning.sweeps import GAIN_FAMILIES
+from oscarm.tuning.sweeps import GAIN_FAMILIES, refuse_zn
 
 #: The parameter kinds a Monte Carlo of model error scales.
 UNCERTAIN_KINDS = ("mass", "length", "stiffness")
@@ -646,6 +646,7 @@ def grid(kp, kd, ki, *, simulator: BoundLoop, axes="all", out, workers: int | No
         With ``best``: the design of least mean RMS over ``axes``.
     """
     task_axes = tuple(_simulator(simulator).task_axes)
+    refuse_zn(simulator.experiment, "grid")
     if isinstance(axes, str):
         axes = task_axes if axes == "all" else tuple(a.strip() for a in axes.split(","))
     values = {}

@@ -94,6 +94,26 @@ def grading(responses: Sequence[str] | None, weights: Sequence[float] | None, fo
     return responses, weights, form
 
 
+def refuse_zn(experiment, verb: str) -> None:
+    """Refuse, in one line, a gain study of the Ziegler-Nichols controller, whose gains come
+    from ``zn_ku``, ``zn_tu`` and ``zn_N``, not from the designs (every design would be alike)."""
+    if experiment.controller == "zn":
+        raise InvalidValue(f"{verb} varies the CCTC gains Kp, Kd, Ki; controller = 'zn' takes its gains from zn_ku, zn_tu "
+                           "and zn_N, so every design would run alike: use controller = 'cctc' (tune --zn compares "
+                           "with Ziegler-Nichols)")
+
+
+def _refuse_lost_family(name: str, axis: str, stable, result, run_rows: list[int], first: int) -> None:
+    """Refuse, in one line, a family none of whose designs gives a response: why its first design
+    did not (unstable, or diverged when and how)."""
+    if not stable[0]:
+        raise InvalidValue(f"family {name!r} on {axis}: every design is unstable or diverged, the first one unstable "
+                           "(Routh's condition, Eq. 22, or Jury's test of the sampled loop): lower its gains")
+    i = run_rows.index(first)
+    raise InvalidValue(f"family {name!r} on {axis}: every design diverged, the first at t = "
+                       f"{result.metrics['diverged_at'][i]:.4g} s ({result.metrics['diverged_reason'][i]})")
+
+
 def check_base_responses(simulator: BoundLoop, responses: Sequence[str]) -> None:
     """Refuse, in one line and before any run, a base response this kernel's base cannot give:
     ``base_rms`` on a base of several joints, ``base_rms:<joint>`` of a joint not the base's."""
@@ -171,6 +191,7 @@ def sweep(axis: str = "x", *, simulator: BoundLoop, families=TABLE_FAMILIES, zet
     """
     responses, weights, form = grading(responses, weights, form)
     sim = simulator
+    refuse_zn(sim.experiment, "sweep")
     check_base_responses(sim, responses)  # before any design runs
     designs = family_designs(families)
     flat = [g for gs in designs.values() for g in gs]
@@ -199,6 +220,9 @@ def sweep(axis: str = "x", *, simulator: BoundLoop, families=TABLE_FAMILIES, zet
     for name, gs in designs.items():
         values[name] = rows[k:k + len(gs)]
         flags[name] = list(diverged[k:k + len(gs)])
+        if all(flags[name]):
+            _refuse_lost_family(name, axis, stable[k:k + len(gs)], result if stable.any() else None,
+                                np.flatnonzero(stable).tolist(), k)
         k += len(gs)
     if form == "range":
         table = multi_response_grades(values, responses, weights, gains=designs, zeta=zeta, diverged=flags)

@@ -274,19 +274,14 @@ def _start_pose_option(args) -> dict[str, float]:
     return out
 
 
-def _experiment_of_config(args):
-    """The Experiment of ``--config`` (or the default) with ``--passive-base`` and ``--q0`` applied (sweep, tune)."""
-    from dataclasses import replace
-
-    from oscarm.experiment import Experiment, load_experiment
+def _experiment_of_config(args, description):
+    """The Experiment of ``--config`` and the experiment flags, as simulate's (sweep, tune), with
+    at most 64 sub-steps a sample: checked before any kernel is built (they take no --allow-large)."""
     from oscarm.runtime.simulation import check_substeps
 
-    experiment = load_experiment(args.config)[0] if args.config else Experiment()
-    check_substeps(experiment)  # before any kernel is built (sweeps and tuning take no --allow-large)
-    if args.passive_base:
-        experiment = replace(experiment, passive_base=True)
-    q0 = _start_pose_option(args)
-    return replace(experiment, initial_joints={**experiment.initial_joints, **q0}) if q0 else experiment
+    experiment, _ = _experiment(args, description)
+    check_substeps(experiment)
+    return experiment
 
 
 def _paper_run(experiment, description) -> bool:
@@ -329,6 +324,9 @@ def cmd_simulate(args) -> int:
             return np.broadcast_to(values, (m,))
         return np.full(m, default)
 
+    if experiment.controller == "zn" and any(getattr(args, g) is not None for g in ("kp", "kd", "ki")):
+        raise InvalidValue("--kp, --kd and --ki set the CCTC gains; the Ziegler-Nichols controller takes zn_ku, zn_tu "
+                           "and zn_N (an experiment file's [experiment])")
     gains = Gains.of(*(gain(g.lower(), g, DEFAULT_GAINS[g]) for g in ("Kp", "Kd", "Ki")), m=m)
 
     # A progress bar on stderr for runs long enough to notice (about a second or more).
@@ -372,9 +370,11 @@ def cmd_simulate(args) -> int:
     if args.json:
         print(json.dumps(public, allow_nan=False))
     elif not args.quiet:
+        settings = (f"Kp = {gains.Kp[0].tolist()}, Kd = {gains.Kd[0].tolist()}, Ki = {gains.Ki[0].tolist()}"
+                    if experiment.controller != "zn" else
+                    f"zn_ku = {experiment.zn_ku:g}, zn_tu = {experiment.zn_tu:g} s, zn_N = {experiment.zn_N:g}")
         print(f"{experiment.label} ({experiment.mode}, {experiment.reference}), T = {experiment.T:g} s, "
-              f"horizon {experiment.horizon:g} s; Kp = {gains.Kp[0].tolist()}, Kd = {gains.Kd[0].tolist()}, "
-              f"Ki = {gains.Ki[0].tolist()}")
+              f"horizon {experiment.horizon:g} s; {settings}")
         units = "m" if all(a not in ROTATION_AXES for a in result.task_axes) else "m|rad"
         print(f"{'axis':<6}{f'RMS e [{units}]':>14}{'settling [s]':>14}{'overshoot [1]':>15}"
               f"{f'  steady-state [{units}]':>18}")
@@ -463,8 +463,9 @@ def cmd_sweep(args) -> int:
     from oscarm.simulation import Simulator
     from oscarm.tuning.sweeps import PAPER_X_J, sweep
 
-    experiment = _experiment_of_config(args)
-    simulator = Simulator(experiment, _parameter_set(args))
+    pset = _parameter_set(args)
+    experiment = _experiment_of_config(args, _description(args))
+    simulator = Simulator(experiment, pset)
     axes = _axes(args.axis, simulator.task_axes)
     responses, weights = _responses(args)
     tables = {axis: sweep(axis, simulator=simulator, zeta=_zeta(args.zeta), form=args.form, responses=responses,
@@ -515,7 +516,8 @@ def cmd_gra(args) -> int:
             with open(path, "w", newline="") as fh:
                 w = csv.writer(fh)
                 if table.form != "range":
-                    w.writerow(["family", "gain", "value", "x_j", "x_i", "delta", "gamma", "Gamma", "rank"])  # x_j in the file's unit
+                    # x_j in the measurements file's unit
+                    w.writerow(["family", "gain", "value", "x_j", "x_i", "delta", "gamma", "Gamma", "rank"])
                 else:
                     w.writerow(["family", "gain", "value", *(f"{r} {q}" for r in table.responses
                                                              for q in ("value", "normalised", "delta", "gamma")),
@@ -563,8 +565,8 @@ def cmd_tune(args) -> int:
     start = _vector(args.start, "start") if args.start is not None else np.array(FIG7.start)
     if start.size != 3:
         raise InvalidValue(f"--start needs 3 values KP,KD,KI (got {start.size})")
-    experiment = _experiment_of_config(args)
     pset = _parameter_set(args)
+    experiment = _experiment_of_config(args, _description(args))
     sim = Simulator(experiment, pset)
     axes = _axes(args.axis, tuple(sim.task_axes))
     responses, weights = _responses(args)
@@ -894,9 +896,8 @@ def build_parser() -> argparse.ArgumentParser:
     model_options(sw)
     sw.add_argument("--axis", default="x", metavar="NAME[,NAME...]|all",
                     help="task axes swept and graded, one table each; default x")
-    sw.add_argument("--config", metavar="FILE", help="experiment file (TOML [experiment]); default the Table 1 step")
+    experiment_options(sw)
     start_pose_option(sw)
-    passive_base_option(sw)
     grey_options(sw)
     sw.set_defaults(run=cmd_sweep)
 
@@ -915,9 +916,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="initial gains on every axis; default Fig. 7's start, the paper's 50,60,70")
     tu.add_argument("--axis", default="all", metavar="NAME[,NAME...]|all",
                     help="axes to tune, in order (both: all of two); default all")
-    tu.add_argument("--config", metavar="FILE", help="experiment file (TOML [experiment])")
+    experiment_options(tu)
     start_pose_option(tu)
-    passive_base_option(tu)
     tu.add_argument("--zn", action="store_true", help="also compare with Ziegler-Nichols (Eq. 31) over 20 s")
     response_options(tu)
     tu.set_defaults(run=cmd_tune)
