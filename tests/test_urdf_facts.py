@@ -81,6 +81,23 @@ def test_a_dampers_entry_replaces_the_urdf_damping_of_its_joint(tmp_path):
         np.testing.assert_array_equal(D, np.diag([2.0, 0.05, 0.0]))
 
 
+def test_an_unphysical_inertia_fixed_to_the_root_is_warned_and_changes_nothing(tmp_path):
+    """A weightless part of the fixed base with an inertia that is not positive semi-definite
+    (TIAGo's antennas): it never moves, so the model builds with a warning naming it, and its
+    M equals the model's without it (Pinocchio's own, at a random state); on a moving link the
+    same inertia is refused (tests/test_reliability_inputs.py)."""
+    antenna = ('<link name="antenna"><inertial><mass value="1e-6"/><inertia ixx="1e-9" ixy="1e-7" ixz="0" iyy="1e-9" '
+               'iyz="0" izz="1e-9"/></inertial></link>\n  <joint name="antenna_joint" type="fixed"><parent link="world"/>'
+               '<child link="antenna"/><origin xyz="0 0.1 0"/></joint>\n  <link name="world"/>')
+    params = write_model(tmp_path, XACRO.read_text().replace('<link name="world"/>', antenna, 1))
+    with pytest.warns(OscarmWarning, match=r"link 'antenna' has an inertia matrix with eigenvalue -9.9e-08, which is not "
+                                           r"physical; it is fixed to the root"):
+        model = oscarm.compile_model(params)
+    plain = load_description().pinocchio_model()
+    q = np.random.default_rng(3).uniform(-1, 1, 3)
+    np.testing.assert_allclose(model.M(q), pin.crba(plain, plain.createData(), q), rtol=1e-12, atol=1e-14)
+
+
 def test_urdf_friction_is_refused_by_name(tmp_path, capsys):
     text = XACRO.read_text().replace(THETA2_LIMIT, THETA2_LIMIT + '\n    <dynamics damping="0.0" friction="0.2"/>', 1)
     params = write_model(tmp_path, text)

@@ -228,10 +228,12 @@ def check_tree(urdf_xml: str, where: str) -> None:
                            f"{', '.join(roots) or 'none'}); a URDF is one tree")
 
 
-def check_inertial(link, where: str) -> None:
+def check_inertial(link, where: str, moves: bool = True) -> None:
     """Refuse a link with a negative or non-finite mass or an inertia matrix that is not
     symmetric positive semi-definite (semi: the paper's point masses have no inertia about their
-    centres)."""
+    centres). A link fixed to the root (``moves`` false) never enters M, C or g: its inertia
+    that is not positive semi-definite is said (an ``OscarmWarning``) rather than refused, as a
+    robot's URDF may carry one on a weightless part of its fixed base (TIAGo's antennas)."""
     inertial = getattr(link, "inertial", None)
     if inertial is None:
         return
@@ -243,8 +245,22 @@ def check_inertial(link, where: str) -> None:
         raise InvalidValue(f"{where}: link {link.name!r} has a non-finite inertia")
     smallest = float(np.linalg.eigvalsh(inertia).min())
     if smallest < -1e-12 * max(1.0, float(np.abs(inertia).max())):
+        if not moves:
+            warn(f"{where}: link {link.name!r} has an inertia matrix with eigenvalue {smallest:.3g}, which is not "
+                 "physical; it is fixed to the root, so it does not enter the dynamics")
+            return
         raise InvalidValue(f"{where}: link {link.name!r} has an inertia matrix with eigenvalue {smallest:.3g}: it must be "
                            "positive semi-definite")
+
+
+def links_fixed_to_root(robot) -> set[str]:
+    """The root link of a yourdfpy URDF and the links joined to it by fixed joints alone: what
+    never moves, whatever the coordinates."""
+    children = {j.child for j in robot.robot.joints}
+    fixed = [link.name for link in robot.robot.links if link.name not in children]
+    for name in fixed:  # grows while it is walked
+        fixed.extend(j.child for j in robot.robot.joints if j.parent == name and j.type == "fixed")
+    return set(fixed)
 
 
 def check_urdf(urdf_xml: str, params: ParameterSet):
@@ -300,8 +316,9 @@ def check_urdf(urdf_xml: str, params: ParameterSet):
             raise InvalidValue(f"{where}: joint {joint.name!r} has URDF friction {friction:g}: oscarm models viscous "
                               'damping only (set urdf_friction = "ignore" in [model] to leave it out, or model it '
                               "as damping)")
+    still = links_fixed_to_root(robot)
     for link in robot.robot.links:
-        check_inertial(link, where)
+        check_inertial(link, where, moves=link.name not in still)
     for name in params.base_joints:
         base = joints.get(name)
         if base is None:
