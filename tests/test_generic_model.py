@@ -10,7 +10,7 @@ from conftest import assert_close, random_states
 from test_consistency import TOL_PINOCCHIO, pinocchio_terms
 
 import oscarm
-from oscarm import OscarmError
+from oscarm import InvalidValue, OscarmError
 from oscarm.symbolic import derive
 from oscarm.urdf import load_description
 
@@ -61,5 +61,27 @@ def test_springs_keyed_by_joint_name(skewed):
 
 
 def test_parametric_variant_refuses_non_affine_fields(skewed):
-    with pytest.raises(OscarmError, match="not affine in the parameters"):
+    with pytest.raises(OscarmError, match="not affine in the parameters; the parametric variant needs point masses"):
         derive(skewed.description, parametric=True)
+
+
+def test_a_mass_parameter_merged_with_another_centre_of_mass_is_refused_with_the_fix(tmp_path):
+    """A 0.5 kg plate fixed under the base carriage (mass Mb) 0.1 m off its centre: Pinocchio merges
+    the two into one body whose centre of mass 0.05 / (Mb + 0.5) is not affine in Mb; the refusal
+    says which link to move, and with the plate at the carriage's centre it builds parametric."""
+    from test_bad_input import XACRO, write_model
+
+    from oscarm.urdf import load_description
+
+    def plate(at):
+        return XACRO.read_text().replace('<joint name="theta1" type="revolute">', (
+            '<link name="plate"><inertial><mass value="0.5"/><origin xyz="0 0 0"/><inertia ixx="0" ixy="0" ixz="0" '
+            'iyy="0" iyz="0" izz="0"/></inertial></link>\n  <joint name="plate_joint" type="fixed"><parent link="base"/>'
+            f'<child link="plate"/><origin xyz="{at} 0 0"/></joint>\n  <joint name="theta1" type="revolute">'), 1)
+
+    (tmp_path / "off").mkdir()
+    (tmp_path / "on").mkdir()
+    with pytest.raises(InvalidValue, match=r"x_b\.body\.lever\.x.* are not affine in the parameters; a mass parameter "
+                                           r"on a link that a fixed joint merges with another link"):
+        derive(load_description(write_model(tmp_path / "off", plate(0.1))), parametric=True)
+    assert derive(load_description(write_model(tmp_path / "on", plate(0.0))), parametric=True) is not None
