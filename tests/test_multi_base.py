@@ -184,6 +184,11 @@ def test_a_multi_joint_base_study_and_the_cli(tmp_path, capsys):
     assert code == 0, err
     data = json.loads(out)
     assert set(data["base_rms"]) == {"heave", "pitch"} and data["passive_base_joints"] == ["heave", "pitch"]
+    code, out, err = run_cli(["simulate", "--params", str(HEAVE_PITCH), "--horizon", "0.2",
+                              "--initial-base-offset", "0.004,0.01"], capsys)
+    assert code == 0, err
+    assert f"base heave from equilibrium: RMS {data['base_rms']['heave']:.4g} m, peak {data['base_peak']['heave']:.4g} m" in out
+    assert f"base pitch from equilibrium: RMS {data['base_rms']['pitch']:.4g} rad" in out
 
 
 def _pitch_only(tmp_path: Path, stiffness: float = 200.0) -> Path:

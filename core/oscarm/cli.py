@@ -389,7 +389,9 @@ def cmd_simulate(args) -> int:
         rms, peak = summary["base_rms"], summary["base_peak"]
         if isinstance(rms, dict):  # a base of several joints (m or rad each)
             for joint in rms:
-                print(f"base {joint} from equilibrium: RMS {fmt(rms[joint], '.4g')}, peak {fmt(peak[joint], '.4g')}")
+                unit = result.provenance["base_units"][joint]
+                print(f"base {joint} from equilibrium: RMS {fmt(rms[joint], '.4g')} {unit}, "
+                      f"peak {fmt(peak[joint], '.4g')} {unit}")
         else:
             unit = "rad" if sim.loop.joint_types[sim.loop.base].startswith("R") else "m"
             print(f"base from equilibrium: RMS {fmt(rms, '.4g')} {unit}, peak {fmt(peak, '.4g')} {unit}")
