@@ -185,3 +185,14 @@ def test_gain_studies_of_the_zn_controller_are_refused(argv, fragment, tmp_path,
 def test_simulate_prints_the_zn_settings_for_the_zn_controller(capsys):
     code, out, _ = run_cli(["simulate", "--controller", "zn", "--horizon", "0.2"], capsys)
     assert code == 0 and "zn_ku = 3.43, zn_tu = 2.88 s, zn_N = 10" in out and "Kp =" not in out
+
+
+def test_a_search_that_ends_at_its_range_says_so(capsys):
+    """Ki searched over [1, 20] ends at 1 (the least RMS of the five values is the smallest Ki):
+    a better value may lie below it, and tune says so; over the default range it does not."""
+    code, out, err = run_cli(["tune", "--axis", "x", "--gain-range", "1:20", "--points", "5", "--json"], capsys)
+    assert code == 0, err
+    data = json.loads(out)
+    assert data["final"]["x"]["Ki"] == 1.0 and data["search"]["range"] == [1.0, 20.0] and data["search"]["points"] == 5
+    assert "oscarm: warning: the search stopped at an end of its range [1, 20] for Ki = 1 on x" in err
+    assert_one_line_error(*run_cli(["tune", "--gain-range", "20"], capsys), "--gain-range expects LO:HI")

@@ -29,7 +29,7 @@ from typing import Mapping
 
 import numpy as np
 
-from oscarm.errors import InvalidValue
+from oscarm.errors import InvalidValue, warn
 from oscarm.experiment import Gains, routh_stable, ziegler_nichols
 from oscarm.records import FrozenDict, finite_or_none, freeze, jsonable
 from oscarm.runtime.simulation import BoundLoop
@@ -215,6 +215,7 @@ def modification_process(start=FIG7.start, axes=FIG7.axes, *, simulator: BoundLo
             order[axis] = sorted(table.rank, key=table.rank.get)
     values = np.geomspace(lo, hi, points)
     steps: list[Step] = []
+    at_edge: list[str] = []
 
     def evaluate(batch):
         return sim.run(Gains(*[np.ascontiguousarray(batch[g]) for g in GAIN_NAMES]), store_trajectories=False,
@@ -244,7 +245,12 @@ def modification_process(start=FIG7.start, axes=FIG7.axes, *, simulator: BoundLo
                                                gains={gain: [{gain: float(v)} for v in candidates[stable]]})
                 best = int(np.nanargmax([d.grade for d in graded.families[gain]]))
             gains[gain][a] = candidates[stable][best]
+            if gains[gain][a] in (lo, hi):
+                at_edge.append(f"{gain} = {gains[gain][a]:g} on {axis}")
             steps.append(Step(axis, gain, {g: float(gains[g][a]) for g in GAIN_NAMES}, *_metrics(result, best, a)))
+    if at_edge:
+        warn(f"the search stopped at an end of its range [{lo:g}, {hi:g}] for {', '.join(at_edge)}: a better value may "
+             "lie beyond it; widen the range (tune --gain-range LO:HI, gain_range=) to tell")
     final = {axis: {g: float(gains[g][task_axes.index(axis)]) for g in GAIN_NAMES} for axis in task_axes}
     return Modification(steps, {k: list(v) for k, v in order.items() if k in axes}, final, tuple(axes),
                         {"range": [lo, hi], "points": points,

@@ -572,7 +572,16 @@ def cmd_tune(args) -> int:
     sim = Simulator(experiment, pset)
     axes = _axes(args.axis, tuple(sim.task_axes))
     responses, weights = _responses(args)
-    result = modification_process(tuple(start), axes, simulator=sim, responses=responses, weights=weights)
+    search = {}
+    if args.gain_range is not None:
+        try:
+            lo, hi = (float(x) for x in args.gain_range.split(":"))
+        except ValueError:
+            raise InvalidValue(f"--gain-range expects LO:HI (got {args.gain_range!r})") from None
+        search["gain_range"] = (lo, hi)
+    if args.points is not None:
+        search["points"] = _count(args.points, "points")
+    result = modification_process(tuple(start), axes, simulator=sim, responses=responses, weights=weights, **search)
     comparison = None
     if args.zn:
         # The same model and experiment, over the comparison's horizon; ZN at the paper's k_u, t_u.
@@ -591,16 +600,17 @@ def cmd_tune(args) -> int:
     paper = {"x": PAPER_SEQUENCE_X, "y": PAPER_SEQUENCE_Y} if _paper_run(experiment, sim.description) else {}
     print(f"Fig. 7 modification process from Kp, Kd, Ki = {tuple(start.tolist())}; order by grey rank: "
           + "; ".join(f"{a}: {' > '.join(o)}" for a, o in result.order.items()))
-    print(f"{'axis':<5}{'tuned':<7}{'Kp':>9}{'Kd':>9}{'Ki':>9}{'RMS e':>12}{'settling [s]':>14}{'steady':>12}  unit"
-          + ("   paper (Kp, Kd, Ki)" if paper else ""))
+    print(f"{'axis':<5}{'tuned':<7}{'Kp':>9}{'Kd':>9}{'Ki':>9}{'RMS e':>12}{'settling [s]':>14}{'overshoot':>11}"
+          f"{'steady':>12}  unit" + ("   paper (Kp, Kd, Ki)" if paper else ""))
     counters = {}
     for s in result.steps:
         i = counters.get(s.axis, 0)
         counters[s.axis] = i + 1
         ref = paper.get(s.axis, [])
         settle = "-" if s.settling_time is None else f"{s.settling_time:.3f}"
+        overshoot = "-" if s.overshoot is None else f"{s.overshoot:.3g}"
         print(f"{s.axis:<5}{s.tuned or 'start':<7}{s.gains['Kp']:9.3g}{s.gains['Kd']:9.3g}{s.gains['Ki']:9.3g}"
-              f"{s.rms:12.5g}{settle:>14}{s.steady_state_error:12.3g}  {axis_unit(s.axis):<4}"
+              f"{s.rms:12.5g}{settle:>14}{overshoot:>11}{s.steady_state_error:12.3g}  {axis_unit(s.axis):<4}"
               f"   {ref[i] if i < len(ref) else ''}".rstrip())
     if comparison:
         zx = comparison.as_dict()
@@ -920,6 +930,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="axes to tune, in order (both: all of two); default all")
     experiment_options(tu)
     start_pose_option(tu)
+    tu.add_argument("--gain-range", dest="gain_range", metavar="LO:HI",
+                    help="the range each gain is searched over (log-spaced); default Fig. 7's 0.1:200")
+    tu.add_argument("--points", metavar="N", help="values searched per gain; default 41")
     tu.add_argument("--zn", action="store_true", help="also compare with Ziegler-Nichols (Eq. 31) over 20 s")
     response_options(tu)
     tu.set_defaults(run=cmd_tune)
