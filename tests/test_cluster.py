@@ -262,3 +262,46 @@ def test_a_kernel_source_from_another_version_or_altered_is_refused(sim, tmp_pat
     with pytest.raises(OscarmError, match="its source_hash or digest does not match its manifest"):
         build_source(replace(source, manifest=resealed), tmp_path)
     assert not list(tmp_path.iterdir())  # nothing built from a refused source
+
+
+@pytest.mark.slow
+def test_ctrl_c_stops_a_local_cluster_study_in_one_line(tmp_path):
+    """Ctrl-C to the terminal's process group (the client and the LocalCluster's workers) while
+    a study runs: the client stops in one line ('interrupted', status 130) and no worker prints
+    a traceback (they start with SIGINT ignored and are closed by the client)."""
+    out = tmp_path / "mc"
+    # The child starts with SIGINT as a terminal's child does (not ignored, whatever runs the tests).
+    previous = signal.signal(signal.SIGINT, signal.SIG_DFL)
+    try:
+        proc = subprocess.Popen([str(Path(sys.executable).parent / "oscarm"), "montecarlo", "--samples", "400000",
+                                 "--spread", "0.1", "--workers", "2", "--out", str(out), "--chunk", "2000", "--quiet"],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    try:
+        while not list(out.glob("part-*.parquet")):
+            assert proc.poll() is None, proc.stderr.read().decode()
+            time.sleep(0.1)
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        _kill(proc)
+    assert proc.returncode == 130 and err.decode() == "oscarm: interrupted\n"
+
+
+@pytest.mark.slow
+def test_a_script_without_a_main_guard_is_told_in_one_line(tmp_path):
+    """A script that starts a study on workers at module level: each worker process, importing
+    the script again, refuses to start one itself, and the script's own error is one line
+    naming the guard (it was a page of Dask tracebacks and a lock held by 'another run')."""
+    script = tmp_path / "study.py"
+    script.write_text("from oscarm.experiment import Experiment\nfrom oscarm.simulation import Simulator\n"
+                      "from oscarm.tuning.study import montecarlo\n"
+                      f"montecarlo(8, 0.1, 0, simulator=Simulator(Experiment(horizon=0.1)), out={str(tmp_path / 'mc')!r}, "
+                      "workers=2)\n")
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=LIMIT_S - 5, cwd=tmp_path)
+    assert run.returncode == 1
+    assert run.stderr.splitlines()[-1] == (
+        "oscarm.errors.FileProblem: the Dask LocalCluster's worker processes did not start (Nanny failed to start.); "
+        'their own errors are printed above (a script must start its study under `if __name__ == "__main__":`)')
+    assert "but this is a child process: a script whose study runs on workers must start it under" in run.stderr

@@ -68,8 +68,15 @@ def dask_client(workers: int | None, scheduler: str | None, timeout: float) -> I
     if scheduler is None:
         # The workers' own log lines ("Compute Failed" and a traceback) would print beside the one
         # line the client reports for a chunk that raises.
-        with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                          silence_logs=logging.CRITICAL) as cluster, Client(cluster) as client:
+        try:
+            with _workers_ignore_interrupts():
+                cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                                       silence_logs=logging.CRITICAL)
+        except RuntimeError as exc:  # "Nanny failed to start": a worker process died while starting
+            raise FileProblem(f"the Dask LocalCluster's worker processes did not start ({exc}); their own errors are "
+                              "printed above (a script must start its study under `if __name__ == \"__main__\":`)"
+                              ) from None
+        with cluster, Client(cluster) as client:
             yield client
         return
     try:
@@ -79,6 +86,39 @@ def dask_client(workers: int | None, scheduler: str | None, timeout: float) -> I
                           f"({type(exc).__name__})") from None
     with client:
         yield client
+
+
+def check_not_a_child_process(what: str) -> None:
+    """Refuse, in one line, a LocalCluster started from a child process: above all a script run
+    again by the cluster's own worker processes, which import the main module (Python's spawn)
+    and so start the study again unless it sits under ``if __name__ == "__main__":``."""
+    import multiprocessing
+    import sys
+
+    # While a spawned child runs the script (as module __mp_main__, which is __main__ itself in a
+    # parent: multiprocessing aliases the two), parent_process() is not set yet.
+    rerun = sys.modules.get("__mp_main__", sys.modules.get("__main__")) is not sys.modules.get("__main__")
+    if multiprocessing.parent_process() is not None or rerun:
+        raise InvalidValue(f"{what} starts a Dask LocalCluster, but this is a child process: a script whose study runs "
+                           "on workers must start it under `if __name__ == \"__main__\":` (the workers import the "
+                           "script again)")
+
+
+@contextmanager
+def _workers_ignore_interrupts() -> Iterator[None]:
+    """SIGINT ignored while the LocalCluster's worker processes start, so that they inherit it
+    ignored (Python installs no KeyboardInterrupt handler then): Ctrl-C reaches the client alone,
+    which stops the study and closes the cluster, instead of every worker printing a traceback."""
+    import signal
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 #: Each worker process's loaded kernels, by source_hash (a kernel is built and loaded once per process).
@@ -257,5 +297,5 @@ def chunks_on_dask(run_chunk: Callable, plan, simulator, todo: list[int], chunk:
             yield start, columns
 
 
-__all__ = ["IN_FLIGHT_PER_THREAD", "SCHEDULER_ADDRESS", "check_scheduler", "chunks_on_dask", "dask_client",
-           "worker_file", "worker_kernel", "worker_threads"]
+__all__ = ["IN_FLIGHT_PER_THREAD", "SCHEDULER_ADDRESS", "check_not_a_child_process", "check_scheduler", "chunks_on_dask",
+           "dask_client", "worker_file", "worker_kernel", "worker_threads"]

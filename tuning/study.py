@@ -36,7 +36,7 @@ from oscarm.errors import FileProblem, InvalidType, InvalidValue, file_problem
 from oscarm.experiment import DEFAULT_GAINS, Gains, routh_stable
 from oscarm.records import config_value, jsonable
 from oscarm.runtime.simulation import BoundLoop
-from oscarm.tuning.cluster import check_scheduler, chunks_on_dask
+from oscarm.tuning.cluster import check_not_a_child_process, check_scheduler, chunks_on_dask
 from oscarm.tuning.sweeps import GAIN_FAMILIES, refuse_zn
 
 #: The parameter kinds a Monte Carlo of model error scales.
@@ -490,6 +490,7 @@ def run_study(plan: GridPlan | MonteCarloPlan, *, simulator: BoundLoop, out, stu
         raise InvalidValue("--workers and --scheduler are alternatives: give one")
     if workers is not None:
         workers = checks.integer(workers, "workers", minimum=1, maximum=checks.max_threads())
+        check_not_a_child_process("workers=")  # before the folder's lock, which the parent run holds
     if scheduler is not None:
         scheduler = check_scheduler(scheduler)
         timeout = checks.number(timeout, "timeout")
