@@ -188,11 +188,21 @@ def test_simulate_prints_the_zn_settings_for_the_zn_controller(capsys):
 
 
 def test_a_search_that_ends_at_its_range_says_so(capsys):
-    """Ki searched over [1, 20] ends at 1 (the least RMS of the five values is the smallest Ki):
-    a better value may lie below it, and tune says so; over the default range it does not."""
-    code, out, err = run_cli(["tune", "--axis", "x", "--gain-range", "1:20", "--points", "5", "--json"], capsys)
+    """Kd searched over [1, 5] ends at 5 (the most damping there gives the least RMS): a larger
+    value may do better, and tune says so; Ki ending at the bottom (near 0) is not said."""
+    code, out, err = run_cli(["tune", "--axis", "x", "--gain-range", "1:5", "--points", "5", "--json"], capsys)
     assert code == 0, err
     data = json.loads(out)
-    assert data["final"]["x"]["Ki"] == 1.0 and data["search"]["range"] == [1.0, 20.0] and data["search"]["points"] == 5
-    assert "oscarm: warning: the search stopped at an end of its range [1, 20] for Ki = 1 on x" in err
+    assert data["final"]["x"]["Kd"] == 5.0 and data["search"]["range"] == [1.0, 5.0] and data["search"]["points"] == 5
+    assert data["final"]["x"]["Ki"] == 1.0
+    warning, = [line for line in err.splitlines() if "search stopped" in line]
+    assert warning.startswith("oscarm: warning: the search stopped at the top of its range [1, 5] for Kd = 5 on x")
+    assert "Ki" not in warning
     assert_one_line_error(*run_cli(["tune", "--gain-range", "20"], capsys), "--gain-range expects LO:HI")
+
+
+def test_the_zn_comparison_takes_its_horizon(capsys):
+    code, out, err = run_cli(["tune", "--axis", "x", "--zn", "--zn-horizon", "3", "--json"], capsys)
+    assert code == 0, err
+    assert json.loads(out)["ziegler_nichols_comparison"]["horizon"] == 3.0
+    assert_one_line_error(*run_cli(["tune", "--zn", "--zn-horizon", "0"], capsys), "--zn-horizon must be > 0 s")

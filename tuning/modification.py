@@ -245,12 +245,12 @@ def modification_process(start=FIG7.start, axes=FIG7.axes, *, simulator: BoundLo
                                                gains={gain: [{gain: float(v)} for v in candidates[stable]]})
                 best = int(np.nanargmax([d.grade for d in graded.families[gain]]))
             gains[gain][a] = candidates[stable][best]
-            if gains[gain][a] in (lo, hi):
+            if gains[gain][a] == hi:  # more of it might do better (at lo, a gain is near 0: little to gain below)
                 at_edge.append(f"{gain} = {gains[gain][a]:g} on {axis}")
             steps.append(Step(axis, gain, {g: float(gains[g][a]) for g in GAIN_NAMES}, *_metrics(result, best, a)))
     if at_edge:
-        warn(f"the search stopped at an end of its range [{lo:g}, {hi:g}] for {', '.join(at_edge)}: a better value may "
-             "lie beyond it; widen the range (tune --gain-range LO:HI, gain_range=) to tell")
+        warn(f"the search stopped at the top of its range [{lo:g}, {hi:g}] for {', '.join(at_edge)}: a larger value may "
+             "do better; widen the range (tune --gain-range LO:HI, gain_range=) to tell")
     final = {axis: {g: float(gains[g][task_axes.index(axis)]) for g in GAIN_NAMES} for axis in task_axes}
     return Modification(steps, {k: list(v) for k, v in order.items() if k in axes}, final, tuple(axes),
                         {"range": [lo, hi], "points": points,

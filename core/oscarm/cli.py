@@ -567,6 +567,7 @@ def cmd_tune(args) -> int:
     start = _vector(args.start, "start") if args.start is not None else np.array(FIG7.start)
     if start.size != 3:
         raise InvalidValue(f"--start needs 3 values KP,KD,KI (got {start.size})")
+    zn_horizon = ZN_HORIZON if args.zn_horizon is None else _seconds(args.zn_horizon, "--zn-horizon")
     pset = _parameter_set(args)
     experiment = _experiment_of_config(args, _description(args))
     sim = Simulator(experiment, pset)
@@ -585,7 +586,7 @@ def cmd_tune(args) -> int:
     comparison = None
     if args.zn:
         # The same model and experiment, over the comparison's horizon; ZN at the paper's k_u, t_u.
-        zn_experiment = replace(experiment, horizon=ZN_HORIZON)
+        zn_experiment = replace(experiment, horizon=zn_horizon)
         comparison = zn_comparison(result.final, simulator=sim.with_experiment(zn_experiment),
                                    zn_simulator=Simulator(replace(zn_experiment, controller="zn"), pset))
     if args.json:
@@ -739,6 +740,17 @@ def cmd_verify(args) -> int:
         print(f"model {result.model}: generated code against numeric Pinocchio and the properties of dynamics")
         print(table(result))
     return 0 if result.passed else 1
+
+
+def _seconds(text: str, flag: str) -> float:
+    """A positive finite duration of a flag, or one line."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise InvalidValue(f"{flag} expects a number of seconds (got {text!r})") from None
+    if not (np.isfinite(value) and value > 0):
+        raise InvalidValue(f"{flag} must be > 0 s (got {text})")
+    return value
 
 
 def _count(text: str, name: str) -> int:
@@ -934,6 +946,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the range each gain is searched over (log-spaced); default Fig. 7's 0.1:200")
     tu.add_argument("--points", metavar="N", help="values searched per gain; default 41")
     tu.add_argument("--zn", action="store_true", help="also compare with Ziegler-Nichols (Eq. 31) over 20 s")
+    tu.add_argument("--zn-horizon", dest="zn_horizon", metavar="SECONDS",
+                    help="the Ziegler-Nichols comparison's horizon [s]; default 20 (the paper's Fig. 10)")
     response_options(tu)
     tu.set_defaults(run=cmd_tune)
 
