@@ -88,6 +88,7 @@ def hash_inputs(description: ModelDescription, parametric: bool) -> dict:
         "gravity": {"parameter": pset.gravity_parameter, "direction": list(pset.gravity_direction)},
         "springs": pset.springs,
         "dampers": pset.dampers,
+        "locked": pset.locked,
         "parameters": {
             n: {"value": p.value, "unit": p.unit, "kind": p.kind, "source": p.source}
             for n, p in pset.parameters.items()

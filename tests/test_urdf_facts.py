@@ -330,3 +330,81 @@ def test_a_massless_link_on_a_mimic_joint_is_read_as_moved_with_its_leader(tmp_p
     (tmp_path / "on_axis").mkdir()
     with pytest.raises(OscarmError, match="joint 'theta2' moves no inertia"):
         load_description(write_model(tmp_path / "on_axis", on_axis))
+
+
+def _locking(table: str):
+    """A parameter-file edit: the default file without its [initial] pose, and ``table`` as [locked]."""
+    def edit(text: str) -> str:
+        kept = [line for line in text.splitlines() if not line.startswith(("theta1 = 0.785", "theta2 = 1.57"))]
+        return "\n".join(kept) + f"\n[locked]\n{table}\n"
+    return edit
+
+
+def _reduced(description, locked: dict):
+    """Pinocchio's own reduced model (buildReducedModel) of an unlocked description with the
+    joints ``locked`` held at their values: the independent reference for [locked]."""
+    model = description.pinocchio_model()
+    q_ref = pin.neutral(model)
+    ids = []
+    for name, value in locked.items():
+        jid = model.getJointId(name)
+        q_ref[model.joints[jid].idx_q] = value
+        ids.append(jid)
+    return pin.buildReducedModel(model, ids, q_ref)
+
+
+@pytest.mark.parametrize("kind", ["revolute", "prismatic"])
+def test_a_locked_joint_is_a_fixed_joint_at_its_value(kind, tmp_path):
+    """[locked] theta2 = 0.4 (rad, or m on a prismatic theta2): the model loses that coordinate,
+    and M, nle and the tip equal Pinocchio's buildReducedModel of the unlocked model at random
+    states, to 1e-12."""
+    text = XACRO.read_text()
+    if kind == "prismatic":
+        text = text.replace(THETA2, '<joint name="theta2" type="prismatic">', 1)
+    free = write_model(tmp_path, text)
+    (tmp_path / "locked").mkdir()
+    locked = write_model(tmp_path / "locked", text, _locking("theta2 = 0.4"))
+    description = load_description(locked)
+    assert description.joint_names == ("x_b", "theta1")
+    reduced = _reduced(load_description(free), {"theta2": 0.4})
+    data = reduced.createData()
+    compiled = oscarm.compile_model(locked)
+    rng = np.random.default_rng(11)
+    for _ in range(3):
+        q, v = rng.uniform(-0.4, 0.4, 2), rng.uniform(-1, 1, 2)
+        np.testing.assert_allclose(compiled.M(q), pin.crba(reduced, data, q), rtol=1e-12, atol=1e-13)
+        np.testing.assert_allclose(compiled.nle(q, v), pin.nonLinearEffects(reduced, data, q, v), rtol=1e-12, atol=1e-12)
+        pin.framesForwardKinematics(reduced, data, q)
+        tip = data.oMf[reduced.getFrameId("tip")].translation
+        np.testing.assert_allclose(compiled.tip(q), tip[[0, 1]], rtol=1e-12, atol=1e-13)
+
+
+def test_a_locked_leader_locks_its_mimic_joint(tmp_path):
+    """theta3 = 0.5 theta2 + 0.1 with theta2 locked at 0.6: theta3 is locked at 0.4 with it (the
+    reduced model of both, Pinocchio's); naming theta3 itself is refused."""
+    free = write_model(tmp_path, MIMIC.format(leader="theta2", dynamics=""))
+    (tmp_path / "locked").mkdir()
+    locked = write_model(tmp_path / "locked", MIMIC.format(leader="theta2", dynamics=""),
+                         _locking("theta2 = 0.6"))
+    assert load_description(locked).joint_names == ("x_b", "theta1")
+    model = load_description(free).pinocchio_model(mimic=False)
+    q_ref = pin.neutral(model)
+    for name, value in (("theta2", 0.6), ("theta3", 0.5 * 0.6 + 0.1)):
+        q_ref[model.joints[model.getJointId(name)].idx_q] = value
+    reduced = pin.buildReducedModel(model, [model.getJointId("theta2"), model.getJointId("theta3")], q_ref)
+    q = np.array([0.01, 0.3])
+    np.testing.assert_allclose(oscarm.compile_model(locked).M(q), pin.crba(reduced, reduced.createData(), q),
+                               rtol=1e-12, atol=1e-13)
+
+
+@pytest.mark.parametrize("table, fragment", [
+    ("theta_2 = 0.1", "[locked] names 'theta_2', which is not a joint (did you mean 'theta2'?)"),
+    ("x_b = 0.0", "[locked] names the base joint 'x_b': the base moves on its springs"),
+    ("tip_joint = 0.0", "[locked] names 'tip_joint', a fixed joint: only revolute, continuous and prismatic"),
+    ("theta2 = 4.0", "[locked] puts theta2 at 4, outside its limits [-3.14159, 3.14159]"),
+    (None, "[locked] and [initial] both name 'theta1'"),
+])
+def test_bad_locks_are_one_line(table, fragment, tmp_path, capsys):
+    edit = _locking(table) if table else (lambda s: s + "\n[locked]\ntheta1 = 0.1\n")  # the file's [initial] stays
+    params = write_model(tmp_path, params_edit=edit)
+    assert_one_line_error(*run_cli(["generate", "--params", str(params)], capsys), fragment)

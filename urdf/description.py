@@ -174,7 +174,80 @@ def expand_xacro(params: ParameterSet, includes: list[str] | None = None) -> str
         if includes is not None:
             # process_file empties xacro's module-level record first: all of it is this file's.
             includes.extend(str(Path(f).resolve()) for f in xacro.all_includes)
+    if params.locked:
+        lock_joints(doc.documentElement, params.locked, f"{params.path}: [locked]")
     return doc.toprettyxml(indent="  ")
+
+
+#: What a joint element holds besides its parent, child and origin: dropped when it is locked.
+_MOVING_JOINT_PARTS = ("axis", "limit", "dynamics", "mimic", "safety_controller", "calibration")
+
+
+def lock_joints(robot, locked: Mapping[str, float], where: str) -> None:
+    """Turn each joint of ``locked`` (name to value, rad or m) of a URDF ``<robot>`` DOM element
+    into a fixed joint at that value, in place: its origin composed with its motion there
+    (a rotation about the axis, a translation along it), so Pinocchio reads the same placements
+    as its ``buildReducedModel`` would (tested). A mimic joint following a locked joint is
+    locked at ``multiplier * value + offset``; naming a mimic joint itself is refused (lock its
+    leader), as is a joint that is not revolute, continuous or prismatic, or a value outside
+    its limits."""
+    import pinocchio as pin
+
+    joints = {e.getAttribute("name"): e for e in robot.childNodes
+              if getattr(e, "tagName", None) == "joint"}  # a <transmission>'s <joint> is not one
+
+    def child(element, tag):
+        found = [c for c in element.childNodes if getattr(c, "tagName", None) == tag]
+        return found[0] if found else None
+
+    def numbers(element, attribute, default):
+        text = element.getAttribute(attribute) if element is not None and element.hasAttribute(attribute) else None
+        return np.array([float(x) for x in text.split()]) if text else np.array(default, dtype=float)
+
+    values = {}
+    for name, value in locked.items():
+        joint = joints.get(name)
+        if joint is None:
+            raise InvalidValue(f"{where} names {name!r}, which is not a joint{nearest(name, joints)}")
+        kind = joint.getAttribute("type")
+        if kind not in ("revolute", "continuous", "prismatic"):
+            raise InvalidValue(f"{where} names {name!r}, a {kind} joint: only revolute, continuous and prismatic "
+                               "joints can be locked")
+        if child(joint, "mimic") is not None:
+            raise InvalidValue(f"{where} names {name!r}, a mimic joint: lock the joint it follows "
+                               f"({child(joint, 'mimic').getAttribute('joint')})")
+        limit = child(joint, "limit")
+        if kind != "continuous" and limit is not None:
+            lower, upper = (float(limit.getAttribute(a) or 0.0) for a in ("lower", "upper"))
+            if lower < upper and not lower <= value <= upper:
+                raise InvalidValue(f"{where} puts {name} at {value:g}, outside its limits [{lower:g}, {upper:g}]")
+        values[name] = value
+    for name, joint in joints.items():  # the mimic joints that follow a locked one
+        mimic = child(joint, "mimic")
+        if mimic is not None and mimic.getAttribute("joint") in locked:
+            multiplier = float(mimic.getAttribute("multiplier") or 1.0)
+            offset = float(mimic.getAttribute("offset") or 0.0)
+            values[name] = multiplier * locked[mimic.getAttribute("joint")] + offset
+    for name, value in values.items():
+        joint = joints[name]
+        origin = child(joint, "origin")
+        xyz, rpy = numbers(origin, "xyz", (0.0, 0.0, 0.0)), numbers(origin, "rpy", (0.0, 0.0, 0.0))
+        axis = numbers(child(joint, "axis"), "xyz", (1.0, 0.0, 0.0))
+        axis = axis / np.linalg.norm(axis)
+        R = pin.rpy.rpyToMatrix(*rpy)
+        if joint.getAttribute("type") == "prismatic":
+            xyz = xyz + R @ (axis * value)
+        else:
+            R = R @ pin.AngleAxis(value, axis).matrix()
+        for tag in _MOVING_JOINT_PARTS:
+            while (part := child(joint, tag)) is not None:
+                joint.removeChild(part)
+        if origin is None:
+            origin = joint.ownerDocument.createElement("origin")
+            joint.appendChild(origin)
+        origin.setAttribute("xyz", " ".join(repr(float(x)) for x in xyz))
+        origin.setAttribute("rpy", " ".join(repr(float(x)) for x in pin.rpy.matrixToRpy(R)))
+        joint.setAttribute("type", "fixed")
 
 
 def _number_of(value) -> float:

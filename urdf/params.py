@@ -110,6 +110,10 @@ class ParameterSet:
     initial : dict of str to float
         The ``[initial]`` table: start angles (rad) or positions (m) of arm joints by name, used
         where an experiment names none (see :meth:`oscarm.runtime.ClosedLoop.start_pose`).
+    locked : dict of str to float
+        The ``[locked]`` table: joints held at these values (rad or m), each read as a fixed
+        joint there, so the model has no coordinate for it: a tree robot's other arm, a mobile
+        base's wheels, a head, a gripper (a mimic joint following a locked one is locked with it).
     urdf_friction : str
         ``[model] urdf_friction``: ``"refuse"`` (the default: a joint with URDF ``friction`` > 0
         is an error, since oscarm models viscous damping only) or ``"ignore"`` (leave the URDF's
@@ -128,6 +132,7 @@ class ParameterSet:
     dampers: dict[str, str] = field(default_factory=dict)
     parameters: dict[str, Parameter] = field(default_factory=dict)
     initial: dict[str, float] = field(default_factory=dict)
+    locked: dict[str, float] = field(default_factory=dict)
     urdf_friction: str = "refuse"
     base_actuated: tuple[bool, ...] = ()
     base_excited: str = ""
@@ -215,7 +220,7 @@ def _table(data: dict, key: str, where: str) -> dict:
 
 
 #: The tables of a parameter file, and the fields of one ``[parameters.NAME]`` table.
-TABLES = ("model", "base", "springs", "dampers", "parameters", "initial", "rao")
+TABLES = ("model", "base", "springs", "dampers", "parameters", "initial", "locked", "rao")
 PARAMETER_FIELDS = ("value", "unit", "kind", "source", "note")
 
 
@@ -315,6 +320,13 @@ def parse_parameters(text: str, path: Path) -> ParameterSet:
 
     initial = {str(joint): checks.number(value, f"{where}: [initial] {joint}")
                for joint, value in _table(data, "initial", where).items()}
+    locked = {str(joint): checks.number(value, f"{where}: [locked] {joint}")
+              for joint, value in _table(data, "locked", where).items()}
+    for joint in locked:
+        if joint in base_joints:
+            raise InvalidValue(f"{where}: [locked] names the base joint {joint!r}: the base moves on its springs")
+        if joint in initial:
+            raise InvalidValue(f"{where}: [locked] and [initial] both name {joint!r}: a locked joint has no start value")
     rao = _rao_tables(_table(data, "rao", where), base_joints, where)
     xacro = (path.parent / model["xacro"]).resolve()
     return ParameterSet(
@@ -332,6 +344,7 @@ def parse_parameters(text: str, path: Path) -> ParameterSet:
         dampers=joint_map("dampers", "damping"),
         parameters=parameters,
         initial=initial,
+        locked=locked,
         urdf_friction=friction,
         rao=rao,
     )
