@@ -277,7 +277,8 @@ def test_a_config_file_takes_the_flags_disturbance_specification(tmp_path, capsy
     assert_one_line_error(*run_cli(["simulate", "--config", str(twice)], capsys),
                           "exp.toml", "disturbance = 'sea:pm:1:6:1' sets sea_Hs already")
     # From Python the fields are given (or spelt out from the string by disturbance_fields).
-    with pytest.raises(InvalidValue, match=r"here it is Experiment\(\*\*disturbance_fields\('sea:jonswap:0.1:4:7:0.5'\)\)"):
+    with pytest.raises(InvalidValue, match=r"from Python it is Experiment\(\*\*oscarm\.experiment\.disturbance_fields"
+                                           r"\('sea:jonswap:0.1:4:7:0.5'\)\)"):
         Experiment(disturbance="sea:jonswap:0.1:4:7:0.5")
     assert Experiment(**disturbance_fields("sea:jonswap:0.1:4:7:0.5")) == spelled
     bad = config('disturbance = "sea:pm:1:6"')

@@ -436,8 +436,9 @@ class Experiment:
                   "kernel": KERNELS,
                   "estimate": ("model", "paper-printed", "paper-corrected")}
         if isinstance(self.disturbance, str) and ":" in self.disturbance:
-            raise InvalidValue(f"disturbance {self.disturbance!r} is a specification (the CLI's and experiment "
-                               f"files'): here it is Experiment(**disturbance_fields({self.disturbance!r}))")
+            raise InvalidValue(f"disturbance {self.disturbance!r} is a specification (the CLI's and experiment files'): "
+                               "from Python it is Experiment(**oscarm.experiment.disturbance_fields("
+                               f"{self.disturbance!r}))")
         for name, options in choice.items():
             checks.choice(getattr(self, name), options, name.replace("_", " "))
         for f in fields(self):
