@@ -91,7 +91,7 @@ def _write_rate(rows: int = 10000, parts: int = 20) -> dict:
     cluster: every part goes through this one writer)."""
     from oscarm.experiment import Experiment, Gains
     from oscarm.simulation import Simulator
-    from oscarm.tuning.study import UNCERTAIN_KINDS, UNITS, MonteCarloPlan, _write_part, run_chunk
+    from oscarm.tuning.study import UNCERTAIN_KINDS, MonteCarloPlan, _write_part, column_units, run_chunk
 
     sim = Simulator(Experiment(horizon=0.01))
     scaled = tuple(n for n in sim.parameter_names if sim.parameter_kinds[n] in UNCERTAIN_KINDS)
@@ -99,7 +99,7 @@ def _write_rate(rows: int = 10000, parts: int = 20) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         started = time.perf_counter()
         for i in range(parts):
-            _write_part(Path(tmp), i * rows, columns, {"units": UNITS})
+            _write_part(Path(tmp), i * rows, columns, {"units": column_units(sim.loop, scaled)})
         seconds = (time.perf_counter() - started) / parts
         size = (Path(tmp) / "part-000000000000.parquet").stat().st_size
     return {"rows": rows, "s": seconds, "bytes": size}

@@ -27,7 +27,6 @@ import ctypes
 import json
 import os
 import platform
-import tempfile
 import threading
 import zipfile
 from dataclasses import dataclass, fields
@@ -60,7 +59,7 @@ from oscarm.manifest import (
 from oscarm.records import FrozenDict, finite_or_none, freeze, freeze_array, same
 from oscarm.runtime.excitation import SPARE_ROWS, BaseGeometry, Excitation, excitation_stream
 from oscarm.runtime.library import CompiledModel, open_library
-from oscarm.stability import LoopStability, check_stability, loop_stability, rk4_limiting_coordinate, rk4_stable_dt
+from oscarm.stability import LoopStability, check_stability, loop_stability, rk4_limiting_mode, rk4_stable_dt
 
 #: The most bytes of stored trajectories a run may ask for, whatever the machine: 4 GiB.
 TRAJECTORY_CAP = 4 * 1024**3
@@ -334,13 +333,15 @@ class SimulationResult:
         arrays["meta"] = np.array(json.dumps(meta, default=_json_default))
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
-            fd, partial = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.partial-")
+            # A name of its own, opened exclusively: the file gets the umask's mode, as the CSV
+            # beside it (mkstemp's would be the owner's alone).
+            partial = path.parent / f".{path.name}.partial-{os.getpid()}-{os.urandom(4).hex()}"
             try:
-                with os.fdopen(fd, "wb") as out:
+                with open(partial, "xb") as out:
                     np.savez(out, **arrays)
                 os.replace(partial, path)
             except BaseException:
-                Path(partial).unlink(missing_ok=True)
+                partial.unlink(missing_ok=True)
                 raise
         except OSError as exc:
             raise file_problem(exc, "saving a simulation result") from None
@@ -358,7 +359,10 @@ class SimulationResult:
         """
         path = Path(path)
         try:
-            with np.load(path, allow_pickle=False) as data:
+            data = np.load(path, allow_pickle=False)
+            if not isinstance(data, np.lib.npyio.NpzFile):  # a .npy: one array
+                raise ValueError(f"a {type(data).__name__}, not an archive of arrays")
+            with data:
                 stored = {name: data[name] for name in data.files}
         except OSError as exc:
             raise file_problem(exc, "loading a simulation result") from None
@@ -474,7 +478,7 @@ def static_equilibrium(model: CompiledModel, q: np.ndarray, p: np.ndarray, bases
     if springless.size:
         joint = model.joint_names[bases[springless[0]]]
         raise InvalidValue(f"base joint {joint} has no spring (its stiffness is 0): it has no static equilibrium; "
-                           f"give it a stiffness > 0 in [springs]")
+                           "its [springs] parameter needs a value > 0")
 
     def gravity(q):
         return model.g(q, p=p) if model.parametric else model.g(q)
@@ -881,7 +885,8 @@ class ClosedLoop:
 
     def stability(self, gains: Gains | None, experiment: Experiment) -> LoopStability:
         """The nominal outer loop's stability per design and task axis: Jury's test of the
-        sampled loop, Routh's of the continuous one (:func:`oscarm.stability.loop_stability`).
+        sampled loop, Routh's and RK4's at dt of the continuous one
+        (:func:`oscarm.stability.loop_stability`).
 
         Parameters
         ----------
@@ -1186,7 +1191,10 @@ class ClosedLoop:
             return
         bound = min(bounds)
         if experiment.dt > bound:
-            joint = self.joint_names[rk4_limiting_coordinate(*plants[int(np.argmin(bounds))])]
+            at, mode = rk4_limiting_mode(*plants[int(np.argmin(bounds))])
+            joint = self.joint_names[at]
+            soften = (f"a softer spring on {joint}" if abs(mode.imag) > abs(mode.real) else
+                      f"less damping on {joint} (a [dampers] entry for it replaces the URDF's)")
             # A step the experiment accepts: T an integer multiple of it, 10 % inside the bound.
             k = int(np.ceil(experiment.T / (0.9 * bound)))
             large = (f", with allow_large past {MAX_SUBSTEPS} sub-steps a sample (simulate --allow-large; sweeps and "
@@ -1194,8 +1202,7 @@ class ClosedLoop:
             warn(f"dt = {experiment.dt:.3g} s is beyond the {bound:.3g} s RK4 allows for this plant's fastest spring or "
                  f"damper mode, mostly {joint}'s (M, K, D at the start pose), a possible cause of the divergence: rerun "
                  f"with dt = T/{k} = {experiment.T / k:.12g} s (--dt, or dt in an experiment file's "
-                 f"[experiment]){large} to tell, or with less damping on {joint} (a [dampers] entry for it replaces "
-                 "the URDF's)")
+                 f"[experiment]){large} to tell, or with {soften}")
 
     def require_parametric(self, what: str) -> None:
         """Refuse, in one line naming why the kernel is baked, what needs the parameters as a

@@ -167,11 +167,11 @@ def derive_field_map(description: ModelDescription) -> FieldMap:
         # Pinocchio merges links joined by fixed joints into one body: a mass parameter on one of
         # them moves the body's centre of mass, m1 c1 + m2 c2 over m1 + m2, which no affine map holds.
         merged = any(".lever." in label for label in which)
-        hint = ("; a mass parameter on a link that a fixed joint merges with another link of another centre of mass "
-                "(a carriage under an arm's root link) moves their joint centre of mass: give that link the other's "
-                "centre of mass, or use the baked variant" if merged else
-                "; the parametric variant needs point masses and lengths (use the baked variant)")
-        raise InvalidValue(f"{pset.xacro}: model field(s) {', '.join(which)} are not affine in the parameters{hint}")
+        cause = ("; a mass parameter on a link that a fixed joint merges with another link of another centre of mass "
+                 "(a carriage under an arm's root link) moves their joint centre of mass: give that link the other's "
+                 "centre of mass" if merged else "")
+        raise InvalidValue(f"{pset.xacro}: model field(s) {', '.join(which)} are not affine in the parameters{cause}; "
+                           "the parametric variant needs point masses and lengths (use the baked variant)")
     return FieldMap(c=c, A=A, labels=tuple(labels), parameter_names=names)
 
 

@@ -160,7 +160,7 @@ def test_a_misspelt_initial_joint_in_the_parameter_file_is_named_with_the_neares
 
 def test_a_base_without_a_spring_is_named(capsys):
     assert_one_line_error(*run_cli(["simulate", "--set", "Kb=0"], capsys),
-                          "base joint x_b has no spring (its stiffness is 0)", "give it a stiffness > 0 in [springs]")
+                          "base joint x_b has no spring (its stiffness is 0)", "its [springs] parameter needs a value > 0")
 
 
 @pytest.mark.parametrize(

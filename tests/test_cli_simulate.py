@@ -269,11 +269,13 @@ def test_a_result_file_that_is_not_one_is_refused_in_one_line(tmp_path, monkeypa
         SimulationResult.load(tmp_path / "nowhere.npz")
     (tmp_path / "text.npz").write_text("t,x\n0,1\n")
     np.savez(tmp_path / "foreign.npz", a=np.zeros(3))
+    np.save(tmp_path / "one.npy", np.zeros(3))
     good = result.save(tmp_path / "good.npz")
+    assert good.stat().st_mode & 0o777 == 0o666 & ~_umask()  # as any file written here, not the owner's alone
     (tmp_path / "cut.npz").write_bytes(good.read_bytes()[:2000])
     for name, fragment in [("text.npz", "not a simulation result .npz, or a damaged one"),
                            ("foreign.npz", "not a simulation result oscarm can read"),
-                           ("cut.npz", "damaged")]:
+                           ("cut.npz", "damaged"), ("one.npy", "not an archive of arrays")]:
         with pytest.raises(FileProblem, match=fragment) as info:
             SimulationResult.load(tmp_path / name)
         assert "\n" not in str(info.value) and name in str(info.value)
@@ -287,4 +289,12 @@ def test_a_result_file_that_is_not_one_is_refused_in_one_line(tmp_path, monkeypa
     with pytest.raises(FileProblem, match="saving a simulation result.*No space left"):
         result.save(good)
     assert good.read_bytes() == before
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["cut.npz", "foreign.npz", "good.npz", "text.npz"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cut.npz", "foreign.npz", "good.npz", "one.npy", "text.npz"]
+
+
+def _umask() -> int:
+    import os
+
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask

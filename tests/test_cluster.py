@@ -302,6 +302,14 @@ def test_a_script_without_a_main_guard_is_told_in_one_line(tmp_path):
     run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=LIMIT_S - 5, cwd=tmp_path)
     assert run.returncode == 1
     assert run.stderr.splitlines()[-1] == (
-        "oscarm.errors.FileProblem: the Dask LocalCluster's worker processes did not start (Nanny failed to start.); "
-        'their own errors are printed above (a script must start its study under `if __name__ == "__main__":`)')
+        "oscarm.errors.OscarmError: the Dask LocalCluster's worker processes did not start (Nanny failed to start.); "
+        'their own errors are printed above (a script that starts its study at module level needs '
+        '`if __name__ == "__main__":`)')
     assert "but this is a child process: a script whose study runs on workers must start it under" in run.stderr
+    # A guarded script runs, also where a runner swapped __main__ after multiprocessing was imported.
+    script.write_text("import sys, types, multiprocessing\nsys.modules['__main__'] = types.ModuleType('__main__')\n"
+                      + script.read_text().replace("montecarlo(8", "if __name__ == '__main__':\n    montecarlo(8")
+                      .replace("/mc'", "/guarded'"))
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=LIMIT_S - 5, cwd=tmp_path)
+    assert run.returncode == 0, run.stderr
+    assert len(list((tmp_path / "guarded").glob("part-*.parquet"))) == 1

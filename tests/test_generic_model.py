@@ -85,3 +85,8 @@ def test_a_mass_parameter_merged_with_another_centre_of_mass_is_refused_with_the
                                            r"on a link that a fixed joint merges with another link"):
         derive(load_description(write_model(tmp_path / "off", plate(0.1))), parametric=True)
     assert derive(load_description(write_model(tmp_path / "on", plate(0.0))), parametric=True) is not None
+    # A kernel baked for it keeps the cause, for the verbs that need a parametric one to name.
+    from oscarm.generation import baked_reason
+
+    because = baked_reason(load_description(tmp_path / "off" / "params.toml"))
+    assert because.endswith("give that link the other's centre of mass")

@@ -177,7 +177,9 @@ def test_a_multi_joint_base_study_and_the_cli(tmp_path, capsys):
     assert (units["base_rms_heave"], units["base_rms_pitch"], units["effort_rms_heave"], units["effort_rms_pitch"]) == \
         ("m", "rad", "N", "N m")
     assert (units["rms_x"], units["Kp_x"], units["Ki_y"], units["settling_time_y"]) == ("m", "1/s^2", "1/s^3", "s")
-    assert {c for c in table.column_names if c.startswith(("rms_", "base_", "effort_"))} <= set(units)
+    assert {c for c in table.column_names if c.startswith(("rms_", "base_", "effort_", "f_"))} <= set(units)
+    assert [c for c in table.column_names if c.startswith("f_")] and all(
+        units[c] == "1" for c in table.column_names if c.startswith("f_"))
     assert metadata["provenance"]["build"] == sim.loop.build_record and metadata["provenance"]["python"]
     code, out, err = run_cli(["simulate", "--params", str(HEAVE_PITCH), "--horizon", "0.2",
                               "--initial-base-offset", "0.004,0.01", "--json"], capsys)

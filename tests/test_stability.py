@@ -258,11 +258,13 @@ def test_rk4_stable_dt_against_closed_forms_and_rk4_itself():
     assert _rk4_growth(M, K, D, 1.01 * bound) > 1e3
     # The joint to soften: the one the limiting mode moves (the light second one's damper here,
     # the heavy first one's spring once that is stiff enough to be faster).
-    from oscarm.stability import rk4_limiting_coordinate
+    from oscarm.stability import rk4_limiting_mode
 
-    assert rk4_limiting_coordinate(M, K, D) == 1
-    assert rk4_limiting_coordinate(np.diag([3.0, 0.05]), np.diag([8e8, 0.0]), D) == 0
-    assert rk4_limiting_coordinate(np.eye(2), np.zeros((2, 2)), np.zeros((2, 2))) is None
+    at, mode = rk4_limiting_mode(M, K, D)
+    assert at == 1 and mode.imag == 0 and mode.real < 0  # a damper's: real
+    at, mode = rk4_limiting_mode(np.diag([3.0, 0.05]), np.diag([8e8, 0.0]), D)
+    assert at == 0 and abs(mode.imag) == pytest.approx(np.sqrt(8e8 / 3.0), rel=1e-6)  # a spring's: oscillatory
+    assert rk4_limiting_mode(np.eye(2), np.zeros((2, 2)), np.zeros((2, 2))) is None
 
 
 def _damped_elbow(text):

@@ -169,7 +169,7 @@ def test_sweep_takes_simulates_experiment_flags(capsys):
 
 @pytest.mark.parametrize("argv, fragment", [
     (["sweep", "--controller", "zn"], "sweep varies the CCTC gains Kp, Kd, Ki; controller = 'zn' takes its gains"),
-    (["tune", "--controller", "zn"], "sweep varies the CCTC gains Kp, Kd, Ki; controller = 'zn'"),
+    (["tune", "--controller", "zn"], "tune varies the CCTC gains Kp, Kd, Ki; controller = 'zn'"),
     (["grid", "--controller", "zn", "--kp", "1:2:2", "--kd", "1:2:2", "--ki", "0:1:2", "--out", "g"],
      "grid varies the CCTC gains"),
     (["simulate", "--controller", "zn", "--kp", "100,100"], "--kp, --kd and --ki set the CCTC gains; the Ziegler-Nichols"),
@@ -199,6 +199,8 @@ def test_a_search_that_ends_at_its_range_says_so(capsys):
     assert warning.startswith("oscarm: warning: the search stopped at the top of its range [1, 5] for Kd = 5 on x")
     assert "Ki" not in warning
     assert_one_line_error(*run_cli(["tune", "--gain-range", "20"], capsys), "--gain-range expects LO:HI")
+    assert_one_line_error(*run_cli(["tune", "--gain-range", "1:inf"], capsys), "must be finite with 0 < LO < HI")
+    assert_one_line_error(*run_cli(["tune", "--points", "1"], capsys), "at least 2 points (got [0.1, 200], 1 points)")
 
 
 def test_the_zn_comparison_takes_its_horizon(capsys):

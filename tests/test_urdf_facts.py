@@ -403,8 +403,13 @@ def test_a_locked_leader_locks_its_mimic_joint(tmp_path):
     ("tip_joint = 0.0", "[locked] names 'tip_joint', a fixed joint: only revolute, continuous and prismatic"),
     ("theta2 = 4.0", "[locked] puts theta2 at 4, outside its limits [-3.14159, 3.14159]"),
     (None, "[locked] and [initial] both name 'theta1'"),
+    ("damped", "[locked] and [dampers] both name 'theta2': a locked joint does not move"),
 ])
 def test_bad_locks_are_one_line(table, fragment, tmp_path, capsys):
-    edit = _locking(table) if table else (lambda s: s + "\n[locked]\ntheta1 = 0.1\n")  # the file's [initial] stays
+    if table == "damped":
+        def edit(s):
+            return _locking("theta2 = 0.1")(s.replace('x_b = "Cb"', 'x_b = "Cb"\ntheta2 = "Cb"', 1))
+    else:
+        edit = _locking(table) if table else (lambda s: s + "\n[locked]\ntheta1 = 0.1\n")  # the file's [initial] stays
     params = write_model(tmp_path, params_edit=edit)
     assert_one_line_error(*run_cli(["generate", "--params", str(params)], capsys), fragment)

@@ -73,9 +73,9 @@ def dask_client(workers: int | None, scheduler: str | None, timeout: float) -> I
                 cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
                                        silence_logs=logging.CRITICAL)
         except RuntimeError as exc:  # "Nanny failed to start": a worker process died while starting
-            raise FileProblem(f"the Dask LocalCluster's worker processes did not start ({exc}); their own errors are "
-                              "printed above (a script must start its study under `if __name__ == \"__main__\":`)"
-                              ) from None
+            raise OscarmError(f"the Dask LocalCluster's worker processes did not start ({exc}); their own errors are "
+                              "printed above (a script that starts its study at module level needs "
+                              "`if __name__ == \"__main__\":`)") from None
         with cluster, Client(cluster) as client:
             yield client
         return
@@ -93,12 +93,10 @@ def check_not_a_child_process(what: str) -> None:
     again by the cluster's own worker processes, which import the main module (Python's spawn)
     and so start the study again unless it sits under ``if __name__ == "__main__":``."""
     import multiprocessing
-    import sys
 
-    # While a spawned child runs the script (as module __mp_main__, which is __main__ itself in a
-    # parent: multiprocessing aliases the two), parent_process() is not set yet.
-    rerun = sys.modules.get("__mp_main__", sys.modules.get("__main__")) is not sys.modules.get("__main__")
-    if multiprocessing.parent_process() is not None or rerun:
+    # While a spawned child runs the script again, parent_process() is not set yet, but its
+    # process name is (spawn's prepare sets it first): not the parent's "MainProcess".
+    if multiprocessing.parent_process() is not None or multiprocessing.current_process().name != "MainProcess":
         raise InvalidValue(f"{what} starts a Dask LocalCluster, but this is a child process: a script whose study runs "
                            "on workers must start it under `if __name__ == \"__main__\":` (the workers import the "
                            "script again)")

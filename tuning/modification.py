@@ -186,18 +186,20 @@ def modification_process(start=FIG7.start, axes=FIG7.axes, *, simulator: BoundLo
     Modification
     """
     from oscarm.tuning.grey import multi_response_grades
-    from oscarm.tuning.sweeps import design_responses, grading, sweep
+    from oscarm.tuning.sweeps import design_responses, grading, refuse_zn, sweep
 
     responses, weights, _ = grading(responses, weights, None)
 
     sim = simulator
+    refuse_zn(sim.experiment, "tune")
     task_axes = tuple(sim.task_axes)
     for axis in axes:
         if axis not in task_axes:
             raise InvalidValue(f"unknown axis {axis!r} (one of {', '.join(task_axes)})")
     lo, hi = gain_range
-    if not (0 < lo < hi) or points < 2:
-        raise InvalidValue("the search range must be 0 < low < high with at least 2 points")
+    if not (np.isfinite(lo) and np.isfinite(hi) and 0 < lo < hi) or points < 2:
+        raise InvalidValue(f"the search range (gain_range, tune --gain-range LO:HI) must be finite with 0 < LO < HI, "
+                           f"and at least 2 points (got [{lo:g}, {hi:g}], {points} points)")
     m = len(task_axes)
     if isinstance(start, Mapping):
         missing = [a for a in task_axes if a not in start]
@@ -277,9 +279,10 @@ class ZNComparison:
         Simulated time, s.
     zn_stability : mapping
         The ZN loop's nominal stability (:mod:`oscarm.stability`): ``stable`` (Jury's test when
-        sampled, Routh's when continuous), ``test`` and ``radius`` (spectral radius, or the
-        largest pole's real part). A setting that fails it is still run, and its divergence
-        reported: the comparison is of the paper's given settings.
+        sampled, Routh's and RK4's at dt when continuous), ``test``, ``radius`` (spectral radius,
+        or the largest pole's real part) and ``rk4_growth`` (continuous: the largest factor one
+        RK4 step multiplies a mode by; None when sampled). A setting that fails it is still run,
+        and its divergence reported: the comparison is of the paper's given settings.
     """
 
     settings: Mapping[str, float]
@@ -337,4 +340,6 @@ def zn_comparison(tuned: Mapping[str, Mapping[str, float]], *, simulator: BoundL
     grey = simulator.run(gains, allow_unstable=True)
     return ZNComparison(ziegler_nichols(zx.zn_ku, zx.zn_tu), zx.zn_N, zn.summary(), {a: dict(tuned[a]) for a in axes},
                         grey.summary(), zx.horizon, {"stable": bool(verdict.stable.all()), "test": verdict.test,
-                                                     "radius": float(verdict.radius.max())})
+                                                     "radius": float(verdict.radius.max()),
+                                                     "rk4_growth": None if verdict.rk4_growth is None
+                                                     else float(verdict.rk4_growth.max())})

@@ -26,7 +26,7 @@ from oscarm.experiment import Gains
 from oscarm.records import FrozenDict, freeze, freeze_array, jsonable
 from oscarm.runtime.simulation import BoundLoop
 from oscarm.tuning.study import UNCERTAIN_KINDS, montecarlo_factors
-from oscarm.tuning.sweeps import GAIN_FAMILIES, axis_gains
+from oscarm.tuning.sweeps import GAIN_FAMILIES, axis_gains, refuse_zn
 
 
 @dataclass(frozen=True)
@@ -87,6 +87,7 @@ def grid_sweep(Kp_values, Kd_values, Ki_values, axis: str = "x", *, simulator: B
     GridResult
     """
     sim = simulator
+    refuse_zn(sim.experiment, "grid_sweep")
     P, D, I = np.meshgrid(np.asarray(Kp_values, float), np.asarray(Kd_values, float), np.asarray(Ki_values, float),
                           indexing="ij")
     shape = P.shape
@@ -152,6 +153,7 @@ def differential_evolution_gains(axis: str = "x", *, simulator: BoundLoop, bound
     from scipy.optimize import differential_evolution
 
     sim = simulator
+    refuse_zn(sim.experiment, "differential_evolution_gains")
     lo, hi = np.log(bounds[0]), np.log(bounds[1])
     evaluations = 0
 

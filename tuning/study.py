@@ -206,7 +206,7 @@ def run_chunk(plan: GridPlan | MonteCarloPlan, simulator: BoundLoop, start: int,
             if scaled[k]:
                 columns[f"f_{name}"] = factors[:, k]
     routh = routh_stable(gains.Kp, gains.Kd, gains.Ki).all(axis=1)
-    discrete = sim.stability(gains).designs_stable  # Jury's test of the sampled loop (Routh's when continuous)
+    discrete = sim.stability(gains).designs_stable  # Jury's test when sampled (Routh's and RK4's at dt when continuous)
     stable = routh & discrete
     metrics = {f"{name}_{axis}": np.full(n, np.nan) for name in AXIS_METRICS for axis in axes}
     base_joints = tuple(sim.loop.base_joints)
@@ -253,11 +253,12 @@ STUDY_FILE = "_study.json"
 GAIN_UNITS = {"Kp": "1/s^2", "Kd": "1/s", "Ki": "1/s^3"}
 
 
-def column_units(loop) -> dict[str, str]:
+def column_units(loop, scaled: tuple[str, ...] = ()) -> dict[str, str]:
     """The unit of every column a study of ``loop`` (a ClosedLoop) writes that has one, by
     column name: ``rms_rx`` in rad, ``rms_x`` in m, ``base_rms_pitch`` in rad, ``effort_rms_x_b``
-    in N, ``Kp_x`` in 1/s^2, ... (Parquet's ``oscarm`` metadata)."""
-    units = {"diverged_at": "s", "f_<parameter>": "1"}  # a Monte Carlo's factors, one column per scaled parameter
+    in N, ``Kp_x`` in 1/s^2, a Monte Carlo's factor ``f_<parameter>`` of each ``scaled``
+    parameter in 1, ... (Parquet's ``oscarm`` metadata)."""
+    units = {"diverged_at": "s", **{f"f_{name}": "1" for name in scaled}}
     for axis in loop.task_axes:
         units.update({f"{g}_{axis}": GAIN_UNITS[g] for g in GAIN_FAMILIES})
         units.update({f"rms_{axis}": axis_unit(axis), f"settling_time_{axis}": "s", f"overshoot_{axis}": "1",
@@ -517,7 +518,8 @@ def run_study(plan: GridPlan | MonteCarloPlan, *, simulator: BoundLoop, out, stu
 def _run_chunks(plan, simulator: BoundLoop, out: Path, record: Mapping, chunk: int, progress: bool,
                 workers: int | None, scheduler: str | None, timeout: float) -> StudyResult:
     """The missing parts of a prepared, locked study folder, then the study's summary."""
-    metadata = {"units": column_units(simulator.loop), "provenance": {**record["provenance"], "study": record["study"]}}
+    metadata = {"units": column_units(simulator.loop, getattr(plan, "scaled", ())),
+                "provenance": {**record["provenance"], "study": record["study"]}}
     starts = list(range(0, plan.designs, chunk))
     todo = [s for s in starts if not (out / part_name(s)).is_file()]
     started = time.perf_counter()
@@ -613,8 +615,9 @@ def grid(kp, kd, ki, *, simulator: BoundLoop, axes="all", out, workers: int | No
 
     The same gains on each of ``axes``, the other task axes at (40, 10, 0); design ``i`` is the
     C-order index of (Kp, Kd, Ki), Ki fastest (:class:`GridPlan`). Every design has a row; those
-    that violate the Routh condition of Eq. 22, or whose sampled loop fails Jury's test, are not
-    run (``routh_stable`` or ``discrete_stable`` false, metrics null).
+    that violate the Routh condition of Eq. 22, or whose loop as simulated is unstable (Jury's
+    test when sampled, RK4 at dt when continuous), are not run (``routh_stable`` or
+    ``discrete_stable`` false, metrics null).
     ``oscarm grid`` is this function.
 
     Parameters

@@ -108,7 +108,8 @@ def _refuse_lost_family(name: str, axis: str, stable, result, run_rows: list[int
     did not (unstable, or diverged when and how)."""
     if not stable[0]:
         raise InvalidValue(f"family {name!r} on {axis}: every design is unstable or diverged, the first one unstable "
-                           "(Routh's condition, Eq. 22, or Jury's test of the sampled loop): lower its gains")
+                           "(Routh's condition, Eq. 22; Jury's test of the sampled loop; or RK4 at dt in continuous "
+                           "mode): lower its gains")
     i = run_rows.index(first)
     raise InvalidValue(f"family {name!r} on {axis}: every design diverged, the first at t = "
                        f"{result.metrics['diverged_at'][i]:.4g} s ({result.metrics['diverged_reason'][i]})")
@@ -186,8 +187,9 @@ def sweep(axis: str = "x", *, simulator: BoundLoop, families=TABLE_FAMILIES, zet
     -------
     GreyTable
         With each design's gains and ``diverged`` flag; designs that violate Eq. 22, or whose
-        sampled loop fails Jury's test (:mod:`oscarm.stability`), are flagged as diverged
-        without being simulated, and ``discrete_stable = False``.
+        loop as simulated is unstable (Jury's test when sampled, RK4 at dt when continuous:
+        :mod:`oscarm.stability`), are flagged as diverged without being simulated, and
+        ``discrete_stable = False``.
     """
     responses, weights, form = grading(responses, weights, form)
     sim = simulator

@@ -166,6 +166,9 @@ class ParameterSet:
         excited if kept, else the first is. A passive joint of the file's base left out of
         ``joints`` becomes an actuated arm joint, which is said (an ``OscarmWarning``)."""
         joints = tuple(joints)
+        held = [j for j in joints if j in self.locked]
+        if held:
+            raise InvalidValue(f"--base-joint names {held[0]}, which {self.path}'s [locked] holds: a base joint moves")
         actuated = dict(zip(self.base_joints, self.base_actuated))
         dropped = [j for j in self.base_joints if j not in joints and not actuated[j]]
         if dropped:
@@ -327,6 +330,9 @@ def parse_parameters(text: str, path: Path) -> ParameterSet:
             raise InvalidValue(f"{where}: [locked] names the base joint {joint!r}: the base moves on its springs")
         if joint in initial:
             raise InvalidValue(f"{where}: [locked] and [initial] both name {joint!r}: a locked joint has no start value")
+        for table in ("springs", "dampers"):
+            if joint in _table(data, table, where):
+                raise InvalidValue(f"{where}: [locked] and [{table}] both name {joint!r}: a locked joint does not move")
     rao = _rao_tables(_table(data, "rao", where), base_joints, where)
     xacro = (path.parent / model["xacro"]).resolve()
     return ParameterSet(

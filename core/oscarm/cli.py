@@ -619,9 +619,13 @@ def cmd_tune(args) -> int:
               f"vs grey-tuned over {comparison.horizon:g} s:")
         verdict = zx["ziegler_nichols"]["stability"]
         if not verdict["stable"]:
-            what = "spectral radius" if verdict["test"] == "jury" else "largest pole real part"
-            print(f"  the Ziegler-Nichols loop is unstable ({'Jury' if verdict['test'] == 'jury' else 'Routh'}: "
-                  f"{what} {verdict['radius']:.6g}); run as given:")
+            if verdict["test"] == "jury":
+                why = f"Jury: spectral radius {verdict['radius']:.6g}"
+            elif verdict["radius"] >= 0:
+                why = f"Routh: largest pole real part {verdict['radius']:.6g}"
+            else:
+                why = f"RK4 at dt = {experiment.dt:g} s: one step multiplies its fastest mode by {verdict['rk4_growth']:.6g}"
+            print(f"  the Ziegler-Nichols loop is unstable ({why}); run as given:")
         for name in ("ziegler_nichols", "grey"):
             metrics = zx[name]["metrics"]
             if metrics["diverged"]:
@@ -907,7 +911,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--kd", metavar="KX,KY", help="derivative gains [1/s]; default 10")
     sim.add_argument("--ki", metavar="KX,KY", help="integral gains [1/s^3]; default 0")
     sim.add_argument("--allow-unstable", action="store_true",
-                     help="run gains that violate Eq. 22 or whose loop as simulated is unstable (Jury, sampled)")
+                     help="run gains that violate Eq. 22 or whose loop as simulated is unstable (Jury when sampled, "
+                          "RK4 at dt when continuous)")
     sim.add_argument("--allow-large", action="store_true",
                      help="run beyond the bounds of one run: more than 64 RK4 sub-steps per sample (T / dt), or "
                           "--out trajectories of more than min(4 GiB, RAM / 4)")
@@ -945,7 +950,7 @@ def build_parser() -> argparse.ArgumentParser:
     tu.add_argument("--gain-range", dest="gain_range", metavar="LO:HI",
                     help="the range each gain is searched over (log-spaced); default Fig. 7's 0.1:200")
     tu.add_argument("--points", metavar="N", help="values searched per gain; default 41")
-    tu.add_argument("--zn", action="store_true", help="also compare with Ziegler-Nichols (Eq. 31) over 20 s")
+    tu.add_argument("--zn", action="store_true", help="also compare with Ziegler-Nichols (Eq. 31), over --zn-horizon")
     tu.add_argument("--zn-horizon", dest="zn_horizon", metavar="SECONDS",
                     help="the Ziegler-Nichols comparison's horizon [s]; default 20 (the paper's Fig. 10)")
     response_options(tu)

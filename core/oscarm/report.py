@@ -459,7 +459,7 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
            "(README, \"Several responses\"); the grey order of the gains comes from sweeps graded the same way.", "",
            _markdown_table(rows, ["objective", "axis", "Kp", "Kd", "Ki", "RMS e [m]", "settling [s]", "overshoot [1]",
                                   "steady-state [m]"]), ""]
-    checks = "; ".join(f"{name}: {st['unstable']} unstable ({'Jury' if st['test'] == 'jury' else 'Routh'}), largest "
+    checks = "; ".join(f"{name}: {st['unstable']} unstable ({'Jury' if st['test'] == 'jury' else 'Routh, RK4'}), largest "
                        f"{'spectral radius' if st['test'] == 'jury' else 'pole real part'} {st['largest_radius']:.6f}"
                        + "".join(f" [unstable: Kp={g['Kp']:g}, Kd={g['Kd']:g}, Ki={g['Ki']:g}]"
                                  for g in st["unstable_designs"])

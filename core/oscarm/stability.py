@@ -247,7 +247,7 @@ class LoopStability:
     Attributes
     ----------
     stable : ndarray of bool, shape (n, m)
-        Jury (sampled) or Routh (continuous) passed.
+        Jury (sampled), or Routh and RK4 at dt (continuous), passed.
     radius : ndarray, shape (n, m)
         The spectral radius of the sampled loop's matrix (stable iff < 1), or, in continuous
         mode, the largest real part of its poles, 1/s (stable iff < 0).
@@ -346,14 +346,13 @@ def check_stability(stability: LoopStability, experiment: Experiment, task_axes)
     who = ("the Ziegler-Nichols design" if experiment.controller == "zn" else f"design {i}") + f" axis {task_axes[a]}"
     if stability.test == "jury":
         what = (f"the loop sampled at T = {experiment.T * 1e3:g} ms{' with the one-sample delay' if experiment.delay else ''} "
-                f"is unstable (Jury): spectral radius {r:.6g} >= 1")
+                f"is unstable (Jury): spectral radius {r:.6g} >= 1; lower the gains or T")
     elif r >= 0:
-        what = f"the continuous loop is unstable (Routh): a pole at real part {r:.6g} 1/s >= 0"
+        what = f"the continuous loop is unstable (Routh): a pole at real part {r:.6g} 1/s >= 0; lower the gains"
     else:
         what = (f"the continuous loop's fastest pole is beyond RK4's step at dt = {experiment.dt * 1e3:g} ms: one step "
                 f"multiplies its mode by {stability.rk4_growth[i, a]:.6g} >= 1 (Routh passes); lower the gains or dt")
-    raise InvalidValue(f"{who}: {what}; lower the gains or T (simulate runs it with --allow-unstable, "
-                       "the API with allow_unstable=True)")
+    raise InvalidValue(f"{who}: {what} (simulate runs it with --allow-unstable, the API with allow_unstable=True)")
 
 
 def _decide(A: np.ndarray, sampled: bool) -> tuple[np.ndarray, np.ndarray]:
@@ -437,17 +436,18 @@ def _rk4_ray_bound(z: complex) -> float:
     return lo
 
 
-def rk4_limiting_coordinate(M, K, D) -> int | None:
-    """The coordinate (index into q) that moves most in the plant mode setting
-    :func:`rk4_stable_dt`'s bound (its eigenvector's largest velocity component), or None
-    where no mode is faster than zero: the joint whose spring or damper to soften."""
+def rk4_limiting_mode(M, K, D) -> tuple[int, complex] | None:
+    """The plant mode that sets :func:`rk4_stable_dt`'s bound: the coordinate (index into q) that
+    moves most in it (its eigenvector's largest velocity component), the joint whose spring or
+    damper to soften, and its eigenvalue (1/s; oscillatory, |Im| > |Re|, where a spring sets it,
+    real where a damper does); None where no mode is faster than zero."""
     lam, vectors = _plant_modes(M, K, D)
     keep = np.flatnonzero(np.abs(lam) > 1e-9 * max(1.0, float(np.abs(lam).max())))
     if keep.size == 0:
         return None
     fastest = keep[int(np.argmin([_rk4_ray_bound(lam[i]) for i in keep]))]
     n = len(lam) // 2
-    return int(np.argmax(np.abs(vectors[n:, fastest])))
+    return int(np.argmax(np.abs(vectors[n:, fastest]))), complex(lam[fastest])
 
 
 def rk4_stable_dt(M, K, D) -> float:
@@ -481,6 +481,6 @@ def rk4_stable_dt(M, K, D) -> float:
 
 
 __all__ = ["LoopStability", "cctc_continuous_polynomial", "cctc_sampled_matrix", "characteristic_polynomial",
-           "check_stability", "jury_stable", "loop_stability", "rk4_growth", "rk4_limiting_coordinate", "rk4_stable_dt",
+           "check_stability", "jury_stable", "loop_stability", "rk4_growth", "rk4_limiting_mode", "rk4_stable_dt",
            "routh_hurwitz_stable",
            "zn_continuous_matrix", "zn_sampled_matrix"]
