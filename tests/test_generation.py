@@ -302,3 +302,14 @@ def test_a_checkout_builds_into_its_own_generated_folder(monkeypatch):
     assert tracked.stdout.split() == ["generated/README.md"]
     monkeypatch.delenv("OSCARM_GENERATED_DIR")
     assert generated_root() == repo / "generated"
+
+
+def test_a_description_already_read_is_taken_as_it_is():
+    """load_description(description) is the description (sweep and tune read the model once);
+    with overrides it is expanded again, from its parameter set."""
+    from oscarm.urdf import load_description
+
+    description = load_description()
+    assert load_description(description) is description
+    heavier = load_description(description, {"m2": 1.25})
+    assert heavier.params.values()["m2"] == 1.25 and description.params.values()["m2"] != 1.25

@@ -777,14 +777,15 @@ def check_task_axes(description: ModelDescription, samples: int = 8, seed: int =
 
 
 def load_description(
-    params: str | Path | ParameterSet | None = None, overrides: Mapping[str, object] | None = None
+    params: str | Path | ParameterSet | ModelDescription | None = None, overrides: Mapping[str, object] | None = None
 ) -> ModelDescription:
     """Read a parameter file (or take a parameter set), apply overrides, expand and check.
 
     Parameters
     ----------
-    params : str, Path or ParameterSet, optional
-        Parameter file or an already loaded set; defaults to the built-in model.
+    params : str, Path, ParameterSet or ModelDescription, optional
+        Parameter file or an already loaded set; defaults to the built-in model. A description
+        already read is returned as it is (without overrides: nothing to expand again).
     overrides : mapping of str to float or str, optional
         Parameter values replacing the file's.
 
@@ -792,6 +793,10 @@ def load_description(
     -------
     ModelDescription
     """
+    if isinstance(params, ModelDescription) and not overrides:
+        return params
+    if isinstance(params, ModelDescription):
+        params = params.params
     if isinstance(params, ParameterSet):
         pset = params.with_values(overrides) if overrides else params
     else:

@@ -465,9 +465,9 @@ def cmd_sweep(args) -> int:
     from oscarm.simulation import Simulator
     from oscarm.tuning.sweeps import PAPER_X_J, sweep
 
-    pset = _parameter_set(args)
-    experiment = _experiment_of_config(args, _description(args))
-    simulator = Simulator(experiment, pset)
+    description = _description(args)
+    experiment = _experiment_of_config(args, description)
+    simulator = Simulator(experiment, description)
     axes = _axes(args.axis, simulator.task_axes)
     responses, weights = _responses(args)
     tables = {axis: sweep(axis, simulator=simulator, zeta=_zeta(args.zeta), form=args.form, responses=responses,
@@ -568,9 +568,9 @@ def cmd_tune(args) -> int:
     if start.size != 3:
         raise InvalidValue(f"--start needs 3 values KP,KD,KI (got {start.size})")
     zn_horizon = ZN_HORIZON if args.zn_horizon is None else _seconds(args.zn_horizon, "--zn-horizon")
-    pset = _parameter_set(args)
-    experiment = _experiment_of_config(args, _description(args))
-    sim = Simulator(experiment, pset)
+    description = _description(args)
+    experiment = _experiment_of_config(args, description)
+    sim = Simulator(experiment, description)
     axes = _axes(args.axis, tuple(sim.task_axes))
     responses, weights = _responses(args)
     search = {}
@@ -588,7 +588,7 @@ def cmd_tune(args) -> int:
         # The same model and experiment, over the comparison's horizon; ZN at the paper's k_u, t_u.
         zn_experiment = replace(experiment, horizon=zn_horizon)
         comparison = zn_comparison(result.final, simulator=sim.with_experiment(zn_experiment),
-                                   zn_simulator=Simulator(replace(zn_experiment, controller="zn"), pset))
+                                   zn_simulator=Simulator(replace(zn_experiment, controller="zn"), description))
     if args.json:
         data = {**result.as_dict(), "variant": "parametric" if sim.loop.parametric else "baked"}
         if comparison:

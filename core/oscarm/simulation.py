@@ -33,8 +33,8 @@ class Simulator(BoundLoop):
     ----------
     experiment : Experiment, optional
         What to run (default: ``Experiment()``).
-    params : str, Path or ParameterSet, optional
-        The plant's parameter file (default: the built-in model).
+    params : str, Path, ParameterSet or ModelDescription, optional
+        The plant's parameter file (default: the built-in model), or its description already read.
     overrides : mapping, optional
         Parameter values replacing the file's.
     variant : {"auto", "parametric", "baked"}
