@@ -313,3 +313,27 @@ def test_a_script_without_a_main_guard_is_told_in_one_line(tmp_path):
     run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=LIMIT_S - 5, cwd=tmp_path)
     assert run.returncode == 0, run.stderr
     assert len(list((tmp_path / "guarded").glob("part-*.parquet"))) == 1
+
+
+def test_an_interrupt_python_drops_in_a_gc_callback_is_kept(capsys):
+    """Ctrl-C arriving while distributed's garbage-collector callback runs: Python drops the
+    KeyboardInterrupt the handler raises there ("Exception ignored in ...", and a study then ran
+    to its end). Here the Event keeps it, nothing is printed, and the chunk loop raises it."""
+    import gc
+
+    from oscarm.tuning.cluster import _completed, _interrupts_kept
+
+    def callback(phase, info):
+        if phase == "start":
+            signal.raise_signal(signal.SIGINT)
+
+    with _interrupts_kept() as interrupted:
+        gc.callbacks.append(callback)
+        try:
+            gc.collect()  # the handler raises inside the callback; Python drops it
+        finally:
+            gc.callbacks.remove(callback)
+        assert interrupted.is_set()
+        with pytest.raises(KeyboardInterrupt):
+            next(_completed(iter([object()]), {}, interrupted, lambda: None, None, 1))
+    assert capsys.readouterr().err == ""

@@ -281,18 +281,59 @@ def chunks_on_dask(run_chunk: Callable, plan, simulator, todo: list[int], chunk:
                 running.add(future)
 
         fill()
-        for future in running:
-            start = first_design.pop(future.key)
-            try:
-                columns, said = future.result()
-            except Exception as exc:  # a chunk that raises: its range and the error, in one line
-                kind = "" if isinstance(exc, OscarmError) else f"{type(exc).__name__}: "
-                raise OscarmError(f"designs {start}..{min(start + chunk, plan.designs) - 1} failed: "
-                                  f"{kind}{' '.join(str(exc).split())}") from None
-            for message in said:  # once per text: this line is the place Python's filter keys on
-                warn(message)
-            fill()
-            yield start, columns
+        with _interrupts_kept() as interrupted:
+            yield from _completed(running, first_design, interrupted, fill, plan, chunk)
+
+
+@contextmanager
+def _interrupts_kept() -> Iterator[threading.Event]:
+    """An Event set by every SIGINT while the study's chunks are awaited. The handler raises
+    KeyboardInterrupt as Python's does, but Python drops one raised inside a garbage-collector
+    callback (distributed's GC diagnosis runs one: "Exception ignored in ..."), and the study then
+    ran to its end; the Event lets the loop raise it at the next chunk instead."""
+    import signal
+    import sys
+
+    interrupted = threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        yield interrupted
+        return
+
+    def handler(signum, frame):
+        interrupted.set()
+        raise KeyboardInterrupt
+
+    def unraisable(info):  # what Python prints of the one it dropped: the loop raises it instead
+        if not (interrupted.is_set() and info.exc_type is KeyboardInterrupt):
+            previous_hook(info)
+
+    previous, previous_hook = signal.signal(signal.SIGINT, handler), sys.unraisablehook
+    sys.unraisablehook = unraisable
+    try:
+        yield interrupted
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        sys.unraisablehook = previous_hook
+
+
+def _completed(running, first_design: dict, interrupted: threading.Event, fill, plan, chunk: int):
+    """``(start, columns)`` of each chunk as it completes, its hints said here; more submitted as
+    each one ends; an interrupt that Python lost on the way (:func:`_interrupts_kept`) raised at the
+    next chunk."""
+    for future in running:
+        if interrupted.is_set():
+            raise KeyboardInterrupt
+        start = first_design.pop(future.key)
+        try:
+            columns, said = future.result()
+        except Exception as exc:  # a chunk that raises: its range and the error, in one line
+            kind = "" if isinstance(exc, OscarmError) else f"{type(exc).__name__}: "
+            raise OscarmError(f"designs {start}..{min(start + chunk, plan.designs) - 1} failed: "
+                              f"{kind}{' '.join(str(exc).split())}") from None
+        for message in said:  # once per text: this line is the place Python's filter keys on
+            warn(message)
+        fill()
+        yield start, columns
 
 
 __all__ = ["IN_FLIGHT_PER_THREAD", "SCHEDULER_ADDRESS", "check_not_a_child_process", "check_scheduler", "chunks_on_dask",
