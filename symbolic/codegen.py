@@ -89,6 +89,7 @@ def hash_inputs(description: ModelDescription, parametric: bool) -> dict:
         "springs": pset.springs,
         "dampers": pset.dampers,
         "locked": pset.locked,
+        "urdf_inertia": pset.urdf_inertia,  # a repair changes the URDF after the xacro's hash
         "parameters": {
             n: {"value": p.value, "unit": p.unit, "kind": p.kind, "source": p.source}
             for n, p in pset.parameters.items()

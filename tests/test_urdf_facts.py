@@ -98,6 +98,28 @@ def test_an_unphysical_inertia_fixed_to_the_root_is_warned_and_changes_nothing(t
     np.testing.assert_allclose(model.M(q), pin.crba(plain, plain.createData(), q), rtol=1e-12, atol=1e-14)
 
 
+def test_an_unphysical_inertia_on_a_moving_link_is_refused_or_repaired_by_name(tmp_path, capsys):
+    """The same antenna on the carriage, which moves: refused with the way out; with
+    urdf_inertia = "repair" its matrix is the nearest positive semi-definite one (eigenvalues
+    1e-9 + 1e-7 and 1e-9 kept, -9.9e-8 set to 0), said by name, and the model builds."""
+    antenna = ('<link name="antenna"><inertial><mass value="1e-6"/><inertia ixx="1e-9" ixy="1e-7" ixz="0" iyy="1e-9" '
+               'iyz="0" izz="1e-9"/></inertial></link>\n  <joint name="antenna_joint" type="fixed"><parent link="base"/>'
+               '<child link="antenna"/><origin xyz="0 0.1 0"/></joint>\n  <link name="base">')
+    text = XACRO.read_text().replace('<link name="base">', antenna, 1)
+    refused = write_model(tmp_path, text)
+    assert_one_line_error(*run_cli(["generate", "--params", str(refused)], capsys),
+                          "link 'antenna' has an inertia matrix with eigenvalue -9.9e-08", 'urdf_inertia = "repair"')
+    (tmp_path / "repaired").mkdir()
+    repaired = write_model(tmp_path / "repaired", text, lambda s: s.replace(
+        'task_axes = ["x", "y"]', 'task_axes = ["x", "y"]\nurdf_inertia = "repair"', 1))
+    with pytest.warns(OscarmWarning, match=r'replaced by the nearest ones that are \(urdf_inertia = "repair"; least '
+                                           r'eigenvalue before\): antenna \(-9.9e-08\)'):
+        description = load_description(repaired)
+    inertial = next(link for link in description.robot.robot.links if link.name == "antenna").inertial
+    values = np.linalg.eigvalsh(np.asarray(inertial.inertia, dtype=float))
+    np.testing.assert_allclose(values, [0.0, 1e-9, 1.01e-7], atol=1e-22)
+
+
 def test_urdf_friction_is_refused_by_name(tmp_path, capsys):
     text = XACRO.read_text().replace(THETA2_LIMIT, THETA2_LIMIT + '\n    <dynamics damping="0.0" friction="0.2"/>', 1)
     params = write_model(tmp_path, text)

@@ -176,7 +176,33 @@ def expand_xacro(params: ParameterSet, includes: list[str] | None = None) -> str
             includes.extend(str(Path(f).resolve()) for f in xacro.all_includes)
     if params.locked:
         lock_joints(doc.documentElement, params.locked, f"{params.path}: [locked]")
+    if params.urdf_inertia == "repair":
+        repair_inertias(doc.documentElement, str(path))
     return doc.toprettyxml(indent="  ")
+
+
+_INERTIA_ENTRIES = ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")
+
+
+def repair_inertias(robot, where: str) -> None:
+    """Replace, in place, each link inertia of a URDF ``<robot>`` DOM element that is not
+    positive semi-definite (by :func:`check_inertial`'s tolerance) by the nearest one that is:
+    its negative eigenvalues set to 0 (``urdf_inertia = "repair"``), and say which links."""
+    repaired = []
+    for link in (e for e in robot.childNodes if getattr(e, "tagName", None) == "link"):
+        for inertia in link.getElementsByTagName("inertia"):
+            xx, xy, xz, yy, yz, zz = (float(inertia.getAttribute(k) or 0.0) for k in _INERTIA_ENTRIES)
+            matrix = np.array([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]])
+            values, vectors = np.linalg.eigh(matrix)
+            if values.min() >= -NOT_PSD * max(1.0, float(np.abs(matrix).max())):
+                continue
+            fixed = vectors @ np.diag(np.clip(values, 0.0, None)) @ vectors.T
+            for key, (i, j) in zip(_INERTIA_ENTRIES, ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))):
+                inertia.setAttribute(key, repr(float(fixed[i, j])))
+            repaired.append(f"{link.getAttribute('name')} ({values.min():.3g})")
+    if repaired:
+        warn(f'{where}: inertia matrices that were not positive semi-definite replaced by the nearest ones that are '
+             f'(urdf_inertia = "repair"; least eigenvalue before): {", ".join(repaired)}')
 
 
 #: What a joint element holds besides its parent, child and origin: dropped when it is locked.
@@ -301,6 +327,11 @@ def check_tree(urdf_xml: str, where: str) -> None:
                            f"{', '.join(roots) or 'none'}); a URDF is one tree")
 
 
+#: An inertia matrix is positive semi-definite if its least eigenvalue is above -NOT_PSD times its
+#: largest entry (or -NOT_PSD kg m^2 for entries below 1): rounding in a URDF's printed digits.
+NOT_PSD = 1e-12
+
+
 def check_inertial(link, where: str, moves: bool = True) -> None:
     """Refuse a link with a negative or non-finite mass or an inertia matrix that is not
     symmetric positive semi-definite (semi: the paper's point masses have no inertia about their
@@ -317,13 +348,14 @@ def check_inertial(link, where: str, moves: bool = True) -> None:
     if not np.all(np.isfinite(inertia)):
         raise InvalidValue(f"{where}: link {link.name!r} has a non-finite inertia")
     smallest = float(np.linalg.eigvalsh(inertia).min())
-    if smallest < -1e-12 * max(1.0, float(np.abs(inertia).max())):
+    if smallest < -NOT_PSD * max(1.0, float(np.abs(inertia).max())):
         if not moves:
             warn(f"{where}: link {link.name!r} has an inertia matrix with eigenvalue {smallest:.3g}, which is not "
                  "physical; it is fixed to the root, so it does not enter the dynamics")
             return
         raise InvalidValue(f"{where}: link {link.name!r} has an inertia matrix with eigenvalue {smallest:.3g}: it must be "
-                           "positive semi-definite")
+                           'positive semi-definite (urdf_inertia = "repair" in [model] replaces it by the nearest one '
+                           "that is, for a URDF you cannot edit)")
 
 
 def links_fixed_to_root(robot) -> set[str]:

@@ -60,7 +60,7 @@ class Parameter:
 
 
 #: The keys of a parameter file's ``[model]`` table.
-MODEL_KEYS = ("name", "xacro", "base_joint", "tip_frame", "task_axes", "gravity", "urdf_friction")
+MODEL_KEYS = ("name", "xacro", "base_joint", "tip_frame", "task_axes", "gravity", "urdf_friction", "urdf_inertia")
 #: The keys of a parameter file's ``[base]`` table.
 BASE_KEYS = ("joints", "actuated", "excited")
 
@@ -114,6 +114,11 @@ class ParameterSet:
         The ``[locked]`` table: joints held at these values (rad or m), each read as a fixed
         joint there, so the model has no coordinate for it: a tree robot's other arm, a mobile
         base's wheels, a head, a gripper (a mimic joint following a locked one is locked with it).
+    urdf_inertia : str
+        ``[model] urdf_inertia``: ``"refuse"`` (the default: a moving link whose inertia matrix is
+        not positive semi-definite is an error) or ``"repair"`` (each such matrix replaced by the
+        nearest positive semi-definite one, its negative eigenvalues set to 0, with a warning
+        naming the links, for URDFs one cannot edit).
     urdf_friction : str
         ``[model] urdf_friction``: ``"refuse"`` (the default: a joint with URDF ``friction`` > 0
         is an error, since oscarm models viscous damping only) or ``"ignore"`` (leave the URDF's
@@ -134,6 +139,7 @@ class ParameterSet:
     initial: dict[str, float] = field(default_factory=dict)
     locked: dict[str, float] = field(default_factory=dict)
     urdf_friction: str = "refuse"
+    urdf_inertia: str = "refuse"
     base_actuated: tuple[bool, ...] = ()
     base_excited: str = ""
     rao: dict[str, dict[str, tuple[float, ...]]] = field(default_factory=dict)
@@ -262,6 +268,7 @@ def parse_parameters(text: str, path: Path) -> ParameterSet:
     excited = checks.string(base.get("excited", base_joints[0]), f"{where}: [base] excited")
     checks.model_name(model["name"], f"{where}: [model] name")
     friction = checks.choice(model.get("urdf_friction", "refuse"), ("refuse", "ignore"), "[model] urdf_friction", where)
+    inertia = checks.choice(model.get("urdf_inertia", "refuse"), ("refuse", "repair"), "[model] urdf_inertia", where)
 
     parameters: dict[str, Parameter] = {}
     for name, entry in _table(data, "parameters", where).items():
@@ -352,6 +359,7 @@ def parse_parameters(text: str, path: Path) -> ParameterSet:
         initial=initial,
         locked=locked,
         urdf_friction=friction,
+        urdf_inertia=inertia,
         rao=rao,
     )
 
