@@ -208,3 +208,23 @@ def test_the_zn_comparison_takes_its_horizon(capsys):
     assert code == 0, err
     assert json.loads(out)["ziegler_nichols_comparison"]["horizon"] == 3.0
     assert_one_line_error(*run_cli(["tune", "--zn", "--zn-horizon", "0"], capsys), "--zn-horizon must be > 0 s")
+
+
+def test_the_reproduction_runs_fig7s_range_without_the_range_warning():
+    """Fig. 7's range leaves Kp at its top on the paper's arm: tune says so, the reproduction
+    (report, rig), which shows the gains and has no --gain-range, does not."""
+    import warnings
+
+    from oscarm.errors import OscarmWarning
+    from oscarm.experiment import Experiment
+    from oscarm.tuning.modification import FIG7, at_fig7_range, modification_process
+
+    sim = Simulator(Experiment())
+    order = {"x": ["Kp"]}
+    with pytest.warns(OscarmWarning, match="the search stopped at the top of its range"):
+        told = modification_process(FIG7.start, ("x",), order=order, simulator=sim, points=5)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", OscarmWarning)
+        with at_fig7_range():
+            quiet = modification_process(FIG7.start, ("x",), order=order, simulator=sim, points=5)
+    assert told.final == quiet.final and quiet.final["x"]["Kp"] == FIG7.gain_range[1]

@@ -24,12 +24,14 @@ Kp = 2.06, Ki = 1.43, Kd = 0.74: inside Eq. 22 (1.43 < 1.52), but very lightly d
 
 from __future__ import annotations
 
+import warnings
+from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Mapping
+from typing import Iterator, Mapping
 
 import numpy as np
 
-from oscarm.errors import InvalidValue, warn
+from oscarm.errors import InvalidValue, OscarmWarning, warn
 from oscarm.experiment import Gains, routh_stable, ziegler_nichols
 from oscarm.records import FrozenDict, finite_or_none, freeze, jsonable
 from oscarm.runtime.simulation import BoundLoop
@@ -259,6 +261,16 @@ def modification_process(start=FIG7.start, axes=FIG7.axes, *, simulator: BoundLo
                          "objective": "RMS error (Eq. 24)" if responses == ("rms",) else
                          "largest grey grade (range form) over " + ", ".join(
                              f"{r} ({w:.3g})" for r, w in zip(responses, weights))})
+
+
+@contextmanager
+def at_fig7_range() -> Iterator[None]:
+    """Runs of the process over Fig. 7's own range, as the reproduction makes them, without the
+    warning that a search ended at the range's top: there the least RMS error leaves Kp at 200,
+    which the report shows, and the warning's remedy (tune --gain-range) is not the report's."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", "the search stopped at the top of its range", OscarmWarning)
+        yield
 
 
 @dataclass(frozen=True)
