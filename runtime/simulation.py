@@ -1159,6 +1159,10 @@ class ClosedLoop:
         each once per place and cause, whatever the verb (simulate, sweep, tune, grid,
         montecarlo)."""
         diverged = metrics["diverged"]
+        # A dt beyond RK4's bound first: where it holds, the self-motion is not the likelier cause
+        # (null-space damping then makes a TIAGo arm's too-damped wrist diverge sooner).
+        if self._warn_if_rk4_limited(experiment, s0, p_plant, diverged):
+            return
         base = set(self.base_joints)
         arm = [j for j in self.joint_names if j not in base]
         at_limit = [joint for kind, _, joint in (str(r).partition(":") for r in metrics["diverged_reason"][diverged])
@@ -1167,18 +1171,17 @@ class ClosedLoop:
             warn(f"{at_limit[0]} left its limits on a redundant arm ({len(arm)} arm joints for {self.m} task axes) with "
                  "null_space_gain = 0, whose self-motion Eq. 19 leaves undamped, a possible cause: rerun with "
                  "null_space_gain = 10, say (--null-space-gain, or null_space_gain in an experiment file's "
-                 "[experiment]), to tell")
-        self._warn_if_rk4_limited(experiment, s0, p_plant, diverged)
+                 "[experiment]), to confirm")
 
     def _warn_if_rk4_limited(self, experiment: Experiment, s0: np.ndarray, p_plant: np.ndarray,
-                             diverged: np.ndarray) -> None:
+                             diverged: np.ndarray) -> bool:
         """The RK4 part of :meth:`_explain_divergence`: where dt is beyond the step the plant's
         springs and dampers allow at the diverged designs' start state (:meth:`rk4_dt_bound`),
         a step to rerun at, and the joint that moves most in the limiting mode. A possible cause
         only: in continuous mode the dampers and springs the controller cancels in every RK4
         stage are left out of the bound; held efforts (sampled mode) cancel them at the sample,
         which holds on some plants (an xArm7 at 1 ms) and not on others (the 2R with a damped
-        elbow), so there they count."""
+        elbow), so there they count. Whether it warned."""
         rows = np.flatnonzero(diverged)
         _, first = np.unique(p_plant[rows % p_plant.shape[0]], axis=0, return_index=True)
         q = self.layouts["state"]["q"]
@@ -1188,21 +1191,28 @@ class ClosedLoop:
         try:
             bounds = [rk4_stable_dt(*plant) for plant in plants]
         except np.linalg.LinAlgError:  # M singular at that pose: no bound to speak of; the result stands
-            return
+            return False
         bound = min(bounds)
-        if experiment.dt > bound:
-            at, mode = rk4_limiting_mode(*plants[int(np.argmin(bounds))])
-            joint = self.joint_names[at]
-            soften = (f"a softer spring on {joint}" if abs(mode.imag) > abs(mode.real) else
-                      f"less damping on {joint} (a [dampers] entry for it replaces the URDF's)")
-            # A step the experiment accepts: T an integer multiple of it, 10 % inside the bound.
-            k = int(np.ceil(experiment.T / (0.9 * bound)))
-            large = (f", with allow_large past {MAX_SUBSTEPS} sub-steps a sample (simulate --allow-large; sweeps and "
-                     "tuning take no more), or a shorter T" if k > MAX_SUBSTEPS else "")
-            warn(f"dt = {experiment.dt:.3g} s is beyond the {bound:.3g} s RK4 allows for this plant's fastest spring or "
-                 f"damper mode, mostly {joint}'s (M, K, D at the start pose), a possible cause of the divergence: rerun "
-                 f"with dt = T/{k} = {experiment.T / k:.12g} s (--dt, or dt in an experiment file's "
-                 f"[experiment]){large} to tell, or with {soften}")
+        if experiment.dt <= bound:
+            return False
+        M, K, D = plants[int(np.argmin(bounds))]
+        at, mode = rk4_limiting_mode(M, K, D)
+        joint = self.joint_names[at]
+        if abs(mode.imag) > abs(mode.real):
+            soften = f"a softer spring on {joint}"
+        else:  # a damper's mode, fast as D / M: the bound grows as the damping falls
+            unit = "N m s/rad" if self.joint_types[at].startswith("R") else "N s/m"
+            soften = (f"less damping on {joint} (below about {0.9 * D[at, at] * bound / experiment.dt:.2g} {unit} for "
+                      "this dt; a [dampers] entry for it replaces the URDF's)")
+        # A step the experiment accepts: T an integer multiple of it, 10 % inside the bound.
+        k = int(np.ceil(experiment.T / (0.9 * bound)))
+        large = (f", with allow_large past {MAX_SUBSTEPS} sub-steps a sample (simulate --allow-large; sweeps and "
+                 "tuning take no more), or a shorter T" if k > MAX_SUBSTEPS else "")
+        warn(f"dt = {experiment.dt:.3g} s is beyond the {bound:.3g} s RK4 allows for this plant's fastest spring or "
+             f"damper mode, mostly {joint}'s (M, K, D at the start pose), a possible cause of the divergence: rerun "
+             f"with dt = T/{k} = {experiment.T / k:.12g} s (--dt, or dt in an experiment file's "
+             f"[experiment]){large}, or with {soften}, to confirm")
+        return True
 
     def require_parametric(self, what: str) -> None:
         """Refuse, in one line naming why the kernel is baked, what needs the parameters as a

@@ -285,9 +285,20 @@ def test_a_run_diverging_for_rk4_says_which_dt_the_plant_allows(tmp_path, capsys
 
     assert code == 0 and json.loads(out)["diverged"]
     assert err.count("\n") == 1 and "oscarm: warning: dt = 0.001 s is beyond the 0.000115 s RK4 allows" in err
-    assert "mostly theta2's" in err and "less damping on theta2 (a [dampers] entry for it replaces the URDF's)" in err
-    # The step it names is one the experiment accepts (T a multiple of it), and the run tracks there.
+    assert "mostly theta2's" in err and ("less damping on theta2 (below about 21 N m s/rad for this dt; a [dampers] "
+                                         "entry for it replaces the URDF's), to confirm") in err
     import re
+
+    # The damping it names is one RK4 at dt takes.
+    from oscarm.simulation import Simulator
+
+    target = float(re.search(r"below about (\S+) N m s/rad", err).group(1))
+    (tmp_path / "softer").mkdir()
+    softer = write_model(tmp_path / "softer", params_edit=lambda t: _damped_elbow(t).replace("value = 200.0",
+                                                                                             f"value = {target}"))
+    sim = Simulator(params=str(softer))
+    assert sim.loop.rk4_dt_bound(p=sim.p_plant) > 1e-3
+    # The step it names is one the experiment accepts (T a multiple of it), and the run tracks there.
 
     k, suggested = re.search(r"rerun with dt = T/(\d+) = (\S+) s", err).groups()
     assert int(k) == 10 and float(suggested) * 10 == pytest.approx(1e-3, rel=1e-12)
