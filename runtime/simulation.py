@@ -157,7 +157,7 @@ def _rebuild_result(values: dict) -> "SimulationResult":
     return SimulationResult(**values)
 
 
-def check_substeps(experiment: Experiment, allow_large: bool = False) -> None:
+def check_substeps(experiment: Experiment, allow_large: bool | None = False) -> None:
     """Refuse, in one line, more than :data:`~oscarm.experiment.MAX_SUBSTEPS` RK4 sub-steps per sample.
 
     Each sub-step costs about what a sample costs (the controller's work aside), so T / dt
@@ -167,19 +167,22 @@ def check_substeps(experiment: Experiment, allow_large: bool = False) -> None:
     ----------
     experiment : Experiment
         Its ``substeps`` (T / dt) is checked.
-    allow_large : bool, default False
-        Accept any count.
+    allow_large : bool or None, default False
+        Accept any count. None: the caller cannot (sweeps and tuning), and the refusal says what
+        else to change.
 
     Raises
     ------
     InvalidValue
-        If ``experiment.substeps`` (T / dt) exceeds the bound and ``allow_large`` is False.
+        If ``experiment.substeps`` (T / dt) exceeds the bound and ``allow_large`` is not True.
     """
     if experiment.substeps > MAX_SUBSTEPS and not allow_large:
+        remedy = ("pass allow_large=True (oscarm simulate --allow-large) to run it" if allow_large is False else
+                  "sweeps and tuning take no more: a shorter T, or less damping on the joint that needs so small a dt "
+                  "(a [dampers] entry replaces a URDF's)")
         raise InvalidValue(
             f"T / dt = {experiment.T:g} s / {experiment.dt:g} s = {experiment.substeps} RK4 sub-steps per sample "
-            f"exceeds {MAX_SUBSTEPS} (each costs about a sample's work); pass allow_large=True "
-            "(oscarm simulate --allow-large) to run it")
+            f"exceeds {MAX_SUBSTEPS} (each costs about a sample's work); {remedy}")
 
 
 def _parameter_rows(p, what: str) -> np.ndarray:

@@ -104,6 +104,12 @@ def test_the_cli_refuses_many_substeps_in_one_line_and_allow_large_runs_them(cap
     assert_one_line_error(code, out, err, "100 RK4 sub-steps per sample exceeds 64", "--allow-large")
     code, out, _ = run_cli(["simulate", "--json", "--horizon", "0.01", "--dt", "1e-5", "--allow-large"], capsys)
     assert code == 0 and '"diverged": false' in out
+    # sweep and tune take no --allow-large: their refusal names what else to change.
+    for verb in ("sweep", "tune"):
+        code, out, err = run_cli([verb, "--horizon", "0.01", "--dt", "1e-5"], capsys)
+        assert_one_line_error(code, out, err, "100 RK4 sub-steps per sample exceeds 64", "sweeps and tuning take no more: "
+                              "a shorter T, or less damping")
+        assert "--allow-large" not in err
 
 
 def test_stored_trajectories_beyond_the_bound_are_refused_before_any_work():

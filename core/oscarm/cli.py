@@ -280,7 +280,7 @@ def _experiment_of_config(args, description):
     from oscarm.runtime.simulation import check_substeps
 
     experiment, _ = _experiment(args, description)
-    check_substeps(experiment)
+    check_substeps(experiment, allow_large=None)
     return experiment
 
 
