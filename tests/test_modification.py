@@ -99,7 +99,13 @@ def test_tune_cli_json(capsys):
     code, out, _ = run_cli(["tune", "--axis", "x", "--json"], capsys)
     assert code == 0
     data = json.loads(out)
-    assert set(data) == {"steps", "order", "final", "search", "variant"}
+    assert set(data) == {"steps", "order", "final", "search", "variant", "provenance"}
+    # What it ran, whole: the experiment as an experiment file takes it, and the kernel.
+    from oscarm.experiment import Experiment, experiment_from_mapping
+    from oscarm.simulation import Simulator
+
+    assert experiment_from_mapping(data["provenance"]["experiment"]) == Simulator(Experiment()).experiment
+    assert data["provenance"]["kernel_hash"] and data["provenance"]["parameters"]["m2"] > 0
     assert data["final"]["x"]["Ki"] == pytest.approx(0.1)
 
 

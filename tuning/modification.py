@@ -124,6 +124,9 @@ class Modification:
     tuned_axes : tuple of str
     search : mapping
         The 1-D search's range, points and objective.
+    provenance : mapping
+        What it ran (:func:`oscarm.tuning.sweeps.run_provenance`): the experiment, the kernel,
+        the plant's parameters, versions and build.
     """
 
     steps: tuple[Step, ...]
@@ -131,10 +134,11 @@ class Modification:
     final: Mapping[str, Mapping[str, float]]
     tuned_axes: tuple[str, ...] = ()
     search: Mapping = FrozenDict()
+    provenance: Mapping = FrozenDict()
 
     def __post_init__(self):
         object.__setattr__(self, "steps", tuple(self.steps))
-        for name in ("order", "final", "search"):
+        for name in ("order", "final", "search", "provenance"):
             object.__setattr__(self, name, freeze(jsonable(getattr(self, name))))
         object.__setattr__(self, "tuned_axes", tuple(self.tuned_axes))
 
@@ -143,10 +147,10 @@ class Modification:
         return Gains.of(*([self.final[a][g] for a in task_axes] for g in GAIN_NAMES), m=len(task_axes))
 
     def as_dict(self) -> dict:
-        """JSON-able, the keys ``oscarm tune --json`` and results.json have always had: ``steps``,
-        ``order``, ``final``, ``search``."""
+        """JSON-able, the keys of ``oscarm tune --json`` and results.json: ``steps``, ``order``,
+        ``final``, ``search``, ``provenance``."""
         return {"steps": [s.as_dict() for s in self.steps], "order": jsonable(self.order),
-                "final": jsonable(self.final), "search": jsonable(self.search)}
+                "final": jsonable(self.final), "search": jsonable(self.search), "provenance": jsonable(self.provenance)}
 
 
 def _metrics(result, i, a):
@@ -188,7 +192,7 @@ def modification_process(start=FIG7.start, axes=FIG7.axes, *, simulator: BoundLo
     Modification
     """
     from oscarm.tuning.grey import multi_response_grades
-    from oscarm.tuning.sweeps import design_responses, grading, refuse_zn, sweep
+    from oscarm.tuning.sweeps import design_responses, grading, refuse_zn, run_provenance, sweep
 
     responses, weights, _ = grading(responses, weights, None)
 
@@ -260,7 +264,7 @@ def modification_process(start=FIG7.start, axes=FIG7.axes, *, simulator: BoundLo
                         {"range": [lo, hi], "points": points,
                          "objective": "RMS error (Eq. 24)" if responses == ("rms",) else
                          "largest grey grade (range form) over " + ", ".join(
-                             f"{r} ({w:.3g})" for r, w in zip(responses, weights))})
+                             f"{r} ({w:.3g})" for r, w in zip(responses, weights))}, run_provenance(sim))
 
 
 @contextmanager

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import csv
 import math
-from dataclasses import replace
+from dataclasses import fields, replace
 from pathlib import Path
 from typing import Mapping, Sequence
 
@@ -25,6 +25,7 @@ import oscarm.checks as checks
 from oscarm.coordinates import axis_unit
 from oscarm.errors import InvalidValue, warn
 from oscarm.experiment import DEFAULT_GAINS, Gains
+from oscarm.records import config_value
 from oscarm.runtime.simulation import BoundLoop
 from oscarm.tuning.grey import (
     BASE_JOINT_RESPONSE,
@@ -234,14 +235,23 @@ def sweep(axis: str = "x", *, simulator: BoundLoop, families=TABLE_FAMILIES, zet
     tested = iter(stable.tolist())
     table = replace(table, families={f: tuple(replace(d, discrete_stable=next(tested)) for d in ds)
                                      for f, ds in table.families.items()})
-    return replace(table, provenance={
-        "axis": axis, "experiment": {"reference": sim.experiment.reference, "step": list(sim.experiment.step),
-                                     "horizon": sim.experiment.horizon, "T": sim.experiment.T,
-                                     "mode": sim.experiment.mode, "controller": sim.experiment.label},
-        "kernel": str(sim.loop.folder), "kernel_hash": sim.loop.hash,
-        "variant": "parametric" if sim.loop.parametric else "baked",
-        "model": sim.loop.manifest["model"], "parameters": dict(zip(sim.parameter_names, sim.p_plant.tolist())),
-    })
+    return replace(table, provenance={"axis": axis, **run_provenance(sim)})
+
+
+def run_provenance(simulator: BoundLoop) -> dict:
+    """What a tuning result ran, JSON-able: the whole experiment (every field, as an experiment
+    file takes it), the kernel's folder, hash, variant and model, the plant's parameters (a
+    baked kernel's own values), and the versions and build of the kernel."""
+    loop = simulator.loop
+    experiment = simulator.experiment
+    return {
+        "experiment": config_value({f.name: getattr(experiment, f.name) for f in fields(experiment)}),
+        "kernel": str(loop.folder), "kernel_hash": loop.hash, "variant": "parametric" if loop.parametric else "baked",
+        "model": loop.manifest["model"],
+        "parameters": (dict(zip(simulator.parameter_names, simulator.p_plant.tolist())) if loop.parametric
+                       else dict(loop.baked_parameters)),
+        "versions": dict(loop.versions), "build": dict(loop.build_record),
+    }
 
 
 def read_measurements(path: str | Path, responses: Sequence[str] | None = None):
@@ -271,13 +281,13 @@ def read_measurements(path: str | Path, responses: Sequence[str] | None = None):
     # Excel's "CSV UTF-8" starts with a byte-order mark, which read_text drops.
     text = checks.read_text(path, "measurements file")
     reader = csv.DictReader(text.splitlines())
-    fields = reader.fieldnames or []
+    in_file = reader.fieldnames or []
     # x_j stays the RMS column's name of Tables 1-2.
-    column = {r: ("x_j" if r == "rms" and "rms" not in fields else r) for r in names}
+    column = {r: ("x_j" if r == "rms" and "rms" not in in_file else r) for r in names}
     required = ["family", "gain", "value", *column.values()]
     header = ",".join(["family", "gain", "value", *(c if c != "rms" else "x_j" for c in column.values())])
-    if any(c not in fields for c in required):
-        missing = [c for c in required if c not in fields]
+    if any(c not in in_file for c in required):
+        missing = [c for c in required if c not in in_file]
         raise InvalidValue(f"{path}: missing column(s) {', '.join(missing)} (header must be {header})")
     x: dict[str, list] = {}
     gains: dict[str, list[dict]] = {}

@@ -742,12 +742,18 @@ def _expanded_disturbance(data: Mapping, where: str) -> dict:
 
 def experiment_from_mapping(data: Mapping, where: str = "experiment") -> Experiment:
     """Build an Experiment from a mapping (a TOML table); unknown keys are errors. A
-    ``disturbance`` may be the CLI's specification (:func:`disturbance_fields`)."""
+    ``disturbance`` may be the CLI's specification (:func:`disturbance_fields`). A record's
+    ``"inf"`` and ``"-inf"`` (JSON has no infinity: :func:`oscarm.records.config_value`) are
+    read back as the numbers, so a recorded experiment (a study's, a tuning run's) builds again."""
     known = tuple(f.name for f in fields(Experiment))
     checks.refuse_unknown(data, known, "experiment field", where)
     data = _expanded_disturbance(data, where)
     kwargs = {}
     for key, value in data.items():
+        if isinstance(value, str) and value in ("inf", "-inf"):
+            value = float(value)
+        elif isinstance(value, list) and any(isinstance(v, str) and v in ("inf", "-inf") for v in value):
+            value = [float(v) if isinstance(v, str) and v in ("inf", "-inf") else v for v in value]
         if key in _TUPLE_FIELDS and value is not None and not isinstance(value, (list, tuple)):
             value = [value]  # one number for a one-axis task
         if key in _TUPLE_FIELDS | {"circle_axes", "torque_limit"} and isinstance(value, list):
