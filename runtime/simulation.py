@@ -354,6 +354,12 @@ class SimulationResult:
     def load(cls, path: str | Path) -> "SimulationResult":
         """A result written by :meth:`save`: equal to the one saved, read-only like it.
 
+        Parameters
+        ----------
+        path : str or Path
+            The file, as :meth:`save` was given it (``.npz`` appended when missing), or a folder
+            ``oscarm simulate --out`` wrote (its ``result.npz``).
+
         Raises
         ------
         MissingFile, FileProblem
@@ -361,6 +367,12 @@ class SimulationResult:
             what is wrong with it).
         """
         path = Path(path)
+        if path.is_dir():
+            path = path / "result.npz"
+        elif not path.exists() and path.suffix != ".npz":
+            path = path.with_name(path.name + ".npz")
+        if path.suffix == ".json":
+            raise FileProblem(f"{path}: a JSON file, not a saved result: load the result.npz beside it")
         try:
             data = np.load(path, allow_pickle=False)
             if not isinstance(data, np.lib.npyio.NpzFile):  # a .npy: one array

@@ -86,6 +86,9 @@ def test_simulate_writes_csv_png_and_json(tmp_path, capsys):
     # The whole result beside them: the API's run, and the CSV's columns bit for bit.
     saved = SimulationResult.load(out_dir / "result.npz")
     assert saved == api
+    assert SimulationResult.load(out_dir) == api  # the folder --out wrote
+    with pytest.raises(FileProblem, match="a JSON file, not a saved result: load the result.npz beside it"):
+        SimulationResult.load(out_dir / "metrics.json")
     np.testing.assert_array_equal(data[:, header.index("q_theta1 [rad]")], saved.q[0, :, saved.joint_names.index("theta1")])
 
 
@@ -248,6 +251,7 @@ def test_a_saved_result_loads_back_equal_bit_for_bit(tmp_path):
     assert result.metrics["diverged"].tolist() == [False, True]
     path = result.save(tmp_path / "sub" / "run")
     assert path == tmp_path / "sub" / "run.npz" and [p.name for p in path.parent.iterdir()] == ["run.npz"]
+    assert SimulationResult.load(tmp_path / "sub" / "run") == result  # the name save was given
     back = SimulationResult.load(path)
     assert back == result and back.experiment == result.experiment and back.provenance == result.provenance
     for name in ("q", "v", "tau", "e", "H", "Hd", "base", "gains", "t", "x_eq", "H0"):

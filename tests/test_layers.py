@@ -176,3 +176,13 @@ def test_version_is_written_once():
 
     assert version("oscarm") == oscarm.__version__
     assert "version =" not in (REPO / "pyproject.toml").read_text().split("[project]")[1].split("[")[0]
+
+
+def test_the_stages_are_attributes_of_the_package():
+    """``import oscarm; oscarm.urdf.load_description(...)``, as the README writes it."""
+    import oscarm
+    from oscarm.urdf import load_description
+
+    assert oscarm.urdf.load_description is load_description
+    with pytest.raises(AttributeError, match="no attribute 'nowhere'"):
+        oscarm.nowhere  # noqa: B018

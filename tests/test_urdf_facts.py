@@ -414,6 +414,16 @@ def test_a_locked_leader_locks_its_mimic_joint(tmp_path):
     for name, value in (("theta2", 0.6), ("theta3", 0.5 * 0.6 + 0.1)):
         q_ref[model.joints[model.getJointId(name)].idx_q] = value
     reduced = pin.buildReducedModel(model, [model.getJointId("theta2"), model.getJointId("theta3")], q_ref)
+    (tmp_path / "both").mkdir()
+    both = write_model(tmp_path / "both", MIMIC.format(leader="theta2", dynamics=""),
+                       _locking("theta2 = 0.6\ntheta3 = 0.4"))
+    with pytest.raises(OscarmError, match=r"names 'theta3', a mimic joint: it is locked with theta2, which \[locked\] "
+                                          r"names: remove its line"):
+        load_description(both)
+    (tmp_path / "follower").mkdir()
+    follower = write_model(tmp_path / "follower", MIMIC.format(leader="theta2", dynamics=""), _locking("theta3 = 0.4"))
+    with pytest.raises(OscarmError, match=r"names 'theta3', a mimic joint: lock the joint it follows \(theta2\)"):
+        load_description(follower)
     q = np.array([0.01, 0.3])
     np.testing.assert_allclose(oscarm.compile_model(locked).M(q), pin.crba(reduced, reduced.createData(), q),
                                rtol=1e-12, atol=1e-13)

@@ -240,8 +240,10 @@ def lock_joints(robot, locked: Mapping[str, float], where: str) -> None:
             raise InvalidValue(f"{where} names {name!r}, a {kind} joint: only revolute, continuous and prismatic "
                                "joints can be locked")
         if child(joint, "mimic") is not None:
-            raise InvalidValue(f"{where} names {name!r}, a mimic joint: lock the joint it follows "
-                               f"({child(joint, 'mimic').getAttribute('joint')})")
+            leader = child(joint, "mimic").getAttribute("joint")
+            raise InvalidValue(f"{where} names {name!r}, a mimic joint: "
+                               + (f"it is locked with {leader}, which [locked] names: remove its line"
+                                  if leader in locked else f"lock the joint it follows ({leader})"))
         limit = child(joint, "limit")
         if kind != "continuous" and limit is not None:
             lower, upper = (float(limit.getAttribute(a) or 0.0) for a in ("lower", "upper"))

@@ -37,11 +37,17 @@ _LAZY = {
 }
 
 
-def __getattr__(name: str):
-    if name in _LAZY:
-        import importlib
+#: The stages, imported on first use as attributes too (``oscarm.urdf.load_description``).
+_SUBPACKAGES = ("urdf", "symbolic", "runtime", "tuning")
 
+
+def __getattr__(name: str):
+    import importlib
+
+    if name in _LAZY:
         return getattr(importlib.import_module(_LAZY[name]), name)
+    if name in _SUBPACKAGES:
+        return importlib.import_module(f"oscarm.{name}")
     raise AttributeError(f"module 'oscarm' has no attribute {name!r}")
 
 
