@@ -166,13 +166,37 @@ def derive_field_map(description: ModelDescription) -> FieldMap:
         which = [labels[i] for i in np.flatnonzero(bad)[:4]]
         # Pinocchio merges links joined by fixed joints into one body: a mass parameter on one of
         # them moves the body's centre of mass, m1 c1 + m2 c2 over m1 + m2, which no affine map holds.
-        merged = any(".lever." in label for label in which)
+        merged = next((label.partition(".body.lever.")[0] for label in which if ".body.lever." in label), None)
         cause = ("; a mass parameter on a link that a fixed joint merges with another link of another centre of mass "
                  "(a carriage under an arm's root link) moves their joint centre of mass: give that link the other's "
-                 "centre of mass" if merged else "")
+                 f"centre of mass{_others_centre(merged, labels, A, p0, f0, fields_at)}" if merged else "")
         raise InvalidValue(f"{pset.xacro}: model field(s) {', '.join(which)} are not affine in the parameters{cause}; "
                            "the parametric variant needs point masses and lengths (use the baked variant)")
     return FieldMap(c=c, A=A, labels=tuple(labels), parameter_names=names)
+
+
+def _others_centre(body: str, labels: list[str], A: np.ndarray, p0: np.ndarray, f0: np.ndarray, fields_at) -> str:
+    """The centre of mass of what a mass parameter's link is merged with in ``body`` (joint
+    ``body``'s), for the refusal to name: from the merged mass and lever at two values of the
+    parameter, m L = m_p c_p + m_o c_o with m_p = a p the parameter's part of the mass."""
+    i_mass = labels.index(f"{body}.body.mass")
+    i_lever = [labels.index(f"{body}.body.lever.{a}") for a in "xyz"]
+    ks = np.flatnonzero(A[i_mass])
+    if ks.size != 1:
+        return ""
+    k, a = int(ks[0]), float(A[i_mass, ks[0]])
+    step = 0.5 * abs(p0[k]) if p0[k] != 0.0 else 1.0
+    p1 = p0.copy()
+    p1[k] += step
+    f1 = fields_at(p1)
+    m0, m1 = f0[i_mass], f1[i_mass]
+    own = (m1 * f1[i_lever] - m0 * f0[i_lever]) / (a * step)  # the parameter link's centre
+    other = m0 - a * p0[k]
+    if other <= 0.0:
+        return ""
+    centre = (m0 * f0[i_lever] - a * p0[k] * own) / other
+    return (f", ({', '.join(repr(float(x)) for x in centre)}) m in the frame of joint {body!r}'s child link "
+            f"(its mass {other:.6g} kg)")
 
 
 @dataclass(frozen=True)

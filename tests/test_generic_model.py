@@ -89,4 +89,13 @@ def test_a_mass_parameter_merged_with_another_centre_of_mass_is_refused_with_the
     from oscarm.generation import baked_reason
 
     because = baked_reason(load_description(tmp_path / "off" / "params.toml"))
-    assert because.endswith("give that link the other's centre of mass")
+    import re
+
+    centre = re.search(r"give that link the other's centre of mass, \((\S+), (\S+), (\S+)\) m in the frame of joint "
+                       r"'x_b''s child link \(its mass 0.5 kg\)\Z", because)
+    np.testing.assert_allclose([float(x) for x in centre.groups()], [0.1, 0.0, 0.0], atol=1e-12)
+    # And so it is: the carriage's point mass at the plate's centre builds parametric.
+    (tmp_path / "moved").mkdir()
+    moved = plate(0.1).replace('<xacro:point_mass mass="$(arg Mb)" x="0"/>', '<xacro:point_mass mass="$(arg Mb)" x="0.1"/>')
+    assert moved != plate(0.1)
+    assert derive(load_description(write_model(tmp_path / "moved", moved)), parametric=True) is not None
