@@ -367,12 +367,12 @@ class SimulationResult:
             what is wrong with it).
         """
         path = Path(path)
+        if path.suffix == ".json":
+            raise FileProblem(f"{path}: a JSON file, not a saved result: load the result.npz beside it")
         if path.is_dir():
             path = path / "result.npz"
         elif not path.exists() and path.suffix != ".npz":
             path = path.with_name(path.name + ".npz")
-        if path.suffix == ".json":
-            raise FileProblem(f"{path}: a JSON file, not a saved result: load the result.npz beside it")
         try:
             data = np.load(path, allow_pickle=False)
             if not isinstance(data, np.lib.npyio.NpzFile):  # a .npy: one array
@@ -1215,10 +1215,12 @@ class ClosedLoop:
         joint = self.joint_names[at]
         if abs(mode.imag) > abs(mode.real):
             soften = f"a softer spring on {joint}"
-        else:  # a damper's mode, fast as D / M: the bound grows as the damping falls
+        elif D[at, at] > 0:  # a damper's mode, fast as D / M: the bound grows as the damping falls
             unit = "N m s/rad" if self.joint_types[at].startswith("R") else "N s/m"
             soften = (f"less damping on {joint} (below about {0.9 * D[at, at] * bound / experiment.dt:.2g} {unit} for "
                       "this dt; a [dampers] entry for it replaces the URDF's)")
+        else:  # a mode the joint takes part in without a damper of its own
+            soften = "less damping on the joints coupled to it (a [dampers] entry replaces a URDF's)"
         # A step the experiment accepts: T an integer multiple of it, 10 % inside the bound.
         k = int(np.ceil(experiment.T / (0.9 * bound)))
         large = (f", with allow_large past {MAX_SUBSTEPS} sub-steps a sample (simulate --allow-large; sweeps and "

@@ -87,8 +87,9 @@ def test_simulate_writes_csv_png_and_json(tmp_path, capsys):
     saved = SimulationResult.load(out_dir / "result.npz")
     assert saved == api
     assert SimulationResult.load(out_dir) == api  # the folder --out wrote
-    with pytest.raises(FileProblem, match="a JSON file, not a saved result: load the result.npz beside it"):
-        SimulationResult.load(out_dir / "metrics.json")
+    for name in ("metrics.json", "elsewhere.json"):  # one there, one not: the same line
+        with pytest.raises(FileProblem, match="a JSON file, not a saved result: load the result.npz beside it"):
+            SimulationResult.load(out_dir / name)
     np.testing.assert_array_equal(data[:, header.index("q_theta1 [rad]")], saved.q[0, :, saved.joint_names.index("theta1")])
 
 

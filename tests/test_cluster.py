@@ -337,3 +337,12 @@ def test_an_interrupt_python_drops_in_a_gc_callback_is_kept(capsys):
         with pytest.raises(KeyboardInterrupt):
             next(_completed(iter([object()]), {}, interrupted, lambda: None, None, 1))
     assert capsys.readouterr().err == ""
+    # A caller's own SIGINT handling (ignored, or a handler of its own) is left as it is.
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        with _interrupts_kept() as interrupted:
+            assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+            signal.raise_signal(signal.SIGINT)
+        assert not interrupted.is_set() and signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, previous)

@@ -104,9 +104,9 @@ def test_the_cli_refuses_many_substeps_in_one_line_and_allow_large_runs_them(cap
     assert_one_line_error(code, out, err, "100 RK4 sub-steps per sample exceeds 64", "--allow-large")
     code, out, _ = run_cli(["simulate", "--json", "--horizon", "0.01", "--dt", "1e-5", "--allow-large"], capsys)
     assert code == 0 and '"diverged": false' in out
-    # sweep and tune take no --allow-large: their refusal names what else to change.
-    for verb in ("sweep", "tune"):
-        code, out, err = run_cli([verb, "--horizon", "0.01", "--dt", "1e-5"], capsys)
+    # sweep, tune and the studies take no --allow-large: their refusal names what else to change.
+    for argv in (["sweep"], ["tune"], ["grid", "--kp", "1:2:2", "--kd", "1:2:2", "--ki", "0:1:2", "--out", "nowhere"]):
+        code, out, err = run_cli([*argv, "--horizon", "0.01", "--dt", "1e-5"], capsys)
         assert_one_line_error(code, out, err, "100 RK4 sub-steps per sample exceeds 64", "sweeps and tuning take no more: "
                               "a shorter T, or less damping")
         assert "--allow-large" not in err

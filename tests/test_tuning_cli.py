@@ -217,7 +217,7 @@ def test_the_reproduction_runs_fig7s_range_without_the_range_warning():
 
     from oscarm.errors import OscarmWarning
     from oscarm.experiment import Experiment
-    from oscarm.tuning.modification import FIG7, at_fig7_range, modification_process
+    from oscarm.tuning.modification import FIG7, modification_process
 
     sim = Simulator(Experiment())
     order = {"x": ["Kp"]}
@@ -225,6 +225,5 @@ def test_the_reproduction_runs_fig7s_range_without_the_range_warning():
         told = modification_process(FIG7.start, ("x",), order=order, simulator=sim, points=5)
     with warnings.catch_warnings():
         warnings.simplefilter("error", OscarmWarning)
-        with at_fig7_range():
-            quiet = modification_process(FIG7.start, ("x",), order=order, simulator=sim, points=5)
+        quiet = modification_process(FIG7.start, ("x",), order=order, simulator=sim, points=5, warn_at_range_top=False)
     assert told.final == quiet.final and quiet.final["x"]["Kp"] == FIG7.gain_range[1]

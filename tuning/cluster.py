@@ -295,7 +295,9 @@ def _interrupts_kept() -> Iterator[threading.Event]:
     import sys
 
     interrupted = threading.Event()
-    if threading.current_thread() is not threading.main_thread():
+    # Only over Python's own handler: a caller's handler, or SIGINT ignored, stays as it is.
+    if threading.current_thread() is not threading.main_thread() or \
+            signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
         yield interrupted
         return
 

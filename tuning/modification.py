@@ -24,17 +24,15 @@ Kp = 2.06, Ki = 1.43, Kd = 0.74: inside Eq. 22 (1.43 < 1.52), but very lightly d
 
 from __future__ import annotations
 
-import warnings
-from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Iterator, Mapping
+from typing import Mapping
 
 import numpy as np
 
-from oscarm.errors import InvalidValue, OscarmWarning, warn
+from oscarm.errors import InvalidValue, warn
 from oscarm.experiment import Gains, routh_stable, ziegler_nichols
 from oscarm.records import FrozenDict, finite_or_none, freeze, jsonable
-from oscarm.runtime.simulation import BoundLoop
+from oscarm.runtime.simulation import BoundLoop, check_substeps
 
 #: The paper's X-axis sequence of Section 5.2 (Kp, Kd, Ki after each step).
 PAPER_SEQUENCE_X = [(50, 60, 70), (50, 15, 70), (65, 15, 70), (65, 15, 0.1)]
@@ -161,7 +159,8 @@ def _metrics(result, i, a):
 
 def modification_process(start=FIG7.start, axes=FIG7.axes, *, simulator: BoundLoop,
                          order: Mapping[str, list[str]] | None = None, gain_range=FIG7.gain_range,
-                         points: int = FIG7.points, responses=None, weights=None) -> Modification:
+                         points: int = FIG7.points, responses=None, weights=None,
+                         warn_at_range_top: bool = True) -> Modification:
     """Run Fig. 7's process from ``start`` = (Kp, Kd, Ki) on every axis.
 
     Parameters
@@ -186,6 +185,9 @@ def modification_process(start=FIG7.start, axes=FIG7.axes, *, simulator: BoundLo
         grade over several responses (:data:`oscarm.tuning.grey.RESPONSES`).
     weights : sequence of float, optional
         One per response (normalised; default equal).
+    warn_at_range_top : bool, default True
+        Warn when a search ends at the top of ``gain_range`` (a larger value may do better).
+        The reproduction, which runs Fig. 7's own range and shows the gains, passes False.
 
     Returns
     -------
@@ -198,6 +200,7 @@ def modification_process(start=FIG7.start, axes=FIG7.axes, *, simulator: BoundLo
 
     sim = simulator
     refuse_zn(sim.experiment, "tune")
+    check_substeps(sim.experiment, allow_large=None)
     task_axes = tuple(sim.task_axes)
     for axis in axes:
         if axis not in task_axes:
@@ -256,7 +259,7 @@ def modification_process(start=FIG7.start, axes=FIG7.axes, *, simulator: BoundLo
             if gains[gain][a] == hi:  # more of it might do better (at lo, a gain is near 0: little to gain below)
                 at_edge.append(f"{gain} = {gains[gain][a]:g} on {axis}")
             steps.append(Step(axis, gain, {g: float(gains[g][a]) for g in GAIN_NAMES}, *_metrics(result, best, a)))
-    if at_edge:
+    if at_edge and warn_at_range_top:
         warn(f"the search stopped at the top of its range [{lo:g}, {hi:g}] for {', '.join(at_edge)}: a larger value may "
              "do better; widen the range (tune --gain-range LO:HI, gain_range=) to tell")
     final = {axis: {g: float(gains[g][task_axes.index(axis)]) for g in GAIN_NAMES} for axis in task_axes}
@@ -265,16 +268,6 @@ def modification_process(start=FIG7.start, axes=FIG7.axes, *, simulator: BoundLo
                          "objective": "RMS error (Eq. 24)" if responses == ("rms",) else
                          "largest grey grade (range form) over " + ", ".join(
                              f"{r} ({w:.3g})" for r, w in zip(responses, weights))}, run_provenance(sim))
-
-
-@contextmanager
-def at_fig7_range() -> Iterator[None]:
-    """Runs of the process over Fig. 7's own range, as the reproduction makes them, without the
-    warning that a search ended at the range's top: there the least RMS error leaves Kp at 200,
-    which the report shows, and the warning's remedy (tune --gain-range) is not the report's."""
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", "the search stopped at the top of its range", OscarmWarning)
-        yield
 
 
 @dataclass(frozen=True)

@@ -24,7 +24,7 @@ from oscarm.checks import nearest
 from oscarm.errors import InvalidType, InvalidValue
 from oscarm.experiment import Gains
 from oscarm.records import FrozenDict, freeze, freeze_array, jsonable
-from oscarm.runtime.simulation import BoundLoop
+from oscarm.runtime.simulation import BoundLoop, check_substeps
 from oscarm.tuning.study import UNCERTAIN_KINDS, montecarlo_factors
 from oscarm.tuning.sweeps import GAIN_FAMILIES, axis_gains, refuse_zn
 
@@ -88,6 +88,7 @@ def grid_sweep(Kp_values, Kd_values, Ki_values, axis: str = "x", *, simulator: B
     """
     sim = simulator
     refuse_zn(sim.experiment, "grid_sweep")
+    check_substeps(sim.experiment, allow_large=None)
     P, D, I = np.meshgrid(np.asarray(Kp_values, float), np.asarray(Kd_values, float), np.asarray(Ki_values, float),
                           indexing="ij")
     shape = P.shape
@@ -154,6 +155,7 @@ def differential_evolution_gains(axis: str = "x", *, simulator: BoundLoop, bound
 
     sim = simulator
     refuse_zn(sim.experiment, "differential_evolution_gains")
+    check_substeps(sim.experiment, allow_large=None)
     lo, hi = np.log(bounds[0]), np.log(bounds[1])
     evaluations = 0
 

@@ -35,7 +35,7 @@ from oscarm.coordinates import axis_unit
 from oscarm.errors import FileProblem, InvalidType, InvalidValue, file_problem
 from oscarm.experiment import DEFAULT_GAINS, Gains, routh_stable
 from oscarm.records import config_value, jsonable
-from oscarm.runtime.simulation import BoundLoop
+from oscarm.runtime.simulation import BoundLoop, check_substeps
 from oscarm.tuning.cluster import check_not_a_child_process, check_scheduler, chunks_on_dask
 from oscarm.tuning.sweeps import GAIN_FAMILIES, refuse_zn
 
@@ -487,6 +487,7 @@ def run_study(plan: GridPlan | MonteCarloPlan, *, simulator: BoundLoop, out, stu
     StudyResult
     """
     chunk = checks.integer(chunk, "chunk", minimum=1)
+    check_substeps(simulator.experiment, allow_large=None)  # before the folder, a kernel build, or a cluster
     if workers is not None and scheduler is not None:
         raise InvalidValue("--workers and --scheduler are alternatives: give one")
     if workers is not None:
@@ -545,6 +546,9 @@ def _run_chunks(plan, simulator: BoundLoop, out: Path, record: Mapping, chunk: i
     finally:
         if bar:
             bar.close()
+        # Now, not at garbage collection: a failed write or an interrupt leaves the Dask cluster,
+        # and the SIGINT handler the chunks are awaited under, to the generator's own cleanup.
+        getattr(done, "close", lambda: None)()
     for start in starts:  # the parts of earlier runs (--resume): one at a time
         if start not in computed:
             summary.add(_read_part(out / part_name(start), summary.columns()))

@@ -26,7 +26,7 @@ from oscarm.coordinates import axis_unit
 from oscarm.errors import InvalidValue, warn
 from oscarm.experiment import DEFAULT_GAINS, Gains
 from oscarm.records import config_value
-from oscarm.runtime.simulation import BoundLoop
+from oscarm.runtime.simulation import BoundLoop, check_substeps
 from oscarm.tuning.grey import (
     BASE_JOINT_RESPONSE,
     FORMS,
@@ -195,6 +195,7 @@ def sweep(axis: str = "x", *, simulator: BoundLoop, families=TABLE_FAMILIES, zet
     responses, weights, form = grading(responses, weights, form)
     sim = simulator
     refuse_zn(sim.experiment, "sweep")
+    check_substeps(sim.experiment, allow_large=None)
     check_base_responses(sim, responses)  # before any design runs
     designs = family_designs(families)
     flat = [g for gs in designs.values() for g in gs]

@@ -191,8 +191,14 @@ def repair_inertias(robot, where: str) -> None:
     repaired = []
     for link in (e for e in robot.childNodes if getattr(e, "tagName", None) == "link"):
         for inertia in link.getElementsByTagName("inertia"):
-            xx, xy, xz, yy, yz, zz = (float(inertia.getAttribute(k) or 0.0) for k in _INERTIA_ENTRIES)
+            try:
+                xx, xy, xz, yy, yz, zz = (float(inertia.getAttribute(k) or 0.0) for k in _INERTIA_ENTRIES)
+            except ValueError:
+                raise InvalidValue(f"{where}: link {link.getAttribute('name')!r} has an inertia entry that is not a "
+                                   "number") from None
             matrix = np.array([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]])
+            if not np.all(np.isfinite(matrix)):
+                continue  # refused as non-finite by check_inertial, not repaired
             values, vectors = np.linalg.eigh(matrix)
             if values.min() >= -NOT_PSD * max(1.0, float(np.abs(matrix).max())):
                 continue

@@ -749,10 +749,11 @@ def experiment_from_mapping(data: Mapping, where: str = "experiment") -> Experim
     checks.refuse_unknown(data, known, "experiment field", where)
     data = _expanded_disturbance(data, where)
     kwargs = {}
+    numeric = {f.name for f in fields(Experiment) if isinstance(f.default, float)} | _TUPLE_FIELDS
     for key, value in data.items():
-        if isinstance(value, str) and value in ("inf", "-inf"):
+        if key in numeric and isinstance(value, str) and value in ("inf", "-inf"):
             value = float(value)
-        elif isinstance(value, list) and any(isinstance(v, str) and v in ("inf", "-inf") for v in value):
+        elif key in numeric and isinstance(value, list) and any(isinstance(v, str) and v in ("inf", "-inf") for v in value):
             value = [float(v) if isinstance(v, str) and v in ("inf", "-inf") else v for v in value]
         if key in _TUPLE_FIELDS and value is not None and not isinstance(value, (list, tuple)):
             value = [value]  # one number for a one-axis task

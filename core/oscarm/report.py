@@ -33,7 +33,6 @@ from oscarm.tuning.modification import (
     PAPER_SEQUENCE_X,
     PAPER_SEQUENCE_Y,
     ZN_HORIZON,
-    at_fig7_range,
     modification_process,
     zn_comparison,
 )
@@ -274,13 +273,13 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress=None, ex
     say("Fig. 7: the modification process, X then Y")
     order = {axis: sorted(t.rank, key=t.rank.get) for axis, t in tables.items()}  # the sweeps just run
     plan = replace(FIG7, points=21) if quick else FIG7
-    with at_fig7_range():
-        mod = modification_process(plan.start, plan.axes, order=order, simulator=sim, gain_range=plan.gain_range,
-                                   points=plan.points)
-        # Beside it, the process judging what Section 5.2 judges (README, "Several responses").
-        responses = ("rms", "settling_time", "overshoot", "steady_state_error")
-        multi = modification_process(plan.start, plan.axes, simulator=sim, gain_range=plan.gain_range,
-                                     points=plan.points, responses=responses)
+    # Fig. 7's own range, whose top the least RMS reaches (Kp = 200): the report shows it.
+    mod = modification_process(plan.start, plan.axes, order=order, simulator=sim, gain_range=plan.gain_range,
+                               points=plan.points, warn_at_range_top=False)
+    # Beside it, the process judging what Section 5.2 judges (README, "Several responses").
+    responses = ("rms", "settling_time", "overshoot", "steady_state_error")
+    multi = modification_process(plan.start, plan.axes, simulator=sim, gain_range=plan.gain_range,
+                                 points=plan.points, responses=responses, warn_at_range_top=False)
     results["modification"] = mod.as_dict()
     results["modification_multi_response"] = multi.as_dict()
     # Every gain triple the tables and the processes ran, against the test of the loop as simulated

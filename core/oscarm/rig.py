@@ -28,7 +28,7 @@ from oscarm.errors import InvalidValue
 from oscarm.experiment import Experiment, Gains, experiment_from_mapping
 from oscarm.records import FrozenDict
 from oscarm.simulation import Simulator
-from oscarm.tuning.modification import FIG7, GAIN_NAMES, at_fig7_range, modification_process
+from oscarm.tuning.modification import FIG7, GAIN_NAMES, modification_process
 
 #: The rig's assumptions: ``[experiment]`` (an Experiment), ``[rig]`` (gains and model error)
 #: and ``[assumptions]`` (one reason per value of the other two).
@@ -156,9 +156,8 @@ def run_rig(rig: EmulatedRig | None = None, *, params=None, quick: bool = False,
     final_x = rig.sequence_x[-1]
     say("emulated rig: Fig. 10(b), Y tuned by our Fig. 7 process on the rig")
     plan = replace(FIG7, points=21) if quick else FIG7
-    with at_fig7_range():
-        process = modification_process({"x": final_x, "y": rig.start}, ("y",), simulator=sim,
-                                       gain_range=plan.gain_range, points=plan.points)
+    process = modification_process({"x": final_x, "y": rig.start}, ("y",), simulator=sim, gain_range=plan.gain_range,
+                                   points=plan.points, warn_at_range_top=False)
     for step in process.steps:
         y = tuple(step.gains[g] for g in GAIN_NAMES)
         runs["fig10b"][f"{step.tuned or 'start'}: {label(y)}"] = sim.run(_gains(final_x, y), allow_unstable=True)
