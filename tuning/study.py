@@ -35,6 +35,7 @@ from oscarm.coordinates import axis_unit
 from oscarm.errors import FileProblem, InvalidType, InvalidValue, file_problem
 from oscarm.experiment import DEFAULT_GAINS, Gains, routh_stable
 from oscarm.records import config_value, jsonable
+from oscarm.runtime.output import coordinate_units
 from oscarm.runtime.simulation import BoundLoop, check_substeps
 from oscarm.tuning.cluster import check_not_a_child_process, check_scheduler, chunks_on_dask
 from oscarm.tuning.sweeps import GAIN_FAMILIES, refuse_zn
@@ -264,16 +265,15 @@ def column_units(loop, scaled: tuple[str, ...] = ()) -> dict[str, str]:
         units.update({f"rms_{axis}": axis_unit(axis), f"settling_time_{axis}": "s", f"overshoot_{axis}": "1",
                       f"steady_state_error_{axis}": axis_unit(axis)})
 
-    def unit_of(joint: str, rotational: str, linear: str) -> str:
-        return rotational if loop.joint_types[loop.joint_names.index(joint)].startswith("R") else linear
-
+    # (position, velocity, effort) unit of each coordinate, by its joint's kind.
+    joint_units = dict(zip(loop.joint_names, coordinate_units(loop.joint_types)))
     bases = tuple(loop.base_joints)
     for name in ("base_rms", "base_peak"):
         if len(bases) == 1:
-            units[name] = unit_of(bases[0], "rad", "m")
+            units[name] = joint_units[bases[0]][0]
         else:
-            units.update({f"{name}_{joint}": unit_of(joint, "rad", "m") for joint in bases})
-    units.update({f"effort_rms_{joint}": unit_of(joint, "N m", "N") for joint in loop.joint_names})
+            units.update({f"{name}_{joint}": joint_units[joint][0] for joint in bases})
+    units.update({f"effort_rms_{joint}": joint_units[joint][2] for joint in loop.joint_names})
     return units
 
 

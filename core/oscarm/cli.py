@@ -24,6 +24,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "passive")
 
 import numpy as np  # noqa: E402
 
+import oscarm.checks as checks  # noqa: E402
 from oscarm.coordinates import ROTATION_AXES, axis_unit
 from oscarm.errors import InternalError, InvalidValue, OscarmError, OscarmWarning
 
@@ -748,11 +749,8 @@ def cmd_verify(args) -> int:
 
 def _seconds(text: str, flag: str) -> float:
     """A positive finite duration of a flag, or one line."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise InvalidValue(f"{flag} expects a number of seconds (got {text!r})") from None
-    if not (np.isfinite(value) and value > 0):
+    value = checks.number(text, flag, parse_strings=True)
+    if not value > 0:
         raise InvalidValue(f"{flag} must be > 0 s (got {text})")
     return value
 
